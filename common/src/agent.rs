@@ -1,0 +1,630 @@
+//! The DSCP agent core (Algorithm 1, one agent): a pure, deterministic, sans-IO state
+//! machine. Inputs: `Start(t)`, observations from the environment, messages from graph
+//! neighbours. Outputs: actions, messages to neighbours, and events (iteration done,
+//! dropped or rejected input). No clock, no global RNG, no IO: the in-process runner and the
+//! networked agent process drive this same code.
+//!
+//! One iteration t, in stages:
+//! 1. Mixing (eq. 10): send (p_{i,t}, breve-theta^i_t) to each neighbour; with all of theirs,
+//!    p_{i,t+1} = sum_l w_il p_{l,t} and theta-hat^i_{j,t} = sum_l w_il breve-theta^l_{j,t} / p_{i,t+1}.
+//! 2. Rollout: act a_{i,tau} ~ pi_i(. | s_{i,tau}, theta-hat^i) for tau = 0..=T1+T2; keep the
+//!    snapshot (s_{i,T1}, a_{i,T1}) and the rewards r_{i,T1..=T1+T2}.
+//! 3. Relay, rounds r = 1..=kappa_p + kappa_r: forward along edges what was learnt in round
+//!    r - 1, so that agent i holds the snapshots of N^{kappa_p}_i and the rewards of
+//!    N^{kappa_p+kappa_r}_i (Assumptions 3 and 6). Snapshots travel only in rounds <= kappa_p.
+//! 4. Update: Q-hat (eq. 16), g-hat (eq. 17), theta_{i,t+1} (eq. 18-19); send the change
+//!    theta_{i,t+1} - theta_{i,t} to each neighbour.
+//! 5. Deltas (eq. 20): with all neighbours' changes,
+//!    breve-theta^i_{j,t+1} = sum_l w_il breve-theta^l_{j,t} + [j in N_i] w_ij N (theta_{j,t+1} - theta_{j,t}).
+//!
+//! Every sum over neighbours runs in ascending id order, so results do not depend on the
+//! order in which messages arrive.
+
+use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
+use crate::params::Params;
+use crate::rng::{self, Stream, Who};
+use crate::scenario::Setup;
+use crate::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::sync::Arc;
+
+/// An input to the agent core.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AgentInput {
+    /// Begin iteration t (must be the one after the last completed).
+    Start(u64),
+    Observation(Observation),
+    Neighbour(NeighbourMsg),
+}
+
+/// Why an input was not used.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum DropKind {
+    /// For an iteration or stage that is already over.
+    Stale,
+    /// The same sender already delivered this message.
+    Duplicate,
+    /// Malformed, out of range, or from an agent that may not send it.
+    Invalid,
+}
+
+/// An output of the agent core.
+#[derive(Clone, Debug, PartialEq)]
+pub enum AgentOutput {
+    /// To the environment.
+    Act(Action),
+    /// To a graph neighbour.
+    Send(NeighbourMsg),
+    /// Iteration t is complete; the durable state is that of iteration t + 1.
+    Done(u64),
+    /// An input was dropped, with the reason (count and log it).
+    Dropped { kind: DropKind, reason: String },
+}
+
+/// Misuse of the core by its driver (not bad network input).
+#[derive(Clone, Debug, PartialEq)]
+pub struct DriverError(pub String);
+
+impl std::fmt::Display for DriverError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.0)
+    }
+}
+
+impl std::error::Error for DriverError {}
+
+/// The durable state at an iteration boundary: all a restart needs (issue: crash and resume).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct AgentCheckpoint {
+    pub id: usize,
+    pub scenario_hash: String,
+    /// The last completed iteration (0 before the first).
+    pub completed: u64,
+    pub theta: Vec<f64>,
+    pub breve: Params,
+    pub p: f64,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
+enum Stage {
+    Mixing,
+    Rollout,
+    Relay(u32),
+    Deltas,
+}
+
+struct Known {
+    snapshot: Option<(usize, usize)>,
+    rewards: Vec<f64>,
+}
+
+/// Work of the iteration in progress.
+struct Work {
+    t: u64,
+    stage: Stage,
+    mixes: BTreeMap<usize, Mix>,
+    /// sum_l w_il breve-theta^l_t: shared by eq. (10) and eq. (20).
+    mix_sum: Params,
+    own_table: Vec<f64>,
+    rng: Stream,
+    obs: BTreeMap<u64, Observation>,
+    next_step: u64,
+    horizons: Option<Horizons>,
+    snapshot: Option<(usize, usize)>,
+    rewards: Vec<f64>,
+    known: BTreeMap<usize, Known>,
+    relays: BTreeMap<u32, BTreeMap<usize, Relay>>,
+    deltas: BTreeMap<usize, Vec<f64>>,
+    own_delta: Vec<f64>,
+}
+
+pub struct AgentCore {
+    setup: Arc<Setup>,
+    id: usize,
+    neighbours: Vec<usize>,
+    /// N_i with i, sorted; `weights[k]` = w_{i, closed[k]}.
+    closed: Vec<usize>,
+    weights: Vec<f64>,
+    policy_scope: Vec<usize>,
+    reward_scope: Vec<usize>,
+    theta: Vec<f64>,
+    breve: Params,
+    p: f64,
+    completed: u64,
+    /// theta-hat^i of the current (or last) iteration.
+    estimates: Params,
+    work: Option<Work>,
+    /// Inputs for the next iteration, kept until it starts.
+    future: Vec<AgentInput>,
+}
+
+impl AgentCore {
+    /// A fresh agent: theta_{i,1} = breve-theta^i_{j,1} = 0, p_{i,1} = 1 (Algorithm 1).
+    pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
+        let (n, d) = (setup.n(), setup.dim());
+        AgentCore::restore(
+            setup,
+            AgentCheckpoint {
+                id,
+                scenario_hash: String::new(),
+                completed: 0,
+                theta: vec![0.0; d],
+                breve: Params::zeros(n, d),
+                p: 1.0,
+            },
+        )
+    }
+
+    /// An agent resumed from a checkpoint taken at an iteration boundary.
+    pub fn restore(setup: Arc<Setup>, c: AgentCheckpoint) -> AgentCore {
+        let g = &setup.graph;
+        let id = c.id;
+        let closed = g.closed_neighbours(id);
+        let weights = closed.iter().map(|&l| g.push_sum_weight(id, l)).collect();
+        AgentCore {
+            neighbours: g.neighbours(id).to_vec(),
+            policy_scope: g.k_hop(id, setup.spec.kappa_p),
+            reward_scope: g.k_hop(id, setup.reward_radius()),
+            closed,
+            weights,
+            estimates: Params::zeros(setup.n(), setup.dim()),
+            theta: c.theta,
+            breve: c.breve,
+            p: c.p,
+            completed: c.completed,
+            work: None,
+            future: Vec::new(),
+            id,
+            setup,
+        }
+    }
+
+    pub fn checkpoint(&self) -> AgentCheckpoint {
+        AgentCheckpoint {
+            id: self.id,
+            scenario_hash: self.setup.hash.clone(),
+            completed: self.completed,
+            theta: self.theta.clone(),
+            breve: self.breve.clone(),
+            p: self.p,
+        }
+    }
+
+    pub fn id(&self) -> usize {
+        self.id
+    }
+    /// theta_i.
+    pub fn theta(&self) -> &[f64] {
+        &self.theta
+    }
+    /// breve-theta^i (row j = breve-theta^i_j).
+    pub fn breve(&self) -> &Params {
+        &self.breve
+    }
+    /// p_i.
+    pub fn p(&self) -> f64 {
+        self.p
+    }
+    /// theta-hat^i of the iteration in progress, or of the last one.
+    pub fn estimates(&self) -> &Params {
+        &self.estimates
+    }
+    pub fn completed(&self) -> u64 {
+        self.completed
+    }
+    /// True while no iteration is in progress.
+    pub fn is_idle(&self) -> bool {
+        self.work.is_none()
+    }
+
+    /// Feeds one input; outputs are appended to `out`.
+    pub fn handle(&mut self, input: AgentInput, out: &mut Vec<AgentOutput>) -> Result<(), DriverError> {
+        match input {
+            AgentInput::Start(t) => self.start(t, out),
+            other => {
+                let t = match &other {
+                    AgentInput::Observation(o) => o.iteration,
+                    AgentInput::Neighbour(m) => m.iteration,
+                    AgentInput::Start(_) => unreachable!(),
+                };
+                let current = self.work.as_ref().map(|w| w.t);
+                if t <= self.completed {
+                    drop_input(out, DropKind::Stale, format!("iteration {t} is already complete"));
+                } else if Some(t) == current {
+                    self.accept(other, out);
+                    self.advance(out);
+                } else if t == self.completed + 1 + current.is_some() as u64 {
+                    if self.future.len() >= 64 * (self.neighbours.len() + 1) + 4096 {
+                        drop_input(out, DropKind::Invalid, format!("too many early inputs for iteration {t}"));
+                    } else {
+                        self.future.push(other);
+                    }
+                } else {
+                    drop_input(out, DropKind::Invalid, format!("iteration {t} is too far ahead (completed {})", self.completed));
+                }
+                Ok(())
+            }
+        }
+    }
+
+    fn start(&mut self, t: u64, out: &mut Vec<AgentOutput>) -> Result<(), DriverError> {
+        if self.work.is_some() || t != self.completed + 1 {
+            return Err(DriverError(format!(
+                "agent {}: Start({t}) but the last completed iteration is {} and one is {}in progress",
+                self.id,
+                self.completed,
+                if self.work.is_some() { "" } else { "not " }
+            )));
+        }
+        let (n, d) = (self.setup.n(), self.setup.dim());
+        self.work = Some(Work {
+            t,
+            stage: Stage::Mixing,
+            mixes: BTreeMap::new(),
+            mix_sum: Params::zeros(n, d),
+            own_table: Vec::new(),
+            rng: rng::stream(self.setup.spec.seed, Who::Agent(self.id), t),
+            obs: BTreeMap::new(),
+            next_step: 0,
+            horizons: None,
+            snapshot: None,
+            rewards: Vec::new(),
+            known: BTreeMap::new(),
+            relays: BTreeMap::new(),
+            deltas: BTreeMap::new(),
+            own_delta: Vec::new(),
+        });
+        for &l in &self.neighbours {
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration: t,
+                from: self.id,
+                to: l,
+                body: NeighbourBody::Mix(Mix { p: self.p, breve: self.breve.as_slice().to_vec() }),
+            }));
+        }
+        let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future).into_iter().partition(|i| match i {
+            AgentInput::Observation(o) => o.iteration == t,
+            AgentInput::Neighbour(m) => m.iteration == t,
+            AgentInput::Start(_) => false,
+        });
+        self.future = later;
+        for input in now {
+            self.accept(input, out);
+        }
+        self.advance(out);
+        Ok(())
+    }
+
+    /// Validates an input of the current iteration and files it; `advance` uses it.
+    fn accept(&mut self, input: AgentInput, out: &mut Vec<AgentOutput>) {
+        let n = self.setup.n();
+        let d = self.setup.dim();
+        let kappa_p = self.setup.spec.kappa_p;
+        let radius = self.setup.reward_radius();
+        let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
+        let graph = &self.setup.graph;
+        let id = self.id;
+        let w = self.work.as_mut().expect("accept runs inside an iteration");
+        match input {
+            AgentInput::Start(_) => unreachable!(),
+            AgentInput::Observation(o) => {
+                if o.step < w.next_step || w.obs.contains_key(&o.step) {
+                    return drop_input(out, DropKind::Duplicate, format!("observation of step {} again", o.step));
+                }
+                if let Err(e) = check_observation(&o, n_states, self.setup.env.reward_bound()) {
+                    return drop_input(out, DropKind::Invalid, format!("observation of step {}: {e}", o.step));
+                }
+                w.obs.insert(o.step, o);
+            }
+            AgentInput::Neighbour(m) => {
+                let from = m.from;
+                if m.to != id {
+                    return drop_input(out, DropKind::Invalid, format!("message for agent {} delivered to agent {id}", m.to));
+                }
+                if from >= n || !graph.are_neighbours(id, from) {
+                    return drop_input(out, DropKind::Invalid, format!("{} from agent {from}, which is not a neighbour of {id}", m.body.kind()));
+                }
+                match m.body {
+                    NeighbourBody::Mix(mix) => {
+                        if w.stage > Stage::Mixing || w.mixes.contains_key(&from) {
+                            return drop_input(out, DropKind::Duplicate, format!("mix from {from} again"));
+                        }
+                        if mix.breve.len() != n * d {
+                            return drop_input(out, DropKind::Invalid, format!("mix from {from}: breve has {} values, expected N d = {}", mix.breve.len(), n * d));
+                        }
+                        if !(mix.p.is_finite() && mix.p > 0.0) || mix.breve.iter().any(|x| !x.is_finite()) {
+                            return drop_input(out, DropKind::Invalid, format!("mix from {from}: p or breve not finite and positive"));
+                        }
+                        w.mixes.insert(from, mix);
+                    }
+                    NeighbourBody::Relay(relay) => {
+                        let r = relay.round;
+                        if r == 0 || r > radius {
+                            return drop_input(out, DropKind::Invalid, format!("relay from {from}: round {r} outside 1..={radius}"));
+                        }
+                        if w.stage > Stage::Relay(r) || w.relays.get(&r).is_some_and(|m| m.contains_key(&from)) {
+                            return drop_input(out, DropKind::Duplicate, format!("relay round {r} from {from} again"));
+                        }
+                        let t2 = w.horizons.map(|h| h.t2);
+                        if let Err(e) = check_relay(&relay, from, graph, kappa_p, n_states, n_actions, t2) {
+                            return drop_input(out, DropKind::Invalid, format!("relay round {r} from {from}: {e}"));
+                        }
+                        w.relays.entry(r).or_default().insert(from, relay);
+                    }
+                    NeighbourBody::Delta(delta) => {
+                        if w.stage > Stage::Deltas || w.deltas.contains_key(&from) {
+                            return drop_input(out, DropKind::Duplicate, format!("delta from {from} again"));
+                        }
+                        if delta.delta.len() != d || delta.delta.iter().any(|x| !x.is_finite()) {
+                            return drop_input(out, DropKind::Invalid, format!("delta from {from}: expected {d} finite values"));
+                        }
+                        w.deltas.insert(from, delta.delta);
+                    }
+                }
+            }
+        }
+    }
+
+    /// Completes every stage whose inputs are all in.
+    fn advance(&mut self, out: &mut Vec<AgentOutput>) {
+        loop {
+            let Some(w) = self.work.as_ref() else { return };
+            let progressed = match w.stage {
+                Stage::Mixing => self.try_mix(),
+                Stage::Rollout => self.try_step(out),
+                Stage::Relay(r) => self.try_relay(r, out),
+                Stage::Deltas => self.try_deltas(out),
+            };
+            if !progressed {
+                return;
+            }
+        }
+    }
+
+    /// eq. (10): p_{i,t+1} and theta-hat^i_t from the neighbours' (p, breve-theta).
+    fn try_mix(&mut self) -> bool {
+        let w = self.work.as_mut().expect("in an iteration");
+        if w.mixes.len() < self.neighbours.len() {
+            return false;
+        }
+        let mut p_next = 0.0;
+        let sum = w.mix_sum.as_mut_slice();
+        for (&l, &w_il) in self.closed.iter().zip(&self.weights) {
+            let (p_l, breve_l) = if l == self.id {
+                (self.p, self.breve.as_slice())
+            } else {
+                let m = &w.mixes[&l];
+                (m.p, m.breve.as_slice())
+            };
+            p_next += w_il * p_l;
+            for (acc, b) in sum.iter_mut().zip(breve_l) {
+                *acc += w_il * b;
+            }
+        }
+        for (e, s) in self.estimates.as_mut_slice().iter_mut().zip(sum.iter()) {
+            *e = s / p_next;
+        }
+        self.p = p_next;
+        w.mixes.clear();
+        w.own_table = self.setup.policy.table(self.id, &self.estimates);
+        w.stage = Stage::Rollout;
+        true
+    }
+
+    /// One rollout step: act on the next observation in step order.
+    fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
+        let na = self.setup.env.n_actions();
+        let w = self.work.as_mut().expect("in an iteration");
+        let Some(o) = w.obs.remove(&w.next_step) else { return false };
+        let h = match w.horizons {
+            Some(h) => h,
+            None if o.step == 0 => {
+                let h = Horizons { t1: o.t1, t2: o.t2 };
+                w.horizons = Some(h);
+                h
+            }
+            None => unreachable!("steps are taken in order from 0"),
+        };
+        if (o.t1, o.t2) != (h.t1, h.t2) || o.done != (o.step == h.steps()) || o.step > h.steps() {
+            drop_input(out, DropKind::Invalid, format!("observation of step {} disagrees with T1 = {}, T2 = {}", o.step, h.t1, h.t2));
+            return true;
+        }
+        if o.step > 0 {
+            let r = o.reward.expect("checked: reward present after step 0");
+            if o.step - 1 >= h.t1 {
+                w.rewards.push(r);
+            }
+        }
+        w.next_step += 1;
+        if o.done {
+            w.known.insert(self.id, Known { snapshot: w.snapshot, rewards: std::mem::take(&mut w.rewards) });
+            self.send_reports(1, vec![self.id], out);
+            return true;
+        }
+        let s = o.state;
+        let a = rng::categorical(&mut w.rng, &w.own_table[s * na..(s + 1) * na]);
+        if o.step == h.t1 {
+            w.snapshot = Some((s, a));
+        }
+        out.push(AgentOutput::Act(Action { iteration: w.t, step: o.step, action: a }));
+        true
+    }
+
+    /// Sends relay round `round` carrying the given origins, and enters that round.
+    fn send_reports(&mut self, round: u32, origins: Vec<usize>, out: &mut Vec<AgentOutput>) {
+        let kappa_p = self.setup.spec.kappa_p;
+        let w = self.work.as_mut().expect("in an iteration");
+        let reports: Vec<Report> = origins
+            .iter()
+            .map(|o| {
+                let k = &w.known[o];
+                Report { origin: *o, snapshot: if round <= kappa_p { k.snapshot } else { None }, rewards: k.rewards.clone() }
+            })
+            .collect();
+        for &l in &self.neighbours {
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration: w.t,
+                from: self.id,
+                to: l,
+                body: NeighbourBody::Relay(Relay { round, reports: reports.clone() }),
+            }));
+        }
+        w.stage = Stage::Relay(round);
+    }
+
+    fn try_relay(&mut self, r: u32, out: &mut Vec<AgentOutput>) -> bool {
+        let kappa_p = self.setup.spec.kappa_p;
+        let radius = self.setup.reward_radius();
+        let graph = &self.setup.graph;
+        let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
+        let w = self.work.as_mut().expect("in an iteration");
+        let t2 = w.horizons.expect("relay follows the rollout").t2;
+        let Some(round) = w.relays.get_mut(&r) else { return false };
+        // Messages filed before T2 was known are checked now.
+        let bad: Vec<usize> = round
+            .iter()
+            .filter(|(&from, m)| check_relay(m, from, graph, kappa_p, n_states, n_actions, Some(t2)).is_err())
+            .map(|(&from, _)| from)
+            .collect();
+        for from in bad {
+            round.remove(&from);
+            drop_input(out, DropKind::Invalid, format!("relay round {r} from {from}: rewards do not cover T1..=T1+T2"));
+        }
+        if round.len() < self.neighbours.len() {
+            return false;
+        }
+        let round = w.relays.remove(&r).expect("present");
+        let mut learnt = Vec::new();
+        for (_, msg) in round {
+            for rep in msg.reports {
+                if !w.known.contains_key(&rep.origin) {
+                    learnt.push(rep.origin);
+                    w.known.insert(rep.origin, Known { snapshot: rep.snapshot, rewards: rep.rewards });
+                }
+            }
+        }
+        learnt.sort_unstable();
+        if r < radius {
+            self.send_reports(r + 1, learnt, out);
+        } else {
+            self.update(out);
+        }
+        true
+    }
+
+    /// eq. (16)-(19): the local policy update, then the change goes to the neighbours.
+    fn update(&mut self, out: &mut Vec<AgentOutput>) {
+        let s = &self.setup;
+        let w = self.work.as_mut().expect("in an iteration");
+        debug_assert_eq!(w.known.len(), self.reward_scope.len(), "relay reached N^(kappa_p+kappa_r)_i");
+        let rewards: Vec<&[f64]> = self.reward_scope.iter().map(|j| w.known[j].rewards.as_slice()).collect();
+        let q = q_hat(&rewards, s.gamma().sqrt(), s.n());
+        let snapshot: Vec<(usize, usize, usize)> = self
+            .policy_scope
+            .iter()
+            .map(|&j| {
+                let (sj, aj) = w.known[&j].snapshot.expect("snapshots cover N^kappa_p_i");
+                (j, sj, aj)
+            })
+            .collect();
+        let g = g_hat(&s.policy, self.id, &snapshot, &self.estimates);
+        let grad = coupled_gradient(q, &g, s.gamma());
+        let eta = s.spec.step_size.at(w.t);
+        let mut delta = Vec::with_capacity(grad.len());
+        for (th, gr) in self.theta.iter_mut().zip(&grad) {
+            let new = *th + eta * gr;
+            delta.push(new - *th);
+            *th = new;
+        }
+        for &l in &self.neighbours {
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration: w.t,
+                from: self.id,
+                to: l,
+                body: NeighbourBody::Delta(Delta { delta: delta.clone() }),
+            }));
+        }
+        w.own_delta = delta;
+        w.known.clear();
+        w.stage = Stage::Deltas;
+    }
+
+    /// eq. (20): breve-theta^i_{t+1}; the iteration is complete.
+    fn try_deltas(&mut self, out: &mut Vec<AgentOutput>) -> bool {
+        let w = self.work.as_ref().expect("in an iteration");
+        if w.deltas.len() < self.neighbours.len() {
+            return false;
+        }
+        let mut w = self.work.take().expect("in an iteration");
+        let n = self.setup.n() as f64;
+        let mut breve = std::mem::replace(&mut w.mix_sum, Params::zeros(0, 0));
+        for (&j, &w_ij) in self.closed.iter().zip(&self.weights) {
+            let delta = if j == self.id { &w.own_delta } else { &w.deltas[&j] };
+            let factor = w_ij * n;
+            for (b, dj) in breve.row_mut(j).iter_mut().zip(delta) {
+                *b += factor * dj;
+            }
+        }
+        self.breve = breve;
+        self.completed = w.t;
+        out.push(AgentOutput::Done(w.t));
+        true
+    }
+}
+
+fn drop_input(out: &mut Vec<AgentOutput>, kind: DropKind, reason: String) {
+    out.push(AgentOutput::Dropped { kind, reason });
+}
+
+fn check_observation(o: &Observation, n_states: usize, reward_bound: f64) -> Result<(), String> {
+    if o.state >= n_states {
+        return Err(format!("state {} outside 0..{n_states}", o.state));
+    }
+    match (o.step, o.reward) {
+        (0, Some(_)) => Err("a reward at step 0".into()),
+        (0, None) => Ok(()),
+        (_, None) => Err("no reward".into()),
+        (_, Some(r)) if !r.is_finite() || r.abs() > reward_bound * (1.0 + 1e-9) => {
+            Err(format!("reward {r} outside [-{reward_bound}, {reward_bound}]"))
+        }
+        _ => Ok(()),
+    }
+}
+
+/// A relay round r from neighbour `from` carries exactly the origins at r - 1 hops from it,
+/// with snapshots iff r <= kappa_p and T2 + 1 rewards each (checked once T2 is known).
+fn check_relay(
+    m: &Relay,
+    from: usize,
+    graph: &crate::graph::Graph,
+    kappa_p: u32,
+    n_states: usize,
+    n_actions: usize,
+    t2: Option<u64>,
+) -> Result<(), String> {
+    let expected: Vec<usize> = (0..graph.n()).filter(|&o| graph.hops(from, o) == m.round - 1).collect();
+    let mut got: Vec<usize> = m.reports.iter().map(|r| r.origin).collect();
+    got.sort_unstable();
+    if got != expected {
+        return Err(format!("origins {got:?}, expected those {} hops from {from}: {expected:?}", m.round - 1));
+    }
+    for rep in &m.reports {
+        match (rep.snapshot, m.round <= kappa_p) {
+            (Some((s, a)), true) if s < n_states && a < n_actions => {}
+            (Some(_), true) => return Err(format!("snapshot of {} out of range", rep.origin)),
+            (None, false) => {}
+            (Some(_), false) => return Err(format!("snapshot of {} beyond kappa_p = {kappa_p} hops", rep.origin)),
+            (None, true) => return Err(format!("snapshot of {} missing", rep.origin)),
+        }
+        if rep.rewards.iter().any(|r| !r.is_finite()) {
+            return Err(format!("non-finite reward of {}", rep.origin));
+        }
+        if let Some(t2) = t2 {
+            if rep.rewards.len() as u64 != t2 + 1 {
+                return Err(format!("{} rewards of {}, expected T2 + 1 = {}", rep.rewards.len(), rep.origin, t2 + 1));
+            }
+        }
+    }
+    Ok(())
+}

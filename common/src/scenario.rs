@@ -1,0 +1,338 @@
+//! Scenario files (JSON): topology, environment and its parameters, gamma, kappa_p, kappa_r,
+//! policy self-weight, step-size schedule, iterations, seed. Unknown fields and invalid values
+//! are errors that name the field.
+
+use crate::env::path_planning::{LocationMap, PathPlanning, PathPlanningParams};
+use crate::env::power_control::{PowerControl, PowerControlParams};
+use crate::env::FactoredEnv;
+use crate::graph::Graph;
+use crate::policy::CoupledSoftmax;
+use crate::schedule::StepSize;
+use serde::{Deserialize, Serialize};
+use std::fmt;
+use std::path::Path;
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ScenarioSpec {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub graph: GraphSpec,
+    pub environment: EnvSpec,
+    /// Discount factor gamma in (0, 1).
+    pub gamma: f64,
+    /// Policy coupling radius kappa_p >= 0.
+    pub kappa_p: u32,
+    /// Reward coupling radius kappa_r >= 1 (Assumption 6).
+    pub kappa_r: u32,
+    /// w_self in (0, 1]: weight of the agent's own parameters in its logits.
+    pub policy_self_weight: f64,
+    pub step_size: StepSize,
+    /// Number of policy iterations T.
+    pub iterations: u64,
+    pub seed: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum GraphSpec {
+    Edges { n: usize, edges: Vec<(usize, usize)> },
+    Ring { n: usize },
+    Line { n: usize },
+    Grid { rows: usize, cols: usize },
+    Prism { k: usize },
+    RandomGeometric { n: usize, radius: f64, seed: u64 },
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum EnvSpec {
+    PathPlanning(PathPlanningSpec),
+    PowerControl(PowerControlSpec),
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LocationSpec {
+    pub name: String,
+    /// Names of the out-edge targets; the first is action 1, the second action 2.
+    pub out: Vec<String>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PathPlanningSpec {
+    pub locations: Vec<LocationSpec>,
+    pub destination: String,
+    /// Agent k starts at starts[k mod starts.len()].
+    pub starts: Vec<String>,
+    pub r_eps: f64,
+    pub w_c: f64,
+    /// The destination is absorbing and free (scenarios.md section 1); false = the literal
+    /// formula, which charges -r_eps at the destination too.
+    #[serde(default = "yes")]
+    pub arrival_is_free: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PowerControlSpec {
+    pub p_max: usize,
+    pub direct_gain: f64,
+    /// [low, high] of the uniform cross gains g_ij.
+    pub cross_gain: (f64, f64),
+    pub gain_seed: u64,
+    pub sigma: f64,
+    pub u: f64,
+    pub initial_power: usize,
+}
+
+/// A scenario error: the file, the field and what is wrong.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ScenarioError {
+    pub file: Option<String>,
+    pub field: String,
+    pub message: String,
+}
+
+impl fmt::Display for ScenarioError {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        if let Some(file) = &self.file {
+            write!(f, "scenario {file}: ")?;
+        }
+        if self.field.is_empty() {
+            write!(f, "{}", self.message)
+        } else {
+            write!(f, "field `{}`: {}", self.field, self.message)
+        }
+    }
+}
+
+impl std::error::Error for ScenarioError {}
+
+fn err(field: &str, message: impl Into<String>) -> ScenarioError {
+    ScenarioError { file: None, field: field.to_string(), message: message.into() }
+}
+
+/// Everything a run needs, built and validated from a spec.
+pub struct Setup {
+    pub spec: ScenarioSpec,
+    pub graph: Graph,
+    pub env: Box<dyn FactoredEnv>,
+    pub policy: CoupledSoftmax,
+    /// A hash of the canonical spec: processes of one run must agree on it.
+    pub hash: String,
+}
+
+impl Setup {
+    pub fn n(&self) -> usize {
+        self.graph.n()
+    }
+    /// d = |S| |A|.
+    pub fn dim(&self) -> usize {
+        self.policy.dim()
+    }
+    pub fn gamma(&self) -> f64 {
+        self.spec.gamma
+    }
+    /// The relay radius kappa_p + kappa_r: rewards come from N^{kappa_p + kappa_r}_i.
+    pub fn reward_radius(&self) -> u32 {
+        self.spec.kappa_p + self.spec.kappa_r
+    }
+}
+
+impl ScenarioSpec {
+    /// Parses JSON, naming the field of any error.
+    pub fn from_json(text: &str) -> Result<ScenarioSpec, ScenarioError> {
+        let de = &mut serde_json::Deserializer::from_str(text);
+        serde_path_to_error::deserialize(de).map_err(|e| {
+            let path = e.path().to_string();
+            let inner = e.into_inner();
+            let field = if path == "." { String::new() } else { path };
+            ScenarioError { file: None, field, message: inner.to_string() }
+        })
+    }
+
+    pub fn from_file(path: &Path) -> Result<ScenarioSpec, ScenarioError> {
+        let with_file = |mut e: ScenarioError| {
+            e.file = Some(path.display().to_string());
+            e
+        };
+        let text = std::fs::read_to_string(path)
+            .map_err(|e| with_file(err("", format!("cannot read the file: {e}"))))?;
+        ScenarioSpec::from_json(&text).map_err(with_file)
+    }
+
+    pub fn to_json_pretty(&self) -> String {
+        serde_json::to_string_pretty(self).expect("a spec serialises")
+    }
+
+    /// Validates every value and builds the graph, environment and policy.
+    pub fn build(&self) -> Result<Setup, ScenarioError> {
+        let s = self;
+        if !(s.gamma > 0.0 && s.gamma < 1.0) {
+            return Err(err("gamma", format!("must be in (0, 1), got {}", s.gamma)));
+        }
+        if s.kappa_r < 1 {
+            return Err(err("kappa_r", "must be at least 1 (Assumption 6)"));
+        }
+        // Assumption 6 asks kappa_r <= kappa_p. kappa_p = 0 (independent policies) is the
+        // paper's own ablation baseline with one-hop rewards, and the estimator stays
+        // unbiased there, so it is allowed.
+        if s.kappa_p > 0 && s.kappa_r > s.kappa_p {
+            return Err(err(
+                "kappa_r",
+                format!("must not exceed kappa_p = {} (Assumption 6), got {}", s.kappa_p, s.kappa_r),
+            ));
+        }
+        if !(s.policy_self_weight > 0.0 && s.policy_self_weight <= 1.0) {
+            return Err(err("policy_self_weight", format!("must be in (0, 1], got {}", s.policy_self_weight)));
+        }
+        match s.step_size {
+            StepSize::Constant { value } if !(value.is_finite() && value > 0.0) => {
+                return Err(err("step_size.value", format!("must be positive and finite, got {value}")));
+            }
+            StepSize::Harmonic { a, .. } if !(a.is_finite() && a > 0.0) => {
+                return Err(err("step_size.a", format!("must be positive and finite, got {a}")));
+            }
+            StepSize::Harmonic { b, .. } if !(b.is_finite() && b > -1.0) => {
+                return Err(err("step_size.b", format!("must be finite and above -1 (so b + t > 0), got {b}")));
+            }
+            _ => {}
+        }
+        if s.iterations == 0 {
+            return Err(err("iterations", "must be at least 1"));
+        }
+        let graph = build_graph(&s.graph)?;
+        let n = graph.n();
+        let env: Box<dyn FactoredEnv> = match &s.environment {
+            EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(path_planning_params(p, n)?, &graph, s.kappa_r)),
+            EnvSpec::PowerControl(p) => Box::new(PowerControl::new(power_control_params(p)?, &graph, s.kappa_r)),
+        };
+        let policy = CoupledSoftmax::new(&graph, s.kappa_p, s.policy_self_weight, env.n_states(), env.n_actions());
+        let hash = fnv1a(&serde_json::to_string(s).expect("a spec serialises"));
+        Ok(Setup { spec: s.clone(), graph, env, policy, hash: format!("{hash:016x}") })
+    }
+}
+
+fn build_graph(g: &GraphSpec) -> Result<Graph, ScenarioError> {
+    let built = match g {
+        GraphSpec::Edges { n, edges } => Graph::from_edges(*n, edges),
+        GraphSpec::Ring { n } => Graph::ring(*n),
+        GraphSpec::Line { n } => Graph::line(*n),
+        GraphSpec::Grid { rows, cols } => Graph::grid(*rows, *cols),
+        GraphSpec::Prism { k } => Graph::prism(*k),
+        GraphSpec::RandomGeometric { n, radius, seed } => {
+            if !(radius.is_finite() && *radius > 0.0) {
+                return Err(err("graph.radius", format!("must be positive and finite, got {radius}")));
+            }
+            Graph::random_geometric(*n, *radius, *seed)
+        }
+    };
+    built.map_err(|e| err("graph", e.to_string()))
+}
+
+fn non_negative(field: &str, x: f64) -> Result<f64, ScenarioError> {
+    if x.is_finite() && x >= 0.0 {
+        Ok(x)
+    } else {
+        Err(err(field, format!("must be non-negative and finite, got {x}")))
+    }
+}
+
+fn path_planning_params(p: &PathPlanningSpec, n: usize) -> Result<PathPlanningParams, ScenarioError> {
+    let names: Vec<String> = p.locations.iter().map(|l| l.name.clone()).collect();
+    if names.is_empty() {
+        return Err(err("environment.locations", "the map has no locations"));
+    }
+    for (k, name) in names.iter().enumerate() {
+        if names[..k].contains(name) {
+            return Err(err(&format!("environment.locations[{k}].name"), format!("location `{name}` is defined twice")));
+        }
+    }
+    let index = |field: &str, name: &str| {
+        names.iter().position(|x| x == name).ok_or_else(|| err(field, format!("no location is named `{name}`")))
+    };
+    let mut out = Vec::new();
+    for (k, loc) in p.locations.iter().enumerate() {
+        if loc.out.len() > 2 {
+            return Err(err(
+                &format!("environment.locations[{k}].out"),
+                format!("location `{}` has {} out-edges; actions 1 and 2 reach at most 2", loc.name, loc.out.len()),
+            ));
+        }
+        let targets = loc
+            .out
+            .iter()
+            .enumerate()
+            .map(|(e, t)| index(&format!("environment.locations[{k}].out[{e}]"), t))
+            .collect::<Result<Vec<_>, _>>()?;
+        out.push(targets);
+    }
+    let destination = index("environment.destination", &p.destination)?;
+    if !out[destination].is_empty() {
+        return Err(err("environment.destination", format!("the destination `{}` must have no out-edges", p.destination)));
+    }
+    if p.starts.is_empty() {
+        return Err(err("environment.starts", "needs at least one start location"));
+    }
+    let cycle = p
+        .starts
+        .iter()
+        .enumerate()
+        .map(|(k, s)| index(&format!("environment.starts[{k}]"), s))
+        .collect::<Result<Vec<_>, _>>()?;
+    Ok(PathPlanningParams {
+        map: LocationMap { names, out, destination },
+        starts: (0..n).map(|k| cycle[k % cycle.len()]).collect(),
+        r_eps: non_negative("environment.r_eps", p.r_eps)?,
+        w_c: non_negative("environment.w_c", p.w_c)?,
+        arrival_is_free: p.arrival_is_free,
+    })
+}
+
+fn power_control_params(p: &PowerControlSpec) -> Result<PowerControlParams, ScenarioError> {
+    if p.p_max < 1 {
+        return Err(err("environment.p_max", "must be at least 1"));
+    }
+    let (low, high) = p.cross_gain;
+    non_negative("environment.cross_gain[0]", low)?;
+    non_negative("environment.cross_gain[1]", high)?;
+    if low > high {
+        return Err(err("environment.cross_gain", format!("needs low <= high, got [{low}, {high}]")));
+    }
+    if !(p.sigma.is_finite() && p.sigma > 0.0) {
+        return Err(err("environment.sigma", format!("must be positive and finite, got {}", p.sigma)));
+    }
+    if p.initial_power > p.p_max {
+        return Err(err(
+            "environment.initial_power",
+            format!("must be at most p_max = {}, got {}", p.p_max, p.initial_power),
+        ));
+    }
+    Ok(PowerControlParams {
+        p_max: p.p_max,
+        direct_gain: non_negative("environment.direct_gain", p.direct_gain)?,
+        cross_gain_low: low,
+        cross_gain_high: high,
+        gain_seed: p.gain_seed,
+        sigma: p.sigma,
+        u: non_negative("environment.u", p.u)?,
+        initial_power: p.initial_power,
+    })
+}
+
+/// FNV-1a, 64 bit: a stable fingerprint (not a security hash).
+pub fn fnv1a(text: &str) -> u64 {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for b in text.bytes() {
+        h ^= b as u64;
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    h
+}

@@ -1,0 +1,97 @@
+//! Wire types: every message between the environment and the agents, and between graph
+//! neighbours. The in-process runner moves these same values; the networked processes carry
+//! them as JSON (serde_json with `float_roundtrip`, so every f64 survives bit-exactly).
+
+use serde::{Deserialize, Serialize};
+
+/// Version of the payload schema; a receiver rejects any other.
+pub const SCHEMA_VERSION: u32 = 1;
+
+/// env -> agent i: the state s_{i,step} and the reward r_{i,step-1} of the previous step.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Observation {
+    pub iteration: u64,
+    pub step: u64,
+    /// s_{i,step}; after the last step (done) the final state, which nobody acts on.
+    pub state: usize,
+    /// r_{i,step-1}; None at step 0.
+    pub reward: Option<f64>,
+    /// The horizons T1 ~ Geom(1-gamma), T2 ~ Geom(1-gamma^{1/2}) of this iteration.
+    pub t1: u64,
+    pub t2: u64,
+    /// True after step T1 + T2: the rollout is over and `reward` is r_{i,T1+T2}.
+    pub done: bool,
+}
+
+/// agent i -> env: a_{i,step}.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Action {
+    pub iteration: u64,
+    pub step: u64,
+    pub action: usize,
+}
+
+/// Push-sum round (eq. 10): the sender l's p_{l,t} and breve-theta^l_t (N x d, row-major).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Mix {
+    pub p: f64,
+    pub breve: Vec<f64>,
+}
+
+/// What one agent reports about one origin agent, relayed hop by hop along edges.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Report {
+    pub origin: usize,
+    /// (s_{origin,T1}, a_{origin,T1}); present only within kappa_p hops of the origin.
+    pub snapshot: Option<(usize, usize)>,
+    /// r_{origin,T1..=T1+T2}; relayed within kappa_p + kappa_r hops.
+    pub rewards: Vec<f64>,
+}
+
+/// One relay round: the reports of origins the sender learnt in the previous round.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Relay {
+    pub round: u32,
+    pub reports: Vec<Report>,
+}
+
+/// The true-parameter change theta_{l,t+1} - theta_{l,t} of the sender (eq. 20).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Delta {
+    pub delta: Vec<f64>,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NeighbourBody {
+    Mix(Mix),
+    Relay(Relay),
+    Delta(Delta),
+}
+
+/// A message on the directed edge from -> to, for one iteration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct NeighbourMsg {
+    pub iteration: u64,
+    pub from: usize,
+    pub to: usize,
+    pub body: NeighbourBody,
+}
+
+impl NeighbourBody {
+    /// The key suffix of this message kind (`edge/<from>/<to>/<kind>`).
+    pub fn kind(&self) -> &'static str {
+        match self {
+            NeighbourBody::Mix(_) => "mix",
+            NeighbourBody::Relay(_) => "relay",
+            NeighbourBody::Delta(_) => "delta",
+        }
+    }
+}

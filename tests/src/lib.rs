@@ -1,0 +1,1 @@
+//! Test support: statistics and scenario helpers.
