@@ -1,1 +1,175 @@
-fn main(){}
+//! `dscp`: the in-process runner of Algorithm 1, the exact evaluator, benchmarks and plots.
+
+mod bench;
+mod plot;
+mod run;
+
+use clap::{Args, Parser, Subcommand};
+use common::params::Params;
+use common::scenario::ScenarioSpec;
+use common::schedule::StepSize;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "dscp", version, about = "Distributed Scalable Coupled Policy (DSCP): in-process runner, exact evaluator, benchmarks")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Run Algorithm 1 in one process (N agent cores + the environment over a simulated network).
+    Run(RunArgs),
+    /// Print the exact J(theta) and ||grad J(theta)|| of a scenario at theta = 0 or at a saved theta.
+    Eval {
+        scenario: PathBuf,
+        /// A final_theta.json of a run; theta = 0 when absent.
+        #[arg(long)]
+        theta: Option<PathBuf>,
+    },
+    /// Print throughput and memory figures of the in-process runner.
+    Bench(bench::BenchArgs),
+    /// Redraw the plots of a run folder from its metrics.csv.
+    Plot { run_dir: PathBuf },
+}
+
+#[derive(Args)]
+struct RunArgs {
+    /// Scenario file (JSON).
+    #[arg(default_value = "scenarios/paper-path-planning.json")]
+    scenario: PathBuf,
+    #[command(flatten)]
+    overrides: Overrides,
+    /// Run folder (default results/<scenario>-kp<kappa_p>-seed<seed>-inprocess).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Evaluate J, ||grad J|| and the estimation error every this many iterations.
+    #[arg(long, default_value_t = 100)]
+    eval_every: u64,
+    /// Encode every message to JSON and back, as the network does.
+    #[arg(long)]
+    json_transport: bool,
+}
+
+/// Scenario values that can be changed from the command line (validated like the file).
+#[derive(Args, Clone, Default)]
+pub struct Overrides {
+    #[arg(long)]
+    iterations: Option<u64>,
+    #[arg(long)]
+    seed: Option<u64>,
+    #[arg(long)]
+    kappa_p: Option<u32>,
+    #[arg(long)]
+    kappa_r: Option<u32>,
+    /// `constant:VALUE` or `harmonic:A:B` (eta_t = A / (B + t)).
+    #[arg(long)]
+    step_size: Option<String>,
+}
+
+impl Overrides {
+    pub fn apply(&self, spec: &mut ScenarioSpec) -> Result<(), String> {
+        if let Some(v) = self.iterations {
+            spec.iterations = v;
+        }
+        if let Some(v) = self.seed {
+            spec.seed = v;
+        }
+        if let Some(v) = self.kappa_p {
+            spec.kappa_p = v;
+        }
+        if let Some(v) = self.kappa_r {
+            spec.kappa_r = v;
+        }
+        if let Some(s) = &self.step_size {
+            spec.step_size = parse_step_size(s)?;
+        }
+        Ok(())
+    }
+}
+
+pub fn parse_step_size(s: &str) -> Result<StepSize, String> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let num = |x: &str| x.parse::<f64>().map_err(|e| format!("--step-size `{s}`: `{x}`: {e}"));
+    match parts.as_slice() {
+        ["constant", v] => Ok(StepSize::Constant { value: num(v)? }),
+        ["harmonic", a, b] => Ok(StepSize::Harmonic { a: num(a)?, b: num(b)? }),
+        _ => Err(format!("--step-size `{s}`: expected constant:VALUE or harmonic:A:B")),
+    }
+}
+
+pub fn load_spec(path: &std::path::Path, overrides: &Overrides) -> Result<ScenarioSpec, String> {
+    let mut spec = ScenarioSpec::from_file(path).map_err(|e| e.to_string())?;
+    overrides.apply(&mut spec)?;
+    Ok(spec)
+}
+
+fn main() -> ExitCode {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_target(false)
+        .init();
+    match dispatch(Cli::parse()) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn dispatch(cli: Cli) -> Result<(), String> {
+    match cli.command {
+        Command::Run(a) => {
+            let spec = load_spec(&a.scenario, &a.overrides)?;
+            let opts = run::RunOptions { scenario: a.scenario, out: a.out, eval_every: a.eval_every, json_transport: a.json_transport };
+            let s = run::run(spec, &opts)?;
+            println!(
+                "{}: {} iterations in {:.2} s ({:.0} it/s); J: {:.6} -> {:.6}; ||grad J|| = {:.4e}; estimation error = {:.3e}; results in {}",
+                s.scenario, s.iterations, s.wall_time_s, s.iterations_per_s, s.initial_j, s.final_j, s.final_grad_norm, s.final_estimation_error, s.run_dir
+            );
+            Ok(())
+        }
+        Command::Eval { scenario, theta } => {
+            let spec = load_spec(&scenario, &Overrides::default())?;
+            let setup = spec.build().map_err(|e| e.to_string())?;
+            let th = match theta {
+                None => Params::zeros(setup.n(), setup.dim()),
+                Some(p) => read_theta(&p, &setup)?,
+            };
+            let ex = common::exact::Exact::new(&setup);
+            let ev = ex.evaluate(&th, true);
+            println!(
+                "{}: J(theta) = {:.9}, ||grad J(theta)|| = {:.6e} (N = {}, d = {}, horizon H = {})",
+                setup.spec.name,
+                ev.objective,
+                ev.gradient.expect("asked for").norm(),
+                setup.n(),
+                setup.dim(),
+                ex.horizon()
+            );
+            Ok(())
+        }
+        Command::Bench(a) => bench::bench(&a),
+        Command::Plot { run_dir } => {
+            let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;
+            let name = run_dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            run::plot_rows(&run_dir, &rows, &name)
+        }
+    }
+}
+
+/// Reads the `theta` rows of a final_theta.json, checked against the scenario.
+fn read_theta(path: &std::path::Path, setup: &common::scenario::Setup) -> Result<Params, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v.get("theta").cloned().unwrap_or_default())
+        .map_err(|e| format!("{}: field `theta`: {e}", path.display()))?;
+    if rows.len() != setup.n() || rows.iter().any(|r| r.len() != setup.dim()) {
+        return Err(format!("{}: field `theta`: expected {} rows of {} values", path.display(), setup.n(), setup.dim()));
+    }
+    Ok(Params::from_rows(&rows))
+}

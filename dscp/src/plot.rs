@@ -1,0 +1,107 @@
+//! Line charts as SVG: the run curves (J, ||grad J||, estimation error), one or more series,
+//! each with an optional shaded band (a spread over seeds).
+
+use plotters::prelude::*;
+use std::path::Path;
+
+pub struct Series {
+    pub name: String,
+    pub points: Vec<(f64, f64)>,
+    /// (x, low, high) of a shaded band around the line.
+    pub band: Option<Vec<(f64, f64, f64)>>,
+}
+
+pub struct Chart<'a> {
+    pub title: &'a str,
+    pub x_label: &'a str,
+    pub y_label: &'a str,
+    pub log_y: bool,
+    /// Horizontal reference lines (label, y).
+    pub references: Vec<(String, f64)>,
+}
+
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(140, 86, 75),
+];
+
+/// Writes the chart to `path` (SVG).
+pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), String> {
+    let finite = |v: f64| v.is_finite() && (!chart.log_y || v > 0.0);
+    let mut xs = Vec::new();
+    let mut ys = Vec::new();
+    for s in series {
+        for &(x, y) in &s.points {
+            if finite(y) {
+                xs.push(x);
+                ys.push(y);
+            }
+        }
+        for &(x, lo, hi) in s.band.iter().flatten() {
+            xs.push(x);
+            ys.extend([lo, hi].into_iter().filter(|&v| finite(v)));
+        }
+    }
+    ys.extend(chart.references.iter().map(|r| r.1).filter(|&v| finite(v)));
+    if xs.is_empty() || ys.is_empty() {
+        return Err(format!("{}: nothing to plot", path.display()));
+    }
+    let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    let (mut y0, mut y1) = (ys.iter().copied().fold(f64::INFINITY, f64::min), ys.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    if chart.log_y {
+        y0 /= 1.5;
+        y1 *= 1.5;
+    } else {
+        let pad = ((y1 - y0) * 0.05).max(1e-9);
+        y0 -= pad;
+        y1 += pad;
+    }
+    let root = SVGBackend::new(path, (900, 540)).into_drawing_area();
+    let e = |e: DrawingAreaErrorKind<std::io::Error>| format!("{}: {e}", path.display());
+    root.fill(&WHITE).map_err(e)?;
+    macro_rules! draw {
+        ($y_range:expr) => {{
+            let mut ctx = ChartBuilder::on(&root)
+                .caption(chart.title, ("sans-serif", 22))
+                .margin(14)
+                .x_label_area_size(44)
+                .y_label_area_size(80)
+                .build_cartesian_2d(x0..x1, $y_range)
+                .map_err(e)?;
+            ctx.configure_mesh().x_desc(chart.x_label).y_desc(chart.y_label).draw().map_err(e)?;
+            for (k, s) in series.iter().enumerate() {
+                let color = PALETTE[k % PALETTE.len()];
+                if let Some(band) = &s.band {
+                    let mut poly: Vec<(f64, f64)> = band.iter().filter(|b| finite(b.1)).map(|b| (b.0, b.1)).collect();
+                    poly.extend(band.iter().rev().filter(|b| finite(b.2)).map(|b| (b.0, b.2)));
+                    ctx.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2).filled()))).map_err(e)?;
+                }
+                let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| finite(p.1)).collect();
+                ctx.draw_series(LineSeries::new(pts, color.stroke_width(2)))
+                    .map_err(e)?
+                    .label(s.name.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+            }
+            for (label, y) in &chart.references {
+                let y = *y;
+                ctx.draw_series(LineSeries::new(vec![(x0, y), (x1, y)], BLACK.mix(0.6).stroke_width(1)))
+                    .map_err(e)?
+                    .label(label.clone())
+                    .legend(move |(x, yy)| PathElement::new(vec![(x, yy), (x + 20, yy)], BLACK.mix(0.6)));
+            }
+            ctx.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw().map_err(e)?;
+        }};
+    }
+    if chart.log_y {
+        draw!((y0..y1).log_scale());
+    } else {
+        draw!(y0..y1);
+    }
+    root.present().map_err(e)?;
+    Ok(())
+}

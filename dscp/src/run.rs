@@ -1,0 +1,244 @@
+//! `dscp run`: Algorithm 1 for N agent cores and the environment in one process, over the
+//! simulated network, with the exact evaluator every few iterations. Writes a run folder:
+//! - `config.json`: the scenario as run (after overrides) and every runner setting;
+//! - `metrics.csv`: see `METRICS_HEADER`;
+//! - `final_theta.json`: theta_i of every agent (f64 exact), with the scenario hash;
+//! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
+
+use crate::plot::{line_chart, Chart, Series};
+use common::exact::Exact;
+use common::params::Params;
+use common::scenario::{ScenarioSpec, Setup};
+use common::sim::{InProcess, Transport};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+/// Columns of metrics.csv. Row t is taken after t completed iterations (t = 0: before any):
+/// - `iteration`: t;
+/// - `J`: the exact objective J(theta_{t+1}) of the parameters after t updates;
+/// - `grad_norm`: ||grad J(theta_{t+1})||, exact;
+/// - `estimation_error`: (1/N^2) sum_{i,j} ||theta-hat^i_{j,t} - theta_{j,t}||, the estimates
+///   agents acted on in iteration t against the true parameters of that iteration (0 at t = 0);
+/// - `wall_time_s`: seconds since the run started (evaluation time included).
+pub const METRICS_HEADER: &str = "iteration,J,grad_norm,estimation_error,wall_time_s";
+
+#[derive(Clone, Debug, Serialize)]
+pub struct RunOptions {
+    pub scenario: PathBuf,
+    pub out: Option<PathBuf>,
+    pub eval_every: u64,
+    pub json_transport: bool,
+}
+
+#[derive(Clone, Debug, Serialize)]
+pub struct Summary {
+    pub scenario: String,
+    pub scenario_hash: String,
+    pub iterations: u64,
+    pub final_j: f64,
+    pub initial_j: f64,
+    pub final_grad_norm: f64,
+    pub final_estimation_error: f64,
+    pub wall_time_s: f64,
+    pub iterations_per_s: f64,
+    pub messages: u64,
+    pub dropped: u64,
+    pub run_dir: String,
+}
+
+pub fn default_run_dir(spec: &ScenarioSpec) -> PathBuf {
+    PathBuf::from("results").join(format!("{}-kp{}-seed{}-inprocess", spec.name, spec.kappa_p, spec.seed))
+}
+
+pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
+    let setup = Arc::new(spec.build().map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?);
+    let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(&spec));
+    std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+    let exact = Exact::new(&setup);
+    write_json(&dir.join("config.json"), &config_record(&setup, opts, exact.horizon()))?;
+    log_hyperparameters(&setup, opts, &dir);
+
+    let mut sim = InProcess::new(setup.clone());
+    if opts.json_transport {
+        sim.set_transport(Transport::Json);
+    }
+    let total = spec.iterations;
+    let every = opts.eval_every.max(1);
+    let metrics_path = dir.join("metrics.csv");
+    let mut csv = std::io::BufWriter::new(
+        std::fs::File::create(&metrics_path).map_err(|e| format!("cannot write {}: {e}", metrics_path.display()))?,
+    );
+    writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
+    let started = Instant::now();
+    let mut rows: Vec<[f64; 4]> = Vec::new();
+    let mut record = |t: u64, theta: &Params, err: f64, csv: &mut dyn Write| -> Result<(f64, f64), String> {
+        let ev = exact.evaluate(theta, true);
+        let gn = ev.gradient.expect("asked for").norm();
+        let wall = started.elapsed().as_secs_f64();
+        writeln!(csv, "{t},{},{gn},{err},{wall:.3}", ev.objective).map_err(|e| e.to_string())?;
+        rows.push([t as f64, ev.objective, gn, err]);
+        Ok((ev.objective, gn))
+    };
+    let (initial_j, _) = record(0, &sim.thetas(), 0.0, &mut csv)?;
+    let bar = progress_bar(total);
+    let mut last = (initial_j, 0.0, 0.0);
+    for t in 1..=total {
+        let evaluate = t % every == 0 || t == total;
+        let theta_t = evaluate.then(|| sim.thetas());
+        sim.run_iteration().map_err(|e| format!("{}: {e}", dir.display()))?;
+        if let Some(theta_t) = theta_t {
+            let err = sim.estimation_error(&theta_t);
+            let (j, gn) = record(t, &sim.thetas(), err, &mut csv)?;
+            last = (j, gn, err);
+            bar.set_message(format!("J = {j:.4}"));
+            if bar.is_hidden() && (t % (total / 10).max(1) == 0 || t == total) {
+                tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
+            }
+        }
+        bar.inc(1);
+    }
+    bar.finish_and_clear();
+    csv.flush().map_err(|e| e.to_string())?;
+    let wall = started.elapsed().as_secs_f64();
+    let thetas = sim.thetas();
+    write_json(&dir.join("final_theta.json"), &final_theta_record(&setup, &thetas, total))?;
+    plot_rows(&dir, &rows, &setup.spec.name)?;
+    let summary = Summary {
+        scenario: setup.spec.name.clone(),
+        scenario_hash: setup.hash.clone(),
+        iterations: total,
+        final_j: last.0,
+        initial_j,
+        final_grad_norm: last.1,
+        final_estimation_error: last.2,
+        wall_time_s: wall,
+        iterations_per_s: total as f64 / wall,
+        messages: sim.stats().messages,
+        dropped: sim.stats().dropped,
+        run_dir: dir.display().to_string(),
+    };
+    write_json(&dir.join("summary.json"), &summary)?;
+    if sim.stats().dropped > 0 {
+        return Err(format!("{} inputs were dropped in a clean run: {:?}", sim.stats().dropped, sim.stats().drop_reasons));
+    }
+    Ok(summary)
+}
+
+fn progress_bar(total: u64) -> ProgressBar {
+    let bar = ProgressBar::new(total);
+    bar.set_style(
+        ProgressStyle::with_template("{bar:40} {pos}/{len} iterations  {per_sec}  eta {eta}  {msg}")
+            .expect("a valid template"),
+    );
+    bar
+}
+
+fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
+    let sp = &s.spec;
+    tracing::info!(
+        "run {}: scenario {} (hash {}), N = {}, d = {}, env = {}, gamma = {}, kappa_p = {}, kappa_r = {}, \
+         w_self = {}, step size {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
+        dir.display(),
+        sp.name,
+        s.hash,
+        s.n(),
+        s.dim(),
+        s.env.name(),
+        sp.gamma,
+        sp.kappa_p,
+        sp.kappa_r,
+        sp.policy_self_weight,
+        sp.step_size,
+        sp.iterations,
+        sp.seed,
+        opts.eval_every,
+        if opts.json_transport { "json" } else { "direct" }
+    );
+}
+
+fn config_record(s: &Setup, opts: &RunOptions, horizon: usize) -> serde_json::Value {
+    serde_json::json!({
+        "scenario": s.spec,
+        "scenario_file": opts.scenario,
+        "scenario_hash": s.hash,
+        "runner": {
+            "kind": "in-process",
+            "eval_every": opts.eval_every,
+            "transport": if opts.json_transport { "json" } else { "direct" },
+            "exact_horizon_H": horizon,
+        },
+        "derived": {
+            "n_agents": s.n(),
+            "d": s.dim(),
+            "reward_radius": s.reward_radius(),
+            "mean_T1": s.gamma() / (1.0 - s.gamma()),
+            "mean_T2": s.gamma().sqrt() / (1.0 - s.gamma().sqrt()),
+            "graph_edges": s.graph.edges(),
+        },
+        "schema_version": common::wire::SCHEMA_VERSION,
+        "dscp_version": env!("CARGO_PKG_VERSION"),
+    })
+}
+
+pub fn final_theta_record(s: &Setup, thetas: &Params, iterations: u64) -> serde_json::Value {
+    let rows: Vec<&[f64]> = (0..thetas.n()).map(|i| thetas.row(i)).collect();
+    serde_json::json!({ "scenario_hash": s.hash, "iterations": iterations, "theta": rows })
+}
+
+pub fn write_json(path: &Path, v: &impl Serialize) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
+    std::fs::write(path, text + "\n").map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
+/// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error].
+pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let mut lines = text.lines();
+    let header = lines.next().unwrap_or_default();
+    if !header.starts_with("iteration,J,grad_norm,estimation_error") {
+        return Err(format!("{}: unexpected header `{header}`", path.display()));
+    }
+    lines
+        .enumerate()
+        .map(|(k, line)| {
+            let v: Vec<f64> = line.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| {
+                format!("{}: line {}: {e}", path.display(), k + 2)
+            })?;
+            if v.len() < 4 {
+                return Err(format!("{}: line {}: expected at least 4 columns", path.display(), k + 2));
+            }
+            Ok([v[0], v[1], v[2], v[3]])
+        })
+        .collect()
+}
+
+/// The three curves of the paper's Fig. 2, 3a and 3b for one run.
+pub fn plot_rows(dir: &Path, rows: &[[f64; 4]], name: &str) -> Result<(), String> {
+    let series = |col: usize, label: &str| vec![Series { name: label.to_string(), points: rows.iter().map(|r| (r[0], r[col])).collect(), band: None }];
+    line_chart(
+        &dir.join("J.svg"),
+        &Chart { title: &format!("{name}: J(theta_t), exact"), x_label: "iteration t", y_label: "J", log_y: false, references: vec![] },
+        &series(1, "DSCP"),
+    )?;
+    line_chart(
+        &dir.join("grad_norm.svg"),
+        &Chart { title: &format!("{name}: ||grad J(theta_t)||"), x_label: "iteration t", y_label: "norm", log_y: true, references: vec![] },
+        &series(2, "DSCP"),
+    )?;
+    let err_rows: Vec<[f64; 4]> = rows.iter().copied().filter(|r| r[0] > 0.0).collect();
+    line_chart(
+        &dir.join("estimation_error.svg"),
+        &Chart {
+            title: &format!("{name}: (1/N^2) sum ||theta-hat^i_j - theta_j||"),
+            x_label: "iteration t",
+            y_label: "error",
+            log_y: true,
+            references: vec![],
+        },
+        &[Series { name: "DSCP".into(), points: err_rows.iter().map(|r| (r[0], r[3])).collect(), band: None }],
+    )
+}
