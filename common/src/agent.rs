@@ -26,7 +26,6 @@ use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
 use crate::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
 use std::sync::Arc;
 
 /// An input to the agent core.
@@ -96,27 +95,80 @@ enum Stage {
 
 struct Known {
     snapshot: Option<(usize, usize)>,
-    rewards: Vec<f64>,
+    rewards: Arc<[f64]>,
 }
 
-/// Work of the iteration in progress.
+/// Work of the iteration in progress. Buffers are indexed by the sender's position in the
+/// sorted neighbour list (or by agent id), and recycled from one iteration to the next.
 struct Work {
     t: u64,
     stage: Stage,
-    mixes: BTreeMap<usize, Mix>,
+    mixes: Vec<Option<Mix>>,
+    mix_count: usize,
     /// sum_l w_il breve-theta^l_t: shared by eq. (10) and eq. (20).
     mix_sum: Params,
     own_table: Vec<f64>,
     rng: Stream,
-    obs: BTreeMap<u64, Observation>,
+    /// Observations not yet acted on, by step (the env runs at most one step ahead).
+    obs: Vec<Option<Observation>>,
     next_step: u64,
     horizons: Option<Horizons>,
     snapshot: Option<(usize, usize)>,
     rewards: Vec<f64>,
-    known: BTreeMap<usize, Known>,
-    relays: BTreeMap<u32, BTreeMap<usize, Relay>>,
-    deltas: BTreeMap<usize, Vec<f64>>,
-    own_delta: Vec<f64>,
+    /// known[o]: what this agent holds about origin o after the relay rounds so far.
+    known: Vec<Option<Known>>,
+    /// relays[r - 1][k]: round r from the k-th neighbour; the flag says the reward lengths
+    /// were checked.
+    relays: Vec<Vec<Option<(Relay, bool)>>>,
+    relay_count: Vec<usize>,
+    deltas: Vec<Option<Arc<[f64]>>>,
+    delta_count: usize,
+    own_delta: Arc<[f64]>,
+}
+
+impl Work {
+    fn new(n: usize, d: usize, degree: usize, rounds: u32) -> Work {
+        Work {
+            t: 0,
+            stage: Stage::Mixing,
+            mixes: vec![None; degree],
+            mix_count: 0,
+            mix_sum: Params::zeros(n, d),
+            own_table: Vec::new(),
+            rng: rng::stream(0, Who::Env, 0),
+            obs: Vec::new(),
+            next_step: 0,
+            horizons: None,
+            snapshot: None,
+            rewards: Vec::new(),
+            known: (0..n).map(|_| None).collect(),
+            relays: vec![vec![None; degree]; rounds as usize],
+            relay_count: vec![0; rounds as usize],
+            deltas: vec![None; degree],
+            delta_count: 0,
+            own_delta: Arc::from(Vec::new()),
+        }
+    }
+
+    /// Clears everything for iteration t, keeping the allocations.
+    fn reset(&mut self, t: u64, rng: Stream) {
+        self.t = t;
+        self.stage = Stage::Mixing;
+        self.mixes.iter_mut().for_each(|m| *m = None);
+        self.mix_count = 0;
+        self.mix_sum.as_mut_slice().fill(0.0);
+        self.rng = rng;
+        self.obs.clear();
+        self.next_step = 0;
+        self.horizons = None;
+        self.snapshot = None;
+        self.rewards.clear();
+        self.known.iter_mut().for_each(|k| *k = None);
+        self.relays.iter_mut().flatten().for_each(|r| *r = None);
+        self.relay_count.fill(0);
+        self.deltas.iter_mut().for_each(|d| *d = None);
+        self.delta_count = 0;
+    }
 }
 
 pub struct AgentCore {
@@ -135,6 +187,8 @@ pub struct AgentCore {
     /// theta-hat^i of the current (or last) iteration.
     estimates: Params,
     work: Option<Work>,
+    /// The buffers of the last iteration, for reuse.
+    spare: Option<Work>,
     /// Inputs for the next iteration, kept until it starts.
     future: Vec<AgentInput>,
 }
@@ -174,6 +228,7 @@ impl AgentCore {
             p: c.p,
             completed: c.completed,
             work: None,
+            spare: None,
             future: Vec::new(),
             id,
             setup,
@@ -219,7 +274,11 @@ impl AgentCore {
     }
 
     /// Feeds one input; outputs are appended to `out`.
-    pub fn handle(&mut self, input: AgentInput, out: &mut Vec<AgentOutput>) -> Result<(), DriverError> {
+    pub fn handle(
+        &mut self,
+        input: AgentInput,
+        out: &mut Vec<AgentOutput>,
+    ) -> Result<(), DriverError> {
         match input {
             AgentInput::Start(t) => self.start(t, out),
             other => {
@@ -230,18 +289,33 @@ impl AgentCore {
                 };
                 let current = self.work.as_ref().map(|w| w.t);
                 if t <= self.completed {
-                    drop_input(out, DropKind::Stale, format!("iteration {t} is already complete"));
+                    drop_input(
+                        out,
+                        DropKind::Stale,
+                        format!("iteration {t} is already complete"),
+                    );
                 } else if Some(t) == current {
                     self.accept(other, out);
                     self.advance(out);
                 } else if t == self.completed + 1 + current.is_some() as u64 {
                     if self.future.len() >= 64 * (self.neighbours.len() + 1) + 4096 {
-                        drop_input(out, DropKind::Invalid, format!("too many early inputs for iteration {t}"));
+                        drop_input(
+                            out,
+                            DropKind::Invalid,
+                            format!("too many early inputs for iteration {t}"),
+                        );
                     } else {
                         self.future.push(other);
                     }
                 } else {
-                    drop_input(out, DropKind::Invalid, format!("iteration {t} is too far ahead (completed {})", self.completed));
+                    drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!(
+                            "iteration {t} is too far ahead (completed {})",
+                            self.completed
+                        ),
+                    );
                 }
                 Ok(())
             }
@@ -257,37 +331,35 @@ impl AgentCore {
                 if self.work.is_some() { "" } else { "not " }
             )));
         }
-        let (n, d) = (self.setup.n(), self.setup.dim());
-        self.work = Some(Work {
-            t,
-            stage: Stage::Mixing,
-            mixes: BTreeMap::new(),
-            mix_sum: Params::zeros(n, d),
-            own_table: Vec::new(),
-            rng: rng::stream(self.setup.spec.seed, Who::Agent(self.id), t),
-            obs: BTreeMap::new(),
-            next_step: 0,
-            horizons: None,
-            snapshot: None,
-            rewards: Vec::new(),
-            known: BTreeMap::new(),
-            relays: BTreeMap::new(),
-            deltas: BTreeMap::new(),
-            own_delta: Vec::new(),
+        let mut work = self.spare.take().unwrap_or_else(|| {
+            Work::new(
+                self.setup.n(),
+                self.setup.dim(),
+                self.neighbours.len(),
+                self.setup.reward_radius(),
+            )
         });
+        work.reset(t, rng::stream(self.setup.spec.seed, Who::Agent(self.id), t));
+        self.work = Some(work);
+        let breve: Arc<[f64]> = Arc::from(self.breve.as_slice());
         for &l in &self.neighbours {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Mix(Mix { p: self.p, breve: self.breve.as_slice().to_vec() }),
+                body: NeighbourBody::Mix(Mix {
+                    p: self.p,
+                    breve: breve.clone(),
+                }),
             }));
         }
-        let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future).into_iter().partition(|i| match i {
-            AgentInput::Observation(o) => o.iteration == t,
-            AgentInput::Neighbour(m) => m.iteration == t,
-            AgentInput::Start(_) => false,
-        });
+        let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
+            .into_iter()
+            .partition(|i| match i {
+                AgentInput::Observation(o) => o.iteration == t,
+                AgentInput::Neighbour(m) => m.iteration == t,
+                AgentInput::Start(_) => false,
+            });
         self.future = later;
         for input in now {
             self.accept(input, out);
@@ -309,57 +381,136 @@ impl AgentCore {
         match input {
             AgentInput::Start(_) => unreachable!(),
             AgentInput::Observation(o) => {
-                if o.step < w.next_step || w.obs.contains_key(&o.step) {
-                    return drop_input(out, DropKind::Duplicate, format!("observation of step {} again", o.step));
+                let slot = o.step as usize;
+                if o.step < w.next_step || w.obs.get(slot).is_some_and(|x| x.is_some()) {
+                    return drop_input(
+                        out,
+                        DropKind::Duplicate,
+                        format!("observation of step {} again", o.step),
+                    );
+                }
+                if o.step > w.next_step + MAX_STEPS_AHEAD {
+                    return drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!(
+                            "observation of step {} is too far ahead of step {}",
+                            o.step, w.next_step
+                        ),
+                    );
                 }
                 if let Err(e) = check_observation(&o, n_states, self.setup.env.reward_bound()) {
-                    return drop_input(out, DropKind::Invalid, format!("observation of step {}: {e}", o.step));
+                    return drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!("observation of step {}: {e}", o.step),
+                    );
                 }
-                w.obs.insert(o.step, o);
+                if w.obs.len() <= slot {
+                    w.obs.resize(slot + 1, None);
+                }
+                w.obs[slot] = Some(o);
             }
             AgentInput::Neighbour(m) => {
                 let from = m.from;
                 if m.to != id {
-                    return drop_input(out, DropKind::Invalid, format!("message for agent {} delivered to agent {id}", m.to));
+                    return drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!("message for agent {} delivered to agent {id}", m.to),
+                    );
                 }
                 if from >= n || !graph.are_neighbours(id, from) {
-                    return drop_input(out, DropKind::Invalid, format!("{} from agent {from}, which is not a neighbour of {id}", m.body.kind()));
+                    return drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!(
+                            "{} from agent {from}, which is not a neighbour of {id}",
+                            m.body.kind()
+                        ),
+                    );
                 }
+                let pos = self
+                    .neighbours
+                    .binary_search(&from)
+                    .expect("checked: a neighbour");
                 match m.body {
                     NeighbourBody::Mix(mix) => {
-                        if w.stage > Stage::Mixing || w.mixes.contains_key(&from) {
-                            return drop_input(out, DropKind::Duplicate, format!("mix from {from} again"));
+                        if w.stage > Stage::Mixing || w.mixes[pos].is_some() {
+                            return drop_input(
+                                out,
+                                DropKind::Duplicate,
+                                format!("mix from {from} again"),
+                            );
                         }
                         if mix.breve.len() != n * d {
-                            return drop_input(out, DropKind::Invalid, format!("mix from {from}: breve has {} values, expected N d = {}", mix.breve.len(), n * d));
+                            return drop_input(
+                                out,
+                                DropKind::Invalid,
+                                format!(
+                                    "mix from {from}: breve has {} values, expected N d = {}",
+                                    mix.breve.len(),
+                                    n * d
+                                ),
+                            );
                         }
-                        if !(mix.p.is_finite() && mix.p > 0.0) || mix.breve.iter().any(|x| !x.is_finite()) {
-                            return drop_input(out, DropKind::Invalid, format!("mix from {from}: p or breve not finite and positive"));
+                        if !(mix.p.is_finite() && mix.p > 0.0) || !all_finite(&mix.breve) {
+                            return drop_input(
+                                out,
+                                DropKind::Invalid,
+                                format!("mix from {from}: p or breve not finite and positive"),
+                            );
                         }
-                        w.mixes.insert(from, mix);
+                        w.mixes[pos] = Some(mix);
+                        w.mix_count += 1;
                     }
                     NeighbourBody::Relay(relay) => {
                         let r = relay.round;
                         if r == 0 || r > radius {
-                            return drop_input(out, DropKind::Invalid, format!("relay from {from}: round {r} outside 1..={radius}"));
+                            return drop_input(
+                                out,
+                                DropKind::Invalid,
+                                format!("relay from {from}: round {r} outside 1..={radius}"),
+                            );
                         }
-                        if w.stage > Stage::Relay(r) || w.relays.get(&r).is_some_and(|m| m.contains_key(&from)) {
-                            return drop_input(out, DropKind::Duplicate, format!("relay round {r} from {from} again"));
+                        let slot = &mut w.relays[r as usize - 1][pos];
+                        if w.stage > Stage::Relay(r) || slot.is_some() {
+                            return drop_input(
+                                out,
+                                DropKind::Duplicate,
+                                format!("relay round {r} from {from} again"),
+                            );
                         }
                         let t2 = w.horizons.map(|h| h.t2);
-                        if let Err(e) = check_relay(&relay, from, graph, kappa_p, n_states, n_actions, t2) {
-                            return drop_input(out, DropKind::Invalid, format!("relay round {r} from {from}: {e}"));
+                        if let Err(e) =
+                            check_relay(&relay, from, graph, kappa_p, n_states, n_actions, t2)
+                        {
+                            return drop_input(
+                                out,
+                                DropKind::Invalid,
+                                format!("relay round {r} from {from}: {e}"),
+                            );
                         }
-                        w.relays.entry(r).or_default().insert(from, relay);
+                        *slot = Some((relay, t2.is_some()));
+                        w.relay_count[r as usize - 1] += 1;
                     }
                     NeighbourBody::Delta(delta) => {
-                        if w.stage > Stage::Deltas || w.deltas.contains_key(&from) {
-                            return drop_input(out, DropKind::Duplicate, format!("delta from {from} again"));
+                        if w.stage > Stage::Deltas || w.deltas[pos].is_some() {
+                            return drop_input(
+                                out,
+                                DropKind::Duplicate,
+                                format!("delta from {from} again"),
+                            );
                         }
-                        if delta.delta.len() != d || delta.delta.iter().any(|x| !x.is_finite()) {
-                            return drop_input(out, DropKind::Invalid, format!("delta from {from}: expected {d} finite values"));
+                        if delta.delta.len() != d || !all_finite(&delta.delta) {
+                            return drop_input(
+                                out,
+                                DropKind::Invalid,
+                                format!("delta from {from}: expected {d} finite values"),
+                            );
                         }
-                        w.deltas.insert(from, delta.delta);
+                        w.deltas[pos] = Some(delta.delta);
+                        w.delta_count += 1;
                     }
                 }
             }
@@ -385,17 +536,19 @@ impl AgentCore {
     /// eq. (10): p_{i,t+1} and theta-hat^i_t from the neighbours' (p, breve-theta).
     fn try_mix(&mut self) -> bool {
         let w = self.work.as_mut().expect("in an iteration");
-        if w.mixes.len() < self.neighbours.len() {
+        if w.mix_count < self.neighbours.len() {
             return false;
         }
         let mut p_next = 0.0;
         let sum = w.mix_sum.as_mut_slice();
+        let mut k = 0;
         for (&l, &w_il) in self.closed.iter().zip(&self.weights) {
             let (p_l, breve_l) = if l == self.id {
                 (self.p, self.breve.as_slice())
             } else {
-                let m = &w.mixes[&l];
-                (m.p, m.breve.as_slice())
+                let m = w.mixes[k].as_ref().expect("all mixes in");
+                k += 1;
+                (m.p, &m.breve[..])
             };
             p_next += w_il * p_l;
             for (acc, b) in sum.iter_mut().zip(breve_l) {
@@ -406,7 +559,7 @@ impl AgentCore {
             *e = s / p_next;
         }
         self.p = p_next;
-        w.mixes.clear();
+        w.mixes.iter_mut().for_each(|m| *m = None);
         w.own_table = self.setup.policy.table(self.id, &self.estimates);
         w.stage = Stage::Rollout;
         true
@@ -416,7 +569,9 @@ impl AgentCore {
     fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
         let na = self.setup.env.n_actions();
         let w = self.work.as_mut().expect("in an iteration");
-        let Some(o) = w.obs.remove(&w.next_step) else { return false };
+        let Some(o) = w.obs.get_mut(w.next_step as usize).and_then(Option::take) else {
+            return false;
+        };
         let h = match w.horizons {
             Some(h) => h,
             None if o.step == 0 => {
@@ -427,7 +582,14 @@ impl AgentCore {
             None => unreachable!("steps are taken in order from 0"),
         };
         if (o.t1, o.t2) != (h.t1, h.t2) || o.done != (o.step == h.steps()) || o.step > h.steps() {
-            drop_input(out, DropKind::Invalid, format!("observation of step {} disagrees with T1 = {}, T2 = {}", o.step, h.t1, h.t2));
+            drop_input(
+                out,
+                DropKind::Invalid,
+                format!(
+                    "observation of step {} disagrees with T1 = {}, T2 = {}",
+                    o.step, h.t1, h.t2
+                ),
+            );
             return true;
         }
         if o.step > 0 {
@@ -438,7 +600,10 @@ impl AgentCore {
         }
         w.next_step += 1;
         if o.done {
-            w.known.insert(self.id, Known { snapshot: w.snapshot, rewards: std::mem::take(&mut w.rewards) });
+            w.known[self.id] = Some(Known {
+                snapshot: w.snapshot,
+                rewards: Arc::from(w.rewards.as_slice()),
+            });
             self.send_reports(1, vec![self.id], out);
             return true;
         }
@@ -447,7 +612,11 @@ impl AgentCore {
         if o.step == h.t1 {
             w.snapshot = Some((s, a));
         }
-        out.push(AgentOutput::Act(Action { iteration: w.t, step: o.step, action: a }));
+        out.push(AgentOutput::Act(Action {
+            iteration: w.t,
+            step: o.step,
+            action: a,
+        }));
         true
     }
 
@@ -458,8 +627,12 @@ impl AgentCore {
         let reports: Vec<Report> = origins
             .iter()
             .map(|o| {
-                let k = &w.known[o];
-                Report { origin: *o, snapshot: if round <= kappa_p { k.snapshot } else { None }, rewards: k.rewards.clone() }
+                let k = w.known[*o].as_ref().expect("reported origins are known");
+                Report {
+                    origin: *o,
+                    snapshot: if round <= kappa_p { k.snapshot } else { None },
+                    rewards: k.rewards.clone(),
+                }
             })
             .collect();
         for &l in &self.neighbours {
@@ -467,7 +640,10 @@ impl AgentCore {
                 iteration: w.t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Relay(Relay { round, reports: reports.clone() }),
+                body: NeighbourBody::Relay(Relay {
+                    round,
+                    reports: reports.clone(),
+                }),
             }));
         }
         w.stage = Stage::Relay(round);
@@ -480,27 +656,37 @@ impl AgentCore {
         let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
         let w = self.work.as_mut().expect("in an iteration");
         let t2 = w.horizons.expect("relay follows the rollout").t2;
-        let Some(round) = w.relays.get_mut(&r) else { return false };
+        let idx = r as usize - 1;
         // Messages filed before T2 was known are checked now.
-        let bad: Vec<usize> = round
-            .iter()
-            .filter(|(&from, m)| check_relay(m, from, graph, kappa_p, n_states, n_actions, Some(t2)).is_err())
-            .map(|(&from, _)| from)
-            .collect();
-        for from in bad {
-            round.remove(&from);
-            drop_input(out, DropKind::Invalid, format!("relay round {r} from {from}: rewards do not cover T1..=T1+T2"));
+        for (k, slot) in w.relays[idx].iter_mut().enumerate() {
+            if let Some((m, checked @ false)) = slot {
+                *checked = true;
+                let from = self.neighbours[k];
+                if let Err(e) = check_relay(m, from, graph, kappa_p, n_states, n_actions, Some(t2))
+                {
+                    drop_input(
+                        out,
+                        DropKind::Invalid,
+                        format!("relay round {r} from {from}: {e}"),
+                    );
+                    *slot = None;
+                    w.relay_count[idx] -= 1;
+                }
+            }
         }
-        if round.len() < self.neighbours.len() {
+        if w.relay_count[idx] < self.neighbours.len() {
             return false;
         }
-        let round = w.relays.remove(&r).expect("present");
         let mut learnt = Vec::new();
-        for (_, msg) in round {
+        for slot in w.relays[idx].iter_mut() {
+            let (msg, _) = slot.take().expect("all relays in");
             for rep in msg.reports {
-                if !w.known.contains_key(&rep.origin) {
+                if w.known[rep.origin].is_none() {
                     learnt.push(rep.origin);
-                    w.known.insert(rep.origin, Known { snapshot: rep.snapshot, rewards: rep.rewards });
+                    w.known[rep.origin] = Some(Known {
+                        snapshot: rep.snapshot,
+                        rewards: rep.rewards,
+                    });
                 }
             }
         }
@@ -517,60 +703,87 @@ impl AgentCore {
     fn update(&mut self, out: &mut Vec<AgentOutput>) {
         let s = &self.setup;
         let w = self.work.as_mut().expect("in an iteration");
-        debug_assert_eq!(w.known.len(), self.reward_scope.len(), "relay reached N^(kappa_p+kappa_r)_i");
-        let rewards: Vec<&[f64]> = self.reward_scope.iter().map(|j| w.known[j].rewards.as_slice()).collect();
+        let known = |j: usize| {
+            w.known[j]
+                .as_ref()
+                .expect("the relay reached N^(kappa_p+kappa_r)_i")
+        };
+        let rewards: Vec<&[f64]> = self
+            .reward_scope
+            .iter()
+            .map(|&j| &known(j).rewards[..])
+            .collect();
         let q = q_hat(&rewards, s.gamma().sqrt(), s.n());
         let snapshot: Vec<(usize, usize, usize)> = self
             .policy_scope
             .iter()
             .map(|&j| {
-                let (sj, aj) = w.known[&j].snapshot.expect("snapshots cover N^kappa_p_i");
+                let (sj, aj) = known(j).snapshot.expect("snapshots cover N^kappa_p_i");
                 (j, sj, aj)
             })
             .collect();
         let g = g_hat(&s.policy, self.id, &snapshot, &self.estimates);
         let grad = coupled_gradient(q, &g, s.gamma());
         let eta = s.spec.step_size.at(w.t);
-        let mut delta = Vec::with_capacity(grad.len());
+        let mut change = Vec::with_capacity(grad.len());
         for (th, gr) in self.theta.iter_mut().zip(&grad) {
             let new = *th + eta * gr;
-            delta.push(new - *th);
+            change.push(new - *th);
             *th = new;
         }
+        let delta: Arc<[f64]> = Arc::from(change);
         for &l in &self.neighbours {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: w.t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Delta(Delta { delta: delta.clone() }),
+                body: NeighbourBody::Delta(Delta {
+                    delta: delta.clone(),
+                }),
             }));
         }
         w.own_delta = delta;
-        w.known.clear();
         w.stage = Stage::Deltas;
     }
 
     /// eq. (20): breve-theta^i_{t+1}; the iteration is complete.
     fn try_deltas(&mut self, out: &mut Vec<AgentOutput>) -> bool {
         let w = self.work.as_ref().expect("in an iteration");
-        if w.deltas.len() < self.neighbours.len() {
+        if w.delta_count < self.neighbours.len() {
             return false;
         }
         let mut w = self.work.take().expect("in an iteration");
         let n = self.setup.n() as f64;
-        let mut breve = std::mem::replace(&mut w.mix_sum, Params::zeros(0, 0));
+        // breve-theta^i_{t+1} is built in the mix-sum buffer; the old breve becomes the next
+        // iteration's buffer.
+        std::mem::swap(&mut self.breve, &mut w.mix_sum);
+        let breve = &mut self.breve;
+        let mut k = 0;
         for (&j, &w_ij) in self.closed.iter().zip(&self.weights) {
-            let delta = if j == self.id { &w.own_delta } else { &w.deltas[&j] };
+            let delta = if j == self.id {
+                &w.own_delta
+            } else {
+                k += 1;
+                w.deltas[k - 1].as_ref().expect("all deltas in")
+            };
             let factor = w_ij * n;
-            for (b, dj) in breve.row_mut(j).iter_mut().zip(delta) {
+            for (b, dj) in breve.row_mut(j).iter_mut().zip(delta.iter()) {
                 *b += factor * dj;
             }
         }
-        self.breve = breve;
         self.completed = w.t;
         out.push(AgentOutput::Done(w.t));
+        self.spare = Some(w);
         true
     }
+}
+
+/// How far ahead of the step being acted on an observation may be filed.
+const MAX_STEPS_AHEAD: u64 = 1024;
+
+/// True if no value is NaN or infinite (branch-free: x * 0 is NaN exactly for those).
+fn all_finite(xs: &[f64]) -> bool {
+    xs.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
 }
 
 fn drop_input(out: &mut Vec<AgentOutput>, kind: DropKind, reason: String) {
@@ -585,9 +798,9 @@ fn check_observation(o: &Observation, n_states: usize, reward_bound: f64) -> Res
         (0, Some(_)) => Err("a reward at step 0".into()),
         (0, None) => Ok(()),
         (_, None) => Err("no reward".into()),
-        (_, Some(r)) if !r.is_finite() || r.abs() > reward_bound * (1.0 + 1e-9) => {
-            Err(format!("reward {r} outside [-{reward_bound}, {reward_bound}]"))
-        }
+        (_, Some(r)) if !r.is_finite() || r.abs() > reward_bound * (1.0 + 1e-9) => Err(format!(
+            "reward {r} outside [-{reward_bound}, {reward_bound}]"
+        )),
         _ => Ok(()),
     }
 }
@@ -603,26 +816,43 @@ fn check_relay(
     n_actions: usize,
     t2: Option<u64>,
 ) -> Result<(), String> {
-    let expected: Vec<usize> = (0..graph.n()).filter(|&o| graph.hops(from, o) == m.round - 1).collect();
-    let mut got: Vec<usize> = m.reports.iter().map(|r| r.origin).collect();
-    got.sort_unstable();
-    if got != expected {
-        return Err(format!("origins {got:?}, expected those {} hops from {from}: {expected:?}", m.round - 1));
+    let expected = graph.ring_at(from, m.round - 1);
+    if !m
+        .reports
+        .iter()
+        .map(|r| r.origin)
+        .eq(expected.iter().copied())
+    {
+        let got: Vec<usize> = m.reports.iter().map(|r| r.origin).collect();
+        return Err(format!(
+            "origins {got:?}, expected those {} hops from {from} in order: {expected:?}",
+            m.round - 1
+        ));
     }
     for rep in &m.reports {
         match (rep.snapshot, m.round <= kappa_p) {
             (Some((s, a)), true) if s < n_states && a < n_actions => {}
             (Some(_), true) => return Err(format!("snapshot of {} out of range", rep.origin)),
             (None, false) => {}
-            (Some(_), false) => return Err(format!("snapshot of {} beyond kappa_p = {kappa_p} hops", rep.origin)),
+            (Some(_), false) => {
+                return Err(format!(
+                    "snapshot of {} beyond kappa_p = {kappa_p} hops",
+                    rep.origin
+                ))
+            }
             (None, true) => return Err(format!("snapshot of {} missing", rep.origin)),
         }
-        if rep.rewards.iter().any(|r| !r.is_finite()) {
+        if !all_finite(&rep.rewards) {
             return Err(format!("non-finite reward of {}", rep.origin));
         }
         if let Some(t2) = t2 {
             if rep.rewards.len() as u64 != t2 + 1 {
-                return Err(format!("{} rewards of {}, expected T2 + 1 = {}", rep.rewards.len(), rep.origin, t2 + 1));
+                return Err(format!(
+                    "{} rewards of {}, expected T2 + 1 = {}",
+                    rep.rewards.len(),
+                    rep.origin,
+                    t2 + 1
+                ));
             }
         }
     }

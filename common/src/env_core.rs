@@ -23,10 +23,16 @@ pub enum EnvInput {
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvOutput {
-    Observe { to: usize, obs: Observation },
+    Observe {
+        to: usize,
+        obs: Observation,
+    },
     /// The episode of iteration t is over.
     Done(u64),
-    Dropped { kind: DropKind, reason: String },
+    Dropped {
+        kind: DropKind,
+        reason: String,
+    },
 }
 
 /// One lockstep step as the environment saw it (kept when tracing is on).
@@ -54,17 +60,30 @@ pub struct EnvCore {
     trace: Option<Vec<StepRecord>>,
     rewards: Vec<f64>,
     next: Vec<usize>,
+    actions: Vec<usize>,
     local: Vec<LocalPair>,
 }
 
 impl EnvCore {
     pub fn new(setup: Arc<Setup>) -> EnvCore {
-        EnvCore { setup, completed: 0, episode: None, trace: None, rewards: vec![], next: vec![], local: vec![] }
+        EnvCore {
+            setup,
+            completed: 0,
+            episode: None,
+            trace: None,
+            rewards: vec![],
+            next: vec![],
+            actions: vec![],
+            local: vec![],
+        }
     }
 
     /// Resumes after iteration `completed` (the env keeps no other state between iterations).
     pub fn resume(setup: Arc<Setup>, completed: u64) -> EnvCore {
-        EnvCore { completed, ..EnvCore::new(setup) }
+        EnvCore {
+            completed,
+            ..EnvCore::new(setup)
+        }
     }
 
     /// Keep every step of the current episode (for tests and audits).
@@ -98,7 +117,10 @@ impl EnvCore {
 
     fn start(&mut self, t: u64, out: &mut Vec<EnvOutput>) -> Result<(), String> {
         if self.episode.is_some() || t != self.completed + 1 {
-            return Err(format!("env: Start({t}) but the last completed iteration is {}", self.completed));
+            return Err(format!(
+                "env: Start({t}) but the last completed iteration is {}",
+                self.completed
+            ));
         }
         let env = &*self.setup.env;
         let mut rng = rng::stream(self.setup.spec.seed, Who::Env, t);
@@ -106,31 +128,61 @@ impl EnvCore {
         let states = initial_states(env, &mut rng);
         let n = states.len();
         for (i, &s) in states.iter().enumerate() {
-            out.push(EnvOutput::Observe { to: i, obs: obs(t, 0, s, None, horizons) });
+            out.push(EnvOutput::Observe {
+                to: i,
+                obs: obs(t, 0, s, None, horizons),
+            });
         }
         if let Some(trace) = &mut self.trace {
             trace.clear();
         }
-        self.episode = Some(Episode { t, horizons, step: 0, states, actions: vec![None; n], pending: n, rng });
+        self.episode = Some(Episode {
+            t,
+            horizons,
+            step: 0,
+            states,
+            actions: vec![None; n],
+            pending: n,
+            rng,
+        });
         Ok(())
     }
 
     fn act(&mut self, from: usize, a: Action, out: &mut Vec<EnvOutput>) {
         let n_actions = self.setup.env.n_actions();
         let Some(ep) = self.episode.as_mut() else {
-            let kind = if a.iteration <= self.completed { DropKind::Stale } else { DropKind::Invalid };
-            return out.push(EnvOutput::Dropped { kind, reason: format!("action of agent {from} for iteration {} while idle", a.iteration) });
+            let kind = if a.iteration <= self.completed {
+                DropKind::Stale
+            } else {
+                DropKind::Invalid
+            };
+            return out.push(EnvOutput::Dropped {
+                kind,
+                reason: format!(
+                    "action of agent {from} for iteration {} while idle",
+                    a.iteration
+                ),
+            });
         };
         if from >= ep.actions.len() {
-            return out.push(EnvOutput::Dropped { kind: DropKind::Invalid, reason: format!("action from unknown agent {from}") });
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Invalid,
+                reason: format!("action from unknown agent {from}"),
+            });
         }
         if a.iteration < ep.t || (a.iteration == ep.t && a.step < ep.step) {
-            return out.push(EnvOutput::Dropped { kind: DropKind::Stale, reason: format!("old action of agent {from}") });
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Stale,
+                reason: format!("old action of agent {from}"),
+            });
         }
         if a.iteration != ep.t || a.step != ep.step {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
-                reason: format!("action of agent {from} for ({}, {}) while at ({}, {})", a.iteration, a.step, ep.t, ep.step),
+                reason: format!(
+                    "action of agent {from} for ({}, {}) while at ({}, {})",
+                    a.iteration, a.step, ep.t, ep.step
+                ),
             });
         }
         if a.action >= n_actions {
@@ -140,7 +192,10 @@ impl EnvCore {
             });
         }
         if ep.actions[from].is_some() {
-            return out.push(EnvOutput::Dropped { kind: DropKind::Duplicate, reason: format!("action of agent {from} again") });
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Duplicate,
+                reason: format!("action of agent {from} again"),
+            });
         }
         ep.actions[from] = Some(a.action);
         ep.pending -= 1;
@@ -152,10 +207,24 @@ impl EnvCore {
     fn step(&mut self, out: &mut Vec<EnvOutput>) {
         let env = &*self.setup.env;
         let ep = self.episode.as_mut().expect("stepping inside an episode");
-        let actions: Vec<usize> = ep.actions.iter().map(|a| a.expect("all actions in")).collect();
-        env_step(env, &ep.states, &actions, &mut ep.rng, &mut self.rewards, &mut self.next, &mut self.local);
+        self.actions.clear();
+        self.actions
+            .extend(ep.actions.iter().map(|a| a.expect("all actions in")));
+        env_step(
+            env,
+            &ep.states,
+            &self.actions,
+            &mut ep.rng,
+            &mut self.rewards,
+            &mut self.next,
+            &mut self.local,
+        );
         if let Some(trace) = &mut self.trace {
-            trace.push(StepRecord { states: ep.states.clone(), actions: actions.clone(), rewards: self.rewards.clone() });
+            trace.push(StepRecord {
+                states: ep.states.clone(),
+                actions: self.actions.clone(),
+                rewards: self.rewards.clone(),
+            });
         }
         std::mem::swap(&mut ep.states, &mut self.next);
         ep.step += 1;
@@ -176,5 +245,13 @@ impl EnvCore {
 }
 
 fn obs(t: u64, step: u64, state: usize, reward: Option<f64>, h: Horizons) -> Observation {
-    Observation { iteration: t, step, state, reward, t1: h.t1, t2: h.t2, done: false }
+    Observation {
+        iteration: t,
+        step,
+        state,
+        reward,
+        t1: h.t1,
+        t2: h.t2,
+        done: false,
+    }
 }

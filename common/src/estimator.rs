@@ -28,7 +28,12 @@ pub fn q_hat(rewards: &[&[f64]], discount: f64, n_agents: usize) -> f64 {
 /// eq. (17): g-hat = sum_{j in N^{kappa_p}_i} grad_{theta_i} log pi_j(a_{j,T1} | s_{j,T1}),
 /// each pi_j evaluated at agent i's estimates `estimates` (theta-hat^i).
 /// `snapshot` lists (j, s_{j,T1}, a_{j,T1}) for j in N^{kappa_p}_i, sorted by j.
-pub fn g_hat(policy: &CoupledSoftmax, i: usize, snapshot: &[(usize, usize, usize)], estimates: &Params) -> Vec<f64> {
+pub fn g_hat(
+    policy: &CoupledSoftmax,
+    i: usize,
+    snapshot: &[(usize, usize, usize)],
+    estimates: &Params,
+) -> Vec<f64> {
     let mut g = vec![0.0; policy.dim()];
     let mut probs = vec![0.0; policy.n_actions()];
     for &(j, s, a) in snapshot {
@@ -67,7 +72,9 @@ impl Horizons {
 
 /// s_0 ~ rho = prod_i rho_i.
 pub fn initial_states(env: &dyn FactoredEnv, rng: &mut Stream) -> Vec<usize> {
-    (0..env.n_agents()).map(|i| rng::sample_outcome(rng, env.initial(i))).collect()
+    (0..env.n_agents())
+        .map(|i| rng::sample_outcome(rng, env.initial(i)))
+        .collect()
 }
 
 /// One lockstep environment step: r_{i,tau} for every agent and s_{tau+1}.
@@ -87,7 +94,10 @@ pub fn env_step(
         rewards.push(env.reward(i, local));
     }
     for i in 0..env.n_agents() {
-        next.push(rng::sample_outcome(rng, env.transition(i, states[i], actions[i])));
+        next.push(rng::sample_outcome(
+            rng,
+            env.transition(i, states[i], actions[i]),
+        ));
     }
 }
 
@@ -102,7 +112,10 @@ pub struct EstimatorLaw {
 
 impl EstimatorLaw {
     pub fn paper(gamma: f64) -> EstimatorLaw {
-        EstimatorLaw { q_discount: gamma.sqrt(), t1_offset: 0 }
+        EstimatorLaw {
+            q_discount: gamma.sqrt(),
+            t1_offset: 0,
+        }
     }
 }
 
@@ -138,7 +151,15 @@ pub fn sample_gradients(
         if tau == h.t1 {
             snap = states.iter().zip(&actions).map(|(&s, &a)| (s, a)).collect();
         }
-        env_step(env, &states, &actions, rng, &mut rewards, &mut next, &mut local);
+        env_step(
+            env,
+            &states,
+            &actions,
+            rng,
+            &mut rewards,
+            &mut next,
+            &mut local,
+        );
         if tau >= h.t1 {
             for j in 0..n {
                 traj[j].push(rewards[j]);
@@ -148,9 +169,17 @@ pub fn sample_gradients(
     }
     let mut out = Vec::with_capacity(n * policy.dim());
     for i in 0..n {
-        let scope: Vec<&[f64]> = graph.k_hop(i, reward_radius).iter().map(|&j| traj[j].as_slice()).collect();
+        let scope: Vec<&[f64]> = graph
+            .k_hop(i, reward_radius)
+            .iter()
+            .map(|&j| traj[j].as_slice())
+            .collect();
         let q = q_hat(&scope, law.q_discount, n);
-        let snapshot: Vec<_> = graph.k_hop(i, kappa_p).iter().map(|&j| (j, snap[j].0, snap[j].1)).collect();
+        let snapshot: Vec<_> = graph
+            .k_hop(i, kappa_p)
+            .iter()
+            .map(|&j| (j, snap[j].0, snap[j].1))
+            .collect();
         let g = g_hat(policy, i, &snapshot, theta);
         out.extend(coupled_gradient(q, &g, gamma));
     }

@@ -59,7 +59,11 @@ impl<'a> Exact<'a> {
                 }
             }
             form => {
-                let per = if form == RewardForm::StatesOnly { ns } else { ns * na };
+                let per = if form == RewardForm::StatesOnly {
+                    ns
+                } else {
+                    ns * na
+                };
                 for (i, table) in tables.iter_mut().enumerate() {
                     let m = env.reward_scope(i).len();
                     let size = per.checked_pow(m as u32).filter(|&s| s <= MAX_TABLE);
@@ -75,7 +79,12 @@ impl<'a> Exact<'a> {
                 }
             }
         }
-        Exact { setup, horizon, tables, pairs }
+        Exact {
+            setup,
+            horizon,
+            tables,
+            pairs,
+        }
     }
 
     /// The truncation horizon H (gamma^H <= 1e-12).
@@ -165,12 +174,23 @@ impl<'a> Exact<'a> {
                         v
                     }
                     RewardForm::StatesOnly | RewardForm::General => {
-                        let per = if form == RewardForm::StatesOnly { ns } else { sa };
+                        let per = if form == RewardForm::StatesOnly {
+                            ns
+                        } else {
+                            sa
+                        };
                         let margs: Vec<Vec<f64>> = scope
                             .iter()
-                            .map(|&j| if per == ns { mus[j][t * ns..(t + 1) * ns].to_vec() } else { slice(j).to_vec() })
+                            .map(|&j| {
+                                if per == ns {
+                                    mus[j][t * ns..(t + 1) * ns].to_vec()
+                                } else {
+                                    slice(j).to_vec()
+                                }
+                            })
                             .collect();
-                        let mut partials = grads.as_ref().map(|_| vec![vec![0.0; per]; scope.len()]);
+                        let mut partials =
+                            grads.as_ref().map(|_| vec![vec![0.0; per]; scope.len()]);
                         let v = self.expect_general(i, &margs, per, partials.as_mut());
                         if let (Some(g), Some(parts)) = (grads.as_mut(), partials) {
                             for (m, &j) in scope.iter().enumerate() {
@@ -235,16 +255,28 @@ impl<'a> Exact<'a> {
             }
             out
         });
-        Evaluation { objective, gradient }
+        Evaluation {
+            objective,
+            gradient,
+        }
     }
 
     /// E[r_i] = sum over the product of the scope's marginals (`per` values each), with the
     /// partials d E / d marg_m(z) if asked.
-    fn expect_general(&self, i: usize, margs: &[Vec<f64>], per: usize, mut partials: Option<&mut Vec<Vec<f64>>>) -> f64 {
+    fn expect_general(
+        &self,
+        i: usize,
+        margs: &[Vec<f64>],
+        per: usize,
+        mut partials: Option<&mut Vec<Vec<f64>>>,
+    ) -> f64 {
         let env = &*self.setup.env;
         let form = env.reward_form();
         let m = margs.len();
-        let supports: Vec<Vec<usize>> = margs.iter().map(|mg| (0..per).filter(|&z| mg[z] != 0.0).collect()).collect();
+        let supports: Vec<Vec<usize>> = margs
+            .iter()
+            .map(|mg| (0..per).filter(|&z| mg[z] != 0.0).collect())
+            .collect();
         if supports.iter().any(|s| s.is_empty()) {
             return 0.0;
         }
@@ -262,7 +294,11 @@ impl<'a> Exact<'a> {
                 Some(table) => table[zs.iter().fold(0, |acc, &z| acc * per + z)],
                 None => {
                     for k in 0..m {
-                        local[k] = if form == RewardForm::StatesOnly { (zs[k], 0) } else { (zs[k] / env.n_actions(), zs[k] % env.n_actions()) };
+                        local[k] = if form == RewardForm::StatesOnly {
+                            (zs[k], 0)
+                        } else {
+                            (zs[k] / env.n_actions(), zs[k] % env.n_actions())
+                        };
                     }
                     env.reward(i, &local)
                 }
@@ -298,7 +334,11 @@ fn decode(mut idx: usize, per: usize, na: usize, local: &mut [(usize, usize)], f
     for slot in local.iter_mut().rev() {
         let z = idx % per;
         idx /= per;
-        *slot = if form == RewardForm::StatesOnly { (z, 0) } else { (z / na, z % na) };
+        *slot = if form == RewardForm::StatesOnly {
+            (z, 0)
+        } else {
+            (z / na, z % na)
+        };
     }
 }
 

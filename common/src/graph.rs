@@ -15,6 +15,8 @@ pub struct Graph {
     neighbours: Vec<Vec<AgentId>>,
     /// hops[i][j] = graph distance between i and j.
     hops: Vec<Vec<u32>>,
+    /// rings[i][r] = agents at exactly r hops from i, sorted.
+    rings: Vec<Vec<Vec<AgentId>>>,
 }
 
 /// What is wrong with an edge list.
@@ -81,7 +83,22 @@ impl Graph {
         if let Some(unreachable) = hops[0].iter().position(|&h| h == u32::MAX) {
             return Err(GraphError::Disconnected { unreachable });
         }
-        Ok(Graph { n, neighbours, hops })
+        let rings = hops
+            .iter()
+            .map(|row| {
+                let mut rings = vec![Vec::new(); *row.iter().max().unwrap_or(&0) as usize + 1];
+                for (j, &h) in row.iter().enumerate() {
+                    rings[h as usize].push(j);
+                }
+                rings
+            })
+            .collect();
+        Ok(Graph {
+            n,
+            neighbours,
+            hops,
+            rings,
+        })
     }
 
     /// Ring 0-1-...-(n-1)-0 (n >= 3), or a line for n = 2, a single agent for n = 1.
@@ -122,7 +139,9 @@ impl Graph {
     /// pentagonal prism (scenarios.md section 1).
     pub fn prism(k: usize) -> Result<Graph, GraphError> {
         if k < 3 {
-            return Err(GraphError::Generator(format!("a prism needs rings of at least 3, got {k}")));
+            return Err(GraphError::Generator(format!(
+                "a prism needs rings of at least 3, got {k}"
+            )));
         }
         let mut edges = Vec::new();
         for i in 0..k {
@@ -138,7 +157,9 @@ impl Graph {
     pub fn random_geometric(n: usize, radius: f64, seed: u64) -> Result<Graph, GraphError> {
         use rand::Rng;
         let mut rng = crate::rng::stream(seed, crate::rng::Who::Graph, 0);
-        let pts: Vec<(f64, f64)> = (0..n).map(|_| (rng.random::<f64>(), rng.random::<f64>())).collect();
+        let pts: Vec<(f64, f64)> = (0..n)
+            .map(|_| (rng.random::<f64>(), rng.random::<f64>()))
+            .collect();
         let mut edges = Vec::new();
         for a in 0..n {
             for b in a + 1..n {
@@ -181,6 +202,11 @@ impl Graph {
     /// N^k_i: agents within k hops of i, including i, sorted (paper Section II-B).
     pub fn k_hop(&self, i: AgentId, k: u32) -> Vec<AgentId> {
         (0..self.n).filter(|&j| self.hops[i][j] <= k).collect()
+    }
+
+    /// Agents at exactly r hops from i, sorted.
+    pub fn ring_at(&self, i: AgentId, r: u32) -> &[AgentId] {
+        self.rings[i].get(r as usize).map_or(&[], |v| v.as_slice())
     }
 
     /// N_i with i itself, sorted: the index set of the sums over l in eq. (10) and (20).
@@ -265,14 +291,28 @@ mod tests {
         assert_eq!(Graph::from_edges(0, &[]), Err(GraphError::Empty));
         assert_eq!(
             Graph::from_edges(3, &[(0, 1), (1, 3)]),
-            Err(GraphError::OutOfRange { edge: 1, id: 3, n: 3 })
+            Err(GraphError::OutOfRange {
+                edge: 1,
+                id: 3,
+                n: 3
+            })
         );
-        assert_eq!(Graph::from_edges(3, &[(0, 1), (1, 1)]), Err(GraphError::SelfLoop { edge: 1, id: 1 }));
+        assert_eq!(
+            Graph::from_edges(3, &[(0, 1), (1, 1)]),
+            Err(GraphError::SelfLoop { edge: 1, id: 1 })
+        );
         assert_eq!(
             Graph::from_edges(3, &[(0, 1), (1, 2), (1, 0)]),
-            Err(GraphError::Duplicate { edge: 2, a: 1, b: 0 })
+            Err(GraphError::Duplicate {
+                edge: 2,
+                a: 1,
+                b: 0
+            })
         );
-        assert_eq!(Graph::from_edges(4, &[(0, 1), (2, 3)]), Err(GraphError::Disconnected { unreachable: 2 }));
+        assert_eq!(
+            Graph::from_edges(4, &[(0, 1), (2, 3)]),
+            Err(GraphError::Disconnected { unreachable: 2 })
+        );
         let msg = GraphError::Disconnected { unreachable: 2 }.to_string();
         assert!(msg.contains("agent 2"), "{msg}");
     }
@@ -284,6 +324,9 @@ mod tests {
         assert_eq!(Graph::line(3).unwrap().diameter(), 2);
         let g = Graph::random_geometric(30, 0.4, 1).unwrap();
         assert_eq!(g, Graph::random_geometric(30, 0.4, 1).unwrap(), "seeded");
-        assert!(matches!(Graph::random_geometric(30, 0.01, 1), Err(GraphError::Generator(_))));
+        assert!(matches!(
+            Graph::random_geometric(30, 0.01, 1),
+            Err(GraphError::Generator(_))
+        ));
     }
 }

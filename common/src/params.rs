@@ -13,14 +13,22 @@ pub struct Params {
 
 impl Params {
     pub fn zeros(n: usize, d: usize) -> Params {
-        Params { n, d, data: vec![0.0; n * d] }
+        Params {
+            n,
+            d,
+            data: vec![0.0; n * d],
+        }
     }
 
     pub fn from_rows(rows: &[Vec<f64>]) -> Params {
         let n = rows.len();
         let d = rows.first().map_or(0, |r| r.len());
         assert!(rows.iter().all(|r| r.len() == d), "rows of unequal length");
-        Params { n, d, data: rows.concat() }
+        Params {
+            n,
+            d,
+            data: rows.concat(),
+        }
     }
 
     pub fn n(&self) -> usize {
@@ -55,5 +63,9 @@ impl Params {
 
 /// Euclidean distance of two vectors.
 pub fn distance(a: &[f64], b: &[f64]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (x - y) * (x - y)).sum::<f64>().sqrt()
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y) * (x - y))
+        .sum::<f64>()
+        .sqrt()
 }

@@ -20,11 +20,28 @@ pub struct CoupledSoftmax {
 }
 
 impl CoupledSoftmax {
-    pub fn new(graph: &Graph, kappa_p: u32, w_self: f64, n_states: usize, n_actions: usize) -> CoupledSoftmax {
+    pub fn new(
+        graph: &Graph,
+        kappa_p: u32,
+        w_self: f64,
+        n_states: usize,
+        n_actions: usize,
+    ) -> CoupledSoftmax {
         let others = (0..graph.n())
-            .map(|j| graph.k_hop(j, kappa_p).into_iter().filter(|&m| m != j).collect())
+            .map(|j| {
+                graph
+                    .k_hop(j, kappa_p)
+                    .into_iter()
+                    .filter(|&m| m != j)
+                    .collect()
+            })
             .collect();
-        CoupledSoftmax { n_states, n_actions, w_self, others }
+        CoupledSoftmax {
+            n_states,
+            n_actions,
+            w_self,
+            others,
+        }
     }
 
     pub fn n_states(&self) -> usize {
@@ -62,37 +79,58 @@ impl CoupledSoftmax {
 
     /// pi_j(. | s) under the parameter table `theta` (row m = theta_m), written to `out`.
     pub fn probs(&self, j: usize, s: usize, theta: &Params, out: &mut [f64]) {
-        let na = self.n_actions;
-        let range = s * na..(s + 1) * na;
-        let own = &theta.row(j)[range.clone()];
-        let m = self.others[j].len();
-        if m == 0 {
-            out.copy_from_slice(own);
-        } else {
-            let c_other = (1.0 - self.w_self) / m as f64;
-            for a in 0..na {
-                let mut acc = 0.0;
-                for &k in &self.others[j] {
-                    acc += theta.row(k)[range.start + a];
-                }
-                out[a] = self.w_self * own[a] + c_other * acc;
-            }
-        }
+        let range = s * self.n_actions..(s + 1) * self.n_actions;
+        self.logits_into(j, theta, range, out);
         softmax_in_place(out);
     }
 
     /// The whole table pi_j(a | s), laid out [s * |A| + a].
     pub fn table(&self, j: usize, theta: &Params) -> Vec<f64> {
-        let na = self.n_actions;
         let mut out = vec![0.0; self.dim()];
-        for s in 0..self.n_states {
-            self.probs(j, s, theta, &mut out[s * na..(s + 1) * na]);
+        self.logits_into(j, theta, 0..self.dim(), &mut out);
+        for row in out.chunks_mut(self.n_actions) {
+            softmax_in_place(row);
         }
         out
     }
 
+    /// z_j over the coordinates `range` of theta rows; the one definition of the logits.
+    fn logits_into(
+        &self,
+        j: usize,
+        theta: &Params,
+        range: std::ops::Range<usize>,
+        out: &mut [f64],
+    ) {
+        let own = &theta.row(j)[range.clone()];
+        let m = self.others[j].len();
+        if m == 0 {
+            out.copy_from_slice(own);
+            return;
+        }
+        out.fill(0.0);
+        for &k in &self.others[j] {
+            for (acc, x) in out.iter_mut().zip(&theta.row(k)[range.clone()]) {
+                *acc += x;
+            }
+        }
+        let c_other = (1.0 - self.w_self) / m as f64;
+        for (z, x) in out.iter_mut().zip(own) {
+            *z = self.w_self * x + c_other * *z;
+        }
+    }
+
     /// grad += scale * grad_{theta_k} log pi_j(a | s), given probs_s = pi_j(. | s).
-    pub fn add_grad_log_pi(&self, j: usize, k: usize, s: usize, a: usize, probs_s: &[f64], scale: f64, grad: &mut [f64]) {
+    pub fn add_grad_log_pi(
+        &self,
+        j: usize,
+        k: usize,
+        s: usize,
+        a: usize,
+        probs_s: &[f64],
+        scale: f64,
+        grad: &mut [f64],
+    ) {
         let c = self.coupling(j, k) * scale;
         if c == 0.0 {
             return;
@@ -148,7 +186,11 @@ mod tests {
                 let mut tm = theta.clone();
                 tm.row_mut(k)[x] -= h;
                 let fd = (logp(&tp) - logp(&tm)) / (2.0 * h);
-                assert!((fd - grad[x]).abs() < 1e-8, "k={k} x={x}: fd {fd} vs {}", grad[x]);
+                assert!(
+                    (fd - grad[x]).abs() < 1e-8,
+                    "k={k} x={x}: fd {fd} vs {}",
+                    grad[x]
+                );
             }
         }
         // Agent 3 is 2 hops from 1: coupled; kappa_p = 2 reaches it.

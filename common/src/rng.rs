@@ -37,7 +37,12 @@ pub type Stream = ChaCha8Rng;
 pub fn stream(seed: u64, who: Who, iteration: u64) -> Stream {
     let mut state = seed ^ 0x6a09_e667_f3bc_c909;
     let mut key = [0u8; 32];
-    let words = [splitmix(&mut state), splitmix(&mut state) ^ who.code(), iteration, 0xd5c9_0000];
+    let words = [
+        splitmix(&mut state),
+        splitmix(&mut state) ^ who.code(),
+        iteration,
+        0xd5c9_0000,
+    ];
     let mut h = 0u64;
     for (chunk, w) in key.chunks_mut(8).zip(words) {
         h = splitmix(&mut (h ^ w ^ state));
@@ -129,6 +134,9 @@ mod tests {
         let sd = (gamma.sqrt() / (1.0 - gamma)) / (m as f64).sqrt();
         assert!((mean - 9.0).abs() < 5.0 * sd, "mean {mean}");
         let p0 = zeros as f64 / m as f64;
-        assert!((p0 - 0.1).abs() < 5.0 * (0.09f64 / m as f64).sqrt(), "P(T=0) = {p0}");
+        assert!(
+            (p0 - 0.1).abs() < 5.0 * (0.09f64 / m as f64).sqrt(),
+            "P(T=0) = {p0}"
+        );
     }
 }

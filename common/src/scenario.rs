@@ -37,12 +37,28 @@ pub struct ScenarioSpec {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
 pub enum GraphSpec {
-    Edges { n: usize, edges: Vec<(usize, usize)> },
-    Ring { n: usize },
-    Line { n: usize },
-    Grid { rows: usize, cols: usize },
-    Prism { k: usize },
-    RandomGeometric { n: usize, radius: f64, seed: u64 },
+    Edges {
+        n: usize,
+        edges: Vec<(usize, usize)>,
+    },
+    Ring {
+        n: usize,
+    },
+    Line {
+        n: usize,
+    },
+    Grid {
+        rows: usize,
+        cols: usize,
+    },
+    Prism {
+        k: usize,
+    },
+    RandomGeometric {
+        n: usize,
+        radius: f64,
+        seed: u64,
+    },
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -116,7 +132,11 @@ impl fmt::Display for ScenarioError {
 impl std::error::Error for ScenarioError {}
 
 fn err(field: &str, message: impl Into<String>) -> ScenarioError {
-    ScenarioError { file: None, field: field.to_string(), message: message.into() }
+    ScenarioError {
+        file: None,
+        field: field.to_string(),
+        message: message.into(),
+    }
 }
 
 /// Everything a run needs, built and validated from a spec.
@@ -154,7 +174,11 @@ impl ScenarioSpec {
             let path = e.path().to_string();
             let inner = e.into_inner();
             let field = if path == "." { String::new() } else { path };
-            ScenarioError { file: None, field, message: inner.to_string() }
+            ScenarioError {
+                file: None,
+                field,
+                message: inner.to_string(),
+            }
         })
     }
 
@@ -187,21 +211,36 @@ impl ScenarioSpec {
         if s.kappa_p > 0 && s.kappa_r > s.kappa_p {
             return Err(err(
                 "kappa_r",
-                format!("must not exceed kappa_p = {} (Assumption 6), got {}", s.kappa_p, s.kappa_r),
+                format!(
+                    "must not exceed kappa_p = {} (Assumption 6), got {}",
+                    s.kappa_p, s.kappa_r
+                ),
             ));
         }
         if !(s.policy_self_weight > 0.0 && s.policy_self_weight <= 1.0) {
-            return Err(err("policy_self_weight", format!("must be in (0, 1], got {}", s.policy_self_weight)));
+            return Err(err(
+                "policy_self_weight",
+                format!("must be in (0, 1], got {}", s.policy_self_weight),
+            ));
         }
         match s.step_size {
             StepSize::Constant { value } if !(value.is_finite() && value > 0.0) => {
-                return Err(err("step_size.value", format!("must be positive and finite, got {value}")));
+                return Err(err(
+                    "step_size.value",
+                    format!("must be positive and finite, got {value}"),
+                ));
             }
             StepSize::Harmonic { a, .. } if !(a.is_finite() && a > 0.0) => {
-                return Err(err("step_size.a", format!("must be positive and finite, got {a}")));
+                return Err(err(
+                    "step_size.a",
+                    format!("must be positive and finite, got {a}"),
+                ));
             }
             StepSize::Harmonic { b, .. } if !(b.is_finite() && b > -1.0) => {
-                return Err(err("step_size.b", format!("must be finite and above -1 (so b + t > 0), got {b}")));
+                return Err(err(
+                    "step_size.b",
+                    format!("must be finite and above -1 (so b + t > 0), got {b}"),
+                ));
             }
             _ => {}
         }
@@ -211,12 +250,32 @@ impl ScenarioSpec {
         let graph = build_graph(&s.graph)?;
         let n = graph.n();
         let env: Box<dyn FactoredEnv> = match &s.environment {
-            EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(path_planning_params(p, n)?, &graph, s.kappa_r)),
-            EnvSpec::PowerControl(p) => Box::new(PowerControl::new(power_control_params(p)?, &graph, s.kappa_r)),
+            EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(
+                path_planning_params(p, n)?,
+                &graph,
+                s.kappa_r,
+            )),
+            EnvSpec::PowerControl(p) => Box::new(PowerControl::new(
+                power_control_params(p)?,
+                &graph,
+                s.kappa_r,
+            )),
         };
-        let policy = CoupledSoftmax::new(&graph, s.kappa_p, s.policy_self_weight, env.n_states(), env.n_actions());
+        let policy = CoupledSoftmax::new(
+            &graph,
+            s.kappa_p,
+            s.policy_self_weight,
+            env.n_states(),
+            env.n_actions(),
+        );
         let hash = fnv1a(&serde_json::to_string(s).expect("a spec serialises"));
-        Ok(Setup { spec: s.clone(), graph, env, policy, hash: format!("{hash:016x}") })
+        Ok(Setup {
+            spec: s.clone(),
+            graph,
+            env,
+            policy,
+            hash: format!("{hash:016x}"),
+        })
     }
 }
 
@@ -229,7 +288,10 @@ fn build_graph(g: &GraphSpec) -> Result<Graph, ScenarioError> {
         GraphSpec::Prism { k } => Graph::prism(*k),
         GraphSpec::RandomGeometric { n, radius, seed } => {
             if !(radius.is_finite() && *radius > 0.0) {
-                return Err(err("graph.radius", format!("must be positive and finite, got {radius}")));
+                return Err(err(
+                    "graph.radius",
+                    format!("must be positive and finite, got {radius}"),
+                ));
             }
             Graph::random_geometric(*n, *radius, *seed)
         }
@@ -241,29 +303,45 @@ fn non_negative(field: &str, x: f64) -> Result<f64, ScenarioError> {
     if x.is_finite() && x >= 0.0 {
         Ok(x)
     } else {
-        Err(err(field, format!("must be non-negative and finite, got {x}")))
+        Err(err(
+            field,
+            format!("must be non-negative and finite, got {x}"),
+        ))
     }
 }
 
-fn path_planning_params(p: &PathPlanningSpec, n: usize) -> Result<PathPlanningParams, ScenarioError> {
+fn path_planning_params(
+    p: &PathPlanningSpec,
+    n: usize,
+) -> Result<PathPlanningParams, ScenarioError> {
     let names: Vec<String> = p.locations.iter().map(|l| l.name.clone()).collect();
     if names.is_empty() {
         return Err(err("environment.locations", "the map has no locations"));
     }
     for (k, name) in names.iter().enumerate() {
         if names[..k].contains(name) {
-            return Err(err(&format!("environment.locations[{k}].name"), format!("location `{name}` is defined twice")));
+            return Err(err(
+                &format!("environment.locations[{k}].name"),
+                format!("location `{name}` is defined twice"),
+            ));
         }
     }
     let index = |field: &str, name: &str| {
-        names.iter().position(|x| x == name).ok_or_else(|| err(field, format!("no location is named `{name}`")))
+        names
+            .iter()
+            .position(|x| x == name)
+            .ok_or_else(|| err(field, format!("no location is named `{name}`")))
     };
     let mut out = Vec::new();
     for (k, loc) in p.locations.iter().enumerate() {
         if loc.out.len() > 2 {
             return Err(err(
                 &format!("environment.locations[{k}].out"),
-                format!("location `{}` has {} out-edges; actions 1 and 2 reach at most 2", loc.name, loc.out.len()),
+                format!(
+                    "location `{}` has {} out-edges; actions 1 and 2 reach at most 2",
+                    loc.name,
+                    loc.out.len()
+                ),
             ));
         }
         let targets = loc
@@ -276,10 +354,16 @@ fn path_planning_params(p: &PathPlanningSpec, n: usize) -> Result<PathPlanningPa
     }
     let destination = index("environment.destination", &p.destination)?;
     if !out[destination].is_empty() {
-        return Err(err("environment.destination", format!("the destination `{}` must have no out-edges", p.destination)));
+        return Err(err(
+            "environment.destination",
+            format!("the destination `{}` must have no out-edges", p.destination),
+        ));
     }
     if p.starts.is_empty() {
-        return Err(err("environment.starts", "needs at least one start location"));
+        return Err(err(
+            "environment.starts",
+            "needs at least one start location",
+        ));
     }
     let cycle = p
         .starts
@@ -288,7 +372,11 @@ fn path_planning_params(p: &PathPlanningSpec, n: usize) -> Result<PathPlanningPa
         .map(|(k, s)| index(&format!("environment.starts[{k}]"), s))
         .collect::<Result<Vec<_>, _>>()?;
     Ok(PathPlanningParams {
-        map: LocationMap { names, out, destination },
+        map: LocationMap {
+            names,
+            out,
+            destination,
+        },
         starts: (0..n).map(|k| cycle[k % cycle.len()]).collect(),
         r_eps: non_negative("environment.r_eps", p.r_eps)?,
         w_c: non_negative("environment.w_c", p.w_c)?,
@@ -304,15 +392,24 @@ fn power_control_params(p: &PowerControlSpec) -> Result<PowerControlParams, Scen
     non_negative("environment.cross_gain[0]", low)?;
     non_negative("environment.cross_gain[1]", high)?;
     if low > high {
-        return Err(err("environment.cross_gain", format!("needs low <= high, got [{low}, {high}]")));
+        return Err(err(
+            "environment.cross_gain",
+            format!("needs low <= high, got [{low}, {high}]"),
+        ));
     }
     if !(p.sigma.is_finite() && p.sigma > 0.0) {
-        return Err(err("environment.sigma", format!("must be positive and finite, got {}", p.sigma)));
+        return Err(err(
+            "environment.sigma",
+            format!("must be positive and finite, got {}", p.sigma),
+        ));
     }
     if p.initial_power > p.p_max {
         return Err(err(
             "environment.initial_power",
-            format!("must be at most p_max = {}, got {}", p.p_max, p.initial_power),
+            format!(
+                "must be at most p_max = {}, got {}",
+                p.p_max, p.initial_power
+            ),
         ));
     }
     Ok(PowerControlParams {

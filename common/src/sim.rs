@@ -48,15 +48,23 @@ pub struct InProcess {
 
 impl InProcess {
     pub fn new(setup: Arc<Setup>) -> InProcess {
-        let agents = (0..setup.n()).map(|i| AgentCore::new(setup.clone(), i)).collect();
+        let agents = (0..setup.n())
+            .map(|i| AgentCore::new(setup.clone(), i))
+            .collect();
         InProcess::with_agents(setup.clone(), agents, EnvCore::new(setup))
     }
 
     /// Resumes from checkpoints taken at the same iteration boundary.
     pub fn restore(setup: Arc<Setup>, checkpoints: Vec<AgentCheckpoint>) -> InProcess {
         let completed = checkpoints.first().map_or(0, |c| c.completed);
-        assert!(checkpoints.iter().all(|c| c.completed == completed), "checkpoints of one boundary");
-        let agents = checkpoints.into_iter().map(|c| AgentCore::restore(setup.clone(), c)).collect();
+        assert!(
+            checkpoints.iter().all(|c| c.completed == completed),
+            "checkpoints of one boundary"
+        );
+        let agents = checkpoints
+            .into_iter()
+            .map(|c| AgentCore::restore(setup.clone(), c))
+            .collect();
         InProcess::with_agents(setup.clone(), agents, EnvCore::resume(setup, completed))
     }
 
@@ -104,7 +112,13 @@ impl InProcess {
 
     /// The true parameters theta (row i = theta_i).
     pub fn thetas(&self) -> Params {
-        Params::from_rows(&self.agents.iter().map(|a| a.theta().to_vec()).collect::<Vec<_>>())
+        Params::from_rows(
+            &self
+                .agents
+                .iter()
+                .map(|a| a.theta().to_vec())
+                .collect::<Vec<_>>(),
+        )
     }
 
     pub fn checkpoints(&self) -> Vec<AgentCheckpoint> {
@@ -128,7 +142,8 @@ impl InProcess {
     pub fn run_iteration(&mut self) -> Result<u64, String> {
         let t = self.completed() + 1;
         for i in 0..self.agents.len() {
-            self.queue.push_back(Envelope::ToAgent(i, AgentInput::Start(t)));
+            self.queue
+                .push_back(Envelope::ToAgent(i, AgentInput::Start(t)));
         }
         self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t)));
         while let Some(env) = self.queue.pop_front() {
@@ -137,13 +152,21 @@ impl InProcess {
                 Envelope::ToAgent(i, input) => {
                     let input = self.carry_to_agent(input);
                     let mut out = std::mem::take(&mut self.agent_out);
-                    self.agents[i].handle(input, &mut out).map_err(|e| e.to_string())?;
+                    self.agents[i]
+                        .handle(input, &mut out)
+                        .map_err(|e| e.to_string())?;
                     for o in out.drain(..) {
                         match o {
-                            AgentOutput::Act(action) => self.queue.push_back(Envelope::ToEnv(EnvInput::Action { from: i, action })),
-                            AgentOutput::Send(m) => self.queue.push_back(Envelope::ToAgent(m.to, AgentInput::Neighbour(m))),
+                            AgentOutput::Act(action) => self
+                                .queue
+                                .push_back(Envelope::ToEnv(EnvInput::Action { from: i, action })),
+                            AgentOutput::Send(m) => self
+                                .queue
+                                .push_back(Envelope::ToAgent(m.to, AgentInput::Neighbour(m))),
                             AgentOutput::Done(_) => {}
-                            AgentOutput::Dropped { kind, reason } => self.note_drop(format!("agent {i}: {kind:?}: {reason}")),
+                            AgentOutput::Dropped { kind, reason } => {
+                                self.note_drop(format!("agent {i}: {kind:?}: {reason}"))
+                            }
                         }
                     }
                     self.agent_out = out;
@@ -154,9 +177,13 @@ impl InProcess {
                     self.env.handle(input, &mut out)?;
                     for o in out.drain(..) {
                         match o {
-                            EnvOutput::Observe { to, obs } => self.queue.push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
+                            EnvOutput::Observe { to, obs } => self
+                                .queue
+                                .push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
                             EnvOutput::Done(_) => {}
-                            EnvOutput::Dropped { kind, reason } => self.note_drop(format!("env: {kind:?}: {reason}")),
+                            EnvOutput::Dropped { kind, reason } => {
+                                self.note_drop(format!("env: {kind:?}: {reason}"))
+                            }
                         }
                     }
                     self.env_out = out;
@@ -164,10 +191,16 @@ impl InProcess {
             }
         }
         if self.env.completed() != t {
-            return Err(format!("iteration {t}: the environment's episode did not finish"));
+            return Err(format!(
+                "iteration {t}: the environment's episode did not finish"
+            ));
         }
         if let Some(a) = self.agents.iter().find(|a| a.completed() != t) {
-            return Err(format!("iteration {t}: agent {} stalled (last completed {})", a.id(), a.completed()));
+            return Err(format!(
+                "iteration {t}: agent {} stalled (last completed {})",
+                a.id(),
+                a.completed()
+            ));
         }
         Ok(t)
     }
@@ -181,15 +214,22 @@ impl InProcess {
 
     fn carry_to_agent(&mut self, input: AgentInput) -> AgentInput {
         match (self.transport, input) {
-            (Transport::Json, AgentInput::Observation(o)) => AgentInput::Observation(self.roundtrip::<Observation>(&o)),
-            (Transport::Json, AgentInput::Neighbour(m)) => AgentInput::Neighbour(self.roundtrip::<NeighbourMsg>(&m)),
+            (Transport::Json, AgentInput::Observation(o)) => {
+                AgentInput::Observation(self.roundtrip::<Observation>(&o))
+            }
+            (Transport::Json, AgentInput::Neighbour(m)) => {
+                AgentInput::Neighbour(self.roundtrip::<NeighbourMsg>(&m))
+            }
             (_, input) => input,
         }
     }
 
     fn carry_to_env(&mut self, input: EnvInput) -> EnvInput {
         match (self.transport, input) {
-            (Transport::Json, EnvInput::Action { from, action }) => EnvInput::Action { from, action: self.roundtrip::<Action>(&action) },
+            (Transport::Json, EnvInput::Action { from, action }) => EnvInput::Action {
+                from,
+                action: self.roundtrip::<Action>(&action),
+            },
             (_, input) => input,
         }
     }
@@ -200,4 +240,3 @@ impl InProcess {
         serde_json::from_str(&text).expect("wire types deserialise")
     }
 }
-

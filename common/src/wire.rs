@@ -3,6 +3,10 @@
 //! them as JSON (serde_json with `float_roundtrip`, so every f64 survives bit-exactly).
 
 use serde::{Deserialize, Serialize};
+use std::sync::Arc;
+
+// Vectors are `Arc<[f64]>`: one agent sends the same vector to each neighbour, and in
+// process the copies are shared. On the wire they are plain JSON arrays.
 
 /// Version of the payload schema; a receiver rejects any other.
 pub const SCHEMA_VERSION: u32 = 1;
@@ -38,7 +42,7 @@ pub struct Action {
 #[serde(deny_unknown_fields)]
 pub struct Mix {
     pub p: f64,
-    pub breve: Vec<f64>,
+    pub breve: Arc<[f64]>,
 }
 
 /// What one agent reports about one origin agent, relayed hop by hop along edges.
@@ -49,7 +53,7 @@ pub struct Report {
     /// (s_{origin,T1}, a_{origin,T1}); present only within kappa_p hops of the origin.
     pub snapshot: Option<(usize, usize)>,
     /// r_{origin,T1..=T1+T2}; relayed within kappa_p + kappa_r hops.
-    pub rewards: Vec<f64>,
+    pub rewards: Arc<[f64]>,
 }
 
 /// One relay round: the reports of origins the sender learnt in the previous round.
@@ -64,7 +68,7 @@ pub struct Relay {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Delta {
-    pub delta: Vec<f64>,
+    pub delta: Arc<[f64]>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

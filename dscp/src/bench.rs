@@ -30,10 +30,30 @@ struct Case {
 }
 
 const CASES: &[Case] = &[
-    Case { name: "paper, kappa_p = 2, no evaluation", scenario: "paper-path-planning", iterations: |n| n, eval_every: None },
-    Case { name: "paper, kappa_p = 2, exact evaluation every 100", scenario: "paper-path-planning", iterations: |n| n, eval_every: Some(100) },
-    Case { name: "ring N = 100, kappa_p = 2, no evaluation", scenario: "ring-100", iterations: |_| 500, eval_every: None },
-    Case { name: "ring N = 1000, kappa_p = 2, no evaluation", scenario: "ring-1000", iterations: |_| 10, eval_every: None },
+    Case {
+        name: "paper, kappa_p = 2, no evaluation",
+        scenario: "paper-path-planning",
+        iterations: |n| n,
+        eval_every: None,
+    },
+    Case {
+        name: "paper, kappa_p = 2, exact evaluation every 100",
+        scenario: "paper-path-planning",
+        iterations: |n| n,
+        eval_every: Some(100),
+    },
+    Case {
+        name: "ring N = 100, kappa_p = 2, no evaluation",
+        scenario: "ring-100",
+        iterations: |_| 500,
+        eval_every: None,
+    },
+    Case {
+        name: "ring N = 1000, kappa_p = 2, no evaluation",
+        scenario: "ring-1000",
+        iterations: |_| 10,
+        eval_every: None,
+    },
 ];
 
 pub fn bench(a: &BenchArgs) -> Result<(), String> {
@@ -41,22 +61,42 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
         return run_case(a, case);
     }
     let exe = std::env::current_exe().map_err(|e| e.to_string())?;
-    println!("dscp bench: in-process runner (one child process per case; {} cores)", std::thread::available_parallelism().map_or(0, |n| n.get()));
-    println!("{:<50} {:>10} {:>10} {:>12} {:>14}", "case", "iterations", "wall s", "iter/s", "peak RSS MiB");
+    println!(
+        "dscp bench: in-process runner (one child process per case; {} cores)",
+        std::thread::available_parallelism().map_or(0, |n| n.get())
+    );
+    println!(
+        "{:<50} {:>10} {:>10} {:>12} {:>14}",
+        "case", "iterations", "wall s", "iter/s", "peak RSS MiB"
+    );
     for c in CASES {
         let out = std::process::Command::new(&exe)
-            .args(["bench", "--case", c.name, "--iterations", &a.iterations.to_string()])
+            .args([
+                "bench",
+                "--case",
+                c.name,
+                "--iterations",
+                &a.iterations.to_string(),
+            ])
             .arg("--scenarios")
             .arg(&a.scenarios)
             .output()
             .map_err(|e| format!("cannot start a bench child: {e}"))?;
         if !out.status.success() {
-            return Err(format!("case `{}` failed: {}", c.name, String::from_utf8_lossy(&out.stderr)));
+            return Err(format!(
+                "case `{}` failed: {}",
+                c.name,
+                String::from_utf8_lossy(&out.stderr)
+            ));
         }
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).map_err(|e| format!("case `{}`: {e}", c.name))?;
+        let v: serde_json::Value =
+            serde_json::from_slice(&out.stdout).map_err(|e| format!("case `{}`: {e}", c.name))?;
         println!(
             "{:<50} {:>10} {:>10.2} {:>12.0} {:>14.1}",
-            c.name, v["iterations"], v["wall_s"].as_f64().unwrap_or(f64::NAN), v["iterations_per_s"].as_f64().unwrap_or(f64::NAN),
+            c.name,
+            v["iterations"],
+            v["wall_s"].as_f64().unwrap_or(f64::NAN),
+            v["iterations_per_s"].as_f64().unwrap_or(f64::NAN),
             v["peak_rss_mib"].as_f64().unwrap_or(f64::NAN)
         );
     }
@@ -70,17 +110,25 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
         for _ in 0..reps {
             std::hint::black_box(ex.evaluate(&theta, true));
         }
-        println!("exact J and grad J, {scenario} (H = {}): {:.2} ms per evaluation", ex.horizon(), t0.elapsed().as_secs_f64() * 1e3 / reps as f64);
+        println!(
+            "exact J and grad J, {scenario} (H = {}): {:.2} ms per evaluation",
+            ex.horizon(),
+            t0.elapsed().as_secs_f64() * 1e3 / reps as f64
+        );
     }
     Ok(())
 }
 
 fn load(a: &BenchArgs, scenario: &str) -> Result<ScenarioSpec, String> {
-    ScenarioSpec::from_file(&a.scenarios.join(format!("{scenario}.json"))).map_err(|e| e.to_string())
+    ScenarioSpec::from_file(&a.scenarios.join(format!("{scenario}.json")))
+        .map_err(|e| e.to_string())
 }
 
 fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
-    let c = CASES.iter().find(|c| c.name == name).ok_or_else(|| format!("no bench case `{name}`"))?;
+    let c = CASES
+        .iter()
+        .find(|c| c.name == name)
+        .ok_or_else(|| format!("no bench case `{name}`"))?;
     let mut spec = load(a, c.scenario)?;
     spec.iterations = (c.iterations)(a.iterations);
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
@@ -111,6 +159,10 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
 pub fn peak_rss_mib() -> f64 {
     std::fs::read_to_string("/proc/self/status")
         .ok()
-        .and_then(|s| s.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok()))
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmHWM:"))
+                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
+        })
         .map_or(f64::NAN, |kb| kb / 1024.0)
 }

@@ -12,7 +12,11 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "dscp", version, about = "Distributed Scalable Coupled Policy (DSCP): in-process runner, exact evaluator, benchmarks")]
+#[command(
+    name = "dscp",
+    version,
+    about = "Distributed Scalable Coupled Policy (DSCP): in-process runner, exact evaluator, benchmarks"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -92,11 +96,19 @@ impl Overrides {
 
 pub fn parse_step_size(s: &str) -> Result<StepSize, String> {
     let parts: Vec<&str> = s.split(':').collect();
-    let num = |x: &str| x.parse::<f64>().map_err(|e| format!("--step-size `{s}`: `{x}`: {e}"));
+    let num = |x: &str| {
+        x.parse::<f64>()
+            .map_err(|e| format!("--step-size `{s}`: `{x}`: {e}"))
+    };
     match parts.as_slice() {
         ["constant", v] => Ok(StepSize::Constant { value: num(v)? }),
-        ["harmonic", a, b] => Ok(StepSize::Harmonic { a: num(a)?, b: num(b)? }),
-        _ => Err(format!("--step-size `{s}`: expected constant:VALUE or harmonic:A:B")),
+        ["harmonic", a, b] => Ok(StepSize::Harmonic {
+            a: num(a)?,
+            b: num(b)?,
+        }),
+        _ => Err(format!(
+            "--step-size `{s}`: expected constant:VALUE or harmonic:A:B"
+        )),
     }
 }
 
@@ -109,7 +121,9 @@ pub fn load_spec(path: &std::path::Path, overrides: &Overrides) -> Result<Scenar
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
         .with_writer(std::io::stderr)
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
         .with_target(false)
         .init();
     match dispatch(Cli::parse()) {
@@ -125,7 +139,12 @@ fn dispatch(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Run(a) => {
             let spec = load_spec(&a.scenario, &a.overrides)?;
-            let opts = run::RunOptions { scenario: a.scenario, out: a.out, eval_every: a.eval_every, json_transport: a.json_transport };
+            let opts = run::RunOptions {
+                scenario: a.scenario,
+                out: a.out,
+                eval_every: a.eval_every,
+                json_transport: a.json_transport,
+            };
             let s = run::run(spec, &opts)?;
             println!(
                 "{}: {} iterations in {:.2} s ({:.0} it/s); J: {:.6} -> {:.6}; ||grad J|| = {:.4e}; estimation error = {:.3e}; results in {}",
@@ -156,7 +175,10 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Plot { run_dir } => {
             let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;
-            let name = run_dir.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_default();
+            let name = run_dir
+                .file_name()
+                .map(|n| n.to_string_lossy().to_string())
+                .unwrap_or_default();
             run::plot_rows(&run_dir, &rows, &name)
         }
     }
@@ -164,12 +186,19 @@ fn dispatch(cli: Cli) -> Result<(), String> {
 
 /// Reads the `theta` rows of a final_theta.json, checked against the scenario.
 fn read_theta(path: &std::path::Path, setup: &common::scenario::Setup) -> Result<Params, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
     let rows: Vec<Vec<f64>> = serde_json::from_value(v.get("theta").cloned().unwrap_or_default())
         .map_err(|e| format!("{}: field `theta`: {e}", path.display()))?;
     if rows.len() != setup.n() || rows.iter().any(|r| r.len() != setup.dim()) {
-        return Err(format!("{}: field `theta`: expected {} rows of {} values", path.display(), setup.n(), setup.dim()));
+        return Err(format!(
+            "{}: field `theta`: expected {} rows of {} values",
+            path.display(),
+            setup.n(),
+            setup.dim()
+        ));
     }
     Ok(Params::from_rows(&rows))
 }

@@ -50,8 +50,14 @@ pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), S
     if xs.is_empty() || ys.is_empty() {
         return Err(format!("{}: nothing to plot", path.display()));
     }
-    let (x0, x1) = (xs.iter().copied().fold(f64::INFINITY, f64::min), xs.iter().copied().fold(f64::NEG_INFINITY, f64::max));
-    let (mut y0, mut y1) = (ys.iter().copied().fold(f64::INFINITY, f64::min), ys.iter().copied().fold(f64::NEG_INFINITY, f64::max));
+    let (x0, x1) = (
+        xs.iter().copied().fold(f64::INFINITY, f64::min),
+        xs.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    );
+    let (mut y0, mut y1) = (
+        ys.iter().copied().fold(f64::INFINITY, f64::min),
+        ys.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+    );
     let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
     if chart.log_y {
         y0 /= 1.5;
@@ -73,28 +79,55 @@ pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), S
                 .y_label_area_size(80)
                 .build_cartesian_2d(x0..x1, $y_range)
                 .map_err(e)?;
-            ctx.configure_mesh().x_desc(chart.x_label).y_desc(chart.y_label).draw().map_err(e)?;
+            ctx.configure_mesh()
+                .x_desc(chart.x_label)
+                .y_desc(chart.y_label)
+                .draw()
+                .map_err(e)?;
             for (k, s) in series.iter().enumerate() {
                 let color = PALETTE[k % PALETTE.len()];
                 if let Some(band) = &s.band {
-                    let mut poly: Vec<(f64, f64)> = band.iter().filter(|b| finite(b.1)).map(|b| (b.0, b.1)).collect();
-                    poly.extend(band.iter().rev().filter(|b| finite(b.2)).map(|b| (b.0, b.2)));
-                    ctx.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2).filled()))).map_err(e)?;
+                    let mut poly: Vec<(f64, f64)> = band
+                        .iter()
+                        .filter(|b| finite(b.1))
+                        .map(|b| (b.0, b.1))
+                        .collect();
+                    poly.extend(
+                        band.iter()
+                            .rev()
+                            .filter(|b| finite(b.2))
+                            .map(|b| (b.0, b.2)),
+                    );
+                    ctx.draw_series(std::iter::once(Polygon::new(poly, color.mix(0.2).filled())))
+                        .map_err(e)?;
                 }
-                let pts: Vec<(f64, f64)> = s.points.iter().copied().filter(|p| finite(p.1)).collect();
+                let pts: Vec<(f64, f64)> =
+                    s.points.iter().copied().filter(|p| finite(p.1)).collect();
                 ctx.draw_series(LineSeries::new(pts, color.stroke_width(2)))
                     .map_err(e)?
                     .label(s.name.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                    .legend(move |(x, y)| {
+                        PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                    });
             }
             for (label, y) in &chart.references {
                 let y = *y;
-                ctx.draw_series(LineSeries::new(vec![(x0, y), (x1, y)], BLACK.mix(0.6).stroke_width(1)))
-                    .map_err(e)?
-                    .label(label.clone())
-                    .legend(move |(x, yy)| PathElement::new(vec![(x, yy), (x + 20, yy)], BLACK.mix(0.6)));
+                ctx.draw_series(LineSeries::new(
+                    vec![(x0, y), (x1, y)],
+                    BLACK.mix(0.6).stroke_width(1),
+                ))
+                .map_err(e)?
+                .label(label.clone())
+                .legend(move |(x, yy)| {
+                    PathElement::new(vec![(x, yy), (x + 20, yy)], BLACK.mix(0.6))
+                });
             }
-            ctx.configure_series_labels().background_style(WHITE.mix(0.85)).border_style(BLACK).position(SeriesLabelPosition::LowerRight).draw().map_err(e)?;
+            ctx.configure_series_labels()
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .position(SeriesLabelPosition::LowerRight)
+                .draw()
+                .map_err(e)?;
         }};
     }
     if chart.log_y {

@@ -51,15 +51,24 @@ pub struct Summary {
 }
 
 pub fn default_run_dir(spec: &ScenarioSpec) -> PathBuf {
-    PathBuf::from("results").join(format!("{}-kp{}-seed{}-inprocess", spec.name, spec.kappa_p, spec.seed))
+    PathBuf::from("results").join(format!(
+        "{}-kp{}-seed{}-inprocess",
+        spec.name, spec.kappa_p, spec.seed
+    ))
 }
 
 pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
-    let setup = Arc::new(spec.build().map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?);
+    let setup = Arc::new(
+        spec.build()
+            .map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?,
+    );
     let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(&spec));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     let exact = Exact::new(&setup);
-    write_json(&dir.join("config.json"), &config_record(&setup, opts, exact.horizon()))?;
+    write_json(
+        &dir.join("config.json"),
+        &config_record(&setup, opts, exact.horizon()),
+    )?;
     log_hyperparameters(&setup, opts, &dir);
 
     let mut sim = InProcess::new(setup.clone());
@@ -70,26 +79,30 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let every = opts.eval_every.max(1);
     let metrics_path = dir.join("metrics.csv");
     let mut csv = std::io::BufWriter::new(
-        std::fs::File::create(&metrics_path).map_err(|e| format!("cannot write {}: {e}", metrics_path.display()))?,
+        std::fs::File::create(&metrics_path)
+            .map_err(|e| format!("cannot write {}: {e}", metrics_path.display()))?,
     );
     writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
     let started = Instant::now();
     let mut rows: Vec<[f64; 4]> = Vec::new();
-    let mut record = |t: u64, theta: &Params, err: f64, csv: &mut dyn Write| -> Result<(f64, f64), String> {
-        let ev = exact.evaluate(theta, true);
-        let gn = ev.gradient.expect("asked for").norm();
-        let wall = started.elapsed().as_secs_f64();
-        writeln!(csv, "{t},{},{gn},{err},{wall:.3}", ev.objective).map_err(|e| e.to_string())?;
-        rows.push([t as f64, ev.objective, gn, err]);
-        Ok((ev.objective, gn))
-    };
+    let mut record =
+        |t: u64, theta: &Params, err: f64, csv: &mut dyn Write| -> Result<(f64, f64), String> {
+            let ev = exact.evaluate(theta, true);
+            let gn = ev.gradient.expect("asked for").norm();
+            let wall = started.elapsed().as_secs_f64();
+            writeln!(csv, "{t},{},{gn},{err},{wall:.3}", ev.objective)
+                .map_err(|e| e.to_string())?;
+            rows.push([t as f64, ev.objective, gn, err]);
+            Ok((ev.objective, gn))
+        };
     let (initial_j, _) = record(0, &sim.thetas(), 0.0, &mut csv)?;
     let bar = progress_bar(total);
     let mut last = (initial_j, 0.0, 0.0);
     for t in 1..=total {
         let evaluate = t % every == 0 || t == total;
         let theta_t = evaluate.then(|| sim.thetas());
-        sim.run_iteration().map_err(|e| format!("{}: {e}", dir.display()))?;
+        sim.run_iteration()
+            .map_err(|e| format!("{}: {e}", dir.display()))?;
         if let Some(theta_t) = theta_t {
             let err = sim.estimation_error(&theta_t);
             let (j, gn) = record(t, &sim.thetas(), err, &mut csv)?;
@@ -105,7 +118,10 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     csv.flush().map_err(|e| e.to_string())?;
     let wall = started.elapsed().as_secs_f64();
     let thetas = sim.thetas();
-    write_json(&dir.join("final_theta.json"), &final_theta_record(&setup, &thetas, total))?;
+    write_json(
+        &dir.join("final_theta.json"),
+        &final_theta_record(&setup, &thetas, total),
+    )?;
     plot_rows(&dir, &rows, &setup.spec.name)?;
     let summary = Summary {
         scenario: setup.spec.name.clone(),
@@ -123,7 +139,11 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     };
     write_json(&dir.join("summary.json"), &summary)?;
     if sim.stats().dropped > 0 {
-        return Err(format!("{} inputs were dropped in a clean run: {:?}", sim.stats().dropped, sim.stats().drop_reasons));
+        return Err(format!(
+            "{} inputs were dropped in a clean run: {:?}",
+            sim.stats().dropped,
+            sim.stats().drop_reasons
+        ));
     }
     Ok(summary)
 }
@@ -131,8 +151,10 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
 fn progress_bar(total: u64) -> ProgressBar {
     let bar = ProgressBar::new(total);
     bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} iterations  {per_sec}  eta {eta}  {msg}")
-            .expect("a valid template"),
+        ProgressStyle::with_template(
+            "{bar:40} {pos}/{len} iterations  {per_sec}  eta {eta}  {msg}",
+        )
+        .expect("a valid template"),
     );
     bar
 }
@@ -196,7 +218,8 @@ pub fn write_json(path: &Path, v: &impl Serialize) -> Result<(), String> {
 
 /// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error].
 pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
-    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read {}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let mut lines = text.lines();
     let header = lines.next().unwrap_or_default();
     if !header.starts_with("iteration,J,grad_norm,estimation_error") {
@@ -205,11 +228,17 @@ pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
     lines
         .enumerate()
         .map(|(k, line)| {
-            let v: Vec<f64> = line.split(',').map(|x| x.trim().parse::<f64>()).collect::<Result<_, _>>().map_err(|e| {
-                format!("{}: line {}: {e}", path.display(), k + 2)
-            })?;
+            let v: Vec<f64> = line
+                .split(',')
+                .map(|x| x.trim().parse::<f64>())
+                .collect::<Result<_, _>>()
+                .map_err(|e| format!("{}: line {}: {e}", path.display(), k + 2))?;
             if v.len() < 4 {
-                return Err(format!("{}: line {}: expected at least 4 columns", path.display(), k + 2));
+                return Err(format!(
+                    "{}: line {}: expected at least 4 columns",
+                    path.display(),
+                    k + 2
+                ));
             }
             Ok([v[0], v[1], v[2], v[3]])
         })
@@ -218,15 +247,33 @@ pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
 
 /// The three curves of the paper's Fig. 2, 3a and 3b for one run.
 pub fn plot_rows(dir: &Path, rows: &[[f64; 4]], name: &str) -> Result<(), String> {
-    let series = |col: usize, label: &str| vec![Series { name: label.to_string(), points: rows.iter().map(|r| (r[0], r[col])).collect(), band: None }];
+    let series = |col: usize, label: &str| {
+        vec![Series {
+            name: label.to_string(),
+            points: rows.iter().map(|r| (r[0], r[col])).collect(),
+            band: None,
+        }]
+    };
     line_chart(
         &dir.join("J.svg"),
-        &Chart { title: &format!("{name}: J(theta_t), exact"), x_label: "iteration t", y_label: "J", log_y: false, references: vec![] },
+        &Chart {
+            title: &format!("{name}: J(theta_t), exact"),
+            x_label: "iteration t",
+            y_label: "J",
+            log_y: false,
+            references: vec![],
+        },
         &series(1, "DSCP"),
     )?;
     line_chart(
         &dir.join("grad_norm.svg"),
-        &Chart { title: &format!("{name}: ||grad J(theta_t)||"), x_label: "iteration t", y_label: "norm", log_y: true, references: vec![] },
+        &Chart {
+            title: &format!("{name}: ||grad J(theta_t)||"),
+            x_label: "iteration t",
+            y_label: "norm",
+            log_y: true,
+            references: vec![],
+        },
         &series(2, "DSCP"),
     )?;
     let err_rows: Vec<[f64; 4]> = rows.iter().copied().filter(|r| r[0] > 0.0).collect();
@@ -239,6 +286,10 @@ pub fn plot_rows(dir: &Path, rows: &[[f64; 4]], name: &str) -> Result<(), String
             log_y: true,
             references: vec![],
         },
-        &[Series { name: "DSCP".into(), points: err_rows.iter().map(|r| (r[0], r[3])).collect(), band: None }],
+        &[Series {
+            name: "DSCP".into(),
+            points: err_rows.iter().map(|r| (r[0], r[3])).collect(),
+            band: None,
+        }],
     )
 }

@@ -7,7 +7,9 @@ use std::sync::Arc;
 
 /// Path of a shipped scenario file.
 pub fn scenario_path(name: &str) -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios").join(format!("{name}.json"))
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenarios")
+        .join(format!("{name}.json"))
 }
 
 pub fn spec(name: &str) -> ScenarioSpec {
@@ -28,7 +30,12 @@ pub struct Moments {
 
 impl Moments {
     pub fn new(k: usize) -> Moments {
-        Moments { k, m: 0, sum: vec![0.0; k], outer: vec![0.0; k * k] }
+        Moments {
+            k,
+            m: 0,
+            sum: vec![0.0; k],
+            outer: vec![0.0; k * k],
+        }
     }
 
     pub fn add(&mut self, x: &[f64]) {
@@ -54,7 +61,8 @@ impl Moments {
         let mut c = vec![0.0; self.k * self.k];
         for a in 0..self.k {
             for b in 0..self.k {
-                c[a * self.k + b] = (self.outer[a * self.k + b] - m * mean[a] * mean[b]) / (m - 1.0);
+                c[a * self.k + b] =
+                    (self.outer[a * self.k + b] - m * mean[a] * mean[b]) / (m - 1.0);
             }
         }
         c
@@ -70,7 +78,10 @@ pub fn symmetric_eigen(a: &[f64], k: usize) -> (Vec<f64>, Vec<f64>) {
         v[i * k + i] = 1.0;
     }
     for _sweep in 0..100 {
-        let off: f64 = (0..k).flat_map(|i| (0..k).filter(move |&j| j != i).map(move |j| (i, j))).map(|(i, j)| a[i * k + j].powi(2)).sum();
+        let off: f64 = (0..k)
+            .flat_map(|i| (0..k).filter(move |&j| j != i).map(move |j| (i, j)))
+            .map(|(i, j)| a[i * k + j].powi(2))
+            .sum();
         let diag: f64 = (0..k).map(|i| a[i * k + i].powi(2)).sum();
         if off <= 1e-30 * diag.max(1e-300) {
             break;
@@ -227,7 +238,9 @@ pub struct MeanTest {
 
 impl MeanTest {
     pub fn rejects(&self) -> bool {
-        self.max_abs_z > self.max_z_threshold || self.hotelling > self.hotelling_threshold || self.degenerate_mismatch > 0
+        self.max_abs_z > self.max_z_threshold
+            || self.hotelling > self.hotelling_threshold
+            || self.degenerate_mismatch > 0
     }
 }
 

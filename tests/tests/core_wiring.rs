@@ -30,17 +30,33 @@ fn core_update_is_eq_18_on_the_env_trace() {
             let eta = s.spec.step_size.at(t);
             for (i, agent) in sim.agents().iter().enumerate() {
                 let scope = s.graph.k_hop(i, s.reward_radius());
-                let rewards: Vec<Vec<f64>> =
-                    scope.iter().map(|&j| trace[h.t1 as usize..].iter().map(|st| st.rewards[j]).collect()).collect();
+                let rewards: Vec<Vec<f64>> = scope
+                    .iter()
+                    .map(|&j| {
+                        trace[h.t1 as usize..]
+                            .iter()
+                            .map(|st| st.rewards[j])
+                            .collect()
+                    })
+                    .collect();
                 let refs: Vec<&[f64]> = rewards.iter().map(|r| r.as_slice()).collect();
                 let q = q_hat(&refs, s.gamma().sqrt(), s.n());
                 let snap = &trace[h.t1 as usize];
-                let snapshot: Vec<_> = s.graph.k_hop(i, kappa_p).iter().map(|&j| (j, snap.states[j], snap.actions[j])).collect();
+                let snapshot: Vec<_> = s
+                    .graph
+                    .k_hop(i, kappa_p)
+                    .iter()
+                    .map(|&j| (j, snap.states[j], snap.actions[j]))
+                    .collect();
                 let g = g_hat(&s.policy, i, &snapshot, agent.estimates());
                 let grad = coupled_gradient(q, &g, s.gamma());
                 for (k, gr) in grad.iter().enumerate() {
                     let expected = before.row(i)[k] + eta * gr;
-                    assert_eq!(agent.theta()[k].to_bits(), expected.to_bits(), "kappa_p {kappa_p}, t {t}, agent {i}, coordinate {k}");
+                    assert_eq!(
+                        agent.theta()[k].to_bits(),
+                        expected.to_bits(),
+                        "kappa_p {kappa_p}, t {t}, agent {i}, coordinate {k}"
+                    );
                     nonzero += (*gr != 0.0) as usize;
                 }
             }

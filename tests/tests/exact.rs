@@ -4,7 +4,9 @@ use common::scenario::ScenarioSpec;
 use std::path::Path;
 
 fn setup(name: &str) -> common::scenario::Setup {
-    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios").join(format!("{name}.json"));
+    let path = Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../scenarios")
+        .join(format!("{name}.json"));
     ScenarioSpec::from_file(&path).unwrap().build().unwrap()
 }
 

@@ -36,7 +36,17 @@ fn check(kappa_p: u32, wrong: impl Fn(f64) -> EstimatorLaw, seed: u64) -> MeanTe
     let mut m = Moments::new(s.n() * s.dim());
     let mut rng = stream(seed, Who::Env, 1);
     for _ in 0..SAMPLES {
-        let g = sample_gradients(&*s.env, &s.policy, kappa_p, s.reward_radius(), &s.graph, s.gamma(), &theta, law, &mut rng);
+        let g = sample_gradients(
+            &*s.env,
+            &s.policy,
+            kappa_p,
+            s.reward_radius(),
+            &s.graph,
+            s.gamma(),
+            &theta,
+            law,
+            &mut rng,
+        );
         m.add(&g);
     }
     let t = mean_test(&m, exact.as_slice(), ALPHA);
@@ -52,18 +62,38 @@ fn check(kappa_p: u32, wrong: impl Fn(f64) -> EstimatorLaw, seed: u64) -> MeanTe
 fn estimator_is_unbiased_for_kappa_p_0_1_2() {
     for kappa_p in 0..=2 {
         let t = check(kappa_p, EstimatorLaw::paper, 11 + kappa_p as u64);
-        assert!(!t.rejects(), "kappa_p = {kappa_p}: the paper's estimator is rejected: {t:?}");
+        assert!(
+            !t.rejects(),
+            "kappa_p = {kappa_p}: the paper's estimator is rejected: {t:?}"
+        );
     }
 }
 
 #[test]
 fn test_rejects_gamma_tau_instead_of_gamma_half_tau() {
-    let t = check(1, |g| EstimatorLaw { q_discount: g, t1_offset: 0 }, 21);
-    assert!(t.rejects(), "the wrong discount in eq. (16) was not detected: {t:?}");
+    let t = check(
+        1,
+        |g| EstimatorLaw {
+            q_discount: g,
+            t1_offset: 0,
+        },
+        21,
+    );
+    assert!(
+        t.rejects(),
+        "the wrong discount in eq. (16) was not detected: {t:?}"
+    );
 }
 
 #[test]
 fn test_rejects_t1_drawn_from_one() {
-    let t = check(1, |g| EstimatorLaw { q_discount: g.sqrt(), t1_offset: 1 }, 31);
+    let t = check(
+        1,
+        |g| EstimatorLaw {
+            q_discount: g.sqrt(),
+            t1_offset: 1,
+        },
+        31,
+    );
     assert!(t.rejects(), "T1 on {{1, 2, ...}} was not detected: {t:?}");
 }

@@ -54,7 +54,10 @@ pub trait FactoredEnv: Send + Sync {
 /// the single definition that both the simulator and the exact evaluator read.
 pub fn pairwise_reward<E: FactoredEnv + ?Sized>(env: &E, i: usize, local: &[LocalPair]) -> f64 {
     let scope = env.reward_scope(i);
-    let me = scope.iter().position(|&j| j == i).expect("reward scope contains i");
+    let me = scope
+        .iter()
+        .position(|&j| j == i)
+        .expect("reward scope contains i");
     let mut r = env.unary(i, local[me]);
     for (k, &j) in scope.iter().enumerate() {
         if j != i {
@@ -65,7 +68,13 @@ pub fn pairwise_reward<E: FactoredEnv + ?Sized>(env: &E, i: usize, local: &[Loca
 }
 
 /// The local pairs of `i`'s reward scope, read from global states and actions.
-pub fn gather_local(env: &dyn FactoredEnv, i: usize, states: &[usize], actions: &[usize], out: &mut Vec<LocalPair>) {
+pub fn gather_local(
+    env: &dyn FactoredEnv,
+    i: usize,
+    states: &[usize],
+    actions: &[usize],
+    out: &mut Vec<LocalPair>,
+) {
     out.clear();
     out.extend(env.reward_scope(i).iter().map(|&j| (states[j], actions[j])));
 }

@@ -34,7 +34,9 @@ impl LocationMap {
 
     /// The 13-location map of the paper (scenarios.md section 1).
     pub fn paper() -> LocationMap {
-        let names = ["b1", "b2", "b3", "b4", "b5", "c1", "c2", "c3", "c4", "d1", "d2", "d3", "e"];
+        let names = [
+            "b1", "b2", "b3", "b4", "b5", "c1", "c2", "c3", "c4", "d1", "d2", "d3", "e",
+        ];
         let out: Vec<Vec<usize>> = vec![
             vec![5],
             vec![5, 6],
@@ -50,7 +52,11 @@ impl LocationMap {
             vec![12],
             vec![],
         ];
-        LocationMap { names: names.iter().map(|s| s.to_string()).collect(), out, destination: 12 }
+        LocationMap {
+            names: names.iter().map(|s| s.to_string()).collect(),
+            out,
+            destination: 12,
+        }
     }
 }
 
@@ -81,8 +87,16 @@ impl PathPlanning {
         let scope = (0..n).map(|i| graph.k_hop(i, kappa_r)).collect();
         let initial = p.starts.iter().map(|&s| [(s, 1.0)]).collect();
         let n_states = p.map.out.len();
-        let transitions = (0..n_states * N_ACTIONS).map(|k| [(p.map.next(k / N_ACTIONS, k % N_ACTIONS), 1.0)]).collect();
-        PathPlanning { p, n, scope, initial, transitions }
+        let transitions = (0..n_states * N_ACTIONS)
+            .map(|k| [(p.map.next(k / N_ACTIONS, k % N_ACTIONS), 1.0)])
+            .collect();
+        PathPlanning {
+            p,
+            n,
+            scope,
+            initial,
+            transitions,
+        }
     }
 
     pub fn params(&self) -> &PathPlanningParams {

@@ -49,7 +49,8 @@ impl PowerControl {
                         if j == i {
                             p.direct_gain
                         } else {
-                            p.cross_gain_low + (p.cross_gain_high - p.cross_gain_low) * rng.random::<f64>()
+                            p.cross_gain_low
+                                + (p.cross_gain_high - p.cross_gain_low) * rng.random::<f64>()
                         }
                     })
                     .collect()
@@ -67,12 +68,22 @@ impl PowerControl {
                 [(next, 1.0)]
             })
             .collect();
-        PowerControl { initial: [(p.initial_power, 1.0)], p, n, scope, gains, transitions }
+        PowerControl {
+            initial: [(p.initial_power, 1.0)],
+            p,
+            n,
+            scope,
+            gains,
+            transitions,
+        }
     }
 
     /// g_ij for j in N^kr_i (None outside the scope).
     pub fn gain(&self, i: usize, j: usize) -> Option<f64> {
-        self.scope[i].iter().position(|&k| k == j).map(|k| self.gains[i][k])
+        self.scope[i]
+            .iter()
+            .position(|&k| k == j)
+            .map(|k| self.gains[i][k])
     }
 }
 
@@ -112,7 +123,11 @@ impl FactoredEnv for PowerControl {
                 interference += power * self.gains[i][k];
             }
         }
-        let own = local[self.scope[i].iter().position(|&j| j == i).expect("scope has i")].0 as f64;
+        let own = local[self.scope[i]
+            .iter()
+            .position(|&j| j == i)
+            .expect("scope has i")]
+        .0 as f64;
         (1.0 + signal / interference).ln() - self.p.u * own
     }
     fn reward_bound(&self) -> f64 {
