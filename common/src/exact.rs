@@ -281,12 +281,13 @@ impl<'a> Exact<'a> {
             return 0.0;
         }
         let mut pos = vec![0usize; m];
+        let mut zs: Vec<usize> = supports.iter().map(|s| s[0]).collect();
         let mut local = vec![(0, 0); m];
         let mut total = 0.0;
         let mut prefix = vec![1.0; m + 1];
         let mut suffix = vec![1.0; m + 1];
+        let na = env.n_actions();
         loop {
-            let zs: Vec<usize> = (0..m).map(|k| supports[k][pos[k]]).collect();
             for k in 0..m {
                 prefix[k + 1] = prefix[k] * margs[k][zs[k]];
             }
@@ -297,7 +298,7 @@ impl<'a> Exact<'a> {
                         local[k] = if form == RewardForm::StatesOnly {
                             (zs[k], 0)
                         } else {
-                            (zs[k] / env.n_actions(), zs[k] % env.n_actions())
+                            (zs[k] / na, zs[k] % na)
                         };
                     }
                     env.reward(i, &local)
@@ -321,9 +322,11 @@ impl<'a> Exact<'a> {
                 k -= 1;
                 pos[k] += 1;
                 if pos[k] < supports[k].len() {
+                    zs[k] = supports[k][pos[k]];
                     break;
                 }
                 pos[k] = 0;
+                zs[k] = supports[k][0];
             }
         }
     }

@@ -41,6 +41,8 @@ pub struct InProcess {
     env: EnvCore,
     queue: VecDeque<Envelope>,
     transport: Transport,
+    /// Deliver in a seeded random order instead of FIFO.
+    reorder: Option<crate::rng::Stream>,
     stats: SimStats,
     agent_out: Vec<AgentOutput>,
     env_out: Vec<EnvOutput>,
@@ -75,6 +77,7 @@ impl InProcess {
             env,
             queue: VecDeque::new(),
             transport: Transport::Direct,
+            reorder: None,
             stats: SimStats::default(),
             agent_out: Vec::new(),
             env_out: Vec::new(),
@@ -83,6 +86,12 @@ impl InProcess {
 
     pub fn set_transport(&mut self, transport: Transport) {
         self.transport = transport;
+    }
+
+    /// Deliver messages in a random order drawn from `seed` (None: FIFO). The cores must
+    /// reach bit-identical results whatever the order.
+    pub fn set_reorder(&mut self, seed: Option<u64>) {
+        self.reorder = seed.map(|s| crate::rng::stream(s, crate::rng::Who::Graph, u64::MAX));
     }
 
     pub fn setup(&self) -> &Arc<Setup> {
@@ -146,7 +155,7 @@ impl InProcess {
                 .push_back(Envelope::ToAgent(i, AgentInput::Start(t)));
         }
         self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t)));
-        while let Some(env) = self.queue.pop_front() {
+        while let Some(env) = self.next_message() {
             self.stats.messages += 1;
             match env {
                 Envelope::ToAgent(i, input) => {
@@ -203,6 +212,20 @@ impl InProcess {
             ));
         }
         Ok(t)
+    }
+
+    fn next_message(&mut self) -> Option<Envelope> {
+        match &mut self.reorder {
+            None => self.queue.pop_front(),
+            Some(rng) => {
+                use rand::Rng;
+                if self.queue.is_empty() {
+                    return None;
+                }
+                let k = rng.random_range(0..self.queue.len());
+                self.queue.swap_remove_back(k)
+            }
+        }
     }
 
     fn note_drop(&mut self, reason: String) {
