@@ -55,6 +55,9 @@ struct RunArgs {
     /// Encode every message to JSON and back, as the network does.
     #[arg(long)]
     json_transport: bool,
+    /// Continue the run in --out (or the default folder) from its checkpoint.json.
+    #[arg(long)]
+    resume: bool,
 }
 
 /// Scenario values that can be changed from the command line (validated like the file).
@@ -144,6 +147,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 out: a.out,
                 eval_every: a.eval_every,
                 json_transport: a.json_transport,
+                resume: a.resume,
             };
             let s = run::run(spec, &opts)?;
             println!(

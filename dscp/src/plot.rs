@@ -82,6 +82,7 @@ pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), S
             ctx.configure_mesh()
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
+                .x_label_formatter(&|x| format!("{x:.0}"))
                 .draw()
                 .map_err(e)?;
             for (k, s) in series.iter().enumerate() {

@@ -3,6 +3,8 @@
 //! - `config.json`: the scenario as run (after overrides) and every runner setting;
 //! - `metrics.csv`: see `METRICS_HEADER`;
 //! - `final_theta.json`: theta_i of every agent (f64 exact), with the scenario hash;
+//! - `checkpoint.json`: the agents' state and the rows so far, at every evaluation point
+//!   (atomic write); `dscp run --resume` continues from it, bit-identically;
 //! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
 
 use crate::plot::{line_chart, Chart, Series};
@@ -11,7 +13,8 @@ use common::params::Params;
 use common::scenario::{ScenarioSpec, Setup};
 use common::sim::{InProcess, Transport};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
+use common::agent::AgentCheckpoint;
+use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -32,6 +35,8 @@ pub struct RunOptions {
     pub out: Option<PathBuf>,
     pub eval_every: u64,
     pub json_transport: bool,
+    /// Continue from the run folder's checkpoint.json.
+    pub resume: bool,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -71,42 +76,53 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     )?;
     log_hyperparameters(&setup, opts, &dir);
 
-    let mut sim = InProcess::new(setup.clone());
+    let (mut sim, mut rows, wall_offset) = if opts.resume {
+        let cp = read_checkpoint(&dir, &setup)?;
+        tracing::info!("resuming {} after iteration {}", dir.display(), cp.completed);
+        (InProcess::restore(setup.clone(), cp.agents), cp.rows, cp.wall_time_s)
+    } else {
+        (InProcess::new(setup.clone()), Vec::new(), 0.0)
+    };
     if opts.json_transport {
         sim.set_transport(Transport::Json);
     }
     let total = spec.iterations;
     let every = opts.eval_every.max(1);
+    let started = Instant::now();
+    let elapsed = || wall_offset + started.elapsed().as_secs_f64();
+    let evaluate = |t: u64, theta: &Params, err: f64| -> [f64; 5] {
+        let ev = exact.evaluate(theta, true);
+        let gn = ev.gradient.expect("asked for").norm();
+        [t as f64, ev.objective, gn, err, elapsed()]
+    };
+    if rows.is_empty() {
+        rows.push(evaluate(0, &sim.thetas(), 0.0));
+    }
     let metrics_path = dir.join("metrics.csv");
     let mut csv = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)
             .map_err(|e| format!("cannot write {}: {e}", metrics_path.display()))?,
     );
     writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
-    let started = Instant::now();
-    let mut rows: Vec<[f64; 4]> = Vec::new();
-    let mut record =
-        |t: u64, theta: &Params, err: f64, csv: &mut dyn Write| -> Result<(f64, f64), String> {
-            let ev = exact.evaluate(theta, true);
-            let gn = ev.gradient.expect("asked for").norm();
-            let wall = started.elapsed().as_secs_f64();
-            writeln!(csv, "{t},{},{gn},{err},{wall:.3}", ev.objective)
-                .map_err(|e| e.to_string())?;
-            rows.push([t as f64, ev.objective, gn, err]);
-            Ok((ev.objective, gn))
-        };
-    let (initial_j, _) = record(0, &sim.thetas(), 0.0, &mut csv)?;
+    for r in &rows {
+        write_row(&mut csv, r)?;
+    }
+    let initial_j = rows[0][1];
     let bar = progress_bar(total);
-    let mut last = (initial_j, 0.0, 0.0);
-    for t in 1..=total {
-        let evaluate = t % every == 0 || t == total;
-        let theta_t = evaluate.then(|| sim.thetas());
+    bar.set_position(sim.completed());
+    for t in sim.completed() + 1..=total {
+        let at_eval = t % every == 0 || t == total;
+        let theta_t = at_eval.then(|| sim.thetas());
         sim.run_iteration()
             .map_err(|e| format!("{}: {e}", dir.display()))?;
         if let Some(theta_t) = theta_t {
-            let err = sim.estimation_error(&theta_t);
-            let (j, gn) = record(t, &sim.thetas(), err, &mut csv)?;
-            last = (j, gn, err);
+            let row = evaluate(t, &sim.thetas(), sim.estimation_error(&theta_t));
+            write_row(&mut csv, &row)?;
+            csv.flush().map_err(|e| e.to_string())?;
+            rows.push(row);
+            // Every evaluation point is also a durable checkpoint (written atomically).
+            write_checkpoint(&dir, &setup, &sim, &rows, elapsed())?;
+            let [_, j, gn, err, _] = row;
             bar.set_message(format!("J = {j:.4}"));
             if bar.is_hidden() && (t % (total / 10).max(1) == 0 || t == total) {
                 tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
@@ -114,25 +130,27 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         }
         bar.inc(1);
     }
+    let last = *rows.last().expect("row 0 at least");
     bar.finish_and_clear();
     csv.flush().map_err(|e| e.to_string())?;
-    let wall = started.elapsed().as_secs_f64();
+    let wall = elapsed();
     let thetas = sim.thetas();
     write_json(
         &dir.join("final_theta.json"),
         &final_theta_record(&setup, &thetas, total),
     )?;
-    plot_rows(&dir, &rows, &setup.spec.name)?;
+    let plot: Vec<[f64; 4]> = rows.iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+    plot_rows(&dir, &plot, &setup.spec.name)?;
     let summary = Summary {
         scenario: setup.spec.name.clone(),
         scenario_hash: setup.hash.clone(),
         iterations: total,
-        final_j: last.0,
+        final_j: last[1],
         initial_j,
-        final_grad_norm: last.1,
-        final_estimation_error: last.2,
+        final_grad_norm: last[2],
+        final_estimation_error: last[3],
         wall_time_s: wall,
-        iterations_per_s: total as f64 / wall,
+        iterations_per_s: (total as f64 - rows[0][0]) / wall,
         messages: sim.stats().messages,
         dropped: sim.stats().dropped,
         run_dir: dir.display().to_string(),
@@ -146,6 +164,54 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         ));
     }
     Ok(summary)
+}
+
+fn write_row(csv: &mut dyn Write, r: &[f64; 5]) -> Result<(), String> {
+    writeln!(csv, "{},{},{},{},{:.3}", r[0], r[1], r[2], r[3], r[4]).map_err(|e| e.to_string())
+}
+
+/// The durable state of an in-process run at an evaluation point.
+#[derive(Serialize, Deserialize)]
+struct RunCheckpoint {
+    scenario_hash: String,
+    completed: u64,
+    wall_time_s: f64,
+    /// metrics.csv rows so far: iteration, J, grad_norm, estimation_error, wall_time_s.
+    rows: Vec<[f64; 5]>,
+    agents: Vec<AgentCheckpoint>,
+}
+
+fn write_checkpoint(dir: &Path, s: &Setup, sim: &InProcess, rows: &[[f64; 5]], wall: f64) -> Result<(), String> {
+    let cp = RunCheckpoint {
+        scenario_hash: s.hash.clone(),
+        completed: sim.completed(),
+        wall_time_s: wall,
+        rows: rows.to_vec(),
+        agents: sim.checkpoints(),
+    };
+    let path = dir.join("checkpoint.json");
+    let tmp = dir.join("checkpoint.json.tmp");
+    let text = serde_json::to_string(&cp).map_err(|e| e.to_string())?;
+    std::fs::write(&tmp, text).map_err(|e| format!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, &path).map_err(|e| format!("cannot rename {} to {}: {e}", tmp.display(), path.display()))
+}
+
+fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
+    let path = dir.join("checkpoint.json");
+    let text = std::fs::read_to_string(&path).map_err(|e| format!("nothing to resume: cannot read {}: {e}", path.display()))?;
+    let cp: RunCheckpoint = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    if cp.scenario_hash != s.hash {
+        return Err(format!(
+            "{}: written for scenario hash {}, but this scenario (after overrides) hashes to {}",
+            path.display(),
+            cp.scenario_hash,
+            s.hash
+        ));
+    }
+    if cp.agents.len() != s.n() || cp.agents.iter().enumerate().any(|(i, a)| a.id != i || a.completed != cp.completed) {
+        return Err(format!("{}: the agents' checkpoints do not match {} agents at iteration {}", path.display(), s.n(), cp.completed));
+    }
+    Ok(cp)
 }
 
 fn progress_bar(total: u64) -> ProgressBar {
