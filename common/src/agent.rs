@@ -268,6 +268,42 @@ impl AgentCore {
     pub fn completed(&self) -> u64 {
         self.completed
     }
+    /// What the agent waits for, naming the missing senders (for timeout errors).
+    pub fn waiting_for(&self) -> String {
+        let Some(w) = &self.work else {
+            return format!("the start of iteration {} (idle)", self.completed + 1);
+        };
+        let missing = |have: &dyn Fn(usize) -> bool| -> Vec<usize> {
+            self.neighbours
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| !have(*k))
+                .map(|(_, &l)| l)
+                .collect()
+        };
+        match w.stage {
+            Stage::Mixing => format!(
+                "iteration {}: mix from agents {:?}",
+                w.t,
+                missing(&|k| w.mixes[k].is_some())
+            ),
+            Stage::Rollout => format!(
+                "iteration {}: the environment's observation of step {}",
+                w.t, w.next_step
+            ),
+            Stage::Relay(r) => format!(
+                "iteration {}: relay round {r} from agents {:?}",
+                w.t,
+                missing(&|k| w.relays[r as usize - 1][k].is_some())
+            ),
+            Stage::Deltas => format!(
+                "iteration {}: delta from agents {:?}",
+                w.t,
+                missing(&|k| w.deltas[k].is_some())
+            ),
+        }
+    }
+
     /// True while no iteration is in progress.
     pub fn is_idle(&self) -> bool {
         self.work.is_none()

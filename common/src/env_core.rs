@@ -105,6 +105,26 @@ impl EnvCore {
         self.episode.as_ref().map(|e| e.horizons)
     }
 
+    /// What the environment waits for, naming the agents (for timeout errors).
+    pub fn waiting_for(&self) -> String {
+        match &self.episode {
+            None => format!("the start of iteration {} (idle)", self.completed + 1),
+            Some(ep) => {
+                let missing: Vec<usize> = ep
+                    .actions
+                    .iter()
+                    .enumerate()
+                    .filter(|(_, a)| a.is_none())
+                    .map(|(i, _)| i)
+                    .collect();
+                format!(
+                    "iteration {} step {}: actions of agents {missing:?}",
+                    ep.t, ep.step
+                )
+            }
+        }
+    }
+
     pub fn handle(&mut self, input: EnvInput, out: &mut Vec<EnvOutput>) -> Result<(), String> {
         match input {
             EnvInput::Start(t) => self.start(t, out),

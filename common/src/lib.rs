@@ -11,11 +11,14 @@
 //! [`env`]; the exact J(theta) and gradient (scenarios.md section 5) in [`exact`].
 
 pub mod agent;
+#[cfg(feature = "cli")]
+pub mod cli;
 pub mod env;
 pub mod env_core;
 pub mod estimator;
 pub mod exact;
 pub mod graph;
+pub mod metrics;
 pub mod params;
 pub mod policy;
 pub mod rng;

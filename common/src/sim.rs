@@ -4,7 +4,7 @@
 
 use crate::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
 use crate::env_core::{EnvCore, EnvInput, EnvOutput};
-use crate::params::{distance, Params};
+use crate::params::Params;
 use crate::scenario::Setup;
 use crate::wire::{Action, NeighbourMsg, Observation};
 use std::collections::VecDeque;
@@ -137,14 +137,7 @@ impl InProcess {
     /// (1/N^2) sum_{i,j} ||theta-hat^i_j - theta_j|| for the estimates of the last iteration
     /// against `theta` (the true parameters at its start).
     pub fn estimation_error(&self, theta: &Params) -> f64 {
-        let n = self.agents.len();
-        let mut total = 0.0;
-        for a in &self.agents {
-            for j in 0..n {
-                total += distance(a.estimates().row(j), theta.row(j));
-            }
-        }
-        total / (n * n) as f64
+        crate::metrics::estimation_error(self.agents.iter().map(|a| a.estimates()), theta)
     }
 
     /// Runs the next iteration to completion over the simulated network.

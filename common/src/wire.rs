@@ -99,3 +99,63 @@ impl NeighbourBody {
         }
     }
 }
+
+/// env -> all agents: the run starts (after the join barrier), stops, or is aborted.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Control {
+    pub kind: ControlKind,
+    pub scenario_hash: String,
+    /// The first iteration to run (1 for a fresh run).
+    pub start: u64,
+    /// The last iteration (the scenario's T).
+    pub iterations: u64,
+    /// Publish a `Monitor` report every this many iterations (0: never).
+    pub monitor_every: u64,
+    /// Why, for `abort`.
+    pub reason: Option<String>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ControlKind {
+    Go,
+    Stop,
+    Abort,
+}
+
+/// agent i -> env: the agent finished its last iteration.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Status {
+    pub iteration: u64,
+    /// The final theta_i.
+    pub theta: Vec<f64>,
+    /// Inputs the agent dropped during the run (duplicates, stale, invalid).
+    pub dropped: u64,
+}
+
+/// agent i -> monitor, opt-in telemetry (it reveals parameters): after iteration t.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Monitor {
+    pub iteration: u64,
+    /// theta_{i,t}, the parameters at the start of iteration t.
+    pub theta_before: Vec<f64>,
+    /// theta_{i,t+1}.
+    pub theta_after: Vec<f64>,
+    /// theta-hat^i_t (N x d, row-major): the estimates agent i acted on in iteration t.
+    pub estimates: Vec<f64>,
+}
+
+/// Every payload on the network: the schema version, the run and the sender, around the
+/// message, so that a plain Zenoh subscriber shows readable, self-describing JSON.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Envelope<T> {
+    pub v: u32,
+    pub run: String,
+    /// `env` or `agent/<i>`.
+    pub from: String,
+    pub msg: T,
+}

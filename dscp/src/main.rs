@@ -6,8 +6,6 @@ mod run;
 
 use clap::{Args, Parser, Subcommand};
 use common::params::Params;
-use common::scenario::ScenarioSpec;
-use common::schedule::StepSize;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -60,66 +58,7 @@ struct RunArgs {
     resume: bool,
 }
 
-/// Scenario values that can be changed from the command line (validated like the file).
-#[derive(Args, Clone, Default)]
-pub struct Overrides {
-    #[arg(long)]
-    iterations: Option<u64>,
-    #[arg(long)]
-    seed: Option<u64>,
-    #[arg(long)]
-    kappa_p: Option<u32>,
-    #[arg(long)]
-    kappa_r: Option<u32>,
-    /// `constant:VALUE` or `harmonic:A:B` (eta_t = A / (B + t)).
-    #[arg(long)]
-    step_size: Option<String>,
-}
-
-impl Overrides {
-    pub fn apply(&self, spec: &mut ScenarioSpec) -> Result<(), String> {
-        if let Some(v) = self.iterations {
-            spec.iterations = v;
-        }
-        if let Some(v) = self.seed {
-            spec.seed = v;
-        }
-        if let Some(v) = self.kappa_p {
-            spec.kappa_p = v;
-        }
-        if let Some(v) = self.kappa_r {
-            spec.kappa_r = v;
-        }
-        if let Some(s) = &self.step_size {
-            spec.step_size = parse_step_size(s)?;
-        }
-        Ok(())
-    }
-}
-
-pub fn parse_step_size(s: &str) -> Result<StepSize, String> {
-    let parts: Vec<&str> = s.split(':').collect();
-    let num = |x: &str| {
-        x.parse::<f64>()
-            .map_err(|e| format!("--step-size `{s}`: `{x}`: {e}"))
-    };
-    match parts.as_slice() {
-        ["constant", v] => Ok(StepSize::Constant { value: num(v)? }),
-        ["harmonic", a, b] => Ok(StepSize::Harmonic {
-            a: num(a)?,
-            b: num(b)?,
-        }),
-        _ => Err(format!(
-            "--step-size `{s}`: expected constant:VALUE or harmonic:A:B"
-        )),
-    }
-}
-
-pub fn load_spec(path: &std::path::Path, overrides: &Overrides) -> Result<ScenarioSpec, String> {
-    let mut spec = ScenarioSpec::from_file(path).map_err(|e| e.to_string())?;
-    overrides.apply(&mut spec)?;
-    Ok(spec)
-}
+use common::cli::{load_spec, Overrides};
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()

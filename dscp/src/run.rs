@@ -8,26 +8,19 @@
 //! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
 
 use crate::plot::{line_chart, Chart, Series};
+use common::agent::AgentCheckpoint;
 use common::exact::Exact;
 use common::params::Params;
 use common::scenario::{ScenarioSpec, Setup};
 use common::sim::{InProcess, Transport};
 use indicatif::{ProgressBar, ProgressStyle};
-use common::agent::AgentCheckpoint;
 use serde::{Deserialize, Serialize};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-/// Columns of metrics.csv. Row t is taken after t completed iterations (t = 0: before any):
-/// - `iteration`: t;
-/// - `J`: the exact objective J(theta_{t+1}) of the parameters after t updates;
-/// - `grad_norm`: ||grad J(theta_{t+1})||, exact;
-/// - `estimation_error`: (1/N^2) sum_{i,j} ||theta-hat^i_{j,t} - theta_{j,t}||, the estimates
-///   agents acted on in iteration t against the true parameters of that iteration (0 at t = 0);
-/// - `wall_time_s`: seconds since the run started (evaluation time included).
-pub const METRICS_HEADER: &str = "iteration,J,grad_norm,estimation_error,wall_time_s";
+use common::metrics::{csv_row, METRICS_HEADER};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct RunOptions {
@@ -78,8 +71,16 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
 
     let (mut sim, mut rows, wall_offset) = if opts.resume {
         let cp = read_checkpoint(&dir, &setup)?;
-        tracing::info!("resuming {} after iteration {}", dir.display(), cp.completed);
-        (InProcess::restore(setup.clone(), cp.agents), cp.rows, cp.wall_time_s)
+        tracing::info!(
+            "resuming {} after iteration {}",
+            dir.display(),
+            cp.completed
+        );
+        (
+            InProcess::restore(setup.clone(), cp.agents),
+            cp.rows,
+            cp.wall_time_s,
+        )
     } else {
         (InProcess::new(setup.clone()), Vec::new(), 0.0)
     };
@@ -167,7 +168,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
 }
 
 fn write_row(csv: &mut dyn Write, r: &[f64; 5]) -> Result<(), String> {
-    writeln!(csv, "{},{},{},{},{:.3}", r[0], r[1], r[2], r[3], r[4]).map_err(|e| e.to_string())
+    writeln!(csv, "{}", csv_row(r)).map_err(|e| e.to_string())
 }
 
 /// The durable state of an in-process run at an evaluation point.
@@ -181,7 +182,13 @@ struct RunCheckpoint {
     agents: Vec<AgentCheckpoint>,
 }
 
-fn write_checkpoint(dir: &Path, s: &Setup, sim: &InProcess, rows: &[[f64; 5]], wall: f64) -> Result<(), String> {
+fn write_checkpoint(
+    dir: &Path,
+    s: &Setup,
+    sim: &InProcess,
+    rows: &[[f64; 5]],
+    wall: f64,
+) -> Result<(), String> {
     let cp = RunCheckpoint {
         scenario_hash: s.hash.clone(),
         completed: sim.completed(),
@@ -193,13 +200,16 @@ fn write_checkpoint(dir: &Path, s: &Setup, sim: &InProcess, rows: &[[f64; 5]], w
     let tmp = dir.join("checkpoint.json.tmp");
     let text = serde_json::to_string(&cp).map_err(|e| e.to_string())?;
     std::fs::write(&tmp, text).map_err(|e| format!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, &path).map_err(|e| format!("cannot rename {} to {}: {e}", tmp.display(), path.display()))
+    std::fs::rename(&tmp, &path)
+        .map_err(|e| format!("cannot rename {} to {}: {e}", tmp.display(), path.display()))
 }
 
 fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
     let path = dir.join("checkpoint.json");
-    let text = std::fs::read_to_string(&path).map_err(|e| format!("nothing to resume: cannot read {}: {e}", path.display()))?;
-    let cp: RunCheckpoint = serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
+    let text = std::fs::read_to_string(&path)
+        .map_err(|e| format!("nothing to resume: cannot read {}: {e}", path.display()))?;
+    let cp: RunCheckpoint =
+        serde_json::from_str(&text).map_err(|e| format!("{}: {e}", path.display()))?;
     if cp.scenario_hash != s.hash {
         return Err(format!(
             "{}: written for scenario hash {}, but this scenario (after overrides) hashes to {}",
@@ -208,8 +218,19 @@ fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
             s.hash
         ));
     }
-    if cp.agents.len() != s.n() || cp.agents.iter().enumerate().any(|(i, a)| a.id != i || a.completed != cp.completed) {
-        return Err(format!("{}: the agents' checkpoints do not match {} agents at iteration {}", path.display(), s.n(), cp.completed));
+    if cp.agents.len() != s.n()
+        || cp
+            .agents
+            .iter()
+            .enumerate()
+            .any(|(i, a)| a.id != i || a.completed != cp.completed)
+    {
+        return Err(format!(
+            "{}: the agents' checkpoints do not match {} agents at iteration {}",
+            path.display(),
+            s.n(),
+            cp.completed
+        ));
     }
     Ok(cp)
 }

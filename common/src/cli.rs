@@ -1,0 +1,70 @@
+//! Scenario values that every command can override from the command line (feature `cli`).
+//! Overrides are validated like the file; every process of one run must be given the same,
+//! which the scenario hash checks.
+
+use crate::scenario::ScenarioSpec;
+use crate::schedule::StepSize;
+use clap::Args;
+use std::path::Path;
+
+#[derive(Args, Clone, Debug, Default)]
+pub struct Overrides {
+    /// Number of iterations T.
+    #[arg(long)]
+    pub iterations: Option<u64>,
+    #[arg(long)]
+    pub seed: Option<u64>,
+    #[arg(long)]
+    pub kappa_p: Option<u32>,
+    #[arg(long)]
+    pub kappa_r: Option<u32>,
+    /// `constant:VALUE` or `harmonic:A:B` (eta_t = A / (B + t)).
+    #[arg(long)]
+    pub step_size: Option<String>,
+}
+
+impl Overrides {
+    pub fn apply(&self, spec: &mut ScenarioSpec) -> Result<(), String> {
+        if let Some(v) = self.iterations {
+            spec.iterations = v;
+        }
+        if let Some(v) = self.seed {
+            spec.seed = v;
+        }
+        if let Some(v) = self.kappa_p {
+            spec.kappa_p = v;
+        }
+        if let Some(v) = self.kappa_r {
+            spec.kappa_r = v;
+        }
+        if let Some(s) = &self.step_size {
+            spec.step_size = parse_step_size(s)?;
+        }
+        Ok(())
+    }
+}
+
+pub fn parse_step_size(s: &str) -> Result<StepSize, String> {
+    let parts: Vec<&str> = s.split(':').collect();
+    let num = |x: &str| {
+        x.parse::<f64>()
+            .map_err(|e| format!("--step-size `{s}`: `{x}`: {e}"))
+    };
+    match parts.as_slice() {
+        ["constant", v] => Ok(StepSize::Constant { value: num(v)? }),
+        ["harmonic", a, b] => Ok(StepSize::Harmonic {
+            a: num(a)?,
+            b: num(b)?,
+        }),
+        _ => Err(format!(
+            "--step-size `{s}`: expected constant:VALUE or harmonic:A:B"
+        )),
+    }
+}
+
+/// Reads a scenario file and applies the overrides (not yet validated: call `build`).
+pub fn load_spec(path: &Path, overrides: &Overrides) -> Result<ScenarioSpec, String> {
+    let mut spec = ScenarioSpec::from_file(path).map_err(|e| e.to_string())?;
+    overrides.apply(&mut spec)?;
+    Ok(spec)
+}

@@ -1,0 +1,236 @@
+//! The opt-in evaluation telemetry of a networked run: collects every agent's `Monitor`
+//! report for an iteration, evaluates exactly (J, ||grad J||, estimation error) and writes the
+//! same run folder as the in-process runner (metrics.csv, final_theta.json, summary.json,
+//! config.json); `dscp plot <folder>` draws the curves.
+
+use common::exact::Exact;
+use common::metrics::{csv_row, estimation_error, METRICS_HEADER};
+use common::params::Params;
+use common::scenario::Setup;
+use common::wire::{self, Status};
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+pub struct Monitor<'a> {
+    setup: &'a Setup,
+    exact: Option<Exact<'a>>,
+    dir: PathBuf,
+    every: u64,
+    total: u64,
+    csv: Option<std::io::BufWriter<std::fs::File>>,
+    pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
+    rows: Vec<[f64; 5]>,
+}
+
+impl<'a> Monitor<'a> {
+    pub fn new(
+        setup: &'a Setup,
+        dir: &Path,
+        every: u64,
+        args: &crate::Args,
+        total: u64,
+    ) -> Result<Monitor<'a>, String> {
+        let config = serde_json::json!({
+            "scenario": setup.spec,
+            "scenario_file": args.scenario,
+            "scenario_hash": setup.hash,
+            "runner": {
+                "kind": "distributed",
+                "run": args.net.run,
+                "prefix": args.net.prefix,
+                "monitor_every": every,
+                "listen": args.net.listen,
+                "connect": args.net.connect,
+                "zenoh_config": args.net.config,
+            },
+            "derived": { "n_agents": setup.n(), "d": setup.dim(), "reward_radius": setup.reward_radius() },
+            "schema_version": wire::SCHEMA_VERSION,
+        });
+        write_json(&dir.join("config.json"), &config)?;
+        let mut m = Monitor {
+            setup,
+            exact: None,
+            dir: dir.to_path_buf(),
+            every,
+            total,
+            csv: None,
+            pending: BTreeMap::new(),
+            rows: Vec::new(),
+        };
+        if every > 0 {
+            let path = dir.join("metrics.csv");
+            let mut csv = std::io::BufWriter::new(
+                std::fs::File::create(&path)
+                    .map_err(|e| format!("cannot write {}: {e}", path.display()))?,
+            );
+            writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
+            let exact = Exact::new(setup);
+            let ev = exact.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
+            let row = [
+                0.0,
+                ev.objective,
+                ev.gradient.expect("asked for").norm(),
+                0.0,
+                0.0,
+            ];
+            writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
+            m.rows.push(row);
+            m.exact = Some(exact);
+            m.csv = Some(csv);
+        }
+        Ok(m)
+    }
+
+    /// Files agent `from`'s report; evaluates the iteration once all agents' are in.
+    pub fn add(&mut self, from: usize, r: wire::Monitor, wall: f64) -> Result<(), String> {
+        let (n, d) = (self.setup.n(), self.setup.dim());
+        if self.every == 0 {
+            return Err(format!(
+                "monitor report from agent {from}, but telemetry is off"
+            ));
+        }
+        if r.iteration == 0
+            || r.iteration > self.total
+            || (r.iteration % self.every != 0 && r.iteration != self.total)
+        {
+            return Err(format!(
+                "monitor report of agent {from} for iteration {}, which is not a monitor point",
+                r.iteration
+            ));
+        }
+        if r.theta_before.len() != d || r.theta_after.len() != d || r.estimates.len() != n * d {
+            return Err(format!(
+                "monitor report of agent {from}: wrong vector lengths"
+            ));
+        }
+        let t = r.iteration;
+        let slot = self.pending.entry(t).or_default();
+        if slot.insert(from, r).is_some() {
+            return Err(format!(
+                "monitor report of agent {from} for iteration {t} again"
+            ));
+        }
+        if slot.len() == n {
+            let reports = self.pending.remove(&t).expect("present");
+            let before = Params::from_rows(
+                &reports
+                    .values()
+                    .map(|r| r.theta_before.clone())
+                    .collect::<Vec<_>>(),
+            );
+            let after = Params::from_rows(
+                &reports
+                    .values()
+                    .map(|r| r.theta_after.clone())
+                    .collect::<Vec<_>>(),
+            );
+            let estimates: Vec<Params> = reports
+                .values()
+                .map(|r| {
+                    Params::from_rows(
+                        &r.estimates
+                            .chunks(d)
+                            .map(|c| c.to_vec())
+                            .collect::<Vec<_>>(),
+                    )
+                })
+                .collect();
+            let ev = self
+                .exact
+                .as_ref()
+                .expect("telemetry on")
+                .evaluate(&after, true);
+            let row = [
+                t as f64,
+                ev.objective,
+                ev.gradient.expect("asked for").norm(),
+                estimation_error(estimates.iter(), &before),
+                wall,
+            ];
+            let csv = self.csv.as_mut().expect("telemetry on");
+            writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
+            csv.flush().map_err(|e| e.to_string())?;
+            self.rows.push(row);
+        }
+        Ok(())
+    }
+
+    /// True once every monitor point up to the end has its row.
+    pub fn complete(&self) -> bool {
+        self.every == 0 || self.rows.last().is_some_and(|r| r[0] as u64 == self.total)
+    }
+
+    pub fn waiting_for(&self) -> String {
+        match self.pending.iter().next() {
+            Some((t, got)) => {
+                let missing: Vec<usize> = (0..self.setup.n())
+                    .filter(|i| !got.contains_key(i))
+                    .collect();
+                format!("the monitor reports of iteration {t} from agents {missing:?}")
+            }
+            None => "monitor reports".to_string(),
+        }
+    }
+
+    /// A suffix for progress lines: the latest exact J.
+    pub fn last_line(&self) -> String {
+        match self.rows.last() {
+            Some(r) if self.every > 0 => format!(", J(theta_{}) = {:.6}", r[0] as u64, r[1]),
+            _ => String::new(),
+        }
+    }
+
+    /// Writes final_theta.json and summary.json; returns the summary line.
+    pub fn finish(
+        &mut self,
+        statuses: &BTreeMap<usize, Status>,
+        wall: f64,
+        dropped: u64,
+    ) -> Result<String, String> {
+        let s = self.setup;
+        let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
+        write_json(
+            &self.dir.join("final_theta.json"),
+            &serde_json::json!({ "scenario_hash": s.hash, "iterations": self.total, "theta": theta }),
+        )?;
+        let last = self.rows.last().copied();
+        let final_j = match &self.exact {
+            Some(ex) => ex.objective(&Params::from_rows(
+                &statuses
+                    .values()
+                    .map(|st| st.theta.clone())
+                    .collect::<Vec<_>>(),
+            )),
+            None => f64::NAN,
+        };
+        let summary = serde_json::json!({
+            "scenario": s.spec.name,
+            "scenario_hash": s.hash,
+            "runner": "distributed",
+            "iterations": self.total,
+            "initial_j": self.rows.first().map(|r| r[1]),
+            "final_j": if final_j.is_nan() { None } else { Some(final_j) },
+            "final_grad_norm": last.map(|r| r[2]),
+            "final_estimation_error": last.map(|r| r[3]),
+            "wall_time_s": wall,
+            "iterations_per_s": self.total as f64 / wall,
+            "dropped": dropped,
+            "run_dir": self.dir.display().to_string(),
+        });
+        write_json(&self.dir.join("summary.json"), &summary)?;
+        Ok(format!(
+            "env-server: {}: {} iterations in {wall:.2} s ({:.1} it/s); final J = {}; {dropped} inputs dropped; results in {}",
+            s.spec.name,
+            self.total,
+            self.total as f64 / wall,
+            if final_j.is_nan() { "not evaluated (--monitor-every 0)".to_string() } else { format!("{final_j:.6}") },
+            self.dir.display()
+        ))
+    }
+}
+
+fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
+    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
+    std::fs::write(path, text + "\n").map_err(|e| format!("cannot write {}: {e}", path.display()))
+}

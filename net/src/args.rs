@@ -1,0 +1,101 @@
+//! Network flags shared by every process, in the style of zenoh's examples.
+
+use clap::{Args, ValueEnum};
+use std::path::PathBuf;
+use zenoh::Config;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Mode {
+    Router,
+    Peer,
+    Client,
+}
+
+impl Mode {
+    fn as_str(self) -> &'static str {
+        match self {
+            Mode::Router => "router",
+            Mode::Peer => "peer",
+            Mode::Client => "client",
+        }
+    }
+}
+
+#[derive(Args, Clone, Debug)]
+pub struct NetArgs {
+    /// Endpoints to connect to, e.g. tcp/10.0.0.1:7447 (repeatable).
+    #[arg(long = "connect", short = 'e')]
+    pub connect: Vec<String>,
+    /// Endpoints to listen on, e.g. tcp/0.0.0.0:7447 (repeatable).
+    #[arg(long = "listen", short = 'l')]
+    pub listen: Vec<String>,
+    /// A Zenoh configuration file (JSON5); the flags above are applied on top of it.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
+    /// Zenoh session mode (default: router for the env-server, client for agents).
+    #[arg(long, value_enum)]
+    pub mode: Option<Mode>,
+    /// The run name: the second chunk of every key (dscp/<run>/...).
+    #[arg(long, default_value = "paper")]
+    pub run: String,
+    /// The first chunk of every key.
+    #[arg(long, default_value = "dscp")]
+    pub prefix: String,
+}
+
+impl NetArgs {
+    /// The session configuration: the file (if any), then the mode and endpoints. Without a
+    /// file, multicast scouting is off (it is slow or silent in sandboxes and containers) and
+    /// `default_listen` / `default_connect` apply when no endpoint was given.
+    pub fn zenoh_config(
+        &self,
+        default_mode: Mode,
+        default_listen: &[&str],
+        default_connect: &[&str],
+    ) -> Result<Config, String> {
+        let mut c = match &self.config {
+            Some(path) => Config::from_file(path)
+                .map_err(|e| format!("zenoh config {}: {e}", path.display()))?,
+            None => {
+                let mut c = Config::default();
+                set(&mut c, "scouting/multicast/enabled", "false")?;
+                c
+            }
+        };
+        let mode = self.mode.unwrap_or(default_mode);
+        if self.config.is_none() || self.mode.is_some() {
+            set(&mut c, "mode", &format!("\"{}\"", mode.as_str()))?;
+        }
+        let pick = |given: &Vec<String>, default: &[&str]| -> Vec<String> {
+            if !given.is_empty() {
+                given.clone()
+            } else if self.config.is_none() {
+                default.iter().map(|s| s.to_string()).collect()
+            } else {
+                Vec::new()
+            }
+        };
+        let listen = pick(&self.listen, default_listen);
+        let connect = pick(&self.connect, default_connect);
+        if !listen.is_empty() {
+            set(
+                &mut c,
+                "listen/endpoints",
+                &serde_json::to_string(&listen).expect("strings"),
+            )?;
+        }
+        if !connect.is_empty() {
+            set(
+                &mut c,
+                "connect/endpoints",
+                &serde_json::to_string(&connect).expect("strings"),
+            )?;
+        }
+        Ok(c)
+    }
+}
+
+fn set(c: &mut Config, key: &str, value: &str) -> Result<(), String> {
+    c.insert_json5(key, value)
+        .map_err(|e| format!("zenoh config `{key}` = {value}: {e}"))
+}

@@ -1,0 +1,69 @@
+//! JSON payloads in an `Envelope` (schema version, run, sender). Decoding errors name the key
+//! and the problem; the caller counts, logs and drops the message.
+
+use common::wire::{Envelope, SCHEMA_VERSION};
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+pub fn encode<T: Serialize>(run: &str, from: &str, msg: &T) -> Vec<u8> {
+    #[derive(Serialize)]
+    struct Out<'a, T> {
+        v: u32,
+        run: &'a str,
+        from: &'a str,
+        msg: &'a T,
+    }
+    serde_json::to_vec(&Out {
+        v: SCHEMA_VERSION,
+        run,
+        from,
+        msg,
+    })
+    .expect("wire types serialise")
+}
+
+/// Decodes a payload received on `key`, checking the schema version, the run and that the
+/// sender is `expected_from`.
+pub fn decode<T: DeserializeOwned>(
+    key: &str,
+    bytes: &[u8],
+    run: &str,
+    expected_from: &str,
+) -> Result<T, String> {
+    let env: Envelope<T> = serde_json::from_slice(bytes).map_err(|e| {
+        // A better reason when the header itself is off.
+        #[derive(Deserialize)]
+        struct Header {
+            v: Option<u32>,
+        }
+        match serde_json::from_slice::<Header>(bytes) {
+            Ok(Header { v: Some(v) }) if v != SCHEMA_VERSION => {
+                format!("key {key}: schema version {v}, this build speaks {SCHEMA_VERSION}")
+            }
+            _ => format!("key {key}: malformed payload: {e}"),
+        }
+    })?;
+    if env.v != SCHEMA_VERSION {
+        return Err(format!(
+            "key {key}: schema version {}, this build speaks {SCHEMA_VERSION}",
+            env.v
+        ));
+    }
+    if env.run != run {
+        return Err(format!(
+            "key {key}: payload of run `{}`, expected `{run}`",
+            env.run
+        ));
+    }
+    if env.from != expected_from {
+        return Err(format!(
+            "key {key}: sender `{}` does not match the key (expected `{expected_from}`)",
+            env.from
+        ));
+    }
+    Ok(env.msg)
+}
+
+pub fn agent_name(i: usize) -> String {
+    format!("agent/{i}")
+}

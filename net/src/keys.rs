@@ -1,0 +1,128 @@
+//! Key expressions of one run. Everything lives under `<prefix>/<run>/`:
+//!
+//! | key | from -> to | payload |
+//! |---|---|---|
+//! | `env/obs/<i>` | env -> agent i | `Observation`: its own state and reward only |
+//! | `env/act/<i>` | agent i -> env | `Action` |
+//! | `edge/<from>/<to>/mix` | agent -> graph neighbour | `NeighbourMsg` (eq. 10) |
+//! | `edge/<from>/<to>/relay` | agent -> graph neighbour | `NeighbourMsg` (snapshots, rewards) |
+//! | `edge/<from>/<to>/delta` | agent -> graph neighbour | `NeighbourMsg` (eq. 20) |
+//! | `ctl/go`, `ctl/stop`, `ctl/abort` | env -> all | `Control` |
+//! | `status/<i>` | agent i -> env | `Status` (done, final theta_i) |
+//! | `monitor/<i>` | agent i -> env (opt-in) | `Monitor`: theta_i and theta-hat^i, reveals parameters |
+//! | `alive/env/<hash>/<nonce>`, `alive/agent/<i>/<hash>/<nonce>` | liveliness tokens | |
+
+#[derive(Clone, Debug)]
+pub struct Keys {
+    base: String,
+}
+
+impl Keys {
+    pub fn new(prefix: &str, run: &str) -> Result<Keys, String> {
+        for (what, v) in [("prefix", prefix), ("run", run)] {
+            if v.is_empty() || v.contains(['/', '*', '$', '?', '#']) {
+                return Err(format!(
+                    "--{what} `{v}` must be one non-empty key chunk without / * $ ? #"
+                ));
+            }
+        }
+        Ok(Keys {
+            base: format!("{prefix}/{run}"),
+        })
+    }
+
+    /// `<prefix>/<run>`.
+    pub fn base(&self) -> &str {
+        &self.base
+    }
+    /// Everything of the run: `<prefix>/<run>/**`.
+    pub fn all(&self) -> String {
+        format!("{}/**", self.base)
+    }
+    pub fn obs(&self, i: usize) -> String {
+        format!("{}/env/obs/{i}", self.base)
+    }
+    pub fn act(&self, i: usize) -> String {
+        format!("{}/env/act/{i}", self.base)
+    }
+    pub fn act_all(&self) -> String {
+        format!("{}/env/act/*", self.base)
+    }
+    pub fn edge(&self, from: usize, to: usize, kind: &str) -> String {
+        format!("{}/edge/{from}/{to}/{kind}", self.base)
+    }
+    /// Every incoming edge message of agent i.
+    pub fn edges_into(&self, i: usize) -> String {
+        format!("{}/edge/*/{i}/*", self.base)
+    }
+    pub fn ctl(&self, what: &str) -> String {
+        format!("{}/ctl/{what}", self.base)
+    }
+    pub fn ctl_all(&self) -> String {
+        format!("{}/ctl/*", self.base)
+    }
+    pub fn status(&self, i: usize) -> String {
+        format!("{}/status/{i}", self.base)
+    }
+    pub fn status_all(&self) -> String {
+        format!("{}/status/*", self.base)
+    }
+    pub fn monitor(&self, i: usize) -> String {
+        format!("{}/monitor/{i}", self.base)
+    }
+    pub fn monitor_all(&self) -> String {
+        format!("{}/monitor/*", self.base)
+    }
+    pub fn alive_env(&self, hash: &str, nonce: &str) -> String {
+        format!("{}/alive/env/{hash}/{nonce}", self.base)
+    }
+    pub fn alive_agent(&self, i: usize, hash: &str, nonce: &str) -> String {
+        format!("{}/alive/agent/{i}/{hash}/{nonce}", self.base)
+    }
+    pub fn alive_all(&self) -> String {
+        format!("{}/alive/**", self.base)
+    }
+
+    /// The chunks of `key` after `<prefix>/<run>/`, or None for a key of another run.
+    pub fn chunks<'a>(&self, key: &'a str) -> Option<Vec<&'a str>> {
+        key.strip_prefix(&self.base)?
+            .strip_prefix('/')
+            .map(|rest| rest.split('/').collect())
+    }
+}
+
+/// Who a liveliness token speaks for.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Member {
+    Env {
+        hash: String,
+        nonce: String,
+    },
+    Agent {
+        id: usize,
+        hash: String,
+        nonce: String,
+    },
+}
+
+impl Keys {
+    /// Parses a liveliness token key of this run.
+    pub fn member(&self, key: &str) -> Result<Member, String> {
+        match self.chunks(key).as_deref() {
+            Some(["alive", "env", hash, nonce]) => Ok(Member::Env {
+                hash: hash.to_string(),
+                nonce: nonce.to_string(),
+            }),
+            Some(["alive", "agent", id, hash, nonce]) => Ok(Member::Agent {
+                id: id.parse().map_err(|_| {
+                    format!("liveliness token `{key}`: agent id `{id}` is not a number")
+                })?,
+                hash: hash.to_string(),
+                nonce: nonce.to_string(),
+            }),
+            _ => Err(format!(
+                "liveliness token `{key}` is not of this run's form"
+            )),
+        }
+    }
+}

@@ -1,0 +1,20 @@
+//! The thin networked shell around the sans-IO cores of `common`: the shared command-line
+//! network flags, the key expressions, the JSON payload codec and Zenoh session set-up.
+//! `agent` and `env-server` are built on it.
+
+pub mod args;
+pub mod codec;
+pub mod keys;
+pub mod session;
+
+pub use args::NetArgs;
+pub use keys::Keys;
+
+/// A random-enough nonce for one process (pid and clock; it only has to tell two processes
+/// that claim the same agent id apart).
+pub fn process_nonce() -> String {
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    format!("{:x}{:x}", std::process::id(), nanos & 0xffff_ffff)
+}

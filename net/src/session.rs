@@ -1,0 +1,125 @@
+//! Opening a session (with bounded retries) and funnelling subscriptions into one inbox.
+
+use std::time::{Duration, Instant};
+use tokio::sync::mpsc::{unbounded_channel, UnboundedReceiver, UnboundedSender};
+use zenoh::sample::SampleKind;
+use zenoh::{Config, Session};
+
+/// A received sample: key, payload, and whether it is a put or a delete (liveliness loss).
+#[derive(Debug)]
+pub struct Incoming {
+    pub key: String,
+    pub payload: Vec<u8>,
+    pub kind: SampleKind,
+    /// Which subscription it came through (the index given to `subscribe`).
+    pub source: usize,
+}
+
+/// Opens a session, retrying until `timeout` (a client cannot open before its router is up).
+pub async fn open(config: Config, timeout: Duration) -> Result<Session, String> {
+    let deadline = Instant::now() + timeout;
+    loop {
+        match zenoh::open(config.clone()).await {
+            Ok(s) => return Ok(s),
+            Err(e) if Instant::now() < deadline => {
+                tracing::debug!("zenoh session not open yet: {e}");
+                tokio::time::sleep(Duration::from_millis(100)).await;
+            }
+            Err(e) => {
+                return Err(format!(
+                    "cannot open a Zenoh session within {timeout:?}: {e}"
+                ))
+            }
+        }
+    }
+}
+
+/// Subscriptions that all deliver into one inbox. Keep it alive: dropping it undeclares them.
+pub struct Inbox {
+    tx: UnboundedSender<Incoming>,
+    pub rx: UnboundedReceiver<Incoming>,
+    subscribers: Vec<zenoh::pubsub::Subscriber<()>>,
+    liveliness: Vec<zenoh::pubsub::Subscriber<()>>,
+}
+
+impl Default for Inbox {
+    fn default() -> Self {
+        let (tx, rx) = unbounded_channel();
+        Inbox {
+            tx,
+            rx,
+            subscribers: Vec::new(),
+            liveliness: Vec::new(),
+        }
+    }
+}
+
+impl Inbox {
+    pub async fn subscribe(
+        &mut self,
+        session: &Session,
+        key: &str,
+        source: usize,
+    ) -> Result<(), String> {
+        let tx = self.tx.clone();
+        let sub = session
+            .declare_subscriber(key.to_string())
+            .callback(move |s| {
+                let _ = tx.send(Incoming {
+                    key: s.key_expr().as_str().to_string(),
+                    payload: s.payload().to_bytes().into_owned(),
+                    kind: s.kind(),
+                    source,
+                });
+            })
+            .await
+            .map_err(|e| format!("cannot subscribe to {key}: {e}"))?;
+        self.subscribers.push(sub);
+        Ok(())
+    }
+
+    /// Liveliness tokens matching `key`, including those already present.
+    pub async fn watch_liveliness(
+        &mut self,
+        session: &Session,
+        key: &str,
+        source: usize,
+    ) -> Result<(), String> {
+        let tx = self.tx.clone();
+        let sub = session
+            .liveliness()
+            .declare_subscriber(key.to_string())
+            .history(true)
+            .callback(move |s| {
+                let _ = tx.send(Incoming {
+                    key: s.key_expr().as_str().to_string(),
+                    payload: Vec::new(),
+                    kind: s.kind(),
+                    source,
+                });
+            })
+            .await
+            .map_err(|e| format!("cannot watch liveliness on {key}: {e}"))?;
+        self.liveliness.push(sub);
+        Ok(())
+    }
+
+    /// The next sample, or None when `deadline` passes first.
+    pub async fn next_before(&mut self, deadline: Instant) -> Option<Incoming> {
+        let left = deadline.saturating_duration_since(Instant::now());
+        tokio::time::timeout(left, self.rx.recv())
+            .await
+            .ok()
+            .flatten()
+    }
+}
+
+/// Puts with reliable, blocking congestion control and no batching (latency first).
+pub async fn put(session: &Session, key: &str, payload: Vec<u8>) -> Result<(), String> {
+    session
+        .put(key.to_string(), payload)
+        .congestion_control(zenoh::qos::CongestionControl::Block)
+        .express(true)
+        .await
+        .map_err(|e| format!("cannot publish on {key}: {e}"))
+}
