@@ -9,7 +9,7 @@ use common::cli::{load_spec, Overrides};
 use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Status};
 use net::codec::{agent_name, decode, encode};
 use net::keys::Member;
-use net::session::{put, Inbox, Incoming};
+use net::session::{Inbox, Incoming, Publishers};
 use net::{Keys, NetArgs};
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -66,6 +66,7 @@ async fn main() -> ExitCode {
 
 struct Agent {
     session: Session,
+    publishers: Publishers,
     keys: Keys,
     run: String,
     me: String,
@@ -125,6 +126,7 @@ async fn run(args: Args) -> Result<(), String> {
 
     let mut agent = Agent {
         session,
+        publishers: Publishers::default(),
         run: args.net.run.clone(),
         me: agent_name(args.id),
         core: AgentCore::new(setup.clone(), args.id),
@@ -170,8 +172,7 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 AgentOutput::Act(a) => {
-                    put(
-                        &agent.session,
+                    agent.publishers.put(&agent.session,
                         &agent.keys.act(args.id),
                         encode(&agent.run, &agent.me, &a),
                     )
@@ -179,7 +180,7 @@ async fn run(args: Args) -> Result<(), String> {
                 }
                 AgentOutput::Send(m) => {
                     let key = agent.keys.edge(m.from, m.to, m.body.kind());
-                    put(&agent.session, &key, encode(&agent.run, &agent.me, &m)).await?
+                    agent.publishers.put(&agent.session, &key, encode(&agent.run, &agent.me, &m)).await?
                 }
                 AgentOutput::Done(t) => {
                     if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == last) {
@@ -189,8 +190,7 @@ async fn run(args: Args) -> Result<(), String> {
                             theta_after: agent.core.theta().to_vec(),
                             estimates: agent.core.estimates().as_slice().to_vec(),
                         };
-                        put(
-                            &agent.session,
+                        agent.publishers.put(&agent.session,
                             &agent.keys.monitor(args.id),
                             encode(&agent.run, &agent.me, &report),
                         )
@@ -202,8 +202,7 @@ async fn run(args: Args) -> Result<(), String> {
                             theta: agent.core.theta().to_vec(),
                             dropped: agent.dropped,
                         };
-                        put(
-                            &agent.session,
+                        agent.publishers.put(&agent.session,
                             &agent.keys.status(args.id),
                             encode(&agent.run, &agent.me, &status),
                         )

@@ -17,7 +17,7 @@ use common::scenario::Setup;
 use common::wire::{Action, Control, ControlKind, Monitor, Status};
 use net::codec::{agent_name, decode, encode};
 use net::keys::Member;
-use net::session::{put, Inbox, Incoming};
+use net::session::{Inbox, Incoming, Publishers};
 use net::{Keys, NetArgs};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -79,6 +79,7 @@ async fn main() -> ExitCode {
 
 struct Server {
     session: Session,
+    publishers: Publishers,
     keys: Keys,
     run: String,
     setup: Arc<Setup>,
@@ -127,6 +128,7 @@ async fn run(args: Args) -> Result<(), String> {
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
     let mut server = Server {
         session,
+        publishers: Publishers::default(),
         keys,
         run: args.net.run.clone(),
         setup: setup.clone(),
@@ -215,8 +217,7 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 EnvOutput::Observe { to, obs } => {
-                    put(
-                        &server.session,
+                    server.publishers.put(&server.session,
                         &server.keys.obs(to),
                         encode(&server.run, "env", &obs),
                     )
@@ -288,15 +289,25 @@ async fn run(args: Args) -> Result<(), String> {
                     }
                 }
             }
-            ALIVE => {
-                if m.kind == SampleKind::Delete {
-                    if let Ok(Member::Agent { id, nonce, .. }) = server.keys.member(&m.key) {
-                        if members.get(&id) == Some(&nonce) && statuses.len() < n {
-                            return server.abort(format!("agent {id} left the run at iteration {} (its liveliness token is gone)", env.completed() + 1)).await;
-                        }
+            ALIVE => match (m.kind, server.keys.member(&m.key)) {
+                (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
+                    if members.get(&id) == Some(&nonce) && statuses.len() < n {
+                        let e = format!("agent {id} left the run at iteration {} (its liveliness token is gone)", env.completed() + 1);
+                        return server.abort(e).await;
                     }
                 }
-            }
+                (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) if members.get(&id) != Some(&nonce) => {
+                    let e = if id >= n {
+                        format!("a process claims agent {id}, but the scenario has {n} agents")
+                    } else if hash != setup.hash {
+                        format!("a process for agent {id} joined with scenario hash {hash}, the env-server runs {}", setup.hash)
+                    } else {
+                        format!("two processes claim agent {id} (a second one joined during the run)")
+                    };
+                    return server.abort(e).await;
+                }
+                _ => {}
+            },
             _ => {}
         }
     }
@@ -314,21 +325,17 @@ async fn run(args: Args) -> Result<(), String> {
 }
 
 impl Server {
-    async fn control(&self, c: &Control) -> Result<(), String> {
-        put(
-            &self.session,
-            &self.keys.ctl(match c.kind {
-                ControlKind::Go => "go",
-                ControlKind::Stop => "stop",
-                ControlKind::Abort => "abort",
-            }),
-            encode(&self.run, "env", c),
-        )
-        .await
+    async fn control(&mut self, c: &Control) -> Result<(), String> {
+        let key = self.keys.ctl(match c.kind {
+            ControlKind::Go => "go",
+            ControlKind::Stop => "stop",
+            ControlKind::Abort => "abort",
+        });
+        self.publishers.put(&self.session, &key, encode(&self.run, "env", c)).await
     }
 
     /// Tells every agent why the run ends, then fails with the same reason.
-    async fn abort(&self, reason: String) -> Result<(), String> {
+    async fn abort(&mut self, reason: String) -> Result<(), String> {
         let c = Control {
             kind: ControlKind::Abort,
             scenario_hash: self.setup.hash.clone(),

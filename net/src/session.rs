@@ -114,12 +114,25 @@ impl Inbox {
     }
 }
 
-/// Puts with reliable, blocking congestion control and no batching (latency first).
-pub async fn put(session: &Session, key: &str, payload: Vec<u8>) -> Result<(), String> {
-    session
-        .put(key.to_string(), payload)
-        .congestion_control(zenoh::qos::CongestionControl::Block)
-        .express(true)
-        .await
-        .map_err(|e| format!("cannot publish on {key}: {e}"))
+/// Declared publishers, one per key, created on first use: a declared publisher keeps its
+/// route, so a put costs no key-expression matching. Reliable, blocking congestion control,
+/// no batching (latency first).
+#[derive(Default)]
+pub struct Publishers {
+    by_key: std::collections::HashMap<String, zenoh::pubsub::Publisher<'static>>,
+}
+
+impl Publishers {
+    pub async fn put(&mut self, session: &Session, key: &str, payload: Vec<u8>) -> Result<(), String> {
+        if !self.by_key.contains_key(key) {
+            let p = session
+                .declare_publisher(key.to_string())
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .express(true)
+                .await
+                .map_err(|e| format!("cannot declare a publisher on {key}: {e}"))?;
+            self.by_key.insert(key.to_string(), p);
+        }
+        self.by_key[key].put(payload).await.map_err(|e| format!("cannot publish on {key}: {e}"))
+    }
 }
