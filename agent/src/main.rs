@@ -147,11 +147,7 @@ async fn run(args: Args) -> Result<(), String> {
         }
     };
     if go.kind != ControlKind::Go {
-        return Err(format!(
-            "run ended before it started: {:?} {}",
-            go.kind,
-            go.reason.unwrap_or_default()
-        ));
+        return Err(format!("the env-server aborted the run before it started: {}", go.reason.unwrap_or_default()));
     }
     if go.scenario_hash != setup.hash {
         return Err(format!(

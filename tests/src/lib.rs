@@ -1,6 +1,8 @@
 //! Test support: loading the shipped scenarios, and the statistics of the unbiasedness tests
 //! (sample moments, a symmetric eigensolver, chi-square and normal tail quantiles).
 
+pub mod deploy;
+
 use common::scenario::{ScenarioSpec, Setup};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;

@@ -1,0 +1,155 @@
+//! Starting real deployments (env-server, agent processes, recorders) from tests. The release
+//! binaries are built on first use with the cargo that runs the tests; every child is killed
+//! when its handle drops, and every wait is bounded.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, ExitStatus, Stdio};
+use std::sync::{Mutex, MutexGuard, OnceLock};
+use std::time::{Duration, Instant};
+
+/// The folder of the release binaries (built once per test process).
+pub fn bin_dir() -> PathBuf {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        // target/release/deps/<test> -> target/release
+        let exe = std::env::current_exe().expect("test executable");
+        let dir = exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf();
+        let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        let status = Command::new(cargo)
+            .args(["build", "--release", "-p", "agent", "-p", "env-server", "-p", "dscp-net"])
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+            .status()
+            .expect("cargo runs");
+        assert!(status.success(), "building the deployment binaries failed");
+        dir
+    })
+    .clone()
+}
+
+/// One deployment at a time: they share the 2 cores and would slow each other down.
+pub fn serial() -> MutexGuard<'static, ()> {
+    static LOCK: Mutex<()> = Mutex::new(());
+    LOCK.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// A child process with its log file; killed on drop.
+pub struct Proc {
+    pub name: String,
+    pub child: Child,
+    pub log: PathBuf,
+}
+
+impl Proc {
+    pub fn spawn(name: &str, program: &str, args: &[String], log: PathBuf) -> Proc {
+        let file = std::fs::File::create(&log).expect("log file");
+        let child = Command::new(bin_dir().join(program))
+            .args(args)
+            .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
+            .env("RUST_LOG", "info")
+            .env("ZENOH_RUNTIME", "(rx:(worker_threads:1),app:(worker_threads:1))")
+            .stdout(file.try_clone().expect("log file"))
+            .stderr(file)
+            .stdin(Stdio::null())
+            .spawn()
+            .unwrap_or_else(|e| panic!("cannot start {program}: {e}"));
+        Proc { name: name.to_string(), child, log }
+    }
+
+    /// Waits for the exit, at most `timeout`; None if it is still running then.
+    pub fn wait_for(&mut self, timeout: Duration) -> Option<ExitStatus> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(s) = self.child.try_wait().expect("try_wait") {
+                return Some(s);
+            }
+            if Instant::now() >= deadline {
+                return None;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    pub fn log_text(&self) -> String {
+        std::fs::read_to_string(&self.log).unwrap_or_default()
+    }
+
+    /// Waits until the log contains `needle`, at most `timeout`.
+    pub fn wait_log(&self, needle: &str, timeout: Duration) -> bool {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if self.log_text().contains(needle) {
+                return true;
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        false
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// A fresh folder under the system temp dir.
+pub fn temp_dir(tag: &str) -> PathBuf {
+    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let dir = std::env::temp_dir().join(format!("dscp-{tag}-{}-{nanos}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("temp dir");
+    dir
+}
+
+/// A free TCP port on loopback (bound and released; a race is unlikely within one test).
+pub fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+}
+
+/// The flags every process of one deployment shares.
+pub fn common_args(scenario: &Path, run: &str, overrides: &[&str]) -> Vec<String> {
+    let mut a = vec!["--scenario".to_string(), scenario.display().to_string(), "--run".to_string(), run.to_string()];
+    a.extend(overrides.iter().map(|s| s.to_string()));
+    a
+}
+
+pub fn env_server(dir: &Path, common: &[String], port: u16, extra: &[&str]) -> Proc {
+    let mut args = common.to_vec();
+    args.extend(["--listen".into(), format!("tcp/127.0.0.1:{port}"), "--out".into(), dir.join("results").display().to_string()]);
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn("env-server", "env-server", &args, dir.join("env-server.log"))
+}
+
+pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]) -> Proc {
+    let mut args = vec!["--id".to_string(), id.to_string()];
+    args.extend(common.iter().cloned());
+    args.extend(["--connect".into(), format!("tcp/127.0.0.1:{port}")]);
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn(&format!("agent {id}"), "agent", &args, dir.join(format!("agent-{id}-{}.log", free_port())))
+}
+
+/// Waits for every process to exit successfully within `timeout`, or panics with the logs.
+pub fn expect_success(procs: &mut [Proc], timeout: Duration) {
+    let deadline = Instant::now() + timeout;
+    for p in procs.iter_mut() {
+        let left = deadline.saturating_duration_since(Instant::now());
+        match p.wait_for(left) {
+            Some(s) if s.success() => {}
+            other => panic!("{} ended with {other:?}; log:\n{}", p.name, tail(&p.log_text(), 3000)),
+        }
+    }
+}
+
+pub fn tail(s: &str, max: usize) -> &str {
+    let start = s.len().saturating_sub(max);
+    let start = (start..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(s.len());
+    &s[start..]
+}
+
+/// The final theta of a run folder, as f64 bits.
+pub fn final_theta_bits(results: &Path) -> Vec<u64> {
+    let text = std::fs::read_to_string(results.join("final_theta.json")).expect("final_theta.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v["theta"].clone()).expect("theta rows");
+    rows.concat().iter().map(|x| x.to_bits()).collect()
+}
