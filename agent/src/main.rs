@@ -197,6 +197,7 @@ async fn run(args: Args) -> Result<(), String> {
                             iteration: t,
                             theta: agent.core.theta().to_vec(),
                             dropped: agent.dropped,
+                            peak_rss_mib: common::metrics::peak_rss_mib(),
                         };
                         agent.publishers.put(&agent.session,
                             &agent.keys.status(args.id),

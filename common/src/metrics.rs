@@ -28,3 +28,11 @@ pub fn estimation_error<'a>(estimates: impl Iterator<Item = &'a Params>, theta: 
 pub fn csv_row(r: &[f64; 5]) -> String {
     format!("{},{},{},{},{:.3}", r[0], r[1], r[2], r[3], r[4])
 }
+
+/// Peak resident memory (VmHWM) of the calling process in MiB, from /proc (Linux only). The
+/// one process-level reading here; the cores never call it.
+pub fn peak_rss_mib() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    line.split_whitespace().nth(1)?.parse::<f64>().ok().map(|kb| kb / 1024.0)
+}

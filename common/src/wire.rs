@@ -133,6 +133,8 @@ pub struct Status {
     pub theta: Vec<f64>,
     /// Inputs the agent dropped during the run (duplicates, stale, invalid).
     pub dropped: u64,
+    /// The agent process's peak resident memory (VmHWM), MiB, where known.
+    pub peak_rss_mib: Option<f64>,
 }
 
 /// agent i -> monitor, opt-in telemetry (it reveals parameters): after iteration t.

@@ -149,20 +149,8 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
         "iterations": spec.iterations,
         "wall_s": wall,
         "iterations_per_s": spec.iterations as f64 / wall,
-        "peak_rss_mib": peak_rss_mib(),
+        "peak_rss_mib": common::metrics::peak_rss_mib(),
     });
     println!("{v}");
     Ok(())
-}
-
-/// VmHWM of this process, in MiB (Linux; NaN elsewhere).
-pub fn peak_rss_mib() -> f64 {
-    std::fs::read_to_string("/proc/self/status")
-        .ok()
-        .and_then(|s| {
-            s.lines()
-                .find(|l| l.starts_with("VmHWM:"))
-                .and_then(|l| l.split_whitespace().nth(1)?.parse::<f64>().ok())
-        })
-        .map_or(f64::NAN, |kb| kb / 1024.0)
 }

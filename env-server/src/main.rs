@@ -210,6 +210,7 @@ async fn run(args: Args) -> Result<(), String> {
     let mut env = EnvCore::new(setup.clone());
     let mut out = Vec::new();
     env.handle(EnvInput::Start(1), &mut out)?;
+    let mut steps = env.horizons().map_or(0, |h| h.steps());
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
     let mut deadline = Instant::now() + step;
     let mut next_progress = (total / 10).max(1);
@@ -234,6 +235,7 @@ async fn run(args: Args) -> Result<(), String> {
                     }
                     if t < total {
                         env.handle(EnvInput::Start(t + 1), &mut out)?;
+                        steps += env.horizons().map_or(0, |h| h.steps());
                     }
                 }
                 EnvOutput::Dropped { kind, reason } => {
@@ -313,7 +315,7 @@ async fn run(args: Args) -> Result<(), String> {
     }
     let wall = started.elapsed().as_secs_f64();
     let agent_drops: u64 = statuses.values().map(|s| s.dropped).sum();
-    let summary = monitor.finish(&statuses, wall, server.dropped + agent_drops)?;
+    let summary = monitor.finish(&statuses, wall, server.dropped + agent_drops, steps)?;
     let stop = Control {
         kind: ControlKind::Stop,
         ..go

@@ -182,12 +182,7 @@ impl<'a> Monitor<'a> {
     }
 
     /// Writes final_theta.json and summary.json; returns the summary line.
-    pub fn finish(
-        &mut self,
-        statuses: &BTreeMap<usize, Status>,
-        wall: f64,
-        dropped: u64,
-    ) -> Result<String, String> {
+    pub fn finish(&mut self, statuses: &BTreeMap<usize, Status>, wall: f64, dropped: u64, steps: u64) -> Result<String, String> {
         let s = self.setup;
         let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
         write_json(
@@ -216,6 +211,14 @@ impl<'a> Monitor<'a> {
             "wall_time_s": wall,
             "iterations_per_s": self.total as f64 / wall,
             "dropped": dropped,
+            "lockstep_steps": steps,
+            "mean_steps_per_iteration": steps as f64 / self.total as f64,
+            "neighbour_rounds_per_iteration": 2 + s.reward_radius(),
+            "agent_peak_rss_mib": {
+                "max": statuses.values().filter_map(|st| st.peak_rss_mib).fold(f64::NAN, f64::max),
+                "mean": statuses.values().filter_map(|st| st.peak_rss_mib).sum::<f64>() / statuses.len().max(1) as f64,
+            },
+            "env_server_peak_rss_mib": common::metrics::peak_rss_mib(),
             "run_dir": self.dir.display().to_string(),
         });
         write_json(&self.dir.join("summary.json"), &summary)?;
