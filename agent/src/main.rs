@@ -147,7 +147,10 @@ async fn run(args: Args) -> Result<(), String> {
         }
     };
     if go.kind != ControlKind::Go {
-        return Err(format!("the env-server aborted the run before it started: {}", go.reason.unwrap_or_default()));
+        return Err(format!(
+            "the env-server aborted the run before it started: {}",
+            go.reason.unwrap_or_default()
+        ));
     }
     if go.scenario_hash != setup.hash {
         return Err(format!(
@@ -168,15 +171,21 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 AgentOutput::Act(a) => {
-                    agent.publishers.put(&agent.session,
-                        &agent.keys.act(args.id),
-                        encode(&agent.run, &agent.me, &a),
-                    )
-                    .await?
+                    agent
+                        .publishers
+                        .put(
+                            &agent.session,
+                            &agent.keys.act(args.id),
+                            encode(&agent.run, &agent.me, &a),
+                        )
+                        .await?
                 }
                 AgentOutput::Send(m) => {
                     let key = agent.keys.edge(m.from, m.to, m.body.kind());
-                    agent.publishers.put(&agent.session, &key, encode(&agent.run, &agent.me, &m)).await?
+                    agent
+                        .publishers
+                        .put(&agent.session, &key, encode(&agent.run, &agent.me, &m))
+                        .await?
                 }
                 AgentOutput::Done(t) => {
                     if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == last) {
@@ -186,11 +195,14 @@ async fn run(args: Args) -> Result<(), String> {
                             theta_after: agent.core.theta().to_vec(),
                             estimates: agent.core.estimates().as_slice().to_vec(),
                         };
-                        agent.publishers.put(&agent.session,
-                            &agent.keys.monitor(args.id),
-                            encode(&agent.run, &agent.me, &report),
-                        )
-                        .await?;
+                        agent
+                            .publishers
+                            .put(
+                                &agent.session,
+                                &agent.keys.monitor(args.id),
+                                encode(&agent.run, &agent.me, &report),
+                            )
+                            .await?;
                     }
                     if t == last {
                         let status = Status {
@@ -199,11 +211,14 @@ async fn run(args: Args) -> Result<(), String> {
                             dropped: agent.dropped,
                             peak_rss_mib: common::metrics::peak_rss_mib(),
                         };
-                        agent.publishers.put(&agent.session,
-                            &agent.keys.status(args.id),
-                            encode(&agent.run, &agent.me, &status),
-                        )
-                        .await?;
+                        agent
+                            .publishers
+                            .put(
+                                &agent.session,
+                                &agent.keys.status(args.id),
+                                encode(&agent.run, &agent.me, &status),
+                            )
+                            .await?;
                         return agent.wait_for_stop(&mut inbox, step, &setup.hash).await;
                     }
                     theta_before = agent.core.theta().to_vec();

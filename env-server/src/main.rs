@@ -218,11 +218,14 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 EnvOutput::Observe { to, obs } => {
-                    server.publishers.put(&server.session,
-                        &server.keys.obs(to),
-                        encode(&server.run, "env", &obs),
-                    )
-                    .await?
+                    server
+                        .publishers
+                        .put(
+                            &server.session,
+                            &server.keys.obs(to),
+                            encode(&server.run, "env", &obs),
+                        )
+                        .await?
                 }
                 EnvOutput::Done(t) => {
                     if t >= next_progress || t == total {
@@ -291,25 +294,29 @@ async fn run(args: Args) -> Result<(), String> {
                     }
                 }
             }
-            ALIVE => match (m.kind, server.keys.member(&m.key)) {
-                (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
-                    if members.get(&id) == Some(&nonce) && statuses.len() < n {
-                        let e = format!("agent {id} left the run at iteration {} (its liveliness token is gone)", env.completed() + 1);
+            ALIVE => {
+                match (m.kind, server.keys.member(&m.key)) {
+                    (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
+                        if members.get(&id) == Some(&nonce) && statuses.len() < n {
+                            let e = format!("agent {id} left the run at iteration {} (its liveliness token is gone)", env.completed() + 1);
+                            return server.abort(e).await;
+                        }
+                    }
+                    (SampleKind::Put, Ok(Member::Agent { id, hash, nonce }))
+                        if members.get(&id) != Some(&nonce) =>
+                    {
+                        let e = if id >= n {
+                            format!("a process claims agent {id}, but the scenario has {n} agents")
+                        } else if hash != setup.hash {
+                            format!("a process for agent {id} joined with scenario hash {hash}, the env-server runs {}", setup.hash)
+                        } else {
+                            format!("two processes claim agent {id} (a second one joined during the run)")
+                        };
                         return server.abort(e).await;
                     }
+                    _ => {}
                 }
-                (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) if members.get(&id) != Some(&nonce) => {
-                    let e = if id >= n {
-                        format!("a process claims agent {id}, but the scenario has {n} agents")
-                    } else if hash != setup.hash {
-                        format!("a process for agent {id} joined with scenario hash {hash}, the env-server runs {}", setup.hash)
-                    } else {
-                        format!("two processes claim agent {id} (a second one joined during the run)")
-                    };
-                    return server.abort(e).await;
-                }
-                _ => {}
-            },
+            }
             _ => {}
         }
     }
@@ -333,7 +340,9 @@ impl Server {
             ControlKind::Stop => "stop",
             ControlKind::Abort => "abort",
         });
-        self.publishers.put(&self.session, &key, encode(&self.run, "env", c)).await
+        self.publishers
+            .put(&self.session, &key, encode(&self.run, "env", c))
+            .await
     }
 
     /// Tells every agent why the run ends, then fails with the same reason.

@@ -182,7 +182,13 @@ impl<'a> Monitor<'a> {
     }
 
     /// Writes final_theta.json and summary.json; returns the summary line.
-    pub fn finish(&mut self, statuses: &BTreeMap<usize, Status>, wall: f64, dropped: u64, steps: u64) -> Result<String, String> {
+    pub fn finish(
+        &mut self,
+        statuses: &BTreeMap<usize, Status>,
+        wall: f64,
+        dropped: u64,
+        steps: u64,
+    ) -> Result<String, String> {
         let s = self.setup;
         let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
         write_json(

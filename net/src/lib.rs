@@ -18,4 +18,3 @@ pub fn process_nonce() -> String {
         .map_or(0, |d| d.as_nanos());
     format!("{:x}{:x}", std::process::id(), nanos & 0xffff_ffff)
 }
-

@@ -123,7 +123,12 @@ pub struct Publishers {
 }
 
 impl Publishers {
-    pub async fn put(&mut self, session: &Session, key: &str, payload: Vec<u8>) -> Result<(), String> {
+    pub async fn put(
+        &mut self,
+        session: &Session,
+        key: &str,
+        payload: Vec<u8>,
+    ) -> Result<(), String> {
         if !self.by_key.contains_key(key) {
             let p = session
                 .declare_publisher(key.to_string())
@@ -133,6 +138,9 @@ impl Publishers {
                 .map_err(|e| format!("cannot declare a publisher on {key}: {e}"))?;
             self.by_key.insert(key.to_string(), p);
         }
-        self.by_key[key].put(payload).await.map_err(|e| format!("cannot publish on {key}: {e}"))
+        self.by_key[key]
+            .put(payload)
+            .await
+            .map_err(|e| format!("cannot publish on {key}: {e}"))
     }
 }

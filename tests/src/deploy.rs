@@ -13,10 +13,23 @@ pub fn bin_dir() -> PathBuf {
     DIR.get_or_init(|| {
         // target/release/deps/<test> -> target/release
         let exe = std::env::current_exe().expect("test executable");
-        let dir = exe.parent().and_then(Path::parent).expect("target/<profile>").to_path_buf();
+        let dir = exe
+            .parent()
+            .and_then(Path::parent)
+            .expect("target/<profile>")
+            .to_path_buf();
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         let status = Command::new(cargo)
-            .args(["build", "--release", "-p", "agent", "-p", "env-server", "-p", "dscp-net"])
+            .args([
+                "build",
+                "--release",
+                "-p",
+                "agent",
+                "-p",
+                "env-server",
+                "-p",
+                "dscp-net",
+            ])
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .status()
             .expect("cargo runs");
@@ -46,13 +59,20 @@ impl Proc {
             .args(args)
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .env("RUST_LOG", "info")
-            .env("ZENOH_RUNTIME", "(rx:(worker_threads:1),app:(worker_threads:1))")
+            .env(
+                "ZENOH_RUNTIME",
+                "(rx:(worker_threads:1),app:(worker_threads:1))",
+            )
             .stdout(file.try_clone().expect("log file"))
             .stderr(file)
             .stdin(Stdio::null())
             .spawn()
             .unwrap_or_else(|e| panic!("cannot start {program}: {e}"));
-        Proc { name: name.to_string(), child, log }
+        Proc {
+            name: name.to_string(),
+            child,
+            log,
+        }
     }
 
     /// Waits for the exit, at most `timeout`; None if it is still running then.
@@ -95,7 +115,9 @@ impl Drop for Proc {
 
 /// A fresh folder under the system temp dir.
 pub fn temp_dir(tag: &str) -> PathBuf {
-    let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_nanos());
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
     let dir = std::env::temp_dir().join(format!("dscp-{tag}-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
     dir
@@ -103,21 +125,40 @@ pub fn temp_dir(tag: &str) -> PathBuf {
 
 /// A free TCP port on loopback (bound and released; a race is unlikely within one test).
 pub fn free_port() -> u16 {
-    std::net::TcpListener::bind("127.0.0.1:0").expect("bind").local_addr().expect("addr").port()
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .expect("bind")
+        .local_addr()
+        .expect("addr")
+        .port()
 }
 
 /// The flags every process of one deployment shares.
 pub fn common_args(scenario: &Path, run: &str, overrides: &[&str]) -> Vec<String> {
-    let mut a = vec!["--scenario".to_string(), scenario.display().to_string(), "--run".to_string(), run.to_string()];
+    let mut a = vec![
+        "--scenario".to_string(),
+        scenario.display().to_string(),
+        "--run".to_string(),
+        run.to_string(),
+    ];
     a.extend(overrides.iter().map(|s| s.to_string()));
     a
 }
 
 pub fn env_server(dir: &Path, common: &[String], port: u16, extra: &[&str]) -> Proc {
     let mut args = common.to_vec();
-    args.extend(["--listen".into(), format!("tcp/127.0.0.1:{port}"), "--out".into(), dir.join("results").display().to_string()]);
+    args.extend([
+        "--listen".into(),
+        format!("tcp/127.0.0.1:{port}"),
+        "--out".into(),
+        dir.join("results").display().to_string(),
+    ]);
     args.extend(extra.iter().map(|s| s.to_string()));
-    Proc::spawn("env-server", "env-server", &args, dir.join("env-server.log"))
+    Proc::spawn(
+        "env-server",
+        "env-server",
+        &args,
+        dir.join("env-server.log"),
+    )
 }
 
 pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]) -> Proc {
@@ -125,7 +166,12 @@ pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]
     args.extend(common.iter().cloned());
     args.extend(["--connect".into(), format!("tcp/127.0.0.1:{port}")]);
     args.extend(extra.iter().map(|s| s.to_string()));
-    Proc::spawn(&format!("agent {id}"), "agent", &args, dir.join(format!("agent-{id}-{}.log", free_port())))
+    Proc::spawn(
+        &format!("agent {id}"),
+        "agent",
+        &args,
+        dir.join(format!("agent-{id}-{}.log", free_port())),
+    )
 }
 
 /// Waits for every process to exit successfully within `timeout`, or panics with the logs.
@@ -135,14 +181,20 @@ pub fn expect_success(procs: &mut [Proc], timeout: Duration) {
         let left = deadline.saturating_duration_since(Instant::now());
         match p.wait_for(left) {
             Some(s) if s.success() => {}
-            other => panic!("{} ended with {other:?}; log:\n{}", p.name, tail(&p.log_text(), 3000)),
+            other => panic!(
+                "{} ended with {other:?}; log:\n{}",
+                p.name,
+                tail(&p.log_text(), 3000)
+            ),
         }
     }
 }
 
 pub fn tail(s: &str, max: usize) -> &str {
     let start = s.len().saturating_sub(max);
-    let start = (start..s.len()).find(|&i| s.is_char_boundary(i)).unwrap_or(s.len());
+    let start = (start..s.len())
+        .find(|&i| s.is_char_boundary(i))
+        .unwrap_or(s.len());
     &s[start..]
 }
 

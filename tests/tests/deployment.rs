@@ -5,7 +5,10 @@
 
 use common::graph::Graph;
 use common::sim::InProcess;
-use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail, temp_dir, Proc};
+use dscp_tests::deploy::{
+    agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
+    temp_dir, Proc,
+};
 use dscp_tests::{scenario_path, spec};
 use std::sync::Arc;
 use std::time::Duration;
@@ -33,7 +36,11 @@ fn in_process_bits(name: &str, kappa_p: u32, kappa_r: u32, iterations: u64) -> V
     for _ in 0..iterations {
         sim.run_iteration().unwrap();
     }
-    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+    sim.thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect()
 }
 
 #[test]
@@ -46,16 +53,41 @@ fn distributed_run_is_bit_identical_to_in_process() {
     ] {
         let iterations = 200;
         let (kp_s, kr_s, it_s) = (kp.to_string(), kr.to_string(), iterations.to_string());
-        let results = deploy(name, run, &["--kappa-p", &kp_s, "--kappa-r", &kr_s, "--iterations", &it_s]);
+        let results = deploy(
+            name,
+            run,
+            &[
+                "--kappa-p",
+                &kp_s,
+                "--kappa-r",
+                &kr_s,
+                "--iterations",
+                &it_s,
+            ],
+        );
         let net = final_theta_bits(&results);
         let local = in_process_bits(name, kp, kr, iterations);
         assert_eq!(net.len(), local.len());
-        assert!(net == local, "{name}, kappa_p = {kp}: the distributed final theta differs from the in-process one");
-        let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap()).unwrap();
-        assert_eq!(summary["dropped"], 0, "{name}: inputs were dropped in a clean run");
-        let rows = std::fs::read_to_string(results.join("metrics.csv")).unwrap().lines().count();
+        assert!(
+            net == local,
+            "{name}, kappa_p = {kp}: the distributed final theta differs from the in-process one"
+        );
+        let summary: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap())
+                .unwrap();
+        assert_eq!(
+            summary["dropped"], 0,
+            "{name}: inputs were dropped in a clean run"
+        );
+        let rows = std::fs::read_to_string(results.join("metrics.csv"))
+            .unwrap()
+            .lines()
+            .count();
         assert_eq!(rows, 1 + 1 + 200 / 50, "{name}: metrics.csv rows");
-        println!("{name}, kappa_p = {kp}, kappa_r = {kr}: {iterations} iterations, bit-identical; {}", summary["iterations_per_s"]);
+        println!(
+            "{name}, kappa_p = {kp}, kappa_r = {kr}: {iterations} iterations, bit-identical; {}",
+            summary["iterations_per_s"]
+        );
     }
 }
 
@@ -71,11 +103,23 @@ fn locality_audit_of_every_message() {
     let port = free_port();
     let common = common_args(&scenario_path(name), run, &["--iterations", "30"]);
     let record = dir.join("traffic.jsonl");
-    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0", "--expect-watchers", "1"])];
+    let mut procs = vec![env_server(
+        &dir,
+        &common,
+        port,
+        &["--monitor-every", "0", "--expect-watchers", "1"],
+    )];
     procs.push(Proc::spawn(
         "watch",
         "dscp-watch",
-        &["--run".into(), run.into(), "--connect".into(), format!("tcp/127.0.0.1:{port}"), "--out".into(), record.display().to_string()],
+        &[
+            "--run".into(),
+            run.into(),
+            "--connect".into(),
+            format!("tcp/127.0.0.1:{port}"),
+            "--out".into(),
+            record.display().to_string(),
+        ],
         dir.join("watch.log"),
     ));
     for i in 0..s.n() {
@@ -97,7 +141,11 @@ fn locality_audit_of_every_message() {
                 assert!(g.are_neighbours(from, to), "{key}: not a graph edge");
                 assert_eq!(p["from"], format!("agent/{from}"), "{key}");
                 let m = &p["msg"];
-                assert_eq!((m["from"].as_u64(), m["to"].as_u64()), (Some(from as u64), Some(to as u64)), "{key}");
+                assert_eq!(
+                    (m["from"].as_u64(), m["to"].as_u64()),
+                    (Some(from as u64), Some(to as u64)),
+                    "{key}"
+                );
                 assert!(m["body"].get(*kind).is_some(), "{key}: body kind");
                 if let Some(relay) = m["body"].get("relay") {
                     relays += 1;
@@ -107,10 +155,16 @@ fn locality_audit_of_every_message() {
                         let origin = rep["origin"].as_u64().unwrap() as usize;
                         // What `to` learns: rewards within kappa_p + kappa_r hops, snapshots
                         // within kappa_p hops (Assumptions 3 and 6).
-                        assert!(g.hops(to, origin) <= kp + kr, "{key}: rewards of {origin} reach {to}");
+                        assert!(
+                            g.hops(to, origin) <= kp + kr,
+                            "{key}: rewards of {origin} reach {to}"
+                        );
                         if !rep["snapshot"].is_null() {
                             snapshots += 1;
-                            assert!(g.hops(to, origin) <= kp, "{key}: the snapshot of {origin} reaches {to}");
+                            assert!(
+                                g.hops(to, origin) <= kp,
+                                "{key}: the snapshot of {origin} reaches {to}"
+                            );
                         }
                     }
                 }
@@ -119,10 +173,19 @@ fn locality_audit_of_every_message() {
             ["env", "obs", i] => {
                 obs += 1;
                 assert_eq!(p["from"], "env", "{key}");
-                let fields: Vec<&str> = p["msg"].as_object().unwrap().keys().map(|k| k.as_str()).collect();
+                let fields: Vec<&str> = p["msg"]
+                    .as_object()
+                    .unwrap()
+                    .keys()
+                    .map(|k| k.as_str())
+                    .collect();
                 let mut sorted = fields.clone();
                 sorted.sort();
-                assert_eq!(sorted, ["done", "iteration", "reward", "state", "step", "t1", "t2"], "{key}: only its own state and reward");
+                assert_eq!(
+                    sorted,
+                    ["done", "iteration", "reward", "state", "step", "t1", "t2"],
+                    "{key}: only its own state and reward"
+                );
                 let _: usize = i.parse().unwrap();
             }
             ["env", "act", i] => {
@@ -131,22 +194,36 @@ fn locality_audit_of_every_message() {
             }
             ["ctl", "go" | "stop"] => assert_eq!(p["from"], "env"),
             ["status", i] => assert_eq!(p["from"], format!("agent/{i}")),
-            other => panic!("unexpected key {key} ({other:?}): telemetry was off, nothing else may travel"),
+            other => panic!(
+                "unexpected key {key} ({other:?}): telemetry was off, nothing else may travel"
+            ),
         }
     }
     println!("audited {} messages: {edges} on edges ({relays} relays, {snapshots} snapshots), {obs} observations, {acts} actions", text.lines().count());
-    assert!(edges > 0 && relays > 0 && snapshots > 0 && obs > 0 && acts > 0, "the recording is incomplete");
+    assert!(
+        edges > 0 && relays > 0 && snapshots > 0 && obs > 0 && acts > 0,
+        "the recording is incomplete"
+    );
 }
 
 /// Expects the process to fail within `timeout` with a log that mentions every needle.
 fn expect_failure(p: &mut Proc, timeout: Duration, needles: &[&str]) {
     match p.wait_for(timeout) {
         Some(s) if !s.success() => {}
-        other => panic!("{} did not fail within {timeout:?} ({other:?}); log:\n{}", p.name, tail(&p.log_text(), 3000)),
+        other => panic!(
+            "{} did not fail within {timeout:?} ({other:?}); log:\n{}",
+            p.name,
+            tail(&p.log_text(), 3000)
+        ),
     }
     let log = p.log_text();
     for n in needles {
-        assert!(log.contains(n), "{}: the error does not mention `{n}`:\n{}", p.name, tail(&log, 2000));
+        assert!(
+            log.contains(n),
+            "{}: the error does not mention `{n}`:\n{}",
+            p.name,
+            tail(&log, 2000)
+        );
     }
 }
 
@@ -155,12 +232,27 @@ fn an_agent_that_never_starts_is_named() {
     let _one = serial();
     let dir = temp_dir("missing");
     let port = free_port();
-    let common = common_args(&scenario_path("paper-path-planning"), "missing", &["--iterations", "20"]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        "missing",
+        &["--iterations", "20"],
+    );
     let mut env = env_server(&dir, &common, port, &["--join-timeout", "4"]);
-    let mut agents: Vec<Proc> = (0..10).filter(|&i| i != 4).map(|i| agent(&dir, &common, port, i, &[])).collect();
-    expect_failure(&mut env, Duration::from_secs(20), &["agents [4] did not join"]);
+    let mut agents: Vec<Proc> = (0..10)
+        .filter(|&i| i != 4)
+        .map(|i| agent(&dir, &common, port, i, &[]))
+        .collect();
+    expect_failure(
+        &mut env,
+        Duration::from_secs(20),
+        &["agents [4] did not join"],
+    );
     for a in &mut agents {
-        expect_failure(a, Duration::from_secs(20), &["aborted", "agents [4] did not join"]);
+        expect_failure(
+            a,
+            Duration::from_secs(20),
+            &["aborted", "agents [4] did not join"],
+        );
     }
 }
 
@@ -169,7 +261,11 @@ fn an_agent_id_out_of_range_is_refused() {
     let dir = temp_dir("range");
     let common = common_args(&scenario_path("paper-path-planning"), "range", &[]);
     let mut a = agent(&dir, &common, free_port(), 10, &[]);
-    expect_failure(&mut a, Duration::from_secs(10), &["agent id 10 is out of range", "10 agents"]);
+    expect_failure(
+        &mut a,
+        Duration::from_secs(10),
+        &["agent id 10 is out of range", "10 agents"],
+    );
 }
 
 #[test]
@@ -177,14 +273,31 @@ fn two_processes_with_the_same_id_are_refused() {
     let _one = serial();
     let dir = temp_dir("twins");
     let port = free_port();
-    let common = common_args(&scenario_path("paper-path-planning"), "twins", &["--iterations", "20"]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        "twins",
+        &["--iterations", "20"],
+    );
     let mut env = env_server(&dir, &common, port, &["--join-timeout", "20"]);
     let first = agent(&dir, &common, port, 3, &[]);
-    assert!(first.wait_log("joined", Duration::from_secs(20)), "agent 3 did not join");
+    assert!(
+        first.wait_log("joined", Duration::from_secs(20)),
+        "agent 3 did not join"
+    );
     let second = agent(&dir, &common, port, 3, &[]);
-    assert!(second.wait_log("joined", Duration::from_secs(20)), "the second agent 3 did not join");
-    let _rest: Vec<Proc> = (0..10).filter(|&i| i != 3).map(|i| agent(&dir, &common, port, i, &[])).collect();
-    expect_failure(&mut env, Duration::from_secs(30), &["two processes claim agent 3"]);
+    assert!(
+        second.wait_log("joined", Duration::from_secs(20)),
+        "the second agent 3 did not join"
+    );
+    let _rest: Vec<Proc> = (0..10)
+        .filter(|&i| i != 3)
+        .map(|i| agent(&dir, &common, port, i, &[]))
+        .collect();
+    expect_failure(
+        &mut env,
+        Duration::from_secs(30),
+        &["two processes claim agent 3"],
+    );
 }
 
 #[test]
@@ -192,11 +305,26 @@ fn a_scenario_mismatch_is_refused() {
     let _one = serial();
     let dir = temp_dir("mismatch");
     let port = free_port();
-    let common = common_args(&scenario_path("paper-path-planning"), "mismatch", &["--iterations", "20"]);
-    let other = common_args(&scenario_path("paper-path-planning"), "mismatch", &["--iterations", "20", "--seed", "2"]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        "mismatch",
+        &["--iterations", "20"],
+    );
+    let other = common_args(
+        &scenario_path("paper-path-planning"),
+        "mismatch",
+        &["--iterations", "20", "--seed", "2"],
+    );
     let mut env = env_server(&dir, &common, port, &["--join-timeout", "20"]);
     let mut odd = agent(&dir, &other, port, 5, &[]);
-    let _rest: Vec<Proc> = (0..10).filter(|&i| i != 5).map(|i| agent(&dir, &common, port, i, &[])).collect();
-    expect_failure(&mut env, Duration::from_secs(30), &["agent 5 runs scenario hash"]);
+    let _rest: Vec<Proc> = (0..10)
+        .filter(|&i| i != 5)
+        .map(|i| agent(&dir, &common, port, i, &[]))
+        .collect();
+    expect_failure(
+        &mut env,
+        Duration::from_secs(30),
+        &["agent 5 runs scenario hash"],
+    );
     expect_failure(&mut odd, Duration::from_secs(30), &["scenario hash"]);
 }

@@ -26,7 +26,10 @@ enum Role {
 }
 
 #[derive(Parser)]
-#[command(name = "dscp-floor", about = "Communication floor of a distributed DSCP run")]
+#[command(
+    name = "dscp-floor",
+    about = "Communication floor of a distributed DSCP run"
+)]
 struct Args {
     #[arg(long, value_enum)]
     role: Role,
@@ -72,15 +75,47 @@ struct Payloads {
 fn payloads(run: &str, n: usize, d: usize, radius: usize) -> Payloads {
     let val = |k: usize| -0.123_456_789_012_345_6 * ((k % 97) as f64 + 1.0) / 7.0;
     let vec = |len: usize| -> Arc<[f64]> { (0..len).map(val).collect::<Vec<_>>().into() };
-    let msg = |body| NeighbourMsg { iteration: 12_345, from: 1, to: 2, body };
+    let msg = |body| NeighbourMsg {
+        iteration: 12_345,
+        from: 1,
+        to: 2,
+        body,
+    };
     let enc = |m: &NeighbourMsg| net::codec::encode(run, "agent/1", m);
     let reports = (0..radius.max(1) + 1)
-        .map(|o| Report { origin: o, snapshot: Some((3, 1)), rewards: vec(19) })
+        .map(|o| Report {
+            origin: o,
+            snapshot: Some((3, 1)),
+            rewards: vec(19),
+        })
         .collect();
     Payloads {
-        obs: net::codec::encode(run, "env", &Observation { iteration: 12_345, step: 12, state: 7, reward: Some(-0.55), t1: 9, t2: 18, done: false }),
-        act: net::codec::encode(run, "agent/1", &Action { iteration: 12_345, step: 12, action: 2 }),
-        mix: enc(&msg(NeighbourBody::Mix(Mix { p: 0.987_654_321, breve: vec(n * d) }))),
+        obs: net::codec::encode(
+            run,
+            "env",
+            &Observation {
+                iteration: 12_345,
+                step: 12,
+                state: 7,
+                reward: Some(-0.55),
+                t1: 9,
+                t2: 18,
+                done: false,
+            },
+        ),
+        act: net::codec::encode(
+            run,
+            "agent/1",
+            &Action {
+                iteration: 12_345,
+                step: 12,
+                action: 2,
+            },
+        ),
+        mix: enc(&msg(NeighbourBody::Mix(Mix {
+            p: 0.987_654_321,
+            breve: vec(n * d),
+        }))),
         relay: enc(&msg(NeighbourBody::Relay(Relay { round: 2, reports }))),
         delta: enc(&msg(NeighbourBody::Delta(Delta { delta: vec(d) }))),
     }
@@ -90,7 +125,10 @@ fn payloads(run: &str, n: usize, d: usize, radius: usize) -> Payloads {
 async fn wait_acks(inbox: &mut Inbox, count: usize, timeout: Duration) -> Result<(), String> {
     let mut got = 0;
     while got < count {
-        let m = inbox.next_before(Instant::now() + timeout).await.ok_or("an ack is missing")?;
+        let m = inbox
+            .next_before(Instant::now() + timeout)
+            .await
+            .ok_or("an ack is missing")?;
         got += (m.source == 0) as usize;
     }
     Ok(())
@@ -102,10 +140,21 @@ async fn run(args: Args) -> Result<(), String> {
     let n = setup.n();
     let keys = Keys::new(&args.net.prefix, &args.net.run)?;
     let base = keys.base().to_string();
-    let p = payloads(&args.net.run, n, setup.dim(), setup.graph.neighbours(0).len());
+    let p = payloads(
+        &args.net.run,
+        n,
+        setup.dim(),
+        setup.graph.neighbours(0).len(),
+    );
     let config = match args.role {
-        Role::Env => args.net.zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?,
-        Role::Agent => args.net.zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?,
+        Role::Env => {
+            args.net
+                .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?
+        }
+        Role::Agent => {
+            args.net
+                .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?
+        }
     };
     let session = net::session::open(config, Duration::from_secs(30)).await?;
     let mut inbox = Inbox::default();
@@ -113,18 +162,26 @@ async fn run(args: Args) -> Result<(), String> {
     let timeout = Duration::from_secs(30);
     match args.role {
         Role::Env => {
-            inbox.subscribe(&session, &format!("{base}/floor/ack/*"), 0).await?;
-            inbox.watch_liveliness(&session, &format!("{base}/floor/alive/*"), 1).await?;
+            inbox
+                .subscribe(&session, &format!("{base}/floor/ack/*"), 0)
+                .await?;
+            inbox
+                .watch_liveliness(&session, &format!("{base}/floor/alive/*"), 1)
+                .await?;
             let mut joined = 0;
             while joined < n {
-                let m = inbox.next_before(Instant::now() + timeout).await.ok_or("agents did not join")?;
+                let m = inbox
+                    .next_before(Instant::now() + timeout)
+                    .await
+                    .ok_or("agents did not join")?;
                 joined += (m.source == 1) as usize;
             }
             // Step barrier.
             let t0 = Instant::now();
             for _ in 0..args.steps {
                 for i in 0..n {
-                    pubs.put(&session, &format!("{base}/floor/obs/{i}"), p.obs.clone()).await?;
+                    pubs.put(&session, &format!("{base}/floor/obs/{i}"), p.obs.clone())
+                        .await?;
                 }
                 wait_acks(&mut inbox, n, timeout).await?;
             }
@@ -133,15 +190,23 @@ async fn run(args: Args) -> Result<(), String> {
             let mut round_ms = Vec::new();
             for kind in ["mix", "relay", "delta"] {
                 let t0 = Instant::now();
-                pubs.put(&session, &format!("{base}/floor/ctl/{kind}"), Vec::new()).await?;
+                pubs.put(&session, &format!("{base}/floor/ctl/{kind}"), Vec::new())
+                    .await?;
                 wait_acks(&mut inbox, n, timeout).await?;
                 round_ms.push(t0.elapsed().as_secs_f64() * 1e3 / args.rounds as f64);
             }
             // One-way time between agent 0 and its first neighbour.
-            pubs.put(&session, &format!("{base}/floor/ctl/ping"), Vec::new()).await?;
-            let m = inbox.next_before(Instant::now() + timeout).await.ok_or("no ping result")?;
-            let one_way_ms: f64 = String::from_utf8_lossy(&m.payload).parse().map_err(|_| "bad ping result")?;
-            pubs.put(&session, &format!("{base}/floor/ctl/stop"), Vec::new()).await?;
+            pubs.put(&session, &format!("{base}/floor/ctl/ping"), Vec::new())
+                .await?;
+            let m = inbox
+                .next_before(Instant::now() + timeout)
+                .await
+                .ok_or("no ping result")?;
+            let one_way_ms: f64 = String::from_utf8_lossy(&m.payload)
+                .parse()
+                .map_err(|_| "bad ping result")?;
+            pubs.put(&session, &format!("{base}/floor/ctl/stop"), Vec::new())
+                .await?;
             let out = serde_json::json!({
                 "n": n,
                 "step_ms": step_ms,
@@ -156,14 +221,29 @@ async fn run(args: Args) -> Result<(), String> {
         Role::Agent => {
             let i = args.id;
             let nbrs = setup.graph.neighbours(i).to_vec();
-            inbox.subscribe(&session, &format!("{base}/floor/obs/{i}"), 0).await?;
-            inbox.subscribe(&session, &format!("{base}/floor/edge/*/{i}"), 1).await?;
-            inbox.subscribe(&session, &format!("{base}/floor/ctl/*"), 2).await?;
-            inbox.subscribe(&session, &format!("{base}/floor/ping/{i}"), 3).await?;
-            let _token = session.liveliness().declare_token(format!("{base}/floor/alive/{i}")).await.map_err(|e| e.to_string())?;
+            inbox
+                .subscribe(&session, &format!("{base}/floor/obs/{i}"), 0)
+                .await?;
+            inbox
+                .subscribe(&session, &format!("{base}/floor/edge/*/{i}"), 1)
+                .await?;
+            inbox
+                .subscribe(&session, &format!("{base}/floor/ctl/*"), 2)
+                .await?;
+            inbox
+                .subscribe(&session, &format!("{base}/floor/ping/{i}"), 3)
+                .await?;
+            let _token = session
+                .liveliness()
+                .declare_token(format!("{base}/floor/alive/{i}"))
+                .await
+                .map_err(|e| e.to_string())?;
             let ack = format!("{base}/floor/ack/{i}");
             loop {
-                let m = inbox.next_before(Instant::now() + timeout).await.ok_or("the env side went quiet")?;
+                let m = inbox
+                    .next_before(Instant::now() + timeout)
+                    .await
+                    .ok_or("the env side went quiet")?;
                 match m.source {
                     0 => pubs.put(&session, &ack, p.act.clone()).await?,
                     2 if m.key.ends_with("/stop") => break,
@@ -172,16 +252,26 @@ async fn run(args: Args) -> Result<(), String> {
                             let other = nbrs[0];
                             let t0 = Instant::now();
                             for _ in 0..args.pings {
-                                pubs.put(&session, &format!("{base}/floor/ping/{other}"), p.delta.clone()).await?;
+                                pubs.put(
+                                    &session,
+                                    &format!("{base}/floor/ping/{other}"),
+                                    p.delta.clone(),
+                                )
+                                .await?;
                                 loop {
-                                    let r = inbox.next_before(Instant::now() + timeout).await.ok_or("no pong")?;
+                                    let r = inbox
+                                        .next_before(Instant::now() + timeout)
+                                        .await
+                                        .ok_or("no pong")?;
                                     if r.source == 3 {
                                         break;
                                     }
                                 }
                             }
-                            let one_way = t0.elapsed().as_secs_f64() * 1e3 / args.pings as f64 / 2.0;
-                            pubs.put(&session, &ack, one_way.to_string().into_bytes()).await?;
+                            let one_way =
+                                t0.elapsed().as_secs_f64() * 1e3 / args.pings as f64 / 2.0;
+                            pubs.put(&session, &ack, one_way.to_string().into_bytes())
+                                .await?;
                         }
                     }
                     2 => {
@@ -192,11 +282,19 @@ async fn run(args: Args) -> Result<(), String> {
                         };
                         for _ in 0..args.rounds {
                             for &l in &nbrs {
-                                pubs.put(&session, &format!("{base}/floor/edge/{i}/{l}"), payload.clone()).await?;
+                                pubs.put(
+                                    &session,
+                                    &format!("{base}/floor/edge/{i}/{l}"),
+                                    payload.clone(),
+                                )
+                                .await?;
                             }
                             let mut got = 0;
                             while got < nbrs.len() {
-                                let r = inbox.next_before(Instant::now() + timeout).await.ok_or("a neighbour went quiet")?;
+                                let r = inbox
+                                    .next_before(Instant::now() + timeout)
+                                    .await
+                                    .ok_or("a neighbour went quiet")?;
                                 got += (r.source == 1) as usize;
                             }
                         }
@@ -204,7 +302,8 @@ async fn run(args: Args) -> Result<(), String> {
                     }
                     3 => {
                         // Pong back to agent 0.
-                        pubs.put(&session, &format!("{base}/floor/ping/0"), p.delta.clone()).await?;
+                        pubs.put(&session, &format!("{base}/floor/ping/0"), p.delta.clone())
+                            .await?;
                     }
                     _ => {}
                 }

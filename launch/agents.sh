@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Starts some of a run's agent processes on this machine, connected to an env-server (or any
+# Zenoh router) elsewhere: the multi-machine form of launch/local.sh.
+#
+#   On the env-server's machine:
+#     target/release/env-server --scenario scenarios/paper-path-planning.json --run paper \
+#         --listen tcp/0.0.0.0:7447 --out results/paper
+#   On each agent machine:
+#     launch/agents.sh --connect tcp/ENV_HOST:7447 --ids 0-4 [--scenario FILE] [--run NAME] [overrides]
+#
+# Every process must get the same scenario file and overrides (the env-server checks the hash).
+# Logs go to results/<run>/logs/agent-<i>.log; the script waits for its agents and fails if any does.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+connect=""; ids=""; scenario="scenarios/paper-path-planning.json"; run="paper"; extra=()
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --connect) connect="$2"; shift 2 ;;
+    --ids) ids="$2"; shift 2 ;;
+    --scenario) scenario="$2"; shift 2 ;;
+    --run) run="$2"; shift 2 ;;
+    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
+    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    *) echo "agents.sh: unknown argument $1" >&2; exit 2 ;;
+  esac
+done
+[ -n "$connect" ] && [ -n "$ids" ] || { echo "agents.sh: --connect and --ids are required (see --help)" >&2; exit 2; }
+first="${ids%-*}"; last="${ids#*-}"
+bin="${CARGO_TARGET_DIR:-$root/target}/release"
+[ -x "$bin/agent" ] || cargo build --release -p agent
+export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
+mkdir -p "results/$run/logs"
+pids=()
+trap 'for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done' INT TERM EXIT
+for ((i = first; i <= last; i++)); do
+  "$bin/agent" --id "$i" --scenario "$scenario" --run "$run" --connect "$connect" "${extra[@]}" \
+    > "results/$run/logs/agent-$i.log" 2>&1 &
+  pids+=("$!")
+done
+echo "agents.sh: agents $first..$last of run $run connected to $connect"
+status=0
+for p in "${pids[@]}"; do wait "$p" || status=1; done
+trap - EXIT
+[ "$status" -eq 0 ] || { echo "agents.sh: an agent failed; see results/$run/logs" >&2; grep -h ERROR "results/$run"/logs/agent-*.log | head >&2; }
+exit "$status"
