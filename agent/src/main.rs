@@ -46,22 +46,10 @@ const ENV_ALIVE: usize = 3;
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_target(false)
-        .init();
+    net::init_logging();
     let args = Args::parse();
-    let id = args.id;
-    match run(args).await {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!("agent {id}: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    let who = format!("agent {}", args.id);
+    net::exit_code(&who, run(args).await)
 }
 
 struct Agent {

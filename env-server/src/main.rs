@@ -61,20 +61,8 @@ const ALIVE: usize = 3;
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_env_filter(
-            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
-        )
-        .with_target(false)
-        .init();
-    match run(Args::parse()).await {
-        Ok(()) => ExitCode::SUCCESS,
-        Err(e) => {
-            tracing::error!("env-server: {e}");
-            ExitCode::FAILURE
-        }
-    }
+    net::init_logging();
+    net::exit_code("env-server", run(Args::parse()).await)
 }
 
 struct Server {

@@ -18,3 +18,25 @@ pub fn process_nonce() -> String {
         .map_or(0, |d| d.as_nanos());
     format!("{:x}{:x}", std::process::id(), nanos & 0xffff_ffff)
 }
+
+/// Logs to standard error, filtered by RUST_LOG (default `info`).
+pub fn init_logging() {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()),
+        )
+        .with_target(false)
+        .init();
+}
+
+/// The exit status of a process: 0, or 1 after logging the error as `who: error`.
+pub fn exit_code(who: &str, result: Result<(), String>) -> std::process::ExitCode {
+    match result {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{who}: {e}");
+            std::process::ExitCode::FAILURE
+        }
+    }
+}
