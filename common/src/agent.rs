@@ -83,6 +83,9 @@ pub struct AgentCheckpoint {
     pub theta: Vec<f64>,
     pub breve: Params,
     pub p: f64,
+    /// b_i of the Q-hat baseline (0 without one).
+    #[serde(default)]
+    pub q_baseline: f64,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -183,6 +186,8 @@ pub struct AgentCore {
     theta: Vec<f64>,
     breve: Params,
     p: f64,
+    /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
+    q_baseline: f64,
     completed: u64,
     /// theta-hat^i of the current (or last) iteration.
     estimates: Params,
@@ -206,6 +211,7 @@ impl AgentCore {
                 theta: vec![0.0; d],
                 breve: Params::zeros(n, d),
                 p: 1.0,
+                q_baseline: 0.0,
             },
         )
     }
@@ -226,6 +232,7 @@ impl AgentCore {
             theta: c.theta,
             breve: c.breve,
             p: c.p,
+            q_baseline: c.q_baseline,
             completed: c.completed,
             work: None,
             spare: None,
@@ -243,6 +250,7 @@ impl AgentCore {
             theta: self.theta.clone(),
             breve: self.breve.clone(),
             p: self.p,
+            q_baseline: self.q_baseline,
         }
     }
 
@@ -759,7 +767,12 @@ impl AgentCore {
             })
             .collect();
         let g = g_hat(&s.policy, self.id, &snapshot, &self.estimates);
-        let grad = coupled_gradient(q, &g, s.gamma());
+        // Beyond the paper (optional): subtract b_i, fixed before this sample, then update it.
+        let b = self.q_baseline;
+        if let crate::schedule::QBaseline::RunningMean { rate } = s.spec.q_baseline {
+            self.q_baseline += rate * (q - b);
+        }
+        let grad = coupled_gradient(q - b, &g, s.gamma());
         let eta = s.spec.step_size.at(w.t);
         let mut change = Vec::with_capacity(grad.len());
         for (th, gr) in self.theta.iter_mut().zip(&grad) {

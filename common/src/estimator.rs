@@ -108,6 +108,8 @@ pub struct EstimatorLaw {
     pub q_discount: f64,
     /// Added to T1; the paper's is 0 (T1 on {0, 1, ...}).
     pub t1_offset: u64,
+    /// A constant subtracted from Q-hat (variance reduction); the paper's is 0.
+    pub baseline: f64,
 }
 
 impl EstimatorLaw {
@@ -115,6 +117,7 @@ impl EstimatorLaw {
         EstimatorLaw {
             q_discount: gamma.sqrt(),
             t1_offset: 0,
+            baseline: 0.0,
         }
     }
 }
@@ -181,7 +184,7 @@ pub fn sample_gradients(
             .map(|&j| (j, snap[j].0, snap[j].1))
             .collect();
         let g = g_hat(policy, i, &snapshot, theta);
-        out.extend(coupled_gradient(q, &g, gamma));
+        out.extend(coupled_gradient(q - law.baseline, &g, gamma));
     }
     out
 }

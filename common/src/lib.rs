@@ -11,6 +11,7 @@
 //! [`env`]; the exact J(theta) and gradient (scenarios.md section 5) in [`exact`].
 
 pub mod agent;
+pub mod baselines;
 #[cfg(feature = "cli")]
 pub mod cli;
 pub mod env;

@@ -7,7 +7,7 @@ use crate::env::power_control::{PowerControl, PowerControlParams};
 use crate::env::FactoredEnv;
 use crate::graph::Graph;
 use crate::policy::CoupledSoftmax;
-use crate::schedule::StepSize;
+use crate::schedule::{QBaseline, StepSize};
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::Path;
@@ -29,6 +29,9 @@ pub struct ScenarioSpec {
     /// w_self in (0, 1]: weight of the agent's own parameters in its logits.
     pub policy_self_weight: f64,
     pub step_size: StepSize,
+    /// Variance reduction of eq. (18) (beyond the paper); absent = the paper's estimator.
+    #[serde(default, skip_serializing_if = "is_no_baseline")]
+    pub q_baseline: QBaseline,
     /// Number of policy iterations T.
     pub iterations: u64,
     pub seed: u64,
@@ -89,6 +92,10 @@ pub struct PathPlanningSpec {
     /// formula, which charges -r_eps at the destination too.
     #[serde(default = "yes")]
     pub arrival_is_free: bool,
+}
+
+fn is_no_baseline(b: &QBaseline) -> bool {
+    *b == QBaseline::None
 }
 
 fn yes() -> bool {
@@ -243,6 +250,11 @@ impl ScenarioSpec {
                 ));
             }
             _ => {}
+        }
+        if let QBaseline::RunningMean { rate } = s.q_baseline {
+            if !(rate > 0.0 && rate <= 1.0) {
+                return Err(err("q_baseline.rate", format!("must be in (0, 1], got {rate}")));
+            }
         }
         if s.iterations == 0 {
             return Err(err("iterations", "must be at least 1"));

@@ -236,6 +236,8 @@ pub struct MeanTest {
     pub hotelling_threshold: f64,
     /// Coordinates whose variance is zero but whose mean differs from the exact value.
     pub degenerate_mismatch: usize,
+    /// The trace of the sample covariance (the estimator's total variance).
+    pub total_variance: f64,
 }
 
 impl MeanTest {
@@ -290,6 +292,7 @@ pub fn mean_test(m: &Moments, exact: &[f64], alpha: f64) -> MeanTest {
         rank,
         hotelling_threshold: tail_quantile(alpha, |x| chi2_tail(x, rank as f64)),
         degenerate_mismatch: degenerate,
+        total_variance: (0..k).map(|a| cov[a * k + a]).sum(),
     }
 }
 

@@ -76,6 +76,7 @@ fn test_rejects_gamma_tau_instead_of_gamma_half_tau() {
         |g| EstimatorLaw {
             q_discount: g,
             t1_offset: 0,
+            baseline: 0.0,
         },
         21,
     );
@@ -92,8 +93,21 @@ fn test_rejects_t1_drawn_from_one() {
         |g| EstimatorLaw {
             q_discount: g.sqrt(),
             t1_offset: 1,
+            baseline: 0.0,
         },
         31,
     );
     assert!(t.rejects(), "T1 on {{1, 2, ...}} was not detected: {t:?}");
+}
+
+/// Variance reduction (beyond the paper): subtracting a constant b from Q-hat keeps the mean
+/// (E[g-hat] = 0 given the state at T1) and shrinks the spread when b is near E[Q-hat].
+#[test]
+fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
+    let plain = check(1, EstimatorLaw::paper, 41);
+    let with_b = check(1, |g| EstimatorLaw { baseline: -0.6, ..EstimatorLaw::paper(g) }, 41);
+    assert!(!with_b.rejects(), "the baseline made the estimator biased: {with_b:?}");
+    // Same draws (same seed): the baseline changes only the centring, so the spread can be compared.
+    println!("total variance: paper {:.4}, with baseline {:.4}", plain.total_variance, with_b.total_variance);
+    assert!(with_b.total_variance < 0.5 * plain.total_variance, "the baseline did not cut the variance");
 }
