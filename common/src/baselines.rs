@@ -23,6 +23,7 @@
 //!   theta += eta grad J(theta), from theta = 0: the best this class reaches by ascent.
 
 use crate::env::FactoredEnv;
+use crate::env_core::StepRecord;
 use crate::estimator::{env_step, initial_states};
 use crate::exact::Exact;
 use crate::params::Params;
@@ -50,7 +51,12 @@ impl BaselineConfig {
     pub fn default_for(setup: &Setup) -> BaselineConfig {
         let g = setup.gamma();
         let len = g / (1.0 - g) + g.sqrt() / (1.0 - g.sqrt()) + 1.0;
-        BaselineConfig { kappa: 1, critic_rate: 0.01, actor_rate: 0.01, episode_len: len.round() as usize }
+        BaselineConfig {
+            kappa: 1,
+            critic_rate: 0.01,
+            actor_rate: 0.01,
+            episode_len: len.round() as usize,
+        }
     }
 }
 
@@ -71,7 +77,11 @@ impl Table {
 
 /// Key of the joint value of `scope`, each member's value given by `value(j)` < `radix`.
 pub fn neighbourhood_key(scope: &[usize], radix: u64, value: impl Fn(usize) -> u64) -> u64 {
-    scope.iter().fold(0u64, |acc, &j| acc.checked_mul(radix).and_then(|x| x.checked_add(value(j))).expect("key fits in 64 bits"))
+    scope.iter().fold(0u64, |acc, &j| {
+        acc.checked_mul(radix)
+            .and_then(|x| x.checked_add(value(j)))
+            .expect("key fits in 64 bits")
+    })
 }
 
 /// Which critic a learned baseline keeps.
@@ -93,6 +103,7 @@ pub struct LocalActorCritic {
     tables: Vec<Table>,
     theta: Params,
     completed: u64,
+    trace: Option<Vec<StepRecord>>,
 }
 
 /// Qu, Wierman, Li (2020): truncated Q critics.
@@ -119,6 +130,7 @@ impl LocalActorCritic {
             scopes,
             tables: (0..n).map(|_| Table::default()).collect(),
             completed: 0,
+            trace: None,
             setup,
         }
     }
@@ -136,12 +148,28 @@ impl LocalActorCritic {
         self.completed
     }
 
+    /// Keep the steps of each episode (for tests).
+    pub fn set_tracing(&mut self, on: bool) {
+        self.trace = on.then(Vec::new);
+    }
+
+    pub fn trace(&self) -> Option<&[StepRecord]> {
+        self.trace.as_deref()
+    }
+
+    /// Agent i's critic value at the joint (states, actions) of its neighbourhood.
+    pub fn critic_value(&self, i: usize, states: &[usize], actions: &[usize]) -> f64 {
+        self.tables[i].get(self.key(i, states, actions))
+    }
+
     /// The critic's key of agent i's neighbourhood in (states, actions).
     fn key(&self, i: usize, states: &[usize], actions: &[usize]) -> u64 {
         let na = self.setup.env.n_actions() as u64;
         let ns = self.setup.env.n_states() as u64;
         match self.critic {
-            Critic::StateAction => neighbourhood_key(&self.scopes[i], ns * na, |j| states[j] as u64 * na + actions[j] as u64),
+            Critic::StateAction => neighbourhood_key(&self.scopes[i], ns * na, |j| {
+                states[j] as u64 * na + actions[j] as u64
+            }),
             Critic::State => neighbourhood_key(&self.scopes[i], ns, |j| states[j] as u64),
         }
     }
@@ -155,28 +183,61 @@ impl LocalActorCritic {
         let na = env.n_actions();
         let gamma = s.gamma();
         let mut env_rng = stream(s.spec.seed, Who::Env, t);
-        let mut rngs: Vec<_> = (0..n).map(|i| stream(s.spec.seed, Who::Agent(i), t)).collect();
+        let mut rngs: Vec<_> = (0..n)
+            .map(|i| stream(s.spec.seed, Who::Agent(i), t))
+            .collect();
         let mut states = initial_states(env, &mut env_rng);
         let mut probs = vec![0.0; na];
-        let act = |theta: &Params, i: usize, st: usize, rng: &mut crate::rng::Stream, probs: &mut Vec<f64>| {
+        let act = |theta: &Params,
+                   i: usize,
+                   st: usize,
+                   rng: &mut crate::rng::Stream,
+                   probs: &mut Vec<f64>| {
             self.policy.probs(i, st, theta, probs);
             categorical(rng, probs)
         };
-        let mut actions: Vec<usize> = (0..n).map(|i| act(&self.theta, i, states[i], &mut rngs[i], &mut probs)).collect();
+        let mut actions: Vec<usize> = (0..n)
+            .map(|i| act(&self.theta, i, states[i], &mut rngs[i], &mut probs))
+            .collect();
         let (mut rewards, mut next, mut local) = (Vec::new(), Vec::new(), Vec::new());
         let mut disc = 1.0;
         let mut signal = vec![0.0; n];
+        if let Some(tr) = &mut self.trace {
+            tr.clear();
+        }
         for _ in 0..self.cfg.episode_len {
-            env_step(env, &states, &actions, &mut env_rng, &mut rewards, &mut next, &mut local);
-            let next_actions: Vec<usize> = (0..n).map(|i| act(&self.theta, i, next[i], &mut rngs[i], &mut probs)).collect();
+            env_step(
+                env,
+                &states,
+                &actions,
+                &mut env_rng,
+                &mut rewards,
+                &mut next,
+                &mut local,
+            );
+            if let Some(tr) = &mut self.trace {
+                tr.push(StepRecord {
+                    states: states.clone(),
+                    actions: actions.clone(),
+                    rewards: rewards.clone(),
+                });
+            }
+            let next_actions: Vec<usize> = (0..n)
+                .map(|i| act(&self.theta, i, next[i], &mut rngs[i], &mut probs))
+                .collect();
             // Critic (SARSA for Q, TD(0) for V), then each agent's signal for the actor.
             for i in 0..n {
-                let (k, k2) = (self.key(i, &states, &actions), self.key(i, &next, &next_actions));
+                let (k, k2) = (
+                    self.key(i, &states, &actions),
+                    self.key(i, &next, &next_actions),
+                );
                 let td = rewards[i] + gamma * self.tables[i].get(k2) - self.tables[i].get(k);
                 self.tables[i].add(k, self.cfg.critic_rate * td);
                 signal[i] = match self.critic {
+                    // SAC weighs the actor by the freshly updated Q.
                     Critic::StateAction => self.tables[i].get(k),
-                    Critic::State => rewards[i] + gamma * self.tables[i].get(k2) - self.tables[i].get(k),
+                    // DPG's advantage is the TD error of this step, before the update.
+                    Critic::State => td,
                 };
             }
             // Actor: theta_i += eta gamma^t (1/N) sum_{j in N^k_i} signal_j grad log pi_i.
@@ -185,7 +246,8 @@ impl LocalActorCritic {
                 self.policy.probs(i, states[i], &self.theta, &mut probs);
                 let scale = self.cfg.actor_rate * disc * w;
                 let row = self.theta.row_mut(i);
-                self.policy.add_grad_log_pi(i, i, states[i], actions[i], &probs, scale, row);
+                self.policy
+                    .add_grad_log_pi(i, i, states[i], actions[i], &probs, scale, row);
             }
             disc *= gamma;
             states.clone_from(&next);
@@ -206,7 +268,12 @@ pub struct ExactAscent<'a> {
 
 impl<'a> ExactAscent<'a> {
     pub fn new(setup: &'a Setup, step: f64) -> ExactAscent<'a> {
-        ExactAscent { exact: Exact::new(setup), theta: Params::zeros(setup.n(), setup.dim()), step, completed: 0 }
+        ExactAscent {
+            exact: Exact::new(setup),
+            theta: Params::zeros(setup.n(), setup.dim()),
+            step,
+            completed: 0,
+        }
     }
 
     /// theta += step grad J(theta); returns J and ||grad J|| before the step.

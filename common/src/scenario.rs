@@ -253,7 +253,10 @@ impl ScenarioSpec {
         }
         if let QBaseline::RunningMean { rate } = s.q_baseline {
             if !(rate > 0.0 && rate <= 1.0) {
-                return Err(err("q_baseline.rate", format!("must be in (0, 1], got {rate}")));
+                return Err(err(
+                    "q_baseline.rate",
+                    format!("must be in (0, 1], got {rate}"),
+                ));
             }
         }
         if s.iterations == 0 {

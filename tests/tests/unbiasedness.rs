@@ -105,9 +105,25 @@ fn test_rejects_t1_drawn_from_one() {
 #[test]
 fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
     let plain = check(1, EstimatorLaw::paper, 41);
-    let with_b = check(1, |g| EstimatorLaw { baseline: -0.6, ..EstimatorLaw::paper(g) }, 41);
-    assert!(!with_b.rejects(), "the baseline made the estimator biased: {with_b:?}");
+    let with_b = check(
+        1,
+        |g| EstimatorLaw {
+            baseline: -0.6,
+            ..EstimatorLaw::paper(g)
+        },
+        41,
+    );
+    assert!(
+        !with_b.rejects(),
+        "the baseline made the estimator biased: {with_b:?}"
+    );
     // Same draws (same seed): the baseline changes only the centring, so the spread can be compared.
-    println!("total variance: paper {:.4}, with baseline {:.4}", plain.total_variance, with_b.total_variance);
-    assert!(with_b.total_variance < 0.5 * plain.total_variance, "the baseline did not cut the variance");
+    println!(
+        "total variance: paper {:.4}, with baseline {:.4}",
+        plain.total_variance, with_b.total_variance
+    );
+    assert!(
+        with_b.total_variance < 0.5 * plain.total_variance,
+        "the baseline did not cut the variance"
+    );
 }
