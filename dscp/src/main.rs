@@ -1,6 +1,7 @@
 //! `dscp`: the in-process runner of Algorithm 1, the exact evaluator, benchmarks and plots.
 
 mod bench;
+mod experiment;
 mod plot;
 mod run;
 
@@ -33,6 +34,8 @@ enum Command {
     },
     /// Print throughput and memory figures of the in-process runner.
     Bench(bench::BenchArgs),
+    /// Run the paper's experiments over several seeds (comparison: Fig. 2, 3; ablation: Fig. 4).
+    Experiment(experiment::ExperimentArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
 }
@@ -116,6 +119,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Bench(a) => bench::bench(&a),
+        Command::Experiment(a) => experiment::experiment(&a),
         Command::Plot { run_dir } => {
             let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;
             let name = run_dir
