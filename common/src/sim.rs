@@ -32,6 +32,8 @@ pub struct SimStats {
     pub bytes: u64,
     /// Inputs the cores dropped, with the first few reasons.
     pub dropped: u64,
+    /// Copies injected by `set_duplicates`.
+    pub duplicated: u64,
     pub drop_reasons: Vec<String>,
 }
 
@@ -43,6 +45,8 @@ pub struct InProcess {
     transport: Transport,
     /// Deliver in a seeded random order instead of FIFO.
     reorder: Option<crate::rng::Stream>,
+    /// Deliver each message a second time with this probability (seeded fault injection).
+    duplicates: Option<(f64, crate::rng::Stream)>,
     stats: SimStats,
     agent_out: Vec<AgentOutput>,
     env_out: Vec<EnvOutput>,
@@ -78,6 +82,7 @@ impl InProcess {
             queue: VecDeque::new(),
             transport: Transport::Direct,
             reorder: None,
+            duplicates: None,
             stats: SimStats::default(),
             agent_out: Vec::new(),
             env_out: Vec::new(),
@@ -92,6 +97,15 @@ impl InProcess {
     /// reach bit-identical results whatever the order.
     pub fn set_reorder(&mut self, seed: Option<u64>) {
         self.reorder = seed.map(|s| crate::rng::stream(s, crate::rng::Who::Graph, u64::MAX));
+    }
+
+    /// Fault injection: every message is delivered again with probability `p` (seeded).
+    /// Duplicates must never change the result.
+    pub fn set_duplicates(&mut self, p: f64, seed: u64) {
+        self.duplicates = Some((
+            p,
+            crate::rng::stream(seed, crate::rng::Who::Graph, u64::MAX - 1),
+        ));
     }
 
     pub fn setup(&self) -> &Arc<Setup> {
@@ -150,6 +164,7 @@ impl InProcess {
         self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t)));
         while let Some(env) = self.next_message() {
             self.stats.messages += 1;
+            let env = self.maybe_duplicate(env);
             match env {
                 Envelope::ToAgent(i, input) => {
                     let input = self.carry_to_agent(input);
@@ -205,6 +220,25 @@ impl InProcess {
             ));
         }
         Ok(t)
+    }
+
+    /// With duplicate injection on, queues a copy of `env` (to be delivered later).
+    fn maybe_duplicate(&mut self, env: Envelope) -> Envelope {
+        if let Some((p, rng)) = &mut self.duplicates {
+            use rand::Rng;
+            // Only network messages are copied; Start is the driver's, not the network's.
+            let copy = match &env {
+                Envelope::ToAgent(_, AgentInput::Start(_))
+                | Envelope::ToEnv(EnvInput::Start(_)) => None,
+                Envelope::ToAgent(i, input) => Some(Envelope::ToAgent(*i, input.clone())),
+                Envelope::ToEnv(input) => Some(Envelope::ToEnv(input.clone())),
+            };
+            if let Some(copy) = copy.filter(|_| rng.random::<f64>() < *p) {
+                self.queue.push_back(copy);
+                self.stats.duplicated += 1;
+            }
+        }
+        env
     }
 
     fn next_message(&mut self) -> Option<Envelope> {

@@ -92,7 +92,11 @@ fn run_one(base: &ScenarioSpec, method: &Method, seed: u64, every: u64) -> Resul
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
             let exact = Exact::new(&setup);
             let cfg = BaselineConfig::default_for(&setup);
-            let mut m: LocalActorCritic = if matches!(method, Method::Sac) { sac(setup.clone(), cfg) } else { dpg(setup.clone(), cfg) };
+            let mut m: LocalActorCritic = if matches!(method, Method::Sac) {
+                sac(setup.clone(), cfg)
+            } else {
+                dpg(setup.clone(), cfg)
+            };
             let eval = |m: &LocalActorCritic| {
                 let ev = exact.evaluate(m.thetas(), true);
                 (ev.objective, ev.gradient.expect("asked for").norm())
@@ -117,7 +121,9 @@ fn t95(rows: &Rows) -> f64 {
     if jf <= j0 {
         return f64::NAN;
     }
-    rows.iter().find(|r| r[1] - j0 >= 0.95 * (jf - j0)).map_or(f64::NAN, |r| r[0])
+    rows.iter()
+        .find(|r| r[1] - j0 >= 0.95 * (jf - j0))
+        .map_or(f64::NAN, |r| r[0])
 }
 
 fn mean_sd(xs: &[f64]) -> (f64, f64) {
@@ -126,7 +132,11 @@ fn mean_sd(xs: &[f64]) -> (f64, f64) {
         return (f64::NAN, f64::NAN);
     }
     let m = v.iter().sum::<f64>() / v.len() as f64;
-    let var = if v.len() > 1 { v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64 } else { 0.0 };
+    let var = if v.len() > 1 {
+        v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (v.len() - 1) as f64
+    } else {
+        0.0
+    };
     (m, var.sqrt())
 }
 
@@ -135,19 +145,46 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     if let Some(t) = a.iterations {
         base.iterations = t;
     }
-    let out = a.out.clone().unwrap_or_else(|| PathBuf::from("results/experiments").join(&a.name));
+    let out = a
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results/experiments").join(&a.name));
     std::fs::create_dir_all(&out).map_err(|e| format!("cannot create {}: {e}", out.display()))?;
     let comparison = a.name != "ablation";
     let ablation = a.name != "comparison";
-    let mut methods = vec![Method::Dscp { kappa_p: 2, vr: false }];
+    let mut methods = vec![Method::Dscp {
+        kappa_p: 2,
+        vr: false,
+    }];
     if comparison {
-        methods.extend([Method::Dscp { kappa_p: 2, vr: true }, Method::Sac, Method::Dpg]);
+        methods.extend([
+            Method::Dscp {
+                kappa_p: 2,
+                vr: true,
+            },
+            Method::Sac,
+            Method::Dpg,
+        ]);
     }
     if ablation {
-        methods.extend([Method::Dscp { kappa_p: 0, vr: false }, Method::Dscp { kappa_p: 1, vr: false }]);
+        methods.extend([
+            Method::Dscp {
+                kappa_p: 0,
+                vr: false,
+            },
+            Method::Dscp {
+                kappa_p: 1,
+                vr: false,
+            },
+        ]);
     }
-    let jobs: Vec<(Method, u64)> = methods.iter().flat_map(|m| (1..=a.seeds).map(move |s| (m.clone(), s))).collect();
-    let workers = a.jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
+    let jobs: Vec<(Method, u64)> = methods
+        .iter()
+        .flat_map(|m| (1..=a.seeds).map(move |s| (m.clone(), s)))
+        .collect();
+    let workers = a
+        .jobs
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
     tracing::info!(
         "experiment {}: {} runs ({} methods x {} seeds) of {} iterations on {} workers; scenario {}",
         a.name,
@@ -164,14 +201,27 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     std::thread::scope(|sc| {
         for _ in 0..workers {
             sc.spawn(|| loop {
-                let Some((m, seed)) = queue.lock().expect("queue").next() else { break };
+                let Some((m, seed)) = queue.lock().expect("queue").next() else {
+                    break;
+                };
                 let started = std::time::Instant::now();
                 match run_one(&base, &m, seed, a.eval_every) {
                     Ok(rows) => {
-                        tracing::info!("{} seed {seed}: final J {:.4} ({:.1} s)", m.label(), rows[rows.len() - 1][1], started.elapsed().as_secs_f64());
-                        results.lock().expect("results").insert((m.label(), seed), rows);
+                        tracing::info!(
+                            "{} seed {seed}: final J {:.4} ({:.1} s)",
+                            m.label(),
+                            rows[rows.len() - 1][1],
+                            started.elapsed().as_secs_f64()
+                        );
+                        results
+                            .lock()
+                            .expect("results")
+                            .insert((m.label(), seed), rows);
                     }
-                    Err(e) => *failure.lock().expect("failure") = Some(format!("{} seed {seed}: {e}", m.label())),
+                    Err(e) => {
+                        *failure.lock().expect("failure") =
+                            Some(format!("{} seed {seed}: {e}", m.label()))
+                    }
                 }
             });
         }
@@ -193,11 +243,22 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     };
     write_data(&out, &results)?;
     let by_method = group(&results);
-    plots(&out, &by_method, reference, comparison, ablation, a.reference_steps)?;
+    plots(
+        &out,
+        &by_method,
+        reference,
+        comparison,
+        ablation,
+        a.reference_steps,
+    )?;
     let report = report(a, &base, &by_method, reference, comparison, ablation);
     std::fs::write(out.join("report.md"), &report).map_err(|e| e.to_string())?;
     println!("{report}");
-    println!("experiment {}: data, figures and report.md in {}", a.name, out.display());
+    println!(
+        "experiment {}: data, figures and report.md in {}",
+        a.name,
+        out.display()
+    );
     Ok(())
 }
 
@@ -227,15 +288,35 @@ fn series(label: &str, runs: &[Rows], col: usize) -> Series {
     for k in 0..len {
         let vals: Vec<f64> = runs.iter().map(|r| r[k][col]).collect();
         let mean = vals.iter().sum::<f64>() / vals.len() as f64;
-        let (lo, hi) = vals.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| (lo.min(v), hi.max(v)));
+        let (lo, hi) = vals
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &v| {
+                (lo.min(v), hi.max(v))
+            });
         points.push((runs[0][k][0], mean));
         band.push((runs[0][k][0], lo, hi));
     }
-    Series { name: label.to_string(), points, band: Some(band) }
+    Series {
+        name: label.to_string(),
+        points,
+        band: Some(band),
+    }
 }
 
-fn plots(out: &Path, g: &BTreeMap<String, Vec<Rows>>, reference: Option<f64>, comparison: bool, ablation: bool, ref_steps: u64) -> Result<(), String> {
-    let pick = |labels: &[&str], col: usize| -> Vec<Series> { labels.iter().filter_map(|l| g.get(*l).map(|runs| series(l, runs, col))).collect() };
+fn plots(
+    out: &Path,
+    g: &BTreeMap<String, Vec<Rows>>,
+    reference: Option<f64>,
+    comparison: bool,
+    ablation: bool,
+    ref_steps: u64,
+) -> Result<(), String> {
+    let pick = |labels: &[&str], col: usize| -> Vec<Series> {
+        labels
+            .iter()
+            .filter_map(|l| g.get(*l).map(|runs| series(l, runs, col)))
+            .collect()
+    };
     if comparison {
         line_chart(
             &out.join("fig2_J.svg"),
@@ -244,33 +325,63 @@ fn plots(out: &Path, g: &BTreeMap<String, Vec<Rows>>, reference: Option<f64>, co
                 x_label: "iteration t",
                 y_label: "J",
                 log_y: false,
-                references: reference.map(|r| vec![(format!("exact ascent ({ref_steps} steps)"), r)]).unwrap_or_default(),
+                references: reference
+                    .map(|r| vec![(format!("exact ascent ({ref_steps} steps)"), r)])
+                    .unwrap_or_default(),
             },
             &pick(&["DSCP kappa_p=2", "DSCP-VR kappa_p=2", "SAC", "DPG"], 1),
         )?;
-        let dscp: Vec<Rows> = g["DSCP kappa_p=2"].iter().map(|r| r.iter().copied().filter(|x| x[0] > 0.0).collect()).collect();
+        let dscp: Vec<Rows> = g["DSCP kappa_p=2"]
+            .iter()
+            .map(|r| r.iter().copied().filter(|x| x[0] > 0.0).collect())
+            .collect();
         line_chart(
             &out.join("fig3a_estimation_error.svg"),
-            &Chart { title: "Fig. 3a: (1/N^2) sum ||theta-hat^i_j - theta_j||, DSCP kappa_p = 2", x_label: "iteration t", y_label: "error", log_y: true, references: vec![] },
+            &Chart {
+                title: "Fig. 3a: (1/N^2) sum ||theta-hat^i_j - theta_j||, DSCP kappa_p = 2",
+                x_label: "iteration t",
+                y_label: "error",
+                log_y: true,
+                references: vec![],
+            },
             &[series("DSCP kappa_p=2", &dscp, 3)],
         )?;
         line_chart(
             &out.join("fig3b_grad_norm.svg"),
-            &Chart { title: "Fig. 3b: ||grad J(theta_t)||, DSCP kappa_p = 2", x_label: "iteration t", y_label: "norm", log_y: true, references: vec![] },
+            &Chart {
+                title: "Fig. 3b: ||grad J(theta_t)||, DSCP kappa_p = 2",
+                x_label: "iteration t",
+                y_label: "norm",
+                log_y: true,
+                references: vec![],
+            },
             &pick(&["DSCP kappa_p=2"], 2),
         )?;
     }
     if ablation {
         line_chart(
             &out.join("fig4_ablation.svg"),
-            &Chart { title: "Fig. 4: J(theta_t) for kappa_p = 0, 1, 2", x_label: "iteration t", y_label: "J", log_y: false, references: vec![] },
+            &Chart {
+                title: "Fig. 4: J(theta_t) for kappa_p = 0, 1, 2",
+                x_label: "iteration t",
+                y_label: "J",
+                log_y: false,
+                references: vec![],
+            },
             &pick(&["DSCP kappa_p=0", "DSCP kappa_p=1", "DSCP kappa_p=2"], 1),
         )?;
     }
     Ok(())
 }
 
-fn report(a: &ExperimentArgs, base: &ScenarioSpec, g: &BTreeMap<String, Vec<Rows>>, reference: Option<f64>, comparison: bool, ablation: bool) -> String {
+fn report(
+    a: &ExperimentArgs,
+    base: &ScenarioSpec,
+    g: &BTreeMap<String, Vec<Rows>>,
+    reference: Option<f64>,
+    comparison: bool,
+    ablation: bool,
+) -> String {
     let stat = |label: &str| -> Option<((f64, f64), (f64, f64))> {
         let runs = g.get(label)?;
         let finals: Vec<f64> = runs.iter().map(|r| r[r.len() - 1][1]).collect();
@@ -295,13 +406,24 @@ fn report(a: &ExperimentArgs, base: &ScenarioSpec, g: &BTreeMap<String, Vec<Rows
         a.eval_every
     );
     let _ = writeln!(s, "| method | final J (mean +- sd) | iterations to 95% of the final improvement (mean +- sd) |\n|---|---|---|");
-    for label in ["DSCP kappa_p=2", "DSCP-VR kappa_p=2", "SAC", "DPG", "DSCP kappa_p=1", "DSCP kappa_p=0"] {
+    for label in [
+        "DSCP kappa_p=2",
+        "DSCP-VR kappa_p=2",
+        "SAC",
+        "DPG",
+        "DSCP kappa_p=1",
+        "DSCP kappa_p=0",
+    ] {
         if let Some(((jm, js), (tm, ts))) = stat(label) {
             let _ = writeln!(s, "| {label} | {jm:.4} +- {js:.4} | {tm:.0} +- {ts:.0} |");
         }
     }
     if let Some(r) = reference {
-        let _ = writeln!(s, "| exact ascent (reference, {} steps of eta = 1) | {r:.4} | |", a.reference_steps);
+        let _ = writeln!(
+            s,
+            "| exact ascent (reference, {} steps of eta = 1) | {r:.4} | |",
+            a.reference_steps
+        );
     }
     let _ = writeln!(s, "\n## Claims\n");
     let j = |l: &str| stat(l).map_or(f64::NAN, |x| x.0 .0);
@@ -320,7 +442,13 @@ fn report(a: &ExperimentArgs, base: &ScenarioSpec, g: &BTreeMap<String, Vec<Rows
         );
         let runs = &g["DSCP kappa_p=2"];
         let err_first = mean_sd(&runs.iter().map(|r| r[1][3]).collect::<Vec<_>>()).0;
-        let err_peak = mean_sd(&runs.iter().map(|r| r.iter().map(|x| x[3]).fold(0.0, f64::max)).collect::<Vec<_>>()).0;
+        let err_peak = mean_sd(
+            &runs
+                .iter()
+                .map(|r| r.iter().map(|x| x[3]).fold(0.0, f64::max))
+                .collect::<Vec<_>>(),
+        )
+        .0;
         let err_last = mean_sd(&runs.iter().map(|r| r[r.len() - 1][3]).collect::<Vec<_>>()).0;
         let _ = writeln!(
             s,
@@ -338,13 +466,21 @@ fn report(a: &ExperimentArgs, base: &ScenarioSpec, g: &BTreeMap<String, Vec<Rows
         );
     }
     if ablation {
-        let (t0, t1, t2) = (t("DSCP kappa_p=0"), t("DSCP kappa_p=1"), t("DSCP kappa_p=2"));
+        let (t0, t1, t2) = (
+            t("DSCP kappa_p=0"),
+            t("DSCP kappa_p=1"),
+            t("DSCP kappa_p=2"),
+        );
         let _ = writeln!(
             s,
             "4. **kappa_p = 0, 1, 2 stabilise at about 5.6e3, 1.2e4, 2.0e4 iterations.** Measured (95% of the final improvement): {t0:.0}, {t1:.0}, {t2:.0}. **{}**\n",
             if t0 < t1 && t1 < t2 { "Reproduced in order (larger kappa_p, later)." } else { "Not reproduced: the order differs." }
         );
-        let (j0, j1, j2) = (j("DSCP kappa_p=0"), j("DSCP kappa_p=1"), j("DSCP kappa_p=2"));
+        let (j0, j1, j2) = (
+            j("DSCP kappa_p=0"),
+            j("DSCP kappa_p=1"),
+            j("DSCP kappa_p=2"),
+        );
         let _ = writeln!(
             s,
             "5. **Steady-state J improves with kappa_p, much from 0 to 1, little from 1 to 2.** Final J: {j0:.4}, {j1:.4}, {j2:.4} (gains {:.4} and {:.4}). **{}**\n",
