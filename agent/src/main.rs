@@ -207,7 +207,7 @@ async fn run(args: Args) -> Result<(), String> {
                                 encode(&agent.run, &agent.me, &status),
                             )
                             .await?;
-                        return agent.wait_for_stop(&mut inbox, step, &setup.hash).await;
+                        return agent.wait_for_stop(&mut inbox, step).await;
                     }
                     theta_before = agent.core.theta().to_vec();
                     agent
@@ -307,12 +307,9 @@ impl Agent {
         None
     }
 
-    async fn wait_for_stop(
-        &mut self,
-        inbox: &mut Inbox,
-        step: Duration,
-        hash: &str,
-    ) -> Result<(), String> {
+    /// After the last iteration: waits for the env-server's `stop` (it sends it once it has
+    /// every agent's final status, before it leaves).
+    async fn wait_for_stop(&mut self, inbox: &mut Inbox, step: Duration) -> Result<(), String> {
         let deadline = Instant::now() + step;
         loop {
             let Some(m) = inbox.next_before(deadline).await else {
@@ -334,8 +331,7 @@ impl Agent {
                     }
                 }
             } else if m.source == ENV_ALIVE && m.kind == SampleKind::Delete {
-                // The env-server may close right after `stop`; it had all our results.
-                let _ = hash;
+                return Err("the env-server left before confirming the end of the run".into());
             }
         }
         tracing::info!(
