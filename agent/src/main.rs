@@ -5,13 +5,11 @@
 
 use clap::Parser;
 use common::agent::{AgentCore, AgentInput, AgentOutput};
-use common::cli::{load_spec, Overrides};
 use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Status};
 use net::codec::{agent_name, decode, encode};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Publishers};
-use net::{Keys, NetArgs};
-use std::path::PathBuf;
+use net::{Keys, RunArgs};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -24,13 +22,8 @@ struct Args {
     /// This agent's id, 0..N-1.
     #[arg(long)]
     id: usize,
-    /// Scenario file; every process of a run must use the same (checked by hash).
-    #[arg(long, default_value = "scenarios/paper-path-planning.json")]
-    scenario: PathBuf,
     #[command(flatten)]
-    overrides: Overrides,
-    #[command(flatten)]
-    net: NetArgs,
+    common: RunArgs,
     /// Seconds to wait for the router and for the env-server's start signal.
     #[arg(long, default_value_t = 30.0)]
     join_timeout: f64,
@@ -63,11 +56,7 @@ struct Agent {
 }
 
 async fn run(args: Args) -> Result<(), String> {
-    let spec = load_spec(&args.scenario, &args.overrides)?;
-    let setup = Arc::new(
-        spec.build()
-            .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?,
-    );
+    let setup = Arc::new(args.common.setup()?);
     let n = setup.n();
     if args.id >= n {
         return Err(format!(
@@ -76,10 +65,11 @@ async fn run(args: Args) -> Result<(), String> {
             n - 1
         ));
     }
-    let keys = Keys::new(&args.net.prefix, &args.net.run)?;
-    let config = args
-        .net
-        .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let keys = args.common.keys()?;
+    let config =
+        args.common
+            .net
+            .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let step = Duration::from_secs_f64(args.step_timeout);
     let session = net::session::open(config, join).await?;
@@ -107,7 +97,7 @@ async fn run(args: Args) -> Result<(), String> {
     tracing::info!(
         "agent {}: joined run `{}` (scenario {} hash {}), waiting for the start",
         args.id,
-        args.net.run,
+        args.common.net.run,
         setup.spec.name,
         setup.hash
     );
@@ -115,7 +105,7 @@ async fn run(args: Args) -> Result<(), String> {
     let mut agent = Agent {
         session,
         publishers: Publishers::default(),
-        run: args.net.run.clone(),
+        run: args.common.net.run.clone(),
         me: agent_name(args.id),
         core: AgentCore::new(setup.clone(), args.id),
         keys,

@@ -11,14 +11,13 @@
 mod monitor;
 
 use clap::Parser;
-use common::cli::{load_spec, Overrides};
 use common::env_core::{EnvCore, EnvInput, EnvOutput};
 use common::scenario::Setup;
 use common::wire::{Action, Control, ControlKind, Monitor, Status};
 use net::codec::{agent_name, decode, encode};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Publishers};
-use net::{Keys, NetArgs};
+use net::{Keys, RunArgs};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -30,12 +29,8 @@ use zenoh::Session;
 #[derive(Parser)]
 #[command(name = "env-server", about = "The DSCP environment server (Zenoh)")]
 struct Args {
-    #[arg(long, default_value = "scenarios/paper-path-planning.json")]
-    scenario: PathBuf,
     #[command(flatten)]
-    overrides: Overrides,
-    #[command(flatten)]
-    net: NetArgs,
+    common: RunArgs,
     /// Results folder (default results/<run>).
     #[arg(long)]
     out: Option<PathBuf>,
@@ -75,23 +70,20 @@ struct Server {
 }
 
 async fn run(args: Args) -> Result<(), String> {
-    let spec = load_spec(&args.scenario, &args.overrides)?;
-    let setup = Arc::new(
-        spec.build()
-            .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?,
-    );
+    let setup = Arc::new(args.common.setup()?);
     let n = setup.n();
     let total = setup.spec.iterations;
-    let keys = Keys::new(&args.net.prefix, &args.net.run)?;
+    let keys = args.common.keys()?;
     let out_dir = args
         .out
         .clone()
-        .unwrap_or_else(|| PathBuf::from("results").join(&args.net.run));
+        .unwrap_or_else(|| PathBuf::from("results").join(&args.common.net.run));
     std::fs::create_dir_all(&out_dir)
         .map_err(|e| format!("cannot create {}: {e}", out_dir.display()))?;
-    let config = args
-        .net
-        .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
+    let config =
+        args.common
+            .net
+            .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let step = Duration::from_secs_f64(args.step_timeout);
     let session = net::session::open(config, Duration::from_secs(10)).await?;
@@ -118,7 +110,7 @@ async fn run(args: Args) -> Result<(), String> {
         session,
         publishers: Publishers::default(),
         keys,
-        run: args.net.run.clone(),
+        run: args.common.net.run.clone(),
         setup: setup.clone(),
         dropped: 0,
     };

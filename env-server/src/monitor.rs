@@ -33,16 +33,16 @@ impl<'a> Monitor<'a> {
     ) -> Result<Monitor<'a>, String> {
         let config = serde_json::json!({
             "scenario": setup.spec,
-            "scenario_file": args.scenario,
+            "scenario_file": args.common.scenario,
             "scenario_hash": setup.hash,
             "runner": {
                 "kind": "distributed",
-                "run": args.net.run,
-                "prefix": args.net.prefix,
+                "run": args.common.net.run,
+                "prefix": args.common.net.prefix,
                 "monitor_every": every,
-                "listen": args.net.listen,
-                "connect": args.net.connect,
-                "zenoh_config": args.net.config,
+                "listen": args.common.net.listen,
+                "connect": args.common.net.connect,
+                "zenoh_config": args.common.net.config,
             },
             "derived": { "n_agents": setup.n(), "d": setup.dim(), "reward_radius": setup.reward_radius() },
             "schema_version": wire::SCHEMA_VERSION,

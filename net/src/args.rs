@@ -1,6 +1,8 @@
 //! Network flags shared by every process, in the style of zenoh's examples.
 
 use clap::{Args, ValueEnum};
+use common::cli::{load_spec, Overrides};
+use common::scenario::Setup;
 use std::path::PathBuf;
 use zenoh::Config;
 
@@ -98,4 +100,30 @@ impl NetArgs {
 fn set(c: &mut Config, key: &str, value: &str) -> Result<(), String> {
     c.insert_json5(key, value)
         .map_err(|e| format!("zenoh config `{key}` = {value}: {e}"))
+}
+
+/// What every process of one run shares: the scenario with its overrides, and the network
+/// flags. The scenario hash makes sure all processes were given the same.
+#[derive(Args, Clone, Debug)]
+pub struct RunArgs {
+    /// Scenario file; every process of a run must use the same (checked by hash).
+    #[arg(long, default_value = "scenarios/paper-path-planning.json")]
+    pub scenario: PathBuf,
+    #[command(flatten)]
+    pub overrides: Overrides,
+    #[command(flatten)]
+    pub net: NetArgs,
+}
+
+impl RunArgs {
+    /// The validated scenario; errors name the file and the field.
+    pub fn setup(&self) -> Result<Setup, String> {
+        let spec = load_spec(&self.scenario, &self.overrides)?;
+        spec.build()
+            .map_err(|e| format!("scenario {}: {e}", self.scenario.display()))
+    }
+
+    pub fn keys(&self) -> Result<crate::Keys, String> {
+        crate::Keys::new(&self.net.prefix, &self.net.run)
+    }
 }

@@ -7,7 +7,7 @@ pub mod codec;
 pub mod keys;
 pub mod session;
 
-pub use args::NetArgs;
+pub use args::{NetArgs, RunArgs};
 pub use keys::Keys;
 
 /// A random-enough nonce for one process (pid and clock; it only has to tell two processes

@@ -10,11 +10,9 @@
 //! `--role env` (holds the router by default) prints one JSON line of results.
 
 use clap::{Parser, ValueEnum};
-use common::cli::{load_spec, Overrides};
 use common::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
 use net::session::{Inbox, Publishers};
-use net::{Keys, NetArgs};
-use std::path::PathBuf;
+use net::RunArgs;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -35,12 +33,8 @@ struct Args {
     role: Role,
     #[arg(long, default_value_t = 0)]
     id: usize,
-    #[arg(long, default_value = "scenarios/paper-path-planning.json")]
-    scenario: PathBuf,
     #[command(flatten)]
-    overrides: Overrides,
-    #[command(flatten)]
-    net: NetArgs,
+    common: RunArgs,
     /// Lockstep steps to time.
     #[arg(long, default_value_t = 2000)]
     steps: usize,
@@ -135,24 +129,25 @@ async fn wait_acks(inbox: &mut Inbox, count: usize, timeout: Duration) -> Result
 }
 
 async fn run(args: Args) -> Result<(), String> {
-    let spec = load_spec(&args.scenario, &args.overrides)?;
-    let setup = spec.build().map_err(|e| e.to_string())?;
+    let setup = args.common.setup()?;
     let n = setup.n();
-    let keys = Keys::new(&args.net.prefix, &args.net.run)?;
+    let keys = args.common.keys()?;
     let base = keys.base().to_string();
     let p = payloads(
-        &args.net.run,
+        &args.common.net.run,
         n,
         setup.dim(),
         setup.graph.neighbours(0).len(),
     );
     let config = match args.role {
         Role::Env => {
-            args.net
+            args.common
+                .net
                 .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?
         }
         Role::Agent => {
-            args.net
+            args.common
+                .net
                 .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?
         }
     };
