@@ -6,15 +6,14 @@
 use clap::Parser;
 use common::agent::{AgentCore, AgentInput, AgentOutput};
 use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Status};
-use net::codec::{agent_name, decode, encode};
+use net::codec::{agent_name, decode};
 use net::keys::Member;
-use net::session::{Inbox, Incoming, Publishers};
+use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::sample::SampleKind;
-use zenoh::Session;
 
 #[derive(Parser)]
 #[command(name = "agent", about = "One DSCP agent process (Zenoh)")]
@@ -46,8 +45,7 @@ async fn main() -> ExitCode {
 }
 
 struct Agent {
-    session: Session,
-    publishers: Publishers,
+    out: Outbox,
     keys: Keys,
     run: String,
     me: String,
@@ -103,8 +101,7 @@ async fn run(args: Args) -> Result<(), String> {
     );
 
     let mut agent = Agent {
-        session,
-        publishers: Publishers::default(),
+        out: Outbox::new(session, &args.common.net.run, &agent_name(args.id)),
         run: args.common.net.run.clone(),
         me: agent_name(args.id),
         core: AgentCore::new(setup.clone(), args.id),
@@ -148,22 +145,10 @@ async fn run(args: Args) -> Result<(), String> {
         // Publish what the core produced.
         for o in std::mem::take(&mut out) {
             match o {
-                AgentOutput::Act(a) => {
-                    agent
-                        .publishers
-                        .put(
-                            &agent.session,
-                            &agent.keys.act(args.id),
-                            encode(&agent.run, &agent.me, &a),
-                        )
-                        .await?
-                }
+                AgentOutput::Act(a) => agent.out.send(&agent.keys.act(args.id), &a).await?,
                 AgentOutput::Send(m) => {
                     let key = agent.keys.edge(m.from, m.to, m.body.kind());
-                    agent
-                        .publishers
-                        .put(&agent.session, &key, encode(&agent.run, &agent.me, &m))
-                        .await?
+                    agent.out.send(&key, &m).await?
                 }
                 AgentOutput::Done(t) => {
                     if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == last) {
@@ -174,12 +159,8 @@ async fn run(args: Args) -> Result<(), String> {
                             estimates: agent.core.estimates().as_slice().to_vec(),
                         };
                         agent
-                            .publishers
-                            .put(
-                                &agent.session,
-                                &agent.keys.monitor(args.id),
-                                encode(&agent.run, &agent.me, &report),
-                            )
+                            .out
+                            .send(&agent.keys.monitor(args.id), &report)
                             .await?;
                     }
                     if t == last {
@@ -189,14 +170,7 @@ async fn run(args: Args) -> Result<(), String> {
                             dropped: agent.dropped,
                             peak_rss_mib: common::metrics::peak_rss_mib(),
                         };
-                        agent
-                            .publishers
-                            .put(
-                                &agent.session,
-                                &agent.keys.status(args.id),
-                                encode(&agent.run, &agent.me, &status),
-                            )
-                            .await?;
+                        agent.out.send(&agent.keys.status(args.id), &status).await?;
                         return agent.wait_for_stop(&mut inbox, step).await;
                     }
                     theta_before = agent.core.theta().to_vec();
@@ -330,7 +304,7 @@ impl Agent {
             self.core.completed(),
             self.dropped
         );
-        let _ = self.session.close().await;
+        let _ = self.out.session.close().await;
         Ok(())
     }
 }

@@ -14,9 +14,9 @@ use clap::Parser;
 use common::env_core::{EnvCore, EnvInput, EnvOutput};
 use common::scenario::Setup;
 use common::wire::{Action, Control, ControlKind, Monitor, Status};
-use net::codec::{agent_name, decode, encode};
+use net::codec::{agent_name, decode};
 use net::keys::Member;
-use net::session::{Inbox, Incoming, Publishers};
+use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
@@ -24,7 +24,6 @@ use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::sample::SampleKind;
-use zenoh::Session;
 
 #[derive(Parser)]
 #[command(name = "env-server", about = "The DSCP environment server (Zenoh)")]
@@ -61,8 +60,7 @@ async fn main() -> ExitCode {
 }
 
 struct Server {
-    session: Session,
-    publishers: Publishers,
+    out: Outbox,
     keys: Keys,
     run: String,
     setup: Arc<Setup>,
@@ -107,8 +105,7 @@ async fn run(args: Args) -> Result<(), String> {
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
     let mut server = Server {
-        session,
-        publishers: Publishers::default(),
+        out: Outbox::new(session, &args.common.net.run, "env"),
         keys,
         run: args.common.net.run.clone(),
         setup: setup.clone(),
@@ -198,14 +195,7 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 EnvOutput::Observe { to, obs } => {
-                    server
-                        .publishers
-                        .put(
-                            &server.session,
-                            &server.keys.obs(to),
-                            encode(&server.run, "env", &obs),
-                        )
-                        .await?
+                    server.out.send(&server.keys.obs(to), &obs).await?
                 }
                 EnvOutput::Done(t) => {
                     if t >= next_progress || t == total {
@@ -309,7 +299,7 @@ async fn run(args: Args) -> Result<(), String> {
     };
     server.control(&stop).await?;
     println!("{summary}");
-    let _ = server.session.close().await;
+    let _ = server.out.session.close().await;
     Ok(())
 }
 
@@ -320,9 +310,7 @@ impl Server {
             ControlKind::Stop => "stop",
             ControlKind::Abort => "abort",
         });
-        self.publishers
-            .put(&self.session, &key, encode(&self.run, "env", c))
-            .await
+        self.out.send(&key, c).await
     }
 
     /// Tells every agent why the run ends, then fails with the same reason.
@@ -336,7 +324,7 @@ impl Server {
             reason: Some(reason.clone()),
         };
         let _ = self.control(&c).await;
-        let _ = self.session.close().await;
+        let _ = self.out.session.close().await;
         Err(reason)
     }
 

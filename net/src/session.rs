@@ -144,3 +144,28 @@ impl Publishers {
             .map_err(|e| format!("cannot publish on {key}: {e}"))
     }
 }
+
+/// What one sender publishes in one run: each message in its JSON envelope (schema version,
+/// run, sender) through a declared publisher.
+pub struct Outbox {
+    pub session: Session,
+    publishers: Publishers,
+    run: String,
+    from: String,
+}
+
+impl Outbox {
+    pub fn new(session: Session, run: &str, from: &str) -> Outbox {
+        Outbox {
+            session,
+            publishers: Publishers::default(),
+            run: run.to_string(),
+            from: from.to_string(),
+        }
+    }
+
+    pub async fn send<T: serde::Serialize>(&mut self, key: &str, msg: &T) -> Result<(), String> {
+        let payload = crate::codec::encode(&self.run, &self.from, msg);
+        self.publishers.put(&self.session, key, payload).await
+    }
+}
