@@ -24,7 +24,9 @@ use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
 use crate::params::Params;
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
-use crate::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
+use crate::wire::{
+    Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Peer, Relay, Report,
+};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -35,6 +37,11 @@ pub enum AgentInput {
     Start(u64),
     Observation(Observation),
     Neighbour(NeighbourMsg),
+    /// `to` asks again for what this agent sent it of iteration `since` and later (loss
+    /// recovery, or `to` restarted). The core answers with the messages it still holds: those
+    /// of the iteration in progress and the change of the last completed one, which is all a
+    /// neighbour or the env can still be waiting for (they are never two iterations behind).
+    Resend { to: Peer, since: u64 },
 }
 
 /// Why an input was not used.
@@ -86,6 +93,10 @@ pub struct AgentCheckpoint {
     /// b_i of the Q-hat baseline (0 without one).
     #[serde(default)]
     pub q_baseline: f64,
+    /// theta_{i,completed+1} - theta_{i,completed}: the last change sent to the neighbours,
+    /// kept so that a restarted agent can send it again (a neighbour may not have it yet).
+    #[serde(default)]
+    pub last_delta: Option<Vec<f64>>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -127,6 +138,10 @@ struct Work {
     deltas: Vec<Option<Arc<[f64]>>>,
     delta_count: usize,
     own_delta: Arc<[f64]>,
+    /// What this agent sent in this iteration, to answer `Resend`.
+    sent_mix: Option<Mix>,
+    sent_relays: Vec<Relay>,
+    sent_actions: Vec<Action>,
 }
 
 impl Work {
@@ -150,6 +165,9 @@ impl Work {
             deltas: vec![None; degree],
             delta_count: 0,
             own_delta: Arc::from(Vec::new()),
+            sent_mix: None,
+            sent_relays: Vec::new(),
+            sent_actions: Vec::new(),
         }
     }
 
@@ -171,6 +189,9 @@ impl Work {
         self.relay_count.fill(0);
         self.deltas.iter_mut().for_each(|d| *d = None);
         self.delta_count = 0;
+        self.sent_mix = None;
+        self.sent_relays.clear();
+        self.sent_actions.clear();
     }
 }
 
@@ -189,6 +210,8 @@ pub struct AgentCore {
     /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
     q_baseline: f64,
     completed: u64,
+    /// The change sent in iteration `completed` (for `Resend`).
+    last_delta: Option<Arc<[f64]>>,
     /// theta-hat^i of the current (or last) iteration.
     estimates: Params,
     work: Option<Work>,
@@ -212,6 +235,7 @@ impl AgentCore {
                 breve: Params::zeros(n, d),
                 p: 1.0,
                 q_baseline: 0.0,
+                last_delta: None,
             },
         )
     }
@@ -234,6 +258,7 @@ impl AgentCore {
             p: c.p,
             q_baseline: c.q_baseline,
             completed: c.completed,
+            last_delta: c.last_delta.map(Arc::from),
             work: None,
             spare: None,
             future: Vec::new(),
@@ -251,6 +276,7 @@ impl AgentCore {
             breve: self.breve.clone(),
             p: self.p,
             q_baseline: self.q_baseline,
+            last_delta: self.last_delta.as_ref().map(|d| d.to_vec()),
         }
     }
 
@@ -325,11 +351,15 @@ impl AgentCore {
     ) -> Result<(), DriverError> {
         match input {
             AgentInput::Start(t) => self.start(t, out),
+            AgentInput::Resend { to, since } => {
+                self.resend(to, since, out);
+                Ok(())
+            }
             other => {
                 let t = match &other {
                     AgentInput::Observation(o) => o.iteration,
                     AgentInput::Neighbour(m) => m.iteration,
-                    AgentInput::Start(_) => unreachable!(),
+                    AgentInput::Start(_) | AgentInput::Resend { .. } => unreachable!(),
                 };
                 let current = self.work.as_ref().map(|w| w.t);
                 if t <= self.completed {
@@ -385,24 +415,27 @@ impl AgentCore {
         });
         work.reset(t, rng::stream(self.setup.spec.seed, Who::Agent(self.id), t));
         self.work = Some(work);
-        let breve: Arc<[f64]> = Arc::from(self.breve.as_slice());
+        let mix = Mix {
+            p: self.p,
+            breve: Arc::from(self.breve.as_slice()),
+        };
         for &l in &self.neighbours {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Mix(Mix {
-                    p: self.p,
-                    breve: breve.clone(),
-                }),
+                body: NeighbourBody::Mix(mix.clone()),
             }));
+        }
+        if let Some(w) = self.work.as_mut() {
+            w.sent_mix = Some(mix);
         }
         let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
             .partition(|i| match i {
                 AgentInput::Observation(o) => o.iteration == t,
                 AgentInput::Neighbour(m) => m.iteration == t,
-                AgentInput::Start(_) => false,
+                AgentInput::Start(_) | AgentInput::Resend { .. } => false,
             });
         self.future = later;
         for input in now {
@@ -423,7 +456,7 @@ impl AgentCore {
         let id = self.id;
         let w = self.work.as_mut().expect("accept runs inside an iteration");
         match input {
-            AgentInput::Start(_) => unreachable!(),
+            AgentInput::Start(_) | AgentInput::Resend { .. } => unreachable!(),
             AgentInput::Observation(o) => {
                 let slot = o.step as usize;
                 if o.step < w.next_step || w.obs.get(slot).is_some_and(|x| x.is_some()) {
@@ -656,11 +689,13 @@ impl AgentCore {
         if o.step == h.t1 {
             w.snapshot = Some((s, a));
         }
-        out.push(AgentOutput::Act(Action {
+        let action = Action {
             iteration: w.t,
             step: o.step,
             action: a,
-        }));
+        };
+        w.sent_actions.push(action.clone());
+        out.push(AgentOutput::Act(action));
         true
     }
 
@@ -679,17 +714,16 @@ impl AgentCore {
                 }
             })
             .collect();
+        let relay = Relay { round, reports };
         for &l in &self.neighbours {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: w.t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Relay(Relay {
-                    round,
-                    reports: reports.clone(),
-                }),
+                body: NeighbourBody::Relay(relay.clone()),
             }));
         }
+        w.sent_relays.push(relay);
         w.stage = Stage::Relay(round);
     }
 
@@ -821,9 +855,77 @@ impl AgentCore {
             }
         }
         self.completed = w.t;
+        self.last_delta = Some(w.own_delta.clone());
         out.push(AgentOutput::Done(w.t));
         self.spare = Some(w);
         true
+    }
+}
+
+impl AgentCore {
+    /// Answers `Resend { to, since }`: what this agent still holds of iteration `since` and
+    /// later for `to` goes out again.
+    fn resend(&mut self, to: Peer, since: u64, out: &mut Vec<AgentOutput>) {
+        let send = |out: &mut Vec<AgentOutput>, iteration, l, body| {
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration,
+                from: self.id,
+                to: l,
+                body,
+            }))
+        };
+        match to {
+            Peer::Agent(l) if self.neighbours.binary_search(&l).is_err() => drop_input(
+                out,
+                DropKind::Invalid,
+                format!("resend request from agent {l}, which is not a neighbour of {}", self.id),
+            ),
+            Peer::Agent(l) => {
+                // The last completed iteration: a neighbour that restarted from an older
+                // checkpoint may need all of it; after our own restart only the change is
+                // kept (the neighbours had the rest before we could complete).
+                let last = self.spare.as_ref().filter(|w| w.t == self.completed);
+                if since <= self.completed {
+                    match last {
+                        Some(w) => w.resend_to_neighbour(self.id, l, true, out),
+                        None => {
+                            if let Some(d) = &self.last_delta {
+                                let body = NeighbourBody::Delta(Delta { delta: d.clone() });
+                                send(out, self.completed, l, body);
+                            }
+                        }
+                    }
+                }
+                if let Some(w) = self.work.as_ref().filter(|w| w.t >= since) {
+                    w.resend_to_neighbour(self.id, l, w.stage == Stage::Deltas, out);
+                }
+            }
+            Peer::Env => {
+                let last = self.spare.as_ref().filter(|w| w.t == self.completed && since <= w.t);
+                let current = self.work.as_ref().filter(|w| w.t >= since);
+                for w in last.into_iter().chain(current) {
+                    out.extend(w.sent_actions.iter().cloned().map(AgentOutput::Act));
+                }
+            }
+        }
+    }
+}
+
+impl Work {
+    /// What this iteration sent to neighbour `l` (the change only if it was sent).
+    fn resend_to_neighbour(&self, from: usize, l: usize, delta: bool, out: &mut Vec<AgentOutput>) {
+        let mut send = |body| {
+            out.push(AgentOutput::Send(NeighbourMsg { iteration: self.t, from, to: l, body }))
+        };
+        if let Some(m) = &self.sent_mix {
+            send(NeighbourBody::Mix(m.clone()));
+        }
+        for r in &self.sent_relays {
+            send(NeighbourBody::Relay(r.clone()));
+        }
+        if delta {
+            send(NeighbourBody::Delta(Delta { delta: self.own_delta.clone() }));
+        }
     }
 }
 

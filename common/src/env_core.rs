@@ -13,12 +13,28 @@ use crate::estimator::{env_step, initial_states, Horizons};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
 use crate::wire::{Action, Observation};
+use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvInput {
     Start(u64),
     Action { from: usize, action: Action },
+    /// Agent `to` asks again for its observations of iteration `since` and later (loss
+    /// recovery, or it restarted). The core holds those of the episode in progress and of the
+    /// last completed one.
+    Resend { to: usize, since: u64 },
+}
+
+/// The durable state at an episode boundary: the last completed iteration and the actions of
+/// its episode, from which `EnvCore::restore` replays that episode exactly (so that the
+/// restarted env can answer `Resend` for it).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvCheckpoint {
+    pub completed: u64,
+    /// actions[tau][i] = a_{i,tau} of the episode of iteration `completed`.
+    pub actions: Vec<Vec<usize>>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -51,6 +67,10 @@ struct Episode {
     actions: Vec<Option<usize>>,
     pending: usize,
     rng: Stream,
+    /// Every step's actions so far, for the checkpoint.
+    taken: Vec<Vec<usize>>,
+    /// sent[i]: the observations sent to agent i in this episode (for `Resend`).
+    sent: Vec<Vec<Observation>>,
 }
 
 pub struct EnvCore {
@@ -62,6 +82,9 @@ pub struct EnvCore {
     next: Vec<usize>,
     actions: Vec<usize>,
     local: Vec<LocalPair>,
+    /// The episode of iteration `completed`: its actions and what each agent was sent.
+    last_taken: Vec<Vec<usize>>,
+    last_sent: Vec<Vec<Observation>>,
 }
 
 impl EnvCore {
@@ -75,6 +98,55 @@ impl EnvCore {
             next: vec![],
             actions: vec![],
             local: vec![],
+            last_taken: vec![],
+            last_sent: vec![],
+        }
+    }
+
+    /// Resumes from a checkpoint, replaying the last completed episode from its recorded
+    /// actions (the keyed stream makes the replay exact).
+    pub fn restore(setup: Arc<Setup>, c: &EnvCheckpoint) -> Result<EnvCore, String> {
+        if c.completed == 0 {
+            return Ok(EnvCore::new(setup));
+        }
+        let n = setup.n();
+        let mut env = EnvCore::resume(setup, c.completed - 1);
+        let mut out = Vec::new();
+        env.start(c.completed, &mut out)?;
+        let steps = env.horizons().map_or(0, |h| h.steps()) as usize;
+        if c.actions.len() != steps {
+            return Err(format!(
+                "the checkpoint holds {} steps of iteration {}, whose episode has {steps}",
+                c.actions.len(),
+                c.completed
+            ));
+        }
+        for (step, actions) in c.actions.iter().enumerate() {
+            if actions.len() != n {
+                return Err(format!("the checkpoint's step {step} has {} actions, expected {n}", actions.len()));
+            }
+            for (from, &action) in actions.iter().enumerate() {
+                let a = Action { iteration: c.completed, step: step as u64, action };
+                env.act(from, a, &mut out);
+            }
+        }
+        if let Some(EnvOutput::Dropped { reason, .. }) =
+            out.iter().find(|o| matches!(o, EnvOutput::Dropped { .. }))
+        {
+            return Err(format!("the checkpoint's actions do not replay: {reason}"));
+        }
+        if env.completed != c.completed {
+            return Err(format!("the checkpoint's actions do not complete iteration {}", c.completed));
+        }
+        Ok(env)
+    }
+
+    /// The durable state (meaningful between episodes; an episode in progress is replayed
+    /// after a restart from the one before).
+    pub fn checkpoint(&self) -> EnvCheckpoint {
+        EnvCheckpoint {
+            completed: self.completed,
+            actions: self.last_taken.clone(),
         }
     }
 
@@ -98,6 +170,11 @@ impl EnvCore {
 
     pub fn completed(&self) -> u64 {
         self.completed
+    }
+
+    /// True between episodes.
+    pub fn is_idle(&self) -> bool {
+        self.episode.is_none()
     }
 
     /// The horizons of the episode in progress.
@@ -132,6 +209,29 @@ impl EnvCore {
                 self.act(from, action, out);
                 Ok(())
             }
+            EnvInput::Resend { to, since } => {
+                self.resend(to, since, out);
+                Ok(())
+            }
+        }
+    }
+
+    fn resend(&self, to: usize, since: u64, out: &mut Vec<EnvOutput>) {
+        if to >= self.setup.n() {
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Invalid,
+                reason: format!("resend request from unknown agent {to}"),
+            });
+        }
+        let mut send = |sent: &[Vec<Observation>]| {
+            let obs = sent.get(to).into_iter().flatten();
+            out.extend(obs.map(|o| EnvOutput::Observe { to, obs: o.clone() }));
+        };
+        if since <= self.completed {
+            send(&self.last_sent);
+        }
+        if let Some(ep) = self.episode.as_ref().filter(|ep| ep.t >= since) {
+            send(&ep.sent);
         }
     }
 
@@ -147,11 +247,14 @@ impl EnvCore {
         let horizons = Horizons::draw(&mut rng, self.setup.gamma());
         let states = initial_states(env, &mut rng);
         let n = states.len();
+        // The buffers of the episode before last are reused.
+        let mut sent = std::mem::take(&mut self.last_sent);
+        sent.resize_with(n, Vec::new);
         for (i, &s) in states.iter().enumerate() {
-            out.push(EnvOutput::Observe {
-                to: i,
-                obs: obs(t, 0, s, None, horizons),
-            });
+            let o = obs(t, 0, s, None, horizons);
+            sent[i].clear();
+            sent[i].push(o.clone());
+            out.push(EnvOutput::Observe { to: i, obs: o });
         }
         if let Some(trace) = &mut self.trace {
             trace.clear();
@@ -164,6 +267,8 @@ impl EnvCore {
             actions: vec![None; n],
             pending: n,
             rng,
+            taken: Vec::new(),
+            sent,
         });
         Ok(())
     }
@@ -252,14 +357,18 @@ impl EnvCore {
         for (i, &s) in ep.states.iter().enumerate() {
             let mut o = obs(ep.t, ep.step, s, Some(self.rewards[i]), ep.horizons);
             o.done = done;
+            ep.sent[i].push(o.clone());
             out.push(EnvOutput::Observe { to: i, obs: o });
         }
+        ep.taken.push(self.actions.clone());
         ep.actions.iter_mut().for_each(|a| *a = None);
         ep.pending = ep.actions.len();
         if done {
             self.completed = ep.t;
             out.push(EnvOutput::Done(ep.t));
-            self.episode = None;
+            let ep = self.episode.take().expect("in an episode");
+            self.last_taken = ep.taken;
+            self.last_sent = ep.sent;
         }
     }
 }

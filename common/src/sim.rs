@@ -1,12 +1,18 @@
 //! The in-process runner's engine: N agent cores and the environment core connected by a
 //! simulated network (a FIFO queue), carrying the same wire types as the real network.
 //! Deterministic and IO-free; the `dscp run` command adds the clock, files and plots.
+//!
+//! Faults can be injected, seeded: lost, duplicated and delayed messages (`set_faults`) and
+//! process crashes (`set_crashes`: the process restarts from its last durable checkpoint and
+//! asks its peers to resend). Recovery is the deployment's: when the network falls silent
+//! before the iteration is complete (the simulated timeout), every process still waiting
+//! publishes `Resend` requests and the cores answer them.
 
 use crate::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
-use crate::env_core::{EnvCore, EnvInput, EnvOutput};
+use crate::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use crate::params::Params;
 use crate::scenario::Setup;
-use crate::wire::{Action, NeighbourMsg, Observation};
+use crate::wire::{Action, NeighbourMsg, Observation, Peer};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -32,10 +38,40 @@ pub struct SimStats {
     pub bytes: u64,
     /// Inputs the cores dropped, with the first few reasons.
     pub dropped: u64,
-    /// Copies injected by `set_duplicates`.
+    /// Copies injected by `set_faults`.
     pub duplicated: u64,
+    /// Messages lost by `set_faults` (every one must be recovered).
+    pub lost: u64,
+    /// Deliveries postponed by `set_faults`.
+    pub delayed: u64,
+    /// Times the network fell silent before an iteration was complete (each one is a round
+    /// of `Resend` requests).
+    pub recovery_rounds: u64,
+    /// Crashes injected by `set_crashes` (each followed by a restart from the checkpoint).
+    pub restarts: u64,
     pub drop_reasons: Vec<String>,
 }
+
+/// Seeded message faults: each network message is lost, duplicated or delayed (put back
+/// behind everything queued) with these probabilities.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Faults {
+    pub drop: f64,
+    pub duplicate: f64,
+    pub delay: f64,
+    pub seed: u64,
+}
+
+/// A crash: after `after_messages` deliveries in total, `who` dies (its in-flight input is
+/// lost) and restarts from its last checkpoint.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Crash {
+    pub after_messages: u64,
+    pub who: Peer,
+}
+
+/// Rounds of resend requests one iteration may take before the run fails.
+const MAX_RECOVERY_ROUNDS: u64 = 10_000;
 
 pub struct InProcess {
     setup: Arc<Setup>,
@@ -45,8 +81,11 @@ pub struct InProcess {
     transport: Transport,
     /// Deliver in a seeded random order instead of FIFO.
     reorder: Option<crate::rng::Stream>,
-    /// Deliver each message a second time with this probability (seeded fault injection).
-    duplicates: Option<(f64, crate::rng::Stream)>,
+    faults: Option<(Faults, crate::rng::Stream)>,
+    /// Pending crashes, soonest last; with any, the checkpoints are kept at each boundary.
+    crashes: Vec<Crash>,
+    durable_agents: Vec<AgentCheckpoint>,
+    durable_env: EnvCheckpoint,
     stats: SimStats,
     agent_out: Vec<AgentOutput>,
     env_out: Vec<EnvOutput>,
@@ -82,7 +121,10 @@ impl InProcess {
             queue: VecDeque::new(),
             transport: Transport::Direct,
             reorder: None,
-            duplicates: None,
+            faults: None,
+            crashes: Vec::new(),
+            durable_agents: Vec::new(),
+            durable_env: EnvCheckpoint::default(),
             stats: SimStats::default(),
             agent_out: Vec::new(),
             env_out: Vec::new(),
@@ -99,13 +141,19 @@ impl InProcess {
         self.reorder = seed.map(|s| crate::rng::stream(s, crate::rng::Who::Graph, u64::MAX));
     }
 
-    /// Fault injection: every message is delivered again with probability `p` (seeded).
-    /// Duplicates must never change the result.
-    pub fn set_duplicates(&mut self, p: f64, seed: u64) {
-        self.duplicates = Some((
-            p,
-            crate::rng::stream(seed, crate::rng::Who::Graph, u64::MAX - 1),
-        ));
+    /// Seeded message faults. Duplicates and delays must never change the result; losses
+    /// must be recovered by resend requests (or the iteration fails with an error).
+    pub fn set_faults(&mut self, faults: Faults) {
+        let rng = crate::rng::stream(faults.seed, crate::rng::Who::Graph, u64::MAX - 1);
+        self.faults = Some((faults, rng));
+    }
+
+    /// Crashes to inject (each restarts from the crashed process's last checkpoint).
+    pub fn set_crashes(&mut self, mut crashes: Vec<Crash>) {
+        crashes.sort_by(|a, b| b.after_messages.cmp(&a.after_messages));
+        self.crashes = crashes;
+        self.durable_agents = self.checkpoints();
+        self.durable_env = self.env.checkpoint();
     }
 
     pub fn setup(&self) -> &Arc<Setup> {
@@ -162,83 +210,180 @@ impl InProcess {
                 .push_back(Envelope::ToAgent(i, AgentInput::Start(t)));
         }
         self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t)));
-        while let Some(env) = self.next_message() {
-            self.stats.messages += 1;
-            let env = self.maybe_duplicate(env);
-            match env {
-                Envelope::ToAgent(i, input) => {
-                    let input = self.carry_to_agent(input);
-                    let mut out = std::mem::take(&mut self.agent_out);
-                    self.agents[i]
-                        .handle(input, &mut out)
-                        .map_err(|e| e.to_string())?;
-                    for o in out.drain(..) {
-                        match o {
-                            AgentOutput::Act(action) => self
-                                .queue
-                                .push_back(Envelope::ToEnv(EnvInput::Action { from: i, action })),
-                            AgentOutput::Send(m) => self
-                                .queue
-                                .push_back(Envelope::ToAgent(m.to, AgentInput::Neighbour(m))),
-                            AgentOutput::Done(_) => {}
-                            AgentOutput::Dropped { kind, reason } => {
-                                self.note_drop(format!("agent {i}: {kind:?}: {reason}"))
-                            }
-                        }
+        let mut rounds = 0;
+        loop {
+            while let Some(env) = self.next_message() {
+                self.stats.messages += 1;
+                if self.crashes.last().is_some_and(|c| c.after_messages < self.stats.messages) {
+                    let crash = self.crashes.pop().expect("checked");
+                    self.crash(crash.who, t)?;
+                    let to_crashed = match (&env, crash.who) {
+                        (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i == j,
+                        (Envelope::ToEnv(_), Peer::Env) => true,
+                        _ => false,
+                    };
+                    if to_crashed {
+                        continue; // the message in flight to the crashed process dies with it
                     }
-                    self.agent_out = out;
                 }
-                Envelope::ToEnv(input) => {
-                    let input = self.carry_to_env(input);
-                    let mut out = std::mem::take(&mut self.env_out);
-                    self.env.handle(input, &mut out)?;
-                    for o in out.drain(..) {
-                        match o {
-                            EnvOutput::Observe { to, obs } => self
-                                .queue
-                                .push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
-                            EnvOutput::Done(_) => {}
-                            EnvOutput::Dropped { kind, reason } => {
-                                self.note_drop(format!("env: {kind:?}: {reason}"))
-                            }
-                        }
-                    }
-                    self.env_out = out;
-                }
+                let Some(env) = self.inject_faults(env) else { continue };
+                self.deliver(env)?;
             }
+            if self.env.completed() == t && self.agents.iter().all(|a| a.completed() == t) {
+                return Ok(t);
+            }
+            rounds += 1;
+            self.stats.recovery_rounds += 1;
+            if rounds > MAX_RECOVERY_ROUNDS {
+                return Err(match self.agents.iter().find(|a| a.completed() != t) {
+                    Some(a) => format!("iteration {t}: agent {} stalled after {MAX_RECOVERY_ROUNDS} rounds of resend requests: {}", a.id(), a.waiting_for()),
+                    None => format!("iteration {t}: the environment stalled: {}", self.env.waiting_for()),
+                });
+            }
+            self.request_resends();
         }
-        if self.env.completed() != t {
-            return Err(format!(
-                "iteration {t}: the environment's episode did not finish"
-            ));
-        }
-        if let Some(a) = self.agents.iter().find(|a| a.completed() != t) {
-            return Err(format!(
-                "iteration {t}: agent {} stalled (last completed {})",
-                a.id(),
-                a.completed()
-            ));
-        }
-        Ok(t)
     }
 
-    /// With duplicate injection on, queues a copy of `env` (to be delivered later).
-    fn maybe_duplicate(&mut self, env: Envelope) -> Envelope {
-        if let Some((p, rng)) = &mut self.duplicates {
-            use rand::Rng;
-            // Only network messages are copied; Start is the driver's, not the network's.
-            let copy = match &env {
-                Envelope::ToAgent(_, AgentInput::Start(_))
-                | Envelope::ToEnv(EnvInput::Start(_)) => None,
-                Envelope::ToAgent(i, input) => Some(Envelope::ToAgent(*i, input.clone())),
-                Envelope::ToEnv(input) => Some(Envelope::ToEnv(input.clone())),
-            };
-            if let Some(copy) = copy.filter(|_| rng.random::<f64>() < *p) {
-                self.queue.push_back(copy);
-                self.stats.duplicated += 1;
+    /// The simulated timeout: every process still waiting asks its peers to resend.
+    fn request_resends(&mut self) {
+        let t_env = self.env.completed() + 1;
+        let env_waiting = !self.env.is_idle();
+        for i in 0..self.agents.len() {
+            if env_waiting {
+                let ask = AgentInput::Resend { to: Peer::Env, since: t_env };
+                self.queue.push_back(Envelope::ToAgent(i, ask));
+            }
+            let a = &self.agents[i];
+            if a.is_idle() {
+                continue;
+            }
+            let since = a.completed() + 1;
+            for &l in self.setup.graph.neighbours(i) {
+                let ask = AgentInput::Resend { to: Peer::Agent(i), since };
+                self.queue.push_back(Envelope::ToAgent(l, ask));
+            }
+            self.queue.push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+        }
+    }
+
+    /// `who` dies and restarts from its last checkpoint, then asks its peers to resend.
+    fn crash(&mut self, who: Peer, t: u64) -> Result<(), String> {
+        self.stats.restarts += 1;
+        self.queue.retain(|e| match (e, who) {
+            (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i != j,
+            (Envelope::ToEnv(_), Peer::Env) => false,
+            _ => true,
+        });
+        match who {
+            Peer::Agent(i) => {
+                let c = self.durable_agents[i].clone();
+                self.agents[i] = AgentCore::restore(self.setup.clone(), c);
+                let since = self.agents[i].completed() + 1;
+                if since <= t {
+                    self.queue.push_back(Envelope::ToAgent(i, AgentInput::Start(since)));
+                }
+                for &l in self.setup.graph.neighbours(i) {
+                    let ask = AgentInput::Resend { to: Peer::Agent(i), since };
+                    self.queue.push_back(Envelope::ToAgent(l, ask));
+                }
+                self.queue.push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+            }
+            Peer::Env => {
+                self.env = EnvCore::restore(self.setup.clone(), &self.durable_env)?;
+                let since = self.env.completed() + 1;
+                if since <= t {
+                    self.queue.push_back(Envelope::ToEnv(EnvInput::Start(since)));
+                }
+                for i in 0..self.agents.len() {
+                    let ask = AgentInput::Resend { to: Peer::Env, since };
+                    self.queue.push_back(Envelope::ToAgent(i, ask));
+                }
             }
         }
-        env
+        Ok(())
+    }
+
+    fn deliver(&mut self, env: Envelope) -> Result<(), String> {
+        match env {
+            Envelope::ToAgent(i, input) => {
+                let input = self.carry_to_agent(input);
+                let mut out = std::mem::take(&mut self.agent_out);
+                self.agents[i]
+                    .handle(input, &mut out)
+                    .map_err(|e| e.to_string())?;
+                for o in out.drain(..) {
+                    match o {
+                        AgentOutput::Act(action) => self
+                            .queue
+                            .push_back(Envelope::ToEnv(EnvInput::Action { from: i, action })),
+                        AgentOutput::Send(m) => self
+                            .queue
+                            .push_back(Envelope::ToAgent(m.to, AgentInput::Neighbour(m))),
+                        AgentOutput::Done(_) => {
+                            if !self.crashes.is_empty() {
+                                self.durable_agents[i] = self.agents[i].checkpoint();
+                            }
+                        }
+                        AgentOutput::Dropped { kind, reason } => {
+                            self.note_drop(format!("agent {i}: {kind:?}: {reason}"))
+                        }
+                    }
+                }
+                self.agent_out = out;
+            }
+            Envelope::ToEnv(input) => {
+                let input = self.carry_to_env(input);
+                let mut out = std::mem::take(&mut self.env_out);
+                self.env.handle(input, &mut out)?;
+                for o in out.drain(..) {
+                    match o {
+                        EnvOutput::Observe { to, obs } => self
+                            .queue
+                            .push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
+                        EnvOutput::Done(_) => {
+                            if !self.crashes.is_empty() {
+                                self.durable_env = self.env.checkpoint();
+                            }
+                        }
+                        EnvOutput::Dropped { kind, reason } => {
+                            self.note_drop(format!("env: {kind:?}: {reason}"))
+                        }
+                    }
+                }
+                self.env_out = out;
+            }
+        }
+        Ok(())
+    }
+
+    /// With faults on: the message may be lost (None), copied (the copy is queued), or put
+    /// back behind everything queued (None now, delivered later).
+    fn inject_faults(&mut self, env: Envelope) -> Option<Envelope> {
+        let Some((f, rng)) = &mut self.faults else { return Some(env) };
+        use rand::Rng;
+        // Start is the driver's, not the network's.
+        if matches!(env, Envelope::ToAgent(_, AgentInput::Start(_)) | Envelope::ToEnv(EnvInput::Start(_))) {
+            return Some(env);
+        }
+        let (drop, dup, delay) = (rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>());
+        if drop < f.drop {
+            self.stats.lost += 1;
+            return None;
+        }
+        if delay < f.delay {
+            self.stats.delayed += 1;
+            self.queue.push_back(env);
+            return None;
+        }
+        if dup < f.duplicate {
+            let copy = match &env {
+                Envelope::ToAgent(i, input) => Envelope::ToAgent(*i, input.clone()),
+                Envelope::ToEnv(input) => Envelope::ToEnv(input.clone()),
+            };
+            self.queue.push_back(copy);
+            self.stats.duplicated += 1;
+        }
+        Some(env)
     }
 
     fn next_message(&mut self) -> Option<Envelope> {

@@ -100,6 +100,24 @@ impl NeighbourBody {
     }
 }
 
+/// A request to resend (loss recovery and restarts): "send me again what you sent me of
+/// iteration `since` and later". Published by agent i on `resend/<i>` (heard by its
+/// neighbours and the env) and by the env on `resend/env` (heard by every agent). Answers are
+/// ordinary messages; receivers drop the copies they already have.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Resend {
+    pub since: u64,
+}
+
+/// One end of a message: the environment or agent i.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Peer {
+    Env,
+    Agent(usize),
+}
+
 /// env -> all agents: the run starts (after the join barrier), stops, or is aborted.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

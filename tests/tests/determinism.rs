@@ -111,33 +111,3 @@ fn delivery_order_changes_no_bit() {
         }
     }
 }
-
-#[test]
-fn duplicated_messages_change_no_bit() {
-    let s = setup_with("paper-path-planning", 2, 4);
-    let clean = run(&s, 150, Transport::Direct);
-    let mut sim = InProcess::new(s.clone());
-    sim.set_duplicates(0.2, 77);
-    sim.set_reorder(Some(78));
-    for _ in 0..150 {
-        sim.run_iteration().unwrap();
-    }
-    let st = sim.stats();
-    assert!(
-        st.duplicated > 1000,
-        "few duplicates were injected ({})",
-        st.duplicated
-    );
-    // Every copy is dropped as a duplicate or as stale, and nothing else changes.
-    assert!(
-        st.dropped > 0 && st.dropped <= st.duplicated,
-        "dropped {} of {} copies",
-        st.dropped,
-        st.duplicated
-    );
-    assert_eq!(bits(&sim), bits(&clean), "duplicates changed the result");
-    println!(
-        "{} duplicates injected, {} dropped by the cores, result bit-identical",
-        st.duplicated, st.dropped
-    );
-}
