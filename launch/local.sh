@@ -3,7 +3,12 @@
 # router) and one agent process per agent, all on localhost.
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
-#                   [--port P] [any scenario override: --iterations N --seed S --kappa-p K ...]
+#                   [--port P] [--resume] [any scenario override: --iterations N --seed S ...]
+#
+# Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
+# --resume (after the launcher or the machine went down) every process continues from its
+# checkpoint. A single crashed process can also be restarted by hand with its own command
+# line (see the logs' first line); the others wait for it (--patience).
 #
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
@@ -18,6 +23,7 @@ run=""
 out=""
 monitor_every=100
 port=7447
+resume=0
 overrides=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -26,8 +32,9 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --monitor-every) monitor_every="$2"; shift 2 ;;
     --port) port="$2"; shift 2 ;;
+    --resume) resume=1; shift ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -45,7 +52,8 @@ n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
 [ -n "$n" ] || { echo "local.sh: cannot read the number of agents of $scenario" >&2; exit 2; }
 run="${run:-$name}"
 out="${out:-results/$run}"
-mkdir -p "$out/logs"
+[ "$resume" = 1 ] || rm -rf "$out/state" "$out/logs"
+mkdir -p "$out/logs" "$out/state"
 endpoint="tcp/127.0.0.1:$port"
 # One thread per Zenoh pool: the cost of waking threads dominates latency on 2 cores with
 # 11+ processes (zenoh-notes.md). rx keeps its own thread (handing it over can deadlock a
@@ -62,11 +70,12 @@ trap 'echo "local.sh: interrupted, stopping all processes" >&2; cleanup; exit 13
 
 common_args=(--scenario "$scenario" --run "$run" "${overrides[@]}")
 "$bin/env-server" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
-  > "$out/logs/env-server.log" 2>&1 &
+  >> "$out/logs/env-server.log" 2>&1 &
 env_pid=$!
 pids+=("$env_pid")
 for ((i = 0; i < n; i++)); do
-  "$bin/agent" --id "$i" "${common_args[@]}" --connect "$endpoint" > "$out/logs/agent-$i.log" 2>&1 &
+  "$bin/agent" --id "$i" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$i.json" \
+    >> "$out/logs/agent-$i.log" 2>&1 &
   pids+=("$!")
 done
 echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
@@ -109,5 +118,5 @@ import json, sys
 s = json.load(open(sys.argv[1]))
 print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s']:.1f} s, "
       f"{s['iterations_per_s']:.1f} it/s; J: {s['initial_j']} -> {s['final_j']}; "
-      f"dropped inputs: {s['dropped']}; results in {s['run_dir']}")
+      f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF

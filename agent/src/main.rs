@@ -2,14 +2,24 @@
 //! same core as the in-process runner) over Zenoh: its state and reward come from the
 //! env-server on `env/obs/<i>`, its actions go to `env/act/<i>`, and everything between
 //! agents travels on the directed edge keys `edge/<from>/<to>/<kind>` of graph neighbours.
+//!
+//! Crash safety: at every iteration boundary the agent writes its state atomically to
+//! `--state` (default `results/<run>/state/agent-<i>.json`) before anything of the next
+//! iteration leaves. Restarted with the same arguments, it resumes from that file, replays
+//! the iteration in flight from its keyed random streams and asks its neighbours and the env
+//! (`resend/<i>`) for what it missed. While waiting, it asks again every `--resend-after`
+//! seconds (lost messages), and gives up after `--patience` seconds without progress.
 
 use clap::Parser;
-use common::agent::{AgentCore, AgentInput, AgentOutput};
-use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Status};
+use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
+use common::rng::Who;
+use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status};
 use net::codec::{agent_name, decode};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -26,15 +36,43 @@ struct Args {
     /// Seconds to wait for the router and for the env-server's start signal.
     #[arg(long, default_value_t = 30.0)]
     join_timeout: f64,
-    /// Seconds any single wait of the run may take before the agent gives up.
-    #[arg(long, default_value_t = 30.0)]
-    step_timeout: f64,
+    /// Seconds any wait of the run may go without progress (a restarting neighbour or
+    /// env-server has this long to come back) before the agent gives up.
+    #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
+    patience: f64,
+    /// Seconds without progress before asking the peers to resend (lost messages).
+    #[arg(long, default_value_t = 1.0)]
+    resend_after: f64,
+    /// The checkpoint file (default results/<run>/state/agent-<id>.json).
+    #[arg(long)]
+    state: Option<PathBuf>,
+    /// Start from scratch even if a checkpoint exists (it is overwritten).
+    #[arg(long)]
+    fresh: bool,
+    /// fsync each checkpoint before renaming it (survives power loss, not only crashes).
+    #[arg(long)]
+    sync_state: bool,
 }
 
 const OBS: usize = 0;
 const EDGE: usize = 1;
 const CTL: usize = 2;
 const ENV_ALIVE: usize = 3;
+const RESEND: usize = 4;
+
+/// The checkpoint file of an agent process.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AgentState {
+    run: String,
+    core: AgentCheckpoint,
+    /// The env-server's start signal (iterations, telemetry), so a restart needs no new one.
+    go: Control,
+    /// The telemetry reports of the last iterations (the env may ask for them again).
+    monitors: Vec<Monitor>,
+    rejected: u64,
+    duplicates: u64,
+}
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> ExitCode {
@@ -49,193 +87,278 @@ struct Agent {
     keys: Keys,
     run: String,
     me: String,
+    id: usize,
     core: AgentCore,
-    dropped: u64,
+    go: Option<Control>,
+    monitors: Vec<Monitor>,
+    theta_before: Vec<f64>,
+    /// Invalid inputs (bad input: counted and logged with the key and the reason).
+    rejected: u64,
+    /// Copies and stale inputs (retransmissions and duplicates: harmless).
+    duplicates: u64,
+    state_path: PathBuf,
+    sync_state: bool,
+    /// After the last iteration: waiting for the env-server's `stop`.
+    finished: bool,
+    stopped: bool,
 }
 
 async fn run(args: Args) -> Result<(), String> {
     let setup = Arc::new(args.common.setup()?);
+    args.common.faults.check()?;
     let n = setup.n();
-    if args.id >= n {
+    let id = args.id;
+    if id >= n {
         return Err(format!(
-            "agent id {} is out of range: the scenario has {n} agents (ids 0..={})",
-            args.id,
+            "agent id {id} is out of range: the scenario has {n} agents (ids 0..={})",
             n - 1
         ));
     }
     let keys = args.common.keys()?;
+    let run_name = args.common.net.run.clone();
+    let state_path = args.state.clone().unwrap_or_else(|| {
+        PathBuf::from("results").join(&run_name).join("state").join(format!("agent-{id}.json"))
+    });
+    let resumed: Option<AgentState> = if args.fresh { None } else { net::state::load(&state_path)? };
+    if let Some(st) = &resumed {
+        check_state(st, &state_path, id, &run_name, &setup.hash)?;
+    }
     let config =
         args.common
             .net
             .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
     let join = Duration::from_secs_f64(args.join_timeout);
-    let step = Duration::from_secs_f64(args.step_timeout);
+    let patience = Duration::from_secs_f64(args.patience);
+    let resend_after = Duration::from_secs_f64(args.resend_after);
     let session = net::session::open(config, join).await?;
     let mut inbox = Inbox::default();
     // Subscriptions first, then the token: once the env-server sees the token, the
     // subscriptions are in place (the start-up barrier needs no sleeps).
-    inbox.subscribe(&session, &keys.obs(args.id), OBS).await?;
-    inbox
-        .subscribe(&session, &keys.edges_into(args.id), EDGE)
-        .await?;
+    inbox.subscribe(&session, &keys.obs(id), OBS).await?;
+    inbox.subscribe(&session, &keys.edges_into(id), EDGE).await?;
     inbox.subscribe(&session, &keys.ctl_all(), CTL).await?;
+    inbox.subscribe(&session, &keys.resend_env(), RESEND).await?;
+    for &l in setup.graph.neighbours(id) {
+        inbox.subscribe(&session, &keys.resend(l), RESEND).await?;
+    }
     inbox
-        .watch_liveliness(
-            &session,
-            &format!("{}/alive/env/**", keys.base()),
-            ENV_ALIVE,
-        )
+        .watch_liveliness(&session, &format!("{}/alive/env/**", keys.base()), ENV_ALIVE)
         .await?;
     let nonce = net::process_nonce();
     let _token = session
         .liveliness()
-        .declare_token(keys.alive_agent(args.id, &setup.hash, &nonce))
+        .declare_token(keys.alive_agent(id, &setup.hash, &nonce))
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
-    tracing::info!(
-        "agent {}: joined run `{}` (scenario {} hash {}), waiting for the start",
-        args.id,
-        args.common.net.run,
-        setup.spec.name,
-        setup.hash
-    );
-
+    let faults = args.common.faults.active().then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Agent(id)));
     let mut agent = Agent {
-        out: Outbox::new(session, &args.common.net.run, &agent_name(args.id)),
-        run: args.common.net.run.clone(),
-        me: agent_name(args.id),
-        core: AgentCore::new(setup.clone(), args.id),
+        out: Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults),
+        run: run_name.clone(),
+        me: agent_name(id),
+        id,
+        core: AgentCore::new(setup.clone(), id),
+        go: None,
+        monitors: Vec::new(),
+        theta_before: Vec::new(),
         keys,
-        dropped: 0,
+        rejected: 0,
+        duplicates: 0,
+        state_path,
+        sync_state: args.sync_state,
+        finished: false,
+        stopped: false,
     };
-    // The join barrier: wait for `go` (inputs that arrive early are filed by the core).
-    let deadline = Instant::now() + join;
-    let go = loop {
-        let Some(m) = inbox.next_before(deadline).await else {
-            return Err(format!(
-                "the env-server did not start run `{}` within {join:?}",
-                agent.run
-            ));
-        };
-        if let Some(go) = agent.on_message(m, &setup.hash)? {
-            break go;
-        }
-    };
-    if go.kind != ControlKind::Go {
-        return Err(format!(
-            "the env-server aborted the run before it started: {}",
-            go.reason.unwrap_or_default()
-        ));
-    }
-    if go.scenario_hash != setup.hash {
-        return Err(format!(
-            "the env-server runs scenario hash {}, this agent {}",
-            go.scenario_hash, setup.hash
-        ));
-    }
-    let last = go.iterations;
     let mut out = Vec::new();
-    agent
-        .core
-        .handle(AgentInput::Start(go.start), &mut out)
-        .map_err(|e| e.to_string())?;
-    let mut theta_before = agent.core.theta().to_vec();
-    let mut deadline = Instant::now() + step;
+    match resumed {
+        Some(st) => {
+            tracing::info!(
+                "agent {id}: resuming run `{run_name}` after iteration {} from {}",
+                st.core.completed,
+                agent.state_path.display()
+            );
+            agent.core = AgentCore::restore(setup.clone(), st.core);
+            agent.go = Some(st.go);
+            agent.monitors = st.monitors;
+            agent.rejected = st.rejected;
+            agent.duplicates = st.duplicates;
+            agent.request_resend().await?;
+        }
+        None => {
+            tracing::info!(
+                "agent {id}: joined run `{run_name}` (scenario {} hash {}), waiting for the start",
+                setup.spec.name,
+                setup.hash
+            );
+            let go = agent.wait_for_go(&mut inbox, join, &setup.hash).await?;
+            agent.go = Some(go);
+            // The first checkpoint: a crash before iteration 1 ends restarts without `go`.
+            agent.save_state()?;
+        }
+    }
+    agent.theta_before = agent.core.theta().to_vec();
+    let last = agent.go.as_ref().expect("set").iterations;
+    if agent.core.completed() < last {
+        let next = agent.core.completed() + 1;
+        agent.core.handle(AgentInput::Start(next), &mut out).map_err(|e| e.to_string())?;
+    } else {
+        agent.finish().await?;
+    }
+    let mut progress = Instant::now();
+    let mut next_ask = Instant::now() + resend_after;
     loop {
-        // Publish what the core produced.
+        // A finished iteration is durable before anything of the next one leaves.
+        if out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
+            agent.save_state_with_report(&out)?;
+        }
         for o in std::mem::take(&mut out) {
-            match o {
-                AgentOutput::Act(a) => agent.out.send(&agent.keys.act(args.id), &a).await?,
-                AgentOutput::Send(m) => {
-                    let key = agent.keys.edge(m.from, m.to, m.body.kind());
-                    agent.out.send(&key, &m).await?
-                }
-                AgentOutput::Done(t) => {
-                    if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == last) {
-                        let report = Monitor {
-                            iteration: t,
-                            theta_before: theta_before.clone(),
-                            theta_after: agent.core.theta().to_vec(),
-                            estimates: agent.core.estimates().as_slice().to_vec(),
-                        };
-                        agent
-                            .out
-                            .send(&agent.keys.monitor(args.id), &report)
-                            .await?;
-                    }
-                    if t == last {
-                        let status = Status {
-                            iteration: t,
-                            theta: agent.core.theta().to_vec(),
-                            dropped: agent.dropped,
-                            peak_rss_mib: common::metrics::peak_rss_mib(),
-                        };
-                        agent.out.send(&agent.keys.status(args.id), &status).await?;
-                        return agent.wait_for_stop(&mut inbox, step).await;
-                    }
-                    theta_before = agent.core.theta().to_vec();
-                    agent
-                        .core
-                        .handle(AgentInput::Start(t + 1), &mut out)
-                        .map_err(|e| e.to_string())?;
-                }
-                AgentOutput::Dropped { kind, reason } => {
-                    agent.dropped += 1;
-                    tracing::warn!("agent {}: dropped input ({kind:?}): {reason}", args.id);
-                }
-            }
+            agent.publish(o, &mut out).await?;
         }
         if !out.is_empty() {
             continue;
         }
-        let Some(m) = inbox.next_before(deadline).await else {
-            return Err(format!("waited {step:?} for {}", agent.core.waiting_for()));
+        if agent.stopped {
+            return agent.close().await;
+        }
+        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+            if Instant::now() >= progress + patience {
+                let what = if agent.finished {
+                    "the env-server to confirm the end of the run".to_string()
+                } else {
+                    agent.core.waiting_for()
+                };
+                return Err(format!("waited {patience:?} without progress for {what}"));
+            }
+            agent.out.release_held().await?;
+            agent.request_resend().await?;
+            next_ask = Instant::now() + resend_after;
+            continue;
         };
-        if let Some(input) = agent.input(m, &setup.hash)? {
-            agent
-                .core
-                .handle(input, &mut out)
-                .map_err(|e| e.to_string())?;
-            deadline = Instant::now() + step;
+        if let Some(input) = agent.input(m, &setup.hash).await? {
+            // Progress: an input the core took (answering a peer's resend request is not:
+            // peers that wait on each other must not keep each other waiting forever).
+            let answer = matches!(input, AgentInput::Resend { .. });
+            agent.core.handle(input, &mut out).map_err(|e| e.to_string())?;
+            if !answer && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
+                progress = Instant::now();
+                next_ask = progress + resend_after;
+            }
         }
     }
 }
 
+/// A checkpoint must belong to this agent, run and scenario.
+fn check_state(st: &AgentState, path: &std::path::Path, id: usize, run: &str, hash: &str) -> Result<(), String> {
+    let p = path.display();
+    if st.core.id != id {
+        return Err(format!("checkpoint {p}: field `core.id` is {}, this is agent {id}", st.core.id));
+    }
+    if st.run != run {
+        return Err(format!("checkpoint {p}: field `run` is `{}`, this run is `{run}` (use --fresh to start over)", st.run));
+    }
+    if st.core.scenario_hash != hash || st.go.scenario_hash != hash {
+        return Err(format!(
+            "checkpoint {p}: field `core.scenario_hash` is {}, the scenario given has hash {hash}: restart with the same scenario and overrides, or --fresh",
+            st.core.scenario_hash
+        ));
+    }
+    Ok(())
+}
+
 impl Agent {
-    /// Before the start: files early inputs with the core; returns the control message.
-    fn on_message(&mut self, m: Incoming, hash: &str) -> Result<Option<Control>, String> {
-        if m.source == CTL {
-            return Ok(self.control(&m));
+    async fn publish(&mut self, o: AgentOutput, out: &mut Vec<AgentOutput>) -> Result<(), String> {
+        match o {
+            AgentOutput::Act(a) => self.out.send(&self.keys.act(self.id), &a).await?,
+            AgentOutput::Send(m) => {
+                let key = self.keys.edge(m.from, m.to, m.body.kind());
+                self.out.send(&key, &m).await?
+            }
+            AgentOutput::Done(t) => {
+                if let Some(r) = self.monitors.last().filter(|r| r.iteration == t).cloned() {
+                    self.out.send(&self.keys.monitor(self.id), &r).await?;
+                }
+                self.theta_before = self.core.theta().to_vec();
+                if t == self.go.as_ref().expect("running").iterations {
+                    self.finish().await?;
+                } else {
+                    self.core.handle(AgentInput::Start(t + 1), out).map_err(|e| e.to_string())?;
+                }
+            }
+            AgentOutput::Dropped { kind, reason } => self.note_drop(kind, &reason),
         }
-        if let Some(input) = self.input(m, hash)? {
-            let mut out = Vec::new();
-            self.core
-                .handle(input, &mut out)
-                .map_err(|e| e.to_string())?;
-            debug_assert!(
-                out.iter().all(|o| matches!(o, AgentOutput::Dropped { .. })),
-                "no output before Start"
-            );
+        Ok(())
+    }
+
+    /// After the last iteration: the final status, then wait for `stop`.
+    async fn finish(&mut self) -> Result<(), String> {
+        self.finished = true;
+        let status = self.status();
+        self.out.send(&self.keys.status(self.id), &status).await
+    }
+
+    fn status(&self) -> Status {
+        Status {
+            iteration: self.core.completed(),
+            theta: self.core.theta().to_vec(),
+            dropped: self.rejected,
+            duplicates: self.duplicates,
+            peak_rss_mib: common::metrics::peak_rss_mib(),
         }
-        Ok(None)
+    }
+
+    async fn request_resend(&mut self) -> Result<(), String> {
+        let ask = Resend { since: self.core.completed() + 1 };
+        self.out.send(&self.keys.resend(self.id), &ask).await
+    }
+
+    /// Before the start: files early inputs with the core; returns the `go` signal.
+    async fn wait_for_go(&mut self, inbox: &mut Inbox, join: Duration, hash: &str) -> Result<Control, String> {
+        let deadline = Instant::now() + join;
+        loop {
+            let Some(m) = inbox.next_before(deadline).await else {
+                return Err(format!("the env-server did not start run `{}` within {join:?}", self.run));
+            };
+            if m.source == CTL {
+                let Some(c) = self.control(&m) else { continue };
+                return match c.kind {
+                    ControlKind::Go if c.scenario_hash != hash => Err(format!(
+                        "the env-server runs scenario hash {}, this agent {hash}",
+                        c.scenario_hash
+                    )),
+                    ControlKind::Go => Ok(c),
+                    _ => Err(format!(
+                        "the env-server ended the run before it started: {}",
+                        c.reason.unwrap_or_default()
+                    )),
+                };
+            }
+            if let Some(input) = self.input(m, hash).await? {
+                let mut out = Vec::new();
+                self.core.handle(input, &mut out).map_err(|e| e.to_string())?;
+                for o in out {
+                    if let AgentOutput::Dropped { kind, reason } = o {
+                        self.note_drop(kind, &reason);
+                    }
+                }
+            }
+        }
     }
 
     fn control(&mut self, m: &Incoming) -> Option<Control> {
         match decode::<Control>(&m.key, &m.payload, &self.run, "env") {
             Ok(c) => Some(c),
             Err(e) => {
-                self.drop_input(&e);
+                self.reject(&e);
                 None
             }
         }
     }
 
-    /// Decodes a sample into a core input (None: dropped or not for the core).
-    fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
+    /// Decodes a sample into a core input (None: dropped, or handled here).
+    async fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
         match m.source {
             OBS => match decode::<Observation>(&m.key, &m.payload, &self.run, "env") {
                 Ok(o) => Ok(Some(AgentInput::Observation(o))),
-                Err(e) => Ok(self.drop_input(&e)),
+                Err(e) => Ok(self.reject(&e)),
             },
             EDGE => {
                 let chunks = self.keys.chunks(&m.key).unwrap_or_default();
@@ -243,19 +366,47 @@ impl Agent {
                     ["edge", from, to, kind] => (from.parse::<usize>().ok(), to.parse::<usize>().ok(), *kind),
                     _ => (None, None, ""),
                 };
-                let Some(from) = from else { return Ok(self.drop_input(&format!("key {}: not an edge key", m.key))) };
+                let Some(from) = from else { return Ok(self.reject(&format!("key {}: not an edge key", m.key))) };
                 match decode::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
                     Ok(msg) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => Ok(Some(AgentInput::Neighbour(msg))),
-                    Ok(_) => Ok(self.drop_input(&format!("key {}: the message's sender, receiver or kind differs from its key", m.key))),
-                    Err(e) => Ok(self.drop_input(&e)),
+                    Ok(_) => Ok(self.reject(&format!("key {}: the message's sender, receiver or kind differs from its key", m.key))),
+                    Err(e) => Ok(self.reject(&e)),
                 }
+            }
+            RESEND => {
+                let chunks = self.keys.chunks(&m.key).unwrap_or_default();
+                let to = match chunks.as_slice() {
+                    ["resend", "env"] => Some(Peer::Env),
+                    ["resend", l] => l.parse().ok().map(Peer::Agent),
+                    _ => None,
+                };
+                let Some(to) = to else { return Ok(self.reject(&format!("key {}: not a resend key", m.key))) };
+                let sender = match to {
+                    Peer::Env => "env".to_string(),
+                    Peer::Agent(l) => agent_name(l),
+                };
+                let ask = match decode::<Resend>(&m.key, &m.payload, &self.run, &sender) {
+                    Ok(a) => a,
+                    Err(e) => return Ok(self.reject(&e)),
+                };
+                if to == Peer::Env {
+                    self.resend_to_env(ask.since).await?;
+                }
+                Ok(Some(AgentInput::Resend { to, since: ask.since }))
             }
             CTL => match self.control(&m) {
                 Some(c) if c.kind == ControlKind::Abort => Err(format!("the env-server aborted the run: {}", c.reason.unwrap_or_default())),
+                Some(c) if c.kind == ControlKind::Stop && self.finished => {
+                    self.stopped = true;
+                    Ok(None)
+                }
                 _ => Ok(None),
             },
             ENV_ALIVE => match (m.kind, self.keys.member(&m.key)) {
-                (SampleKind::Delete, _) => Err("the env-server left the run (its liveliness token is gone)".into()),
+                (SampleKind::Delete, _) => {
+                    tracing::warn!("{}: the env-server left (its liveliness token is gone); waiting for it to come back", self.me);
+                    Ok(None)
+                }
                 (SampleKind::Put, Ok(Member::Env { hash: h, .. })) if h != hash => {
                     Err(format!("the env-server runs scenario hash {h}, this agent {hash}: start every process with the same scenario and overrides"))
                 }
@@ -265,44 +416,78 @@ impl Agent {
         }
     }
 
-    fn drop_input(&mut self, reason: &str) -> Option<AgentInput> {
-        self.dropped += 1;
-        tracing::warn!("{}: dropped: {reason}", self.me);
+    /// The env asked again: the telemetry and final status it may have missed (the core
+    /// answers for the actions).
+    async fn resend_to_env(&mut self, since: u64) -> Result<(), String> {
+        for r in self.monitors.iter().filter(|r| r.iteration >= since).cloned().collect::<Vec<_>>() {
+            self.out.send(&self.keys.monitor(self.id), &r).await?;
+        }
+        if self.finished {
+            let status = self.status();
+            self.out.send(&self.keys.status(self.id), &status).await?;
+        }
+        Ok(())
+    }
+
+    fn reject(&mut self, reason: &str) -> Option<AgentInput> {
+        self.note_drop(DropKind::Invalid, reason);
         None
     }
 
-    /// After the last iteration: waits for the env-server's `stop` (it sends it once it has
-    /// every agent's final status, before it leaves).
-    async fn wait_for_stop(&mut self, inbox: &mut Inbox, step: Duration) -> Result<(), String> {
-        let deadline = Instant::now() + step;
-        loop {
-            let Some(m) = inbox.next_before(deadline).await else {
-                return Err(format!(
-                    "finished, but the env-server did not confirm the end within {step:?}"
-                ));
-            };
-            if m.source == CTL {
-                if let Some(c) = self.control(&m) {
-                    match c.kind {
-                        ControlKind::Stop => break,
-                        ControlKind::Abort => {
-                            return Err(format!(
-                                "the env-server aborted the run: {}",
-                                c.reason.unwrap_or_default()
-                            ))
-                        }
-                        ControlKind::Go => {}
+    fn note_drop(&mut self, kind: DropKind, reason: &str) {
+        if kind == DropKind::Invalid {
+            self.rejected += 1;
+            tracing::warn!("{}: rejected input: {reason}", self.me);
+        } else {
+            self.duplicates += 1;
+            tracing::debug!("{}: ignored ({kind:?}): {reason}", self.me);
+        }
+    }
+
+    /// Files the telemetry report of the iteration that `out` completes (if one is due) and
+    /// writes the checkpoint.
+    fn save_state_with_report(&mut self, out: &[AgentOutput]) -> Result<(), String> {
+        let go = self.go.as_ref().expect("running");
+        for o in out {
+            if let AgentOutput::Done(t) = *o {
+                if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == go.iterations) {
+                    self.monitors.push(Monitor {
+                        iteration: t,
+                        theta_before: self.theta_before.clone(),
+                        theta_after: self.core.theta().to_vec(),
+                        estimates: self.core.estimates().as_slice().to_vec(),
+                    });
+                    if self.monitors.len() > 2 {
+                        self.monitors.remove(0);
                     }
                 }
-            } else if m.source == ENV_ALIVE && m.kind == SampleKind::Delete {
-                return Err("the env-server left before confirming the end of the run".into());
             }
         }
+        self.save_state()
+    }
+
+    fn save_state(&self) -> Result<(), String> {
+        let st = AgentState {
+            run: self.run.clone(),
+            core: self.core.checkpoint(),
+            go: self.go.clone().expect("running"),
+            monitors: self.monitors.clone(),
+            rejected: self.rejected,
+            duplicates: self.duplicates,
+        };
+        net::state::save(&self.state_path, &st, self.sync_state)
+    }
+
+    /// The env-server confirmed the end: the checkpoint is no longer needed.
+    async fn close(self) -> Result<(), String> {
+        net::state::remove(&self.state_path)?;
         tracing::info!(
-            "{}: done after iteration {} ({} inputs dropped)",
+            "{}: done after iteration {} ({} inputs rejected, {} copies ignored{})",
             self.me,
             self.core.completed(),
-            self.dropped
+            self.rejected,
+            self.duplicates,
+            self.out.fault_summary().map(|s| format!("; {s}")).unwrap_or_default()
         );
         let _ = self.out.session.close().await;
         Ok(())

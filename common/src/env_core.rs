@@ -71,6 +71,9 @@ struct Episode {
     taken: Vec<Vec<usize>>,
     /// sent[i]: the observations sent to agent i in this episode (for `Resend`).
     sent: Vec<Vec<Observation>>,
+    /// Actions for later steps of this episode, (step, agent) -> action: after a restart the
+    /// agents resend all their actions of the episode at once.
+    early: std::collections::BTreeMap<(u64, usize), usize>,
 }
 
 pub struct EnvCore {
@@ -269,6 +272,7 @@ impl EnvCore {
             rng,
             taken: Vec::new(),
             sent,
+            early: Default::default(),
         });
         Ok(())
     }
@@ -301,6 +305,15 @@ impl EnvCore {
                 reason: format!("old action of agent {from}"),
             });
         }
+        if a.iteration == ep.t && a.step > ep.step && a.step <= ep.horizons.steps() && a.action < n_actions {
+            if ep.early.insert((a.step, from), a.action).is_some() {
+                return out.push(EnvOutput::Dropped {
+                    kind: DropKind::Duplicate,
+                    reason: format!("action of agent {from} for step {} again", a.step),
+                });
+            }
+            return;
+        }
         if a.iteration != ep.t || a.step != ep.step {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
@@ -326,6 +339,22 @@ impl EnvCore {
         ep.pending -= 1;
         if ep.pending == 0 {
             self.step(out);
+            // Actions filed early for the new step.
+            let Some(ep) = self.episode.as_mut() else { return };
+            let step = ep.step;
+            let ready: Vec<(usize, usize)> = ep
+                .early
+                .range((step, 0)..(step + 1, 0))
+                .map(|(&(_, from), &action)| (from, action))
+                .collect();
+            if ready.is_empty() {
+                return;
+            }
+            ep.early.retain(|&(s, _), _| s > step);
+            let t = ep.t;
+            for (from, action) in ready {
+                self.act(from, Action { iteration: t, step, action }, out);
+            }
         }
     }
 

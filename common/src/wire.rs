@@ -149,8 +149,11 @@ pub struct Status {
     pub iteration: u64,
     /// The final theta_i.
     pub theta: Vec<f64>,
-    /// Inputs the agent dropped during the run (duplicates, stale, invalid).
+    /// Inputs the agent rejected as invalid (bad input) during the run.
     pub dropped: u64,
+    /// Copies and stale inputs it ignored (duplicates and retransmissions: harmless).
+    #[serde(default)]
+    pub duplicates: u64,
     /// The agent process's peak resident memory (VmHWM), MiB, where known.
     pub peak_rss_mib: Option<f64>,
 }

@@ -4,20 +4,30 @@
 //! local run needs nothing else; `--listen/--connect/--config` join any other deployment.
 //!
 //! It also runs the join barrier (every agent's liveliness token, with the right scenario
-//! hash, once each), the end of the run (every agent's final status), and, opt-in, the
-//! evaluation telemetry (`--monitor-every`): exact J(theta_t), ||grad J(theta_t)|| and the
-//! estimation error into `<out>/metrics.csv`.
+//! hash, once each), the end of the run (every agent's final status, then `stop`, then it
+//! waits for the agents to leave), and, opt-in, the evaluation telemetry (`--monitor-every`):
+//! exact J(theta_t), ||grad J(theta_t)|| and the estimation error into `<out>/metrics.csv`.
+//!
+//! Crash safety: at every episode boundary it writes its state atomically to `--state`
+//! (default `<out>/state/env-server.json`) before the episode's last observations leave.
+//! Restarted with the same arguments it resumes from there (the episode in flight is replayed
+//! from the agents' resent actions and the keyed random streams). An agent that leaves may
+//! come back within `--patience` seconds; lost messages are asked for again (`resend/env`)
+//! after `--resend-after` seconds without progress.
 
 mod monitor;
 
 use clap::Parser;
-use common::env_core::{EnvCore, EnvInput, EnvOutput};
+use common::agent::DropKind;
+use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
+use common::rng::Who;
 use common::scenario::Setup;
-use common::wire::{Action, Control, ControlKind, Monitor, Status};
+use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status};
 use net::codec::{agent_name, decode};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -27,7 +37,7 @@ use zenoh::sample::SampleKind;
 
 #[derive(Parser)]
 #[command(name = "env-server", about = "The DSCP environment server (Zenoh)")]
-struct Args {
+pub struct Args {
     #[command(flatten)]
     common: RunArgs,
     /// Results folder (default results/<run>).
@@ -40,18 +50,48 @@ struct Args {
     /// Seconds to wait for all agents (and watchers) to join.
     #[arg(long, default_value_t = 60.0)]
     join_timeout: f64,
-    /// Seconds any single wait of the run may take.
-    #[arg(long, default_value_t = 30.0)]
-    step_timeout: f64,
+    /// Seconds any wait of the run may go without progress (an agent that left has this long
+    /// to come back) before the run is aborted.
+    #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
+    patience: f64,
+    /// Seconds without progress before asking the agents to resend (lost messages).
+    #[arg(long, default_value_t = 1.0)]
+    resend_after: f64,
     /// Also wait for this many `dscp-watch` recorders before starting.
     #[arg(long, default_value_t = 0)]
     expect_watchers: usize,
+    /// The checkpoint file (default <out>/state/env-server.json).
+    #[arg(long)]
+    state: Option<PathBuf>,
+    /// Start from scratch even if a checkpoint exists (it is overwritten).
+    #[arg(long)]
+    fresh: bool,
+    /// fsync each checkpoint before renaming it (survives power loss, not only crashes).
+    #[arg(long)]
+    sync_state: bool,
 }
 
 const ACT: usize = 0;
 const STATUS: usize = 1;
 const MONITOR: usize = 2;
 const ALIVE: usize = 3;
+const RESEND: usize = 4;
+
+/// The checkpoint file of the env-server.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EnvState {
+    run: String,
+    scenario_hash: String,
+    monitor_every: u64,
+    env: EnvCheckpoint,
+    monitor: monitor::MonitorState,
+    steps: u64,
+    rejected: u64,
+    duplicates: u64,
+    /// Wall-clock seconds of the run before this checkpoint.
+    elapsed_s: f64,
+}
 
 #[tokio::main(flavor = "multi_thread", worker_threads = 1)]
 async fn main() -> ExitCode {
@@ -64,11 +104,18 @@ struct Server {
     keys: Keys,
     run: String,
     setup: Arc<Setup>,
-    dropped: u64,
+    /// Agent id -> process nonce of the agents present.
+    members: BTreeMap<usize, String>,
+    nonce: String,
+    rejected: u64,
+    duplicates: u64,
+    /// Agents that left and joined again during the run.
+    rejoins: u64,
 }
 
 async fn run(args: Args) -> Result<(), String> {
     let setup = Arc::new(args.common.setup()?);
+    args.common.faults.check()?;
     let n = setup.n();
     let total = setup.spec.iterations;
     let keys = args.common.keys()?;
@@ -78,99 +125,59 @@ async fn run(args: Args) -> Result<(), String> {
         .unwrap_or_else(|| PathBuf::from("results").join(&args.common.net.run));
     std::fs::create_dir_all(&out_dir)
         .map_err(|e| format!("cannot create {}: {e}", out_dir.display()))?;
+    let state_path = args.state.clone().unwrap_or_else(|| out_dir.join("state").join("env-server.json"));
+    let resumed: Option<EnvState> = if args.fresh { None } else { net::state::load(&state_path)? };
+    if let Some(st) = &resumed {
+        let p = state_path.display();
+        if st.run != args.common.net.run {
+            return Err(format!("checkpoint {p}: field `run` is `{}`, this run is `{}` (use --fresh to start over)", st.run, args.common.net.run));
+        }
+        if st.scenario_hash != setup.hash {
+            return Err(format!("checkpoint {p}: field `scenario_hash` is {}, the scenario given has hash {}: restart with the same scenario and overrides, or --fresh", st.scenario_hash, setup.hash));
+        }
+        if st.monitor_every != args.monitor_every {
+            return Err(format!("checkpoint {p}: field `monitor_every` is {}, but --monitor-every {} was given", st.monitor_every, args.monitor_every));
+        }
+    }
     let config =
         args.common
             .net
             .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let join = Duration::from_secs_f64(args.join_timeout);
-    let step = Duration::from_secs_f64(args.step_timeout);
+    let patience = Duration::from_secs_f64(args.patience);
+    let resend_after = Duration::from_secs_f64(args.resend_after);
     let session = net::session::open(config, Duration::from_secs(10)).await?;
     let mut inbox = Inbox::default();
     inbox.subscribe(&session, &keys.act_all(), ACT).await?;
-    inbox
-        .subscribe(&session, &keys.status_all(), STATUS)
-        .await?;
+    inbox.subscribe(&session, &keys.status_all(), STATUS).await?;
     if args.monitor_every > 0 {
-        inbox
-            .subscribe(&session, &keys.monitor_all(), MONITOR)
-            .await?;
+        inbox.subscribe(&session, &keys.monitor_all(), MONITOR).await?;
     }
-    inbox
-        .watch_liveliness(&session, &keys.alive_all(), ALIVE)
-        .await?;
+    inbox.subscribe(&session, &keys.resend_all(), RESEND).await?;
+    inbox.watch_liveliness(&session, &keys.alive_all(), ALIVE).await?;
     let nonce = net::process_nonce();
     let _token = session
         .liveliness()
         .declare_token(keys.alive_env(&setup.hash, &nonce))
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    let faults = args.common.faults.active().then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Env));
     let mut server = Server {
-        out: Outbox::new(session, &args.common.net.run, "env"),
+        out: Outbox::new(session, &args.common.net.run, "env").with_faults(faults),
         keys,
         run: args.common.net.run.clone(),
         setup: setup.clone(),
-        dropped: 0,
+        members: BTreeMap::new(),
+        nonce,
+        rejected: resumed.as_ref().map_or(0, |s| s.rejected),
+        duplicates: resumed.as_ref().map_or(0, |s| s.duplicates),
+        rejoins: 0,
     };
-    println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash);
-
-    // The join barrier.
-    let mut members: BTreeMap<usize, String> = BTreeMap::new();
-    let mut watchers = 0usize;
-    let deadline = Instant::now() + join;
-    while members.len() < n || watchers < args.expect_watchers {
-        let Some(m) = inbox.next_before(deadline).await else {
-            let missing: Vec<usize> = (0..n).filter(|i| !members.contains_key(i)).collect();
-            let e = format!(
-                "agents {missing:?} did not join within {join:?} ({watchers}/{} watchers)",
-                args.expect_watchers
-            );
-            return server.abort(e).await;
-        };
-        if m.source != ALIVE {
-            continue; // nothing else is expected before the start
-        }
-        if m.kind == SampleKind::Delete {
-            if let Ok(Member::Agent { id, nonce, .. }) = server.keys.member(&m.key) {
-                if members.get(&id) == Some(&nonce) {
-                    members.remove(&id);
-                }
-            }
-            continue;
-        }
-        if m.key.contains("/alive/watch/") {
-            watchers += 1;
-            continue;
-        }
-        match server.keys.member(&m.key) {
-            Ok(Member::Agent { id, hash, nonce }) => {
-                if id >= n {
-                    return server.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;
-                }
-                if hash != setup.hash {
-                    return server.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", setup.hash)).await;
-                }
-                if let Some(other) = members.get(&id) {
-                    if *other != nonce {
-                        return server
-                            .abort(format!(
-                                "two processes claim agent {id} (nonces {other} and {nonce})"
-                            ))
-                            .await;
-                    }
-                }
-                members.insert(id, nonce);
-            }
-            Ok(Member::Env { nonce: other, .. }) if other != nonce => {
-                return server
-                    .abort(format!(
-                        "another env-server (nonce {other}) is in run `{}`",
-                        server.run
-                    ))
-                    .await;
-            }
-            _ => {}
-        }
+    match &resumed {
+        Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
+        None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
     }
+    server.join_barrier(&mut inbox, join, args.expect_watchers).await?;
     let go = Control {
         kind: ControlKind::Go,
         scenario_hash: setup.hash.clone(),
@@ -182,128 +189,241 @@ async fn run(args: Args) -> Result<(), String> {
     server.control(&go).await?;
     println!("env-server: all {n} agents joined; starting");
 
-    let mut monitor = monitor::Monitor::new(&setup, &out_dir, args.monitor_every, &args, total)?;
+    let (mut env, mut steps, elapsed_before, monitor_state) = match resumed {
+        Some(st) => {
+            let env = EnvCore::restore(setup.clone(), &st.env)
+                .map_err(|e| format!("checkpoint {}: field `env`: {e}", state_path.display()))?;
+            (env, st.steps, st.elapsed_s, Some(st.monitor))
+        }
+        None => (EnvCore::new(setup.clone()), 0, 0.0, None),
+    };
+    let mut monitor = monitor::Monitor::new(&setup, &out_dir, args.monitor_every, &args, total, monitor_state)?;
     let started = Instant::now();
-    let mut env = EnvCore::new(setup.clone());
+    let wall = |started: Instant| elapsed_before + started.elapsed().as_secs_f64();
+    let save = |env: &EnvCore, monitor: &monitor::Monitor, steps: u64, server: &Server, wall: f64| {
+        let st = EnvState {
+            run: server.run.clone(),
+            scenario_hash: setup.hash.clone(),
+            monitor_every: args.monitor_every,
+            env: env.checkpoint(),
+            monitor: monitor.state(),
+            steps,
+            rejected: server.rejected,
+            duplicates: server.duplicates,
+            elapsed_s: wall,
+        };
+        net::state::save(&state_path, &st, args.sync_state)
+    };
+    if env.completed() > 0 {
+        // A restart: the agents may hold actions, telemetry and statuses this process lost.
+        server.request_resend(resend_since(&env, &monitor)).await?;
+    } else {
+        save(&env, &monitor, steps, &server, 0.0)?;
+    }
     let mut out = Vec::new();
-    env.handle(EnvInput::Start(1), &mut out)?;
-    let mut steps = env.horizons().map_or(0, |h| h.steps());
+    if env.completed() < total {
+        env.handle(EnvInput::Start(env.completed() + 1), &mut out)?;
+        steps += env.horizons().map_or(0, |h| h.steps());
+    }
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
-    let mut deadline = Instant::now() + step;
-    let mut next_progress = (total / 10).max(1);
+    let mut progress = Instant::now();
+    let mut next_ask = progress + resend_after;
+    let mut next_line = (env.completed() / (total / 10).max(1) + 1) * (total / 10).max(1);
+    let mut summary: Option<String> = None;
     loop {
+        // A finished episode is durable before its last observations leave.
+        if out.iter().any(|o| matches!(o, EnvOutput::Done(_))) {
+            save(&env, &monitor, steps, &server, wall(started))?;
+        }
         for o in std::mem::take(&mut out) {
             match o {
-                EnvOutput::Observe { to, obs } => {
-                    server.out.send(&server.keys.obs(to), &obs).await?
-                }
+                EnvOutput::Observe { to, obs } => server.out.send(&server.keys.obs(to), &obs).await?,
                 EnvOutput::Done(t) => {
-                    if t >= next_progress || t == total {
-                        println!(
-                            "env-server: iteration {t}/{total} ({:.0} it/s){}",
-                            t as f64 / started.elapsed().as_secs_f64(),
-                            monitor.last_line()
-                        );
-                        next_progress = t + (total / 10).max(1);
+                    if t >= next_line || t == total {
+                        let w = wall(started);
+                        println!("env-server: iteration {t}/{total} ({:.0} it/s){}", t as f64 / w, monitor.last_line());
+                        next_line = t + (total / 10).max(1);
                     }
                     if t < total {
                         env.handle(EnvInput::Start(t + 1), &mut out)?;
                         steps += env.horizons().map_or(0, |h| h.steps());
                     }
                 }
-                EnvOutput::Dropped { kind, reason } => {
-                    server.note_drop(&format!("({kind:?}) {reason}"))
-                }
+                EnvOutput::Dropped { kind, reason } => server.note_drop(kind, &reason),
             }
         }
         if !out.is_empty() {
             continue;
         }
-        if statuses.len() == n && env.completed() == total && monitor.complete() {
+        if summary.is_none() && statuses.len() == n && env.completed() == total && monitor.complete() {
+            let agent_rejected: u64 = statuses.values().map(|s| s.dropped).sum();
+            let agent_duplicates: u64 = statuses.values().map(|s| s.duplicates).sum();
+            let line = monitor.finish(&statuses, wall(started), server.rejected + agent_rejected, server.duplicates + agent_duplicates, steps)?;
+            net::state::remove(&state_path)?;
+            server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
+            summary = Some(line);
+            progress = Instant::now();
+        }
+        if summary.is_some() && server.members.is_empty() {
             break;
         }
-        let Some(m) = inbox.next_before(deadline).await else {
-            let waiting = if env.completed() < total {
-                env.waiting_for()
-            } else if statuses.len() < n {
-                format!(
-                    "the final status of agents {:?}",
-                    (0..n)
-                        .filter(|i| !statuses.contains_key(i))
-                        .collect::<Vec<_>>()
-                )
+        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+            if Instant::now() >= progress + patience {
+                if summary.is_some() {
+                    tracing::warn!("env-server: agents {:?} did not leave within {patience:?} after the stop", server.members.keys().collect::<Vec<_>>());
+                    break;
+                }
+                let waiting = if env.completed() < total {
+                    env.waiting_for()
+                } else if statuses.len() < n {
+                    format!("the final status of agents {:?}", (0..n).filter(|i| !statuses.contains_key(i)).collect::<Vec<_>>())
+                } else {
+                    monitor.waiting_for()
+                };
+                let gone: Vec<usize> = (0..n).filter(|i| !server.members.contains_key(i)).collect();
+                let gone = if gone.is_empty() { String::new() } else { format!(" (agents {gone:?} left and did not come back)") };
+                return server.abort(format!("waited {patience:?} without progress for {waiting}{gone}")).await;
+            }
+            server.out.release_held().await?;
+            if summary.is_some() {
+                server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
             } else {
-                monitor.waiting_for()
-            };
-            return server.abort(format!("waited {step:?} for {waiting}")).await;
+                server.request_resend(resend_since(&env, &monitor)).await?;
+            }
+            next_ask = Instant::now() + resend_after;
+            continue;
         };
-        deadline = Instant::now() + step;
+        let mut progressed = false;
         match m.source {
             ACT => {
                 if let Some((from, action)) = server.decode_from_agent::<Action>(&m, "act") {
                     env.handle(EnvInput::Action { from, action }, &mut out)?;
+                    progressed = !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. }));
                 }
             }
             STATUS => {
                 if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
-                    if s.iteration != total || s.theta.len() != setup.dim() {
-                        server.note_drop(&format!(
-                            "status of agent {from}: iteration {} / {} values",
-                            s.iteration,
-                            s.theta.len()
-                        ));
+                    if s.iteration != total || s.theta.len() != setup.dim() || !s.theta.iter().all(|x| x.is_finite()) {
+                        server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {total}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
+                    } else if statuses.contains_key(&from) {
+                        server.note_drop(DropKind::Duplicate, &format!("status of agent {from} again"));
                     } else {
                         statuses.insert(from, s);
+                        progressed = true;
                     }
                 }
             }
             MONITOR => {
                 if let Some((from, r)) = server.decode_from_agent::<Monitor>(&m, "monitor") {
-                    if let Err(e) = monitor.add(from, r, started.elapsed().as_secs_f64()) {
-                        server.note_drop(&e);
+                    match monitor.add(from, r, wall(started)) {
+                        Ok(true) => progressed = true,
+                        Ok(false) => server.note_drop(DropKind::Duplicate, &format!("monitor report of agent {from} again")),
+                        Err(e) => server.note_drop(DropKind::Invalid, &format!("key {}: {e}", m.key)),
                     }
                 }
             }
-            ALIVE => {
-                match (m.kind, server.keys.member(&m.key)) {
-                    (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
-                        if members.get(&id) == Some(&nonce) && statuses.len() < n {
-                            let e = format!("agent {id} left the run at iteration {} (its liveliness token is gone)", env.completed() + 1);
-                            return server.abort(e).await;
-                        }
+            RESEND if m.key.ends_with("/resend/env") => {} // our own request
+            RESEND => {
+                if let Some((from, ask)) = server.decode_from_agent::<Resend>(&m, "resend") {
+                    if summary.is_some() {
+                        server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
+                    } else {
+                        env.handle(EnvInput::Resend { to: from, since: ask.since }, &mut out)?;
                     }
-                    (SampleKind::Put, Ok(Member::Agent { id, hash, nonce }))
-                        if members.get(&id) != Some(&nonce) =>
-                    {
-                        let e = if id >= n {
-                            format!("a process claims agent {id}, but the scenario has {n} agents")
-                        } else if hash != setup.hash {
-                            format!("a process for agent {id} joined with scenario hash {hash}, the env-server runs {}", setup.hash)
-                        } else {
-                            format!("two processes claim agent {id} (a second one joined during the run)")
-                        };
-                        return server.abort(e).await;
-                    }
-                    _ => {}
                 }
             }
+            ALIVE => server.membership(&m, env.completed() + 1, summary.is_some()).await?,
             _ => {}
         }
+        if progressed {
+            progress = Instant::now();
+            next_ask = progress + resend_after;
+        }
     }
-    let wall = started.elapsed().as_secs_f64();
-    let agent_drops: u64 = statuses.values().map(|s| s.dropped).sum();
-    let summary = monitor.finish(&statuses, wall, server.dropped + agent_drops, steps)?;
-    let stop = Control {
-        kind: ControlKind::Stop,
-        ..go
-    };
-    server.control(&stop).await?;
-    println!("{summary}");
+    println!("{}", summary.expect("the loop ends after the summary"));
+    if let Some(f) = server.out.fault_summary() {
+        println!("env-server: {f}");
+    }
+    if server.rejoins > 0 {
+        println!("env-server: {} agent restarts during the run", server.rejoins);
+    }
     let _ = server.out.session.close().await;
     Ok(())
 }
 
+/// What to ask the agents for after a silence: the episode in progress, and any telemetry
+/// report still missing.
+fn resend_since(env: &EnvCore, monitor: &monitor::Monitor) -> u64 {
+    let next = env.completed() + 1;
+    monitor.first_missing(env.completed()).map_or(next, |m| m.min(next))
+}
+
 impl Server {
+    /// Waits until every agent (and the expected watchers) holds a liveliness token.
+    async fn join_barrier(&mut self, inbox: &mut Inbox, join: Duration, expect_watchers: usize) -> Result<(), String> {
+        let n = self.setup.n();
+        let mut watchers = 0usize;
+        let deadline = Instant::now() + join;
+        while self.members.len() < n || watchers < expect_watchers {
+            let Some(m) = inbox.next_before(deadline).await else {
+                let missing: Vec<usize> = (0..n).filter(|i| !self.members.contains_key(i)).collect();
+                let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
+                return self.abort(e).await;
+            };
+            if m.source != ALIVE {
+                continue; // nothing else is expected before the start
+            }
+            if m.kind == SampleKind::Put && m.key.contains("/alive/watch/") {
+                watchers += 1;
+                continue;
+            }
+            self.membership(&m, 0, false).await?;
+        }
+        Ok(())
+    }
+
+    /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
+    /// two processes for one agent, a wrong id or scenario, or a second env-server abort.
+    async fn membership(&mut self, m: &Incoming, iteration: u64, ending: bool) -> Result<(), String> {
+        let n = self.setup.n();
+        match (m.kind, self.keys.member(&m.key)) {
+            (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
+                if self.members.get(&id) == Some(&nonce) {
+                    self.members.remove(&id);
+                    if iteration > 0 && !ending {
+                        tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
+                    }
+                }
+            }
+            (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
+                if id >= n {
+                    return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;
+                }
+                if hash != self.setup.hash {
+                    return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
+                }
+                match self.members.get(&id) {
+                    Some(other) if *other != nonce => {
+                        return self.abort(format!("two processes claim agent {id} (nonces {other} and {nonce})")).await;
+                    }
+                    Some(_) => {}
+                    None => {
+                        if iteration > 0 {
+                            self.rejoins += 1;
+                            tracing::info!("env-server: agent {id} joined again at iteration {iteration}");
+                        }
+                        self.members.insert(id, nonce);
+                    }
+                }
+            }
+            (SampleKind::Put, Ok(Member::Env { nonce, .. })) if nonce != self.nonce => {
+                return self.abort(format!("another env-server (nonce {nonce}) is in run `{}`", self.run)).await;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
     async fn control(&mut self, c: &Control) -> Result<(), String> {
         let key = self.keys.ctl(match c.kind {
             ControlKind::Go => "go",
@@ -311,6 +431,11 @@ impl Server {
             ControlKind::Abort => "abort",
         });
         self.out.send(&key, c).await
+    }
+
+    async fn request_resend(&mut self, since: u64) -> Result<(), String> {
+        let key = self.keys.resend_env();
+        self.out.send(&key, &Resend { since }).await
     }
 
     /// Tells every agent why the run ends, then fails with the same reason.
@@ -328,17 +453,18 @@ impl Server {
         Err(reason)
     }
 
-    fn note_drop(&mut self, reason: &str) {
-        self.dropped += 1;
-        tracing::warn!("env-server: dropped: {reason}");
+    fn note_drop(&mut self, kind: DropKind, reason: &str) {
+        if kind == DropKind::Invalid {
+            self.rejected += 1;
+            tracing::warn!("env-server: rejected input: {reason}");
+        } else {
+            self.duplicates += 1;
+            tracing::debug!("env-server: ignored ({kind:?}): {reason}");
+        }
     }
 
     /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.
-    fn decode_from_agent<T: serde::de::DeserializeOwned>(
-        &mut self,
-        m: &Incoming,
-        kind: &str,
-    ) -> Option<(usize, T)> {
+    fn decode_from_agent<T: serde::de::DeserializeOwned>(&mut self, m: &Incoming, kind: &str) -> Option<(usize, T)> {
         let chunks = self.keys.chunks(&m.key).unwrap_or_default();
         let id = match chunks.as_slice() {
             ["env", "act", i] if kind == "act" => i.parse::<usize>().ok(),
@@ -346,13 +472,13 @@ impl Server {
             _ => None,
         };
         let Some(id) = id.filter(|&i| i < self.setup.n()) else {
-            self.note_drop(&format!("key {}: no agent of this run", m.key));
+            self.note_drop(DropKind::Invalid, &format!("key {}: no agent of this run", m.key));
             return None;
         };
         match decode::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
             Ok(v) => Some((id, v)),
             Err(e) => {
-                self.note_drop(&e);
+                self.note_drop(DropKind::Invalid, &e);
                 None
             }
         }

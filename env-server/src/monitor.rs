@@ -8,6 +8,7 @@ use common::metrics::{csv_row, estimation_error, METRICS_HEADER};
 use common::params::Params;
 use common::scenario::Setup;
 use common::wire::{self, Status};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
@@ -23,6 +24,14 @@ pub struct Monitor<'a> {
     rows: Vec<[f64; 5]>,
 }
 
+/// What a restarted env-server needs to continue the telemetry (part of its checkpoint).
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MonitorState {
+    pub pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
+    pub rows: Vec<[f64; 5]>,
+}
+
 impl<'a> Monitor<'a> {
     pub fn new(
         setup: &'a Setup,
@@ -30,6 +39,7 @@ impl<'a> Monitor<'a> {
         every: u64,
         args: &crate::Args,
         total: u64,
+        restored: Option<MonitorState>,
     ) -> Result<Monitor<'a>, String> {
         let config = serde_json::json!({
             "scenario": setup.spec,
@@ -66,24 +76,49 @@ impl<'a> Monitor<'a> {
             );
             writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
             let exact = Exact::new(setup);
-            let ev = exact.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
-            let row = [
-                0.0,
-                ev.objective,
-                ev.gradient.expect("asked for").norm(),
-                0.0,
-                0.0,
-            ];
-            writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
-            m.rows.push(row);
+            match restored {
+                // After a restart: the rows so far are written again, the partial reports kept.
+                Some(st) if !st.rows.is_empty() => {
+                    m.rows = st.rows;
+                    m.pending = st.pending;
+                }
+                _ => {
+                    let ev = exact.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
+                    let g = ev.gradient.expect("asked for").norm();
+                    m.rows.push([0.0, ev.objective, g, 0.0, 0.0]);
+                }
+            }
+            for row in &m.rows {
+                writeln!(csv, "{}", csv_row(row)).map_err(|e| e.to_string())?;
+            }
+            csv.flush().map_err(|e| e.to_string())?;
             m.exact = Some(exact);
             m.csv = Some(csv);
         }
         Ok(m)
     }
 
+    pub fn state(&self) -> MonitorState {
+        MonitorState {
+            pending: self.pending.clone(),
+            rows: self.rows.clone(),
+        }
+    }
+
+    /// The earliest monitor point up to `completed` whose row is missing (to ask again).
+    pub fn first_missing(&self, completed: u64) -> Option<u64> {
+        if self.every == 0 {
+            return None;
+        }
+        let done: std::collections::BTreeSet<u64> = self.rows.iter().map(|r| r[0] as u64).collect();
+        (1..=completed.min(self.total))
+            .filter(|t| t % self.every == 0 || *t == self.total)
+            .find(|t| !done.contains(t))
+    }
+
     /// Files agent `from`'s report; evaluates the iteration once all agents' are in.
-    pub fn add(&mut self, from: usize, r: wire::Monitor, wall: f64) -> Result<(), String> {
+    /// Ok(false): a copy of a report already filed (ignored).
+    pub fn add(&mut self, from: usize, r: wire::Monitor, wall: f64) -> Result<bool, String> {
         let (n, d) = (self.setup.n(), self.setup.dim());
         if self.every == 0 {
             return Err(format!(
@@ -105,11 +140,20 @@ impl<'a> Monitor<'a> {
             ));
         }
         let t = r.iteration;
+        if self.rows.iter().any(|row| row[0] as u64 == t) {
+            return Ok(false);
+        }
         let slot = self.pending.entry(t).or_default();
-        if slot.insert(from, r).is_some() {
-            return Err(format!(
-                "monitor report of agent {from} for iteration {t} again"
-            ));
+        match slot.get(&from) {
+            Some(old) if *old == r => return Ok(false),
+            Some(_) => {
+                return Err(format!(
+                    "monitor report of agent {from} for iteration {t} differs from the one filed"
+                ))
+            }
+            None => {
+                slot.insert(from, r);
+            }
         }
         if slot.len() == n {
             let reports = self.pending.remove(&t).expect("present");
@@ -152,13 +196,15 @@ impl<'a> Monitor<'a> {
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
             self.rows.push(row);
+            // With lost messages rows may complete out of order; keep them sorted.
+            self.rows.sort_by(|a, b| a[0].total_cmp(&b[0]));
         }
-        Ok(())
+        Ok(true)
     }
 
     /// True once every monitor point up to the end has its row.
     pub fn complete(&self) -> bool {
-        self.every == 0 || self.rows.last().is_some_and(|r| r[0] as u64 == self.total)
+        self.first_missing(self.total).is_none()
     }
 
     pub fn waiting_for(&self) -> String {
@@ -187,9 +233,21 @@ impl<'a> Monitor<'a> {
         statuses: &BTreeMap<usize, Status>,
         wall: f64,
         dropped: u64,
+        duplicates: u64,
         steps: u64,
     ) -> Result<String, String> {
         let s = self.setup;
+        if let Some(csv) = self.csv.take() {
+            // Rewritten in iteration order (lost messages can complete rows out of order).
+            drop(csv);
+            let mut text = format!("{METRICS_HEADER}\n");
+            for row in &self.rows {
+                text += &csv_row(row);
+                text.push('\n');
+            }
+            let path = self.dir.join("metrics.csv");
+            std::fs::write(&path, text).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        }
         let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
         write_json(
             &self.dir.join("final_theta.json"),
@@ -217,6 +275,7 @@ impl<'a> Monitor<'a> {
             "wall_time_s": wall,
             "iterations_per_s": self.total as f64 / wall,
             "dropped": dropped,
+            "duplicates": duplicates,
             "lockstep_steps": steps,
             "mean_steps_per_iteration": steps as f64 / self.total as f64,
             "neighbour_rounds_per_iteration": 2 + s.reward_radius(),
@@ -229,7 +288,7 @@ impl<'a> Monitor<'a> {
         });
         write_json(&self.dir.join("summary.json"), &summary)?;
         Ok(format!(
-            "env-server: {}: {} iterations in {wall:.2} s ({:.1} it/s); final J = {}; {dropped} inputs dropped; results in {}",
+            "env-server: {}: {} iterations in {wall:.2} s ({:.1} it/s); final J = {}; {dropped} inputs rejected, {duplicates} copies ignored; results in {}",
             s.spec.name,
             self.total,
             self.total as f64 / wall,

@@ -113,6 +113,8 @@ pub struct RunArgs {
     pub overrides: Overrides,
     #[command(flatten)]
     pub net: NetArgs,
+    #[command(flatten)]
+    pub faults: crate::faults::FaultArgs,
 }
 
 impl RunArgs {

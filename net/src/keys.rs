@@ -10,6 +10,7 @@
 //! | `ctl/go`, `ctl/stop`, `ctl/abort` | env -> all | `Control` |
 //! | `status/<i>` | agent i -> env | `Status` (done, final theta_i) |
 //! | `monitor/<i>` | agent i -> env (opt-in) | `Monitor`: theta_i and theta-hat^i, reveals parameters |
+//! | `resend/<i>`, `resend/env` | agent i -> its neighbours and env; env -> all agents | `Resend`: ask again for what was sent since an iteration |
 //! | `alive/env/<hash>/<nonce>`, `alive/agent/<i>/<hash>/<nonce>` | liveliness tokens | |
 
 #[derive(Clone, Debug)]
@@ -72,6 +73,17 @@ impl Keys {
     }
     pub fn monitor_all(&self) -> String {
         format!("{}/monitor/*", self.base)
+    }
+    /// Resend requests of agent i (heard by its neighbours and the env).
+    pub fn resend(&self, i: usize) -> String {
+        format!("{}/resend/{i}", self.base)
+    }
+    /// Resend requests of the env (heard by every agent).
+    pub fn resend_env(&self) -> String {
+        format!("{}/resend/env", self.base)
+    }
+    pub fn resend_all(&self) -> String {
+        format!("{}/resend/*", self.base)
     }
     pub fn alive_env(&self, hash: &str, nonce: &str) -> String {
         format!("{}/alive/env/{hash}/{nonce}", self.base)

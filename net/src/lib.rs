@@ -4,8 +4,10 @@
 
 pub mod args;
 pub mod codec;
+pub mod faults;
 pub mod keys;
 pub mod session;
+pub mod state;
 
 pub use args::{NetArgs, RunArgs};
 pub use keys::Keys;

@@ -146,12 +146,14 @@ impl Publishers {
 }
 
 /// What one sender publishes in one run: each message in its JSON envelope (schema version,
-/// run, sender) through a declared publisher.
+/// run, sender) through a declared publisher, through the fault layer when one is set.
 pub struct Outbox {
     pub session: Session,
     publishers: Publishers,
     run: String,
     from: String,
+    faults: Option<crate::faults::FaultLayer>,
+    held: Vec<(String, Vec<u8>)>,
 }
 
 impl Outbox {
@@ -161,11 +163,47 @@ impl Outbox {
             publishers: Publishers::default(),
             run: run.to_string(),
             from: from.to_string(),
+            faults: None,
+            held: Vec::new(),
         }
     }
 
+    /// Testing: inject seeded faults into every data message (never into `ctl/*`).
+    pub fn with_faults(mut self, layer: Option<crate::faults::FaultLayer>) -> Outbox {
+        self.faults = layer;
+        self
+    }
+
     pub async fn send<T: serde::Serialize>(&mut self, key: &str, msg: &T) -> Result<(), String> {
+        use crate::faults::Fate;
         let payload = crate::codec::encode(&self.run, &self.from, msg);
-        self.publishers.put(&self.session, key, payload).await
+        let fate = match &mut self.faults {
+            Some(f) if !key.contains("/ctl/") => f.fate(),
+            _ => Fate::Send,
+        };
+        match fate {
+            Fate::Lose => return Ok(()),
+            Fate::Hold => {
+                self.held.push((key.to_string(), payload));
+                return Ok(());
+            }
+            Fate::Twice => self.publishers.put(&self.session, key, payload.clone()).await?,
+            Fate::Send => {}
+        }
+        self.publishers.put(&self.session, key, payload).await?;
+        self.release_held().await
+    }
+
+    /// Sends what the fault layer held back (after the next message, or when idle).
+    pub async fn release_held(&mut self) -> Result<(), String> {
+        for (key, payload) in std::mem::take(&mut self.held) {
+            self.publishers.put(&self.session, &key, payload).await?;
+        }
+        Ok(())
+    }
+
+    /// What the fault layer injected, if it is on.
+    pub fn fault_summary(&self) -> Option<String> {
+        self.faults.as_ref().map(|f| f.summary())
     }
 }

@@ -165,6 +165,7 @@ pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]
     let mut args = vec!["--id".to_string(), id.to_string()];
     args.extend(common.iter().cloned());
     args.extend(["--connect".into(), format!("tcp/127.0.0.1:{port}")]);
+    args.extend(["--state".into(), dir.join("state").join(format!("agent-{id}.json")).display().to_string()]);
     args.extend(extra.iter().map(|s| s.to_string()));
     Proc::spawn(
         &format!("agent {id}"),

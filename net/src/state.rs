@@ -1,0 +1,49 @@
+//! Durable process state: JSON files written atomically (a temporary file in the same
+//! folder, then a rename), so that a process killed at any moment leaves either the previous
+//! checkpoint or the new one, never a torn file.
+
+use serde::{de::DeserializeOwned, Serialize};
+use std::io::Write;
+use std::path::Path;
+
+/// Writes `value` to `path` atomically. With `sync`, the data is on disk before the rename
+/// (survives power loss; a process crash is survived without it).
+pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), String> {
+    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::File::create(&tmp)?;
+        f.write_all(&text)?;
+        if sync {
+            f.sync_all()?;
+        }
+        std::fs::rename(&tmp, path)
+    };
+    write().map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
+}
+
+/// Reads a checkpoint; None if there is none. A file that does not parse is an error naming
+/// the file and the field.
+pub fn load<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
+    let text = match std::fs::read(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(format!("cannot read the checkpoint {}: {e}", path.display())),
+    };
+    let de = &mut serde_json::Deserializer::from_slice(&text);
+    serde_path_to_error::deserialize(de)
+        .map(Some)
+        .map_err(|e| format!("checkpoint {}: field `{}`: {}", path.display(), e.path(), e.inner()))
+}
+
+/// Removes a checkpoint after a clean end (a missing file is fine).
+pub fn remove(path: &Path) -> Result<(), String> {
+    match std::fs::remove_file(path) {
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
+            Err(format!("cannot remove the checkpoint {}: {e}", path.display()))
+        }
+        _ => Ok(()),
+    }
+}
