@@ -138,10 +138,44 @@ struct Work {
     deltas: Vec<Option<Arc<[f64]>>>,
     delta_count: usize,
     own_delta: Arc<[f64]>,
-    /// What this agent sent in this iteration, to answer `Resend`.
-    sent_mix: Option<Mix>,
-    sent_relays: Vec<Relay>,
-    sent_actions: Vec<Action>,
+    sent: Sent,
+}
+
+/// What an agent sent in one iteration, to answer `Resend`.
+#[derive(Default)]
+struct Sent {
+    t: u64,
+    mix: Option<Mix>,
+    relays: Vec<Relay>,
+    actions: Vec<Action>,
+    /// The change, once sent.
+    delta: Option<Arc<[f64]>>,
+}
+
+impl Sent {
+    fn clear(&mut self, t: u64) {
+        self.t = t;
+        self.mix = None;
+        self.relays.clear();
+        self.actions.clear();
+        self.delta = None;
+    }
+
+    /// What this iteration sent to neighbour `l`.
+    fn resend_to_neighbour(&self, from: usize, l: usize, out: &mut Vec<AgentOutput>) {
+        let mut send = |body| {
+            out.push(AgentOutput::Send(NeighbourMsg { iteration: self.t, from, to: l, body }))
+        };
+        if let Some(m) = &self.mix {
+            send(NeighbourBody::Mix(m.clone()));
+        }
+        for r in &self.relays {
+            send(NeighbourBody::Relay(r.clone()));
+        }
+        if let Some(d) = &self.delta {
+            send(NeighbourBody::Delta(Delta { delta: d.clone() }));
+        }
+    }
 }
 
 impl Work {
@@ -165,9 +199,7 @@ impl Work {
             deltas: vec![None; degree],
             delta_count: 0,
             own_delta: Arc::from(Vec::new()),
-            sent_mix: None,
-            sent_relays: Vec::new(),
-            sent_actions: Vec::new(),
+            sent: Sent::default(),
         }
     }
 
@@ -189,9 +221,7 @@ impl Work {
         self.relay_count.fill(0);
         self.deltas.iter_mut().for_each(|d| *d = None);
         self.delta_count = 0;
-        self.sent_mix = None;
-        self.sent_relays.clear();
-        self.sent_actions.clear();
+        self.sent.clear(t);
     }
 }
 
@@ -212,6 +242,9 @@ pub struct AgentCore {
     completed: u64,
     /// The change sent in iteration `completed` (for `Resend`).
     last_delta: Option<Arc<[f64]>>,
+    /// Everything sent in iteration `completed` (None after a restart: then only the change
+    /// is kept, which is all the neighbours can still need).
+    last_sent: Option<Sent>,
     /// theta-hat^i of the current (or last) iteration.
     estimates: Params,
     work: Option<Work>,
@@ -260,6 +293,7 @@ impl AgentCore {
             completed: c.completed,
             last_delta: c.last_delta.map(Arc::from),
             work: None,
+            last_sent: None,
             spare: None,
             future: Vec::new(),
             id,
@@ -428,7 +462,7 @@ impl AgentCore {
             }));
         }
         if let Some(w) = self.work.as_mut() {
-            w.sent_mix = Some(mix);
+            w.sent.mix = Some(mix);
         }
         let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
@@ -694,7 +728,7 @@ impl AgentCore {
             step: o.step,
             action: a,
         };
-        w.sent_actions.push(action.clone());
+        w.sent.actions.push(action.clone());
         out.push(AgentOutput::Act(action));
         true
     }
@@ -723,7 +757,7 @@ impl AgentCore {
                 body: NeighbourBody::Relay(relay.clone()),
             }));
         }
-        w.sent_relays.push(relay);
+        w.sent.relays.push(relay);
         w.stage = Stage::Relay(round);
     }
 
@@ -825,6 +859,7 @@ impl AgentCore {
                 }),
             }));
         }
+        w.sent.delta = Some(delta.clone());
         w.own_delta = delta;
         w.stage = Stage::Deltas;
     }
@@ -856,6 +891,10 @@ impl AgentCore {
         }
         self.completed = w.t;
         self.last_delta = Some(w.own_delta.clone());
+        // This iteration's messages stay answerable during the next one; the buffers of the
+        // one before are recycled.
+        let last = self.last_sent.get_or_insert_with(Sent::default);
+        std::mem::swap(last, &mut w.sent);
         out.push(AgentOutput::Done(w.t));
         self.spare = Some(w);
         true
@@ -884,10 +923,9 @@ impl AgentCore {
                 // The last completed iteration: a neighbour that restarted from an older
                 // checkpoint may need all of it; after our own restart only the change is
                 // kept (the neighbours had the rest before we could complete).
-                let last = self.spare.as_ref().filter(|w| w.t == self.completed);
                 if since <= self.completed {
-                    match last {
-                        Some(w) => w.resend_to_neighbour(self.id, l, true, out),
+                    match self.last_sent.as_ref().filter(|s| s.t == self.completed) {
+                        Some(sent) => sent.resend_to_neighbour(self.id, l, out),
                         None => {
                             if let Some(d) = &self.last_delta {
                                 let body = NeighbourBody::Delta(Delta { delta: d.clone() });
@@ -897,34 +935,16 @@ impl AgentCore {
                     }
                 }
                 if let Some(w) = self.work.as_ref().filter(|w| w.t >= since) {
-                    w.resend_to_neighbour(self.id, l, w.stage == Stage::Deltas, out);
+                    w.sent.resend_to_neighbour(self.id, l, out);
                 }
             }
             Peer::Env => {
-                let last = self.spare.as_ref().filter(|w| w.t == self.completed && since <= w.t);
-                let current = self.work.as_ref().filter(|w| w.t >= since);
-                for w in last.into_iter().chain(current) {
-                    out.extend(w.sent_actions.iter().cloned().map(AgentOutput::Act));
+                let last = self.last_sent.as_ref().filter(|s| s.t == self.completed && since <= s.t);
+                let current = self.work.as_ref().filter(|w| w.t >= since).map(|w| &w.sent);
+                for sent in last.into_iter().chain(current) {
+                    out.extend(sent.actions.iter().cloned().map(AgentOutput::Act));
                 }
             }
-        }
-    }
-}
-
-impl Work {
-    /// What this iteration sent to neighbour `l` (the change only if it was sent).
-    fn resend_to_neighbour(&self, from: usize, l: usize, delta: bool, out: &mut Vec<AgentOutput>) {
-        let mut send = |body| {
-            out.push(AgentOutput::Send(NeighbourMsg { iteration: self.t, from, to: l, body }))
-        };
-        if let Some(m) = &self.sent_mix {
-            send(NeighbourBody::Mix(m.clone()));
-        }
-        for r in &self.sent_relays {
-            send(NeighbourBody::Relay(r.clone()));
-        }
-        if delta {
-            send(NeighbourBody::Delta(Delta { delta: self.own_delta.clone() }));
         }
     }
 }

@@ -88,6 +88,8 @@ pub struct EnvCore {
     /// The episode of iteration `completed`: its actions and what each agent was sent.
     last_taken: Vec<Vec<usize>>,
     last_sent: Vec<Vec<Observation>>,
+    /// The buffers of the episode before, for reuse.
+    spare_sent: Vec<Vec<Observation>>,
 }
 
 impl EnvCore {
@@ -103,6 +105,7 @@ impl EnvCore {
             local: vec![],
             last_taken: vec![],
             last_sent: vec![],
+            spare_sent: vec![],
         }
     }
 
@@ -250,8 +253,8 @@ impl EnvCore {
         let horizons = Horizons::draw(&mut rng, self.setup.gamma());
         let states = initial_states(env, &mut rng);
         let n = states.len();
-        // The buffers of the episode before last are reused.
-        let mut sent = std::mem::take(&mut self.last_sent);
+        // The buffers of the episode before the last are reused; the last stays answerable.
+        let mut sent = std::mem::take(&mut self.spare_sent);
         sent.resize_with(n, Vec::new);
         for (i, &s) in states.iter().enumerate() {
             let o = obs(t, 0, s, None, horizons);
@@ -397,7 +400,7 @@ impl EnvCore {
             out.push(EnvOutput::Done(ep.t));
             let ep = self.episode.take().expect("in an episode");
             self.last_taken = ep.taken;
-            self.last_sent = ep.sent;
+            self.spare_sent = std::mem::replace(&mut self.last_sent, ep.sent);
         }
     }
 }

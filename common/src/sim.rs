@@ -86,6 +86,8 @@ pub struct InProcess {
     crashes: Vec<Crash>,
     durable_agents: Vec<AgentCheckpoint>,
     durable_env: EnvCheckpoint,
+    /// Each process begins the next iteration as soon as it completes one, up to this.
+    target: u64,
     stats: SimStats,
     agent_out: Vec<AgentOutput>,
     env_out: Vec<EnvOutput>,
@@ -125,6 +127,7 @@ impl InProcess {
             crashes: Vec::new(),
             durable_agents: Vec::new(),
             durable_env: EnvCheckpoint::default(),
+            target: 0,
             stats: SimStats::default(),
             agent_out: Vec::new(),
             env_out: Vec::new(),
@@ -202,21 +205,36 @@ impl InProcess {
         crate::metrics::estimation_error(self.agents.iter().map(|a| a.estimates()), theta)
     }
 
-    /// Runs the next iteration to completion over the simulated network.
+    /// Runs the next iteration to completion over the simulated network (every process
+    /// waits for the others before starting the one after).
     pub fn run_iteration(&mut self) -> Result<u64, String> {
         let t = self.completed() + 1;
+        self.run_to(t)?;
+        Ok(t)
+    }
+
+    /// Runs to the end of iteration `target` with no barrier between iterations: like the
+    /// deployed processes, each one begins its next iteration as soon as it completes one,
+    /// so neighbours can be an iteration apart.
+    pub fn run_to(&mut self, target: u64) -> Result<(), String> {
+        self.target = target;
         for i in 0..self.agents.len() {
-            self.queue
-                .push_back(Envelope::ToAgent(i, AgentInput::Start(t)));
+            let a = &self.agents[i];
+            if a.is_idle() && a.completed() < target {
+                let start = AgentInput::Start(a.completed() + 1);
+                self.queue.push_back(Envelope::ToAgent(i, start));
+            }
         }
-        self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t)));
+        if self.env.is_idle() && self.env.completed() < target {
+            self.queue.push_back(Envelope::ToEnv(EnvInput::Start(self.env.completed() + 1)));
+        }
         let mut rounds = 0;
         loop {
             while let Some(env) = self.next_message() {
                 self.stats.messages += 1;
                 if self.crashes.last().is_some_and(|c| c.after_messages < self.stats.messages) {
                     let crash = self.crashes.pop().expect("checked");
-                    self.crash(crash.who, t)?;
+                    self.crash(crash.who)?;
                     let to_crashed = match (&env, crash.who) {
                         (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i == j,
                         (Envelope::ToEnv(_), Peer::Env) => true,
@@ -229,8 +247,9 @@ impl InProcess {
                 let Some(env) = self.inject_faults(env) else { continue };
                 self.deliver(env)?;
             }
+            let t = target;
             if self.env.completed() == t && self.agents.iter().all(|a| a.completed() == t) {
-                return Ok(t);
+                return Ok(());
             }
             rounds += 1;
             self.stats.recovery_rounds += 1;
@@ -267,7 +286,8 @@ impl InProcess {
     }
 
     /// `who` dies and restarts from its last checkpoint, then asks its peers to resend.
-    fn crash(&mut self, who: Peer, t: u64) -> Result<(), String> {
+    fn crash(&mut self, who: Peer) -> Result<(), String> {
+        let t = self.target;
         self.stats.restarts += 1;
         self.queue.retain(|e| match (e, who) {
             (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i != j,
@@ -319,9 +339,13 @@ impl InProcess {
                         AgentOutput::Send(m) => self
                             .queue
                             .push_back(Envelope::ToAgent(m.to, AgentInput::Neighbour(m))),
-                        AgentOutput::Done(_) => {
+                        AgentOutput::Done(t) => {
                             if !self.crashes.is_empty() {
                                 self.durable_agents[i] = self.agents[i].checkpoint();
+                            }
+                            if t < self.target {
+                                let next = Envelope::ToAgent(i, AgentInput::Start(t + 1));
+                                self.queue.push_back(next);
                             }
                         }
                         AgentOutput::Dropped { kind, reason } => {
@@ -340,9 +364,12 @@ impl InProcess {
                         EnvOutput::Observe { to, obs } => self
                             .queue
                             .push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
-                        EnvOutput::Done(_) => {
+                        EnvOutput::Done(t) => {
                             if !self.crashes.is_empty() {
                                 self.durable_env = self.env.checkpoint();
+                            }
+                            if t < self.target {
+                                self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t + 1)));
                             }
                         }
                         EnvOutput::Dropped { kind, reason } => {

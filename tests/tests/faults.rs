@@ -2,6 +2,8 @@
 //! recovery as the deployment: seeded lost, duplicated and delayed messages, random delivery
 //! order, and processes that die at a random message and restart from their last checkpoint
 //! (asking their peers to resend). The result must be bit-identical to the clean run.
+//! `run_to` lets each process begin its next iteration as soon as it completes one, as the
+//! deployed processes do, so that crashes hit neighbours that are an iteration apart.
 
 use common::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
 use common::env_core::{EnvCore, EnvInput};
@@ -60,8 +62,12 @@ fn lost_delayed_and_duplicated_messages_are_recovered_bit_identically() {
         let mut sim = InProcess::new(s.clone());
         sim.set_faults(Faults { drop: 0.05, duplicate: 0.05, delay: 0.1, seed: 100 + seed });
         sim.set_reorder(Some(200 + seed));
-        for _ in 0..120 {
-            sim.run_iteration().unwrap();
+        if kappa_p == 1 {
+            sim.run_to(120).unwrap(); // processes an iteration apart
+        } else {
+            for _ in 0..120 {
+                sim.run_iteration().unwrap();
+            }
         }
         let st = sim.stats();
         assert!(st.lost > 500 && st.delayed > 500 && st.duplicated > 500, "{st:?}");
@@ -97,9 +103,8 @@ fn crash_case(s: &Arc<Setup>, reference: &[u64], total_messages: u64, who: Peer,
     }
     let at = r.random_range(1..total_messages);
     sim.set_crashes(vec![Crash { after_messages: at, who }]);
-    for _ in 0..30 {
-        sim.run_iteration()?;
-    }
+    // No barrier between iterations: a neighbour may be an iteration ahead of the crashed one.
+    sim.run_to(30)?;
     if sim.stats().restarts != 1 {
         return Err(format!("the crash at message {at} did not happen ({} messages)", sim.stats().messages));
     }
@@ -140,9 +145,7 @@ fn several_crashes_in_one_run() {
         })
         .collect();
     sim.set_crashes(crashes);
-    for _ in 0..40 {
-        sim.run_iteration().unwrap();
-    }
+    sim.run_to(40).unwrap();
     assert_eq!(sim.stats().restarts, 12, "{:?}", sim.stats());
     assert_eq!(bits(&sim), reference);
 }
@@ -190,4 +193,19 @@ fn resend_requests_from_strangers_are_dropped() {
     let friend = s.graph.neighbours(0)[0];
     agent.handle(AgentInput::Resend { to: Peer::Agent(friend), since: 1 }, &mut out).unwrap();
     assert!(matches!(&out[..], [AgentOutput::Send(m)] if m.to == friend && m.body.kind() == "mix"), "{out:?}");
+}
+
+#[test]
+fn no_barrier_between_iterations_changes_no_bit() {
+    let s = setup_with("paper-path-planning", 2, 11);
+    let reference = bits(&clean(&s, 30));
+    for (order, faults) in [(None, None), (Some(3), None), (Some(4), Some(Faults { drop: 0.02, duplicate: 0.02, delay: 0.02, seed: 1 }))] {
+        let mut sim = InProcess::new(s.clone());
+        sim.set_reorder(order);
+        if let Some(f) = faults {
+            sim.set_faults(f);
+        }
+        sim.run_to(30).unwrap();
+        assert_eq!(bits(&sim), reference, "order {order:?}, faults {faults:?}");
+    }
 }
