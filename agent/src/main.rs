@@ -233,11 +233,19 @@ async fn run(args: Args) -> Result<(), String> {
             next_ask = Instant::now() + resend_after;
             continue;
         };
+        let key = m.key.clone();
         if let Some(input) = agent.input(m, &setup.hash).await? {
             // Progress: an input the core took (answering a peer's resend request is not:
             // peers that wait on each other must not keep each other waiting forever).
             let answer = matches!(input, AgentInput::Resend { .. });
             agent.core.handle(input, &mut out).map_err(|e| e.to_string())?;
+            // Rejections of this input are logged with its key (later ones, of inputs filed
+            // early, name the sender and kind).
+            for o in out.iter_mut() {
+                if let AgentOutput::Dropped { reason, .. } = o {
+                    *reason = format!("key {key}: {reason}");
+                }
+            }
             if !answer && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
                 progress = Instant::now();
                 next_ask = progress + resend_after;

@@ -302,6 +302,12 @@ impl EnvCore {
                 reason: format!("action from unknown agent {from}"),
             });
         }
+        if a.action >= n_actions {
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Invalid,
+                reason: format!("action {} of agent {from} outside 0..{n_actions}", a.action),
+            });
+        }
         if a.iteration < ep.t || (a.iteration == ep.t && a.step < ep.step) {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Stale,

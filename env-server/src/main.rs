@@ -298,6 +298,11 @@ async fn run(args: Args) -> Result<(), String> {
             ACT => {
                 if let Some((from, action)) = server.decode_from_agent::<Action>(&m, "act") {
                     env.handle(EnvInput::Action { from, action }, &mut out)?;
+                    for o in out.iter_mut() {
+                        if let EnvOutput::Dropped { reason, .. } = o {
+                            *reason = format!("key {}: {reason}", m.key);
+                        }
+                    }
                     progressed = !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. }));
                 }
             }

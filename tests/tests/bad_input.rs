@@ -1,0 +1,133 @@
+//! Bad input sent from a real Zenoh session into a running deployment: malformed JSON, an
+//! unknown schema version, wrong vector lengths, non-finite and non-positive values,
+//! out-of-range actions and states, a message from a non-neighbour, a sender that does not
+//! match its key, a key of no agent. Each must be rejected, counted and logged with its key
+//! and reason; every process keeps running and the result is bit-identical to the clean run.
+
+use common::sim::InProcess;
+use common::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
+use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir};
+use dscp_tests::{scenario_path, spec};
+use net::codec::encode;
+use std::sync::Arc;
+use std::time::Duration;
+
+/// (key suffix, payload, the process whose log must name it, a phrase of the reason)
+type Case = (String, Vec<u8>, &'static str, &'static str);
+
+fn cases(t: u64, stranger: usize, n_states: usize) -> Vec<Case> {
+    let run = "bad-input";
+    let mix = |from: usize, p: f64, len: usize| NeighbourMsg {
+        iteration: t,
+        from,
+        to: 1,
+        body: NeighbourBody::Mix(Mix { p, breve: Arc::from(vec![0.0; len]) }),
+    };
+    let nd = 10 * spec("paper-path-planning").build().unwrap().dim();
+    let obs = |state: usize| Observation { iteration: t, step: 500, state, reward: Some(0.0), t1: 1, t2: 1, done: false };
+    vec![
+        ("edge/0/1/mix".into(), b"{not json".to_vec(), "agent-1", "malformed payload"),
+        (
+            "env/obs/3".into(),
+            br#"{"v":99,"run":"bad-input","from":"env","msg":{}}"#.to_vec(),
+            "agent-3",
+            "schema version 99",
+        ),
+        ("edge/0/1/mix".into(), encode(run, "agent/0", &mix(0, 1.0, 5)), "agent-1", "breve has 5 values"),
+        ("edge/0/1/mix".into(), encode(run, "agent/0", &mix(0, -1.0, nd)), "agent-1", "not finite and positive"),
+        (
+            "edge/0/1/delta".into(),
+            format!(r#"{{"v":1,"run":"bad-input","from":"agent/0","msg":{{"iteration":{t},"from":0,"to":1,"body":{{"delta":{{"delta":[1e400]}}}}}}}}"#).into_bytes(),
+            "agent-1",
+            "malformed payload",
+        ),
+        (
+            "env/act/2".into(),
+            encode(run, "agent/2", &Action { iteration: t, step: 0, action: 99 }),
+            "env-server",
+            "action 99 of agent 2 outside",
+        ),
+        ("env/obs/4".into(), encode(run, "env", &obs(n_states + 7)), "agent-4", "outside 0.."),
+        (
+            format!("edge/{stranger}/1/mix"),
+            encode(run, &format!("agent/{stranger}"), &mix(stranger, 1.0, nd)),
+            "agent-1",
+            "which is not a neighbour of 1",
+        ),
+        ("edge/0/1/mix".into(), encode(run, "agent/5", &mix(0, 1.0, nd)), "agent-1", "sender `agent/5` does not match the key"),
+        ("env/act/11".into(), encode(run, "agent/11", &Action { iteration: t, step: 0, action: 0 }), "env-server", "no agent of this run"),
+    ]
+}
+
+#[test]
+fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
+    let _one = serial();
+    let run = "bad-input";
+    let dir = temp_dir(run);
+    let port = free_port();
+    let iterations = 200u64;
+    let it = iterations.to_string();
+    let common = common_args(&scenario_path("paper-path-planning"), run, &["--iterations", &it]);
+    let setup = spec("paper-path-planning").build().unwrap();
+    let stranger = (2..10).find(|&j| !setup.graph.are_neighbours(1, j)).unwrap();
+    let n_states = setup.env.n_states();
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "50"])];
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    assert!(procs[0].wait_log("starting", Duration::from_secs(60)), "the run did not start");
+
+    // The intruder: a plain Zenoh client on the same router.
+    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let sent = rt.block_on(async {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"client\"").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
+        c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]")).unwrap();
+        let s = zenoh::open(c).await.unwrap();
+        // Learn the iteration in progress from agent 1's observations: right after step 0 of
+        // episode t, agent 1 is finishing t - 1 or in t, so inputs of iteration t reach its
+        // checks (not the stale-input path).
+        let sub = s.declare_subscriber(format!("dscp/{run}/env/obs/1")).await.unwrap();
+        let t = loop {
+            let sample = tokio::time::timeout(Duration::from_secs(30), sub.recv_async()).await.expect("no observations seen").unwrap();
+            let v: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+            if v["msg"]["step"] == 0 && v["msg"]["iteration"].as_u64().unwrap() > 20 {
+                break v["msg"]["iteration"].as_u64().unwrap();
+            }
+        };
+        let cases = cases(t, stranger, n_states);
+        for (key, payload, _, _) in &cases {
+            s.put(format!("dscp/{run}/{key}"), payload.clone()).await.unwrap();
+        }
+        s.close().await.unwrap();
+        cases
+    });
+    expect_success(&mut procs, Duration::from_secs(240));
+
+    // Each case rejected with its key and reason, in the log of the process that got it.
+    let logs: Vec<(String, String)> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| (e.file_name().to_string_lossy().to_string(), std::fs::read_to_string(e.path()).unwrap_or_default()))
+        .collect();
+    for (key, _, who, reason) in &sent {
+        let found = logs.iter().filter(|(name, _)| name.starts_with(who)).any(|(_, text)| {
+            text.lines().any(|l| l.contains("rejected input") && l.contains(reason) && (l.contains(key.as_str()) || !reason.contains("key")))
+        });
+        assert!(found, "no rejection `{reason}` for {key} in the {who} log");
+        println!("rejected by {who}: {key}: {reason}");
+    }
+    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["dropped"], sent.len() as u64, "every bad input counted once, nothing else");
+    let mut sim = InProcess::new(Arc::new({
+        let mut sp = spec("paper-path-planning");
+        sp.iterations = iterations;
+        sp.build().unwrap()
+    }));
+    for _ in 0..iterations {
+        sim.run_iteration().unwrap();
+    }
+    let expected: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    assert_eq!(final_theta_bits(&dir.join("results")), expected, "bad input changed the result");
+}
