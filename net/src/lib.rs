@@ -2,6 +2,7 @@
 //! network flags, the key expressions, the JSON payload codec and Zenoh session set-up.
 //! `agent` and `env-server` are built on it.
 
+pub mod acl;
 pub mod args;
 pub mod codec;
 pub mod faults;

@@ -1,0 +1,166 @@
+//! Access control for an authenticated deployment, generated from the scenario's graph: one
+//! user/password per process (Zenoh `auth_usrpwd`) and ACL rules, enforced by the router (the
+//! env-server), so that agent i may publish only on its own outgoing edge keys, its action,
+//! status, telemetry and resend keys, and receive only its incoming edges, its own
+//! observation, the control keys and the resend requests of its neighbours and the env.
+//! Everything else is denied by default. A read-only `watch` user may see the whole run.
+
+use crate::Keys;
+use common::graph::Graph;
+use serde_json::{json, Value};
+
+/// One process's identity.
+pub struct Credential {
+    pub user: String,
+    pub password: String,
+}
+
+/// What one process may do: the keys it may publish and those it may receive.
+struct Grants {
+    publish: Vec<String>,
+    receive: Vec<String>,
+    subscribe: Vec<String>,
+    tokens: Vec<String>,
+    watch_tokens: Vec<String>,
+    routes: Vec<String>,
+}
+
+fn agent_grants(keys: &Keys, g: &Graph, i: usize) -> Grants {
+    let b = keys.base();
+    let ns = g.neighbours(i);
+    let mut publish = vec![keys.act(i), keys.status(i), keys.monitor(i), keys.resend(i)];
+    publish.extend(ns.iter().map(|&l| format!("{b}/edge/{i}/{l}/*")));
+    let mut receive = vec![keys.obs(i), keys.ctl_all(), keys.resend_env()];
+    receive.extend(ns.iter().map(|&l| format!("{b}/edge/{l}/{i}/*")));
+    receive.extend(ns.iter().map(|&l| keys.resend(l)));
+    // The subscriptions as the agent declares them (incoming edges by one wildcard).
+    let mut subscribe = vec![keys.obs(i), keys.edges_into(i), keys.ctl_all(), keys.resend_env()];
+    subscribe.extend(ns.iter().map(|&l| keys.resend(l)));
+    Grants {
+        publish,
+        receive,
+        subscribe,
+        tokens: vec![format!("{b}/alive/agent/{i}/**")],
+        watch_tokens: vec![format!("{b}/alive/env/**")],
+        routes: vec![keys.all()],
+    }
+}
+
+fn env_grants(keys: &Keys) -> Grants {
+    let b = keys.base();
+    let subscribe = vec![keys.act_all(), keys.status_all(), keys.monitor_all(), keys.resend_all()];
+    Grants {
+        publish: vec![format!("{b}/env/obs/*"), keys.ctl_all(), keys.resend_env()],
+        receive: subscribe.clone(),
+        subscribe,
+        tokens: vec![format!("{b}/alive/env/**")],
+        watch_tokens: vec![keys.alive_all()],
+        routes: vec![keys.all()],
+    }
+}
+
+fn watch_grants(keys: &Keys) -> Grants {
+    Grants {
+        publish: vec![],
+        receive: vec![keys.all()],
+        subscribe: vec![keys.all()],
+        tokens: vec![format!("{}/alive/watch/**", keys.base())],
+        watch_tokens: vec![keys.alive_all()],
+        routes: vec![],
+    }
+}
+
+fn rule(id: &str, keys: &[String], messages: &[&str], flow: &str) -> Option<Value> {
+    (!keys.is_empty()).then(|| {
+        json!({ "id": id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": keys })
+    })
+}
+
+/// The rules of one subject (a username).
+fn rules_for(user: &str, g: &Grants) -> Vec<Value> {
+    [
+        // What it sends into the router.
+        rule(&format!("{user}-put"), &g.publish, &["put", "delete"], "ingress"),
+        rule(&format!("{user}-subscribe"), &g.subscribe, &["declare_subscriber"], "ingress"),
+        rule(&format!("{user}-token"), &g.tokens, &["liveliness_token"], "ingress"),
+        rule(&format!("{user}-watch-tokens"), &g.watch_tokens, &["declare_liveliness_subscriber", "liveliness_query"], "ingress"),
+        // What the router sends to it: data it may receive, the subscribers it publishes to
+        // (writer-side routing), the tokens it watches.
+        rule(&format!("{user}-receive"), &g.receive, &["put", "delete"], "egress"),
+        // Subscriber declarations carry no data; every process learns of all of them so
+        // that its publications are routed.
+        rule(&format!("{user}-routes"), &g.routes, &["declare_subscriber"], "egress"),
+        rule(&format!("{user}-tokens-in"), &g.watch_tokens, &["liveliness_token", "reply"], "egress"),
+    ]
+    .into_iter()
+    .flatten()
+    .collect()
+}
+
+/// The generated deployment: the router's config (env-server) and one per client.
+pub struct Deployment {
+    /// (file stem, JSON5 config)
+    pub configs: Vec<(String, Value)>,
+    /// `user:password` lines, the router's dictionary.
+    pub dictionary: String,
+}
+
+/// `password(user)` supplies each process's secret; `dictionary_file` is where the router will
+/// read the dictionary.
+pub fn generate(
+    keys: &Keys,
+    g: &Graph,
+    listen: &str,
+    connect: &str,
+    dictionary_file: &str,
+    mut password: impl FnMut(&str) -> String,
+) -> Deployment {
+    let n = g.n();
+    let mut creds: Vec<(Credential, Grants)> = vec![(cred("env", &mut password), env_grants(keys))];
+    for i in 0..n {
+        creds.push((cred(&format!("agent-{i}"), &mut password), agent_grants(keys, g, i)));
+    }
+    creds.push((cred("watch", &mut password), watch_grants(keys)));
+    let mut rules = Vec::new();
+    let mut subjects = Vec::new();
+    let mut policies = Vec::new();
+    for (c, grants) in &creds {
+        let r = rules_for(&c.user, grants);
+        policies.push(json!({
+            "id": format!("{}-policy", c.user),
+            "subjects": [c.user],
+            "rules": r.iter().map(|x| x["id"].clone()).collect::<Vec<_>>(),
+        }));
+        rules.extend(r);
+        subjects.push(json!({ "id": c.user, "usernames": [c.user] }));
+    }
+    let base = |mode: &str, c: &Credential| {
+        json!({
+            "mode": mode,
+            "scouting": { "multicast": { "enabled": false } },
+            "transport": { "auth": { "usrpwd": { "user": c.user, "password": c.password } } },
+        })
+    };
+    let mut router = base("router", &creds[0].0);
+    router["listen"] = json!({ "endpoints": [listen] });
+    router["transport"]["auth"]["usrpwd"]["dictionary_file"] = json!(dictionary_file);
+    router["access_control"] = json!({
+        "enabled": true,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    });
+    let mut configs = vec![("env-server".to_string(), router)];
+    for (c, _) in &creds[1..] {
+        let mut cfg = base("client", c);
+        cfg["connect"] = json!({ "endpoints": [connect] });
+        configs.push((c.user.clone(), cfg));
+    }
+    let dictionary = creds.iter().map(|(c, _)| format!("{}:{}\n", c.user, c.password)).collect();
+    Deployment { configs, dictionary }
+}
+
+fn cred(user: &str, password: &mut impl FnMut(&str) -> String) -> Credential {
+    Credential { user: user.to_string(), password: password(user) }
+}

@@ -1,0 +1,98 @@
+//! `dscp-acl`: writes the Zenoh configuration of an authenticated deployment, generated from
+//! the scenario's graph (see `net::acl`): `env-server.json5` (the router: user/password
+//! dictionary and ACL rules, deny by default), `agent-<i>.json5` and `watch.json5` (clients
+//! with their own credentials), and `passwords.txt` (the router's dictionary; mode 0600).
+//!
+//!   dscp-acl --scenario scenarios/paper-path-planning.json --run paper --out acl \
+//!            --listen tcp/0.0.0.0:7447 --connect tcp/10.0.0.1:7447
+//!   env-server --run paper --config acl/env-server.json5
+//!   agent --id 3 --run paper --config acl/agent-3.json5
+
+use clap::Parser;
+use std::io::Read;
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+#[derive(Parser)]
+#[command(name = "dscp-acl", about = "Generate the Zenoh configs of an authenticated DSCP deployment")]
+struct Args {
+    #[arg(long, default_value = "scenarios/paper-path-planning.json")]
+    scenario: PathBuf,
+    #[command(flatten)]
+    overrides: common::cli::Overrides,
+    #[arg(long, default_value = "paper")]
+    run: String,
+    #[arg(long, default_value = "dscp")]
+    prefix: String,
+    /// Where the router (env-server) listens.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    listen: String,
+    /// Where the clients connect.
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    connect: String,
+    /// The folder to write (created; existing files are replaced).
+    #[arg(long, default_value = "acl")]
+    out: PathBuf,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("dscp-acl: {e}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+/// 128 bits from the OS, as hex.
+fn secret() -> Result<String, String> {
+    let mut b = [0u8; 16];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut b))
+        .map_err(|e| format!("cannot read /dev/urandom for passwords: {e}"))?;
+    Ok(b.iter().map(|x| format!("{x:02x}")).collect())
+}
+
+fn run(args: &Args) -> Result<(), String> {
+    let spec = common::cli::load_spec(&args.scenario, &args.overrides)?;
+    let setup = spec.build().map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
+    let keys = net::Keys::new(&args.prefix, &args.run)?;
+    std::fs::create_dir_all(&args.out).map_err(|e| format!("cannot create {}: {e}", args.out.display()))?;
+    let out = args.out.canonicalize().map_err(|e| e.to_string())?;
+    let dict_path = out.join("passwords.txt");
+    let mut err = None;
+    let d = net::acl::generate(&keys, &setup.graph, &args.listen, &args.connect, &dict_path.display().to_string(), |_| {
+        secret().unwrap_or_else(|e| {
+            err = Some(e);
+            String::new()
+        })
+    });
+    if let Some(e) = err {
+        return Err(e);
+    }
+    let write = |path: PathBuf, text: String| -> Result<(), String> {
+        use std::os::unix::fs::OpenOptionsExt;
+        let mut f = std::fs::OpenOptions::new()
+            .write(true)
+            .create(true)
+            .truncate(true)
+            .mode(0o600)
+            .open(&path)
+            .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        std::io::Write::write_all(&mut f, text.as_bytes()).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    };
+    write(dict_path, d.dictionary)?;
+    for (name, cfg) in &d.configs {
+        write(out.join(format!("{name}.json5")), serde_json::to_string_pretty(cfg).expect("json") + "\n")?;
+    }
+    println!(
+        "dscp-acl: wrote {} configs and passwords.txt to {} (run `{}`, {} agents; deny by default)",
+        d.configs.len(),
+        out.display(),
+        args.run,
+        setup.n()
+    );
+    Ok(())
+}
