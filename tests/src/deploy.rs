@@ -29,6 +29,8 @@ pub fn bin_dir() -> PathBuf {
                 "env-server",
                 "-p",
                 "dscp-net",
+                "-p",
+                "dscp",
             ])
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .status()

@@ -1,0 +1,91 @@
+#!/usr/bin/env bash
+# A multi-host deployment on one Linux machine: separate network hosts made of network
+# namespaces, joined by veth pairs on a bridge (10.231.<net>.0/24). The env-server (holding the
+# router) runs on host 0; the agents are spread over hosts 1..K. Only the endpoints differ
+# from a localhost run: --listen tcp/<host0>:7447 on the env-server, --connect on the agents.
+#
+#   sudo launch/netns.sh [--hosts K] [--out DIR] [--net N] [--monitor-every K]
+#                        [-- flags for every process: --scenario F --run R --iterations N ...]
+#
+# Needs root (ip netns, ip link). Cleans up its namespaces and links on exit. Prints the
+# results folder; exits non-zero if any process fails.
+set -euo pipefail
+root="$(cd "$(dirname "$0")/.." && pwd)"
+cd "$root"
+hosts=2
+out=""
+net=$(( ($$ % 200) + 20 ))
+extra=()
+monitor_every=100
+while [ $# -gt 0 ]; do
+  case "$1" in
+    --hosts) hosts="$2"; shift 2 ;;
+    --out) out="$2"; shift 2 ;;
+    --net) net="$2"; shift 2 ;;
+    --monitor-every) monitor_every="$2"; shift 2 ;;
+    --) shift; extra=("$@"); break ;;
+    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
+    *) echo "netns.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
+  esac
+done
+[ "$(id -u)" = 0 ] || { echo "netns.sh: needs root (network namespaces)" >&2; exit 77; }
+command -v ip >/dev/null || { echo "netns.sh: needs iproute2 (ip)" >&2; exit 77; }
+bin="${CARGO_TARGET_DIR:-$root/target}/release"
+[ -x "$bin/env-server" ] && [ -x "$bin/agent" ] && [ -x "$bin/dscp" ] || cargo build --release -p agent -p env-server -p dscp
+scenario=scenarios/paper-path-planning.json
+for ((k = 0; k < ${#extra[@]}; k++)); do
+  [ "${extra[$k]}" = --scenario ] && scenario="${extra[$((k + 1))]}"
+done
+n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+tag="d$$"
+out="${out:-results/netns-$tag}"
+mkdir -p "$out/logs"
+export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
+export RUST_LOG="${RUST_LOG:-info}"
+
+br="br$tag"
+cleanup() {
+  for p in $(jobs -p); do kill "$p" 2>/dev/null || true; done
+  wait 2>/dev/null || true
+  for ((h = 0; h <= hosts; h++)); do ip netns del "$tag-h$h" 2>/dev/null || true; done
+  ip link del "$br" 2>/dev/null || true
+}
+trap cleanup EXIT
+ip link add "$br" type bridge
+ip link set "$br" up
+for ((h = 0; h <= hosts; h++)); do
+  ns="$tag-h$h"
+  ip netns add "$ns"
+  ip link add "v$tag$h" type veth peer name "p$tag$h"
+  ip link set "v$tag$h" master "$br" up
+  ip link set "p$tag$h" netns "$ns"
+  ip -n "$ns" link set lo up
+  ip -n "$ns" link set "p$tag$h" name eth0
+  ip -n "$ns" addr add "10.231.$net.$((h + 1))/24" dev eth0
+  ip -n "$ns" link set eth0 up
+done
+server="10.231.$net.1"
+endpoint="tcp/$server:7447"
+echo "netns.sh: $((hosts + 1)) hosts on 10.231.$net.0/24: env-server on $server (host 0), $n agents on hosts 1..$hosts"
+
+ip netns exec "$tag-h0" "$bin/env-server" "${extra[@]}" --listen "tcp/$server:7447" --out "$out" \
+  --monitor-every "$monitor_every" \
+  > "$out/logs/env-server.log" 2>&1 &
+env_pid=$!
+agent_pids=()
+for ((i = 0; i < n; i++)); do
+  h=$(( i % hosts + 1 ))
+  ip netns exec "$tag-h$h" "$bin/agent" --id "$i" "${extra[@]}" --connect "$endpoint" \
+    --state "$out/state/agent-$i.json" > "$out/logs/agent-$i.log" 2>&1 &
+  agent_pids+=("$!")
+done
+status=0
+wait "$env_pid" || status=$?
+for p in "${agent_pids[@]}"; do wait "$p" || status=1; done
+if [ "$status" -ne 0 ]; then
+  echo "netns.sh: the run failed; errors:" >&2
+  grep -h ERROR "$out"/logs/*.log | head -20 >&2 || true
+  exit 1
+fi
+grep -h "^env-server: .* iterations in" "$out/logs/env-server.log" || true
+echo "netns.sh: results in $out"
