@@ -333,10 +333,11 @@ impl Agent {
                         c.scenario_hash
                     )),
                     ControlKind::Go => Ok(c),
-                    _ => Err(format!(
-                        "the env-server ended the run before it started: {}",
+                    ControlKind::Abort => Err(format!(
+                        "the env-server aborted the run before it started: {}",
                         c.reason.unwrap_or_default()
                     )),
+                    ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
                 };
             }
             if let Some(input) = self.input(m, hash).await? {
