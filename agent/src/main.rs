@@ -36,22 +36,11 @@ struct Args {
     /// Seconds to wait for the router and for the env-server's start signal.
     #[arg(long, default_value_t = 30.0)]
     join_timeout: f64,
-    /// Seconds any wait of the run may go without progress (a restarting neighbour or
-    /// env-server has this long to come back) before the agent gives up.
-    #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
-    patience: f64,
-    /// Seconds without progress before asking the peers to resend (lost messages).
-    #[arg(long, default_value_t = 1.0)]
-    resend_after: f64,
-    /// The checkpoint file (default results/<run>/state/agent-<id>.json).
-    #[arg(long)]
-    state: Option<PathBuf>,
-    /// Start from scratch even if a checkpoint exists (it is overwritten).
-    #[arg(long)]
-    fresh: bool,
-    /// fsync each checkpoint before renaming it (survives power loss, not only crashes).
-    #[arg(long)]
-    sync_state: bool,
+    #[command(flatten)]
+    recovery: net::state::RecoveryArgs,
+    /// Checkpoint (default file results/<run>/state/agent-<id>.json).
+    #[command(flatten)]
+    state: net::state::StateArgs,
 }
 
 const OBS: usize = 0;
@@ -116,10 +105,8 @@ async fn run(args: Args) -> Result<(), String> {
     }
     let keys = args.common.keys()?;
     let run_name = args.common.net.run.clone();
-    let state_path = args.state.clone().unwrap_or_else(|| {
-        PathBuf::from("results").join(&run_name).join("state").join(format!("agent-{id}.json"))
-    });
-    let resumed: Option<AgentState> = if args.fresh { None } else { net::state::load(&state_path)? };
+    let default = PathBuf::from("results").join(&run_name).join("state").join(format!("agent-{id}.json"));
+    let (state_path, resumed): (PathBuf, Option<AgentState>) = args.state.load(default)?;
     if let Some(st) = &resumed {
         check_state(st, &state_path, id, &run_name, &setup.hash)?;
     }
@@ -128,8 +115,8 @@ async fn run(args: Args) -> Result<(), String> {
             .net
             .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
     let join = Duration::from_secs_f64(args.join_timeout);
-    let patience = Duration::from_secs_f64(args.patience);
-    let resend_after = Duration::from_secs_f64(args.resend_after);
+    let patience = Duration::from_secs_f64(args.recovery.patience);
+    let resend_after = Duration::from_secs_f64(args.recovery.resend_after);
     let session = net::session::open(config, join).await?;
     let mut inbox = Inbox::default();
     // Subscriptions first, then the token: once the env-server sees the token, the
@@ -164,7 +151,7 @@ async fn run(args: Args) -> Result<(), String> {
         rejected: 0,
         duplicates: 0,
         state_path,
-        sync_state: args.sync_state,
+        sync_state: args.state.sync_state,
         finished: false,
         stopped: false,
     };

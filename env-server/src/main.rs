@@ -50,25 +50,14 @@ pub struct Args {
     /// Seconds to wait for all agents (and watchers) to join.
     #[arg(long, default_value_t = 60.0)]
     join_timeout: f64,
-    /// Seconds any wait of the run may go without progress (an agent that left has this long
-    /// to come back) before the run is aborted.
-    #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
-    patience: f64,
-    /// Seconds without progress before asking the agents to resend (lost messages).
-    #[arg(long, default_value_t = 1.0)]
-    resend_after: f64,
+    #[command(flatten)]
+    recovery: net::state::RecoveryArgs,
     /// Also wait for this many `dscp-watch` recorders before starting.
     #[arg(long, default_value_t = 0)]
     expect_watchers: usize,
-    /// The checkpoint file (default <out>/state/env-server.json).
-    #[arg(long)]
-    state: Option<PathBuf>,
-    /// Start from scratch even if a checkpoint exists (it is overwritten).
-    #[arg(long)]
-    fresh: bool,
-    /// fsync each checkpoint before renaming it (survives power loss, not only crashes).
-    #[arg(long)]
-    sync_state: bool,
+    /// Checkpoint (default file <out>/state/env-server.json).
+    #[command(flatten)]
+    state: net::state::StateArgs,
 }
 
 const ACT: usize = 0;
@@ -125,8 +114,7 @@ async fn run(args: Args) -> Result<(), String> {
         .unwrap_or_else(|| PathBuf::from("results").join(&args.common.net.run));
     std::fs::create_dir_all(&out_dir)
         .map_err(|e| format!("cannot create {}: {e}", out_dir.display()))?;
-    let state_path = args.state.clone().unwrap_or_else(|| out_dir.join("state").join("env-server.json"));
-    let resumed: Option<EnvState> = if args.fresh { None } else { net::state::load(&state_path)? };
+    let (state_path, resumed): (PathBuf, Option<EnvState>) = args.state.load(out_dir.join("state").join("env-server.json"))?;
     if let Some(st) = &resumed {
         let p = state_path.display();
         if st.run != args.common.net.run {
@@ -144,8 +132,8 @@ async fn run(args: Args) -> Result<(), String> {
             .net
             .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let join = Duration::from_secs_f64(args.join_timeout);
-    let patience = Duration::from_secs_f64(args.patience);
-    let resend_after = Duration::from_secs_f64(args.resend_after);
+    let patience = Duration::from_secs_f64(args.recovery.patience);
+    let resend_after = Duration::from_secs_f64(args.recovery.resend_after);
     let session = net::session::open(config, Duration::from_secs(10)).await?;
     let mut inbox = Inbox::default();
     inbox.subscribe(&session, &keys.act_all(), ACT).await?;
@@ -212,7 +200,7 @@ async fn run(args: Args) -> Result<(), String> {
             duplicates: server.duplicates,
             elapsed_s: wall,
         };
-        net::state::save(&state_path, &st, args.sync_state)
+        net::state::save(&state_path, &st, args.state.sync_state)
     };
     if env.completed() > 0 {
         // A restart: the agents may hold actions, telemetry and statuses this process lost.

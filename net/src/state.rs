@@ -4,7 +4,42 @@
 
 use serde::{de::DeserializeOwned, Serialize};
 use std::io::Write;
-use std::path::Path;
+use std::path::{Path, PathBuf};
+
+/// The checkpoint flags of a process.
+#[derive(clap::Args, Clone, Debug)]
+pub struct StateArgs {
+    /// The checkpoint file (default: see the process's help).
+    #[arg(long)]
+    pub state: Option<PathBuf>,
+    /// Start from scratch even if a checkpoint exists (it is overwritten).
+    #[arg(long)]
+    pub fresh: bool,
+    /// fsync each checkpoint before renaming it (survives power loss, not only crashes).
+    #[arg(long)]
+    pub sync_state: bool,
+}
+
+impl StateArgs {
+    /// The checkpoint path, and the checkpoint found there (None with `--fresh`).
+    pub fn load<T: DeserializeOwned>(&self, default: PathBuf) -> Result<(PathBuf, Option<T>), String> {
+        let path = self.state.clone().unwrap_or(default);
+        let found = if self.fresh { None } else { load(&path)? };
+        Ok((path, found))
+    }
+}
+
+/// How long a process waits for peers, and when it asks them again.
+#[derive(clap::Args, Clone, Debug)]
+pub struct RecoveryArgs {
+    /// Seconds any wait of the run may go without progress (a peer that restarts has this
+    /// long to come back) before the process gives up.
+    #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
+    pub patience: f64,
+    /// Seconds without progress before asking the peers to resend (lost messages).
+    #[arg(long, default_value_t = 1.0)]
+    pub resend_after: f64,
+}
 
 /// Writes `value` to `path` atomically. With `sync`, the data is on disk before the rename
 /// (survives power loss; a process crash is survived without it).

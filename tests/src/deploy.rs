@@ -208,3 +208,14 @@ pub fn final_theta_bits(results: &Path) -> Vec<u64> {
     let rows: Vec<Vec<f64>> = serde_json::from_value(v["theta"].clone()).expect("theta rows");
     rows.concat().iter().map(|x| x.to_bits()).collect()
 }
+
+/// The final theta bits of the uninterrupted in-process run of a scenario for `iterations`.
+pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
+    let mut sp = crate::spec(name);
+    sp.iterations = iterations;
+    let mut sim = common::sim::InProcess::new(std::sync::Arc::new(sp.build().expect("scenario")));
+    for _ in 0..iterations {
+        sim.run_iteration().expect("in-process run");
+    }
+    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+}

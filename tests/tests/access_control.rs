@@ -4,8 +4,7 @@
 //! agent 3's credentials cannot publish on agent 4's keys nor read agent 4's observations;
 //! the run's result is unchanged. A read-only watcher checks what really crossed the router.
 
-use common::sim::InProcess;
-use dscp_tests::deploy::{agent, bin_dir, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir};
+use dscp_tests::deploy::{agent, bin_dir, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir};
 use dscp_tests::{scenario_path, spec};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -130,13 +129,7 @@ fn generated_acl_refuses_rogue_sessions_and_forged_keys() {
     assert_eq!(rogue_obs, 0, "agent 3's credentials read agent 4's observations");
 
     expect_success(&mut procs, Duration::from_secs(240));
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = iterations;
-    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    let expected: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    let expected = in_process_bits("paper-path-planning", iterations);
     assert_eq!(final_theta_bits(&dir.join("results")), expected, "the result changed");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
     assert_eq!(summary["dropped"], 0, "a forged message reached a process");

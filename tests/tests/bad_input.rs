@@ -4,9 +4,8 @@
 //! match its key, a key of no agent. Each must be rejected, counted and logged with its key
 //! and reason; every process keeps running and the result is bit-identical to the clean run.
 
-use common::sim::InProcess;
 use common::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
-use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir};
+use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir};
 use dscp_tests::{scenario_path, spec};
 use net::codec::encode;
 use std::sync::Arc;
@@ -120,14 +119,6 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     }
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
     assert_eq!(summary["dropped"], sent.len() as u64, "every bad input counted once, nothing else");
-    let mut sim = InProcess::new(Arc::new({
-        let mut sp = spec("paper-path-planning");
-        sp.iterations = iterations;
-        sp.build().unwrap()
-    }));
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    let expected: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    let expected = in_process_bits("paper-path-planning", iterations);
     assert_eq!(final_theta_bits(&dir.join("results")), expected, "bad input changed the result");
 }

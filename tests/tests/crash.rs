@@ -4,24 +4,12 @@
 //! must be bit-identical to the uninterrupted in-process run.
 
 use common::rng::{self, Who};
-use common::sim::InProcess;
-use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir, Proc};
-use dscp_tests::{scenario_path, spec};
+use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir, Proc};
+use dscp_tests::scenario_path;
 use rand::Rng;
-use std::sync::Arc;
 use std::time::Duration;
 
 const ITERATIONS: u64 = 300;
-
-fn in_process_bits(iterations: u64) -> Vec<u64> {
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = iterations;
-    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
-}
 
 fn kill9(p: &mut Proc) {
     let pid = p.child.id().to_string();
@@ -83,7 +71,7 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
     let mut procs = vec![env];
     procs.extend(agents);
     expect_success(&mut procs, Duration::from_secs(300));
-    let same = final_theta_bits(&dir.join("results")) == in_process_bits(ITERATIONS);
+    let same = final_theta_bits(&dir.join("results")) == in_process_bits("paper-path-planning", ITERATIONS);
     assert!(same, "{run}: the final theta after {done} kills differs from the uninterrupted run (logs in {})", dir.display());
     (done, done)
 }
@@ -128,7 +116,7 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
         procs.push(agent(&dir, &common, port, i, &f));
     }
     expect_success(&mut procs, Duration::from_secs(300));
-    assert_eq!(final_theta_bits(&dir.join("results")), in_process_bits(iterations), "faults changed the result");
+    assert_eq!(final_theta_bits(&dir.join("results")), in_process_bits("paper-path-planning", iterations), "faults changed the result");
     let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
     assert_eq!(summary["dropped"], 0, "nothing invalid was sent");
     let logs: String = std::fs::read_dir(&dir).unwrap().flatten().map(|e| std::fs::read_to_string(e.path()).unwrap_or_default()).collect();

@@ -3,12 +3,9 @@
 //! deployment across them, changing nothing but the endpoints. Needs root and iproute2; where
 //! namespaces are unavailable the test says so and skips (CI runs as root, so it runs there).
 
-use common::sim::InProcess;
-use dscp_tests::deploy::{final_theta_bits, serial, temp_dir};
-use dscp_tests::spec;
+use dscp_tests::deploy::{final_theta_bits, in_process_bits, serial, temp_dir};
 use std::path::Path;
 use std::process::Command;
-use std::sync::Arc;
 
 fn namespaces_available() -> Result<(), String> {
     let name = format!("dscp-probe-{}", std::process::id());
@@ -46,13 +43,7 @@ fn deployment_across_network_namespaces_is_bit_identical() {
     assert!(env_log.contains(&address), "the env-server did not listen on host 0's address {address}");
     let agent_log = std::fs::read_to_string(out.join("logs/agent-5.log")).unwrap();
     assert!(!agent_log.contains("127.0.0.1"), "an agent used loopback");
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = iterations;
-    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    let expected: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    let expected = in_process_bits("paper-path-planning", iterations);
     assert_eq!(final_theta_bits(&out), expected, "the multi-host run differs from the in-process run");
     println!("4 hosts (env-server on host 0, agents on hosts 1-3): {iterations} iterations bit-identical to the in-process run");
 }
