@@ -7,21 +7,25 @@
 #         --listen tcp/0.0.0.0:7447 --out results/paper
 #   On each agent machine:
 #     launch/agents.sh --connect tcp/ENV_HOST:7447 --ids 0-4 [--scenario FILE] [--run NAME] [overrides]
+#                      [--acl DIR: each agent uses DIR/agent-<i>.json5 from dscp-acl]
 #
+# A crashed agent can be restarted by running this again for its id: it resumes from
+# results/<run>/state/agent-<i>.json.
 # Every process must get the same scenario file and overrides (the env-server checks the hash).
 # Logs go to results/<run>/logs/agent-<i>.log; the script waits for its agents and fails if any does.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-connect=""; ids=""; scenario="scenarios/paper-path-planning.json"; run="paper"; extra=()
+connect=""; ids=""; scenario="scenarios/paper-path-planning.json"; run="paper"; acl=""; extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --connect) connect="$2"; shift 2 ;;
     --ids) ids="$2"; shift 2 ;;
     --scenario) scenario="$2"; shift 2 ;;
     --run) run="$2"; shift 2 ;;
+    --acl) acl="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "agents.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -34,8 +38,10 @@ mkdir -p "results/$run/logs"
 pids=()
 trap 'for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done' INT TERM EXIT
 for ((i = first; i <= last; i++)); do
-  "$bin/agent" --id "$i" --scenario "$scenario" --run "$run" --connect "$connect" "${extra[@]}" \
-    > "results/$run/logs/agent-$i.log" 2>&1 &
+  own=()
+  [ -n "$acl" ] && own=(--config "$acl/agent-$i.json5")
+  "$bin/agent" --id "$i" --scenario "$scenario" --run "$run" --connect "$connect" "${extra[@]}" "${own[@]}" \
+    >> "results/$run/logs/agent-$i.log" 2>&1 &
   pids+=("$!")
 done
 echo "agents.sh: agents $first..$last of run $run connected to $connect"
