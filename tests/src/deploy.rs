@@ -19,19 +19,10 @@ pub fn bin_dir() -> PathBuf {
             .expect("target/<profile>")
             .to_path_buf();
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
+        // The same selection as `cargo test --workspace` builds (all targets): a narrower
+        // one unifies dependency features differently and rebuilds zenoh for minutes.
         let status = Command::new(cargo)
-            .args([
-                "build",
-                "--release",
-                "-p",
-                "agent",
-                "-p",
-                "env-server",
-                "-p",
-                "dscp-net",
-                "-p",
-                "dscp",
-            ])
+            .args(["build", "--release", "--workspace", "--all-targets"])
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .status()
             .expect("cargo runs");
