@@ -177,6 +177,7 @@ async fn run(args: Args) -> Result<(), String> {
     server.control(&go).await?;
     println!("env-server: all {n} agents joined; starting");
 
+    let restarted = resumed.is_some();
     let (mut env, mut steps, elapsed_before, monitor_state) = match resumed {
         Some(st) => {
             let env = EnvCore::restore(setup.clone(), &st.env)
@@ -202,7 +203,7 @@ async fn run(args: Args) -> Result<(), String> {
         };
         net::state::save(&state_path, &st, args.state.sync_state)
     };
-    if env.completed() > 0 {
+    if restarted {
         // A restart: the agents may hold actions, telemetry and statuses this process lost.
         server.request_resend(resend_since(&env, &monitor)).await?;
     } else {
@@ -247,7 +248,6 @@ async fn run(args: Args) -> Result<(), String> {
             let agent_rejected: u64 = statuses.values().map(|s| s.dropped).sum();
             let agent_duplicates: u64 = statuses.values().map(|s| s.duplicates).sum();
             let line = monitor.finish(&statuses, wall(started), server.rejected + agent_rejected, server.duplicates + agent_duplicates, steps)?;
-            net::state::remove(&state_path)?;
             server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
             summary = Some(line);
             progress = Instant::now();
@@ -333,6 +333,9 @@ async fn run(args: Args) -> Result<(), String> {
             next_ask = progress + resend_after;
         }
     }
+    // Only now: a restart before the agents have left must find the finished run, not start
+    // a new one over its results.
+    net::state::remove(&state_path)?;
     println!("{}", summary.expect("the loop ends after the summary"));
     if let Some(f) = server.out.fault_summary() {
         println!("env-server: {f}");

@@ -130,3 +130,17 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
     println!("{iterations} iterations over Zenoh: {lost} messages lost, {dup} duplicated, {delayed} delayed; final theta bit-identical; {} copies ignored", summary["duplicates"]);
     assert!(lost > 0 && dup > 0 && delayed > 0, "no faults were injected");
 }
+
+#[test]
+fn a_broken_checkpoint_is_refused_naming_the_file() {
+    let dir = temp_dir("bad-state");
+    std::fs::create_dir_all(dir.join("state")).unwrap();
+    let path = dir.join("state").join("agent-2.json");
+    std::fs::write(&path, r#"{"run": "bad-state", "core": {"id": 2}}"#).unwrap();
+    let common = common_args(&scenario_path("paper-path-planning"), "bad-state", &[]);
+    let mut a = agent(&dir, &common, free_port(), 2, &[]);
+    let status = a.wait_for(Duration::from_secs(20)).expect("the agent should exit");
+    assert!(!status.success());
+    let log = a.log_text();
+    assert!(log.contains(&path.display().to_string()) && log.contains("field `core"), "{log}");
+}
