@@ -39,8 +39,9 @@ pub enum AgentInput {
     Neighbour(NeighbourMsg),
     /// `to` asks again for what this agent sent it of iteration `since` and later (loss
     /// recovery, or `to` restarted). The core answers with the messages it still holds: those
-    /// of the iteration in progress and the change of the last completed one, which is all a
-    /// neighbour or the env can still be waiting for (they are never two iterations behind).
+    /// of the iteration in progress and of the last completed one (after a restart only its
+    /// change), which is all a neighbour or the env can still be waiting for (they are never
+    /// two iterations behind).
     Resend { to: Peer, since: u64 },
 }
 
@@ -137,7 +138,7 @@ struct Work {
     relay_count: Vec<usize>,
     deltas: Vec<Option<Arc<[f64]>>>,
     delta_count: usize,
-    own_delta: Arc<[f64]>,
+    /// What this iteration sent (its own change too, once sent).
     sent: Sent,
 }
 
@@ -198,7 +199,6 @@ impl Work {
             relay_count: vec![0; rounds as usize],
             deltas: vec![None; degree],
             delta_count: 0,
-            own_delta: Arc::from(Vec::new()),
             sent: Sent::default(),
         }
     }
@@ -240,10 +240,8 @@ pub struct AgentCore {
     /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
     q_baseline: f64,
     completed: u64,
-    /// The change sent in iteration `completed` (for `Resend`).
-    last_delta: Option<Arc<[f64]>>,
-    /// Everything sent in iteration `completed` (None after a restart: then only the change
-    /// is kept, which is all the neighbours can still need).
+    /// What was sent in iteration `completed` (after a restart only the change, which is all
+    /// the neighbours can still need: they had the rest before this agent could complete).
     last_sent: Option<Sent>,
     /// theta-hat^i of the current (or last) iteration.
     estimates: Params,
@@ -291,9 +289,12 @@ impl AgentCore {
             p: c.p,
             q_baseline: c.q_baseline,
             completed: c.completed,
-            last_delta: c.last_delta.map(Arc::from),
+            last_sent: c.last_delta.map(|d| Sent {
+                t: c.completed,
+                delta: Some(Arc::from(d)),
+                ..Sent::default()
+            }),
             work: None,
-            last_sent: None,
             spare: None,
             future: Vec::new(),
             id,
@@ -310,7 +311,11 @@ impl AgentCore {
             breve: self.breve.clone(),
             p: self.p,
             q_baseline: self.q_baseline,
-            last_delta: self.last_delta.as_ref().map(|d| d.to_vec()),
+            last_delta: self
+                .last_sent
+                .as_ref()
+                .and_then(|s| s.delta.as_ref())
+                .map(|d| d.to_vec()),
         }
     }
 
@@ -859,8 +864,7 @@ impl AgentCore {
                 }),
             }));
         }
-        w.sent.delta = Some(delta.clone());
-        w.own_delta = delta;
+        w.sent.delta = Some(delta);
         w.stage = Stage::Deltas;
     }
 
@@ -879,7 +883,7 @@ impl AgentCore {
         let mut k = 0;
         for (&j, &w_ij) in self.closed.iter().zip(&self.weights) {
             let delta = if j == self.id {
-                &w.own_delta
+                w.sent.delta.as_ref().expect("the change was sent before the deltas stage")
             } else {
                 k += 1;
                 w.deltas[k - 1].as_ref().expect("all deltas in")
@@ -890,7 +894,6 @@ impl AgentCore {
             }
         }
         self.completed = w.t;
-        self.last_delta = Some(w.own_delta.clone());
         // This iteration's messages stay answerable during the next one; the buffers of the
         // one before are recycled.
         let last = self.last_sent.get_or_insert_with(Sent::default);
@@ -905,14 +908,8 @@ impl AgentCore {
     /// Answers `Resend { to, since }`: what this agent still holds of iteration `since` and
     /// later for `to` goes out again.
     fn resend(&mut self, to: Peer, since: u64, out: &mut Vec<AgentOutput>) {
-        let send = |out: &mut Vec<AgentOutput>, iteration, l, body| {
-            out.push(AgentOutput::Send(NeighbourMsg {
-                iteration,
-                from: self.id,
-                to: l,
-                body,
-            }))
-        };
+        let last = self.last_sent.as_ref().filter(|s| since <= s.t);
+        let current = self.work.as_ref().filter(|w| w.t >= since).map(|w| &w.sent);
         match to {
             Peer::Agent(l) if self.neighbours.binary_search(&l).is_err() => drop_input(
                 out,
@@ -920,27 +917,11 @@ impl AgentCore {
                 format!("resend request from agent {l}, which is not a neighbour of {}", self.id),
             ),
             Peer::Agent(l) => {
-                // The last completed iteration: a neighbour that restarted from an older
-                // checkpoint may need all of it; after our own restart only the change is
-                // kept (the neighbours had the rest before we could complete).
-                if since <= self.completed {
-                    match self.last_sent.as_ref().filter(|s| s.t == self.completed) {
-                        Some(sent) => sent.resend_to_neighbour(self.id, l, out),
-                        None => {
-                            if let Some(d) = &self.last_delta {
-                                let body = NeighbourBody::Delta(Delta { delta: d.clone() });
-                                send(out, self.completed, l, body);
-                            }
-                        }
-                    }
-                }
-                if let Some(w) = self.work.as_ref().filter(|w| w.t >= since) {
-                    w.sent.resend_to_neighbour(self.id, l, out);
+                for sent in last.into_iter().chain(current) {
+                    sent.resend_to_neighbour(self.id, l, out);
                 }
             }
             Peer::Env => {
-                let last = self.last_sent.as_ref().filter(|s| s.t == self.completed && since <= s.t);
-                let current = self.work.as_ref().filter(|w| w.t >= since).map(|w| &w.sent);
                 for sent in last.into_iter().chain(current) {
                     out.extend(sent.actions.iter().cloned().map(AgentOutput::Act));
                 }
