@@ -13,7 +13,9 @@
 use clap::Parser;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::rng::Who;
-use common::wire::{Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status};
+use common::wire::{
+    Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status,
+};
 use net::codec::{agent_name, decode};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
@@ -105,7 +107,10 @@ async fn run(args: Args) -> Result<(), String> {
     }
     let keys = args.common.keys()?;
     let run_name = args.common.net.run.clone();
-    let default = PathBuf::from("results").join(&run_name).join("state").join(format!("agent-{id}.json"));
+    let default = PathBuf::from("results")
+        .join(&run_name)
+        .join("state")
+        .join(format!("agent-{id}.json"));
     let (state_path, resumed): (PathBuf, Option<AgentState>) = args.state.load(default)?;
     if let Some(st) = &resumed {
         check_state(st, &state_path, id, &run_name, &setup.hash)?;
@@ -122,14 +127,22 @@ async fn run(args: Args) -> Result<(), String> {
     // Subscriptions first, then the token: once the env-server sees the token, the
     // subscriptions are in place (the start-up barrier needs no sleeps).
     inbox.subscribe(&session, &keys.obs(id), OBS).await?;
-    inbox.subscribe(&session, &keys.edges_into(id), EDGE).await?;
+    inbox
+        .subscribe(&session, &keys.edges_into(id), EDGE)
+        .await?;
     inbox.subscribe(&session, &keys.ctl_all(), CTL).await?;
-    inbox.subscribe(&session, &keys.resend_env(), RESEND).await?;
+    inbox
+        .subscribe(&session, &keys.resend_env(), RESEND)
+        .await?;
     for &l in setup.graph.neighbours(id) {
         inbox.subscribe(&session, &keys.resend(l), RESEND).await?;
     }
     inbox
-        .watch_liveliness(&session, &format!("{}/alive/env/**", keys.base()), ENV_ALIVE)
+        .watch_liveliness(
+            &session,
+            &format!("{}/alive/env/**", keys.base()),
+            ENV_ALIVE,
+        )
         .await?;
     let nonce = net::process_nonce();
     let _token = session
@@ -137,7 +150,11 @@ async fn run(args: Args) -> Result<(), String> {
         .declare_token(keys.alive_agent(id, &setup.hash, &nonce))
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
-    let faults = args.common.faults.active().then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Agent(id)));
+    let faults = args
+        .common
+        .faults
+        .active()
+        .then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Agent(id)));
     let mut agent = Agent {
         out: Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults),
         run: run_name.clone(),
@@ -186,7 +203,10 @@ async fn run(args: Args) -> Result<(), String> {
     let last = agent.go.as_ref().expect("set").iterations;
     if agent.core.completed() < last {
         let next = agent.core.completed() + 1;
-        agent.core.handle(AgentInput::Start(next), &mut out).map_err(|e| e.to_string())?;
+        agent
+            .core
+            .handle(AgentInput::Start(next), &mut out)
+            .map_err(|e| e.to_string())?;
     } else {
         agent.finish().await?;
     }
@@ -225,7 +245,10 @@ async fn run(args: Args) -> Result<(), String> {
             // Progress: an input the core took (answering a peer's resend request is not:
             // peers that wait on each other must not keep each other waiting forever).
             let answer = matches!(input, AgentInput::Resend { .. });
-            agent.core.handle(input, &mut out).map_err(|e| e.to_string())?;
+            agent
+                .core
+                .handle(input, &mut out)
+                .map_err(|e| e.to_string())?;
             // Rejections of this input are logged with its key (later ones, of inputs filed
             // early, name the sender and kind).
             for o in out.iter_mut() {
@@ -242,13 +265,25 @@ async fn run(args: Args) -> Result<(), String> {
 }
 
 /// A checkpoint must belong to this agent, run and scenario.
-fn check_state(st: &AgentState, path: &std::path::Path, id: usize, run: &str, hash: &str) -> Result<(), String> {
+fn check_state(
+    st: &AgentState,
+    path: &std::path::Path,
+    id: usize,
+    run: &str,
+    hash: &str,
+) -> Result<(), String> {
     let p = path.display();
     if st.core.id != id {
-        return Err(format!("checkpoint {p}: field `core.id` is {}, this is agent {id}", st.core.id));
+        return Err(format!(
+            "checkpoint {p}: field `core.id` is {}, this is agent {id}",
+            st.core.id
+        ));
     }
     if st.run != run {
-        return Err(format!("checkpoint {p}: field `run` is `{}`, this run is `{run}` (use --fresh to start over)", st.run));
+        return Err(format!(
+            "checkpoint {p}: field `run` is `{}`, this run is `{run}` (use --fresh to start over)",
+            st.run
+        ));
     }
     if st.core.scenario_hash != hash || st.go.scenario_hash != hash {
         return Err(format!(
@@ -275,7 +310,9 @@ impl Agent {
                 if t == self.go.as_ref().expect("running").iterations {
                     self.finish().await?;
                 } else {
-                    self.core.handle(AgentInput::Start(t + 1), out).map_err(|e| e.to_string())?;
+                    self.core
+                        .handle(AgentInput::Start(t + 1), out)
+                        .map_err(|e| e.to_string())?;
                 }
             }
             AgentOutput::Dropped { kind, reason } => self.note_drop(kind, &reason),
@@ -301,16 +338,26 @@ impl Agent {
     }
 
     async fn request_resend(&mut self) -> Result<(), String> {
-        let ask = Resend { since: self.core.completed() + 1 };
+        let ask = Resend {
+            since: self.core.completed() + 1,
+        };
         self.out.send(&self.keys.resend(self.id), &ask).await
     }
 
     /// Before the start: files early inputs with the core; returns the `go` signal.
-    async fn wait_for_go(&mut self, inbox: &mut Inbox, join: Duration, hash: &str) -> Result<Control, String> {
+    async fn wait_for_go(
+        &mut self,
+        inbox: &mut Inbox,
+        join: Duration,
+        hash: &str,
+    ) -> Result<Control, String> {
         let deadline = Instant::now() + join;
         loop {
             let Some(m) = inbox.next_before(deadline).await else {
-                return Err(format!("the env-server did not start run `{}` within {join:?}", self.run));
+                return Err(format!(
+                    "the env-server did not start run `{}` within {join:?}",
+                    self.run
+                ));
             };
             if m.source == CTL {
                 let Some(c) = self.control(&m) else { continue };
@@ -329,7 +376,9 @@ impl Agent {
             }
             if let Some(input) = self.input(m, hash).await? {
                 let mut out = Vec::new();
-                self.core.handle(input, &mut out).map_err(|e| e.to_string())?;
+                self.core
+                    .handle(input, &mut out)
+                    .map_err(|e| e.to_string())?;
                 for o in out {
                     if let AgentOutput::Dropped { kind, reason } = o {
                         self.note_drop(kind, &reason);
@@ -415,7 +464,13 @@ impl Agent {
     /// The env asked again: the telemetry and final status it may have missed (the core
     /// answers for the actions).
     async fn resend_to_env(&mut self, since: u64) -> Result<(), String> {
-        for r in self.monitors.iter().filter(|r| r.iteration >= since).cloned().collect::<Vec<_>>() {
+        for r in self
+            .monitors
+            .iter()
+            .filter(|r| r.iteration >= since)
+            .cloned()
+            .collect::<Vec<_>>()
+        {
             self.out.send(&self.keys.monitor(self.id), &r).await?;
         }
         if self.finished {
@@ -483,7 +538,10 @@ impl Agent {
             self.core.completed(),
             self.rejected,
             self.duplicates,
-            self.out.fault_summary().map(|s| format!("; {s}")).unwrap_or_default()
+            self.out
+                .fault_summary()
+                .map(|s| format!("; {s}"))
+                .unwrap_or_default()
         );
         let _ = self.out.session.close().await;
         Ok(())

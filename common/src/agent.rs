@@ -42,7 +42,10 @@ pub enum AgentInput {
     /// of the iteration in progress and of the last completed one (after a restart only its
     /// change), which is all a neighbour or the env can still be waiting for (they are never
     /// two iterations behind).
-    Resend { to: Peer, since: u64 },
+    Resend {
+        to: Peer,
+        since: u64,
+    },
 }
 
 /// Why an input was not used.
@@ -165,7 +168,12 @@ impl Sent {
     /// What this iteration sent to neighbour `l`.
     fn resend_to_neighbour(&self, from: usize, l: usize, out: &mut Vec<AgentOutput>) {
         let mut send = |body| {
-            out.push(AgentOutput::Send(NeighbourMsg { iteration: self.t, from, to: l, body }))
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration: self.t,
+                from,
+                to: l,
+                body,
+            }))
         };
         if let Some(m) = &self.mix {
             send(NeighbourBody::Mix(m.clone()));
@@ -883,7 +891,10 @@ impl AgentCore {
         let mut k = 0;
         for (&j, &w_ij) in self.closed.iter().zip(&self.weights) {
             let delta = if j == self.id {
-                w.sent.delta.as_ref().expect("the change was sent before the deltas stage")
+                w.sent
+                    .delta
+                    .as_ref()
+                    .expect("the change was sent before the deltas stage")
             } else {
                 k += 1;
                 w.deltas[k - 1].as_ref().expect("all deltas in")
@@ -914,7 +925,10 @@ impl AgentCore {
             Peer::Agent(l) if self.neighbours.binary_search(&l).is_err() => drop_input(
                 out,
                 DropKind::Invalid,
-                format!("resend request from agent {l}, which is not a neighbour of {}", self.id),
+                format!(
+                    "resend request from agent {l}, which is not a neighbour of {}",
+                    self.id
+                ),
             ),
             Peer::Agent(l) => {
                 for sent in last.into_iter().chain(current) {

@@ -19,11 +19,17 @@ use std::sync::Arc;
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvInput {
     Start(u64),
-    Action { from: usize, action: Action },
+    Action {
+        from: usize,
+        action: Action,
+    },
     /// Agent `to` asks again for its observations of iteration `since` and later (loss
     /// recovery, or it restarted). The core holds those of the episode in progress and of the
     /// last completed one.
-    Resend { to: usize, since: u64 },
+    Resend {
+        to: usize,
+        since: u64,
+    },
 }
 
 /// The durable state at an episode boundary: the last completed iteration and the actions of
@@ -129,10 +135,17 @@ impl EnvCore {
         }
         for (step, actions) in c.actions.iter().enumerate() {
             if actions.len() != n {
-                return Err(format!("the checkpoint's step {step} has {} actions, expected {n}", actions.len()));
+                return Err(format!(
+                    "the checkpoint's step {step} has {} actions, expected {n}",
+                    actions.len()
+                ));
             }
             for (from, &action) in actions.iter().enumerate() {
-                let a = Action { iteration: c.completed, step: step as u64, action };
+                let a = Action {
+                    iteration: c.completed,
+                    step: step as u64,
+                    action,
+                };
                 env.act(from, a, &mut out);
             }
         }
@@ -142,7 +155,10 @@ impl EnvCore {
             return Err(format!("the checkpoint's actions do not replay: {reason}"));
         }
         if env.completed != c.completed {
-            return Err(format!("the checkpoint's actions do not complete iteration {}", c.completed));
+            return Err(format!(
+                "the checkpoint's actions do not complete iteration {}",
+                c.completed
+            ));
         }
         Ok(env)
     }
@@ -314,7 +330,11 @@ impl EnvCore {
                 reason: format!("old action of agent {from}"),
             });
         }
-        if a.iteration == ep.t && a.step > ep.step && a.step <= ep.horizons.steps() && a.action < n_actions {
+        if a.iteration == ep.t
+            && a.step > ep.step
+            && a.step <= ep.horizons.steps()
+            && a.action < n_actions
+        {
             if ep.early.insert((a.step, from), a.action).is_some() {
                 return out.push(EnvOutput::Dropped {
                     kind: DropKind::Duplicate,
@@ -349,7 +369,9 @@ impl EnvCore {
         if ep.pending == 0 {
             self.step(out);
             // Actions filed early for the new step.
-            let Some(ep) = self.episode.as_mut() else { return };
+            let Some(ep) = self.episode.as_mut() else {
+                return;
+            };
             let step = ep.step;
             let ready: Vec<(usize, usize)> = ep
                 .early
@@ -362,7 +384,15 @@ impl EnvCore {
             ep.early.retain(|&(s, _), _| s > step);
             let t = ep.t;
             for (from, action) in ready {
-                self.act(from, Action { iteration: t, step, action }, out);
+                self.act(
+                    from,
+                    Action {
+                        iteration: t,
+                        step,
+                        action,
+                    },
+                    out,
+                );
             }
         }
     }

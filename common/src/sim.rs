@@ -226,13 +226,18 @@ impl InProcess {
             }
         }
         if self.env.is_idle() && self.env.completed() < target {
-            self.queue.push_back(Envelope::ToEnv(EnvInput::Start(self.env.completed() + 1)));
+            self.queue
+                .push_back(Envelope::ToEnv(EnvInput::Start(self.env.completed() + 1)));
         }
         let mut rounds = 0;
         loop {
             while let Some(env) = self.next_message() {
                 self.stats.messages += 1;
-                if self.crashes.last().is_some_and(|c| c.after_messages < self.stats.messages) {
+                if self
+                    .crashes
+                    .last()
+                    .is_some_and(|c| c.after_messages < self.stats.messages)
+                {
                     let crash = self.crashes.pop().expect("checked");
                     self.crash(crash.who)?;
                     let to_crashed = match (&env, crash.who) {
@@ -244,7 +249,9 @@ impl InProcess {
                         continue; // the message in flight to the crashed process dies with it
                     }
                 }
-                let Some(env) = self.inject_faults(env) else { continue };
+                let Some(env) = self.inject_faults(env) else {
+                    continue;
+                };
                 self.deliver(env)?;
             }
             let t = target;
@@ -269,7 +276,10 @@ impl InProcess {
         let env_waiting = !self.env.is_idle();
         for i in 0..self.agents.len() {
             if env_waiting {
-                let ask = AgentInput::Resend { to: Peer::Env, since: t_env };
+                let ask = AgentInput::Resend {
+                    to: Peer::Env,
+                    since: t_env,
+                };
                 self.queue.push_back(Envelope::ToAgent(i, ask));
             }
             let a = &self.agents[i];
@@ -278,10 +288,14 @@ impl InProcess {
             }
             let since = a.completed() + 1;
             for &l in self.setup.graph.neighbours(i) {
-                let ask = AgentInput::Resend { to: Peer::Agent(i), since };
+                let ask = AgentInput::Resend {
+                    to: Peer::Agent(i),
+                    since,
+                };
                 self.queue.push_back(Envelope::ToAgent(l, ask));
             }
-            self.queue.push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+            self.queue
+                .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
         }
     }
 
@@ -300,22 +314,31 @@ impl InProcess {
                 self.agents[i] = AgentCore::restore(self.setup.clone(), c);
                 let since = self.agents[i].completed() + 1;
                 if since <= t {
-                    self.queue.push_back(Envelope::ToAgent(i, AgentInput::Start(since)));
+                    self.queue
+                        .push_back(Envelope::ToAgent(i, AgentInput::Start(since)));
                 }
                 for &l in self.setup.graph.neighbours(i) {
-                    let ask = AgentInput::Resend { to: Peer::Agent(i), since };
+                    let ask = AgentInput::Resend {
+                        to: Peer::Agent(i),
+                        since,
+                    };
                     self.queue.push_back(Envelope::ToAgent(l, ask));
                 }
-                self.queue.push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+                self.queue
+                    .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
             }
             Peer::Env => {
                 self.env = EnvCore::restore(self.setup.clone(), &self.durable_env)?;
                 let since = self.env.completed() + 1;
                 if since <= t {
-                    self.queue.push_back(Envelope::ToEnv(EnvInput::Start(since)));
+                    self.queue
+                        .push_back(Envelope::ToEnv(EnvInput::Start(since)));
                 }
                 for i in 0..self.agents.len() {
-                    let ask = AgentInput::Resend { to: Peer::Env, since };
+                    let ask = AgentInput::Resend {
+                        to: Peer::Env,
+                        since,
+                    };
                     self.queue.push_back(Envelope::ToAgent(i, ask));
                 }
             }
@@ -369,7 +392,8 @@ impl InProcess {
                                 self.durable_env = self.env.checkpoint();
                             }
                             if t < self.target {
-                                self.queue.push_back(Envelope::ToEnv(EnvInput::Start(t + 1)));
+                                self.queue
+                                    .push_back(Envelope::ToEnv(EnvInput::Start(t + 1)));
                             }
                         }
                         EnvOutput::Dropped { kind, reason } => {
@@ -386,13 +410,22 @@ impl InProcess {
     /// With faults on: the message may be lost (None), copied (the copy is queued), or put
     /// back behind everything queued (None now, delivered later).
     fn inject_faults(&mut self, env: Envelope) -> Option<Envelope> {
-        let Some((f, rng)) = &mut self.faults else { return Some(env) };
+        let Some((f, rng)) = &mut self.faults else {
+            return Some(env);
+        };
         use rand::Rng;
         // Start is the driver's, not the network's.
-        if matches!(env, Envelope::ToAgent(_, AgentInput::Start(_)) | Envelope::ToEnv(EnvInput::Start(_))) {
+        if matches!(
+            env,
+            Envelope::ToAgent(_, AgentInput::Start(_)) | Envelope::ToEnv(EnvInput::Start(_))
+        ) {
             return Some(env);
         }
-        let (drop, dup, delay) = (rng.random::<f64>(), rng.random::<f64>(), rng.random::<f64>());
+        let (drop, dup, delay) = (
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+            rng.random::<f64>(),
+        );
         if drop < f.drop {
             self.stats.lost += 1;
             return None;

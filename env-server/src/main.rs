@@ -114,17 +114,25 @@ async fn run(args: Args) -> Result<(), String> {
         .unwrap_or_else(|| PathBuf::from("results").join(&args.common.net.run));
     std::fs::create_dir_all(&out_dir)
         .map_err(|e| format!("cannot create {}: {e}", out_dir.display()))?;
-    let (state_path, resumed): (PathBuf, Option<EnvState>) = args.state.load(out_dir.join("state").join("env-server.json"))?;
+    let (state_path, resumed): (PathBuf, Option<EnvState>) = args
+        .state
+        .load(out_dir.join("state").join("env-server.json"))?;
     if let Some(st) = &resumed {
         let p = state_path.display();
         if st.run != args.common.net.run {
-            return Err(format!("checkpoint {p}: field `run` is `{}`, this run is `{}` (use --fresh to start over)", st.run, args.common.net.run));
+            return Err(format!(
+                "checkpoint {p}: field `run` is `{}`, this run is `{}` (use --fresh to start over)",
+                st.run, args.common.net.run
+            ));
         }
         if st.scenario_hash != setup.hash {
             return Err(format!("checkpoint {p}: field `scenario_hash` is {}, the scenario given has hash {}: restart with the same scenario and overrides, or --fresh", st.scenario_hash, setup.hash));
         }
         if st.monitor_every != args.monitor_every {
-            return Err(format!("checkpoint {p}: field `monitor_every` is {}, but --monitor-every {} was given", st.monitor_every, args.monitor_every));
+            return Err(format!(
+                "checkpoint {p}: field `monitor_every` is {}, but --monitor-every {} was given",
+                st.monitor_every, args.monitor_every
+            ));
         }
     }
     let config =
@@ -137,19 +145,31 @@ async fn run(args: Args) -> Result<(), String> {
     let session = net::session::open(config, Duration::from_secs(10)).await?;
     let mut inbox = Inbox::default();
     inbox.subscribe(&session, &keys.act_all(), ACT).await?;
-    inbox.subscribe(&session, &keys.status_all(), STATUS).await?;
+    inbox
+        .subscribe(&session, &keys.status_all(), STATUS)
+        .await?;
     if args.monitor_every > 0 {
-        inbox.subscribe(&session, &keys.monitor_all(), MONITOR).await?;
+        inbox
+            .subscribe(&session, &keys.monitor_all(), MONITOR)
+            .await?;
     }
-    inbox.subscribe(&session, &keys.resend_all(), RESEND).await?;
-    inbox.watch_liveliness(&session, &keys.alive_all(), ALIVE).await?;
+    inbox
+        .subscribe(&session, &keys.resend_all(), RESEND)
+        .await?;
+    inbox
+        .watch_liveliness(&session, &keys.alive_all(), ALIVE)
+        .await?;
     let nonce = net::process_nonce();
     let _token = session
         .liveliness()
         .declare_token(keys.alive_env(&setup.hash, &nonce))
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
-    let faults = args.common.faults.active().then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Env));
+    let faults = args
+        .common
+        .faults
+        .active()
+        .then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Env));
     let mut server = Server {
         out: Outbox::new(session, &args.common.net.run, "env").with_faults(faults),
         keys,
@@ -165,7 +185,9 @@ async fn run(args: Args) -> Result<(), String> {
         Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
         None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
     }
-    server.join_barrier(&mut inbox, join, args.expect_watchers).await?;
+    server
+        .join_barrier(&mut inbox, join, args.expect_watchers)
+        .await?;
     let go = Control {
         kind: ControlKind::Go,
         scenario_hash: setup.hash.clone(),
@@ -186,23 +208,31 @@ async fn run(args: Args) -> Result<(), String> {
         }
         None => (EnvCore::new(setup.clone()), 0, 0.0, None),
     };
-    let mut monitor = monitor::Monitor::new(&setup, &out_dir, args.monitor_every, &args, total, monitor_state)?;
+    let mut monitor = monitor::Monitor::new(
+        &setup,
+        &out_dir,
+        args.monitor_every,
+        &args,
+        total,
+        monitor_state,
+    )?;
     let started = Instant::now();
     let wall = |started: Instant| elapsed_before + started.elapsed().as_secs_f64();
-    let save = |env: &EnvCore, monitor: &monitor::Monitor, steps: u64, server: &Server, wall: f64| {
-        let st = EnvState {
-            run: server.run.clone(),
-            scenario_hash: setup.hash.clone(),
-            monitor_every: args.monitor_every,
-            env: env.checkpoint(),
-            monitor: monitor.state(),
-            steps,
-            rejected: server.rejected,
-            duplicates: server.duplicates,
-            elapsed_s: wall,
+    let save =
+        |env: &EnvCore, monitor: &monitor::Monitor, steps: u64, server: &Server, wall: f64| {
+            let st = EnvState {
+                run: server.run.clone(),
+                scenario_hash: setup.hash.clone(),
+                monitor_every: args.monitor_every,
+                env: env.checkpoint(),
+                monitor: monitor.state(),
+                steps,
+                rejected: server.rejected,
+                duplicates: server.duplicates,
+                elapsed_s: wall,
+            };
+            net::state::save(&state_path, &st, args.state.sync_state)
         };
-        net::state::save(&state_path, &st, args.state.sync_state)
-    };
     if restarted {
         // A restart: the agents may hold actions, telemetry and statuses this process lost.
         server.request_resend(resend_since(&env, &monitor)).await?;
@@ -226,11 +256,17 @@ async fn run(args: Args) -> Result<(), String> {
         }
         for o in std::mem::take(&mut out) {
             match o {
-                EnvOutput::Observe { to, obs } => server.out.send(&server.keys.obs(to), &obs).await?,
+                EnvOutput::Observe { to, obs } => {
+                    server.out.send(&server.keys.obs(to), &obs).await?
+                }
                 EnvOutput::Done(t) => {
                     if t >= next_line || t == total {
                         let w = wall(started);
-                        println!("env-server: iteration {t}/{total} ({:.0} it/s){}", t as f64 / w, monitor.last_line());
+                        println!(
+                            "env-server: iteration {t}/{total} ({:.0} it/s){}",
+                            t as f64 / w,
+                            monitor.last_line()
+                        );
                         next_line = t + (total / 10).max(1);
                     }
                     if t < total {
@@ -244,11 +280,26 @@ async fn run(args: Args) -> Result<(), String> {
         if !out.is_empty() {
             continue;
         }
-        if summary.is_none() && statuses.len() == n && env.completed() == total && monitor.complete() {
+        if summary.is_none()
+            && statuses.len() == n
+            && env.completed() == total
+            && monitor.complete()
+        {
             let agent_rejected: u64 = statuses.values().map(|s| s.dropped).sum();
             let agent_duplicates: u64 = statuses.values().map(|s| s.duplicates).sum();
-            let line = monitor.finish(&statuses, wall(started), server.rejected + agent_rejected, server.duplicates + agent_duplicates, steps)?;
-            server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
+            let line = monitor.finish(
+                &statuses,
+                wall(started),
+                server.rejected + agent_rejected,
+                server.duplicates + agent_duplicates,
+                steps,
+            )?;
+            server
+                .control(&Control {
+                    kind: ControlKind::Stop,
+                    ..go.clone()
+                })
+                .await?;
             summary = Some(line);
             progress = Instant::now();
         }
@@ -258,23 +309,44 @@ async fn run(args: Args) -> Result<(), String> {
         let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
             if Instant::now() >= progress + patience {
                 if summary.is_some() {
-                    tracing::warn!("env-server: agents {:?} did not leave within {patience:?} after the stop", server.members.keys().collect::<Vec<_>>());
+                    tracing::warn!(
+                        "env-server: agents {:?} did not leave within {patience:?} after the stop",
+                        server.members.keys().collect::<Vec<_>>()
+                    );
                     break;
                 }
                 let waiting = if env.completed() < total {
                     env.waiting_for()
                 } else if statuses.len() < n {
-                    format!("the final status of agents {:?}", (0..n).filter(|i| !statuses.contains_key(i)).collect::<Vec<_>>())
+                    format!(
+                        "the final status of agents {:?}",
+                        (0..n)
+                            .filter(|i| !statuses.contains_key(i))
+                            .collect::<Vec<_>>()
+                    )
                 } else {
                     monitor.waiting_for()
                 };
                 let gone: Vec<usize> = (0..n).filter(|i| !server.members.contains_key(i)).collect();
-                let gone = if gone.is_empty() { String::new() } else { format!(" (agents {gone:?} left and did not come back)") };
-                return server.abort(format!("waited {patience:?} without progress for {waiting}{gone}")).await;
+                let gone = if gone.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (agents {gone:?} left and did not come back)")
+                };
+                return server
+                    .abort(format!(
+                        "waited {patience:?} without progress for {waiting}{gone}"
+                    ))
+                    .await;
             }
             server.out.release_held().await?;
             if summary.is_some() {
-                server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
+                server
+                    .control(&Control {
+                        kind: ControlKind::Stop,
+                        ..go.clone()
+                    })
+                    .await?;
             } else {
                 server.request_resend(resend_since(&env, &monitor)).await?;
             }
@@ -296,10 +368,16 @@ async fn run(args: Args) -> Result<(), String> {
             }
             STATUS => {
                 if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
-                    if s.iteration != total || s.theta.len() != setup.dim() || !s.theta.iter().all(|x| x.is_finite()) {
+                    if s.iteration != total
+                        || s.theta.len() != setup.dim()
+                        || !s.theta.iter().all(|x| x.is_finite())
+                    {
                         server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {total}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
                     } else if statuses.contains_key(&from) {
-                        server.note_drop(DropKind::Duplicate, &format!("status of agent {from} again"));
+                        server.note_drop(
+                            DropKind::Duplicate,
+                            &format!("status of agent {from} again"),
+                        );
                     } else {
                         statuses.insert(from, s);
                         progressed = true;
@@ -310,8 +388,13 @@ async fn run(args: Args) -> Result<(), String> {
                 if let Some((from, r)) = server.decode_from_agent::<Monitor>(&m, "monitor") {
                     match monitor.add(from, r, wall(started)) {
                         Ok(true) => progressed = true,
-                        Ok(false) => server.note_drop(DropKind::Duplicate, &format!("monitor report of agent {from} again")),
-                        Err(e) => server.note_drop(DropKind::Invalid, &format!("key {}: {e}", m.key)),
+                        Ok(false) => server.note_drop(
+                            DropKind::Duplicate,
+                            &format!("monitor report of agent {from} again"),
+                        ),
+                        Err(e) => {
+                            server.note_drop(DropKind::Invalid, &format!("key {}: {e}", m.key))
+                        }
                     }
                 }
             }
@@ -319,13 +402,28 @@ async fn run(args: Args) -> Result<(), String> {
             RESEND => {
                 if let Some((from, ask)) = server.decode_from_agent::<Resend>(&m, "resend") {
                     if summary.is_some() {
-                        server.control(&Control { kind: ControlKind::Stop, ..go.clone() }).await?;
+                        server
+                            .control(&Control {
+                                kind: ControlKind::Stop,
+                                ..go.clone()
+                            })
+                            .await?;
                     } else {
-                        env.handle(EnvInput::Resend { to: from, since: ask.since }, &mut out)?;
+                        env.handle(
+                            EnvInput::Resend {
+                                to: from,
+                                since: ask.since,
+                            },
+                            &mut out,
+                        )?;
                     }
                 }
             }
-            ALIVE => server.membership(&m, env.completed() + 1, summary.is_some()).await?,
+            ALIVE => {
+                server
+                    .membership(&m, env.completed() + 1, summary.is_some())
+                    .await?
+            }
             _ => {}
         }
         if progressed {
@@ -341,7 +439,10 @@ async fn run(args: Args) -> Result<(), String> {
         println!("env-server: {f}");
     }
     if server.rejoins > 0 {
-        println!("env-server: {} agent restarts during the run", server.rejoins);
+        println!(
+            "env-server: {} agent restarts during the run",
+            server.rejoins
+        );
     }
     let _ = server.out.session.close().await;
     Ok(())
@@ -351,18 +452,26 @@ async fn run(args: Args) -> Result<(), String> {
 /// report still missing.
 fn resend_since(env: &EnvCore, monitor: &monitor::Monitor) -> u64 {
     let next = env.completed() + 1;
-    monitor.first_missing(env.completed()).map_or(next, |m| m.min(next))
+    monitor
+        .first_missing(env.completed())
+        .map_or(next, |m| m.min(next))
 }
 
 impl Server {
     /// Waits until every agent (and the expected watchers) holds a liveliness token.
-    async fn join_barrier(&mut self, inbox: &mut Inbox, join: Duration, expect_watchers: usize) -> Result<(), String> {
+    async fn join_barrier(
+        &mut self,
+        inbox: &mut Inbox,
+        join: Duration,
+        expect_watchers: usize,
+    ) -> Result<(), String> {
         let n = self.setup.n();
         let mut watchers = 0usize;
         let deadline = Instant::now() + join;
         while self.members.len() < n || watchers < expect_watchers {
             let Some(m) = inbox.next_before(deadline).await else {
-                let missing: Vec<usize> = (0..n).filter(|i| !self.members.contains_key(i)).collect();
+                let missing: Vec<usize> =
+                    (0..n).filter(|i| !self.members.contains_key(i)).collect();
                 let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
                 return self.abort(e).await;
             };
@@ -380,7 +489,12 @@ impl Server {
 
     /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
     /// two processes for one agent, a wrong id or scenario, or a second env-server abort.
-    async fn membership(&mut self, m: &Incoming, iteration: u64, ending: bool) -> Result<(), String> {
+    async fn membership(
+        &mut self,
+        m: &Incoming,
+        iteration: u64,
+        ending: bool,
+    ) -> Result<(), String> {
         let n = self.setup.n();
         match (m.kind, self.keys.member(&m.key)) {
             (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
@@ -400,20 +514,31 @@ impl Server {
                 }
                 match self.members.get(&id) {
                     Some(other) if *other != nonce => {
-                        return self.abort(format!("two processes claim agent {id} (nonces {other} and {nonce})")).await;
+                        return self
+                            .abort(format!(
+                                "two processes claim agent {id} (nonces {other} and {nonce})"
+                            ))
+                            .await;
                     }
                     Some(_) => {}
                     None => {
                         if iteration > 0 {
                             self.rejoins += 1;
-                            tracing::info!("env-server: agent {id} joined again at iteration {iteration}");
+                            tracing::info!(
+                                "env-server: agent {id} joined again at iteration {iteration}"
+                            );
                         }
                         self.members.insert(id, nonce);
                     }
                 }
             }
             (SampleKind::Put, Ok(Member::Env { nonce, .. })) if nonce != self.nonce => {
-                return self.abort(format!("another env-server (nonce {nonce}) is in run `{}`", self.run)).await;
+                return self
+                    .abort(format!(
+                        "another env-server (nonce {nonce}) is in run `{}`",
+                        self.run
+                    ))
+                    .await;
             }
             _ => {}
         }
@@ -460,7 +585,11 @@ impl Server {
     }
 
     /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.
-    fn decode_from_agent<T: serde::de::DeserializeOwned>(&mut self, m: &Incoming, kind: &str) -> Option<(usize, T)> {
+    fn decode_from_agent<T: serde::de::DeserializeOwned>(
+        &mut self,
+        m: &Incoming,
+        kind: &str,
+    ) -> Option<(usize, T)> {
         let chunks = self.keys.chunks(&m.key).unwrap_or_default();
         let id = match chunks.as_slice() {
             ["env", "act", i] if kind == "act" => i.parse::<usize>().ok(),
@@ -468,7 +597,10 @@ impl Server {
             _ => None,
         };
         let Some(id) = id.filter(|&i| i < self.setup.n()) else {
-            self.note_drop(DropKind::Invalid, &format!("key {}: no agent of this run", m.key));
+            self.note_drop(
+                DropKind::Invalid,
+                &format!("key {}: no agent of this run", m.key),
+            );
             return None;
         };
         match decode::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {

@@ -246,7 +246,8 @@ impl<'a> Monitor<'a> {
                 text.push('\n');
             }
             let path = self.dir.join("metrics.csv");
-            std::fs::write(&path, text).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+            std::fs::write(&path, text)
+                .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
         }
         let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
         write_json(

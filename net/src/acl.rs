@@ -34,7 +34,12 @@ fn agent_grants(keys: &Keys, g: &Graph, i: usize) -> Grants {
     receive.extend(ns.iter().map(|&l| format!("{b}/edge/{l}/{i}/*")));
     receive.extend(ns.iter().map(|&l| keys.resend(l)));
     // The subscriptions as the agent declares them (incoming edges by one wildcard).
-    let mut subscribe = vec![keys.obs(i), keys.edges_into(i), keys.ctl_all(), keys.resend_env()];
+    let mut subscribe = vec![
+        keys.obs(i),
+        keys.edges_into(i),
+        keys.ctl_all(),
+        keys.resend_env(),
+    ];
     subscribe.extend(ns.iter().map(|&l| keys.resend(l)));
     Grants {
         publish,
@@ -48,7 +53,12 @@ fn agent_grants(keys: &Keys, g: &Graph, i: usize) -> Grants {
 
 fn env_grants(keys: &Keys) -> Grants {
     let b = keys.base();
-    let subscribe = vec![keys.act_all(), keys.status_all(), keys.monitor_all(), keys.resend_all()];
+    let subscribe = vec![
+        keys.act_all(),
+        keys.status_all(),
+        keys.monitor_all(),
+        keys.resend_all(),
+    ];
     Grants {
         publish: vec![format!("{b}/env/obs/*"), keys.ctl_all(), keys.resend_env()],
         receive: subscribe.clone(),
@@ -80,17 +90,52 @@ fn rule(id: &str, keys: &[String], messages: &[&str], flow: &str) -> Option<Valu
 fn rules_for(user: &str, g: &Grants) -> Vec<Value> {
     [
         // What it sends into the router.
-        rule(&format!("{user}-put"), &g.publish, &["put", "delete"], "ingress"),
-        rule(&format!("{user}-subscribe"), &g.subscribe, &["declare_subscriber"], "ingress"),
-        rule(&format!("{user}-token"), &g.tokens, &["liveliness_token"], "ingress"),
-        rule(&format!("{user}-watch-tokens"), &g.watch_tokens, &["declare_liveliness_subscriber", "liveliness_query"], "ingress"),
+        rule(
+            &format!("{user}-put"),
+            &g.publish,
+            &["put", "delete"],
+            "ingress",
+        ),
+        rule(
+            &format!("{user}-subscribe"),
+            &g.subscribe,
+            &["declare_subscriber"],
+            "ingress",
+        ),
+        rule(
+            &format!("{user}-token"),
+            &g.tokens,
+            &["liveliness_token"],
+            "ingress",
+        ),
+        rule(
+            &format!("{user}-watch-tokens"),
+            &g.watch_tokens,
+            &["declare_liveliness_subscriber", "liveliness_query"],
+            "ingress",
+        ),
         // What the router sends to it: data it may receive, the subscribers it publishes to
         // (writer-side routing), the tokens it watches.
-        rule(&format!("{user}-receive"), &g.receive, &["put", "delete"], "egress"),
+        rule(
+            &format!("{user}-receive"),
+            &g.receive,
+            &["put", "delete"],
+            "egress",
+        ),
         // Subscriber declarations carry no data; every process learns of all of them so
         // that its publications are routed.
-        rule(&format!("{user}-routes"), &g.routes, &["declare_subscriber"], "egress"),
-        rule(&format!("{user}-tokens-in"), &g.watch_tokens, &["liveliness_token", "reply"], "egress"),
+        rule(
+            &format!("{user}-routes"),
+            &g.routes,
+            &["declare_subscriber"],
+            "egress",
+        ),
+        rule(
+            &format!("{user}-tokens-in"),
+            &g.watch_tokens,
+            &["liveliness_token", "reply"],
+            "egress",
+        ),
     ]
     .into_iter()
     .flatten()
@@ -118,7 +163,10 @@ pub fn generate(
     let n = g.n();
     let mut creds: Vec<(Credential, Grants)> = vec![(cred("env", &mut password), env_grants(keys))];
     for i in 0..n {
-        creds.push((cred(&format!("agent-{i}"), &mut password), agent_grants(keys, g, i)));
+        creds.push((
+            cred(&format!("agent-{i}"), &mut password),
+            agent_grants(keys, g, i),
+        ));
     }
     creds.push((cred("watch", &mut password), watch_grants(keys)));
     let mut rules = Vec::new();
@@ -157,10 +205,19 @@ pub fn generate(
         cfg["connect"] = json!({ "endpoints": [connect] });
         configs.push((c.user.clone(), cfg));
     }
-    let dictionary = creds.iter().map(|(c, _)| format!("{}:{}\n", c.user, c.password)).collect();
-    Deployment { configs, dictionary }
+    let dictionary = creds
+        .iter()
+        .map(|(c, _)| format!("{}:{}\n", c.user, c.password))
+        .collect();
+    Deployment {
+        configs,
+        dictionary,
+    }
 }
 
 fn cred(user: &str, password: &mut impl FnMut(&str) -> String) -> Credential {
-    Credential { user: user.to_string(), password: password(user) }
+    Credential {
+        user: user.to_string(),
+        password: password(user),
+    }
 }

@@ -74,7 +74,11 @@ impl FaultLayer {
     }
 
     pub fn fate(&mut self) -> Fate {
-        let (a, b, c) = (self.rng.random::<f64>(), self.rng.random::<f64>(), self.rng.random::<f64>());
+        let (a, b, c) = (
+            self.rng.random::<f64>(),
+            self.rng.random::<f64>(),
+            self.rng.random::<f64>(),
+        );
         if a < self.args.fault_drop {
             self.lost += 1;
             Fate::Lose

@@ -187,7 +187,11 @@ impl Outbox {
                 self.held.push((key.to_string(), payload));
                 return Ok(());
             }
-            Fate::Twice => self.publishers.put(&self.session, key, payload.clone()).await?,
+            Fate::Twice => {
+                self.publishers
+                    .put(&self.session, key, payload.clone())
+                    .await?
+            }
             Fate::Send => {}
         }
         self.publishers.put(&self.session, key, payload).await?;

@@ -22,7 +22,10 @@ pub struct StateArgs {
 
 impl StateArgs {
     /// The checkpoint path, and the checkpoint found there (None with `--fresh`).
-    pub fn load<T: DeserializeOwned>(&self, default: PathBuf) -> Result<(PathBuf, Option<T>), String> {
+    pub fn load<T: DeserializeOwned>(
+        &self,
+        default: PathBuf,
+    ) -> Result<(PathBuf, Option<T>), String> {
         let path = self.state.clone().unwrap_or(default);
         let found = if self.fresh { None } else { load(&path)? };
         Ok((path, found))
@@ -44,10 +47,14 @@ pub struct RecoveryArgs {
 /// Writes `value` to `path` atomically. With `sync`, the data is on disk before the rename
 /// (survives power loss; a process crash is survived without it).
 pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), String> {
-    let dir = path.parent().filter(|d| !d.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let dir = path
+        .parent()
+        .filter(|d| !d.as_os_str().is_empty())
+        .unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     let tmp = path.with_extension("json.tmp");
-    let text = serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
+    let text =
+        serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
     let write = || -> std::io::Result<()> {
         let mut f = std::fs::File::create(&tmp)?;
         f.write_all(&text)?;
@@ -65,20 +72,31 @@ pub fn load<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
     let text = match std::fs::read(path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => return Err(format!("cannot read the checkpoint {}: {e}", path.display())),
+        Err(e) => {
+            return Err(format!(
+                "cannot read the checkpoint {}: {e}",
+                path.display()
+            ))
+        }
     };
     let de = &mut serde_json::Deserializer::from_slice(&text);
-    serde_path_to_error::deserialize(de)
-        .map(Some)
-        .map_err(|e| format!("checkpoint {}: field `{}`: {}", path.display(), e.path(), e.inner()))
+    serde_path_to_error::deserialize(de).map(Some).map_err(|e| {
+        format!(
+            "checkpoint {}: field `{}`: {}",
+            path.display(),
+            e.path(),
+            e.inner()
+        )
+    })
 }
 
 /// Removes a checkpoint after a clean end (a missing file is fine).
 pub fn remove(path: &Path) -> Result<(), String> {
     match std::fs::remove_file(path) {
-        Err(e) if e.kind() != std::io::ErrorKind::NotFound => {
-            Err(format!("cannot remove the checkpoint {}: {e}", path.display()))
-        }
+        Err(e) if e.kind() != std::io::ErrorKind::NotFound => Err(format!(
+            "cannot remove the checkpoint {}: {e}",
+            path.display()
+        )),
         _ => Ok(()),
     }
 }

@@ -158,7 +158,13 @@ pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]
     let mut args = vec!["--id".to_string(), id.to_string()];
     args.extend(common.iter().cloned());
     args.extend(["--connect".into(), format!("tcp/127.0.0.1:{port}")]);
-    args.extend(["--state".into(), dir.join("state").join(format!("agent-{id}.json")).display().to_string()]);
+    args.extend([
+        "--state".into(),
+        dir.join("state")
+            .join(format!("agent-{id}.json"))
+            .display()
+            .to_string(),
+    ]);
     args.extend(extra.iter().map(|s| s.to_string()));
     Proc::spawn(
         &format!("agent {id}"),
@@ -208,5 +214,9 @@ pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
     for _ in 0..iterations {
         sim.run_iteration().expect("in-process run");
     }
-    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+    sim.thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect()
 }

@@ -4,7 +4,10 @@
 //! agent 3's credentials cannot publish on agent 4's keys nor read agent 4's observations;
 //! the run's result is unchanged. A read-only watcher checks what really crossed the router.
 
-use dscp_tests::deploy::{agent, bin_dir, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir};
+use dscp_tests::deploy::{
+    agent, bin_dir, common_args, env_server, expect_success, final_theta_bits, free_port,
+    in_process_bits, serial, temp_dir,
+};
 use dscp_tests::{scenario_path, spec};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -28,24 +31,54 @@ fn generated_acl_refuses_rogue_sessions_and_forged_keys() {
     let acl = dir.join("acl");
     let status = std::process::Command::new(bin_dir().join("dscp-acl"))
         .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
-        .args(["--scenario", &scenario_path("paper-path-planning").display().to_string(), "--run", RUN, "--iterations", &it])
-        .args(["--listen", &endpoint, "--connect", &endpoint, "--out", &acl.display().to_string()])
+        .args([
+            "--scenario",
+            &scenario_path("paper-path-planning").display().to_string(),
+            "--run",
+            RUN,
+            "--iterations",
+            &it,
+        ])
+        .args([
+            "--listen",
+            &endpoint,
+            "--connect",
+            &endpoint,
+            "--out",
+            &acl.display().to_string(),
+        ])
         .status()
         .unwrap();
     assert!(status.success(), "dscp-acl failed");
-    let common = common_args(&scenario_path("paper-path-planning"), RUN, &["--iterations", &it]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        RUN,
+        &["--iterations", &it],
+    );
     let cfg = |name: &str| acl.join(format!("{name}.json5")).display().to_string();
     let env_cfg = cfg("env-server");
-    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "50", "--config", &env_cfg])];
+    let mut procs = vec![env_server(
+        &dir,
+        &common,
+        port,
+        &["--monitor-every", "50", "--config", &env_cfg],
+    )];
     for i in 0..10 {
         let c = cfg(&format!("agent-{i}"));
         procs.push(agent(&dir, &common, port, i, &["--config", &c]));
     }
-    assert!(procs[0].wait_log("starting", Duration::from_secs(60)), "the run did not start");
+    assert!(
+        procs[0].wait_log("starting", Duration::from_secs(60)),
+        "the run did not start"
+    );
     let setup = spec("paper-path-planning").build().unwrap();
     let four_to = setup.graph.neighbours(4)[0];
 
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
     let (seen_forged, seen_real, seen_own, rogue_obs) = rt.block_on(async {
         // 1. No credentials, and a wrong password: the router refuses the session.
         let mut none = zenoh::Config::default();
@@ -123,14 +156,32 @@ fn generated_acl_refuses_rogue_sessions_and_forged_keys() {
         (forged, real, own, spied)
     });
     println!("agent 3's credentials: {seen_forged} forged messages on agent 4's keys got through (of 40 sent), {seen_real} genuine ones of agent 4 seen, {rogue_obs} of agent 4's observations read; its own resend key: {seen_own} delivered");
-    assert_eq!(seen_forged, 0, "forged messages on agent 4's keys crossed the router");
-    assert!(seen_real > 0, "the watcher saw none of agent 4's genuine traffic: the check proves nothing");
-    assert!(seen_own >= 1, "agent 3's credentials could not publish on its own key: the check proves nothing");
-    assert_eq!(rogue_obs, 0, "agent 3's credentials read agent 4's observations");
+    assert_eq!(
+        seen_forged, 0,
+        "forged messages on agent 4's keys crossed the router"
+    );
+    assert!(
+        seen_real > 0,
+        "the watcher saw none of agent 4's genuine traffic: the check proves nothing"
+    );
+    assert!(
+        seen_own >= 1,
+        "agent 3's credentials could not publish on its own key: the check proves nothing"
+    );
+    assert_eq!(
+        rogue_obs, 0,
+        "agent 3's credentials read agent 4's observations"
+    );
 
     expect_success(&mut procs, Duration::from_secs(240));
     let expected = in_process_bits("paper-path-planning", iterations);
-    assert_eq!(final_theta_bits(&dir.join("results")), expected, "the result changed");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        expected,
+        "the result changed"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
+            .unwrap();
     assert_eq!(summary["dropped"], 0, "a forged message reached a process");
 }

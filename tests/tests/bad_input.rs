@@ -5,7 +5,10 @@
 //! and reason; every process keeps running and the result is bit-identical to the clean run.
 
 use common::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
-use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir};
+use dscp_tests::deploy::{
+    agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits,
+    serial, temp_dir,
+};
 use dscp_tests::{scenario_path, spec};
 use net::codec::encode;
 use std::sync::Arc;
@@ -20,10 +23,21 @@ fn cases(t: u64, stranger: usize, n_states: usize) -> Vec<Case> {
         iteration: t,
         from,
         to: 1,
-        body: NeighbourBody::Mix(Mix { p, breve: Arc::from(vec![0.0; len]) }),
+        body: NeighbourBody::Mix(Mix {
+            p,
+            breve: Arc::from(vec![0.0; len]),
+        }),
     };
     let nd = 10 * spec("paper-path-planning").build().unwrap().dim();
-    let obs = |state: usize| Observation { iteration: t, step: 500, state, reward: Some(0.0), t1: 1, t2: 1, done: false };
+    let obs = |state: usize| Observation {
+        iteration: t,
+        step: 500,
+        state,
+        reward: Some(0.0),
+        t1: 1,
+        t2: 1,
+        done: false,
+    };
     vec![
         ("edge/0/1/mix".into(), b"{not json".to_vec(), "agent-1", "malformed payload"),
         (
@@ -66,38 +80,62 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     let port = free_port();
     let iterations = 200u64;
     let it = iterations.to_string();
-    let common = common_args(&scenario_path("paper-path-planning"), run, &["--iterations", &it]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        run,
+        &["--iterations", &it],
+    );
     let setup = spec("paper-path-planning").build().unwrap();
-    let stranger = (2..10).find(|&j| !setup.graph.are_neighbours(1, j)).unwrap();
+    let stranger = (2..10)
+        .find(|&j| !setup.graph.are_neighbours(1, j))
+        .unwrap();
     let n_states = setup.env.n_states();
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "50"])];
     for i in 0..10 {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
-    assert!(procs[0].wait_log("starting", Duration::from_secs(60)), "the run did not start");
+    assert!(
+        procs[0].wait_log("starting", Duration::from_secs(60)),
+        "the run did not start"
+    );
 
     // The intruder: a plain Zenoh client on the same router.
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
     let sent = rt.block_on(async {
         let mut c = zenoh::Config::default();
         c.insert_json5("mode", "\"client\"").unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false").unwrap();
-        c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]")).unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
+            .unwrap();
         let s = zenoh::open(c).await.unwrap();
         // Learn the iteration in progress from agent 1's observations: right after step 0 of
         // episode t, agent 1 is finishing t - 1 or in t, so inputs of iteration t reach its
         // checks (not the stale-input path).
-        let sub = s.declare_subscriber(format!("dscp/{run}/env/obs/1")).await.unwrap();
+        let sub = s
+            .declare_subscriber(format!("dscp/{run}/env/obs/1"))
+            .await
+            .unwrap();
         let t = loop {
-            let sample = tokio::time::timeout(Duration::from_secs(30), sub.recv_async()).await.expect("no observations seen").unwrap();
-            let v: serde_json::Value = serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+            let sample = tokio::time::timeout(Duration::from_secs(30), sub.recv_async())
+                .await
+                .expect("no observations seen")
+                .unwrap();
+            let v: serde_json::Value =
+                serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
             if v["msg"]["step"] == 0 && v["msg"]["iteration"].as_u64().unwrap() > 20 {
                 break v["msg"]["iteration"].as_u64().unwrap();
             }
         };
         let cases = cases(t, stranger, n_states);
         for (key, payload, _, _) in &cases {
-            s.put(format!("dscp/{run}/{key}"), payload.clone()).await.unwrap();
+            s.put(format!("dscp/{run}/{key}"), payload.clone())
+                .await
+                .unwrap();
         }
         s.close().await.unwrap();
         cases
@@ -108,17 +146,39 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     let logs: Vec<(String, String)> = std::fs::read_dir(&dir)
         .unwrap()
         .flatten()
-        .map(|e| (e.file_name().to_string_lossy().to_string(), std::fs::read_to_string(e.path()).unwrap_or_default()))
+        .map(|e| {
+            (
+                e.file_name().to_string_lossy().to_string(),
+                std::fs::read_to_string(e.path()).unwrap_or_default(),
+            )
+        })
         .collect();
     for (key, _, who, reason) in &sent {
-        let found = logs.iter().filter(|(name, _)| name.starts_with(who)).any(|(_, text)| {
-            text.lines().any(|l| l.contains("rejected input") && l.contains(reason) && (l.contains(key.as_str()) || !reason.contains("key")))
-        });
+        let found = logs
+            .iter()
+            .filter(|(name, _)| name.starts_with(who))
+            .any(|(_, text)| {
+                text.lines().any(|l| {
+                    l.contains("rejected input")
+                        && l.contains(reason)
+                        && (l.contains(key.as_str()) || !reason.contains("key"))
+                })
+            });
         assert!(found, "no rejection `{reason}` for {key} in the {who} log");
         println!("rejected by {who}: {key}: {reason}");
     }
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
-    assert_eq!(summary["dropped"], sent.len() as u64, "every bad input counted once, nothing else");
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        summary["dropped"],
+        sent.len() as u64,
+        "every bad input counted once, nothing else"
+    );
     let expected = in_process_bits("paper-path-planning", iterations);
-    assert_eq!(final_theta_bits(&dir.join("results")), expected, "bad input changed the result");
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        expected,
+        "bad input changed the result"
+    );
 }

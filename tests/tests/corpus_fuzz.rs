@@ -17,10 +17,24 @@ use proptest::prelude::*;
 use std::path::PathBuf;
 
 fn corpus(kind: &str) -> Vec<(String, Vec<u8>)> {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("corpus").join(kind);
-    let mut files: Vec<_> = std::fs::read_dir(&dir).unwrap().flatten().map(|e| e.path()).collect();
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("corpus")
+        .join(kind);
+    let mut files: Vec<_> = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| e.path())
+        .collect();
     files.sort();
-    files.into_iter().map(|p| (p.file_name().unwrap().to_string_lossy().to_string(), std::fs::read(&p).unwrap())).collect()
+    files
+        .into_iter()
+        .map(|p| {
+            (
+                p.file_name().unwrap().to_string_lossy().to_string(),
+                std::fs::read(&p).unwrap(),
+            )
+        })
+        .collect()
 }
 
 /// One mutation of a byte string.
@@ -44,7 +58,17 @@ fn mutation() -> impl Strategy<Value = Mutation> {
 }
 
 fn apply(bytes: &[u8], ms: &[Mutation]) -> Vec<u8> {
-    const EXTREME: [&str; 9] = ["-1", "0", "1e400", "-1e400", "NaN", "18446744073709551616", "null", "\"x\"", "[]"];
+    const EXTREME: [&str; 9] = [
+        "-1",
+        "0",
+        "1e400",
+        "-1e400",
+        "NaN",
+        "18446744073709551616",
+        "null",
+        "\"x\"",
+        "[]",
+    ];
     let mut b = bytes.to_vec();
     for m in ms {
         if b.is_empty() {
@@ -67,7 +91,9 @@ fn apply(bytes: &[u8], ms: &[Mutation]) -> Vec<u8> {
             Mutation::Extreme(k, e) => {
                 // Replace the number (or token) at k.
                 let k = k % b.len();
-                let end = (k..b.len()).find(|&i| !(b[i].is_ascii_alphanumeric() || b"-+.".contains(&b[i]))).unwrap_or(b.len());
+                let end = (k..b.len())
+                    .find(|&i| !(b[i].is_ascii_alphanumeric() || b"-+.".contains(&b[i])))
+                    .unwrap_or(b.len());
                 b.splice(k..end.max(k), EXTREME[e].bytes());
             }
         }
@@ -91,10 +117,18 @@ fn decode_everything(key: &str, bytes: &[u8], agent: &mut AgentCore, env: &mut E
     }
     let mut env_out = Vec::new();
     if let Ok(a) = decode::<Action>(key, bytes, run, "agent/1") {
-        env.handle(EnvInput::Action { from: 1, action: a }, &mut env_out).unwrap();
+        env.handle(EnvInput::Action { from: 1, action: a }, &mut env_out)
+            .unwrap();
     }
     if let Ok(r) = decode::<Resend>(key, bytes, run, "agent/1") {
-        env.handle(EnvInput::Resend { to: 1, since: r.since }, &mut env_out).unwrap();
+        env.handle(
+            EnvInput::Resend {
+                to: 1,
+                since: r.since,
+            },
+            &mut env_out,
+        )
+        .unwrap();
     }
 }
 
@@ -116,7 +150,9 @@ fn the_corpus_decodes_as_it_is() {
         let ok = match kind {
             "observation" => decode::<Observation>("k", bytes, "corpus", "env").is_ok(),
             "action" => decode::<Action>("k", bytes, "corpus", "agent/1").is_ok(),
-            "mix" | "relay" | "delta" => decode::<NeighbourMsg>("k", bytes, "corpus", "agent/0").is_ok(),
+            "mix" | "relay" | "delta" => {
+                decode::<NeighbourMsg>("k", bytes, "corpus", "agent/0").is_ok()
+            }
             "control" => decode::<Control>("k", bytes, "corpus", "env").is_ok(),
             "status" => decode::<Status>("k", bytes, "corpus", "agent/1").is_ok(),
             "monitor" => decode::<Monitor>("k", bytes, "corpus", "agent/1").is_ok(),
@@ -127,15 +163,23 @@ fn the_corpus_decodes_as_it_is() {
     }
     for (name, bytes) in corpus("scenario") {
         let text = String::from_utf8(bytes).unwrap();
-        let parsed = ScenarioSpec::from_json(&text).map_err(|e| e.to_string()).and_then(|s| s.build().map(|_| ()).map_err(|e| e.to_string()));
+        let parsed = ScenarioSpec::from_json(&text)
+            .map_err(|e| e.to_string())
+            .and_then(|s| s.build().map(|_| ()).map_err(|e| e.to_string()));
         // Files named bad-*.json must be refused with a message naming the field.
         match (name.starts_with("bad-"), parsed) {
             (false, Ok(())) => {}
             (true, Err(e)) => {
                 let field = name.trim_start_matches("bad-").trim_end_matches(".json");
-                assert!(e.contains(field), "{name}: the error does not name `{field}`: {e}");
+                assert!(
+                    e.contains(field),
+                    "{name}: the error does not name `{field}`: {e}"
+                );
             }
-            (bad, r) => panic!("{name}: expected {}, got {r:?}", if bad { "an error" } else { "success" }),
+            (bad, r) => panic!(
+                "{name}: expected {}, got {r:?}",
+                if bad { "an error" } else { "success" }
+            ),
         }
     }
 }
@@ -205,7 +249,9 @@ fn regenerate_wire_corpus() {
     loop {
         for o in env_out.drain(..) {
             if let EnvOutput::Observe { to, obs } = o {
-                found.entry("observation").or_insert_with(|| encode("corpus", "env", &obs));
+                found
+                    .entry("observation")
+                    .or_insert_with(|| encode("corpus", "env", &obs));
                 queue.push_back((Some(to), AgentInput::Observation(obs)));
             }
         }
@@ -214,7 +260,8 @@ fn regenerate_wire_corpus() {
                 break;
             }
             for (from, a) in actions.drain(..) {
-                env.handle(EnvInput::Action { from, action: a }, &mut env_out).unwrap();
+                env.handle(EnvInput::Action { from, action: a }, &mut env_out)
+                    .unwrap();
             }
             continue;
         };
@@ -223,13 +270,17 @@ fn regenerate_wire_corpus() {
         for o in out {
             match o {
                 AgentOutput::Act(a) => {
-                    found.entry("action").or_insert_with(|| encode("corpus", "agent/1", &a));
+                    found
+                        .entry("action")
+                        .or_insert_with(|| encode("corpus", "agent/1", &a));
                     actions.push((i, a));
                 }
                 AgentOutput::Send(m) => {
                     let kind = m.body.kind();
                     if m.from == 0 {
-                        found.entry(kind).or_insert_with(|| encode("corpus", "agent/0", &m));
+                        found
+                            .entry(kind)
+                            .or_insert_with(|| encode("corpus", "agent/0", &m));
                     }
                     queue.push_back((Some(m.to), AgentInput::Neighbour(m)));
                 }
@@ -238,10 +289,49 @@ fn regenerate_wire_corpus() {
         }
     }
     let a = &agents[1];
-    found.insert("status", encode("corpus", "agent/1", &Status { iteration: 1, theta: a.theta().to_vec(), dropped: 0, duplicates: 0, peak_rss_mib: Some(12.5) }));
-    found.insert("monitor", encode("corpus", "agent/1", &Monitor { iteration: 1, theta_before: vec![0.0; s.dim()], theta_after: a.theta().to_vec(), estimates: a.estimates().as_slice().to_vec() }));
+    found.insert(
+        "status",
+        encode(
+            "corpus",
+            "agent/1",
+            &Status {
+                iteration: 1,
+                theta: a.theta().to_vec(),
+                dropped: 0,
+                duplicates: 0,
+                peak_rss_mib: Some(12.5),
+            },
+        ),
+    );
+    found.insert(
+        "monitor",
+        encode(
+            "corpus",
+            "agent/1",
+            &Monitor {
+                iteration: 1,
+                theta_before: vec![0.0; s.dim()],
+                theta_after: a.theta().to_vec(),
+                estimates: a.estimates().as_slice().to_vec(),
+            },
+        ),
+    );
     found.insert("resend", encode("corpus", "agent/1", &Resend { since: 1 }));
-    found.insert("control", encode("corpus", "env", &Control { kind: common::wire::ControlKind::Go, scenario_hash: s.hash.clone(), start: 1, iterations: 10, monitor_every: 5, reason: None }));
+    found.insert(
+        "control",
+        encode(
+            "corpus",
+            "env",
+            &Control {
+                kind: common::wire::ControlKind::Go,
+                scenario_hash: s.hash.clone(),
+                start: 1,
+                iterations: 10,
+                monitor_every: 5,
+                reason: None,
+            },
+        ),
+    );
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("corpus/wire");
     for (kind, bytes) in found {
         std::fs::write(dir.join(format!("{kind}.json")), bytes).unwrap();

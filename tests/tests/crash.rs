@@ -4,7 +4,10 @@
 //! must be bit-identical to the uninterrupted in-process run.
 
 use common::rng::{self, Who};
-use dscp_tests::deploy::{agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits, serial, temp_dir, Proc};
+use dscp_tests::deploy::{
+    agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits,
+    serial, temp_dir, Proc,
+};
 use dscp_tests::scenario_path;
 use rand::Rng;
 use std::time::Duration;
@@ -13,7 +16,11 @@ const ITERATIONS: u64 = 300;
 
 fn kill9(p: &mut Proc) {
     let pid = p.child.id().to_string();
-    let ok = std::process::Command::new("kill").args(["-9", &pid]).status().unwrap().success();
+    let ok = std::process::Command::new("kill")
+        .args(["-9", &pid])
+        .status()
+        .unwrap()
+        .success();
     assert!(ok, "kill -9 {pid}");
     let _ = p.child.wait();
 }
@@ -39,20 +46,33 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
     let dir = temp_dir(run);
     let port = free_port();
     let it = ITERATIONS.to_string();
-    let common = common_args(&scenario_path("paper-path-planning"), run, &["--iterations", &it]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        run,
+        &["--iterations", &it],
+    );
     let env_args = ["--monitor-every", "50", "--patience", "60"];
     let agent_args = ["--patience", "60"];
     let mut env = env_server(&dir, &common, port, &env_args);
-    let mut agents: Vec<Proc> = (0..10).map(|i| agent(&dir, &common, port, i, &agent_args)).collect();
+    let mut agents: Vec<Proc> = (0..10)
+        .map(|i| agent(&dir, &common, port, i, &agent_args))
+        .collect();
     let mut r = rng::stream(seed, Who::Graph, 3);
-    assert!(env.wait_log("starting", Duration::from_secs(60)), "the run did not start");
+    assert!(
+        env.wait_log("starting", Duration::from_secs(60)),
+        "the run did not start"
+    );
     let mut done = 0;
     for k in 0..kills {
         std::thread::sleep(Duration::from_secs_f64(r.random_range(0.3..1.5)));
         if env.child.try_wait().unwrap().is_some() {
             break; // the run ended before this kill point
         }
-        let who = if env_too && k % 2 == 1 { None } else { Some(r.random_range(0..10usize)) };
+        let who = if env_too && k % 2 == 1 {
+            None
+        } else {
+            Some(r.random_range(0..10usize))
+        };
         let at = progress(&dir);
         match who {
             Some(i) => {
@@ -71,8 +91,13 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
     let mut procs = vec![env];
     procs.extend(agents);
     expect_success(&mut procs, Duration::from_secs(300));
-    let same = final_theta_bits(&dir.join("results")) == in_process_bits("paper-path-planning", ITERATIONS);
-    assert!(same, "{run}: the final theta after {done} kills differs from the uninterrupted run (logs in {})", dir.display());
+    let same = final_theta_bits(&dir.join("results"))
+        == in_process_bits("paper-path-planning", ITERATIONS);
+    assert!(
+        same,
+        "{run}: the final theta after {done} kills differs from the uninterrupted run (logs in {})",
+        dir.display()
+    );
     (done, done)
 }
 
@@ -86,7 +111,10 @@ fn killed_agents_and_env_server_resume_bit_identically() {
         a_passed == a_tried,
         e_passed == e_tried
     );
-    assert!(a_tried >= 2 && e_tried >= 2, "too few kill points happened before the end of the run");
+    assert!(
+        a_tried >= 2 && e_tried >= 2,
+        "too few kill points happened before the end of the run"
+    );
 }
 
 #[test]
@@ -97,17 +125,40 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
     let port = free_port();
     let iterations = 60u64;
     let it = iterations.to_string();
-    let common = common_args(&scenario_path("paper-path-planning"), run, &["--iterations", &it]);
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        run,
+        &["--iterations", &it],
+    );
     let faults = |seed: u64| -> Vec<String> {
-        ["--fault-drop", "0.005", "--fault-duplicate", "0.01", "--fault-delay", "0.01", "--resend-after", "0.1", "--fault-seed"]
-            .iter()
-            .map(|s| s.to_string())
-            .chain([seed.to_string()])
-            .collect()
+        [
+            "--fault-drop",
+            "0.005",
+            "--fault-duplicate",
+            "0.01",
+            "--fault-delay",
+            "0.01",
+            "--resend-after",
+            "0.1",
+            "--fault-seed",
+        ]
+        .iter()
+        .map(|s| s.to_string())
+        .chain([seed.to_string()])
+        .collect()
     };
-    let as_str = |v: &Vec<String>| v.iter().map(|s| s.as_str()).collect::<Vec<_>>().join("\u{1}");
+    let as_str = |v: &Vec<String>| {
+        v.iter()
+            .map(|s| s.as_str())
+            .collect::<Vec<_>>()
+            .join("\u{1}")
+    };
     let env_f = faults(1);
-    let env_f: Vec<&str> = env_f.iter().map(|s| s.as_str()).chain(["--monitor-every", "20"]).collect();
+    let env_f: Vec<&str> = env_f
+        .iter()
+        .map(|s| s.as_str())
+        .chain(["--monitor-every", "20"])
+        .collect();
     let mut procs = vec![env_server(&dir, &common, port, &env_f)];
     let agent_f: Vec<Vec<String>> = (0..10).map(|i| faults(100 + i)).collect();
     for (i, f) in agent_f.iter().enumerate() {
@@ -116,19 +167,38 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
         procs.push(agent(&dir, &common, port, i, &f));
     }
     expect_success(&mut procs, Duration::from_secs(300));
-    assert_eq!(final_theta_bits(&dir.join("results")), in_process_bits("paper-path-planning", iterations), "faults changed the result");
-    let summary: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap()).unwrap();
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        in_process_bits("paper-path-planning", iterations),
+        "faults changed the result"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
+            .unwrap();
     assert_eq!(summary["dropped"], 0, "nothing invalid was sent");
-    let logs: String = std::fs::read_dir(&dir).unwrap().flatten().map(|e| std::fs::read_to_string(e.path()).unwrap_or_default()).collect();
+    let logs: String = std::fs::read_dir(&dir)
+        .unwrap()
+        .flatten()
+        .map(|e| std::fs::read_to_string(e.path()).unwrap_or_default())
+        .collect();
     let count = |what: &str| -> u64 {
         logs.lines()
             .filter_map(|l| l.split("faults injected: ").nth(1))
-            .map(|rest| rest.split(|c: char| c == ',' || c == ';').find(|p| p.contains(what)).and_then(|p| p.split_whitespace().next()).and_then(|n| n.parse::<u64>().ok()).unwrap_or(0))
+            .map(|rest| {
+                rest.split(|c: char| c == ',' || c == ';')
+                    .find(|p| p.contains(what))
+                    .and_then(|p| p.split_whitespace().next())
+                    .and_then(|n| n.parse::<u64>().ok())
+                    .unwrap_or(0)
+            })
             .sum()
     };
     let (lost, dup, delayed) = (count("lost"), count("duplicated"), count("delayed"));
     println!("{iterations} iterations over Zenoh: {lost} messages lost, {dup} duplicated, {delayed} delayed; final theta bit-identical; {} copies ignored", summary["duplicates"]);
-    assert!(lost > 0 && dup > 0 && delayed > 0, "no faults were injected");
+    assert!(
+        lost > 0 && dup > 0 && delayed > 0,
+        "no faults were injected"
+    );
 }
 
 #[test]
@@ -139,8 +209,13 @@ fn a_broken_checkpoint_is_refused_naming_the_file() {
     std::fs::write(&path, r#"{"run": "bad-state", "core": {"id": 2}}"#).unwrap();
     let common = common_args(&scenario_path("paper-path-planning"), "bad-state", &[]);
     let mut a = agent(&dir, &common, free_port(), 2, &[]);
-    let status = a.wait_for(Duration::from_secs(20)).expect("the agent should exit");
+    let status = a
+        .wait_for(Duration::from_secs(20))
+        .expect("the agent should exit");
     assert!(!status.success());
     let log = a.log_text();
-    assert!(log.contains(&path.display().to_string()) && log.contains("field `core"), "{log}");
+    assert!(
+        log.contains(&path.display().to_string()) && log.contains("field `core"),
+        "{log}"
+    );
 }

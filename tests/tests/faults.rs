@@ -16,7 +16,11 @@ use rand::Rng;
 use std::sync::Arc;
 
 fn bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+    sim.thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect()
 }
 
 fn setup_with(name: &str, kappa_p: u32, seed: u64) -> Arc<Setup> {
@@ -40,18 +44,41 @@ fn duplicated_messages_change_no_bit() {
     let s = setup_with("paper-path-planning", 2, 4);
     let reference = clean(&s, 150);
     let mut sim = InProcess::new(s.clone());
-    sim.set_faults(Faults { duplicate: 0.2, seed: 77, ..Faults::default() });
+    sim.set_faults(Faults {
+        duplicate: 0.2,
+        seed: 77,
+        ..Faults::default()
+    });
     sim.set_reorder(Some(78));
     for _ in 0..150 {
         sim.run_iteration().unwrap();
     }
     let st = sim.stats();
-    assert!(st.duplicated > 1000, "few duplicates were injected ({})", st.duplicated);
+    assert!(
+        st.duplicated > 1000,
+        "few duplicates were injected ({})",
+        st.duplicated
+    );
     // Every copy is dropped as a duplicate or as stale, and nothing else changes.
-    assert!(st.dropped > 0 && st.dropped <= st.duplicated, "dropped {} of {} copies", st.dropped, st.duplicated);
-    assert_eq!(st.recovery_rounds, 0, "nothing was lost, nothing needed resending");
-    assert_eq!(bits(&sim), bits(&reference), "duplicates changed the result");
-    println!("{} duplicates injected, {} dropped by the cores, result bit-identical", st.duplicated, st.dropped);
+    assert!(
+        st.dropped > 0 && st.dropped <= st.duplicated,
+        "dropped {} of {} copies",
+        st.dropped,
+        st.duplicated
+    );
+    assert_eq!(
+        st.recovery_rounds, 0,
+        "nothing was lost, nothing needed resending"
+    );
+    assert_eq!(
+        bits(&sim),
+        bits(&reference),
+        "duplicates changed the result"
+    );
+    println!(
+        "{} duplicates injected, {} dropped by the cores, result bit-identical",
+        st.duplicated, st.dropped
+    );
 }
 
 #[test]
@@ -60,7 +87,12 @@ fn lost_delayed_and_duplicated_messages_are_recovered_bit_identically() {
         let s = setup_with("paper-path-planning", kappa_p, seed);
         let reference = clean(&s, 120);
         let mut sim = InProcess::new(s.clone());
-        sim.set_faults(Faults { drop: 0.05, duplicate: 0.05, delay: 0.1, seed: 100 + seed });
+        sim.set_faults(Faults {
+            drop: 0.05,
+            duplicate: 0.05,
+            delay: 0.1,
+            seed: 100 + seed,
+        });
         sim.set_reorder(Some(200 + seed));
         if kappa_p == 1 {
             sim.run_to(120).unwrap(); // processes an iteration apart
@@ -70,9 +102,16 @@ fn lost_delayed_and_duplicated_messages_are_recovered_bit_identically() {
             }
         }
         let st = sim.stats();
-        assert!(st.lost > 500 && st.delayed > 500 && st.duplicated > 500, "{st:?}");
+        assert!(
+            st.lost > 500 && st.delayed > 500 && st.duplicated > 500,
+            "{st:?}"
+        );
         assert!(st.recovery_rounds > 0);
-        assert_eq!(bits(&sim), bits(&reference), "kappa_p = {kappa_p}: the faults changed the result");
+        assert_eq!(
+            bits(&sim),
+            bits(&reference),
+            "kappa_p = {kappa_p}: the faults changed the result"
+        );
         println!(
             "kappa_p = {kappa_p}: {} messages, {} lost, {} delayed, {} duplicated, {} recovery rounds: bit-identical",
             st.messages, st.lost, st.delayed, st.duplicated, st.recovery_rounds
@@ -85,7 +124,12 @@ fn heavy_loss_is_recovered_on_power_control() {
     let s = setup_with("power-control", 1, 3);
     let reference = clean(&s, 40);
     let mut sim = InProcess::new(s.clone());
-    sim.set_faults(Faults { drop: 0.3, duplicate: 0.1, delay: 0.2, seed: 9 });
+    sim.set_faults(Faults {
+        drop: 0.3,
+        duplicate: 0.1,
+        delay: 0.2,
+        seed: 9,
+    });
     for _ in 0..40 {
         sim.run_iteration().unwrap();
     }
@@ -94,22 +138,42 @@ fn heavy_loss_is_recovered_on_power_control() {
 }
 
 /// One crash of `who` at a random message of a 30-iteration run, with random delivery order.
-fn crash_case(s: &Arc<Setup>, reference: &[u64], total_messages: u64, who: Peer, case: u64, faults: bool) -> Result<(), String> {
+fn crash_case(
+    s: &Arc<Setup>,
+    reference: &[u64],
+    total_messages: u64,
+    who: Peer,
+    case: u64,
+    faults: bool,
+) -> Result<(), String> {
     let mut r = rng::stream(case, Who::Graph, 1);
     let mut sim = InProcess::new(s.clone());
     sim.set_reorder(Some(case));
     if faults {
-        sim.set_faults(Faults { drop: 0.02, duplicate: 0.02, delay: 0.05, seed: case });
+        sim.set_faults(Faults {
+            drop: 0.02,
+            duplicate: 0.02,
+            delay: 0.05,
+            seed: case,
+        });
     }
     let at = r.random_range(1..total_messages);
-    sim.set_crashes(vec![Crash { after_messages: at, who }]);
+    sim.set_crashes(vec![Crash {
+        after_messages: at,
+        who,
+    }]);
     // No barrier between iterations: a neighbour may be an iteration ahead of the crashed one.
     sim.run_to(30)?;
     if sim.stats().restarts != 1 {
-        return Err(format!("the crash at message {at} did not happen ({} messages)", sim.stats().messages));
+        return Err(format!(
+            "the crash at message {at} did not happen ({} messages)",
+            sim.stats().messages
+        ));
     }
     if bits(&sim) != reference {
-        return Err(format!("{who:?} crashed at message {at}: the result differs"));
+        return Err(format!(
+            "{who:?} crashed at message {at}: the result differs"
+        ));
     }
     Ok(())
 }
@@ -122,13 +186,20 @@ fn a_crashed_agent_or_env_restarts_from_its_checkpoint_bit_identically() {
     let reference = bits(&reference);
     let (mut tried, mut failed) = (0, Vec::new());
     for case in 0..300u64 {
-        let who = if case % 3 == 0 { Peer::Env } else { Peer::Agent((case as usize * 7) % 10) };
+        let who = if case % 3 == 0 {
+            Peer::Env
+        } else {
+            Peer::Agent((case as usize * 7) % 10)
+        };
         tried += 1;
         if let Err(e) = crash_case(&s, &reference, messages, who, case, case % 2 == 1) {
             failed.push(e);
         }
     }
-    println!("{tried} crash points tried (agents and env, half with message faults), {} failed", failed.len());
+    println!(
+        "{tried} crash points tried (agents and env, half with message faults), {} failed",
+        failed.len()
+    );
     assert!(failed.is_empty(), "{failed:?}");
 }
 
@@ -137,11 +208,20 @@ fn several_crashes_in_one_run() {
     let s = setup_with("paper-path-planning", 1, 12);
     let reference = bits(&clean(&s, 40));
     let mut sim = InProcess::new(s.clone());
-    sim.set_faults(Faults { drop: 0.03, duplicate: 0.03, delay: 0.03, seed: 1 });
+    sim.set_faults(Faults {
+        drop: 0.03,
+        duplicate: 0.03,
+        delay: 0.03,
+        seed: 1,
+    });
     let crashes = (0..12u64)
         .map(|k| Crash {
             after_messages: 1_000 + k * 1_900,
-            who: if k % 4 == 0 { Peer::Env } else { Peer::Agent(k as usize % 10) },
+            who: if k % 4 == 0 {
+                Peer::Env
+            } else {
+                Peer::Agent(k as usize % 10)
+            },
         })
         .collect();
     sim.set_crashes(crashes);
@@ -165,18 +245,27 @@ fn env_checkpoint_replays_its_last_episode() {
     // It answers resend requests for the last episode with the same observations.
     let (mut a, mut b) = (Vec::new(), Vec::new());
     let mut live = EnvCore::restore(s.clone(), &c).unwrap();
-    live.handle(EnvInput::Resend { to: 3, since: 7 }, &mut a).unwrap();
+    live.handle(EnvInput::Resend { to: 3, since: 7 }, &mut a)
+        .unwrap();
     let mut again = restored;
-    again.handle(EnvInput::Resend { to: 3, since: 7 }, &mut b).unwrap();
+    again
+        .handle(EnvInput::Resend { to: 3, since: 7 }, &mut b)
+        .unwrap();
     assert!(!a.is_empty());
     assert_eq!(a, b);
     // A checkpoint whose actions do not fit the episode is refused with a reason.
     let mut bad = c.clone();
     bad.actions.pop();
-    assert!(EnvCore::restore(s.clone(), &bad).err().unwrap().contains("steps of iteration 7"));
+    assert!(EnvCore::restore(s.clone(), &bad)
+        .err()
+        .unwrap()
+        .contains("steps of iteration 7"));
     let mut bad = c;
     bad.actions[0].push(0);
-    assert!(EnvCore::restore(s, &bad).err().unwrap().contains("actions, expected 10"));
+    assert!(EnvCore::restore(s, &bad)
+        .err()
+        .unwrap()
+        .contains("actions, expected 10"));
 }
 
 #[test]
@@ -186,20 +275,62 @@ fn resend_requests_from_strangers_are_dropped() {
     let mut out = Vec::new();
     agent.handle(AgentInput::Start(1), &mut out).unwrap();
     out.clear();
-    let stranger = (0..10).find(|&j| j != 0 && !s.graph.are_neighbours(0, j)).unwrap();
-    agent.handle(AgentInput::Resend { to: Peer::Agent(stranger), since: 1 }, &mut out).unwrap();
-    assert!(matches!(&out[..], [AgentOutput::Dropped { kind: DropKind::Invalid, .. }]), "{out:?}");
+    let stranger = (0..10)
+        .find(|&j| j != 0 && !s.graph.are_neighbours(0, j))
+        .unwrap();
+    agent
+        .handle(
+            AgentInput::Resend {
+                to: Peer::Agent(stranger),
+                since: 1,
+            },
+            &mut out,
+        )
+        .unwrap();
+    assert!(
+        matches!(
+            &out[..],
+            [AgentOutput::Dropped {
+                kind: DropKind::Invalid,
+                ..
+            }]
+        ),
+        "{out:?}"
+    );
     out.clear();
     let friend = s.graph.neighbours(0)[0];
-    agent.handle(AgentInput::Resend { to: Peer::Agent(friend), since: 1 }, &mut out).unwrap();
-    assert!(matches!(&out[..], [AgentOutput::Send(m)] if m.to == friend && m.body.kind() == "mix"), "{out:?}");
+    agent
+        .handle(
+            AgentInput::Resend {
+                to: Peer::Agent(friend),
+                since: 1,
+            },
+            &mut out,
+        )
+        .unwrap();
+    assert!(
+        matches!(&out[..], [AgentOutput::Send(m)] if m.to == friend && m.body.kind() == "mix"),
+        "{out:?}"
+    );
 }
 
 #[test]
 fn no_barrier_between_iterations_changes_no_bit() {
     let s = setup_with("paper-path-planning", 2, 11);
     let reference = bits(&clean(&s, 30));
-    for (order, faults) in [(None, None), (Some(3), None), (Some(4), Some(Faults { drop: 0.02, duplicate: 0.02, delay: 0.02, seed: 1 }))] {
+    for (order, faults) in [
+        (None, None),
+        (Some(3), None),
+        (
+            Some(4),
+            Some(Faults {
+                drop: 0.02,
+                duplicate: 0.02,
+                delay: 0.02,
+                seed: 1,
+            }),
+        ),
+    ] {
         let mut sim = InProcess::new(s.clone());
         sim.set_reorder(order);
         if let Some(f) = faults {

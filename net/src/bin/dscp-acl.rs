@@ -14,7 +14,10 @@ use std::path::PathBuf;
 use std::process::ExitCode;
 
 #[derive(Parser)]
-#[command(name = "dscp-acl", about = "Generate the Zenoh configs of an authenticated DSCP deployment")]
+#[command(
+    name = "dscp-acl",
+    about = "Generate the Zenoh configs of an authenticated DSCP deployment"
+)]
 struct Args {
     #[arg(long, default_value = "scenarios/paper-path-planning.json")]
     scenario: PathBuf,
@@ -57,18 +60,28 @@ fn secret() -> Result<String, String> {
 
 fn run(args: &Args) -> Result<(), String> {
     let spec = common::cli::load_spec(&args.scenario, &args.overrides)?;
-    let setup = spec.build().map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
+    let setup = spec
+        .build()
+        .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
     let keys = net::Keys::new(&args.prefix, &args.run)?;
-    std::fs::create_dir_all(&args.out).map_err(|e| format!("cannot create {}: {e}", args.out.display()))?;
+    std::fs::create_dir_all(&args.out)
+        .map_err(|e| format!("cannot create {}: {e}", args.out.display()))?;
     let out = args.out.canonicalize().map_err(|e| e.to_string())?;
     let dict_path = out.join("passwords.txt");
     let mut err = None;
-    let d = net::acl::generate(&keys, &setup.graph, &args.listen, &args.connect, &dict_path.display().to_string(), |_| {
-        secret().unwrap_or_else(|e| {
-            err = Some(e);
-            String::new()
-        })
-    });
+    let d = net::acl::generate(
+        &keys,
+        &setup.graph,
+        &args.listen,
+        &args.connect,
+        &dict_path.display().to_string(),
+        |_| {
+            secret().unwrap_or_else(|e| {
+                err = Some(e);
+                String::new()
+            })
+        },
+    );
     if let Some(e) = err {
         return Err(e);
     }
@@ -81,11 +94,15 @@ fn run(args: &Args) -> Result<(), String> {
             .mode(0o600)
             .open(&path)
             .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
-        std::io::Write::write_all(&mut f, text.as_bytes()).map_err(|e| format!("cannot write {}: {e}", path.display()))
+        std::io::Write::write_all(&mut f, text.as_bytes())
+            .map_err(|e| format!("cannot write {}: {e}", path.display()))
     };
     write(dict_path, d.dictionary)?;
     for (name, cfg) in &d.configs {
-        write(out.join(format!("{name}.json5")), serde_json::to_string_pretty(cfg).expect("json") + "\n")?;
+        write(
+            out.join(format!("{name}.json5")),
+            serde_json::to_string_pretty(cfg).expect("json") + "\n",
+        )?;
     }
     println!(
         "dscp-acl: wrote {} configs and passwords.txt to {} (run `{}`, {} agents; deny by default)",
