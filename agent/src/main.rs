@@ -180,7 +180,8 @@ async fn run(args: Args) -> Result<(), String> {
                 st.core.completed,
                 agent.state_path.display()
             );
-            agent.core = AgentCore::restore(setup.clone(), st.core);
+            agent.core = AgentCore::restore(setup.clone(), st.core)
+                .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
             agent.go = Some(st.go);
             agent.monitors = st.monitors;
             agent.rejected = st.rejected;

@@ -6,7 +6,8 @@
 //!
 //! One iteration t, in stages:
 //! 1. Mixing (eq. 10): send (p_{i,t}, breve-theta^i_t) to each neighbour; with all of theirs,
-//!    p_{i,t+1} = sum_l w_il p_{l,t} and theta-hat^i_{j,t} = sum_l w_il breve-theta^l_{j,t} / p_{i,t+1}.
+//!    p_{i,t+1} = sum_l w_il p_{l,t} and theta-hat^i_{j,t} = sum_l w_il breve-theta^l_{j,t} / p_{i,t+1}
+//!    (`estimates::ParamEstimates`, global or localized push-sum).
 //! 2. Rollout: act a_{i,tau} ~ pi_i(. | s_{i,tau}, theta-hat^i) for tau = 0..=T1+T2; keep the
 //!    snapshot (s_{i,T1}, a_{i,T1}) and the rewards r_{i,T1..=T1+T2}.
 //! 3. Relay, rounds r = 1..=kappa_p + kappa_r: forward along edges what was learnt in round
@@ -15,18 +16,18 @@
 //! 4. Update: Q-hat (eq. 16), g-hat (eq. 17), theta_{i,t+1} (eq. 18-19); send the change
 //!    theta_{i,t+1} - theta_{i,t} to each neighbour.
 //! 5. Deltas (eq. 20): with all neighbours' changes,
-//!    breve-theta^i_{j,t+1} = sum_l w_il breve-theta^l_{j,t} + [j in N_i] w_ij N (theta_{j,t+1} - theta_{j,t}).
+//!    breve-theta^i_{j,t+1} = sum_l w_il breve-theta^l_{j,t} + [j in N_i] w_ij N (theta_{j,t+1} - theta_{j,t})
+//!    (`ParamEstimates::correct`; N becomes |B_j| with the localized push-sum).
 //!
 //! Every sum over neighbours runs in ascending id order, so results do not depend on the
 //! order in which messages arrive.
 
+use crate::estimates::{all_finite, ParamEstimates, Weights};
 use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
-use crate::params::Params;
+use crate::params::{HeldRows, Params};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
-use crate::wire::{
-    Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Peer, Relay, Report,
-};
+use crate::wire::{Action, Delta, NeighbourBody, NeighbourMsg, Observation, Peer, Relay, Report};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -92,8 +93,11 @@ pub struct AgentCheckpoint {
     /// The last completed iteration (0 before the first).
     pub completed: u64,
     pub theta: Vec<f64>,
+    /// breve-theta^i: one row per agent it estimates, in ascending id order (all N with the
+    /// paper's push-sum, N^R_i with the localized one).
     pub breve: Params,
-    pub p: f64,
+    /// p_i: a number (global push-sum) or one weight per row of `breve` (localized).
+    pub p: Weights,
     /// b_i of the Q-hat baseline (0 without one).
     #[serde(default)]
     pub q_baseline: f64,
@@ -121,10 +125,6 @@ struct Known {
 struct Work {
     t: u64,
     stage: Stage,
-    mixes: Vec<Option<Mix>>,
-    mix_count: usize,
-    /// sum_l w_il breve-theta^l_t: shared by eq. (10) and eq. (20).
-    mix_sum: Params,
     own_table: Vec<f64>,
     rng: Stream,
     /// Observations not yet acted on, by step (the env runs at most one step ahead).
@@ -133,7 +133,8 @@ struct Work {
     horizons: Option<Horizons>,
     snapshot: Option<(usize, usize)>,
     rewards: Vec<f64>,
-    /// known[o]: what this agent holds about origin o after the relay rounds so far.
+    /// known[k]: what this agent holds about the k-th origin of its reward scope
+    /// N^{kappa_p+kappa_r}_i (sorted) after the relay rounds so far.
     known: Vec<Option<Known>>,
     /// relays[r - 1][k]: round r from the k-th neighbour; the flag says the reward lengths
     /// were checked.
@@ -149,7 +150,8 @@ struct Work {
 #[derive(Default)]
 struct Sent {
     t: u64,
-    mix: Option<Mix>,
+    /// The push-sum message to each neighbour (by position; empty after a restart).
+    mix: Vec<NeighbourBody>,
     relays: Vec<Relay>,
     actions: Vec<Action>,
     /// The change, once sent.
@@ -159,14 +161,14 @@ struct Sent {
 impl Sent {
     fn clear(&mut self, t: u64) {
         self.t = t;
-        self.mix = None;
+        self.mix.clear();
         self.relays.clear();
         self.actions.clear();
         self.delta = None;
     }
 
-    /// What this iteration sent to neighbour `l`.
-    fn resend_to_neighbour(&self, from: usize, l: usize, out: &mut Vec<AgentOutput>) {
+    /// What this iteration sent to neighbour `l`, the `k`-th.
+    fn resend_to_neighbour(&self, from: usize, l: usize, k: usize, out: &mut Vec<AgentOutput>) {
         let mut send = |body| {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: self.t,
@@ -175,8 +177,8 @@ impl Sent {
                 body,
             }))
         };
-        if let Some(m) = &self.mix {
-            send(NeighbourBody::Mix(m.clone()));
+        if let Some(m) = self.mix.get(k) {
+            send(m.clone());
         }
         for r in &self.relays {
             send(NeighbourBody::Relay(r.clone()));
@@ -188,13 +190,10 @@ impl Sent {
 }
 
 impl Work {
-    fn new(n: usize, d: usize, degree: usize, rounds: u32) -> Work {
+    fn new(scope: usize, degree: usize, rounds: u32) -> Work {
         Work {
             t: 0,
             stage: Stage::Mixing,
-            mixes: vec![None; degree],
-            mix_count: 0,
-            mix_sum: Params::zeros(n, d),
             own_table: Vec::new(),
             rng: rng::stream(0, Who::Env, 0),
             obs: Vec::new(),
@@ -202,7 +201,7 @@ impl Work {
             horizons: None,
             snapshot: None,
             rewards: Vec::new(),
-            known: (0..n).map(|_| None).collect(),
+            known: (0..scope).map(|_| None).collect(),
             relays: vec![vec![None; degree]; rounds as usize],
             relay_count: vec![0; rounds as usize],
             deltas: vec![None; degree],
@@ -215,9 +214,6 @@ impl Work {
     fn reset(&mut self, t: u64, rng: Stream) {
         self.t = t;
         self.stage = Stage::Mixing;
-        self.mixes.iter_mut().for_each(|m| *m = None);
-        self.mix_count = 0;
-        self.mix_sum.as_mut_slice().fill(0.0);
         self.rng = rng;
         self.obs.clear();
         self.next_step = 0;
@@ -237,22 +233,22 @@ pub struct AgentCore {
     setup: Arc<Setup>,
     id: usize,
     neighbours: Vec<usize>,
-    /// N_i with i, sorted; `weights[k]` = w_{i, closed[k]}.
-    closed: Vec<usize>,
-    weights: Vec<f64>,
+    /// Position of i among N_i + i (sorted).
+    me: usize,
     policy_scope: Vec<usize>,
     reward_scope: Vec<usize>,
+    /// origins[k][r - 1]: the origins a relay round r from the k-th neighbour must carry
+    /// (those r - 1 hops from it, sorted).
+    origins: Vec<Vec<Vec<usize>>>,
     theta: Vec<f64>,
-    breve: Params,
-    p: f64,
+    /// breve-theta^i, p_i and theta-hat^i (eq. 10, 20).
+    push_sum: ParamEstimates,
     /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
     q_baseline: f64,
     completed: u64,
     /// What was sent in iteration `completed` (after a restart only the change, which is all
     /// the neighbours can still need: they had the rest before this agent could complete).
     last_sent: Option<Sent>,
-    /// theta-hat^i of the current (or last) iteration.
-    estimates: Params,
     work: Option<Work>,
     /// The buffers of the last iteration, for reuse.
     spare: Option<Work>,
@@ -263,38 +259,60 @@ pub struct AgentCore {
 impl AgentCore {
     /// A fresh agent: theta_{i,1} = breve-theta^i_{j,1} = 0, p_{i,1} = 1 (Algorithm 1).
     pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
-        let (n, d) = (setup.n(), setup.dim());
-        AgentCore::restore(
-            setup,
-            AgentCheckpoint {
-                id,
-                scenario_hash: String::new(),
-                completed: 0,
-                theta: vec![0.0; d],
-                breve: Params::zeros(n, d),
-                p: 1.0,
-                q_baseline: 0.0,
-                last_delta: None,
-            },
-        )
+        let s = &setup.spec;
+        let push_sum = ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
+        AgentCore::assemble(setup.clone(), id, push_sum, AgentCheckpoint {
+            id,
+            scenario_hash: String::new(),
+            completed: 0,
+            theta: vec![0.0; setup.dim()],
+            breve: Params::zeros(0, 0),
+            p: Weights::One(1.0),
+            q_baseline: 0.0,
+            last_delta: None,
+        })
     }
 
-    /// An agent resumed from a checkpoint taken at an iteration boundary.
-    pub fn restore(setup: Arc<Setup>, c: AgentCheckpoint) -> AgentCore {
+    /// An agent resumed from a checkpoint taken at an iteration boundary; a checkpoint whose
+    /// shape does not fit the scenario is refused, naming the field.
+    pub fn restore(setup: Arc<Setup>, c: AgentCheckpoint) -> Result<AgentCore, String> {
+        let (s, d) = (&setup.spec, setup.dim());
+        if c.id >= setup.n() {
+            return Err(format!("field `core.id`: {} outside 0..{}", c.id, setup.n()));
+        }
+        if c.theta.len() != d || c.last_delta.as_ref().is_some_and(|x| x.len() != d) {
+            return Err(format!("field `core.theta` or `core.last_delta`: expected {d} values"));
+        }
+        let push_sum =
+            ParamEstimates::restore(&setup.graph, s.estimates, s.kappa_p, c.id, d, &c.breve, &c.p)?;
+        Ok(AgentCore::assemble(setup.clone(), c.id, push_sum, c))
+    }
+
+    fn assemble(
+        setup: Arc<Setup>,
+        id: usize,
+        push_sum: ParamEstimates,
+        c: AgentCheckpoint,
+    ) -> AgentCore {
         let g = &setup.graph;
-        let id = c.id;
-        let closed = g.closed_neighbours(id);
-        let weights = closed.iter().map(|&l| g.push_sum_weight(id, l)).collect();
+        let neighbours = g.neighbours(id).to_vec();
+        let radius = setup.reward_radius();
+        let origins = neighbours
+            .iter()
+            .map(|&l| {
+                let mut rings = g.rings(l, radius.saturating_sub(1));
+                rings.resize(radius as usize, Vec::new());
+                rings
+            })
+            .collect();
         AgentCore {
-            neighbours: g.neighbours(id).to_vec(),
+            me: neighbours.partition_point(|&l| l < id),
+            neighbours,
             policy_scope: g.k_hop(id, setup.spec.kappa_p),
-            reward_scope: g.k_hop(id, setup.reward_radius()),
-            closed,
-            weights,
-            estimates: Params::zeros(setup.n(), setup.dim()),
+            reward_scope: g.k_hop(id, radius),
+            origins,
+            push_sum,
             theta: c.theta,
-            breve: c.breve,
-            p: c.p,
             q_baseline: c.q_baseline,
             completed: c.completed,
             last_sent: c.last_delta.map(|d| Sent {
@@ -311,13 +329,14 @@ impl AgentCore {
     }
 
     pub fn checkpoint(&self) -> AgentCheckpoint {
+        let (breve, p) = self.push_sum.durable();
         AgentCheckpoint {
             id: self.id,
             scenario_hash: self.setup.hash.clone(),
             completed: self.completed,
             theta: self.theta.clone(),
-            breve: self.breve.clone(),
-            p: self.p,
+            breve,
+            p,
             q_baseline: self.q_baseline,
             last_delta: self
                 .last_sent
@@ -334,17 +353,13 @@ impl AgentCore {
     pub fn theta(&self) -> &[f64] {
         &self.theta
     }
-    /// breve-theta^i (row j = breve-theta^i_j).
-    pub fn breve(&self) -> &Params {
-        &self.breve
+    /// breve-theta^i, p_i and theta-hat^i: the push-sum state (eq. 10, 20).
+    pub fn push_sum(&self) -> &ParamEstimates {
+        &self.push_sum
     }
-    /// p_i.
-    pub fn p(&self) -> f64 {
-        self.p
-    }
-    /// theta-hat^i of the iteration in progress, or of the last one.
-    pub fn estimates(&self) -> &Params {
-        &self.estimates
+    /// theta-hat^i of the iteration in progress, or of the last one (the rows it holds).
+    pub fn estimates(&self) -> &HeldRows {
+        self.push_sum.estimates()
     }
     pub fn completed(&self) -> u64 {
         self.completed
@@ -366,7 +381,7 @@ impl AgentCore {
             Stage::Mixing => format!(
                 "iteration {}: mix from agents {:?}",
                 w.t,
-                missing(&|k| w.mixes[k].is_some())
+                missing(&|k| self.push_sum.already_filed(k))
             ),
             Stage::Rollout => format!(
                 "iteration {}: the environment's observation of step {}",
@@ -454,29 +469,35 @@ impl AgentCore {
         }
         let mut work = self.spare.take().unwrap_or_else(|| {
             Work::new(
-                self.setup.n(),
-                self.setup.dim(),
+                self.reward_scope.len(),
                 self.neighbours.len(),
                 self.setup.reward_radius(),
             )
         });
         work.reset(t, rng::stream(self.setup.spec.seed, Who::Agent(self.id), t));
-        self.work = Some(work);
-        let mix = Mix {
-            p: self.p,
-            breve: Arc::from(self.breve.as_slice()),
-        };
-        for &l in &self.neighbours {
+        // eq. (10), sending side: (p_{i,t}, breve-theta^i_t), or the entries each neighbour's
+        // balls need (the global message is one vector shared by all).
+        let mut shared = None;
+        for (k, &l) in self.neighbours.iter().enumerate() {
+            let body = match &shared {
+                Some(b) => NeighbourBody::clone(b),
+                None => {
+                    let b = self.push_sum.outgoing(k);
+                    if matches!(b, NeighbourBody::Mix(_)) {
+                        shared = Some(b.clone());
+                    }
+                    b
+                }
+            };
+            work.sent.mix.push(body.clone());
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: t,
                 from: self.id,
                 to: l,
-                body: NeighbourBody::Mix(mix.clone()),
+                body,
             }));
         }
-        if let Some(w) = self.work.as_mut() {
-            w.sent.mix = Some(mix);
-        }
+        self.work = Some(work);
         let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
             .partition(|i| match i {
@@ -499,7 +520,6 @@ impl AgentCore {
         let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
         let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
-        let graph = &self.setup.graph;
         let id = self.id;
         let w = self.work.as_mut().expect("accept runs inside an iteration");
         match input {
@@ -544,7 +564,7 @@ impl AgentCore {
                         format!("message for agent {} delivered to agent {id}", m.to),
                     );
                 }
-                if from >= n || !graph.are_neighbours(id, from) {
+                let Ok(pos) = self.neighbours.binary_search(&from) else {
                     return drop_input(
                         out,
                         DropKind::Invalid,
@@ -553,40 +573,20 @@ impl AgentCore {
                             m.body.kind()
                         ),
                     );
-                }
-                let pos = self
-                    .neighbours
-                    .binary_search(&from)
-                    .expect("checked: a neighbour");
+                };
+                let _ = n;
                 match m.body {
-                    NeighbourBody::Mix(mix) => {
-                        if w.stage > Stage::Mixing || w.mixes[pos].is_some() {
+                    body @ (NeighbourBody::Mix(_) | NeighbourBody::LocalMix(_)) => {
+                        if w.stage > Stage::Mixing || self.push_sum.already_filed(pos) {
                             return drop_input(
                                 out,
                                 DropKind::Duplicate,
                                 format!("mix from {from} again"),
                             );
                         }
-                        if mix.breve.len() != n * d {
-                            return drop_input(
-                                out,
-                                DropKind::Invalid,
-                                format!(
-                                    "mix from {from}: breve has {} values, expected N d = {}",
-                                    mix.breve.len(),
-                                    n * d
-                                ),
-                            );
+                        if let Err(e) = self.push_sum.file(pos, from, body) {
+                            return drop_input(out, DropKind::Invalid, e);
                         }
-                        if !(mix.p.is_finite() && mix.p > 0.0) || !all_finite(&mix.breve) {
-                            return drop_input(
-                                out,
-                                DropKind::Invalid,
-                                format!("mix from {from}: p or breve not finite and positive"),
-                            );
-                        }
-                        w.mixes[pos] = Some(mix);
-                        w.mix_count += 1;
                     }
                     NeighbourBody::Relay(relay) => {
                         let r = relay.round;
@@ -606,8 +606,9 @@ impl AgentCore {
                             );
                         }
                         let t2 = w.horizons.map(|h| h.t2);
+                        let expected = &self.origins[pos][r as usize - 1];
                         if let Err(e) =
-                            check_relay(&relay, from, graph, kappa_p, n_states, n_actions, t2)
+                            check_relay(&relay, from, expected, kappa_p, n_states, n_actions, t2)
                         {
                             return drop_input(
                                 out,
@@ -659,32 +660,12 @@ impl AgentCore {
 
     /// eq. (10): p_{i,t+1} and theta-hat^i_t from the neighbours' (p, breve-theta).
     fn try_mix(&mut self) -> bool {
-        let w = self.work.as_mut().expect("in an iteration");
-        if w.mix_count < self.neighbours.len() {
+        if !self.push_sum.ready() {
             return false;
         }
-        let mut p_next = 0.0;
-        let sum = w.mix_sum.as_mut_slice();
-        let mut k = 0;
-        for (&l, &w_il) in self.closed.iter().zip(&self.weights) {
-            let (p_l, breve_l) = if l == self.id {
-                (self.p, self.breve.as_slice())
-            } else {
-                let m = w.mixes[k].as_ref().expect("all mixes in");
-                k += 1;
-                (m.p, &m.breve[..])
-            };
-            p_next += w_il * p_l;
-            for (acc, b) in sum.iter_mut().zip(breve_l) {
-                *acc += w_il * b;
-            }
-        }
-        for (e, s) in self.estimates.as_mut_slice().iter_mut().zip(sum.iter()) {
-            *e = s / p_next;
-        }
-        self.p = p_next;
-        w.mixes.iter_mut().for_each(|m| *m = None);
-        w.own_table = self.setup.policy.table(self.id, &self.estimates);
+        self.push_sum.mix();
+        let w = self.work.as_mut().expect("in an iteration");
+        w.own_table = self.setup.policy.table(self.id, self.push_sum.estimates());
         w.stage = Stage::Rollout;
         true
     }
@@ -724,7 +705,8 @@ impl AgentCore {
         }
         w.next_step += 1;
         if o.done {
-            w.known[self.id] = Some(Known {
+            let me = self.reward_scope.binary_search(&self.id).expect("i in its scope");
+            w.known[me] = Some(Known {
                 snapshot: w.snapshot,
                 rewards: Arc::from(w.rewards.as_slice()),
             });
@@ -749,11 +731,13 @@ impl AgentCore {
     /// Sends relay round `round` carrying the given origins, and enters that round.
     fn send_reports(&mut self, round: u32, origins: Vec<usize>, out: &mut Vec<AgentOutput>) {
         let kappa_p = self.setup.spec.kappa_p;
+        let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
         let reports: Vec<Report> = origins
             .iter()
             .map(|o| {
-                let k = w.known[*o].as_ref().expect("reported origins are known");
+                let pos = scope.binary_search(o).expect("reported origins are in scope");
+                let k = w.known[pos].as_ref().expect("reported origins are known");
                 Report {
                     origin: *o,
                     snapshot: if round <= kappa_p { k.snapshot } else { None },
@@ -777,8 +761,8 @@ impl AgentCore {
     fn try_relay(&mut self, r: u32, out: &mut Vec<AgentOutput>) -> bool {
         let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
-        let graph = &self.setup.graph;
         let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
+        let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
         let t2 = w.horizons.expect("relay follows the rollout").t2;
         let idx = r as usize - 1;
@@ -787,7 +771,9 @@ impl AgentCore {
             if let Some((m, checked @ false)) = slot {
                 *checked = true;
                 let from = self.neighbours[k];
-                if let Err(e) = check_relay(m, from, graph, kappa_p, n_states, n_actions, Some(t2))
+                let expected = &self.origins[k][idx];
+                if let Err(e) =
+                    check_relay(m, from, expected, kappa_p, n_states, n_actions, Some(t2))
                 {
                     drop_input(
                         out,
@@ -806,9 +792,12 @@ impl AgentCore {
         for slot in w.relays[idx].iter_mut() {
             let (msg, _) = slot.take().expect("all relays in");
             for rep in msg.reports {
-                if w.known[rep.origin].is_none() {
+                let pos = scope
+                    .binary_search(&rep.origin)
+                    .expect("checked: origins within the relay radius");
+                if w.known[pos].is_none() {
                     learnt.push(rep.origin);
-                    w.known[rep.origin] = Some(Known {
+                    w.known[pos] = Some(Known {
                         snapshot: rep.snapshot,
                         rewards: rep.rewards,
                     });
@@ -828,8 +817,10 @@ impl AgentCore {
     fn update(&mut self, out: &mut Vec<AgentOutput>) {
         let s = &self.setup;
         let w = self.work.as_mut().expect("in an iteration");
+        let scope = &self.reward_scope;
         let known = |j: usize| {
-            w.known[j]
+            let pos = scope.binary_search(&j).expect("in scope");
+            w.known[pos]
                 .as_ref()
                 .expect("the relay reached N^(kappa_p+kappa_r)_i")
         };
@@ -847,7 +838,7 @@ impl AgentCore {
                 (j, sj, aj)
             })
             .collect();
-        let g = g_hat(&s.policy, self.id, &snapshot, &self.estimates);
+        let g = g_hat(&s.policy, self.id, &snapshot, self.push_sum.estimates());
         // Beyond the paper (optional): subtract b_i, fixed before this sample, then update it.
         let b = self.q_baseline;
         if let crate::schedule::QBaseline::RunningMean { rate } = s.spec.q_baseline {
@@ -883,27 +874,15 @@ impl AgentCore {
             return false;
         }
         let mut w = self.work.take().expect("in an iteration");
-        let n = self.setup.n() as f64;
-        // breve-theta^i_{t+1} is built in the mix-sum buffer; the old breve becomes the next
-        // iteration's buffer.
-        std::mem::swap(&mut self.breve, &mut w.mix_sum);
-        let breve = &mut self.breve;
-        let mut k = 0;
-        for (&j, &w_ij) in self.closed.iter().zip(&self.weights) {
-            let delta = if j == self.id {
-                w.sent
-                    .delta
-                    .as_ref()
-                    .expect("the change was sent before the deltas stage")
+        let me = self.me;
+        self.push_sum.correct(|c| {
+            let delta = if c == me {
+                w.sent.delta.as_ref().expect("the change was sent before the deltas stage")
             } else {
-                k += 1;
-                w.deltas[k - 1].as_ref().expect("all deltas in")
+                w.deltas[c - (c > me) as usize].as_ref().expect("all deltas in")
             };
-            let factor = w_ij * n;
-            for (b, dj) in breve.row_mut(j).iter_mut().zip(delta.iter()) {
-                *b += factor * dj;
-            }
-        }
+            &delta[..]
+        });
         self.completed = w.t;
         // This iteration's messages stay answerable during the next one; the buffers of the
         // one before are recycled.
@@ -931,8 +910,9 @@ impl AgentCore {
                 ),
             ),
             Peer::Agent(l) => {
+                let k = self.neighbours.binary_search(&l).expect("checked: a neighbour");
                 for sent in last.into_iter().chain(current) {
-                    sent.resend_to_neighbour(self.id, l, out);
+                    sent.resend_to_neighbour(self.id, l, k, out);
                 }
             }
             Peer::Env => {
@@ -946,11 +926,6 @@ impl AgentCore {
 
 /// How far ahead of the step being acted on an observation may be filed.
 const MAX_STEPS_AHEAD: u64 = 1024;
-
-/// True if no value is NaN or infinite (branch-free: x * 0 is NaN exactly for those).
-fn all_finite(xs: &[f64]) -> bool {
-    xs.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
-}
 
 fn drop_input(out: &mut Vec<AgentOutput>, kind: DropKind, reason: String) {
     out.push(AgentOutput::Dropped { kind, reason });
@@ -976,13 +951,12 @@ fn check_observation(o: &Observation, n_states: usize, reward_bound: f64) -> Res
 fn check_relay(
     m: &Relay,
     from: usize,
-    graph: &crate::graph::Graph,
+    expected: &[usize],
     kappa_p: u32,
     n_states: usize,
     n_actions: usize,
     t2: Option<u64>,
 ) -> Result<(), String> {
-    let expected = graph.ring_at(from, m.round - 1);
     if !m
         .reports
         .iter()

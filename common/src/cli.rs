@@ -2,6 +2,7 @@
 //! Overrides are validated like the file; every process of one run must be given the same,
 //! which the scenario hash checks.
 
+use crate::estimates::EstimatesSpec;
 use crate::scenario::ScenarioSpec;
 use crate::schedule::StepSize;
 use clap::Args;
@@ -21,6 +22,10 @@ pub struct Overrides {
     /// `constant:VALUE` or `harmonic:A:B` (eta_t = A / (B + t)).
     #[arg(long)]
     pub step_size: Option<String>,
+    /// `push_sum` (the paper), `local_push_sum` (R = 2 kappa_p) or `local_push_sum:R`
+    /// (docs/LOCAL_PUSH_SUM.md).
+    #[arg(long)]
+    pub estimates: Option<String>,
 }
 
 impl Overrides {
@@ -40,6 +45,9 @@ impl Overrides {
         if let Some(s) = &self.step_size {
             spec.step_size = parse_step_size(s)?;
         }
+        if let Some(s) = &self.estimates {
+            spec.estimates = parse_estimates(s)?;
+        }
         Ok(())
     }
 }
@@ -58,6 +66,22 @@ pub fn parse_step_size(s: &str) -> Result<StepSize, String> {
         }),
         _ => Err(format!(
             "--step-size `{s}`: expected constant:VALUE or harmonic:A:B"
+        )),
+    }
+}
+
+pub fn parse_estimates(s: &str) -> Result<EstimatesSpec, String> {
+    match s.split(':').collect::<Vec<_>>().as_slice() {
+        ["push_sum"] => Ok(EstimatesSpec::PushSum),
+        ["local_push_sum"] => Ok(EstimatesSpec::LocalPushSum { radius: None }),
+        ["local_push_sum", r] => Ok(EstimatesSpec::LocalPushSum {
+            radius: Some(
+                r.parse()
+                    .map_err(|e| format!("--estimates `{s}`: radius `{r}`: {e}"))?,
+            ),
+        }),
+        _ => Err(format!(
+            "--estimates `{s}`: expected push_sum, local_push_sum or local_push_sum:R"
         )),
     }
 }

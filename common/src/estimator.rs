@@ -2,7 +2,7 @@
 //! functions. The agent core calls exactly these; the statistical tests call them too.
 
 use crate::env::{gather_local, FactoredEnv};
-use crate::params::Params;
+use crate::params::{Params, Rows};
 use crate::policy::CoupledSoftmax;
 use crate::rng::{self, Stream};
 
@@ -28,11 +28,11 @@ pub fn q_hat(rewards: &[&[f64]], discount: f64, n_agents: usize) -> f64 {
 /// eq. (17): g-hat = sum_{j in N^{kappa_p}_i} grad_{theta_i} log pi_j(a_{j,T1} | s_{j,T1}),
 /// each pi_j evaluated at agent i's estimates `estimates` (theta-hat^i).
 /// `snapshot` lists (j, s_{j,T1}, a_{j,T1}) for j in N^{kappa_p}_i, sorted by j.
-pub fn g_hat(
+pub fn g_hat<R: Rows + ?Sized>(
     policy: &CoupledSoftmax,
     i: usize,
     snapshot: &[(usize, usize, usize)],
-    estimates: &Params,
+    estimates: &R,
 ) -> Vec<f64> {
     let mut g = vec![0.0; policy.dim()];
     let mut probs = vec![0.0; policy.n_actions()];

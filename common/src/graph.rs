@@ -7,16 +7,14 @@ use std::fmt;
 /// Agent id, 0-based (the paper's agents are 1..N).
 pub type AgentId = usize;
 
-/// An undirected, connected graph with sorted adjacency lists.
+/// An undirected, connected graph with sorted adjacency lists. Only the adjacency is
+/// stored (O(N + |E|)): distances and k-hop neighbourhoods come from BFS truncated at the
+/// radius asked for, so nothing here grows as N^2 (10,000 agents fit).
 #[derive(Clone, Debug, PartialEq)]
 pub struct Graph {
     n: usize,
     /// neighbours[i] = N_i without i, sorted ascending.
     neighbours: Vec<Vec<AgentId>>,
-    /// hops[i][j] = graph distance between i and j.
-    hops: Vec<Vec<u32>>,
-    /// rings[i][r] = agents at exactly r hops from i, sorted.
-    rings: Vec<Vec<Vec<AgentId>>>,
 }
 
 /// What is wrong with an edge list.
@@ -79,26 +77,10 @@ impl Graph {
         for list in &mut neighbours {
             list.sort_unstable();
         }
-        let hops: Vec<Vec<u32>> = (0..n).map(|i| bfs(&neighbours, i)).collect();
-        if let Some(unreachable) = hops[0].iter().position(|&h| h == u32::MAX) {
+        if let Some(unreachable) = bfs(&neighbours, 0).iter().position(|&h| h == u32::MAX) {
             return Err(GraphError::Disconnected { unreachable });
         }
-        let rings = hops
-            .iter()
-            .map(|row| {
-                let mut rings = vec![Vec::new(); *row.iter().max().unwrap_or(&0) as usize + 1];
-                for (j, &h) in row.iter().enumerate() {
-                    rings[h as usize].push(j);
-                }
-                rings
-            })
-            .collect();
-        Ok(Graph {
-            n,
-            neighbours,
-            hops,
-            rings,
-        })
+        Ok(Graph { n, neighbours })
     }
 
     /// Ring 0-1-...-(n-1)-0 (n >= 3), or a line for n = 2, a single agent for n = 1.
@@ -155,24 +137,91 @@ impl Graph {
     /// Random geometric graph: n points uniform in the unit square from a seeded stream, an
     /// edge where the distance is at most `radius`. Fails (naming the seed) if disconnected.
     pub fn random_geometric(n: usize, radius: f64, seed: u64) -> Result<Graph, GraphError> {
+        Graph::geometric(n, radius, seed, false)
+    }
+
+    /// As `random_geometric`; with `bridge`, every component but the largest is joined to the
+    /// nearest point outside it (repeated until connected), so that sparse graphs (mean
+    /// degree about 4, below the connectivity threshold) can be used.
+    pub fn geometric(n: usize, radius: f64, seed: u64, bridge: bool) -> Result<Graph, GraphError> {
         use rand::Rng;
         let mut rng = crate::rng::stream(seed, crate::rng::Who::Graph, 0);
         let pts: Vec<(f64, f64)> = (0..n)
             .map(|_| (rng.random::<f64>(), rng.random::<f64>()))
             .collect();
+        let grid = CellGrid::new(&pts, radius);
+        let dist = |a: usize, b: usize| {
+            let (dx, dy) = (pts[a].0 - pts[b].0, pts[a].1 - pts[b].1);
+            (dx * dx + dy * dy).sqrt()
+        };
         let mut edges = Vec::new();
+        let mut near = Vec::new();
         for a in 0..n {
-            for b in a + 1..n {
-                let (dx, dy) = (pts[a].0 - pts[b].0, pts[a].1 - pts[b].1);
-                if (dx * dx + dy * dy).sqrt() <= radius {
+            near.clear();
+            grid.around(pts[a], 1, &mut near);
+            near.retain(|&b| b > a);
+            near.sort_unstable();
+            for &b in &near {
+                if dist(a, b) <= radius {
                     edges.push((a, b));
                 }
+            }
+        }
+        if bridge && n > 1 {
+            loop {
+                let comp = components(n, &edges);
+                let count = comp.iter().max().map_or(0, |&c| c + 1);
+                if count <= 1 {
+                    break;
+                }
+                let mut size = vec![0usize; count];
+                comp.iter().for_each(|&c| size[c] += 1);
+                let giant = (0..count).max_by_key(|&c| (size[c], usize::MAX - c)).expect("some");
+                // For each other component, its shortest edge to a point outside it.
+                let mut best: Vec<Option<(f64, usize, usize)>> = vec![None; count];
+                for a in 0..n {
+                    let c = comp[a];
+                    if c == giant {
+                        continue;
+                    }
+                    let mut ring = 1;
+                    loop {
+                        near.clear();
+                        grid.around(pts[a], ring, &mut near);
+                        let found = near
+                            .iter()
+                            .filter(|&&b| comp[b] != c)
+                            .map(|&b| (dist(a, b), a.min(b), a.max(b)))
+                            .min_by(|x, y| x.partial_cmp(y).expect("finite"));
+                        // The first ring with an outside point, widened by one ring: the
+                        // nearest such point (up to the cells' corners; deterministic).
+                        if let Some(f) = found {
+                            near.clear();
+                            grid.around(pts[a], ring + 1, &mut near);
+                            let f = near
+                                .iter()
+                                .filter(|&&b| comp[b] != c)
+                                .map(|&b| (dist(a, b), a.min(b), a.max(b)))
+                                .fold(f, |m, x| if x < m { x } else { m });
+                            if best[c].is_none_or(|b| f < b) {
+                                best[c] = Some(f);
+                            }
+                            break;
+                        }
+                        ring += 1;
+                    }
+                }
+                let mut added: Vec<(usize, usize)> =
+                    best.into_iter().flatten().map(|(_, a, b)| (a, b)).collect();
+                added.sort_unstable();
+                added.dedup();
+                edges.extend(added);
             }
         }
         Graph::from_edges(n, &edges).map_err(|e| match e {
             GraphError::Disconnected { unreachable } => GraphError::Generator(format!(
                 "random geometric graph (n = {n}, radius = {radius}, seed = {seed}) is not connected \
-                 (agent {unreachable} unreachable): raise the radius or change the seed"
+                 (agent {unreachable} unreachable): raise the radius, change the seed or set bridge"
             )),
             other => other,
         })
@@ -191,22 +240,48 @@ impl Graph {
         self.neighbours[i].len()
     }
 
+    /// The graph distance between i and j (a BFS from i that stops at j).
     pub fn hops(&self, i: AgentId, j: AgentId) -> u32 {
-        self.hops[i][j]
+        let mut r = 0;
+        let mut it = Bfs::new(self, i, u32::MAX);
+        while let Some(ring) = it.next_ring() {
+            if ring.binary_search(&j).is_ok() {
+                return r;
+            }
+            r += 1;
+        }
+        unreachable!("the graph is connected")
     }
 
     pub fn are_neighbours(&self, i: AgentId, j: AgentId) -> bool {
-        self.hops[i][j] == 1
+        i < self.n && self.neighbours[i].binary_search(&j).is_ok()
+    }
+
+    /// The rings of i out to radius k: rings[r] = agents at exactly r hops, sorted.
+    pub fn rings(&self, i: AgentId, k: u32) -> Vec<Vec<AgentId>> {
+        let mut it = Bfs::new(self, i, k);
+        let mut out = Vec::new();
+        while let Some(ring) = it.next_ring() {
+            out.push(ring.to_vec());
+        }
+        out
     }
 
     /// N^k_i: agents within k hops of i, including i, sorted (paper Section II-B).
     pub fn k_hop(&self, i: AgentId, k: u32) -> Vec<AgentId> {
-        (0..self.n).filter(|&j| self.hops[i][j] <= k).collect()
+        let mut out: Vec<AgentId> = self.rings(i, k).concat();
+        out.sort_unstable();
+        out
     }
 
     /// Agents at exactly r hops from i, sorted.
-    pub fn ring_at(&self, i: AgentId, r: u32) -> &[AgentId] {
-        self.rings[i].get(r as usize).map_or(&[], |v| v.as_slice())
+    pub fn ring_at(&self, i: AgentId, r: u32) -> Vec<AgentId> {
+        let mut rings = self.rings(i, r);
+        if rings.len() == r as usize + 1 {
+            rings.pop().expect("non-empty")
+        } else {
+            Vec::new()
+        }
     }
 
     /// N_i with i itself, sorted: the index set of the sums over l in eq. (10) and (20).
@@ -227,18 +302,141 @@ impl Graph {
         out
     }
 
+    /// The largest distance (a BFS from every agent: O(N (N + |E|)), for tests and reports).
     pub fn diameter(&self) -> u32 {
-        self.hops.iter().flatten().copied().max().unwrap_or(0)
+        (0..self.n)
+            .map(|i| self.rings(i, u32::MAX).len() as u32 - 1)
+            .max()
+            .unwrap_or(0)
     }
 
     /// Push-sum weight w_il = 1/(deg_l + 1) for i in N^out_l = N_l + {l}, else 0
     /// (scenarios.md section 3; W is column-stochastic).
     pub fn push_sum_weight(&self, i: AgentId, l: AgentId) -> f64 {
-        if self.hops[i][l] <= 1 {
+        if i == l || self.are_neighbours(i, l) {
             1.0 / (self.degree(l) as f64 + 1.0)
         } else {
             0.0
         }
+    }
+}
+
+/// Points bucketed in square cells of side >= radius (at most 4096 per axis): neighbours
+/// within the radius lie in the 3 x 3 cells around a point, so building a geometric graph
+/// costs O(N) for a fixed mean degree instead of N^2 / 2 distance checks.
+struct CellGrid {
+    cells: usize,
+    bucket: Vec<Vec<usize>>,
+}
+
+impl CellGrid {
+    fn new(pts: &[(f64, f64)], radius: f64) -> CellGrid {
+        let cells = ((1.0 / radius).floor() as usize).clamp(1, 4096);
+        let mut g = CellGrid {
+            cells,
+            bucket: vec![Vec::new(); cells * cells],
+        };
+        for (k, &p) in pts.iter().enumerate() {
+            let (x, y) = g.cell(p);
+            g.bucket[x * cells + y].push(k);
+        }
+        g
+    }
+
+    fn cell(&self, (x, y): (f64, f64)) -> (usize, usize) {
+        let c = |v: f64| ((v * self.cells as f64) as usize).min(self.cells - 1);
+        (c(x), c(y))
+    }
+
+    /// The points in the cells within `ring` cells of p's (in no particular order).
+    fn around(&self, p: (f64, f64), ring: usize, out: &mut Vec<usize>) {
+        let (cx, cy) = self.cell(p);
+        let hi = |c: usize| (c + ring).min(self.cells - 1);
+        for x in cx.saturating_sub(ring)..=hi(cx) {
+            for y in cy.saturating_sub(ring)..=hi(cy) {
+                out.extend_from_slice(&self.bucket[x * self.cells + y]);
+            }
+        }
+    }
+}
+
+/// Component labels 0.. of the graph on 0..n with these edges (union-find).
+fn components(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
+    let mut parent: Vec<usize> = (0..n).collect();
+    fn root(p: &mut [usize], mut x: usize) -> usize {
+        while p[x] != x {
+            p[x] = p[p[x]];
+            x = p[x];
+        }
+        x
+    }
+    for &(a, b) in edges {
+        let (ra, rb) = (root(&mut parent, a), root(&mut parent, b));
+        if ra != rb {
+            parent[ra.max(rb)] = ra.min(rb);
+        }
+    }
+    let mut label = vec![usize::MAX; n];
+    let mut next = 0;
+    (0..n)
+        .map(|x| {
+            let r = root(&mut parent, x);
+            if label[r] == usize::MAX {
+                label[r] = next;
+                next += 1;
+            }
+            label[r]
+        })
+        .collect()
+}
+
+/// A BFS from one agent, ring by ring, out to a radius. Visited agents are kept in a
+/// sorted list per ring and a hash set, so a small radius costs the size of the ball, not N.
+struct Bfs<'g> {
+    g: &'g Graph,
+    radius: u32,
+    done: u32,
+    seen: std::collections::HashSet<AgentId>,
+    ring: Vec<AgentId>,
+    started: bool,
+}
+
+impl<'g> Bfs<'g> {
+    fn new(g: &'g Graph, src: AgentId, radius: u32) -> Bfs<'g> {
+        Bfs {
+            g,
+            radius,
+            done: 0,
+            seen: std::collections::HashSet::from([src]),
+            ring: vec![src],
+            started: false,
+        }
+    }
+
+    /// The next ring (0 first), sorted; None past the radius or the graph's end.
+    fn next_ring(&mut self) -> Option<&[AgentId]> {
+        if !self.started {
+            self.started = true;
+            return Some(&self.ring);
+        }
+        if self.done >= self.radius {
+            return None;
+        }
+        let mut next = Vec::new();
+        for &u in &self.ring {
+            for &v in &self.g.neighbours[u] {
+                if self.seen.insert(v) {
+                    next.push(v);
+                }
+            }
+        }
+        if next.is_empty() {
+            return None;
+        }
+        next.sort_unstable();
+        self.ring = next;
+        self.done += 1;
+        Some(&self.ring)
     }
 }
 
@@ -315,6 +513,40 @@ mod tests {
         );
         let msg = GraphError::Disconnected { unreachable: 2 }.to_string();
         assert!(msg.contains("agent 2"), "{msg}");
+    }
+
+    #[test]
+    fn geometric_cells_give_the_all_pairs_edges_and_bridging_connects() {
+        use rand::Rng;
+        let (n, radius, seed) = (300, 0.09, 5);
+        let mut rng = crate::rng::stream(seed, crate::rng::Who::Graph, 0);
+        let pts: Vec<(f64, f64)> = (0..n).map(|_| (rng.random(), rng.random())).collect();
+        let mut all_pairs = Vec::new();
+        for a in 0..n {
+            for b in a + 1..n {
+                let (dx, dy) = (pts[a].0 - pts[b].0, pts[a].1 - pts[b].1);
+                if (dx * dx + dy * dy).sqrt() <= radius {
+                    all_pairs.push((a, b));
+                }
+            }
+        }
+        assert!(Graph::geometric(n, radius, seed, false).is_err(), "sparse: disconnected");
+        let g = Graph::geometric(n, radius, seed, true).unwrap();
+        let edges = g.edges();
+        assert!(all_pairs.iter().all(|e| edges.contains(e)), "every geometric edge kept");
+        let mean = 2.0 * edges.len() as f64 / n as f64;
+        assert!(edges.len() > all_pairs.len() && mean < 8.0, "bridges added: mean degree {mean}");
+        let dense = Graph::geometric(60, 0.3, 2, false).unwrap();
+        let mut rng = crate::rng::stream(2, crate::rng::Who::Graph, 0);
+        let pts: Vec<(f64, f64)> = (0..60).map(|_| (rng.random(), rng.random())).collect();
+        let expected = (0..60)
+            .flat_map(|a| (a + 1..60).map(move |b| (a, b)))
+            .filter(|&(a, b)| {
+                let (dx, dy) = (pts[a].0 - pts[b].0, pts[a].1 - pts[b].1);
+                (dx * dx + dy * dy).sqrt() <= 0.3
+            })
+            .count();
+        assert_eq!(dense.edges().len(), expected);
     }
 
     #[test]

@@ -16,6 +16,7 @@ pub mod baselines;
 pub mod cli;
 pub mod env;
 pub mod env_core;
+pub mod estimates;
 pub mod estimator;
 pub mod exact;
 pub mod graph;

@@ -61,6 +61,89 @@ impl Params {
     }
 }
 
+/// Read access to parameter rows by agent id: the policy and the gradient read theta_j (or
+/// an agent's estimate of it) through this, whether the table holds all N rows or a ball.
+pub trait Rows {
+    /// Row j; panics if j is not held (a bug of the caller: the cores only read rows within
+    /// the radius they hold).
+    fn row(&self, j: usize) -> &[f64];
+}
+
+impl Rows for Params {
+    fn row(&self, j: usize) -> &[f64] {
+        Params::row(self, j)
+    }
+}
+
+/// The rows of some agents only (`ids`, ascending): agent i's estimates theta-hat^i_j for
+/// the j it tracks. With all N agents (`ids` = 0..N) it is a plain table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct HeldRows {
+    ids: std::sync::Arc<[usize]>,
+    dense: bool,
+    table: Params,
+}
+
+impl HeldRows {
+    pub fn zeros(ids: std::sync::Arc<[usize]>, d: usize) -> HeldRows {
+        let dense = ids.iter().enumerate().all(|(k, &j)| k == j);
+        HeldRows {
+            table: Params::zeros(ids.len(), d),
+            ids,
+            dense,
+        }
+    }
+
+    /// Rows `table` (in `ids` order) of the agents `ids`.
+    pub fn from_table(ids: std::sync::Arc<[usize]>, table: Params) -> HeldRows {
+        assert_eq!(ids.len(), table.n(), "one row per id");
+        let mut h = HeldRows::zeros(ids, table.d());
+        h.table = table;
+        h
+    }
+
+    /// The agents whose rows are held, ascending.
+    pub fn ids(&self) -> &[usize] {
+        &self.ids
+    }
+
+    /// Position of agent j's row, if held.
+    pub fn position(&self, j: usize) -> Option<usize> {
+        if self.dense {
+            (j < self.ids.len()).then_some(j)
+        } else {
+            self.ids.binary_search(&j).ok()
+        }
+    }
+
+    /// Row j, if held.
+    pub fn get(&self, j: usize) -> Option<&[f64]> {
+        self.position(j).map(|k| self.table.row(k))
+    }
+
+    /// The rows in `ids` order.
+    pub fn table(&self) -> &Params {
+        &self.table
+    }
+
+    pub fn table_mut(&mut self) -> &mut Params {
+        &mut self.table
+    }
+
+    pub fn as_slice(&self) -> &[f64] {
+        self.table.as_slice()
+    }
+}
+
+impl Rows for HeldRows {
+    fn row(&self, j: usize) -> &[f64] {
+        match self.position(j) {
+            Some(k) => self.table.row(k),
+            None => panic!("row {j} is not held (held: {} rows)", self.ids.len()),
+        }
+    }
+}
+
 /// Euclidean distance of two vectors.
 pub fn distance(a: &[f64], b: &[f64]) -> f64 {
     a.iter()

@@ -8,6 +8,8 @@
 //! grad_{theta_k} log pi_j(a | s) = c_{jk} (e_a - pi_j(. | s)) on row s, zero elsewhere.
 
 use crate::graph::Graph;
+use crate::params::Rows;
+#[cfg(test)]
 use crate::params::Params;
 
 #[derive(Clone, Debug)]
@@ -78,14 +80,14 @@ impl CoupledSoftmax {
     }
 
     /// pi_j(. | s) under the parameter table `theta` (row m = theta_m), written to `out`.
-    pub fn probs(&self, j: usize, s: usize, theta: &Params, out: &mut [f64]) {
+    pub fn probs<R: Rows + ?Sized>(&self, j: usize, s: usize, theta: &R, out: &mut [f64]) {
         let range = s * self.n_actions..(s + 1) * self.n_actions;
         self.logits_into(j, theta, range, out);
         softmax_in_place(out);
     }
 
     /// The whole table pi_j(a | s), laid out [s * |A| + a].
-    pub fn table(&self, j: usize, theta: &Params) -> Vec<f64> {
+    pub fn table<R: Rows + ?Sized>(&self, j: usize, theta: &R) -> Vec<f64> {
         let mut out = vec![0.0; self.dim()];
         self.logits_into(j, theta, 0..self.dim(), &mut out);
         for row in out.chunks_mut(self.n_actions) {
@@ -95,10 +97,10 @@ impl CoupledSoftmax {
     }
 
     /// z_j over the coordinates `range` of theta rows; the one definition of the logits.
-    fn logits_into(
+    fn logits_into<R: Rows + ?Sized>(
         &self,
         j: usize,
-        theta: &Params,
+        theta: &R,
         range: std::ops::Range<usize>,
         out: &mut [f64],
     ) {

@@ -5,6 +5,7 @@
 use crate::env::path_planning::{LocationMap, PathPlanning, PathPlanningParams};
 use crate::env::power_control::{PowerControl, PowerControlParams};
 use crate::env::FactoredEnv;
+use crate::estimates::EstimatesSpec;
 use crate::graph::Graph;
 use crate::policy::CoupledSoftmax;
 use crate::schedule::{QBaseline, StepSize};
@@ -29,6 +30,10 @@ pub struct ScenarioSpec {
     /// w_self in (0, 1]: weight of the agent's own parameters in its logits.
     pub policy_self_weight: f64,
     pub step_size: StepSize,
+    /// How agents estimate the others' parameters: the paper's push-sum (absent, or
+    /// `{"kind": "push_sum"}`) or the localized one (`{"kind": "local_push_sum", "radius": R}`).
+    #[serde(default, skip_serializing_if = "is_paper_estimates")]
+    pub estimates: EstimatesSpec,
     /// Variance reduction of eq. (18) (beyond the paper); absent = the paper's estimator.
     #[serde(default, skip_serializing_if = "is_no_baseline")]
     pub q_baseline: QBaseline,
@@ -61,6 +66,10 @@ pub enum GraphSpec {
         n: usize,
         radius: f64,
         seed: u64,
+        /// Join each component to the nearest point outside it until connected (for sparse
+        /// graphs below the connectivity threshold); absent = false (disconnected is an error).
+        #[serde(default, skip_serializing_if = "is_false")]
+        bridge: bool,
     },
 }
 
@@ -92,6 +101,14 @@ pub struct PathPlanningSpec {
     /// formula, which charges -r_eps at the destination too.
     #[serde(default = "yes")]
     pub arrival_is_free: bool,
+}
+
+fn is_false(b: &bool) -> bool {
+    !*b
+}
+
+fn is_paper_estimates(e: &EstimatesSpec) -> bool {
+    *e == EstimatesSpec::PushSum
 }
 
 fn is_no_baseline(b: &QBaseline) -> bool {
@@ -166,6 +183,11 @@ impl Setup {
     }
     pub fn gamma(&self) -> f64 {
         self.spec.gamma
+    }
+    /// The agents whose parameters agent i estimates, ascending: all N with the paper's
+    /// push-sum, N^R_i with the localized one.
+    pub fn estimated_ids(&self, i: usize) -> Vec<usize> {
+        crate::estimates::estimated_ids(&self.graph, self.spec.estimates, self.spec.kappa_p, i)
     }
     /// The relay radius kappa_p + kappa_r: rewards come from N^{kappa_p + kappa_r}_i.
     pub fn reward_radius(&self) -> u32 {
@@ -262,6 +284,18 @@ impl ScenarioSpec {
         if s.iterations == 0 {
             return Err(err("iterations", "must be at least 1"));
         }
+        if let EstimatesSpec::LocalPushSum { radius: Some(r) } = s.estimates {
+            if r < 2 * s.kappa_p {
+                return Err(err(
+                    "estimates.radius",
+                    format!(
+                        "must be at least 2 kappa_p = {} (agent i's gradient reads theta_j for j \
+                         within 2 kappa_p hops), got {r}",
+                        2 * s.kappa_p
+                    ),
+                ));
+            }
+        }
         let graph = build_graph(&s.graph)?;
         let n = graph.n();
         let env: Box<dyn FactoredEnv> = match &s.environment {
@@ -301,14 +335,19 @@ fn build_graph(g: &GraphSpec) -> Result<Graph, ScenarioError> {
         GraphSpec::Line { n } => Graph::line(*n),
         GraphSpec::Grid { rows, cols } => Graph::grid(*rows, *cols),
         GraphSpec::Prism { k } => Graph::prism(*k),
-        GraphSpec::RandomGeometric { n, radius, seed } => {
+        GraphSpec::RandomGeometric {
+            n,
+            radius,
+            seed,
+            bridge,
+        } => {
             if !(radius.is_finite() && *radius > 0.0) {
                 return Err(err(
                     "graph.radius",
                     format!("must be positive and finite, got {radius}"),
                 ));
             }
-            Graph::random_geometric(*n, *radius, *seed)
+            Graph::geometric(*n, *radius, *seed, *bridge)
         }
     };
     built.map_err(|e| err("graph", e.to_string()))

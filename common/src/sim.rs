@@ -102,17 +102,26 @@ impl InProcess {
     }
 
     /// Resumes from checkpoints taken at the same iteration boundary.
-    pub fn restore(setup: Arc<Setup>, checkpoints: Vec<AgentCheckpoint>) -> InProcess {
+    pub fn restore(
+        setup: Arc<Setup>,
+        checkpoints: Vec<AgentCheckpoint>,
+    ) -> Result<InProcess, String> {
         let completed = checkpoints.first().map_or(0, |c| c.completed);
-        assert!(
-            checkpoints.iter().all(|c| c.completed == completed),
-            "checkpoints of one boundary"
-        );
+        if let Some(c) = checkpoints.iter().find(|c| c.completed != completed) {
+            return Err(format!(
+                "agent {}'s checkpoint is of iteration {}, the others' of {completed}",
+                c.id, c.completed
+            ));
+        }
         let agents = checkpoints
             .into_iter()
             .map(|c| AgentCore::restore(setup.clone(), c))
-            .collect();
-        InProcess::with_agents(setup.clone(), agents, EnvCore::resume(setup, completed))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(InProcess::with_agents(
+            setup.clone(),
+            agents,
+            EnvCore::resume(setup, completed),
+        ))
     }
 
     fn with_agents(setup: Arc<Setup>, agents: Vec<AgentCore>, env: EnvCore) -> InProcess {
@@ -199,10 +208,14 @@ impl InProcess {
         self.agents.iter().map(|a| a.checkpoint()).collect()
     }
 
-    /// (1/N^2) sum_{i,j} ||theta-hat^i_j - theta_j|| for the estimates of the last iteration
-    /// against `theta` (the true parameters at its start).
-    pub fn estimation_error(&self, theta: &Params) -> f64 {
-        crate::metrics::estimation_error(self.agents.iter().map(|a| a.estimates()), theta)
+    /// The estimation errors (metrics.rs) of the last iteration's estimates against `theta`
+    /// (the true parameters at its start).
+    pub fn estimation_error(&self, theta: &Params) -> crate::metrics::EstimationError {
+        crate::metrics::estimation_error(
+            &self.setup,
+            self.agents.iter().map(|a| (a.id(), a.estimates())),
+            theta,
+        )
     }
 
     /// Runs the next iteration to completion over the simulated network (every process
@@ -311,7 +324,7 @@ impl InProcess {
         match who {
             Peer::Agent(i) => {
                 let c = self.durable_agents[i].clone();
-                self.agents[i] = AgentCore::restore(self.setup.clone(), c);
+                self.agents[i] = AgentCore::restore(self.setup.clone(), c)?;
                 let since = self.agents[i].completed() + 1;
                 if since <= t {
                     self.queue

@@ -45,6 +45,18 @@ pub struct Mix {
     pub breve: Arc<[f64]>,
 }
 
+/// Localized push-sum round (beyond the paper, `estimates.kind = local_push_sum`): for each
+/// entry j of `ids`, one ball B_j that holds both sender l and receiver i, the sender's
+/// p^(j)_{l,t} and breve-theta^l_{j,t}. `ids` ascending; `breve` is |ids| x d, row-major.
+/// Carried on the same key as `Mix` (`edge/<from>/<to>/mix`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LocalMix {
+    pub ids: Arc<[usize]>,
+    pub p: Arc<[f64]>,
+    pub breve: Arc<[f64]>,
+}
+
 /// What one agent reports about one origin agent, relayed hop by hop along edges.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -75,6 +87,7 @@ pub struct Delta {
 #[serde(rename_all = "snake_case")]
 pub enum NeighbourBody {
     Mix(Mix),
+    LocalMix(LocalMix),
     Relay(Relay),
     Delta(Delta),
 }
@@ -93,7 +106,7 @@ impl NeighbourBody {
     /// The key suffix of this message kind (`edge/<from>/<to>/<kind>`).
     pub fn kind(&self) -> &'static str {
         match self {
-            NeighbourBody::Mix(_) => "mix",
+            NeighbourBody::Mix(_) | NeighbourBody::LocalMix(_) => "mix",
             NeighbourBody::Relay(_) => "relay",
             NeighbourBody::Delta(_) => "delta",
         }
@@ -167,7 +180,9 @@ pub struct Monitor {
     pub theta_before: Vec<f64>,
     /// theta_{i,t+1}.
     pub theta_after: Vec<f64>,
-    /// theta-hat^i_t (N x d, row-major): the estimates agent i acted on in iteration t.
+    /// theta-hat^i_t, row-major: the estimates agent i acted on in iteration t, one row per
+    /// agent it estimates in ascending id order (all N with the paper's push-sum, the ball
+    /// N^R_i with the localized one).
     pub estimates: Vec<f64>,
 }
 

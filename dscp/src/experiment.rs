@@ -83,7 +83,7 @@ fn run_one(base: &ScenarioSpec, method: &Method, seed: u64, every: u64) -> Resul
                 sim.run_iteration()?;
                 if let Some(before) = before {
                     let (j, g) = eval(&sim.thetas());
-                    rows.push([t as f64, j, g, sim.estimation_error(&before)]);
+                    rows.push([t as f64, j, g, sim.estimation_error(&before).held]);
                 }
             }
         }

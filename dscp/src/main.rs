@@ -4,6 +4,7 @@ mod bench;
 mod experiment;
 mod plot;
 mod run;
+mod scale;
 
 use clap::{Args, Parser, Subcommand};
 use common::params::Params;
@@ -34,6 +35,8 @@ enum Command {
     },
     /// Print throughput and memory figures of the in-process runner.
     Bench(bench::BenchArgs),
+    /// Print how the in-process runner scales with N (global and localized push-sum).
+    Scale(scale::ScaleArgs),
     /// Run the paper's experiments over several seeds (comparison: Fig. 2, 3; ablation: Fig. 4).
     Experiment(experiment::ExperimentArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
@@ -119,6 +122,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             Ok(())
         }
         Command::Bench(a) => bench::bench(&a),
+        Command::Scale(a) => scale::scale(&a),
         Command::Experiment(a) => experiment::experiment(&a),
         Command::Plot { run_dir } => {
             let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use common::metrics::{csv_row, METRICS_HEADER};
+use common::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct RunOptions {
@@ -41,6 +41,8 @@ pub struct Summary {
     pub initial_j: f64,
     pub final_grad_norm: f64,
     pub final_estimation_error: f64,
+    /// Over the pairs j in N^{2 kappa_p}_i (metrics.rs).
+    pub final_estimation_error_used: f64,
     pub wall_time_s: f64,
     pub iterations_per_s: f64,
     pub messages: u64,
@@ -77,7 +79,8 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             cp.completed
         );
         (
-            InProcess::restore(setup.clone(), cp.agents),
+            InProcess::restore(setup.clone(), cp.agents)
+                .map_err(|e| format!("{}: checkpoint.json: {e}", dir.display()))?,
             cp.rows,
             cp.wall_time_s,
         )
@@ -91,13 +94,13 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let every = opts.eval_every.max(1);
     let started = Instant::now();
     let elapsed = || wall_offset + started.elapsed().as_secs_f64();
-    let evaluate = |t: u64, theta: &Params, err: f64| -> [f64; 5] {
+    let evaluate = |t: u64, theta: &Params, err: EstimationError| -> Row {
         let ev = exact.evaluate(theta, true);
         let gn = ev.gradient.expect("asked for").norm();
-        [t as f64, ev.objective, gn, err, elapsed()]
+        [t as f64, ev.objective, gn, err.held, elapsed(), err.used]
     };
     if rows.is_empty() {
-        rows.push(evaluate(0, &sim.thetas(), 0.0));
+        rows.push(evaluate(0, &sim.thetas(), EstimationError::default()));
     }
     let metrics_path = dir.join("metrics.csv");
     let mut csv = std::io::BufWriter::new(
@@ -123,7 +126,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             rows.push(row);
             // Every evaluation point is also a durable checkpoint (written atomically).
             write_checkpoint(&dir, &setup, &sim, &rows, elapsed())?;
-            let [_, j, gn, err, _] = row;
+            let [_, j, gn, err, _, _] = row;
             bar.set_message(format!("J = {j:.4}"));
             if bar.is_hidden() && (t % (total / 10).max(1) == 0 || t == total) {
                 tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
@@ -150,6 +153,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         initial_j,
         final_grad_norm: last[2],
         final_estimation_error: last[3],
+        final_estimation_error_used: last[5],
         wall_time_s: wall,
         iterations_per_s: (total as f64 - rows[0][0]) / wall,
         messages: sim.stats().messages,
@@ -167,7 +171,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     Ok(summary)
 }
 
-fn write_row(csv: &mut dyn Write, r: &[f64; 5]) -> Result<(), String> {
+fn write_row(csv: &mut dyn Write, r: &Row) -> Result<(), String> {
     writeln!(csv, "{}", csv_row(r)).map_err(|e| e.to_string())
 }
 
@@ -177,8 +181,8 @@ struct RunCheckpoint {
     scenario_hash: String,
     completed: u64,
     wall_time_s: f64,
-    /// metrics.csv rows so far: iteration, J, grad_norm, estimation_error, wall_time_s.
-    rows: Vec<[f64; 5]>,
+    /// metrics.csv rows so far (`common::metrics::METRICS_HEADER`).
+    rows: Vec<Row>,
     agents: Vec<AgentCheckpoint>,
 }
 
@@ -186,7 +190,7 @@ fn write_checkpoint(
     dir: &Path,
     s: &Setup,
     sim: &InProcess,
-    rows: &[[f64; 5]],
+    rows: &[Row],
     wall: f64,
 ) -> Result<(), String> {
     let cp = RunCheckpoint {

@@ -4,8 +4,8 @@
 //! config.json); `dscp plot <folder>` draws the curves.
 
 use common::exact::Exact;
-use common::metrics::{csv_row, estimation_error, METRICS_HEADER};
-use common::params::Params;
+use common::metrics::{csv_row, estimation_error, Row, METRICS_HEADER};
+use common::params::{HeldRows, Params};
 use common::scenario::Setup;
 use common::wire::{self, Status};
 use serde::{Deserialize, Serialize};
@@ -21,7 +21,7 @@ pub struct Monitor<'a> {
     total: u64,
     csv: Option<std::io::BufWriter<std::fs::File>>,
     pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
-    rows: Vec<[f64; 5]>,
+    rows: Vec<Row>,
 }
 
 /// What a restarted env-server needs to continue the telemetry (part of its checkpoint).
@@ -29,7 +29,7 @@ pub struct Monitor<'a> {
 #[serde(deny_unknown_fields)]
 pub struct MonitorState {
     pub pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
-    pub rows: Vec<[f64; 5]>,
+    pub rows: Vec<Row>,
 }
 
 impl<'a> Monitor<'a> {
@@ -85,7 +85,7 @@ impl<'a> Monitor<'a> {
                 _ => {
                     let ev = exact.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
                     let g = ev.gradient.expect("asked for").norm();
-                    m.rows.push([0.0, ev.objective, g, 0.0, 0.0]);
+                    m.rows.push([0.0, ev.objective, g, 0.0, 0.0, 0.0]);
                 }
             }
             for row in &m.rows {
@@ -134,7 +134,11 @@ impl<'a> Monitor<'a> {
                 r.iteration
             ));
         }
-        if r.theta_before.len() != d || r.theta_after.len() != d || r.estimates.len() != n * d {
+        let held = self.setup.estimated_ids(from);
+        if r.theta_before.len() != d
+            || r.theta_after.len() != d
+            || r.estimates.len() != held.len() * d
+        {
             return Err(format!(
                 "monitor report of agent {from}: wrong vector lengths"
             ));
@@ -169,15 +173,12 @@ impl<'a> Monitor<'a> {
                     .map(|r| r.theta_after.clone())
                     .collect::<Vec<_>>(),
             );
-            let estimates: Vec<Params> = reports
-                .values()
-                .map(|r| {
-                    Params::from_rows(
-                        &r.estimates
-                            .chunks(d)
-                            .map(|c| c.to_vec())
-                            .collect::<Vec<_>>(),
-                    )
+            let estimates: Vec<(usize, HeldRows)> = reports
+                .iter()
+                .map(|(&i, r)| {
+                    let rows = r.estimates.chunks(d).map(|c| c.to_vec()).collect::<Vec<_>>();
+                    let ids = self.setup.estimated_ids(i).into();
+                    (i, HeldRows::from_table(ids, Params::from_rows(&rows)))
                 })
                 .collect();
             let ev = self
@@ -185,12 +186,18 @@ impl<'a> Monitor<'a> {
                 .as_ref()
                 .expect("telemetry on")
                 .evaluate(&after, true);
+            let err = estimation_error(
+                self.setup,
+                estimates.iter().map(|(i, e)| (*i, e)),
+                &before,
+            );
             let row = [
                 t as f64,
                 ev.objective,
                 ev.gradient.expect("asked for").norm(),
-                estimation_error(estimates.iter(), &before),
+                err.held,
                 wall,
+                err.used,
             ];
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;

@@ -94,14 +94,48 @@ fn distributed_run_is_bit_identical_to_in_process() {
 #[test]
 fn locality_audit_of_every_message() {
     let _one = serial();
-    let name = "paper-path-planning";
-    let run = "audit";
-    let s = spec(name).build().unwrap();
+    audit("paper-path-planning", "audit", &["--iterations", "30"]);
+}
+
+/// The localized push-sum over 50 agent processes: bit-identical to the in-process run, and
+/// every entry j of every mix message on edge l -> i has l and i in B_j = N^R_j.
+#[test]
+fn local_push_sum_deployment_is_bit_identical_and_local() {
+    let _one = serial();
+    let overrides = ["--iterations", "30", "--estimates", "local_push_sum"];
+    let results = audit("ring-50", "audit-local", &overrides);
+    let mut sp = spec("ring-50");
+    sp.iterations = 30;
+    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
+    sim.run_to(30).unwrap();
+    let local: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    assert!(
+        final_theta_bits(&results) == local,
+        "ring-50, local push-sum: the distributed final theta differs from the in-process one"
+    );
+}
+
+/// Runs `name` with a recorder on `dscp/<run>/**` and checks every recorded message against
+/// the information structure; returns the results folder.
+fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
+    let mut sp = spec(name);
+    common::cli::Overrides {
+        estimates: overrides
+            .windows(2)
+            .find(|w| w[0] == "--estimates")
+            .map(|w| w[1].to_string()),
+        ..Default::default()
+    }
+    .apply(&mut sp)
+    .unwrap();
+    let s = sp.build().unwrap();
     let (kp, kr) = (s.spec.kappa_p, s.spec.kappa_r);
+    let radius = s.spec.estimates.radius(kp);
     let g: &Graph = &s.graph;
     let dir = temp_dir(run);
     let port = free_port();
-    let common = common_args(&scenario_path(name), run, &["--iterations", "30"]);
+    let common = common_args(&scenario_path(name), run, overrides);
     let record = dir.join("traffic.jsonl");
     let mut procs = vec![env_server(
         &dir,
@@ -128,6 +162,7 @@ fn locality_audit_of_every_message() {
     expect_success(&mut procs, Duration::from_secs(120));
     let text = std::fs::read_to_string(&record).unwrap();
     let (mut edges, mut obs, mut acts, mut relays, mut snapshots) = (0, 0, 0, 0, 0);
+    let mut local_entries = 0;
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         let key = v["key"].as_str().unwrap();
@@ -146,7 +181,27 @@ fn locality_audit_of_every_message() {
                     (Some(from as u64), Some(to as u64)),
                     "{key}"
                 );
-                assert!(m["body"].get(*kind).is_some(), "{key}: body kind");
+                let body_kind = if *kind == "mix" && m["body"].get("local_mix").is_some() {
+                    "local_mix"
+                } else {
+                    kind
+                };
+                assert!(m["body"].get(body_kind).is_some(), "{key}: body kind");
+                if let Some(mix) = m["body"].get("local_mix") {
+                    let r = radius.expect("a local mix only with the local push-sum");
+                    local_entries += 1;
+                    for j in mix["ids"].as_array().unwrap() {
+                        let j = j.as_u64().unwrap() as usize;
+                        // The entry of ball B_j travels only between members of B_j.
+                        assert!(
+                            g.hops(from, j) <= r && g.hops(to, j) <= r,
+                            "{key}: entry {j} outside B_j (R = {r})"
+                        );
+                    }
+                }
+                if m["body"].get("mix").is_some() {
+                    assert!(radius.is_none(), "{key}: a global mix in a local run");
+                }
                 if let Some(relay) = m["body"].get("relay") {
                     relays += 1;
                     let round = relay["round"].as_u64().unwrap() as u32;
@@ -199,11 +254,13 @@ fn locality_audit_of_every_message() {
             ),
         }
     }
-    println!("audited {} messages: {edges} on edges ({relays} relays, {snapshots} snapshots), {obs} observations, {acts} actions", text.lines().count());
+    println!("{name}: audited {} messages: {edges} on edges ({relays} relays, {snapshots} snapshots, {local_entries} local mixes), {obs} observations, {acts} actions", text.lines().count());
     assert!(
         edges > 0 && relays > 0 && snapshots > 0 && obs > 0 && acts > 0,
         "the recording is incomplete"
     );
+    assert_eq!(radius.is_some(), local_entries > 0, "local mix messages recorded");
+    dir.join("results")
 }
 
 /// Expects the process to fail within `timeout` with a log that mentions every needle.

@@ -78,15 +78,14 @@ fn replay_from_checkpoints_is_bit_identical() {
         assert!(restored
             .iter()
             .all(|c| c.completed == 137 && c.scenario_hash == s.hash));
-        let mut resumed = InProcess::restore(s.clone(), restored);
+        let mut resumed = InProcess::restore(s.clone(), restored).unwrap();
         while resumed.completed() < 300 {
             resumed.run_iteration().unwrap();
         }
         assert_eq!(bits(&resumed), bits(&full), "{name}: resumed run differs");
         // The estimates and push-sum state agree too.
         for (a, b) in resumed.agents().iter().zip(full.agents()) {
-            assert_eq!(a.breve(), b.breve());
-            assert_eq!(a.p().to_bits(), b.p().to_bits());
+            assert_eq!(a.push_sum().durable(), b.push_sum().durable());
         }
     }
 }
