@@ -665,7 +665,10 @@ impl AgentCore {
         }
         self.push_sum.mix();
         let w = self.work.as_mut().expect("in an iteration");
-        w.own_table = self.setup.policy.table(self.id, self.push_sum.estimates());
+        w.own_table.resize(self.setup.dim(), 0.0);
+        self.setup
+            .policy
+            .table_into(self.id, self.push_sum.estimates(), &mut w.own_table);
         w.stage = Stage::Rollout;
         true
     }
@@ -733,7 +736,7 @@ impl AgentCore {
         let kappa_p = self.setup.spec.kappa_p;
         let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
-        let reports: Vec<Report> = origins
+        let reports: Arc<[Report]> = origins
             .iter()
             .map(|o| {
                 let pos = scope.binary_search(o).expect("reported origins are in scope");
@@ -791,7 +794,7 @@ impl AgentCore {
         let mut learnt = Vec::new();
         for slot in w.relays[idx].iter_mut() {
             let (msg, _) = slot.take().expect("all relays in");
-            for rep in msg.reports {
+            for rep in msg.reports.iter() {
                 let pos = scope
                     .binary_search(&rep.origin)
                     .expect("checked: origins within the relay radius");
@@ -799,7 +802,7 @@ impl AgentCore {
                     learnt.push(rep.origin);
                     w.known[pos] = Some(Known {
                         snapshot: rep.snapshot,
-                        rewards: rep.rewards,
+                        rewards: rep.rewards.clone(),
                     });
                 }
             }
@@ -969,7 +972,7 @@ fn check_relay(
             m.round - 1
         ));
     }
-    for rep in &m.reports {
+    for rep in m.reports.iter() {
         match (rep.snapshot, m.round <= kappa_p) {
             (Some((s, a)), true) if s < n_states && a < n_actions => {}
             (Some(_), true) => return Err(format!("snapshot of {} out of range", rep.origin)),

@@ -465,7 +465,10 @@ fn local_layout(graph: &Graph, id: usize, radius: u32, ids: &[usize], layout: &m
         .collect();
 }
 
-/// True if no value is NaN or infinite (branch-free: x * 0 is NaN exactly for those).
+/// True if no value is NaN or infinite: exactly those have every exponent bit set. A count
+/// of integer compares, which the compiler vectorises (a float fold, as before, is one long
+/// dependency chain: it was 5% of a run).
 pub fn all_finite(xs: &[f64]) -> bool {
-    xs.iter().fold(0.0, |acc, x| acc + x * 0.0) == 0.0
+    const EXP: u64 = 0x7ff0_0000_0000_0000;
+    xs.iter().filter(|x| (x.to_bits() & EXP) == EXP).count() == 0
 }

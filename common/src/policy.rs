@@ -89,11 +89,16 @@ impl CoupledSoftmax {
     /// The whole table pi_j(a | s), laid out [s * |A| + a].
     pub fn table<R: Rows + ?Sized>(&self, j: usize, theta: &R) -> Vec<f64> {
         let mut out = vec![0.0; self.dim()];
-        self.logits_into(j, theta, 0..self.dim(), &mut out);
+        self.table_into(j, theta, &mut out);
+        out
+    }
+
+    /// `table` into a buffer of length d (no allocation).
+    pub fn table_into<R: Rows + ?Sized>(&self, j: usize, theta: &R, out: &mut [f64]) {
+        self.logits_into(j, theta, 0..self.dim(), out);
         for row in out.chunks_mut(self.n_actions) {
             softmax_in_place(row);
         }
-        out
     }
 
     /// z_j over the coordinates `range` of theta rows; the one definition of the logits.

@@ -73,7 +73,8 @@ pub struct Report {
 #[serde(deny_unknown_fields)]
 pub struct Relay {
     pub round: u32,
-    pub reports: Vec<Report>,
+    /// Shared by the copies to each neighbour (a JSON array on the wire).
+    pub reports: Arc<[Report]>,
 }
 
 /// The true-parameter change theta_{l,t+1} - theta_{l,t} of the sender (eq. 20).
