@@ -24,7 +24,7 @@ while [ $# -gt 0 ]; do
     --scenario) scenario="$2"; shift 2 ;;
     --run) run="$2"; shift 2 ;;
     --acl) acl="$2"; shift 2 ;;
-    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
+    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
     -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "agents.sh: unknown argument $1" >&2; exit 2 ;;
   esac

@@ -7,7 +7,11 @@
 # (time per iteration) / (floor of that iteration's rounds: its lockstep steps plus its mix,
 # relay and delta rounds). Also the in-process runner's figure for the record.
 #
-#   launch/bench.sh [ITERATIONS]        (default 500 for N = 10; fewer for N = 20, 50)
+# Cases: the paper scenario (N = 10, global push-sum), and rings of 20, 50 and 100 robots with
+# the localized push-sum (--estimates local_push_sum); every run's final theta is compared
+# bit for bit with the in-process runner's on the same scenario and overrides.
+#
+#   launch/bench.sh [ITERATIONS]        (default 500 for N = 10; fewer for N = 20, 50, 100)
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -19,25 +23,33 @@ export RUST_LOG=warn
 out="results/bench"
 mkdir -p "$out"
 
-floor() { # scenario run port -> JSON line
+floor() { # scenario run port [overrides] -> JSON line
   local scenario=$1 run=$2 port=$3 n
+  shift 3
   n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
-  "$bin/dscp-floor" --role env --scenario "$scenario" --run "$run" --listen "tcp/127.0.0.1:$port" --steps 1000 --rounds 200 > "$out/$run-floor.json" &
+  "$bin/dscp-floor" --role env --scenario "$scenario" --run "$run" "$@" --listen "tcp/127.0.0.1:$port" --steps 1000 --rounds 200 > "$out/$run-floor.json" &
   local env=$!
   for ((i = 0; i < n; i++)); do
-    "$bin/dscp-floor" --role agent --id "$i" --scenario "$scenario" --run "$run" --connect "tcp/127.0.0.1:$port" &
+    "$bin/dscp-floor" --role agent --id "$i" --scenario "$scenario" --run "$run" "$@" --connect "tcp/127.0.0.1:$port" &
   done
   wait
   cat "$out/$run-floor.json"
 }
 
-printf "%-22s %4s %9s %10s %9s %9s %11s %12s %8s\n" case N it/s "ms/iter" "floor ms" "step ms" "round ms" "agent RSS" ratio
-for spec in "scenarios/paper-path-planning.json:$iters" "scenarios/ring-20.json:$((iters / 2))" "scenarios/ring-50.json:$((iters / 10))"; do
-  scenario="${spec%%:*}"; k="${spec##*:}"
-  name=$(basename "$scenario" .json)
-  f=$(floor "$scenario" "floor-$name" 7451)
-  launch/local.sh --scenario "$scenario" --iterations "$k" --monitor-every 0 --run "bench-$name" --out "$out/$name" --port 7452 > "$out/$name.log" 2>&1 \
+printf "%-30s %4s %9s %10s %9s %9s %11s %12s %8s\n" case N it/s "ms/iter" "floor ms" "step ms" "round ms" "agent RSS" ratio
+for spec in "scenarios/paper-path-planning.json:$iters:push_sum" "scenarios/ring-20.json:$((iters / 2)):local_push_sum" \
+            "scenarios/ring-50.json:$((iters / 5)):local_push_sum" "scenarios/ring-100.json:$((iters * 2 / 5)):local_push_sum"; do
+  IFS=: read -r scenario k estimates <<< "$spec"
+  name="$(basename "$scenario" .json)-$estimates"
+  f=$(floor "$scenario" "floor-$name" 7451 --estimates "$estimates")
+  launch/local.sh --scenario "$scenario" --iterations "$k" --estimates "$estimates" --monitor-every 0 --run "bench-$name" --out "$out/$name" --port 7452 > "$out/$name.log" 2>&1 \
     || { echo "bench: the run of $name failed, see $out/$name.log" >&2; exit 1; }
+  # The same algorithm: bit-identical to the in-process runner.
+  "$bin/dscp" run "$scenario" --iterations "$k" --estimates "$estimates" --eval-every "$k" --out "$out/$name-inprocess" > /dev/null 2>&1
+  python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); sys.exit(a!=b)' \
+    "$out/$name/final_theta.json" "$out/$name-inprocess/final_theta.json" \
+    && echo "  $name: final theta bit-identical to the in-process runner" \
+    || { echo "bench: $name: the distributed final theta differs from the in-process one" >&2; exit 1; }
   python3 - "$name" "$f" "$out/$name/summary.json" <<'EOF'
 import json, sys
 name, floor, summary = sys.argv[1], json.loads(sys.argv[2]), json.load(open(sys.argv[3]))
@@ -47,7 +59,7 @@ relays = summary["neighbour_rounds_per_iteration"] - 2
 f = steps * floor["step_ms"] + floor["mix_round_ms"] + relays * floor["relay_round_ms"] + floor["delta_round_ms"]
 rounds = (floor["mix_round_ms"] + floor["relay_round_ms"] + floor["delta_round_ms"]) / 3
 rss = summary["agent_peak_rss_mib"]
-print(f"{name:<22} {floor['n']:>4} {summary['iterations_per_s']:>9.1f} {ms:>10.2f} {f:>9.2f} {floor['step_ms']:>9.3f} {rounds:>11.3f} "
+print(f"{name:<30} {floor['n']:>4} {summary['iterations_per_s']:>9.1f} {ms:>10.2f} {f:>9.2f} {floor['step_ms']:>9.3f} {rounds:>11.3f} "
       f"{rss['mean']:>7.1f}/{rss['max']:.1f} {ms / f:>8.2f}")
 print(f"  floor: {json.dumps(floor)}; mean steps/iteration {steps:.1f}, relay rounds {relays}")
 EOF

@@ -33,7 +33,7 @@ while [ $# -gt 0 ]; do
     --monitor-every) monitor_every="$2"; shift 2 ;;
     --port) port="$2"; shift 2 ;;
     --resume) resume=1; shift ;;
-    --iterations|--seed|--kappa-p|--kappa-r|--step-size) overrides+=("$1" "$2"); shift 2 ;;
+    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates) overrides+=("$1" "$2"); shift 2 ;;
     -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac

@@ -10,7 +10,9 @@
 //! `--role env` (holds the router by default) prints one JSON line of results.
 
 use clap::{Parser, ValueEnum};
-use common::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
+use common::wire::{
+    Action, Delta, LocalMix, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report,
+};
 use net::session::{Inbox, Publishers};
 use net::RunArgs;
 use std::process::ExitCode;
@@ -66,7 +68,8 @@ struct Payloads {
     delta: Vec<u8>,
 }
 
-fn payloads(run: &str, n: usize, d: usize, radius: usize) -> Payloads {
+fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloads {
+    let (n, d) = (setup.n(), setup.dim());
     let val = |k: usize| -0.123_456_789_012_345_6 * ((k % 97) as f64 + 1.0) / 7.0;
     let vec = |len: usize| -> Arc<[f64]> { (0..len).map(val).collect::<Vec<_>>().into() };
     let msg = |body| NeighbourMsg {
@@ -106,10 +109,29 @@ fn payloads(run: &str, n: usize, d: usize, radius: usize) -> Payloads {
                 action: 2,
             },
         ),
-        mix: enc(&msg(NeighbourBody::Mix(Mix {
-            p: 0.987_654_321,
-            breve: vec(n * d),
-        }))),
+        // The mix of the scenario's push-sum: N d values (the paper's), or the entries of
+        // agent 0's first edge (localized).
+        mix: enc(&msg(
+            match common::estimates::ParamEstimates::new(
+                &setup.graph,
+                setup.spec.estimates,
+                setup.spec.kappa_p,
+                0,
+                d,
+            )
+            .outgoing(0)
+            {
+                NeighbourBody::LocalMix(m) => NeighbourBody::LocalMix(LocalMix {
+                    p: vec(m.ids.len()),
+                    breve: vec(m.ids.len() * d),
+                    ids: m.ids,
+                }),
+                _ => NeighbourBody::Mix(Mix {
+                    p: 0.987_654_321,
+                    breve: vec(n * d),
+                }),
+            },
+        )),
         relay: enc(&msg(NeighbourBody::Relay(Relay { round: 2, reports }))),
         delta: enc(&msg(NeighbourBody::Delta(Delta { delta: vec(d) }))),
     }
@@ -133,12 +155,7 @@ async fn run(args: Args) -> Result<(), String> {
     let n = setup.n();
     let keys = args.common.keys()?;
     let base = keys.base().to_string();
-    let p = payloads(
-        &args.common.net.run,
-        n,
-        setup.dim(),
-        setup.graph.neighbours(0).len(),
-    );
+    let p = payloads(&args.common.net.run, &setup, setup.graph.neighbours(0).len());
     let config = match args.role {
         Role::Env => {
             args.common
