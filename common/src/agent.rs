@@ -22,7 +22,7 @@
 //! Every sum over neighbours runs in ascending id order, so results do not depend on the
 //! order in which messages arrive.
 
-use crate::estimates::{all_finite, ParamEstimates, Weights};
+use crate::estimates::{all_finite, ParamEstimates, SentMix, Weights};
 use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
 use crate::params::{HeldRows, Params};
 use crate::rng::{self, Stream, Who};
@@ -128,7 +128,9 @@ struct Work {
     own_table: Vec<f64>,
     rng: Stream,
     /// Observations not yet acted on, by step (the env runs at most one step ahead).
-    obs: Vec<Option<Observation>>,
+    /// obs[k]: the observation of step next_step + k, if filed (a window: the env runs at
+    /// most a step ahead in a clean run, so it stays short whatever the horizon).
+    obs: std::collections::VecDeque<Option<Observation>>,
     next_step: u64,
     horizons: Option<Horizons>,
     snapshot: Option<(usize, usize)>,
@@ -150,10 +152,12 @@ struct Work {
 #[derive(Default)]
 struct Sent {
     t: u64,
-    /// The push-sum message to each neighbour (by position; empty after a restart).
-    mix: Vec<NeighbourBody>,
+    /// What the push-sum messages were made of (None after a restart); each neighbour's
+    /// message is made again from it for a resend.
+    mix: Option<SentMix>,
     relays: Vec<Relay>,
-    actions: Vec<Action>,
+    /// a_{i,0}, a_{i,1}, ...: the actions sent, by step.
+    actions: Vec<usize>,
     /// The change, once sent.
     delta: Option<Arc<[f64]>>,
 }
@@ -161,14 +165,21 @@ struct Sent {
 impl Sent {
     fn clear(&mut self, t: u64) {
         self.t = t;
-        self.mix.clear();
+        self.mix = None;
         self.relays.clear();
         self.actions.clear();
         self.delta = None;
     }
 
     /// What this iteration sent to neighbour `l`, the `k`-th.
-    fn resend_to_neighbour(&self, from: usize, l: usize, k: usize, out: &mut Vec<AgentOutput>) {
+    fn resend_to_neighbour(
+        &self,
+        push_sum: &ParamEstimates,
+        from: usize,
+        l: usize,
+        k: usize,
+        out: &mut Vec<AgentOutput>,
+    ) {
         let mut send = |body| {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: self.t,
@@ -177,8 +188,8 @@ impl Sent {
                 body,
             }))
         };
-        if let Some(m) = self.mix.get(k) {
-            send(m.clone());
+        if let Some(m) = &self.mix {
+            send(push_sum.message(m, k));
         }
         for r in &self.relays {
             send(NeighbourBody::Relay(r.clone()));
@@ -196,7 +207,7 @@ impl Work {
             stage: Stage::Mixing,
             own_table: Vec::new(),
             rng: rng::stream(0, Who::Env, 0),
-            obs: Vec::new(),
+            obs: Default::default(),
             next_step: 0,
             horizons: None,
             snapshot: None,
@@ -477,26 +488,16 @@ impl AgentCore {
         work.reset(t, rng::stream(self.setup.spec.seed, Who::Agent(self.id), t));
         // eq. (10), sending side: (p_{i,t}, breve-theta^i_t), or the entries each neighbour's
         // balls need (the global message is one vector shared by all).
-        let mut shared = None;
+        let sent = self.push_sum.snapshot();
         for (k, &l) in self.neighbours.iter().enumerate() {
-            let body = match &shared {
-                Some(b) => NeighbourBody::clone(b),
-                None => {
-                    let b = self.push_sum.outgoing(k);
-                    if matches!(b, NeighbourBody::Mix(_)) {
-                        shared = Some(b.clone());
-                    }
-                    b
-                }
-            };
-            work.sent.mix.push(body.clone());
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: t,
                 from: self.id,
                 to: l,
-                body,
+                body: self.push_sum.message(&sent, k),
             }));
         }
+        work.sent.mix = Some(sent);
         self.work = Some(work);
         let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
@@ -526,6 +527,7 @@ impl AgentCore {
             AgentInput::Start(_) | AgentInput::Resend { .. } => unreachable!(),
             AgentInput::Observation(o) => {
                 let slot = o.step as usize;
+                let slot = slot.wrapping_sub(w.next_step as usize);
                 if o.step < w.next_step || w.obs.get(slot).is_some_and(|x| x.is_some()) {
                     return drop_input(
                         out,
@@ -677,7 +679,9 @@ impl AgentCore {
     fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
         let na = self.setup.env.n_actions();
         let w = self.work.as_mut().expect("in an iteration");
-        let Some(o) = w.obs.get_mut(w.next_step as usize).and_then(Option::take) else {
+        // Taken from its slot; the slot goes when the step is done (an invalid observation
+        // leaves it empty for a valid copy).
+        let Some(o) = w.obs.front_mut().and_then(Option::take) else {
             return false;
         };
         let h = match w.horizons {
@@ -707,6 +711,7 @@ impl AgentCore {
             }
         }
         w.next_step += 1;
+        w.obs.pop_front();
         if o.done {
             let me = self.reward_scope.binary_search(&self.id).expect("i in its scope");
             w.known[me] = Some(Known {
@@ -726,7 +731,7 @@ impl AgentCore {
             step: o.step,
             action: a,
         };
-        w.sent.actions.push(action.clone());
+        w.sent.actions.push(a);
         out.push(AgentOutput::Act(action));
         true
     }
@@ -915,12 +920,18 @@ impl AgentCore {
             Peer::Agent(l) => {
                 let k = self.neighbours.binary_search(&l).expect("checked: a neighbour");
                 for sent in last.into_iter().chain(current) {
-                    sent.resend_to_neighbour(self.id, l, k, out);
+                    sent.resend_to_neighbour(&self.push_sum, self.id, l, k, out);
                 }
             }
             Peer::Env => {
                 for sent in last.into_iter().chain(current) {
-                    out.extend(sent.actions.iter().cloned().map(AgentOutput::Act));
+                    out.extend(sent.actions.iter().enumerate().map(|(step, &action)| {
+                        AgentOutput::Act(Action {
+                            iteration: sent.t,
+                            step: step as u64,
+                            action,
+                        })
+                    }));
                 }
             }
         }

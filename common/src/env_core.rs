@@ -75,8 +75,8 @@ struct Episode {
     rng: Stream,
     /// Every step's actions so far, for the checkpoint.
     taken: Vec<Vec<usize>>,
-    /// sent[i]: the observations sent to agent i in this episode (for `Resend`).
-    sent: Vec<Vec<Observation>>,
+    /// The observations sent in this episode (for `Resend`).
+    sent: SentObs,
     /// Actions for later steps of this episode, (step, agent) -> action: after a restart the
     /// agents resend all their actions of the episode at once.
     early: std::collections::BTreeMap<(u64, usize), usize>,
@@ -93,9 +93,70 @@ pub struct EnvCore {
     local: Vec<LocalPair>,
     /// The episode of iteration `completed`: its actions and what each agent was sent.
     last_taken: Vec<Vec<usize>>,
-    last_sent: Vec<Vec<Observation>>,
+    last_sent: SentObs,
     /// The buffers of the episode before, for reuse.
-    spare_sent: Vec<Vec<Observation>>,
+    spare_sent: SentObs,
+}
+
+/// The observations of one episode, kept to answer `Resend` as columns (the states of every
+/// step and the rewards of every step but the first, N values each) rather than as N x steps
+/// `Observation` values: a quarter of the memory, which matters with 10,000 agents.
+#[derive(Default)]
+struct SentObs {
+    t: u64,
+    horizons: Option<Horizons>,
+    n: usize,
+    /// states[k * n + i] = s_{i,k}, for the steps k sent so far.
+    states: Vec<usize>,
+    /// rewards[(k - 1) * n + i] = r_{i,k-1}, for the steps k >= 1 sent so far.
+    rewards: Vec<f64>,
+}
+
+impl SentObs {
+    fn clear(&mut self, t: u64, horizons: Horizons, n: usize) {
+        self.t = t;
+        self.horizons = Some(horizons);
+        self.n = n;
+        self.states.clear();
+        self.rewards.clear();
+    }
+
+    /// The observation of step k for agent i (the one definition of what is sent).
+    fn get(&self, k: usize, i: usize) -> Observation {
+        let h = self.horizons.expect("an episode");
+        let reward = (k > 0).then(|| self.rewards[(k - 1) * self.n + i]);
+        let mut o = obs(self.t, k as u64, self.states[k * self.n + i], reward, h);
+        o.done = k as u64 == h.steps();
+        o
+    }
+
+    /// Records step k's states (and rewards, for k >= 1) and sends every agent its observation.
+    fn send_step(&mut self, states: &[usize], rewards: Option<&[f64]>, out: &mut Vec<EnvOutput>) {
+        let k = self.states.len() / self.n.max(1);
+        self.states.extend_from_slice(states);
+        if let Some(r) = rewards {
+            self.rewards.extend_from_slice(r);
+        }
+        for i in 0..states.len() {
+            out.push(EnvOutput::Observe {
+                to: i,
+                obs: self.get(k, i),
+            });
+        }
+    }
+
+    /// Everything sent to agent `to` in this episode, in step order.
+    fn resend(&self, to: usize, out: &mut Vec<EnvOutput>) {
+        if self.horizons.is_none() || to >= self.n {
+            return;
+        }
+        for k in 0..self.states.len() / self.n {
+            out.push(EnvOutput::Observe {
+                to,
+                obs: self.get(k, to),
+            });
+        }
+    }
 }
 
 impl EnvCore {
@@ -110,8 +171,8 @@ impl EnvCore {
             actions: vec![],
             local: vec![],
             last_taken: vec![],
-            last_sent: vec![],
-            spare_sent: vec![],
+            last_sent: SentObs::default(),
+            spare_sent: SentObs::default(),
         }
     }
 
@@ -245,15 +306,11 @@ impl EnvCore {
                 reason: format!("resend request from unknown agent {to}"),
             });
         }
-        let mut send = |sent: &[Vec<Observation>]| {
-            let obs = sent.get(to).into_iter().flatten();
-            out.extend(obs.map(|o| EnvOutput::Observe { to, obs: o.clone() }));
-        };
         if since <= self.completed {
-            send(&self.last_sent);
+            self.last_sent.resend(to, out);
         }
         if let Some(ep) = self.episode.as_ref().filter(|ep| ep.t >= since) {
-            send(&ep.sent);
+            ep.sent.resend(to, out);
         }
     }
 
@@ -271,13 +328,8 @@ impl EnvCore {
         let n = states.len();
         // The buffers of the episode before the last are reused; the last stays answerable.
         let mut sent = std::mem::take(&mut self.spare_sent);
-        sent.resize_with(n, Vec::new);
-        for (i, &s) in states.iter().enumerate() {
-            let o = obs(t, 0, s, None, horizons);
-            sent[i].clear();
-            sent[i].push(o.clone());
-            out.push(EnvOutput::Observe { to: i, obs: o });
-        }
+        sent.clear(t, horizons, n);
+        sent.send_step(&states, None, out);
         if let Some(trace) = &mut self.trace {
             trace.clear();
         }
@@ -422,12 +474,7 @@ impl EnvCore {
         std::mem::swap(&mut ep.states, &mut self.next);
         ep.step += 1;
         let done = ep.step == ep.horizons.steps();
-        for (i, &s) in ep.states.iter().enumerate() {
-            let mut o = obs(ep.t, ep.step, s, Some(self.rewards[i]), ep.horizons);
-            o.done = done;
-            ep.sent[i].push(o.clone());
-            out.push(EnvOutput::Observe { to: i, obs: o });
-        }
+        ep.sent.send_step(&ep.states, Some(&self.rewards), out);
         ep.taken.push(self.actions.clone());
         ep.actions.iter_mut().for_each(|a| *a = None);
         ep.pending = ep.actions.len();

@@ -56,6 +56,13 @@ pub enum Weights {
     PerBall(Vec<f64>),
 }
 
+/// What an agent sent in the mixing stage of one iteration: its p and breve-theta^i then.
+#[derive(Clone, Debug)]
+pub struct SentMix {
+    p: Arc<[f64]>,
+    breve: Arc<[f64]>,
+}
+
 /// One received push-sum message, filed until all neighbours' are in.
 #[derive(Clone, Debug)]
 enum Filed {
@@ -239,27 +246,41 @@ impl ParamEstimates {
         }
     }
 
-    /// eq. (10), sending side: the message to the k-th neighbour (sorted order).
-    /// The global message is the same for every neighbour; callers may reuse the first.
-    pub fn outgoing(&self, k: usize) -> NeighbourBody {
+    /// eq. (10), sending side: (p_{i,t}, breve-theta^i_t) as they are at the start of the
+    /// iteration, copied once; the messages share it, and it is kept to answer `Resend`.
+    pub fn snapshot(&self) -> SentMix {
+        SentMix {
+            p: self.p.clone().into(),
+            breve: Arc::from(self.breve.as_slice()),
+        }
+    }
+
+    /// The message of `sent` to the k-th neighbour (sorted order): the whole table (shared,
+    /// not copied) for the global push-sum, the entries of the balls holding both for the
+    /// local one.
+    pub fn message(&self, sent: &SentMix, k: usize) -> NeighbourBody {
         if !self.local {
             return NeighbourBody::Mix(Mix {
-                p: self.p[0],
-                breve: Arc::from(self.breve.as_slice()),
+                p: sent.p[0],
+                breve: sent.breve.clone(),
             });
         }
         let rows = &self.layout.shared[k + (k >= self.layout.me) as usize];
         let d = self.d;
         let mut breve = Vec::with_capacity(rows.len() * d);
-        let table = self.breve.table();
         for &r in rows {
-            breve.extend_from_slice(table.row(r));
+            breve.extend_from_slice(&sent.breve[r * d..(r + 1) * d]);
         }
         NeighbourBody::LocalMix(LocalMix {
             ids: self.layout.shared_ids[k].clone(),
-            p: rows.iter().map(|&r| self.p[r]).collect(),
+            p: rows.iter().map(|&r| sent.p[r]).collect(),
             breve: breve.into(),
         })
+    }
+
+    /// The message to the k-th neighbour now (`message` of a fresh `snapshot`).
+    pub fn outgoing(&self, k: usize) -> NeighbourBody {
+        self.message(&self.snapshot(), k)
     }
 
     /// True if this is a push-sum message (either variant).

@@ -132,6 +132,7 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
     let mut sim = InProcess::new(setup.clone());
     let setup_s = t0.elapsed().as_secs_f64();
+    let setup_rss = common::metrics::peak_rss_mib();
     let n = setup.n();
     let t0 = Instant::now();
     let mut iterations = 0u64;
@@ -166,6 +167,7 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
         "iterations_per_s": iterations as f64 / wall,
         "us_per_agent_iteration": wall / (iterations as f64 * n as f64) * 1e6,
         "peak_rss_mib": common::metrics::peak_rss_mib(),
+        "setup_rss_mib": setup_rss,
         "state_bytes_per_agent": state as f64 / n as f64,
         "bytes_per_mix_message": bytes as f64 / count as f64,
     });

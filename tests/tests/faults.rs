@@ -340,3 +340,42 @@ fn no_barrier_between_iterations_changes_no_bit() {
         assert_eq!(bits(&sim), reference, "order {order:?}, faults {faults:?}");
     }
 }
+
+/// The localized push-sum (ring-20, kappa_p = 1, R = 2: balls of 5 agents) under message
+/// faults and crash points of agents and the env: checkpoints hold one weight per ball and
+/// resends rebuild each neighbour's entries; every run must end bit-identical to the clean one.
+#[test]
+fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
+    let mut sp = spec("ring-20");
+    sp.kappa_p = 1;
+    sp.seed = 13;
+    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    let s = Arc::new(sp.build().unwrap());
+    let reference = clean(&s, 30);
+    let messages = reference.stats().messages;
+    let reference = bits(&reference);
+    let mut sim = InProcess::new(s.clone());
+    sim.set_faults(Faults {
+        drop: 0.05,
+        duplicate: 0.05,
+        delay: 0.1,
+        seed: 14,
+    });
+    sim.set_reorder(Some(15));
+    sim.run_to(30).unwrap();
+    assert!(sim.stats().lost > 500, "{:?}", sim.stats());
+    assert_eq!(bits(&sim), reference, "message faults changed the result");
+    let mut failed = Vec::new();
+    for case in 0..60u64 {
+        let who = if case % 3 == 0 {
+            Peer::Env
+        } else {
+            Peer::Agent((case as usize * 7) % 20)
+        };
+        if let Err(e) = crash_case(&s, &reference, messages, who, case, case % 2 == 1) {
+            failed.push(e);
+        }
+    }
+    assert!(failed.is_empty(), "{failed:?}");
+    println!("local push-sum: {} lost messages and 60 crash points, bit-identical", sim.stats().lost);
+}
