@@ -271,11 +271,11 @@ impl ParamEstimates {
         for &r in rows {
             breve.extend_from_slice(&sent.breve[r * d..(r + 1) * d]);
         }
-        NeighbourBody::LocalMix(LocalMix {
+        NeighbourBody::LocalMix(Box::new(LocalMix {
             ids: self.layout.shared_ids[k].clone(),
             p: rows.iter().map(|&r| sent.p[r]).collect(),
             breve: breve.into(),
-        })
+        }))
     }
 
     /// The message to the k-th neighbour now (`message` of a fresh `snapshot`).
@@ -342,7 +342,7 @@ impl ParamEstimates {
                         "local mix from {from}: p or breve not finite and positive"
                     ));
                 }
-                Filed::Local(mix)
+                Filed::Local(*mix)
             }
             (NeighbourBody::Mix(_), true) => {
                 return Err(format!(

@@ -88,7 +88,9 @@ pub struct Delta {
 #[serde(rename_all = "snake_case")]
 pub enum NeighbourBody {
     Mix(Mix),
-    LocalMix(LocalMix),
+    /// Boxed: every message in the in-process queue is as large as the largest body, and
+    /// this one is twice the others.
+    LocalMix(Box<LocalMix>),
     Relay(Relay),
     Delta(Delta),
 }

@@ -121,11 +121,11 @@ fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloa
             )
             .outgoing(0)
             {
-                NeighbourBody::LocalMix(m) => NeighbourBody::LocalMix(LocalMix {
+                NeighbourBody::LocalMix(m) => NeighbourBody::LocalMix(Box::new(LocalMix {
                     p: vec(m.ids.len()),
                     breve: vec(m.ids.len() * d),
-                    ids: m.ids,
-                }),
+                    ids: m.ids.clone(),
+                })),
                 _ => NeighbourBody::Mix(Mix {
                     p: 0.987_654_321,
                     breve: vec(n * d),
