@@ -272,16 +272,21 @@ impl AgentCore {
     pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
         let s = &setup.spec;
         let push_sum = ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
-        AgentCore::assemble(setup.clone(), id, push_sum, AgentCheckpoint {
+        AgentCore::assemble(
+            setup.clone(),
             id,
-            scenario_hash: String::new(),
-            completed: 0,
-            theta: vec![0.0; setup.dim()],
-            breve: Params::zeros(0, 0),
-            p: Weights::One(1.0),
-            q_baseline: 0.0,
-            last_delta: None,
-        })
+            push_sum,
+            AgentCheckpoint {
+                id,
+                scenario_hash: String::new(),
+                completed: 0,
+                theta: vec![0.0; setup.dim()],
+                breve: Params::zeros(0, 0),
+                p: Weights::One(1.0),
+                q_baseline: 0.0,
+                last_delta: None,
+            },
+        )
     }
 
     /// An agent resumed from a checkpoint taken at an iteration boundary; a checkpoint whose
@@ -289,13 +294,26 @@ impl AgentCore {
     pub fn restore(setup: Arc<Setup>, c: AgentCheckpoint) -> Result<AgentCore, String> {
         let (s, d) = (&setup.spec, setup.dim());
         if c.id >= setup.n() {
-            return Err(format!("field `core.id`: {} outside 0..{}", c.id, setup.n()));
+            return Err(format!(
+                "field `core.id`: {} outside 0..{}",
+                c.id,
+                setup.n()
+            ));
         }
         if c.theta.len() != d || c.last_delta.as_ref().is_some_and(|x| x.len() != d) {
-            return Err(format!("field `core.theta` or `core.last_delta`: expected {d} values"));
+            return Err(format!(
+                "field `core.theta` or `core.last_delta`: expected {d} values"
+            ));
         }
-        let push_sum =
-            ParamEstimates::restore(&setup.graph, s.estimates, s.kappa_p, c.id, d, &c.breve, &c.p)?;
+        let push_sum = ParamEstimates::restore(
+            &setup.graph,
+            s.estimates,
+            s.kappa_p,
+            c.id,
+            d,
+            &c.breve,
+            &c.p,
+        )?;
         Ok(AgentCore::assemble(setup.clone(), c.id, push_sum, c))
     }
 
@@ -713,7 +731,10 @@ impl AgentCore {
         w.next_step += 1;
         w.obs.pop_front();
         if o.done {
-            let me = self.reward_scope.binary_search(&self.id).expect("i in its scope");
+            let me = self
+                .reward_scope
+                .binary_search(&self.id)
+                .expect("i in its scope");
             w.known[me] = Some(Known {
                 snapshot: w.snapshot,
                 rewards: Arc::from(w.rewards.as_slice()),
@@ -744,7 +765,9 @@ impl AgentCore {
         let reports: Arc<[Report]> = origins
             .iter()
             .map(|o| {
-                let pos = scope.binary_search(o).expect("reported origins are in scope");
+                let pos = scope
+                    .binary_search(o)
+                    .expect("reported origins are in scope");
                 let k = w.known[pos].as_ref().expect("reported origins are known");
                 Report {
                     origin: *o,
@@ -885,9 +908,14 @@ impl AgentCore {
         let me = self.me;
         self.push_sum.correct(|c| {
             let delta = if c == me {
-                w.sent.delta.as_ref().expect("the change was sent before the deltas stage")
+                w.sent
+                    .delta
+                    .as_ref()
+                    .expect("the change was sent before the deltas stage")
             } else {
-                w.deltas[c - (c > me) as usize].as_ref().expect("all deltas in")
+                w.deltas[c - (c > me) as usize]
+                    .as_ref()
+                    .expect("all deltas in")
             };
             &delta[..]
         });
@@ -918,7 +946,10 @@ impl AgentCore {
                 ),
             ),
             Peer::Agent(l) => {
-                let k = self.neighbours.binary_search(&l).expect("checked: a neighbour");
+                let k = self
+                    .neighbours
+                    .binary_search(&l)
+                    .expect("checked: a neighbour");
                 for sent in last.into_iter().chain(current) {
                     sent.resend_to_neighbour(&self.push_sum, self.id, l, k, out);
                 }

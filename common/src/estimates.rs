@@ -151,7 +151,10 @@ impl ParamEstimates {
         if !e.p.iter().all(|p| p.is_finite() && *p > 0.0) {
             return Err("field `core.p`: weights must be positive and finite".into());
         }
-        e.breve.table_mut().as_mut_slice().copy_from_slice(breve.as_slice());
+        e.breve
+            .table_mut()
+            .as_mut_slice()
+            .copy_from_slice(breve.as_slice());
         Ok(e)
     }
 
@@ -162,7 +165,10 @@ impl ParamEstimates {
         let radius = spec.radius(kappa_p);
         let ids: Arc<[usize]> = estimated_ids(graph, spec, kappa_p, id).into();
         let mut layout = Layout {
-            w: closed.iter().map(|&l| graph.push_sum_weight(id, l)).collect(),
+            w: closed
+                .iter()
+                .map(|&l| graph.push_sum_weight(id, l))
+                .collect(),
             closed,
             me,
             shared: Vec::new(),
@@ -290,7 +296,9 @@ impl ParamEstimates {
 
     /// Neighbour positions whose message of this iteration is still missing.
     pub fn missing(&self) -> Vec<usize> {
-        (0..self.inbox.len()).filter(|&k| self.inbox[k].is_none()).collect()
+        (0..self.inbox.len())
+            .filter(|&k| self.inbox[k].is_none())
+            .collect()
     }
 
     /// True once every neighbour's message is filed.
@@ -384,7 +392,13 @@ impl ParamEstimates {
                     *acc += w_il * b;
                 }
             }
-            for (e, s) in self.estimates.table_mut().as_mut_slice().iter_mut().zip(sum.iter()) {
+            for (e, s) in self
+                .estimates
+                .table_mut()
+                .as_mut_slice()
+                .iter_mut()
+                .zip(sum.iter())
+            {
                 *e = s / p_next;
             }
             self.p[0] = p_next;
@@ -457,7 +471,11 @@ fn local_layout(graph: &Graph, id: usize, radius: u32, ids: &[usize], layout: &m
     let in_ball = |j: usize, x: usize| balls[&j].binary_search(&x).is_ok();
     // w^(j)_il = 1/(|N_l cap B_j| + 1), for l in B_j and i in N_l + l.
     let weight = |j: usize, l: usize| {
-        let inside = graph.neighbours(l).iter().filter(|&&m| in_ball(j, m)).count();
+        let inside = graph
+            .neighbours(l)
+            .iter()
+            .filter(|&&m| in_ball(j, m))
+            .count();
         1.0 / (inside as f64 + 1.0)
     };
     for &l in &layout.closed {

@@ -176,7 +176,9 @@ impl Graph {
                 }
                 let mut size = vec![0usize; count];
                 comp.iter().for_each(|&c| size[c] += 1);
-                let giant = (0..count).max_by_key(|&c| (size[c], usize::MAX - c)).expect("some");
+                let giant = (0..count)
+                    .max_by_key(|&c| (size[c], usize::MAX - c))
+                    .expect("some");
                 // For each other component, its shortest edge to a point outside it.
                 let mut best: Vec<Option<(f64, usize, usize)>> = vec![None; count];
                 for a in 0..n {
@@ -530,12 +532,21 @@ mod tests {
                 }
             }
         }
-        assert!(Graph::geometric(n, radius, seed, false).is_err(), "sparse: disconnected");
+        assert!(
+            Graph::geometric(n, radius, seed, false).is_err(),
+            "sparse: disconnected"
+        );
         let g = Graph::geometric(n, radius, seed, true).unwrap();
         let edges = g.edges();
-        assert!(all_pairs.iter().all(|e| edges.contains(e)), "every geometric edge kept");
+        assert!(
+            all_pairs.iter().all(|e| edges.contains(e)),
+            "every geometric edge kept"
+        );
         let mean = 2.0 * edges.len() as f64 / n as f64;
-        assert!(edges.len() > all_pairs.len() && mean < 8.0, "bridges added: mean degree {mean}");
+        assert!(
+            edges.len() > all_pairs.len() && mean < 8.0,
+            "bridges added: mean degree {mean}"
+        );
         let dense = Graph::geometric(60, 0.3, 2, false).unwrap();
         let mut rng = crate::rng::stream(2, crate::rng::Who::Graph, 0);
         let pts: Vec<(f64, f64)> = (0..60).map(|_| (rng.random(), rng.random())).collect();

@@ -8,9 +8,9 @@
 //! grad_{theta_k} log pi_j(a | s) = c_{jk} (e_a - pi_j(. | s)) on row s, zero elsewhere.
 
 use crate::graph::Graph;
-use crate::params::Rows;
 #[cfg(test)]
 use crate::params::Params;
+use crate::params::Rows;
 
 #[derive(Clone, Debug)]
 pub struct CoupledSoftmax {

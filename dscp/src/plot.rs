@@ -30,6 +30,26 @@ const PALETTE: [RGBColor; 6] = [
 ];
 
 /// Writes the chart to `path` (SVG).
+/// A y tick label with at most 4 significant digits (log axes otherwise print values such as
+/// 0.30000000000000004).
+fn tick(v: f64) -> String {
+    if v == 0.0 || !v.is_finite() {
+        return format!("{v}");
+    }
+    if (1e-3..1e4).contains(&v.abs()) {
+        let digits = (3 - v.abs().log10().floor() as i32).max(0) as usize;
+        let s = format!("{v:.digits$}");
+        let s = if s.contains('.') {
+            s.trim_end_matches('0').trim_end_matches('.')
+        } else {
+            &s
+        };
+        s.to_string()
+    } else {
+        format!("{v:.2e}")
+    }
+}
+
 pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), String> {
     let finite = |v: f64| v.is_finite() && (!chart.log_y || v > 0.0);
     let mut xs = Vec::new();
@@ -83,6 +103,7 @@ pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), S
                 .x_desc(chart.x_label)
                 .y_desc(chart.y_label)
                 .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&|y| tick(*y))
                 .draw()
                 .map_err(e)?;
             for (k, s) in series.iter().enumerate() {

@@ -143,7 +143,10 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         &dir.join("final_theta.json"),
         &final_theta_record(&setup, &thetas, total),
     )?;
-    let plot: Vec<[f64; 4]> = rows.iter().map(|r| [r[0], r[1], r[2], r[3]]).collect();
+    let plot: Vec<[f64; 5]> = rows
+        .iter()
+        .map(|r| [r[0], r[1], r[2], r[3], r[5]])
+        .collect();
     plot_rows(&dir, &plot, &setup.spec.name)?;
     let summary = Summary {
         scenario: setup.spec.name.clone(),
@@ -307,8 +310,9 @@ pub fn write_json(path: &Path, v: &impl Serialize) -> Result<(), String> {
     std::fs::write(path, text + "\n").map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
-/// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error].
-pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
+/// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error,
+/// estimation_error_used] (NaN where a file of an older run lacks the last column).
+pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 5]>, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let mut lines = text.lines();
@@ -331,13 +335,19 @@ pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 4]>, String> {
                     k + 2
                 ));
             }
-            Ok([v[0], v[1], v[2], v[3]])
+            Ok([
+                v[0],
+                v[1],
+                v[2],
+                v[3],
+                v.get(5).copied().unwrap_or(f64::NAN),
+            ])
         })
         .collect()
 }
 
 /// The three curves of the paper's Fig. 2, 3a and 3b for one run.
-pub fn plot_rows(dir: &Path, rows: &[[f64; 4]], name: &str) -> Result<(), String> {
+pub fn plot_rows(dir: &Path, rows: &[[f64; 5]], name: &str) -> Result<(), String> {
     let series = |col: usize, label: &str| {
         vec![Series {
             name: label.to_string(),
@@ -367,20 +377,28 @@ pub fn plot_rows(dir: &Path, rows: &[[f64; 4]], name: &str) -> Result<(), String
         },
         &series(2, "DSCP"),
     )?;
-    let err_rows: Vec<[f64; 4]> = rows.iter().copied().filter(|r| r[0] > 0.0).collect();
+    let err_rows: Vec<[f64; 5]> = rows.iter().copied().filter(|r| r[0] > 0.0).collect();
+    let mut errors = vec![Series {
+        name: "all pairs estimated".into(),
+        points: err_rows.iter().map(|r| (r[0], r[3])).collect(),
+        band: None,
+    }];
+    if err_rows.iter().all(|r| r[4].is_finite()) {
+        errors.push(Series {
+            name: "pairs the updates read (j in N^(2 kappa_p)_i)".into(),
+            points: err_rows.iter().map(|r| (r[0], r[4])).collect(),
+            band: None,
+        });
+    }
     line_chart(
         &dir.join("estimation_error.svg"),
         &Chart {
-            title: &format!("{name}: (1/N^2) sum ||theta-hat^i_j - theta_j||"),
+            title: &format!("{name}: mean ||theta-hat^i_j - theta_j||"),
             x_label: "iteration t",
             y_label: "error",
             log_y: true,
             references: vec![],
         },
-        &[Series {
-            name: "DSCP".into(),
-            points: err_rows.iter().map(|r| (r[0], r[3])).collect(),
-            band: None,
-        }],
+        &errors,
     )
 }

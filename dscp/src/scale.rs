@@ -80,7 +80,16 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
     );
     println!(
         "{:<22} {:>6} {:>8} {:>8} {:>6} {:>10} {:>13} {:>10} {:>12} {:>11}",
-        "case", "N", "degree", "setup s", "iters", "iter/s", "us/agent-it", "RSS MiB", "state B/agt", "B/mix msg"
+        "case",
+        "N",
+        "degree",
+        "setup s",
+        "iters",
+        "iter/s",
+        "us/agent-it",
+        "RSS MiB",
+        "state B/agt",
+        "B/mix msg"
     );
     for graph in ["ring", "rgg"] {
         for &n in &a.n {
@@ -95,7 +104,13 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
                     continue;
                 }
                 let out = std::process::Command::new(&exe)
-                    .args(["scale", "--case", &name, "--seconds", &a.seconds.to_string()])
+                    .args([
+                        "scale",
+                        "--case",
+                        &name,
+                        "--seconds",
+                        &a.seconds.to_string(),
+                    ])
                     .arg("--scenario")
                     .arg(&a.scenario)
                     .output()
@@ -141,7 +156,11 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
         iterations += 1;
     }
     let wall = t0.elapsed().as_secs_f64();
-    let state: usize = sim.agents().iter().map(|x| x.push_sum().state_bytes()).sum();
+    let state: usize = sim
+        .agents()
+        .iter()
+        .map(|x| x.push_sum().state_bytes())
+        .sum();
     // Mix messages of up to 200 directed edges, spread over the agents.
     let (mut bytes, mut count) = (0usize, 0usize);
     let step = (n / 200).max(1);
@@ -155,7 +174,9 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
             to,
             body: agent.push_sum().outgoing(k),
         };
-        bytes += serde_json::to_string(&msg).map_err(|e| e.to_string())?.len();
+        bytes += serde_json::to_string(&msg)
+            .map_err(|e| e.to_string())?
+            .len();
         count += 1;
     }
     let v = serde_json::json!({

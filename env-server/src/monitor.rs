@@ -176,7 +176,11 @@ impl<'a> Monitor<'a> {
             let estimates: Vec<(usize, HeldRows)> = reports
                 .iter()
                 .map(|(&i, r)| {
-                    let rows = r.estimates.chunks(d).map(|c| c.to_vec()).collect::<Vec<_>>();
+                    let rows = r
+                        .estimates
+                        .chunks(d)
+                        .map(|c| c.to_vec())
+                        .collect::<Vec<_>>();
                     let ids = self.setup.estimated_ids(i).into();
                     (i, HeldRows::from_table(ids, Params::from_rows(&rows)))
                 })
@@ -186,11 +190,7 @@ impl<'a> Monitor<'a> {
                 .as_ref()
                 .expect("telemetry on")
                 .evaluate(&after, true);
-            let err = estimation_error(
-                self.setup,
-                estimates.iter().map(|(i, e)| (*i, e)),
-                &before,
-            );
+            let err = estimation_error(self.setup, estimates.iter().map(|(i, e)| (*i, e)), &before);
             let row = [
                 t as f64,
                 ev.objective,
@@ -280,6 +280,7 @@ impl<'a> Monitor<'a> {
             "final_j": if final_j.is_nan() { None } else { Some(final_j) },
             "final_grad_norm": last.map(|r| r[2]),
             "final_estimation_error": last.map(|r| r[3]),
+            "final_estimation_error_used": last.map(|r| r[5]),
             "wall_time_s": wall,
             "iterations_per_s": self.total as f64 / wall,
             "dropped": dropped,

@@ -109,7 +109,12 @@ fn local_push_sum_deployment_is_bit_identical_and_local() {
     sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
     let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
     sim.run_to(30).unwrap();
-    let local: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    let local: Vec<u64> = sim
+        .thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect();
     assert!(
         final_theta_bits(&results) == local,
         "ring-50, local push-sum: the distributed final theta differs from the in-process one"
@@ -259,7 +264,11 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
         edges > 0 && relays > 0 && snapshots > 0 && obs > 0 && acts > 0,
         "the recording is incomplete"
     );
-    assert_eq!(radius.is_some(), local_entries > 0, "local mix messages recorded");
+    assert_eq!(
+        radius.is_some(),
+        local_entries > 0,
+        "local mix messages recorded"
+    );
     dir.join("results")
 }
 

@@ -377,5 +377,8 @@ fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
         }
     }
     assert!(failed.is_empty(), "{failed:?}");
-    println!("local push-sum: {} lost messages and 60 crash points, bit-identical", sim.stats().lost);
+    println!(
+        "local push-sum: {} lost messages and 60 crash points, bit-identical",
+        sim.stats().lost
+    );
 }

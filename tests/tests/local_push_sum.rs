@@ -56,7 +56,11 @@ fn on_ring_100_the_local_push_sum_learns_at_least_as_well_as_the_global_one() {
                 let Some(&(is_local, seed)) = jobs.get(k) else {
                     return;
                 };
-                let sp = if is_local { local.clone() } else { global.clone() };
+                let sp = if is_local {
+                    local.clone()
+                } else {
+                    global.clone()
+                };
                 let o = run(sp, seed, iterations);
                 results.lock().unwrap().push((is_local, seed, o));
             });
@@ -69,7 +73,9 @@ fn on_ring_100_the_local_push_sum_learns_at_least_as_well_as_the_global_one() {
         v.into_iter().map(|r| &r.2).collect()
     };
     let (g, l) = (pick(false), pick(true));
-    let mean = |v: &[&Outcome], f: fn(&Outcome) -> f64| v.iter().map(|o| f(o)).sum::<f64>() / v.len() as f64;
+    let mean = |v: &[&Outcome], f: fn(&Outcome) -> f64| {
+        v.iter().map(|o| f(o)).sum::<f64>() / v.len() as f64
+    };
     let spread = |v: &[&Outcome]| {
         let js: Vec<f64> = v.iter().map(|o| o.j).collect();
         js.iter().cloned().fold(f64::MIN, f64::max) - js.iter().cloned().fold(f64::MAX, f64::min)
@@ -103,13 +109,26 @@ fn on_ring_100_the_local_push_sum_learns_at_least_as_well_as_the_global_one() {
 fn the_estimates_field_is_validated_naming_it() {
     let mut sp = spec("ring-20");
     sp.estimates = EstimatesSpec::LocalPushSum { radius: Some(3) };
-    let e = sp.build().err().expect("R = 3 < 2 kappa_p = 4 is refused").to_string();
-    assert!(e.contains("estimates.radius") && e.contains("2 kappa_p = 4"), "{e}");
+    let e = sp
+        .build()
+        .err()
+        .expect("R = 3 < 2 kappa_p = 4 is refused")
+        .to_string();
+    assert!(
+        e.contains("estimates.radius") && e.contains("2 kappa_p = 4"),
+        "{e}"
+    );
     let text = std::fs::read_to_string(dscp_tests::scenario_path("ring-20"))
         .unwrap()
         .replacen("{", "{\"estimates\": {\"kind\": \"local\"},", 1);
-    let e = ScenarioSpec::from_json(&text).err().expect("unknown kind").to_string();
-    assert!(e.contains("estimates") && e.contains("local_push_sum"), "{e}");
+    let e = ScenarioSpec::from_json(&text)
+        .err()
+        .expect("unknown kind")
+        .to_string();
+    assert!(
+        e.contains("estimates") && e.contains("local_push_sum"),
+        "{e}"
+    );
     // The paper's push-sum stays the default and keeps the scenario hash.
     let sp = spec("paper-path-planning");
     let mut explicit = sp.clone();

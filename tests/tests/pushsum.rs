@@ -31,7 +31,11 @@ fn check_ball_averages(name: &str, sp: ScenarioSpec, iterations: u64) {
         sim.run_iteration().unwrap();
         let theta = sim.thetas();
         for j in 0..n {
-            let holders: Vec<_> = sim.agents().iter().filter(|a| a.push_sum().breve().get(j).is_some()).collect();
+            let holders: Vec<_> = sim
+                .agents()
+                .iter()
+                .filter(|a| a.push_sum().breve().get(j).is_some())
+                .collect();
             let ball: Vec<usize> = holders.iter().map(|a| a.id()).collect();
             let expected = match radius {
                 None => (0..n).collect(),
@@ -49,8 +53,14 @@ fn check_ball_averages(name: &str, sp: ScenarioSpec, iterations: u64) {
                 moved = moved.max(theta.row(j)[k].abs());
             }
             // p^(j) stays positive and sums to |B_j| (W^(j) is column-stochastic on B_j).
-            let p: f64 = holders.iter().map(|a| a.push_sum().weight(j).unwrap()).sum();
-            assert!((p - size).abs() < 1e-9, "{name}: sum of p^({j}) = {p}, |B_j| = {size}");
+            let p: f64 = holders
+                .iter()
+                .map(|a| a.push_sum().weight(j).unwrap())
+                .sum();
+            assert!(
+                (p - size).abs() < 1e-9,
+                "{name}: sum of p^({j}) = {p}, |B_j| = {size}"
+            );
         }
         assert!(
             worst < 1e-9,
@@ -61,7 +71,9 @@ fn check_ball_averages(name: &str, sp: ScenarioSpec, iterations: u64) {
         moved > 0.1,
         "{name}: theta never moved ({moved}): the test would be empty"
     );
-    println!("{name}: max |ball average of breve - theta| = {worst:.2e} over {iterations} iterations");
+    println!(
+        "{name}: max |ball average of breve - theta| = {worst:.2e} over {iterations} iterations"
+    );
 }
 
 #[test]
@@ -81,10 +93,23 @@ fn local_ball_averages_equal_theta_on_a_ring_and_a_random_geometric_graph() {
     check_ball_averages("ring-20, local, R = 2", local(ring.clone(), None), 300);
     check_ball_averages("ring-20, local, R = 3", local(ring, Some(3)), 300);
     let mut rgg = spec("ring-20");
-    rgg.graph = GraphSpec::RandomGeometric { n: 40, radius: 0.25, seed: 3, bridge: false };
+    rgg.graph = GraphSpec::RandomGeometric {
+        n: 40,
+        radius: 0.25,
+        seed: 3,
+        bridge: false,
+    };
     let g = rgg.build().unwrap();
-    println!("random geometric graph: N = 40, {} edges, diameter {}", g.graph.edges().len(), g.graph.diameter());
-    check_ball_averages("random geometric N = 40, local, R = 4", local(rgg, None), 200);
+    println!(
+        "random geometric graph: N = 40, {} edges, diameter {}",
+        g.graph.edges().len(),
+        g.graph.diameter()
+    );
+    check_ball_averages(
+        "random geometric N = 40, local, R = 4",
+        local(rgg, None),
+        200,
+    );
 }
 
 /// Where every ball is the whole graph (the paper scenario: diameter 3 <= 2 kappa_p = 4),
@@ -101,9 +126,20 @@ fn local_push_sum_with_whole_graph_balls_is_bit_identical_to_the_paper() {
         let est: Vec<u64> = sim
             .agents()
             .iter()
-            .flat_map(|a| a.estimates().as_slice().iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            .flat_map(|a| {
+                a.estimates()
+                    .as_slice()
+                    .iter()
+                    .map(|x| x.to_bits())
+                    .collect::<Vec<_>>()
+            })
             .collect();
-        let theta: Vec<u64> = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+        let theta: Vec<u64> = sim
+            .thetas()
+            .as_slice()
+            .iter()
+            .map(|x| x.to_bits())
+            .collect();
         (theta, est)
     };
     assert_eq!(Graph::prism(5).unwrap().diameter(), 3);

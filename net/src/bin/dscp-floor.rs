@@ -155,7 +155,11 @@ async fn run(args: Args) -> Result<(), String> {
     let n = setup.n();
     let keys = args.common.keys()?;
     let base = keys.base().to_string();
-    let p = payloads(&args.common.net.run, &setup, setup.graph.neighbours(0).len());
+    let p = payloads(
+        &args.common.net.run,
+        &setup,
+        setup.graph.neighbours(0).len(),
+    );
     let config = match args.role {
         Role::Env => {
             args.common
