@@ -70,27 +70,18 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
         "case", "iterations", "wall s", "iter/s", "peak RSS MiB"
     );
     for c in CASES {
-        let out = std::process::Command::new(&exe)
-            .args([
-                "bench",
-                "--case",
-                c.name,
-                "--iterations",
-                &a.iterations.to_string(),
-            ])
-            .arg("--scenarios")
-            .arg(&a.scenarios)
-            .output()
-            .map_err(|e| format!("cannot start a bench child: {e}"))?;
-        if !out.status.success() {
-            return Err(format!(
-                "case `{}` failed: {}",
-                c.name,
-                String::from_utf8_lossy(&out.stderr)
-            ));
-        }
-        let v: serde_json::Value =
-            serde_json::from_slice(&out.stdout).map_err(|e| format!("case `{}`: {e}", c.name))?;
+        let iterations = a.iterations.to_string();
+        let scenarios = a.scenarios.display().to_string();
+        let args = [
+            "bench",
+            "--case",
+            c.name,
+            "--iterations",
+            &iterations,
+            "--scenarios",
+            &scenarios,
+        ];
+        let v = child_case(&exe, c.name, &args)?;
         println!(
             "{:<50} {:>10} {:>10.2} {:>12.0} {:>14.1}",
             c.name,
@@ -117,6 +108,26 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
         );
     }
     Ok(())
+}
+
+/// Runs one case in a child process of this executable (so that its peak RSS is its own) and
+/// reads the JSON line it prints.
+pub fn child_case(
+    exe: &std::path::Path,
+    name: &str,
+    args: &[&str],
+) -> Result<serde_json::Value, String> {
+    let out = std::process::Command::new(exe)
+        .args(args)
+        .output()
+        .map_err(|e| format!("cannot start a child for case `{name}`: {e}"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "case `{name}` failed: {}",
+            String::from_utf8_lossy(&out.stderr)
+        ));
+    }
+    serde_json::from_slice(&out.stdout).map_err(|e| format!("case `{name}`: {e}"))
 }
 
 fn load(a: &BenchArgs, scenario: &str) -> Result<ScenarioSpec, String> {

@@ -103,26 +103,18 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
                     );
                     continue;
                 }
-                let out = std::process::Command::new(&exe)
-                    .args([
-                        "scale",
-                        "--case",
-                        &name,
-                        "--seconds",
-                        &a.seconds.to_string(),
-                    ])
-                    .arg("--scenario")
-                    .arg(&a.scenario)
-                    .output()
-                    .map_err(|e| format!("cannot start a child: {e}"))?;
-                if !out.status.success() {
-                    return Err(format!(
-                        "case `{name}` failed: {}",
-                        String::from_utf8_lossy(&out.stderr)
-                    ));
-                }
-                let v: serde_json::Value = serde_json::from_slice(&out.stdout)
-                    .map_err(|e| format!("case `{name}`: {e}"))?;
+                let seconds = a.seconds.to_string();
+                let scenario = a.scenario.display().to_string();
+                let args = [
+                    "scale",
+                    "--case",
+                    &name,
+                    "--seconds",
+                    &seconds,
+                    "--scenario",
+                    &scenario,
+                ];
+                let v = crate::bench::child_case(&exe, &name, &args)?;
                 let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
                 println!(
                     "{name:<22} {n:>6} {:>8.2} {:>8.2} {:>6} {:>10.2} {:>13.1} {:>10.1} {:>12.0} {:>11.0}",
