@@ -3,17 +3,19 @@
 # router) and one agent process per agent, all on localhost.
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
-#                   [--port P] [--resume] [any scenario override: --iterations N --seed S ...]
+#                   [--port P] [--resume] [--restart-failed]
+#                   [any scenario override: --iterations N --seed S ...]
 #
 # Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
-# --resume (after the launcher or the machine went down) every process continues from its
-# checkpoint. A single crashed process can also be restarted by hand with its own command
-# line (see the logs' first line); the others wait for it (--patience).
+# --resume (after the launcher or the machine went down, or any set of processes was killed)
+# every process continues from its own checkpoint and the run ends as if uninterrupted.
+# When a process fails, the launcher stops the others, names the failed one and prints the
+# command that resumes; with --restart-failed it restarts the failed process instead (up to
+# 20 restarts), which resumes from its checkpoint while the others wait for it (--patience).
 #
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
-# final_theta.json, summary.json), prints a summary, and stops all children on Ctrl-C or on
-# the failure of any of them.
+# final_theta.json, summary.json), prints a summary, and stops all children on Ctrl-C.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -24,6 +26,8 @@ out=""
 monitor_every=100
 port=7447
 resume=0
+restart_failed=0
+given=("$@")
 overrides=()
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -33,8 +37,9 @@ while [ $# -gt 0 ]; do
     --monitor-every) monitor_every="$2"; shift 2 ;;
     --port) port="$2"; shift 2 ;;
     --resume) resume=1; shift ;;
+    --restart-failed) restart_failed=1; shift ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -61,55 +66,80 @@ endpoint="tcp/127.0.0.1:$port"
 export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
 export RUST_LOG="${RUST_LOG:-info}"
 
+# pids[0]: the env-server, pids[i + 1]: agent i; an entry is emptied once it ended well.
 pids=()
-cleanup() {
-  for p in "${pids[@]:-}"; do kill "$p" 2>/dev/null || true; done
-  wait 2>/dev/null || true
+tail_pid=""
+stop_children() {
+  [ -z "$tail_pid" ] || kill "$tail_pid" 2>/dev/null || true
+  for p in "${pids[@]}"; do [ -z "$p" ] || kill "$p" 2>/dev/null || true; done
+  # Wait for our own children only (a bare `wait` would also wait for the progress display),
+  # at most 10 s, then SIGKILL.
+  for _ in $(seq 1 50); do
+    local alive=0
+    for p in "${pids[@]}"; do [ -n "$p" ] && kill -0 "$p" 2>/dev/null && alive=1; done
+    [ "$alive" = 0 ] && break
+    sleep 0.2
+  done
+  for p in "${pids[@]}"; do [ -z "$p" ] || kill -9 "$p" 2>/dev/null || true; done
 }
-trap 'echo "local.sh: interrupted, stopping all processes" >&2; cleanup; exit 130' INT TERM
+resume_hint() {
+  local args=("${given[@]}")
+  [ "$resume" = 1 ] || args+=(--resume)
+  echo "local.sh: every process keeps its checkpoint in $out/state/; to continue the run: launch/local.sh ${args[*]}" >&2
+}
+trap 'echo "local.sh: interrupted, stopping all processes" >&2; stop_children; resume_hint; exit 130' INT TERM
 
 common_args=(--scenario "$scenario" --run "$run" "${overrides[@]}")
-"$bin/env-server" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
-  >> "$out/logs/env-server.log" 2>&1 &
-env_pid=$!
-pids+=("$env_pid")
-for ((i = 0; i < n; i++)); do
-  "$bin/agent" --id "$i" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$i.json" \
-    >> "$out/logs/agent-$i.log" 2>&1 &
-  pids+=("$!")
-done
+start_process() { # k: 0 for the env-server, i + 1 for agent i
+  local k=$1
+  if [ "$k" = 0 ]; then
+    "$bin/env-server" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
+      >> "$out/logs/env-server.log" 2>&1 &
+  else
+    "$bin/agent" --id "$((k - 1))" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$((k - 1)).json" \
+      >> "$out/logs/agent-$((k - 1)).log" 2>&1 &
+  fi
+  pids[k]=$!
+}
+name_of() { if [ "$1" = 0 ]; then echo "the env-server"; else echo "agent $(( $1 - 1 ))"; fi; }
+log_of() { if [ "$1" = 0 ]; then echo "$out/logs/env-server.log"; else echo "$out/logs/agent-$(( $1 - 1 )).log"; fi; }
+for ((k = 0; k <= n; k++)); do start_process "$k"; done
 echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
 
-# Show the env-server's progress lines while waiting; stop everything if any child fails.
-tail -n +1 -F "$out/logs/env-server.log" 2>/dev/null | grep --line-buffered '^env-server:' &
+# Show the env-server's progress lines while waiting (tail's own pid, so that it can be stopped).
+tail -n +1 -F "$out/logs/env-server.log" 2>/dev/null > >(grep --line-buffered '^env-server:') &
 tail_pid=$!
-status=0
+restarts=0
 while :; do
-  if ! kill -0 "$env_pid" 2>/dev/null; then
-    wait "$env_pid" || status=$?
-    break
-  fi
-  for p in "${pids[@]:1}"; do
-    if ! kill -0 "$p" 2>/dev/null; then
-      if ! wait "$p"; then
-        echo "local.sh: an agent process failed (pid $p); stopping the run" >&2
-        status=1
-      fi
+  running=0
+  for ((k = 0; k <= n; k++)); do
+    p="${pids[k]}"
+    [ -n "$p" ] || continue
+    if kill -0 "$p" 2>/dev/null; then running=1; continue; fi
+    code=0
+    wait "$p" || code=$?
+    if [ "$code" = 0 ]; then pids[k]=""; continue; fi
+    how="exited with status $code"
+    [ "$code" -gt 128 ] && how="was killed by signal $((code - 128))"
+    echo "local.sh: $(name_of "$k") (pid $p) $how; its log: $(log_of "$k")" >&2
+    if [ "$restart_failed" = 1 ] && [ "$restarts" -lt 20 ]; then
+      restarts=$((restarts + 1))
+      echo "local.sh: restarting $(name_of "$k") from its checkpoint (restart $restarts of at most 20)" >&2
+      start_process "$k"
+      running=1
+      continue
     fi
+    echo "local.sh: stopping the run" >&2
+    stop_children
+    grep -h "ERROR" "$out"/logs/*.log 2>/dev/null | head -20 >&2 || true
+    resume_hint
+    exit 1
   done
-  [ "$status" -ne 0 ] && break
+  # The env-server ends last (after every agent confirmed the end).
+  [ "$running" = 1 ] || break
   sleep 0.2
 done
-if [ "$status" -ne 0 ]; then
-  cleanup
-  kill "$tail_pid" 2>/dev/null || true
-  echo "local.sh: run failed; errors:" >&2
-  grep -h "ERROR" "$out"/logs/*.log | head -20 >&2 || true
-  exit "$status"
-fi
-for p in "${pids[@]:1}"; do wait "$p" || status=1; done
 kill "$tail_pid" 2>/dev/null || true
-[ "$status" -eq 0 ] || { echo "local.sh: an agent ended with an error (see $out/logs)" >&2; exit 1; }
 if [ "$monitor_every" != 0 ]; then
   "$bin/dscp" plot "$out"
 fi

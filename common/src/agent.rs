@@ -40,9 +40,9 @@ pub enum AgentInput {
     Neighbour(NeighbourMsg),
     /// `to` asks again for what this agent sent it of iteration `since` and later (loss
     /// recovery, or `to` restarted). The core answers with the messages it still holds: those
-    /// of the iteration in progress and of the last completed one (after a restart only its
-    /// change), which is all a neighbour or the env can still be waiting for (they are never
-    /// two iterations behind).
+    /// of the iteration in progress and of the last completed one (kept in the checkpoint),
+    /// which is all a neighbour or the env can still be waiting for (they are never two
+    /// iterations behind).
     Resend {
         to: Peer,
         since: u64,
@@ -101,10 +101,29 @@ pub struct AgentCheckpoint {
     /// b_i of the Q-hat baseline (0 without one).
     #[serde(default)]
     pub q_baseline: f64,
-    /// theta_{i,completed+1} - theta_{i,completed}: the last change sent to the neighbours,
-    /// kept so that a restarted agent can send it again (a neighbour may not have it yet).
+    /// What iteration `completed` sent (None before the first).
     #[serde(default)]
-    pub last_delta: Option<Vec<f64>>,
+    pub sent: Option<SentCheckpoint>,
+}
+
+/// Everything agent i sent in iteration `completed`, kept in its checkpoint: a neighbour or
+/// the env restored from an earlier checkpoint (killed together with this agent, or having
+/// lost a message) may ask for any of it again, and nobody else holds it. Neighbours are
+/// never more than one iteration apart, so nothing older can be asked for.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SentCheckpoint {
+    /// eq. (10), sending side: p_{i,t} and breve-theta^i_t at the start of the iteration, in
+    /// the form of `core.p` and `core.breve`; each neighbour's push-sum message is made again
+    /// from them.
+    pub p: Weights,
+    pub breve: Params,
+    /// The relay rounds sent (every neighbour got the same).
+    pub relays: Vec<Relay>,
+    /// a_{i,0}, a_{i,1}, ...: the actions sent to the env, by step.
+    pub actions: Vec<usize>,
+    /// theta_{i,t+1} - theta_{i,t}: the change sent to the neighbours.
+    pub delta: Vec<f64>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord)]
@@ -152,8 +171,8 @@ struct Work {
 #[derive(Default)]
 struct Sent {
     t: u64,
-    /// What the push-sum messages were made of (None after a restart); each neighbour's
-    /// message is made again from it for a resend.
+    /// What the push-sum messages were made of (set at the start); each neighbour's message
+    /// is made again from it for a resend.
     mix: Option<SentMix>,
     relays: Vec<Relay>,
     /// a_{i,0}, a_{i,1}, ...: the actions sent, by step.
@@ -257,8 +276,7 @@ pub struct AgentCore {
     /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
     q_baseline: f64,
     completed: u64,
-    /// What was sent in iteration `completed` (after a restart only the change, which is all
-    /// the neighbours can still need: they had the rest before this agent could complete).
+    /// What was sent in iteration `completed` (restored from the checkpoint after a restart).
     last_sent: Option<Sent>,
     work: Option<Work>,
     /// The buffers of the last iteration, for reuse.
@@ -284,7 +302,7 @@ impl AgentCore {
                 breve: Params::zeros(0, 0),
                 p: Weights::One(1.0),
                 q_baseline: 0.0,
-                last_delta: None,
+                sent: None,
             },
         )
     }
@@ -300,10 +318,8 @@ impl AgentCore {
                 setup.n()
             ));
         }
-        if c.theta.len() != d || c.last_delta.as_ref().is_some_and(|x| x.len() != d) {
-            return Err(format!(
-                "field `core.theta` or `core.last_delta`: expected {d} values"
-            ));
+        if c.theta.len() != d {
+            return Err(format!("field `core.theta`: expected {d} values"));
         }
         let push_sum = ParamEstimates::restore(
             &setup.graph,
@@ -314,7 +330,30 @@ impl AgentCore {
             &c.breve,
             &c.p,
         )?;
-        Ok(AgentCore::assemble(setup.clone(), c.id, push_sum, c))
+        let last_sent = match &c.sent {
+            None => None,
+            Some(sc) => {
+                if sc.delta.len() != d {
+                    return Err(format!("field `core.sent.delta`: expected {d} values"));
+                }
+                if sc.actions.is_empty() || sc.relays.len() != setup.reward_radius() as usize {
+                    return Err(format!(
+                        "field `core.sent`: expected at least one action and {} relay rounds",
+                        setup.reward_radius()
+                    ));
+                }
+                Some(Sent {
+                    t: c.completed,
+                    mix: Some(push_sum.restore_sent(&sc.breve, &sc.p, "core.sent")?),
+                    relays: sc.relays.clone(),
+                    actions: sc.actions.clone(),
+                    delta: Some(Arc::from(&sc.delta[..])),
+                })
+            }
+        };
+        let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, c);
+        core.last_sent = last_sent;
+        Ok(core)
     }
 
     fn assemble(
@@ -344,11 +383,7 @@ impl AgentCore {
             theta: c.theta,
             q_baseline: c.q_baseline,
             completed: c.completed,
-            last_sent: c.last_delta.map(|d| Sent {
-                t: c.completed,
-                delta: Some(Arc::from(d)),
-                ..Sent::default()
-            }),
+            last_sent: None,
             work: None,
             spare: None,
             future: Vec::new(),
@@ -367,11 +402,22 @@ impl AgentCore {
             breve,
             p,
             q_baseline: self.q_baseline,
-            last_delta: self
-                .last_sent
-                .as_ref()
-                .and_then(|s| s.delta.as_ref())
-                .map(|d| d.to_vec()),
+            sent: self.last_sent.as_ref().map(|s| {
+                let (breve, p) = self
+                    .push_sum
+                    .durable_sent(s.mix.as_ref().expect("an iteration's mix is kept"));
+                SentCheckpoint {
+                    p,
+                    breve,
+                    relays: s.relays.clone(),
+                    actions: s.actions.clone(),
+                    delta: s
+                        .delta
+                        .as_ref()
+                        .expect("a completed iteration's change")
+                        .to_vec(),
+                }
+            }),
         }
     }
 

@@ -126,31 +126,7 @@ impl ParamEstimates {
         p: &Weights,
     ) -> Result<Self, String> {
         let mut e = ParamEstimates::empty(graph, spec, kappa_p, id, d);
-        let rows = e.breve.ids().len();
-        if breve.n() != rows || breve.d() != d {
-            return Err(format!(
-                "field `core.breve`: {} x {} values, agent {id} holds {rows} x {d}",
-                breve.n(),
-                breve.d()
-            ));
-        }
-        match (p, e.local) {
-            (Weights::One(p), false) => e.p = vec![*p],
-            (Weights::PerBall(p), true) if p.len() == rows => e.p = p.clone(),
-            _ => {
-                return Err(format!(
-                    "field `core.p`: expected {}",
-                    if e.local {
-                        format!("{rows} weights (one per ball held)")
-                    } else {
-                        "one number".into()
-                    }
-                ))
-            }
-        }
-        if !e.p.iter().all(|p| p.is_finite() && *p > 0.0) {
-            return Err("field `core.p`: weights must be positive and finite".into());
-        }
+        e.p = e.checked(breve, p, "core")?;
         e.breve
             .table_mut()
             .as_mut_slice()
@@ -234,6 +210,66 @@ impl ParamEstimates {
             Weights::One(self.p[0])
         };
         (self.breve.table().clone(), p)
+    }
+
+    /// The weights of a durable (breve, p) pair, checked against the rows this agent holds;
+    /// `field` prefixes the field names in errors (`core`, `core.sent`).
+    fn checked(&self, breve: &Params, p: &Weights, field: &str) -> Result<Vec<f64>, String> {
+        let (id, d, rows) = (self.id, self.d, self.breve.ids().len());
+        if breve.n() != rows || breve.d() != d {
+            return Err(format!(
+                "field `{field}.breve`: {} x {} values, agent {id} holds {rows} x {d}",
+                breve.n(),
+                breve.d()
+            ));
+        }
+        let p = match (p, self.local) {
+            (Weights::One(p), false) => vec![*p],
+            (Weights::PerBall(p), true) if p.len() == rows => p.clone(),
+            _ => {
+                return Err(format!(
+                    "field `{field}.p`: expected {}",
+                    if self.local {
+                        format!("{rows} weights (one per ball held)")
+                    } else {
+                        "one number".into()
+                    }
+                ))
+            }
+        };
+        if !p.iter().all(|p| p.is_finite() && *p > 0.0) {
+            return Err(format!(
+                "field `{field}.p`: weights must be positive and finite"
+            ));
+        }
+        Ok(p)
+    }
+
+    /// The durable form of a `snapshot` (for the checkpoint of the iteration that sent it).
+    pub fn durable_sent(&self, m: &SentMix) -> (Params, Weights) {
+        let rows = self.breve.ids().len();
+        let mut breve = Params::zeros(rows, self.d);
+        breve.as_mut_slice().copy_from_slice(&m.breve);
+        let p = if self.local {
+            Weights::PerBall(m.p.to_vec())
+        } else {
+            Weights::One(m.p[0])
+        };
+        (breve, p)
+    }
+
+    /// A `snapshot` from its durable form, checked like the state (`field` names it).
+    pub fn restore_sent(
+        &self,
+        breve: &Params,
+        p: &Weights,
+        field: &str,
+    ) -> Result<SentMix, String> {
+        let p = self.checked(breve, p, field)?;
+        Ok(SentMix {
+            p: p.into(),
+            breve: Arc::from(breve.as_slice()),
+        })
     }
 
     /// Bytes of push-sum state this agent keeps: breve-theta^i, theta-hat^i, the mix sum

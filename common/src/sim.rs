@@ -63,7 +63,8 @@ pub struct Faults {
 }
 
 /// A crash: after `after_messages` deliveries in total, `who` dies (its in-flight input is
-/// lost) and restarts from its last checkpoint.
+/// lost) and restarts from its last checkpoint. Crashes with the same `after_messages` happen
+/// at once.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Crash {
     pub after_messages: u64,
@@ -246,21 +247,24 @@ impl InProcess {
         loop {
             while let Some(env) = self.next_message() {
                 self.stats.messages += 1;
-                if self
+                // Crashes due at the same message happen together (correlated failures: a
+                // host or a power cut taking several processes at once).
+                let mut to_crashed = false;
+                while self
                     .crashes
                     .last()
                     .is_some_and(|c| c.after_messages < self.stats.messages)
                 {
                     let crash = self.crashes.pop().expect("checked");
                     self.crash(crash.who)?;
-                    let to_crashed = match (&env, crash.who) {
+                    to_crashed |= match (&env, crash.who) {
                         (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i == j,
                         (Envelope::ToEnv(_), Peer::Env) => true,
                         _ => false,
                     };
-                    if to_crashed {
-                        continue; // the message in flight to the crashed process dies with it
-                    }
+                }
+                if to_crashed {
+                    continue; // the message in flight to a crashed process dies with it
                 }
                 let Some(env) = self.inject_faults(env) else {
                     continue;

@@ -146,6 +146,19 @@ fn crash_case(
     case: u64,
     faults: bool,
 ) -> Result<(), String> {
+    crash_together(s, reference, total_messages, &[who], case, faults)
+}
+
+/// The processes `who` all killed at the same random message of a 30-iteration run (each
+/// restarts from its own last checkpoint, which may be an iteration apart from the others').
+fn crash_together(
+    s: &Arc<Setup>,
+    reference: &[u64],
+    total_messages: u64,
+    who: &[Peer],
+    case: u64,
+    faults: bool,
+) -> Result<(), String> {
     let mut r = rng::stream(case, Who::Graph, 1);
     let mut sim = InProcess::new(s.clone());
     sim.set_reorder(Some(case));
@@ -158,13 +171,18 @@ fn crash_case(
         });
     }
     let at = r.random_range(1..total_messages);
-    sim.set_crashes(vec![Crash {
-        after_messages: at,
-        who,
-    }]);
+    sim.set_crashes(
+        who.iter()
+            .map(|&who| Crash {
+                after_messages: at,
+                who,
+            })
+            .collect(),
+    );
     // No barrier between iterations: a neighbour may be an iteration ahead of the crashed one.
-    sim.run_to(30)?;
-    if sim.stats().restarts != 1 {
+    sim.run_to(30)
+        .map_err(|e| format!("{who:?} crashed at message {at}: {e}"))?;
+    if sim.stats().restarts != who.len() as u64 {
         return Err(format!(
             "the crash at message {at} did not happen ({} messages)",
             sim.stats().messages
@@ -201,6 +219,61 @@ fn a_crashed_agent_or_env_restarts_from_its_checkpoint_bit_identically() {
         failed.len()
     );
     assert!(failed.is_empty(), "{failed:?}");
+}
+
+/// Correlated failures: every process at once (a power cut), the env-server with some agents,
+/// and connected groups of agents (a host or a rack: a ball around a random agent), each at
+/// a random message; the processes' checkpoints may be of two different iterations.
+fn correlated_cases(s: &Arc<Setup>, cases: u64) -> Vec<String> {
+    let reference = clean(s, 30);
+    let messages = reference.stats().messages;
+    let reference = bits(&reference);
+    let n = s.n();
+    let mut failed = Vec::new();
+    for case in 0..cases {
+        let mut r = rng::stream(case, Who::Graph, 2);
+        let mut who: Vec<Peer> = match case % 3 {
+            0 => (0..n).map(Peer::Agent).collect(),
+            _ => {
+                let centre = r.random_range(0..n);
+                let radius = r.random_range(0..=2);
+                s.graph
+                    .k_hop(centre, radius)
+                    .into_iter()
+                    .map(Peer::Agent)
+                    .collect()
+            }
+        };
+        if case % 3 != 2 {
+            who.push(Peer::Env);
+        }
+        if let Err(e) = crash_together(s, &reference, messages, &who, 1000 + case, case % 2 == 1) {
+            failed.push(e);
+        }
+    }
+    failed
+}
+
+#[test]
+fn processes_killed_together_resume_bit_identically() {
+    let s = setup_with("paper-path-planning", 2, 21);
+    let failed = correlated_cases(&s, 150);
+    println!(
+        "150 correlated crash points (all, env with groups, groups), {} failed",
+        failed.len()
+    );
+    assert!(failed.is_empty(), "{failed:#?}");
+}
+
+#[test]
+fn local_push_sum_processes_killed_together_resume_bit_identically() {
+    let mut sp = spec("ring-20");
+    sp.kappa_p = 1;
+    sp.seed = 22;
+    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    let s = Arc::new(sp.build().unwrap());
+    let failed = correlated_cases(&s, 60);
+    assert!(failed.is_empty(), "{failed:#?}");
 }
 
 #[test]
@@ -381,4 +454,75 @@ fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
         "local push-sum: {} lost messages and 60 crash points, bit-identical",
         sim.stats().lost
     );
+}
+
+/// A checkpoint's record of what its iteration sent is checked like the rest of it: a wrong
+/// shape is refused naming the field; a sound one lets the restored core answer a resend with
+/// everything of that iteration (mix, every relay round, change; actions for the env).
+#[test]
+fn a_checkpoint_keeps_what_its_iteration_sent() {
+    let s = setup_with("paper-path-planning", 2, 23);
+    let mut sim = InProcess::new(s.clone());
+    for _ in 0..3 {
+        sim.run_iteration().unwrap();
+    }
+    let c = sim.agents()[3].checkpoint();
+    let sent = c.sent.clone().expect("a completed iteration");
+    let resend = |to: Peer| {
+        let mut core = AgentCore::restore(s.clone(), c.clone()).unwrap();
+        let mut out = Vec::new();
+        core.handle(AgentInput::Resend { to, since: 3 }, &mut out)
+            .unwrap();
+        out
+    };
+    let to_env = resend(Peer::Env);
+    assert_eq!(to_env.len(), sent.actions.len());
+    assert!(
+        to_env
+            .iter()
+            .zip(&sent.actions)
+            .enumerate()
+            .all(|(step, (o, &a))| matches!(
+                o, AgentOutput::Act(x) if x.iteration == 3 && x.step == step as u64 && x.action == a
+            )),
+        "{to_env:?}"
+    );
+    let kinds: Vec<&str> = resend(Peer::Agent(4))
+        .iter()
+        .map(|o| match o {
+            AgentOutput::Send(m) if m.iteration == 3 && m.to == 4 => m.body.kind(),
+            _ => "other",
+        })
+        .collect();
+    let mut expected = vec!["mix"];
+    expected.extend(std::iter::repeat_n("relay", s.reward_radius() as usize));
+    expected.push("delta");
+    assert_eq!(kinds, expected);
+    for (field, broken) in [
+        ("core.sent.delta", {
+            let mut c = c.clone();
+            c.sent.as_mut().unwrap().delta.pop();
+            c
+        }),
+        ("core.sent.breve", {
+            let mut c = c.clone();
+            c.sent.as_mut().unwrap().breve = common::params::Params::zeros(2, s.dim());
+            c
+        }),
+        ("core.sent.p", {
+            let mut c = c.clone();
+            c.sent.as_mut().unwrap().p = common::estimates::Weights::One(-1.0);
+            c
+        }),
+        ("core.sent", {
+            let mut c = c.clone();
+            c.sent.as_mut().unwrap().relays.clear();
+            c
+        }),
+    ] {
+        let e = AgentCore::restore(s.clone(), broken)
+            .err()
+            .expect("refused");
+        assert!(e.contains(&format!("`{field}")), "{field}: {e}");
+    }
 }
