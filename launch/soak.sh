@@ -45,8 +45,11 @@ done
 wait
 echo "soak.sh: $it iterations, $kills kills ($env_kills of the env-server), $(( $(date +%s) - t0 )) s"
 grep -h "iterations in\|faults injected" "$out/logs/env-server.log" | tail -2
-grep -h "faults injected" "$out"/logs/agent-*.log | sed 's/.*faults injected: //' \
-  | awk -F'[ ,]+' '{l+=$1; d+=$3; y+=$5} END {print "soak.sh: agents (last run of each process): lost", l, "duplicated", d, "delayed", y}'
+# Exact totals over every process and all its restarts: each injected fault is a line of the
+# process's fault journal (<state>.faults), written before the fault takes effect.
+for fate in lost duplicated delayed; do
+  printf '%s %s\n' "$fate" "$(cat "$out"/state/*.faults 2>/dev/null | grep -c "^$fate ")"
+done | awk '{t[$1]=$2} END {print "soak.sh: faults injected by all processes over all restarts: lost", t["lost"], "duplicated", t["duplicated"], "delayed", t["delayed"]}'
 "$bin/dscp" run scenarios/paper-path-planning.json --iterations "$it" --out "$out/reference" > /dev/null 2>&1
 python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); print("soak.sh: final theta bit-identical to the in-process run" if a==b else "soak.sh: final theta DIFFERS"); sys.exit(a!=b)' \
   "$out/final_theta.json" "$out/reference/final_theta.json"

@@ -153,8 +153,7 @@ async fn run(args: Args) -> Result<(), String> {
     let faults = args
         .common
         .faults
-        .active()
-        .then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Agent(id)));
+        .layer(Who::Agent(id), &state_path, resumed.is_some())?;
     let mut agent = Agent {
         out: Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults),
         run: run_name.clone(),

@@ -168,8 +168,7 @@ async fn run(args: Args) -> Result<(), String> {
     let faults = args
         .common
         .faults
-        .active()
-        .then(|| net::faults::FaultLayer::new(&args.common.faults, Who::Env));
+        .layer(Who::Env, &state_path, resumed.is_some())?;
     let mut server = Server {
         out: Outbox::new(session, &args.common.net.run, "env").with_faults(faults),
         keys,

@@ -2,10 +2,17 @@
 //! each data message (observations, actions, edge messages, telemetry, status, resend
 //! requests) is lost, sent twice, or held back and sent after the next one, with the given
 //! probabilities. Control messages (`ctl/*`) are never touched. Off by default.
+//!
+//! Every injected fault is appended to the process's fault journal (a line per fault, next
+//! to its checkpoint) before the message's fate is carried out, and a restarted process
+//! counts on from its journal: the totals stay exact across SIGKILLs, including the faults
+//! of an iteration that died unfinished (counts kept in the checkpoint would lose those).
 
 use clap::Args;
 use common::rng::{self, Stream, Who};
 use rand::Rng;
+use std::io::Write;
+use std::path::{Path, PathBuf};
 
 #[derive(Args, Clone, Debug, Default)]
 pub struct FaultArgs {
@@ -27,6 +34,22 @@ pub struct FaultArgs {
 impl FaultArgs {
     pub fn active(&self) -> bool {
         self.fault_drop > 0.0 || self.fault_duplicate > 0.0 || self.fault_delay > 0.0
+    }
+
+    /// The fault layer of a process whose checkpoint is `state` (None when no fault is
+    /// asked for), journaling to `<state>.faults`; `resume`: the process restarted.
+    pub fn layer(
+        &self,
+        who: Who,
+        state: &Path,
+        resume: bool,
+    ) -> Result<Option<FaultLayer>, String> {
+        if !self.active() {
+            return Ok(None);
+        }
+        FaultLayer::new(self, who)
+            .with_journal(&state.with_extension("faults"), resume)
+            .map(Some)
     }
 
     pub fn check(&self) -> Result<(), String> {
@@ -52,13 +75,15 @@ pub enum Fate {
     Hold,
 }
 
-/// The seeded draws of one process, with counts of what was injected.
+/// The seeded draws of one process, with counts of what was injected (over all of its runs
+/// since the journal was started).
 pub struct FaultLayer {
     args: FaultArgs,
     rng: Stream,
     pub lost: u64,
     pub duplicated: u64,
     pub delayed: u64,
+    journal: Option<(PathBuf, std::fs::File)>,
 }
 
 impl FaultLayer {
@@ -70,27 +95,69 @@ impl FaultLayer {
             lost: 0,
             duplicated: 0,
             delayed: 0,
+            journal: None,
         }
     }
 
-    pub fn fate(&mut self) -> Fate {
+    /// Appends every injected fault to `path`; `resume`: count on from what it holds (a
+    /// restart), else start it over (a fresh run).
+    pub fn with_journal(mut self, path: &Path, resume: bool) -> Result<FaultLayer, String> {
+        let err = |e: std::io::Error| format!("fault journal {}: {e}", path.display());
+        if resume {
+            match std::fs::read_to_string(path) {
+                Ok(text) => {
+                    for line in text.lines() {
+                        match line.split_whitespace().next() {
+                            Some("lost") => self.lost += 1,
+                            Some("duplicated") => self.duplicated += 1,
+                            Some("delayed") => self.delayed += 1,
+                            _ => {} // a line cut short by a kill
+                        }
+                    }
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+                Err(e) => return Err(err(e)),
+            }
+        }
+        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+            std::fs::create_dir_all(dir).map_err(err)?;
+        }
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .append(resume)
+            .write(true)
+            .truncate(!resume)
+            .open(path)
+            .map_err(err)?;
+        self.journal = Some((path.to_path_buf(), file));
+        Ok(self)
+    }
+
+    /// The fate of the message on `key`.
+    pub fn fate(&mut self, key: &str) -> Result<Fate, String> {
         let (a, b, c) = (
             self.rng.random::<f64>(),
             self.rng.random::<f64>(),
             self.rng.random::<f64>(),
         );
-        if a < self.args.fault_drop {
+        let (fate, name) = if a < self.args.fault_drop {
             self.lost += 1;
-            Fate::Lose
+            (Fate::Lose, "lost")
         } else if b < self.args.fault_delay {
             self.delayed += 1;
-            Fate::Hold
+            (Fate::Hold, "delayed")
         } else if c < self.args.fault_duplicate {
             self.duplicated += 1;
-            Fate::Twice
+            (Fate::Twice, "duplicated")
         } else {
-            Fate::Send
+            return Ok(Fate::Send);
+        };
+        if let Some((path, file)) = &mut self.journal {
+            // One write per line (append mode), so a kill cannot interleave two lines.
+            file.write_all(format!("{name} {key}\n").as_bytes())
+                .map_err(|e| format!("fault journal {}: {e}", path.display()))?;
         }
+        Ok(fate)
     }
 
     pub fn summary(&self) -> String {
@@ -98,5 +165,48 @@ impl FaultLayer {
             "faults injected: {} lost, {} duplicated, {} delayed",
             self.lost, self.duplicated, self.delayed
         )
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_journal_keeps_exact_counts_across_restarts() {
+        let dir = std::env::temp_dir().join(format!("dscp-journal-{}", std::process::id()));
+        let path = dir.join("agent-1.faults");
+        let args = FaultArgs {
+            fault_drop: 0.2,
+            fault_duplicate: 0.2,
+            fault_delay: 0.2,
+            fault_seed: 5,
+        };
+        let mut first = FaultLayer::new(&args, Who::Agent(1))
+            .with_journal(&path, false)
+            .unwrap();
+        for _ in 0..500 {
+            first.fate("dscp/r/edge/1/2/mix").unwrap();
+        }
+        let counts = (first.lost, first.duplicated, first.delayed);
+        assert!(
+            counts.0 > 50 && counts.1 > 20 && counts.2 > 50,
+            "{counts:?}"
+        );
+        drop(first); // killed: only the journal survives
+        let mut again = FaultLayer::new(&args, Who::Agent(1))
+            .with_journal(&path, true)
+            .unwrap();
+        assert_eq!((again.lost, again.duplicated, again.delayed), counts);
+        again.fate("dscp/r/edge/1/2/mix").unwrap();
+        let more = again.lost + again.duplicated + again.delayed;
+        let text = std::fs::read_to_string(&path).unwrap();
+        assert_eq!(text.lines().count() as u64, more);
+        let fresh = FaultLayer::new(&args, Who::Agent(1))
+            .with_journal(&path, false)
+            .unwrap();
+        assert_eq!(fresh.lost + fresh.duplicated + fresh.delayed, 0);
+        assert_eq!(std::fs::read_to_string(&path).unwrap(), "");
+        let _ = std::fs::remove_dir_all(dir);
     }
 }

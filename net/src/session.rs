@@ -178,7 +178,7 @@ impl Outbox {
         use crate::faults::Fate;
         let payload = crate::codec::encode(&self.run, &self.from, msg);
         let fate = match &mut self.faults {
-            Some(f) if !key.contains("/ctl/") => f.fate(),
+            Some(f) if !key.contains("/ctl/") => f.fate(key)?,
             _ => Fate::Send,
         };
         match fate {
