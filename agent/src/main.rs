@@ -14,9 +14,9 @@ use clap::Parser;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::rng::Who;
 use common::wire::{
-    Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status,
+    Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status, Want, Wanted,
 };
-use net::codec::{agent_name, decode};
+use net::codec::{agent_name, decode, decode_copy};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
@@ -92,11 +92,16 @@ struct Agent {
     /// After the last iteration: waiting for the env-server's `stop`.
     finished: bool,
     stopped: bool,
+    /// Resend requests sent: [targeted, for everything held].
+    asks: [u64; 2],
+    /// The last input decoded was a copy sent again on request.
+    copy: bool,
 }
 
 async fn run(args: Args) -> Result<(), String> {
     let setup = Arc::new(args.common.setup()?);
     args.common.faults.check()?;
+    args.recovery.check()?;
     let n = setup.n();
     let id = args.id;
     if id >= n {
@@ -121,7 +126,7 @@ async fn run(args: Args) -> Result<(), String> {
             .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let patience = Duration::from_secs_f64(args.recovery.patience);
-    let resend_after = Duration::from_secs_f64(args.recovery.resend_after);
+    let mut timer = args.recovery.timer();
     let session = net::session::open(config, join).await?;
     let mut inbox = Inbox::default();
     // Subscriptions first, then the token: once the env-server sees the token, the
@@ -170,6 +175,8 @@ async fn run(args: Args) -> Result<(), String> {
         sync_state: args.state.sync_state,
         finished: false,
         stopped: false,
+        asks: [0, 0],
+        copy: false,
     };
     let mut out = Vec::new();
     match resumed {
@@ -185,7 +192,7 @@ async fn run(args: Args) -> Result<(), String> {
             agent.monitors = st.monitors;
             agent.rejected = st.rejected;
             agent.duplicates = st.duplicates;
-            agent.request_resend().await?;
+            agent.request_resend(None).await?;
         }
         None => {
             tracing::info!(
@@ -211,21 +218,33 @@ async fn run(args: Args) -> Result<(), String> {
         agent.finish().await?;
     }
     let mut progress = Instant::now();
-    let mut next_ask = Instant::now() + resend_after;
+    // The outputs in `out` answer a resend request.
+    let mut answered = false;
+    timer.waiting_for(agent.core.wanted().as_ref());
+    let mut next_ask = Instant::now() + timer.timeout();
     loop {
         // A finished iteration is durable before anything of the next one leaves.
         if out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
             agent.save_state_with_report(&out)?;
         }
         for o in std::mem::take(&mut out) {
-            agent.publish(o, &mut out).await?;
+            agent.publish(o, &mut out, answered).await?;
         }
+        answered = false;
         if !out.is_empty() {
             continue;
         }
         if agent.stopped {
+            tracing::info!(
+                "{}: resend timer at the end: {}",
+                agent.me,
+                timer.describe()
+            );
             return agent.close().await;
         }
+        // A message the fault layer held back goes out once this burst is over (it arrives
+        // after the ones sent behind it).
+        agent.out.release_held().await?;
         let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
             if Instant::now() >= progress + patience {
                 let what = if agent.finished {
@@ -235,16 +254,19 @@ async fn run(args: Args) -> Result<(), String> {
                 };
                 return Err(format!("waited {patience:?} without progress for {what}"));
             }
-            agent.out.release_held().await?;
-            agent.request_resend().await?;
-            next_ask = Instant::now() + resend_after;
+            // The one message missing, unless the wait has reached --resend-after.
+            let want = agent.core.wanted().filter(|_| !timer.at_bound());
+            agent.request_resend(want).await?;
+            timer.backed_off();
+            next_ask = Instant::now() + timer.timeout();
             continue;
         };
         let key = m.key.clone();
         if let Some(input) = agent.input(m, &setup.hash).await? {
             // Progress: an input the core took (answering a peer's resend request is not:
             // peers that wait on each other must not keep each other waiting forever).
-            let answer = matches!(input, AgentInput::Resend { .. });
+            let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
+            answered = answer;
             agent
                 .core
                 .handle(input, &mut out)
@@ -257,8 +279,11 @@ async fn run(args: Args) -> Result<(), String> {
                 }
             }
             if !answer && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
-                progress = Instant::now();
-                next_ask = progress + resend_after;
+                let now = Instant::now();
+                timer.progress(now - progress, agent.copy);
+                timer.waiting_for(agent.core.wanted().as_ref());
+                progress = now;
+                next_ask = progress + timer.timeout();
             }
         }
     }
@@ -295,12 +320,21 @@ fn check_state(
 }
 
 impl Agent {
-    async fn publish(&mut self, o: AgentOutput, out: &mut Vec<AgentOutput>) -> Result<(), String> {
+    /// Publishes one output; `resent`: it answers a resend request (marked as a copy).
+    async fn publish(
+        &mut self,
+        o: AgentOutput,
+        out: &mut Vec<AgentOutput>,
+        resent: bool,
+    ) -> Result<(), String> {
         match o {
-            AgentOutput::Act(a) => self.out.send(&self.keys.act(self.id), &a).await?,
+            AgentOutput::Act(a) => {
+                let key = self.keys.act(self.id);
+                self.out.send_copy(&key, &a, resent).await?
+            }
             AgentOutput::Send(m) => {
                 let key = self.keys.edge(m.from, m.to, m.body.kind());
-                self.out.send(&key, &m).await?
+                self.out.send_copy(&key, &m, resent).await?
             }
             AgentOutput::Done(t) => {
                 if let Some(r) = self.monitors.last().filter(|r| r.iteration == t).cloned() {
@@ -337,9 +371,13 @@ impl Agent {
         }
     }
 
-    async fn request_resend(&mut self) -> Result<(), String> {
+    /// Asks the neighbours and the env for `want`, or for everything of the iteration in
+    /// progress (None).
+    async fn request_resend(&mut self, want: Option<Want>) -> Result<(), String> {
+        self.asks[want.is_none() as usize] += 1;
         let ask = Resend {
             since: self.core.completed() + 1,
+            want,
         };
         self.out.send(&self.keys.resend(self.id), &ask).await
     }
@@ -400,9 +438,13 @@ impl Agent {
 
     /// Decodes a sample into a core input (None: dropped, or handled here).
     async fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
+        self.copy = false;
         match m.source {
-            OBS => match decode::<Observation>(&m.key, &m.payload, &self.run, "env") {
-                Ok(o) => Ok(Some(AgentInput::Observation(o))),
+            OBS => match decode_copy::<Observation>(&m.key, &m.payload, &self.run, "env") {
+                Ok((o, copy)) => {
+                    self.copy = copy;
+                    Ok(Some(AgentInput::Observation(o)))
+                }
                 Err(e) => Ok(self.reject(&e)),
             },
             EDGE => {
@@ -412,8 +454,11 @@ impl Agent {
                     _ => (None, None, ""),
                 };
                 let Some(from) = from else { return Ok(self.reject(&format!("key {}: not an edge key", m.key))) };
-                match decode::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
-                    Ok(msg) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => Ok(Some(AgentInput::Neighbour(msg))),
+                match decode_copy::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
+                    Ok((msg, copy)) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => {
+                        self.copy = copy;
+                        Ok(Some(AgentInput::Neighbour(msg)))
+                    }
                     Ok(_) => Ok(self.reject(&format!("key {}: the message's sender, receiver or kind differs from its key", m.key))),
                     Err(e) => Ok(self.reject(&e)),
                 }
@@ -434,10 +479,29 @@ impl Agent {
                     Ok(a) => a,
                     Err(e) => return Ok(self.reject(&e)),
                 };
-                if to == Peer::Env {
-                    self.resend_to_env(ask.since).await?;
+                match ask.want {
+                    Some(want) => {
+                        // The env waits for our action of a step whose observation we still
+                        // wait for: the observation was lost on its way here. Ask for it now
+                        // (the env's timeout for actions is short) instead of at our own.
+                        let lost_obs = self.core.wanted().filter(|w| {
+                            to == Peer::Env
+                                && want.from.contains(&self.id)
+                                && w.iteration == want.iteration
+                                && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b }) if a == b)
+                        });
+                        if lost_obs.is_some() {
+                            self.request_resend(lost_obs).await?;
+                        }
+                        Ok(Some(AgentInput::Want { to, want }))
+                    }
+                    None => {
+                        if to == Peer::Env {
+                            self.resend_to_env(ask.since).await?;
+                        }
+                        Ok(Some(AgentInput::Resend { to, since: ask.since }))
+                    }
                 }
-                Ok(Some(AgentInput::Resend { to, since: ask.since }))
             }
             CTL => match self.control(&m) {
                 Some(c) if c.kind == ControlKind::Abort => Err(format!("the env-server aborted the run: {}", c.reason.unwrap_or_default())),
@@ -533,11 +597,13 @@ impl Agent {
     async fn close(self) -> Result<(), String> {
         net::state::remove(&self.state_path)?;
         tracing::info!(
-            "{}: done after iteration {} ({} inputs rejected, {} copies ignored{})",
+            "{}: done after iteration {} ({} inputs rejected, {} copies ignored; resend requests: {} targeted, {} for everything{})",
             self.me,
             self.core.completed(),
             self.rejected,
             self.duplicates,
+            self.asks[0],
+            self.asks[1],
             self.out
                 .fault_summary()
                 .map(|s| format!("; {s}"))

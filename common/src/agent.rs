@@ -27,7 +27,9 @@ use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
 use crate::params::{HeldRows, Params};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
-use crate::wire::{Action, Delta, NeighbourBody, NeighbourMsg, Observation, Peer, Relay, Report};
+use crate::wire::{
+    Action, Delta, NeighbourBody, NeighbourMsg, Observation, Peer, Relay, Report, Want, Wanted,
+};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -46,6 +48,12 @@ pub enum AgentInput {
     Resend {
         to: Peer,
         since: u64,
+    },
+    /// `to` asks for one message it misses (`Want`: a targeted resend request); answered
+    /// only if this agent is one of the senders named and still holds it.
+    Want {
+        to: Peer,
+        want: Want,
     },
 }
 
@@ -190,15 +198,16 @@ impl Sent {
         self.delta = None;
     }
 
-    /// What this iteration sent to neighbour `l`, the `k`-th.
+    /// What this iteration sent to neighbour `l`, the `k`-th: all of it, or the one kind
+    /// `only`.
     fn resend_to_neighbour(
         &self,
         push_sum: &ParamEstimates,
-        from: usize,
-        l: usize,
-        k: usize,
+        (from, l, k): (usize, usize, usize),
+        only: Option<Wanted>,
         out: &mut Vec<AgentOutput>,
     ) {
+        let wanted = |w: Wanted| only.is_none_or(|o| o == w);
         let mut send = |body| {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: self.t,
@@ -207,14 +216,29 @@ impl Sent {
                 body,
             }))
         };
-        if let Some(m) = &self.mix {
+        if let Some(m) = self.mix.as_ref().filter(|_| wanted(Wanted::Mix)) {
             send(push_sum.message(m, k));
         }
         for r in &self.relays {
-            send(NeighbourBody::Relay(r.clone()));
+            if wanted(Wanted::Relay { round: r.round }) {
+                send(NeighbourBody::Relay(r.clone()));
+            }
         }
-        if let Some(d) = &self.delta {
+        if let Some(d) = self.delta.as_ref().filter(|_| wanted(Wanted::Delta)) {
             send(NeighbourBody::Delta(Delta { delta: d.clone() }));
+        }
+    }
+
+    /// The actions this iteration sent to the env: all, or the one of step `only`.
+    fn resend_to_env(&self, only: Option<u64>, out: &mut Vec<AgentOutput>) {
+        for (step, &action) in self.actions.iter().enumerate() {
+            if only.is_none_or(|s| s == step as u64) {
+                out.push(AgentOutput::Act(Action {
+                    iteration: self.t,
+                    step: step as u64,
+                    action,
+                }));
+            }
         }
     }
 }
@@ -439,11 +463,10 @@ impl AgentCore {
     pub fn completed(&self) -> u64 {
         self.completed
     }
-    /// What the agent waits for, naming the missing senders (for timeout errors).
-    pub fn waiting_for(&self) -> String {
-        let Some(w) = &self.work else {
-            return format!("the start of iteration {} (idle)", self.completed + 1);
-        };
+    /// The one kind of message this agent waits for now, and from whom (None when idle):
+    /// what a targeted resend request asks for.
+    pub fn wanted(&self) -> Option<Want> {
+        let w = self.work.as_ref()?;
         let missing = |have: &dyn Fn(usize) -> bool| -> Vec<usize> {
             self.neighbours
                 .iter()
@@ -452,26 +475,39 @@ impl AgentCore {
                 .map(|(_, &l)| l)
                 .collect()
         };
-        match w.stage {
-            Stage::Mixing => format!(
-                "iteration {}: mix from agents {:?}",
-                w.t,
-                missing(&|k| self.push_sum.already_filed(k))
+        let (what, from) = match w.stage {
+            Stage::Mixing => (Wanted::Mix, missing(&|k| self.push_sum.already_filed(k))),
+            Stage::Rollout => (Wanted::Observation { step: w.next_step }, Vec::new()),
+            Stage::Relay(r) => (
+                Wanted::Relay { round: r },
+                missing(&|k| w.relays[r as usize - 1][k].is_some()),
             ),
-            Stage::Rollout => format!(
-                "iteration {}: the environment's observation of step {}",
-                w.t, w.next_step
-            ),
-            Stage::Relay(r) => format!(
-                "iteration {}: relay round {r} from agents {:?}",
-                w.t,
-                missing(&|k| w.relays[r as usize - 1][k].is_some())
-            ),
-            Stage::Deltas => format!(
-                "iteration {}: delta from agents {:?}",
-                w.t,
-                missing(&|k| w.deltas[k].is_some())
-            ),
+            Stage::Deltas => (Wanted::Delta, missing(&|k| w.deltas[k].is_some())),
+        };
+        Some(Want {
+            iteration: w.t,
+            what,
+            from,
+        })
+    }
+
+    /// What the agent waits for, naming the missing senders (for timeout errors).
+    pub fn waiting_for(&self) -> String {
+        let Some(want) = self.wanted() else {
+            return format!("the start of iteration {} (idle)", self.completed + 1);
+        };
+        let (t, from) = (want.iteration, &want.from);
+        match want.what {
+            Wanted::Mix => format!("iteration {t}: mix from agents {from:?}"),
+            Wanted::Observation { step } => {
+                format!("iteration {t}: the environment's observation of step {step}")
+            }
+            Wanted::Relay { round } => {
+                format!("iteration {t}: relay round {round} from agents {from:?}")
+            }
+            Wanted::Delta | Wanted::Action { .. } => {
+                format!("iteration {t}: delta from agents {from:?}")
+            }
         }
     }
 
@@ -492,11 +528,17 @@ impl AgentCore {
                 self.resend(to, since, out);
                 Ok(())
             }
+            AgentInput::Want { to, want } => {
+                self.answer(to, &want, out);
+                Ok(())
+            }
             other => {
                 let t = match &other {
                     AgentInput::Observation(o) => o.iteration,
                     AgentInput::Neighbour(m) => m.iteration,
-                    AgentInput::Start(_) | AgentInput::Resend { .. } => unreachable!(),
+                    AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => {
+                        unreachable!()
+                    }
                 };
                 let current = self.work.as_ref().map(|w| w.t);
                 if t <= self.completed {
@@ -568,7 +610,7 @@ impl AgentCore {
             .partition(|i| match i {
                 AgentInput::Observation(o) => o.iteration == t,
                 AgentInput::Neighbour(m) => m.iteration == t,
-                AgentInput::Start(_) | AgentInput::Resend { .. } => false,
+                AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => false,
             });
         self.future = later;
         for input in now {
@@ -588,7 +630,9 @@ impl AgentCore {
         let id = self.id;
         let w = self.work.as_mut().expect("accept runs inside an iteration");
         match input {
-            AgentInput::Start(_) | AgentInput::Resend { .. } => unreachable!(),
+            AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => {
+                unreachable!()
+            }
             AgentInput::Observation(o) => {
                 let slot = o.step as usize;
                 let slot = slot.wrapping_sub(w.next_step as usize);
@@ -980,38 +1024,61 @@ impl AgentCore {
     /// Answers `Resend { to, since }`: what this agent still holds of iteration `since` and
     /// later for `to` goes out again.
     fn resend(&mut self, to: Peer, since: u64, out: &mut Vec<AgentOutput>) {
-        let last = self.last_sent.as_ref().filter(|s| since <= s.t);
-        let current = self.work.as_ref().filter(|w| w.t >= since).map(|w| &w.sent);
+        let held = self.held().filter(|s| s.t >= since);
         match to {
-            Peer::Agent(l) if self.neighbours.binary_search(&l).is_err() => drop_input(
+            Peer::Agent(l) => {
+                let Some(k) = self.neighbour_position(l, out) else {
+                    return;
+                };
+                for sent in held {
+                    sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), None, out);
+                }
+            }
+            Peer::Env => held.for_each(|sent| sent.resend_to_env(None, out)),
+        }
+    }
+
+    /// Answers `Want { to, want }`: the one message asked for, if this agent is a sender
+    /// named and still holds it.
+    fn answer(&mut self, to: Peer, want: &Want, out: &mut Vec<AgentOutput>) {
+        if !want.from.contains(&self.id) {
+            return;
+        }
+        let Some(sent) = self.held().find(|s| s.t == want.iteration) else {
+            return;
+        };
+        match (to, want.what) {
+            (Peer::Env, Wanted::Action { step }) => sent.resend_to_env(Some(step), out),
+            (Peer::Agent(l), what @ (Wanted::Mix | Wanted::Relay { .. } | Wanted::Delta)) => {
+                if let Some(k) = self.neighbour_position(l, out) {
+                    sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), Some(what), out);
+                }
+            }
+            _ => {} // not a message this agent sends to `to`
+        }
+    }
+
+    /// What the last completed iteration and the one in progress sent, oldest first.
+    fn held(&self) -> impl Iterator<Item = &Sent> {
+        self.last_sent
+            .iter()
+            .chain(self.work.as_ref().map(|w| &w.sent))
+    }
+
+    /// Position of `l` among the neighbours; a request from a non-neighbour is dropped.
+    fn neighbour_position(&self, l: usize, out: &mut Vec<AgentOutput>) -> Option<usize> {
+        let k = self.neighbours.binary_search(&l).ok();
+        if k.is_none() {
+            drop_input(
                 out,
                 DropKind::Invalid,
                 format!(
                     "resend request from agent {l}, which is not a neighbour of {}",
                     self.id
                 ),
-            ),
-            Peer::Agent(l) => {
-                let k = self
-                    .neighbours
-                    .binary_search(&l)
-                    .expect("checked: a neighbour");
-                for sent in last.into_iter().chain(current) {
-                    sent.resend_to_neighbour(&self.push_sum, self.id, l, k, out);
-                }
-            }
-            Peer::Env => {
-                for sent in last.into_iter().chain(current) {
-                    out.extend(sent.actions.iter().enumerate().map(|(step, &action)| {
-                        AgentOutput::Act(Action {
-                            iteration: sent.t,
-                            step: step as u64,
-                            action,
-                        })
-                    }));
-                }
-            }
+            );
         }
+        k
     }
 }
 

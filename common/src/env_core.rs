@@ -12,7 +12,7 @@ use crate::env::LocalPair;
 use crate::estimator::{env_step, initial_states, Horizons};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
-use crate::wire::{Action, Observation};
+use crate::wire::{Action, Observation, Want, Wanted};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -29,6 +29,11 @@ pub enum EnvInput {
     Resend {
         to: usize,
         since: u64,
+    },
+    /// Agent `to` asks for the one observation it misses (a targeted resend request).
+    Want {
+        to: usize,
+        want: Want,
     },
 }
 
@@ -145,16 +150,19 @@ impl SentObs {
         }
     }
 
-    /// Everything sent to agent `to` in this episode, in step order.
-    fn resend(&self, to: usize, out: &mut Vec<EnvOutput>) {
+    /// Everything sent to agent `to` in this episode (or the observation of step `only`), in
+    /// step order.
+    fn resend(&self, to: usize, only: Option<u64>, out: &mut Vec<EnvOutput>) {
         if self.horizons.is_none() || to >= self.n {
             return;
         }
         for k in 0..self.states.len() / self.n {
-            out.push(EnvOutput::Observe {
-                to,
-                obs: self.get(k, to),
-            });
+            if only.is_none_or(|s| s == k as u64) {
+                out.push(EnvOutput::Observe {
+                    to,
+                    obs: self.get(k, to),
+                });
+            }
         }
     }
 }
@@ -265,21 +273,31 @@ impl EnvCore {
         self.episode.as_ref().map(|e| e.horizons)
     }
 
+    /// The actions the environment waits for and from whom (None when idle): what a
+    /// targeted resend request asks for.
+    pub fn wanted(&self) -> Option<Want> {
+        let ep = self.episode.as_ref()?;
+        Some(Want {
+            iteration: ep.t,
+            what: Wanted::Action { step: ep.step },
+            from: (0..ep.actions.len())
+                .filter(|&i| ep.actions[i].is_none())
+                .collect(),
+        })
+    }
+
     /// What the environment waits for, naming the agents (for timeout errors).
     pub fn waiting_for(&self) -> String {
-        match &self.episode {
+        match self.wanted() {
             None => format!("the start of iteration {} (idle)", self.completed + 1),
-            Some(ep) => {
-                let missing: Vec<usize> = ep
-                    .actions
-                    .iter()
-                    .enumerate()
-                    .filter(|(_, a)| a.is_none())
-                    .map(|(i, _)| i)
-                    .collect();
+            Some(w) => {
+                let step = match w.what {
+                    Wanted::Action { step } => step,
+                    _ => unreachable!("the env waits for actions"),
+                };
                 format!(
-                    "iteration {} step {}: actions of agents {missing:?}",
-                    ep.t, ep.step
+                    "iteration {} step {step}: actions of agents {:?}",
+                    w.iteration, w.from
                 )
             }
         }
@@ -296,7 +314,23 @@ impl EnvCore {
                 self.resend(to, since, out);
                 Ok(())
             }
+            EnvInput::Want { to, want } => {
+                if let Wanted::Observation { step } = want.what {
+                    for sent in self.held().filter(|s| s.t == want.iteration) {
+                        sent.resend(to, Some(step), out);
+                    }
+                }
+                Ok(())
+            }
         }
+    }
+
+    /// The observations of the last completed episode and of the one in progress.
+    fn held(&self) -> impl Iterator<Item = &SentObs> {
+        (self.completed > 0)
+            .then_some(&self.last_sent)
+            .into_iter()
+            .chain(self.episode.as_ref().map(|ep| &ep.sent))
     }
 
     fn resend(&self, to: usize, since: u64, out: &mut Vec<EnvOutput>) {
@@ -306,11 +340,8 @@ impl EnvCore {
                 reason: format!("resend request from unknown agent {to}"),
             });
         }
-        if since <= self.completed {
-            self.last_sent.resend(to, out);
-        }
-        if let Some(ep) = self.episode.as_ref().filter(|ep| ep.t >= since) {
-            ep.sent.resend(to, out);
+        for sent in self.held().filter(|s| s.t >= since) {
+            sent.resend(to, None, out);
         }
     }
 

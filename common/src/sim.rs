@@ -12,7 +12,7 @@ use crate::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
 use crate::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use crate::params::Params;
 use crate::scenario::Setup;
-use crate::wire::{Action, NeighbourMsg, Observation, Peer};
+use crate::wire::{Action, NeighbourMsg, Observation, Peer, Wanted};
 use std::collections::VecDeque;
 use std::sync::Arc;
 
@@ -45,8 +45,13 @@ pub struct SimStats {
     /// Deliveries postponed by `set_faults`.
     pub delayed: u64,
     /// Times the network fell silent before an iteration was complete (each one is a round
-    /// of `Resend` requests).
+    /// of resend requests: targeted ones, naming the message each waiting process misses).
     pub recovery_rounds: u64,
+    /// Rounds that asked for everything held instead (after two rounds in a row in which
+    /// no process took an input: the last resort, as `--resend-after` is in a deployment).
+    pub full_rounds: u64,
+    /// Observations, neighbour messages and actions the cores took (not dropped).
+    pub taken: u64,
     /// Crashes injected by `set_crashes` (each followed by a restart from the checkpoint).
     pub restarts: u64,
     pub drop_reasons: Vec<String>,
@@ -244,6 +249,7 @@ impl InProcess {
                 .push_back(Envelope::ToEnv(EnvInput::Start(self.env.completed() + 1)));
         }
         let mut rounds = 0;
+        let (mut taken, mut stalls) = (self.stats.taken, 0);
         loop {
             while let Some(env) = self.next_message() {
                 self.stats.messages += 1;
@@ -283,12 +289,49 @@ impl InProcess {
                     None => format!("iteration {t}: the environment stalled: {}", self.env.waiting_for()),
                 });
             }
-            self.request_resends();
+            stalls = if self.stats.taken == taken {
+                stalls + 1
+            } else {
+                0
+            };
+            taken = self.stats.taken;
+            self.request_resends(stalls >= 2);
         }
     }
 
-    /// The simulated timeout: every process still waiting asks its peers to resend.
-    fn request_resends(&mut self) {
+    /// The simulated timeout: every process still waiting asks the senders of the one
+    /// message it misses for it (`Want`), or with `full` asks all its peers for everything.
+    fn request_resends(&mut self, full: bool) {
+        if !full {
+            if let Some(want) = self.env.wanted() {
+                for &i in &want.from {
+                    let ask = AgentInput::Want {
+                        to: Peer::Env,
+                        want: want.clone(),
+                    };
+                    self.queue.push_back(Envelope::ToAgent(i, ask));
+                }
+            }
+            for i in 0..self.agents.len() {
+                let Some(want) = self.agents[i].wanted() else {
+                    continue;
+                };
+                if let Wanted::Observation { .. } = want.what {
+                    self.queue
+                        .push_back(Envelope::ToEnv(EnvInput::Want { to: i, want }));
+                    continue;
+                }
+                for &l in &want.from {
+                    let ask = AgentInput::Want {
+                        to: Peer::Agent(i),
+                        want: want.clone(),
+                    };
+                    self.queue.push_back(Envelope::ToAgent(l, ask));
+                }
+            }
+            return;
+        }
+        self.stats.full_rounds += 1;
         let t_env = self.env.completed() + 1;
         let env_waiting = !self.env.is_idle();
         for i in 0..self.agents.len() {
@@ -367,10 +410,14 @@ impl InProcess {
         match env {
             Envelope::ToAgent(i, input) => {
                 let input = self.carry_to_agent(input);
+                let data = matches!(input, AgentInput::Observation(_) | AgentInput::Neighbour(_));
                 let mut out = std::mem::take(&mut self.agent_out);
                 self.agents[i]
                     .handle(input, &mut out)
                     .map_err(|e| e.to_string())?;
+                if data && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
+                    self.stats.taken += 1;
+                }
                 for o in out.drain(..) {
                     match o {
                         AgentOutput::Act(action) => self
@@ -397,8 +444,12 @@ impl InProcess {
             }
             Envelope::ToEnv(input) => {
                 let input = self.carry_to_env(input);
+                let data = matches!(input, EnvInput::Action { .. });
                 let mut out = std::mem::take(&mut self.env_out);
                 self.env.handle(input, &mut out)?;
+                if data && !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. })) {
+                    self.stats.taken += 1;
+                }
                 for o in out.drain(..) {
                     match o {
                         EnvOutput::Observe { to, obs } => self

@@ -120,10 +120,41 @@ impl NeighbourBody {
 /// iteration `since` and later". Published by agent i on `resend/<i>` (heard by its
 /// neighbours and the env) and by the env on `resend/env` (heard by every agent). Answers are
 /// ordinary messages; receivers drop the copies they already have.
+///
+/// With `want`, only the one message named there is asked for (loss recovery: the receiver
+/// knows exactly what it waits for); without, everything held of `since` and later (a
+/// restart, or the last resort).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Resend {
     pub since: u64,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub want: Option<Want>,
+}
+
+/// The message a waiting process misses: of iteration `iteration`, the kind `what`, from each
+/// sender in `from` (agent ids, ascending; empty when the env is the sender).
+#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Want {
+    pub iteration: u64,
+    pub what: Wanted,
+    pub from: Vec<usize>,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Wanted {
+    /// An agent waits for its neighbours' push-sum messages (eq. 10).
+    Mix,
+    /// ... for relay round `round`.
+    Relay { round: u32 },
+    /// ... for their changes (eq. 20).
+    Delta,
+    /// ... for the env's observation of `step`.
+    Observation { step: u64 },
+    /// The env waits for the agents' actions of `step`.
+    Action { step: u64 },
 }
 
 /// One end of a message: the environment or agent i.
@@ -198,5 +229,9 @@ pub struct Envelope<T> {
     pub run: String,
     /// `env` or `agent/<i>`.
     pub from: String,
+    /// True when this copy answers a resend request (so a receiver's retransmission timer
+    /// can tell a late original from a recovered copy, as TCP's timestamps do).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub resent: bool,
     pub msg: T,
 }

@@ -22,8 +22,8 @@ use common::agent::DropKind;
 use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use common::rng::Who;
 use common::scenario::Setup;
-use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status};
-use net::codec::{agent_name, decode};
+use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
+use net::codec::{agent_name, decode_copy};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
@@ -100,11 +100,16 @@ struct Server {
     duplicates: u64,
     /// Agents that left and joined again during the run.
     rejoins: u64,
+    /// Resend requests sent: [targeted, for everything held].
+    asks: [u64; 2],
+    /// The last message decoded was a copy sent again on request.
+    copy: bool,
 }
 
 async fn run(args: Args) -> Result<(), String> {
     let setup = Arc::new(args.common.setup()?);
     args.common.faults.check()?;
+    args.recovery.check()?;
     let n = setup.n();
     let total = setup.spec.iterations;
     let keys = args.common.keys()?;
@@ -141,7 +146,7 @@ async fn run(args: Args) -> Result<(), String> {
             .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let patience = Duration::from_secs_f64(args.recovery.patience);
-    let resend_after = Duration::from_secs_f64(args.recovery.resend_after);
+    let mut timer = args.recovery.timer();
     let session = net::session::open(config, Duration::from_secs(10)).await?;
     let mut inbox = Inbox::default();
     inbox.subscribe(&session, &keys.act_all(), ACT).await?;
@@ -179,6 +184,8 @@ async fn run(args: Args) -> Result<(), String> {
         rejected: resumed.as_ref().map_or(0, |s| s.rejected),
         duplicates: resumed.as_ref().map_or(0, |s| s.duplicates),
         rejoins: 0,
+        asks: [0, 0],
+        copy: false,
     };
     match &resumed {
         Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
@@ -234,7 +241,9 @@ async fn run(args: Args) -> Result<(), String> {
         };
     if restarted {
         // A restart: the agents may hold actions, telemetry and statuses this process lost.
-        server.request_resend(resend_since(&env, &monitor)).await?;
+        server
+            .request_resend(resend_since(&env, &monitor), None)
+            .await?;
     } else {
         save(&env, &monitor, steps, &server, 0.0)?;
     }
@@ -245,7 +254,10 @@ async fn run(args: Args) -> Result<(), String> {
     }
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
     let mut progress = Instant::now();
-    let mut next_ask = progress + resend_after;
+    timer.waiting_for(env.wanted().as_ref());
+    let mut next_ask = progress + timer.timeout();
+    // The outputs in `out` answer a resend request.
+    let mut answered = false;
     let mut next_line = (env.completed() / (total / 10).max(1) + 1) * (total / 10).max(1);
     let mut summary: Option<String> = None;
     loop {
@@ -256,7 +268,8 @@ async fn run(args: Args) -> Result<(), String> {
         for o in std::mem::take(&mut out) {
             match o {
                 EnvOutput::Observe { to, obs } => {
-                    server.out.send(&server.keys.obs(to), &obs).await?
+                    let key = server.keys.obs(to);
+                    server.out.send_copy(&key, &obs, answered).await?
                 }
                 EnvOutput::Done(t) => {
                     if t >= next_line || t == total {
@@ -276,6 +289,7 @@ async fn run(args: Args) -> Result<(), String> {
                 EnvOutput::Dropped { kind, reason } => server.note_drop(kind, &reason),
             }
         }
+        answered = false;
         if !out.is_empty() {
             continue;
         }
@@ -305,6 +319,9 @@ async fn run(args: Args) -> Result<(), String> {
         if summary.is_some() && server.members.is_empty() {
             break;
         }
+        // A message the fault layer held back goes out once this burst is over (it arrives
+        // after the ones sent behind it).
+        server.out.release_held().await?;
         let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
             if Instant::now() >= progress + patience {
                 if summary.is_some() {
@@ -338,7 +355,6 @@ async fn run(args: Args) -> Result<(), String> {
                     ))
                     .await;
             }
-            server.out.release_held().await?;
             if summary.is_some() {
                 server
                     .control(&Control {
@@ -347,9 +363,16 @@ async fn run(args: Args) -> Result<(), String> {
                     })
                     .await?;
             } else {
-                server.request_resend(resend_since(&env, &monitor)).await?;
+                // The actions missing, unless telemetry is missing too or the wait has
+                // reached --resend-after: then everything held since.
+                let since = resend_since(&env, &monitor);
+                let want = env
+                    .wanted()
+                    .filter(|_| !timer.at_bound() && since == env.completed() + 1);
+                server.request_resend(since, want).await?;
             }
-            next_ask = Instant::now() + resend_after;
+            timer.backed_off();
+            next_ask = Instant::now() + timer.timeout();
             continue;
         };
         let mut progressed = false;
@@ -408,13 +431,15 @@ async fn run(args: Args) -> Result<(), String> {
                             })
                             .await?;
                     } else {
-                        env.handle(
-                            EnvInput::Resend {
+                        let input = match ask.want {
+                            Some(want) => EnvInput::Want { to: from, want },
+                            None => EnvInput::Resend {
                                 to: from,
                                 since: ask.since,
                             },
-                            &mut out,
-                        )?;
+                        };
+                        env.handle(input, &mut out)?;
+                        answered = true;
                     }
                 }
             }
@@ -426,8 +451,11 @@ async fn run(args: Args) -> Result<(), String> {
             _ => {}
         }
         if progressed {
-            progress = Instant::now();
-            next_ask = progress + resend_after;
+            let now = Instant::now();
+            timer.progress(now - progress, server.copy);
+            timer.waiting_for(env.wanted().as_ref());
+            progress = now;
+            next_ask = progress + timer.timeout();
         }
     }
     // Only now: a restart before the agents have left must find the finished run, not start
@@ -435,7 +463,12 @@ async fn run(args: Args) -> Result<(), String> {
     net::state::remove(&state_path)?;
     println!("{}", summary.expect("the loop ends after the summary"));
     if let Some(f) = server.out.fault_summary() {
-        println!("env-server: {f}");
+        println!(
+            "env-server: {f}; resend requests: {} targeted, {} for everything; resend timer: {}",
+            server.asks[0],
+            server.asks[1],
+            timer.describe()
+        );
     }
     if server.rejoins > 0 {
         println!(
@@ -553,9 +586,11 @@ impl Server {
         self.out.send(&key, c).await
     }
 
-    async fn request_resend(&mut self, since: u64) -> Result<(), String> {
+    /// Asks the agents for `want` (the actions missing), or for everything since `since`.
+    async fn request_resend(&mut self, since: u64, want: Option<Want>) -> Result<(), String> {
+        self.asks[want.is_none() as usize] += 1;
         let key = self.keys.resend_env();
-        self.out.send(&key, &Resend { since }).await
+        self.out.send(&key, &Resend { since, want }).await
     }
 
     /// Tells every agent why the run ends, then fails with the same reason.
@@ -602,8 +637,11 @@ impl Server {
             );
             return None;
         };
-        match decode::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
-            Ok(v) => Some((id, v)),
+        match decode_copy::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
+            Ok((v, copy)) => {
+                self.copy = copy;
+                Some((id, v))
+            }
             Err(e) => {
                 self.note_drop(DropKind::Invalid, &e);
                 None

@@ -6,17 +6,25 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 
 pub fn encode<T: Serialize>(run: &str, from: &str, msg: &T) -> Vec<u8> {
+    encode_copy(run, from, msg, false)
+}
+
+/// `encode`, marking the payload as a copy sent again on request when `resent`.
+pub fn encode_copy<T: Serialize>(run: &str, from: &str, msg: &T, resent: bool) -> Vec<u8> {
     #[derive(Serialize)]
     struct Out<'a, T> {
         v: u32,
         run: &'a str,
         from: &'a str,
+        #[serde(skip_serializing_if = "std::ops::Not::not")]
+        resent: bool,
         msg: &'a T,
     }
     serde_json::to_vec(&Out {
         v: SCHEMA_VERSION,
         run,
         from,
+        resent,
         msg,
     })
     .expect("wire types serialise")
@@ -30,6 +38,16 @@ pub fn decode<T: DeserializeOwned>(
     run: &str,
     expected_from: &str,
 ) -> Result<T, String> {
+    decode_copy(key, bytes, run, expected_from).map(|(msg, _)| msg)
+}
+
+/// `decode`, also telling whether the payload is a copy sent again on request.
+pub fn decode_copy<T: DeserializeOwned>(
+    key: &str,
+    bytes: &[u8],
+    run: &str,
+    expected_from: &str,
+) -> Result<(T, bool), String> {
     let env: Envelope<T> = serde_json::from_slice(bytes).map_err(|e| {
         // A better reason when the header itself is off.
         #[derive(Deserialize)]
@@ -61,7 +79,7 @@ pub fn decode<T: DeserializeOwned>(
             env.from
         ));
     }
-    Ok(env.msg)
+    Ok((env.msg, env.resent))
 }
 
 pub fn agent_name(i: usize) -> String {

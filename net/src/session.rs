@@ -175,8 +175,18 @@ impl Outbox {
     }
 
     pub async fn send<T: serde::Serialize>(&mut self, key: &str, msg: &T) -> Result<(), String> {
+        self.send_copy(key, msg, false).await
+    }
+
+    /// `send`, marking the payload as a copy sent again on request when `resent`.
+    pub async fn send_copy<T: serde::Serialize>(
+        &mut self,
+        key: &str,
+        msg: &T,
+        resent: bool,
+    ) -> Result<(), String> {
         use crate::faults::Fate;
-        let payload = crate::codec::encode(&self.run, &self.from, msg);
+        let payload = crate::codec::encode_copy(&self.run, &self.from, msg, resent);
         let fate = match &mut self.faults {
             Some(f) if !key.contains("/ctl/") => f.fate(key)?,
             _ => Fate::Send,
@@ -198,7 +208,8 @@ impl Outbox {
         self.release_held().await
     }
 
-    /// Sends what the fault layer held back (after the next message, or when idle).
+    /// Sends what the fault layer held back (after the next message, or when the process
+    /// has sent its burst and waits).
     pub async fn release_held(&mut self) -> Result<(), String> {
         for (key, payload) in std::mem::take(&mut self.held) {
             self.publishers.put(&self.session, &key, payload).await?;

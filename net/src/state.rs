@@ -39,9 +39,35 @@ pub struct RecoveryArgs {
     /// long to come back) before the process gives up.
     #[arg(long = "patience", alias = "step-timeout", default_value_t = 30.0)]
     pub patience: f64,
-    /// Seconds without progress before asking the peers to resend (lost messages).
+    /// Upper bound, in seconds, of the silence before asking again for a missing message:
+    /// the wait adapts to the gaps between inputs measured in the run (`retransmit`), and
+    /// at this bound the process asks for everything held instead.
     #[arg(long, default_value_t = 1.0)]
     pub resend_after: f64,
+    /// Lower bound, in seconds, of that wait (tokio's timers tick in milliseconds: less
+    /// buys nothing).
+    #[arg(long, default_value_t = 0.001)]
+    pub resend_min: f64,
+}
+
+impl RecoveryArgs {
+    pub fn check(&self) -> Result<(), String> {
+        if !(self.resend_min > 0.0 && self.resend_min <= self.resend_after) {
+            return Err(format!(
+                "--resend-min {} must be positive and at most --resend-after {}",
+                self.resend_min, self.resend_after
+            ));
+        }
+        Ok(())
+    }
+
+    /// The adaptive resend timers of this process.
+    pub fn timer(&self) -> crate::retransmit::ResendTimers {
+        crate::retransmit::ResendTimers::new(
+            std::time::Duration::from_secs_f64(self.resend_min),
+            std::time::Duration::from_secs_f64(self.resend_after),
+        )
+    }
 }
 
 /// Writes `value` to `path` atomically. With `sync`, the data is on disk before the rename

@@ -316,7 +316,17 @@ fn regenerate_wire_corpus() {
             },
         ),
     );
-    found.insert("resend", encode("corpus", "agent/1", &Resend { since: 1 }));
+    found.insert(
+        "resend",
+        encode(
+            "corpus",
+            "agent/1",
+            &Resend {
+                since: 1,
+                want: None,
+            },
+        ),
+    );
     found.insert(
         "control",
         encode(

@@ -167,7 +167,7 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
     expect_success(&mut procs, Duration::from_secs(120));
     let text = std::fs::read_to_string(&record).unwrap();
     let (mut edges, mut obs, mut acts, mut relays, mut snapshots) = (0, 0, 0, 0, 0);
-    let mut local_entries = 0;
+    let (mut local_entries, mut resends) = (0, 0);
     for line in text.lines() {
         let v: serde_json::Value = serde_json::from_str(line).unwrap();
         let key = v["key"].as_str().unwrap();
@@ -254,12 +254,29 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
             }
             ["ctl", "go" | "stop"] => assert_eq!(p["from"], "env"),
             ["status", i] => assert_eq!(p["from"], format!("agent/{i}")),
+            // Resend requests (the adaptive timer may fire in a clean run): from their own
+            // process, and a targeted one names only the sender's graph neighbours (the env
+            // names agents, an agent's request for an observation names nobody).
+            ["resend", who] => {
+                resends += 1;
+                let want = &p["msg"]["want"];
+                if *who == "env" {
+                    assert_eq!(p["from"], "env", "{key}");
+                } else {
+                    let i: usize = who.parse().unwrap();
+                    assert_eq!(p["from"], format!("agent/{i}"), "{key}");
+                    for l in want["from"].as_array().into_iter().flatten() {
+                        let l = l.as_u64().unwrap() as usize;
+                        assert!(g.are_neighbours(i, l), "{key}: asks agent {l}");
+                    }
+                }
+            }
             other => panic!(
                 "unexpected key {key} ({other:?}): telemetry was off, nothing else may travel"
             ),
         }
     }
-    println!("{name}: audited {} messages: {edges} on edges ({relays} relays, {snapshots} snapshots, {local_entries} local mixes), {obs} observations, {acts} actions", text.lines().count());
+    println!("{name}: audited {} messages: {edges} on edges ({relays} relays, {snapshots} snapshots, {local_entries} local mixes), {obs} observations, {acts} actions, {resends} resend requests", text.lines().count());
     assert!(
         edges > 0 && relays > 0 && snapshots > 0 && obs > 0 && acts > 0,
         "the recording is incomplete"

@@ -113,9 +113,12 @@ fn lost_delayed_and_duplicated_messages_are_recovered_bit_identically() {
             "kappa_p = {kappa_p}: the faults changed the result"
         );
         println!(
-            "kappa_p = {kappa_p}: {} messages, {} lost, {} delayed, {} duplicated, {} recovery rounds: bit-identical",
-            st.messages, st.lost, st.delayed, st.duplicated, st.recovery_rounds
+            "kappa_p = {kappa_p}: {} messages, {} lost, {} delayed, {} duplicated, {} recovery rounds ({} of them full): bit-identical",
+            st.messages, st.lost, st.delayed, st.duplicated, st.recovery_rounds, st.full_rounds
         );
+        // Targeted requests recover the losses: asking for everything is the rare last resort
+        // (two fruitless rounds in a row, when a request or its answer was lost again).
+        assert!(st.full_rounds * 20 <= st.recovery_rounds, "{st:?}");
     }
 }
 

@@ -1,0 +1,246 @@
+//! When a waiting process asks again for what it misses: TCP's retransmission timer
+//! (RFC 6298) over the gaps between the inputs that make progress. Each gap g updates
+//! SRTT <- 7/8 SRTT + 1/8 g and RTTVAR <- 3/4 RTTVAR + 1/4 |SRTT - g| (the first sets
+//! SRTT = g, RTTVAR = g / 2); the wait before asking is RTO = SRTT + 4 RTTVAR within
+//! [`min`, `max`], doubled after each ask that brought nothing (back-off) and reset by
+//! progress. A wait ended by a copy sent again on request gives no sample (it measured the
+//! recovery, not the network: Karn's rule); answers are marked in their envelope
+//! (`resent`), as TCP's timestamps mark retransmissions, so a wait ended by the late
+//! original counts (censored at the first ask's timeout) and the long waits of a loaded
+//! machine raise the timeout instead of causing asks in vain forever. A silence of RTO is
+//! far outside what
+//! this run has seen, so the message is most likely lost: the process asks for exactly that
+//! message (a targeted `Resend`). Once the back-off reaches `max` (`--resend-after`), it
+//! asks for everything held instead, the last resort that covers whatever a targeted request
+//! cannot name.
+
+//!
+//! One estimator per kind of wait (`ResendTimers`): what is awaited (mix, relay round, change,
+//! an episode's first observation or action, a later one) decides what a normal silence is.
+//! The env's wait for the first actions of an episode spans the agents' whole update and push-
+//! sum; its wait for the actions of a later step, one lockstep step. Mixed into one estimate,
+//! the long waits would set the timeout of the short ones. A kind not seen yet (a wait that
+//! only a loss causes, such as for an episode's first observation, which is normally there
+//! before it is needed) uses the estimate over all kinds.
+
+use common::wire::{Want, Wanted};
+use std::time::Duration;
+
+/// SRTT and RTTVAR of one kind of wait, in seconds.
+#[derive(Clone, Copy, Default)]
+struct Estimate {
+    srtt: Option<f64>,
+    rttvar: f64,
+}
+
+impl Estimate {
+    fn sample(&mut self, g: f64) {
+        match self.srtt {
+            None => {
+                self.srtt = Some(g);
+                self.rttvar = g / 2.0;
+            }
+            Some(s) => {
+                self.rttvar = 0.75 * self.rttvar + 0.25 * (s - g).abs();
+                self.srtt = Some(0.875 * s + 0.125 * g);
+            }
+        }
+    }
+
+    fn rto(&self) -> Option<f64> {
+        self.srtt.map(|s| s + 4.0 * self.rttvar)
+    }
+}
+
+/// The kinds of wait, each with its own estimate.
+const KINDS: usize = 8;
+const NAMES: [&str; KINDS] = [
+    "other",
+    "mix",
+    "relay",
+    "delta",
+    "first observation",
+    "observation",
+    "first actions",
+    "actions",
+];
+
+fn kind(want: Option<&Want>) -> usize {
+    match want.map(|w| w.what) {
+        None => 0,
+        Some(Wanted::Mix) => 1,
+        Some(Wanted::Relay { .. }) => 2,
+        Some(Wanted::Delta) => 3,
+        Some(Wanted::Observation { step: 0 }) => 4,
+        Some(Wanted::Observation { .. }) => 5,
+        Some(Wanted::Action { step: 0 }) => 6,
+        Some(Wanted::Action { .. }) => 7,
+    }
+}
+
+/// The resend timer of one process: an estimate per kind of wait and one over all kinds,
+/// and the back-off of the wait in progress.
+pub struct ResendTimers {
+    kinds: [Estimate; KINDS],
+    pooled: Estimate,
+    current: usize,
+    backoff: u32,
+    /// The timeout at which the wait in progress first asked, if it did.
+    first_ask: Option<f64>,
+    min: f64,
+    max: f64,
+}
+
+impl ResendTimers {
+    pub fn new(min: Duration, max: Duration) -> ResendTimers {
+        ResendTimers {
+            kinds: [Estimate::default(); KINDS],
+            pooled: Estimate::default(),
+            current: 0,
+            backoff: 0,
+            first_ask: None,
+            min: min.as_secs_f64(),
+            max: max.as_secs_f64().max(min.as_secs_f64()),
+        }
+    }
+
+    /// The process now waits for `want` (None: for nothing it can name).
+    pub fn waiting_for(&mut self, want: Option<&Want>) {
+        self.current = kind(want);
+    }
+
+    /// An input ended the current wait `gap` after the last progress. `copy`: the input is a
+    /// copy sent again on request, so the gap measured the recovery, not the network: no
+    /// sample (Karn's rule). An original that arrives after the process asked shows the ask
+    /// was too early: a sample censored at the timeout of that first ask (the wait was at
+    /// least that long; how much longer may be another loss upstream), so the long waits of
+    /// a loaded machine raise the timeout instead of causing asks in vain forever.
+    pub fn progress(&mut self, gap: Duration, copy: bool) {
+        let sample = match (copy, self.first_ask) {
+            (true, _) => None,
+            (false, Some(t)) => Some(t),
+            (false, None) => Some(gap.as_secs_f64()),
+        };
+        if let Some(g) = sample {
+            self.kinds[self.current].sample(g);
+            self.pooled.sample(g);
+        }
+        self.backoff = 0;
+        self.first_ask = None;
+    }
+
+    /// The silence after which to ask (the upper bound until any gap was seen).
+    pub fn timeout(&self) -> Duration {
+        let rto = self.kinds[self.current]
+            .rto()
+            .or(self.pooled.rto())
+            .map_or(self.max, |r| r.clamp(self.min, self.max));
+        Duration::from_secs_f64((rto * f64::from(1u32 << self.backoff)).min(self.max))
+    }
+
+    /// True once the wait has reached the upper bound: ask for everything held.
+    pub fn at_bound(&self) -> bool {
+        self.timeout().as_secs_f64() >= self.max
+    }
+
+    /// An ask went out: wait twice as long before the next one.
+    pub fn backed_off(&mut self) {
+        if self.first_ask.is_none() {
+            self.first_ask = Some(self.timeout().as_secs_f64());
+        }
+        self.backoff = (self.backoff + 1).min(20);
+    }
+
+    /// "mix: SRTT a ms, RTTVAR b ms; ...": the estimates so far (for logs).
+    pub fn describe(&self) -> String {
+        let one = |e: &Estimate| {
+            format!(
+                "SRTT {:.2} ms, RTTVAR {:.2} ms",
+                e.srtt.unwrap_or(0.0) * 1e3,
+                e.rttvar * 1e3
+            )
+        };
+        let mut parts = vec![format!("all: {}", one(&self.pooled))];
+        for (e, name) in self.kinds.iter().zip(NAMES) {
+            if e.srtt.is_some() {
+                parts.push(format!("{name}: {}", one(e)));
+            }
+        }
+        parts.join("; ")
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn want(what: Wanted) -> Want {
+        Want {
+            iteration: 1,
+            what,
+            from: vec![],
+        }
+    }
+
+    #[test]
+    fn rto_follows_the_gaps_of_each_kind_backs_off_and_stays_in_bounds() {
+        let ms = Duration::from_millis;
+        let mut t = ResendTimers::new(ms(2), ms(1000));
+        assert_eq!(t.timeout(), ms(1000), "no gap seen yet: the upper bound");
+        assert!(t.at_bound());
+        t.waiting_for(Some(&want(Wanted::Observation { step: 3 })));
+        for _ in 0..200 {
+            t.progress(ms(4), false);
+        }
+        // Constant gaps: SRTT -> 4 ms, RTTVAR -> 0.
+        let rto = t.timeout().as_secs_f64();
+        assert!((rto - 0.004).abs() < 1e-4, "{rto}");
+        t.backed_off();
+        assert!((t.timeout().as_secs_f64() - 2.0 * rto).abs() < 1e-9);
+        for _ in 0..30 {
+            t.backed_off();
+        }
+        assert_eq!(t.timeout(), ms(1000));
+        assert!(t.at_bound());
+        // Karn's rule: a wait ended by a copy sent on request is no sample.
+        t.progress(ms(900), true);
+        assert!(
+            t.timeout() < ms(10),
+            "progress resets the back-off; a copy is no sample"
+        );
+        // A late original is one, censored at the first ask (4 ms): the timeout grows, but
+        // not to the 50 ms the wait took.
+        t.backed_off();
+        t.progress(ms(50), false);
+        assert!(
+            t.timeout() >= ms(4) && t.timeout() < ms(10),
+            "{:?}",
+            t.timeout()
+        );
+        for _ in 0..200 {
+            t.progress(ms(4), false);
+        }
+        // A kind never seen borrows the pooled estimate; its own gaps then decide.
+        t.waiting_for(Some(&want(Wanted::Action { step: 0 })));
+        assert!(t.timeout() < ms(10));
+        for _ in 0..200 {
+            t.progress(ms(40), false);
+        }
+        assert!(t.timeout() > ms(35));
+        t.waiting_for(Some(&want(Wanted::Observation { step: 1 })));
+        assert!(
+            t.timeout() < ms(10),
+            "the other kind keeps its own estimate"
+        );
+        for _ in 0..200 {
+            t.progress(Duration::from_micros(10), false);
+        }
+        assert_eq!(t.timeout(), ms(2), "the lower bound");
+        // Jittery gaps widen the timeout beyond their mean.
+        let mut j = ResendTimers::new(ms(1), ms(1000));
+        for k in 0..400 {
+            j.progress(ms(if k % 2 == 0 { 1 } else { 9 }), false);
+        }
+        assert!(j.timeout() > ms(15), "{:?}", j.timeout());
+    }
+}
