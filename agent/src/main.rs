@@ -504,7 +504,8 @@ impl Agent {
                 }
             }
             CTL => match self.control(&m) {
-                Some(c) if c.kind == ControlKind::Abort => Err(format!("the env-server aborted the run: {}", c.reason.unwrap_or_default())),
+                // Say what this agent itself waited for: after a stall, that names who held it up.
+                Some(c) if c.kind == ControlKind::Abort => Err(format!("the env-server aborted the run: {}; agent {} was waiting for {}", c.reason.unwrap_or_default(), self.id, self.core.waiting_for())),
                 Some(c) if c.kind == ControlKind::Stop && self.finished => {
                     self.stopped = true;
                     Ok(None)
