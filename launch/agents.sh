@@ -8,6 +8,7 @@
 #   On each agent machine:
 #     launch/agents.sh --connect tcp/ENV_HOST:7447 --ids 0-4 [--scenario FILE] [--run NAME] [overrides]
 #                      [--acl DIR: each agent uses DIR/agent-<i>.json5 from dscp-acl]
+#                      [--tls DIR: the same from dscp-acl --tls: mutual TLS, needs a tls/ --connect]
 #
 # A crashed agent can be restarted by running this again for its id: it resumes from
 # results/<run>/state/agent-<i>.json.
@@ -16,7 +17,7 @@
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-connect=""; ids=""; scenario="scenarios/paper-path-planning.json"; run="paper"; acl=""; extra=()
+connect=""; ids=""; scenario="scenarios/paper-path-planning.json"; run="paper"; acl=""; tls=0; extra=()
 while [ $# -gt 0 ]; do
   case "$1" in
     --connect) connect="$2"; shift 2 ;;
@@ -24,12 +25,17 @@ while [ $# -gt 0 ]; do
     --scenario) scenario="$2"; shift 2 ;;
     --run) run="$2"; shift 2 ;;
     --acl) acl="$2"; shift 2 ;;
+    --tls) acl="$2"; tls=1; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "agents.sh: unknown argument $1" >&2; exit 2 ;;
   esac
 done
 [ -n "$connect" ] && [ -n "$ids" ] || { echo "agents.sh: --connect and --ids are required (see --help)" >&2; exit 2; }
+if [ "$tls" = 1 ]; then
+  case "$connect" in tls/*) ;; *) echo "agents.sh: --tls needs a tls/ endpoint, --connect is $connect" >&2; exit 2 ;; esac
+  [ -f "$acl/tls/ca.pem" ] || { echo "agents.sh: --tls $acl has no tls/ca.pem (write it with dscp-acl --tls)" >&2; exit 2; }
+fi
 first="${ids%-*}"; last="${ids#*-}"
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 [ -x "$bin/agent" ] || cargo build --release -p agent

@@ -3,7 +3,7 @@
 # router) and one agent process per agent, all on localhost.
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
-#                   [--port P] [--resume] [--restart-failed]
+#                   [--port P] [--resume] [--restart-failed] [--tls DIR]
 #                   [any scenario override: --iterations N --seed S ...]
 #
 # Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
@@ -12,6 +12,11 @@
 # When a process fails, the launcher stops the others, names the failed one and prints the
 # command that resumes; with --restart-failed it restarts the failed process instead (up to
 # 20 restarts), which resumes from its checkpoint while the others wait for it (--patience).
+#
+# With --tls DIR every link is TLS with mutual authentication (tls/127.0.0.1:P), with
+# user/password and the ACL on top: the processes use the configs `dscp-acl --tls` wrote in
+# DIR (env-server.json5, agent-<i>.json5, tls/); if DIR has none, they are written there
+# first for this run (a new certificate authority and a certificate per process).
 #
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
@@ -27,6 +32,7 @@ monitor_every=100
 port=7447
 resume=0
 restart_failed=0
+tls=""
 given=("$@")
 overrides=()
 while [ $# -gt 0 ]; do
@@ -38,18 +44,19 @@ while [ $# -gt 0 ]; do
     --port) port="$2"; shift 2 ;;
     --resume) resume=1; shift ;;
     --restart-failed) restart_failed=1; shift ;;
+    --tls) tls="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,24p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 [ -f "$scenario" ] || { echo "local.sh: no scenario file $scenario" >&2; exit 2; }
 
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
-if [ ! -x "$bin/env-server" ] || [ ! -x "$bin/agent" ] || [ ! -x "$bin/dscp" ] \
+if [ ! -x "$bin/env-server" ] || [ ! -x "$bin/agent" ] || [ ! -x "$bin/dscp" ] || [ ! -x "$bin/dscp-acl" ] \
    || [ -n "$(find common net agent env-server dscp Cargo.toml Cargo.lock -newer "$bin/agent" -type f 2>/dev/null | head -1)" ]; then
   echo "local.sh: building (release)..."
-  cargo build --release -p agent -p env-server -p dscp
+  cargo build --release -p agent -p env-server -p dscp -p dscp-net
 fi
 
 name=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["name"])' "$scenario" 2>/dev/null || basename "$scenario" .json)
@@ -60,6 +67,20 @@ out="${out:-results/$run}"
 [ "$resume" = 1 ] || rm -rf "$out/state" "$out/logs"
 mkdir -p "$out/logs" "$out/state"
 endpoint="tcp/127.0.0.1:$port"
+env_config=()
+if [ -n "$tls" ]; then
+  endpoint="tls/127.0.0.1:$port"
+  if [ ! -f "$tls/env-server.json5" ]; then
+    "$bin/dscp-acl" --scenario "$scenario" --run "$run" "${overrides[@]}" --tls \
+      --listen "$endpoint" --connect "$endpoint" --out "$tls"
+  fi
+  for f in env-server.json5 agent-$((n - 1)).json5 tls/ca.pem; do
+    [ -f "$tls/$f" ] || { echo "local.sh: --tls $tls has no $f (write the folder with dscp-acl --tls, or give an empty one)" >&2; exit 2; }
+  done
+  grep -q "/$run/" "$tls/env-server.json5" \
+    || { echo "local.sh: --tls $tls holds the configs of another run (its ACL has no keys of run $run)" >&2; exit 2; }
+  env_config=(--config "$tls/env-server.json5")
+fi
 # One thread per Zenoh pool: the cost of waking threads dominates latency on 2 cores with
 # 11+ processes (zenoh-notes.md). rx keeps its own thread (handing it over can deadlock a
 # blocking publisher). Measured here: 29 it/s against 24-26 with other settings.
@@ -94,10 +115,12 @@ start_process() { # k: 0 for the env-server, i + 1 for agent i
   local k=$1
   if [ "$k" = 0 ]; then
     "$bin/env-server" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
-      >> "$out/logs/env-server.log" 2>&1 &
+      "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
   else
+    local own=()
+    [ -z "$tls" ] || own=(--config "$tls/agent-$((k - 1)).json5")
     "$bin/agent" --id "$((k - 1))" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$((k - 1)).json" \
-      >> "$out/logs/agent-$((k - 1)).log" 2>&1 &
+      "${own[@]}" >> "$out/logs/agent-$((k - 1)).log" 2>&1 &
   fi
   pids[k]=$!
 }

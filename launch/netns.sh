@@ -4,8 +4,12 @@
 # router) runs on host 0; the agents are spread over hosts 1..K. Only the endpoints differ
 # from a localhost run: --listen tcp/<host0>:7447 on the env-server, --connect on the agents.
 #
-#   sudo launch/netns.sh [--hosts K] [--out DIR] [--net N] [--monitor-every K]
+#   sudo launch/netns.sh [--hosts K] [--out DIR] [--net N] [--monitor-every K] [--tls DIR]
 #                        [-- flags for every process: --scenario F --run R --iterations N ...]
+#
+# With --tls DIR the links are TLS with mutual authentication (tls/<host0>:7447) plus
+# user/password and ACL: the configs of `dscp-acl --tls` in DIR, written there first (for
+# host 0's address) if DIR has none.
 #
 # Needs root (ip netns, ip link). Cleans up its namespaces and links on exit. Prints the
 # results folder; exits non-zero if any process fails.
@@ -17,24 +21,32 @@ out=""
 net=$(( ($$ % 200) + 20 ))
 extra=()
 monitor_every=100
+tls=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --hosts) hosts="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --net) net="$2"; shift 2 ;;
     --monitor-every) monitor_every="$2"; shift 2 ;;
+    --tls) tls="$2"; shift 2 ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,10p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
     *) echo "netns.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
 [ "$(id -u)" = 0 ] || { echo "netns.sh: needs root (network namespaces)" >&2; exit 77; }
 command -v ip >/dev/null || { echo "netns.sh: needs iproute2 (ip)" >&2; exit 77; }
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
-[ -x "$bin/env-server" ] && [ -x "$bin/agent" ] && [ -x "$bin/dscp" ] || cargo build --release -p agent -p env-server -p dscp
+[ -x "$bin/env-server" ] && [ -x "$bin/agent" ] && [ -x "$bin/dscp" ] && [ -x "$bin/dscp-acl" ] \
+  || cargo build --release -p agent -p env-server -p dscp -p dscp-net
 scenario=scenarios/paper-path-planning.json
+acl_args=() # what dscp-acl needs of the processes' flags: the scenario, the run, the graph
 for ((k = 0; k < ${#extra[@]}; k++)); do
   [ "${extra[$k]}" = --scenario ] && scenario="${extra[$((k + 1))]}"
+  case "${extra[$k]}" in
+    --scenario|--run|--prefix|--iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates)
+      acl_args+=("${extra[$k]}" "${extra[$((k + 1))]}") ;;
+  esac
 done
 n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
 tag="d$$"
@@ -66,17 +78,27 @@ for ((h = 0; h <= hosts; h++)); do
 done
 server="10.231.$net.1"
 endpoint="tcp/$server:7447"
+env_config=()
+if [ -n "$tls" ]; then
+  endpoint="tls/$server:7447"
+  [ -f "$tls/env-server.json5" ] \
+    || "$bin/dscp-acl" "${acl_args[@]}" --tls --listen "$endpoint" --connect "$endpoint" --out "$tls"
+  [ -f "$tls/tls/ca.pem" ] || { echo "netns.sh: --tls $tls has no tls/ca.pem (write it with dscp-acl --tls)" >&2; exit 2; }
+  env_config=(--config "$tls/env-server.json5")
+fi
 echo "netns.sh: $((hosts + 1)) hosts on 10.231.$net.0/24: env-server on $server (host 0), $n agents on hosts 1..$hosts"
 
-ip netns exec "$tag-h0" "$bin/env-server" "${extra[@]}" --listen "tcp/$server:7447" --out "$out" \
-  --monitor-every "$monitor_every" \
+ip netns exec "$tag-h0" "$bin/env-server" "${extra[@]}" --listen "$endpoint" --out "$out" \
+  --monitor-every "$monitor_every" "${env_config[@]}" \
   > "$out/logs/env-server.log" 2>&1 &
 env_pid=$!
 agent_pids=()
 for ((i = 0; i < n; i++)); do
   h=$(( i % hosts + 1 ))
+  own=()
+  [ -z "$tls" ] || own=(--config "$tls/agent-$i.json5")
   ip netns exec "$tag-h$h" "$bin/agent" --id "$i" "${extra[@]}" --connect "$endpoint" \
-    --state "$out/state/agent-$i.json" > "$out/logs/agent-$i.log" 2>&1 &
+    --state "$out/state/agent-$i.json" "${own[@]}" > "$out/logs/agent-$i.log" 2>&1 &
   agent_pids+=("$!")
 done
 status=0

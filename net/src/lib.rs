@@ -10,6 +10,7 @@ pub mod keys;
 pub mod retransmit;
 pub mod session;
 pub mod state;
+pub mod tls;
 
 pub use args::{NetArgs, RunArgs};
 pub use keys::Keys;

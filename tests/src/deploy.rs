@@ -138,10 +138,15 @@ pub fn common_args(scenario: &Path, run: &str, overrides: &[&str]) -> Vec<String
 }
 
 pub fn env_server(dir: &Path, common: &[String], port: u16, extra: &[&str]) -> Proc {
+    env_server_at(dir, common, &format!("tcp/127.0.0.1:{port}"), extra)
+}
+
+/// The env-server listening on `endpoint` only (e.g. `tls/127.0.0.1:P`).
+pub fn env_server_at(dir: &Path, common: &[String], endpoint: &str, extra: &[&str]) -> Proc {
     let mut args = common.to_vec();
     args.extend([
         "--listen".into(),
-        format!("tcp/127.0.0.1:{port}"),
+        endpoint.to_string(),
         "--out".into(),
         dir.join("results").display().to_string(),
     ]);
@@ -155,9 +160,14 @@ pub fn env_server(dir: &Path, common: &[String], port: u16, extra: &[&str]) -> P
 }
 
 pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]) -> Proc {
+    agent_at(dir, common, &format!("tcp/127.0.0.1:{port}"), id, extra)
+}
+
+/// Agent `id` connecting to `endpoint` only.
+pub fn agent_at(dir: &Path, common: &[String], endpoint: &str, id: usize, extra: &[&str]) -> Proc {
     let mut args = vec!["--id".to_string(), id.to_string()];
     args.extend(common.iter().cloned());
-    args.extend(["--connect".into(), format!("tcp/127.0.0.1:{port}")]);
+    args.extend(["--connect".into(), endpoint.to_string()]);
     args.extend([
         "--state".into(),
         dir.join("state")

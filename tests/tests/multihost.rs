@@ -8,7 +8,10 @@ use std::path::Path;
 use std::process::Command;
 
 fn namespaces_available() -> Result<(), String> {
-    let name = format!("dscp-probe-{}", std::process::id());
+    // Unique per call: the two tests of this file probe at the same time.
+    static PROBES: std::sync::atomic::AtomicU32 = std::sync::atomic::AtomicU32::new(0);
+    let k = PROBES.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let name = format!("dscp-probe-{}-{k}", std::process::id());
     let add = Command::new("ip")
         .args(["netns", "add", &name])
         .output()
@@ -23,43 +26,29 @@ fn namespaces_available() -> Result<(), String> {
     Ok(())
 }
 
-#[test]
-fn deployment_across_network_namespaces_is_bit_identical() {
-    if let Err(why) = namespaces_available() {
-        println!(
-            "SKIPPED: the multi-host test needs network namespaces (root and iproute2): {why}"
-        );
-        return;
-    }
+/// Runs `launch/netns.sh` (4 hosts: the env-server on host 0, agents on hosts 1-3) for run
+/// `run`, with `--tls` when `tls`, and checks that the env-server listened on host 0's address
+/// with the expected scheme, that no agent used loopback, and that the result is bit-identical
+/// to the in-process run.
+fn across_namespaces(run: &str, iterations: u64, tls: bool) {
     let _one = serial();
-    let out = temp_dir("netns").join("results");
-    let iterations = 150u64;
+    let dir = temp_dir(run);
+    let out = dir.join("results");
     let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
-    let net = (std::process::id() % 200 + 20).to_string();
-    let o = Command::new("bash")
-        .current_dir(&root)
+    let net = (std::process::id() % 200 + 20 + u32::from(tls)).to_string();
+    let mut cmd = Command::new("bash");
+    cmd.current_dir(&root)
         .env(
             "CARGO_TARGET_DIR",
             dscp_tests::deploy::bin_dir().parent().unwrap(),
         )
-        .args([
-            "launch/netns.sh",
-            "--hosts",
-            "3",
-            "--net",
-            &net,
-            "--monitor-every",
-            "50",
-            "--out",
-            &out.display().to_string(),
-        ])
-        .args([
-            "--",
-            "--run",
-            "netns",
-            "--iterations",
-            &iterations.to_string(),
-        ])
+        .args(["launch/netns.sh", "--hosts", "3", "--net", &net])
+        .args(["--monitor-every", "50", "--out", &out.display().to_string()]);
+    if tls {
+        cmd.arg("--tls").arg(dir.join("acl"));
+    }
+    let o = cmd
+        .args(["--", "--run", run, "--iterations", &iterations.to_string()])
         .output()
         .unwrap();
     let text = format!(
@@ -70,7 +59,8 @@ fn deployment_across_network_namespaces_is_bit_identical() {
     println!("{text}");
     assert!(o.status.success(), "netns.sh failed:\n{text}");
     let env_log = std::fs::read_to_string(out.join("logs/env-server.log")).unwrap();
-    let address = format!("tcp/10.231.{net}.1:7447");
+    let scheme = if tls { "tls" } else { "tcp" };
+    let address = format!("{scheme}/10.231.{net}.1:7447");
     assert!(
         env_log.contains(&address),
         "the env-server did not listen on host 0's address {address}"
@@ -81,7 +71,29 @@ fn deployment_across_network_namespaces_is_bit_identical() {
     assert_eq!(
         final_theta_bits(&out),
         expected,
-        "the multi-host run differs from the in-process run"
+        "the multi-host {scheme} run differs from the in-process run"
     );
-    println!("4 hosts (env-server on host 0, agents on hosts 1-3): {iterations} iterations bit-identical to the in-process run");
+    println!("4 hosts (env-server on host 0, agents on hosts 1-3, {scheme}): {iterations} iterations bit-identical to the in-process run");
+}
+
+#[test]
+fn deployment_across_network_namespaces_is_bit_identical() {
+    if let Err(why) = namespaces_available() {
+        println!(
+            "SKIPPED: the multi-host test needs network namespaces (root and iproute2): {why}"
+        );
+        return;
+    }
+    across_namespaces("netns", 150, false);
+}
+
+/// The same across hosts with mutual TLS (certificates naming host 0's address), user/password
+/// and ACL: the deployment of the README's "untrusted networks" section.
+#[test]
+fn mutual_tls_across_network_namespaces_is_bit_identical() {
+    if let Err(why) = namespaces_available() {
+        println!("SKIPPED: the multi-host TLS test needs network namespaces (root and iproute2): {why}");
+        return;
+    }
+    across_namespaces("netns-tls", 100, true);
 }

@@ -7,6 +7,10 @@
 //!            --listen tcp/0.0.0.0:7447 --connect tcp/10.0.0.1:7447
 //!   env-server --run paper --config acl/env-server.json5
 //!   agent --id 3 --run paper --config acl/agent-3.json5
+//!
+//! With `--tls` (and `tls/` endpoints) it also writes `tls/`: a certificate authority made for
+//! this deployment (`ca.pem`, its key `ca-key.pem`) and a certificate and key per process, and
+//! sets every config to mutual TLS (`net::tls`); user/password and the ACL stay on top.
 
 use clap::Parser;
 use std::io::Read;
@@ -36,6 +40,10 @@ struct Args {
     /// The folder to write (created; existing files are replaced).
     #[arg(long, default_value = "acl")]
     out: PathBuf,
+    /// Also TLS with mutual authentication: a certificate authority and a certificate per
+    /// process in <out>/tls/ (use tls/HOST:PORT endpoints).
+    #[arg(long)]
+    tls: bool,
 }
 
 fn main() -> ExitCode {
@@ -98,15 +106,44 @@ fn run(args: &Args) -> Result<(), String> {
             .map_err(|e| format!("cannot write {}: {e}", path.display()))
     };
     write(dict_path, d.dictionary)?;
-    for (name, cfg) in &d.configs {
+    let mut configs = d.configs;
+    if args.tls {
+        for (flag, e) in [("--listen", &args.listen), ("--connect", &args.connect)] {
+            if !e.starts_with("tls/") {
+                return Err(format!("--tls needs tls/ endpoints, {flag} is {e}"));
+            }
+        }
+        let dir = out.join("tls");
+        std::fs::create_dir_all(&dir)
+            .map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+        let ca = net::tls::Authority::new(&net::tls::authority_name(&args.run))?;
+        write(dir.join("ca.pem"), ca.pem())?;
+        // To issue certificates for more processes later (net::tls::Authority::from_key_pem);
+        // like passwords.txt, it stays with the operator, not on the process machines.
+        write(dir.join("ca-key.pem"), ca.key_pem())?;
+        let hosts = net::tls::hosts_of(&[&args.listen, &args.connect]);
+        for (name, cfg) in configs.iter_mut() {
+            let (cert, key) = ca.issue(name, &hosts, net::tls::Validity::default())?;
+            let files = net::tls::ProcessFiles::of(&dir, name);
+            write(files.cert.clone(), cert)?;
+            write(files.key.clone(), key)?;
+            net::tls::configure(cfg, &files, name == "env-server");
+        }
+    }
+    for (name, cfg) in &configs {
         write(
             out.join(format!("{name}.json5")),
             serde_json::to_string_pretty(cfg).expect("json") + "\n",
         )?;
     }
     println!(
-        "dscp-acl: wrote {} configs and passwords.txt to {} (run `{}`, {} agents; deny by default)",
-        d.configs.len(),
+        "dscp-acl: wrote {} configs and passwords.txt{} to {} (run `{}`, {} agents; deny by default)",
+        configs.len(),
+        if args.tls {
+            ", a certificate authority and a certificate per process (tls/)"
+        } else {
+            ""
+        },
         out.display(),
         args.run,
         setup.n()
