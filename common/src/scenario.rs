@@ -4,6 +4,7 @@
 
 use crate::env::path_planning::{LocationMap, PathPlanning, PathPlanningParams};
 use crate::env::power_control::{PowerControl, PowerControlParams};
+use crate::env::tabular::{Tabular, TabularSpec};
 use crate::env::FactoredEnv;
 use crate::estimates::EstimatesSpec;
 use crate::graph::Graph;
@@ -78,6 +79,8 @@ pub enum GraphSpec {
 pub enum EnvSpec {
     PathPlanning(PathPlanningSpec),
     PowerControl(PowerControlSpec),
+    /// Any tabular factored MDP with pairwise rewards (`env::tabular`).
+    Tabular(TabularSpec),
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -309,6 +312,9 @@ impl ScenarioSpec {
                 &graph,
                 s.kappa_r,
             )),
+            EnvSpec::Tabular(t) => Box::new(Tabular::new(t, &graph, s.kappa_r).map_err(|e| {
+                err(&format!("environment.{}", e.field), e.message)
+            })?),
         };
         let policy = CoupledSoftmax::new(
             &graph,

@@ -41,6 +41,14 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
+    /// Write a scenario with its environment as `"kind": "tabular"` tables (the same MDP):
+    /// a template for your own problem, and the check of the tabular kind.
+    Tabular {
+        scenario: PathBuf,
+        /// Output scenario file (default: standard output).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
 }
 
 #[derive(Args)]
@@ -124,6 +132,28 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
         Command::Experiment(a) => experiment::experiment(&a),
+        Command::Tabular { scenario, out } => {
+            let mut spec = load_spec(&scenario, &Overrides::default())?;
+            let setup = spec.build().map_err(|e| e.to_string())?;
+            let tables = common::env::tabular::to_spec(setup.env.as_ref())
+                .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
+            spec.environment = common::scenario::EnvSpec::Tabular(tables);
+            spec.name = format!("{}-tabular", spec.name);
+            spec.description = format!(
+                "{} Written as tabular tables by `dscp tabular {}`.",
+                spec.description,
+                scenario.display()
+            );
+            let text = spec.to_json_pretty() + "\n";
+            match out {
+                Some(path) => std::fs::write(&path, text)
+                    .map_err(|e| format!("cannot write {}: {e}", path.display())),
+                None => {
+                    print!("{text}");
+                    Ok(())
+                }
+            }
+        }
         Command::Plot { run_dir } => {
             let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;
             let name = run_dir

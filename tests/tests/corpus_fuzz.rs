@@ -214,6 +214,7 @@ proptest! {
             let env_small = match &spec.environment {
                 common::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
                 common::scenario::EnvSpec::PathPlanning(_) => true,
+                common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
             };
             if small && env_small && spec.kappa_p <= 4 {
                 let _ = spec.build();

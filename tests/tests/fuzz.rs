@@ -57,6 +57,7 @@ fn mutated_scenarios_never_panic() {
                 let env_small = match &spec.environment {
                     common::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
                     common::scenario::EnvSpec::PathPlanning(_) => true,
+                    common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
                 };
                 if small && env_small {
                     accepted += spec.build().is_ok() as usize;

@@ -4,6 +4,7 @@
 
 pub mod path_planning;
 pub mod power_control;
+pub mod tabular;
 
 /// A local (state, action) pair z_i = (s_i, a_i).
 pub type LocalPair = (usize, usize);
