@@ -26,7 +26,7 @@ mkdir -p "$out"
 floor() { # scenario run port [overrides] -> JSON line
   local scenario=$1 run=$2 port=$3 n
   shift 3
-  n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+  n=$("$bin/dscp" agents "$scenario")
   "$bin/dscp-floor" --role env --scenario "$scenario" --run "$run" "$@" --listen "tcp/127.0.0.1:$port" --steps 1000 --rounds 200 > "$out/$run-floor.json" &
   local env=$!
   for ((i = 0; i < n; i++)); do

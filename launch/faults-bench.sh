@@ -30,7 +30,7 @@ bin="${CARGO_TARGET_DIR:-$root/target}/release"
 [ -x "$bin/env-server" ] && [ -x "$bin/agent" ] && [ -x "$bin/dscp" ] || cargo build --release -p agent -p env-server -p dscp
 export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
 rm -rf "$out"; mkdir -p "$out"
-n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+n=$("$bin/dscp" agents "$scenario")
 "$bin/dscp" run "$scenario" --iterations "$it" --eval-every "$it" --out "$out/reference" > /dev/null 2>&1
 
 # deploy NAME [process flags...]: one run; prints its iterations/s.

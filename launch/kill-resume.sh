@@ -60,7 +60,7 @@ for _ in range(radius):
 print(" ".join(map(str, sorted(ball))))
 EOF
 }
-n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+n=$("$bin/dscp" agents "$scenario")
 # A random moment in the run: within the time it takes at 50 it/s (a run here takes 40 it/s).
 pause() { python3 -c "import random; random.seed($RANDOM); print(round(random.uniform(0.05, $it / 50), 2))"; }
 # The iterations of the checkpoints a kill left ("9 at 57, 2 at 58": 9 processes had completed 57).

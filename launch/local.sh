@@ -4,6 +4,7 @@
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
 #                   [--port P] [--resume] [--restart-failed] [--tls DIR]
+#                   [--agent-bin FILE --env-server-bin FILE]
 #                   [any scenario override: --iterations N --seed S ...]
 #
 # Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
@@ -17,6 +18,9 @@
 # user/password and the ACL on top: the processes use the configs `dscp-acl --tls` wrote in
 # DIR (env-server.json5, agent-<i>.json5, tls/); if DIR has none, they are written there
 # first for this run (a new certificate authority and a certificate per process).
+#
+# --agent-bin and --env-server-bin run other builds of the two programs, e.g. those of a crate
+# with its own environment (examples/traffic: target/release/traffic-agent, ...).
 #
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
@@ -33,6 +37,8 @@ port=7447
 resume=0
 restart_failed=0
 tls=""
+agent_bin=""
+env_bin=""
 given=("$@")
 overrides=()
 while [ $# -gt 0 ]; do
@@ -45,8 +51,10 @@ while [ $# -gt 0 ]; do
     --resume) resume=1; shift ;;
     --restart-failed) restart_failed=1; shift ;;
     --tls) tls="$2"; shift 2 ;;
+    --agent-bin) agent_bin="$2"; shift 2 ;;
+    --env-server-bin) env_bin="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,24p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -59,8 +67,13 @@ if [ ! -x "$bin/env-server" ] || [ ! -x "$bin/agent" ] || [ ! -x "$bin/dscp" ] |
   cargo build --release -p agent -p env-server -p dscp -p dscp-net
 fi
 
+agent_bin="${agent_bin:-$bin/agent}"
+env_bin="${env_bin:-$bin/env-server}"
+for b in "$agent_bin" "$env_bin"; do
+  [ -x "$b" ] || { echo "local.sh: no program $b (build it first)" >&2; exit 2; }
+done
 name=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["name"])' "$scenario" 2>/dev/null || basename "$scenario" .json)
-n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+n=$("$bin/dscp" agents "$scenario")
 [ -n "$n" ] || { echo "local.sh: cannot read the number of agents of $scenario" >&2; exit 2; }
 run="${run:-$name}"
 out="${out:-results/$run}"
@@ -114,12 +127,12 @@ common_args=(--scenario "$scenario" --run "$run" "${overrides[@]}")
 start_process() { # k: 0 for the env-server, i + 1 for agent i
   local k=$1
   if [ "$k" = 0 ]; then
-    "$bin/env-server" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
+    "$env_bin" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
       "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
   else
     local own=()
     [ -z "$tls" ] || own=(--config "$tls/agent-$((k - 1)).json5")
-    "$bin/agent" --id "$((k - 1))" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$((k - 1)).json" \
+    "$agent_bin" --id "$((k - 1))" "${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-$((k - 1)).json" \
       "${own[@]}" >> "$out/logs/agent-$((k - 1)).log" 2>&1 &
   fi
   pids[k]=$!

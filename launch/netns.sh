@@ -48,7 +48,7 @@ for ((k = 0; k < ${#extra[@]}; k++)); do
       acl_args+=("${extra[$k]}" "${extra[$((k + 1))]}") ;;
   esac
 done
-n=$("$bin/dscp" eval "$scenario" | sed -n 's/.*(N = \([0-9]*\),.*/\1/p')
+n=$("$bin/dscp" agents "$scenario")
 tag="d$$"
 out="${out:-results/netns-$tag}"
 mkdir -p "$out/logs"

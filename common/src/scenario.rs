@@ -81,6 +81,38 @@ pub enum EnvSpec {
     PowerControl(PowerControlSpec),
     /// Any tabular factored MDP with pairwise rewards (`env::tabular`).
     Tabular(TabularSpec),
+    /// An environment defined in the user's own crate: built by the `EnvFactory` its programs
+    /// pass to `build_with` (README "Bring your own problem", examples/traffic).
+    Custom(CustomEnvSpec),
+}
+
+/// `{"kind": "custom", "name": ..., "params": {...}}`: the name and parameters the user's
+/// factory reads (part of the scenario hash like every other field).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CustomEnvSpec {
+    pub name: String,
+    #[serde(default)]
+    pub params: serde_json::Value,
+}
+
+/// Builds the environments of `"kind": "custom"` scenarios: the one hook a program that
+/// brings its own `FactoredEnv` passes in (`ScenarioSpec::build_with`, the agent and
+/// env-server libraries). Errors are reported under `environment`.
+pub type EnvFactory =
+    fn(spec: &CustomEnvSpec, graph: &Graph, kappa_r: u32) -> Result<Box<dyn FactoredEnv>, String>;
+
+/// The factory of the stock programs: they know no custom environment.
+pub fn no_custom_env(
+    spec: &CustomEnvSpec,
+    _graph: &Graph,
+    _kappa_r: u32,
+) -> Result<Box<dyn FactoredEnv>, String> {
+    Err(format!(
+        "kind `custom` (name `{}`) needs a program built with that environment (see README, \
+         \"Bring your own problem\"); this one knows path_planning, power_control and tabular",
+        spec.name
+    ))
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -228,8 +260,18 @@ impl ScenarioSpec {
         serde_json::to_string_pretty(self).expect("a spec serialises")
     }
 
+    /// The graph alone (what a launcher needs to know how many processes to start).
+    pub fn build_graph(&self) -> Result<Graph, ScenarioError> {
+        build_graph(&self.graph)
+    }
+
     /// Validates every value and builds the graph, environment and policy.
     pub fn build(&self) -> Result<Setup, ScenarioError> {
+        self.build_with(no_custom_env)
+    }
+
+    /// `build`, with `custom` making the environments of `"kind": "custom"`.
+    pub fn build_with(&self, custom: EnvFactory) -> Result<Setup, ScenarioError> {
         let s = self;
         if !(s.gamma > 0.0 && s.gamma < 1.0) {
             return Err(err("gamma", format!("must be in (0, 1), got {}", s.gamma)));
@@ -315,6 +357,20 @@ impl ScenarioSpec {
             EnvSpec::Tabular(t) => Box::new(Tabular::new(t, &graph, s.kappa_r).map_err(|e| {
                 err(&format!("environment.{}", e.field), e.message)
             })?),
+            EnvSpec::Custom(c) => {
+                let env = custom(c, &graph, s.kappa_r).map_err(|e| err("environment", e))?;
+                if env.n_agents() != n {
+                    return Err(err(
+                        "environment",
+                        format!(
+                            "the custom environment `{}` has {} agents, the graph {n}",
+                            c.name,
+                            env.n_agents()
+                        ),
+                    ));
+                }
+                env
+            }
         };
         let policy = CoupledSoftmax::new(
             &graph,

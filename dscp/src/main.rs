@@ -41,6 +41,8 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
+    /// Print the number of agents N of a scenario (its graph only; any environment kind).
+    Agents { scenario: PathBuf },
     /// Write a scenario with its environment as `"kind": "tabular"` tables (the same MDP):
     /// a template for your own problem, and the check of the tabular kind.
     Tabular {
@@ -132,6 +134,14 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
         Command::Experiment(a) => experiment::experiment(&a),
+        Command::Agents { scenario } => {
+            let spec = load_spec(&scenario, &Overrides::default())?;
+            let graph = spec
+                .build_graph()
+                .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
+            println!("{}", graph.n());
+            Ok(())
+        }
         Command::Tabular { scenario, out } => {
             let mut spec = load_spec(&scenario, &Overrides::default())?;
             let setup = spec.build().map_err(|e| e.to_string())?;

@@ -120,8 +120,13 @@ pub struct RunArgs {
 impl RunArgs {
     /// The validated scenario; errors name the file and the field.
     pub fn setup(&self) -> Result<Setup, String> {
+        self.setup_with(common::scenario::no_custom_env)
+    }
+
+    /// `setup`, with `custom` building the environments of `"kind": "custom"`.
+    pub fn setup_with(&self, custom: common::scenario::EnvFactory) -> Result<Setup, String> {
         let spec = load_spec(&self.scenario, &self.overrides)?;
-        spec.build()
+        spec.build_with(custom)
             .map_err(|e| format!("scenario {}: {e}", self.scenario.display()))
     }
 

@@ -1,0 +1,628 @@
+//! `agent --id i`: one DSCP agent as a process. It drives `common::agent::AgentCore` (the
+//! same core as the in-process runner) over Zenoh: its state and reward come from the
+//! env-server on `env/obs/<i>`, its actions go to `env/act/<i>`, and everything between
+//! agents travels on the directed edge keys `edge/<from>/<to>/<kind>` of graph neighbours.
+//!
+//! Crash safety: at every iteration boundary the agent writes its state atomically to
+//! `--state` (default `results/<run>/state/agent-<i>.json`) before anything of the next
+//! iteration leaves. Restarted with the same arguments, it resumes from that file, replays
+//! the iteration in flight from its keyed random streams and asks its neighbours and the env
+//! (`resend/<i>`) for what it missed. While waiting, it asks again every `--resend-after`
+//! seconds (lost messages), and gives up after `--patience` seconds without progress.
+
+use clap::Parser;
+use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
+use common::rng::Who;
+use common::scenario::EnvFactory;
+use common::wire::{
+    Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status, Want, Wanted,
+};
+use net::codec::{agent_name, decode, decode_copy};
+use net::keys::Member;
+use net::session::{Inbox, Incoming, Outbox};
+use net::{Keys, RunArgs};
+use serde::{Deserialize, Serialize};
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::sample::SampleKind;
+
+#[derive(Parser)]
+#[command(name = "agent", about = "One DSCP agent process (Zenoh)")]
+struct Args {
+    /// This agent's id, 0..N-1.
+    #[arg(long)]
+    id: usize,
+    #[command(flatten)]
+    common: RunArgs,
+    /// Seconds to wait for the router and for the env-server's start signal.
+    #[arg(long, default_value_t = 30.0)]
+    join_timeout: f64,
+    #[command(flatten)]
+    recovery: net::state::RecoveryArgs,
+    /// Checkpoint (default file results/<run>/state/agent-<id>.json).
+    #[command(flatten)]
+    state: net::state::StateArgs,
+}
+
+const OBS: usize = 0;
+const EDGE: usize = 1;
+const CTL: usize = 2;
+const ENV_ALIVE: usize = 3;
+const RESEND: usize = 4;
+
+/// The checkpoint file of an agent process.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct AgentState {
+    run: String,
+    core: AgentCheckpoint,
+    /// The env-server's start signal (iterations, telemetry), so a restart needs no new one.
+    go: Control,
+    /// The telemetry reports of the last iterations (the env may ask for them again).
+    monitors: Vec<Monitor>,
+    rejected: u64,
+    duplicates: u64,
+}
+
+/// The whole `agent` program: parses the command line and runs one agent process, with
+/// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes
+/// `common::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
+/// (examples/traffic).
+pub fn main_with(custom: EnvFactory) -> ExitCode {
+    net::init_logging();
+    let args = Args::parse();
+    let who = format!("agent {}", args.id);
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => return net::exit_code(&who, Err(format!("cannot start the async runtime: {e}"))),
+    };
+    net::exit_code(&who, runtime.block_on(run(args, custom)))
+}
+
+struct Agent {
+    out: Outbox,
+    keys: Keys,
+    run: String,
+    me: String,
+    id: usize,
+    core: AgentCore,
+    go: Option<Control>,
+    monitors: Vec<Monitor>,
+    theta_before: Vec<f64>,
+    /// Invalid inputs (bad input: counted and logged with the key and the reason).
+    rejected: u64,
+    /// Copies and stale inputs (retransmissions and duplicates: harmless).
+    duplicates: u64,
+    state_path: PathBuf,
+    sync_state: bool,
+    /// After the last iteration: waiting for the env-server's `stop`.
+    finished: bool,
+    stopped: bool,
+    /// Resend requests sent: [targeted, for everything held].
+    asks: [u64; 2],
+    /// The last input decoded was a copy sent again on request.
+    copy: bool,
+}
+
+async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
+    let setup = Arc::new(args.common.setup_with(custom)?);
+    args.common.faults.check()?;
+    args.recovery.check()?;
+    let n = setup.n();
+    let id = args.id;
+    if id >= n {
+        return Err(format!(
+            "agent id {id} is out of range: the scenario has {n} agents (ids 0..={})",
+            n - 1
+        ));
+    }
+    let keys = args.common.keys()?;
+    let run_name = args.common.net.run.clone();
+    let default = PathBuf::from("results")
+        .join(&run_name)
+        .join("state")
+        .join(format!("agent-{id}.json"));
+    let (state_path, resumed): (PathBuf, Option<AgentState>) = args.state.load(default)?;
+    if let Some(st) = &resumed {
+        check_state(st, &state_path, id, &run_name, &setup.hash)?;
+    }
+    let config =
+        args.common
+            .net
+            .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let join = Duration::from_secs_f64(args.join_timeout);
+    let patience = Duration::from_secs_f64(args.recovery.patience);
+    let mut timer = args.recovery.timer();
+    let session = net::session::open(config, join).await?;
+    let mut inbox = Inbox::default();
+    // Subscriptions first, then the token: once the env-server sees the token, the
+    // subscriptions are in place (the start-up barrier needs no sleeps).
+    inbox.subscribe(&session, &keys.obs(id), OBS).await?;
+    inbox
+        .subscribe(&session, &keys.edges_into(id), EDGE)
+        .await?;
+    inbox.subscribe(&session, &keys.ctl_all(), CTL).await?;
+    inbox
+        .subscribe(&session, &keys.resend_env(), RESEND)
+        .await?;
+    for &l in setup.graph.neighbours(id) {
+        inbox.subscribe(&session, &keys.resend(l), RESEND).await?;
+    }
+    inbox
+        .watch_liveliness(
+            &session,
+            &format!("{}/alive/env/**", keys.base()),
+            ENV_ALIVE,
+        )
+        .await?;
+    let nonce = net::process_nonce();
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive_agent(id, &setup.hash, &nonce))
+        .await
+        .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    let faults = args
+        .common
+        .faults
+        .layer(Who::Agent(id), &state_path, resumed.is_some())?;
+    let mut agent = Agent {
+        out: Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults),
+        run: run_name.clone(),
+        me: agent_name(id),
+        id,
+        core: AgentCore::new(setup.clone(), id),
+        go: None,
+        monitors: Vec::new(),
+        theta_before: Vec::new(),
+        keys,
+        rejected: 0,
+        duplicates: 0,
+        state_path,
+        sync_state: args.state.sync_state,
+        finished: false,
+        stopped: false,
+        asks: [0, 0],
+        copy: false,
+    };
+    let mut out = Vec::new();
+    match resumed {
+        Some(st) => {
+            tracing::info!(
+                "agent {id}: resuming run `{run_name}` after iteration {} from {}",
+                st.core.completed,
+                agent.state_path.display()
+            );
+            agent.core = AgentCore::restore(setup.clone(), st.core)
+                .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
+            agent.go = Some(st.go);
+            agent.monitors = st.monitors;
+            agent.rejected = st.rejected;
+            agent.duplicates = st.duplicates;
+            agent.request_resend(None).await?;
+        }
+        None => {
+            tracing::info!(
+                "agent {id}: joined run `{run_name}` (scenario {} hash {}), waiting for the start",
+                setup.spec.name,
+                setup.hash
+            );
+            let go = agent.wait_for_go(&mut inbox, join, &setup.hash).await?;
+            agent.go = Some(go);
+            // The first checkpoint: a crash before iteration 1 ends restarts without `go`.
+            agent.save_state()?;
+        }
+    }
+    agent.theta_before = agent.core.theta().to_vec();
+    let last = agent.go.as_ref().expect("set").iterations;
+    if agent.core.completed() < last {
+        let next = agent.core.completed() + 1;
+        agent
+            .core
+            .handle(AgentInput::Start(next), &mut out)
+            .map_err(|e| e.to_string())?;
+    } else {
+        agent.finish().await?;
+    }
+    let mut progress = Instant::now();
+    // The outputs in `out` answer a resend request.
+    let mut answered = false;
+    timer.waiting_for(agent.core.wanted().as_ref());
+    let mut next_ask = Instant::now() + timer.timeout();
+    loop {
+        // A finished iteration is durable before anything of the next one leaves.
+        if out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
+            agent.save_state_with_report(&out)?;
+        }
+        for o in std::mem::take(&mut out) {
+            agent.publish(o, &mut out, answered).await?;
+        }
+        answered = false;
+        if !out.is_empty() {
+            continue;
+        }
+        if agent.stopped {
+            tracing::info!(
+                "{}: resend timer at the end: {}",
+                agent.me,
+                timer.describe()
+            );
+            return agent.close().await;
+        }
+        // A message the fault layer held back goes out once this burst is over (it arrives
+        // after the ones sent behind it).
+        agent.out.release_held().await?;
+        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+            if Instant::now() >= progress + patience {
+                let what = if agent.finished {
+                    "the env-server to confirm the end of the run".to_string()
+                } else {
+                    agent.core.waiting_for()
+                };
+                return Err(format!("waited {patience:?} without progress for {what}"));
+            }
+            // The one message missing, unless the wait has reached --resend-after.
+            let want = agent.core.wanted().filter(|_| !timer.at_bound());
+            agent.request_resend(want).await?;
+            timer.backed_off();
+            next_ask = Instant::now() + timer.timeout();
+            continue;
+        };
+        let key = m.key.clone();
+        if let Some(input) = agent.input(m, &setup.hash).await? {
+            // Progress: an input the core took (answering a peer's resend request is not:
+            // peers that wait on each other must not keep each other waiting forever).
+            let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
+            answered = answer;
+            agent
+                .core
+                .handle(input, &mut out)
+                .map_err(|e| e.to_string())?;
+            // Rejections of this input are logged with its key (later ones, of inputs filed
+            // early, name the sender and kind).
+            for o in out.iter_mut() {
+                if let AgentOutput::Dropped { reason, .. } = o {
+                    *reason = format!("key {key}: {reason}");
+                }
+            }
+            if !answer && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
+                let now = Instant::now();
+                timer.progress(now - progress, agent.copy);
+                timer.waiting_for(agent.core.wanted().as_ref());
+                progress = now;
+                next_ask = progress + timer.timeout();
+            }
+        }
+    }
+}
+
+/// A checkpoint must belong to this agent, run and scenario.
+fn check_state(
+    st: &AgentState,
+    path: &std::path::Path,
+    id: usize,
+    run: &str,
+    hash: &str,
+) -> Result<(), String> {
+    let p = path.display();
+    if st.core.id != id {
+        return Err(format!(
+            "checkpoint {p}: field `core.id` is {}, this is agent {id}",
+            st.core.id
+        ));
+    }
+    if st.run != run {
+        return Err(format!(
+            "checkpoint {p}: field `run` is `{}`, this run is `{run}` (use --fresh to start over)",
+            st.run
+        ));
+    }
+    if st.core.scenario_hash != hash || st.go.scenario_hash != hash {
+        return Err(format!(
+            "checkpoint {p}: field `core.scenario_hash` is {}, the scenario given has hash {hash}: restart with the same scenario and overrides, or --fresh",
+            st.core.scenario_hash
+        ));
+    }
+    Ok(())
+}
+
+impl Agent {
+    /// Publishes one output; `resent`: it answers a resend request (marked as a copy).
+    async fn publish(
+        &mut self,
+        o: AgentOutput,
+        out: &mut Vec<AgentOutput>,
+        resent: bool,
+    ) -> Result<(), String> {
+        match o {
+            AgentOutput::Act(a) => {
+                let key = self.keys.act(self.id);
+                self.out.send_copy(&key, &a, resent).await?
+            }
+            AgentOutput::Send(m) => {
+                let key = self.keys.edge(m.from, m.to, m.body.kind());
+                self.out.send_copy(&key, &m, resent).await?
+            }
+            AgentOutput::Done(t) => {
+                if let Some(r) = self.monitors.last().filter(|r| r.iteration == t).cloned() {
+                    self.out.send(&self.keys.monitor(self.id), &r).await?;
+                }
+                self.theta_before = self.core.theta().to_vec();
+                if t == self.go.as_ref().expect("running").iterations {
+                    self.finish().await?;
+                } else {
+                    self.core
+                        .handle(AgentInput::Start(t + 1), out)
+                        .map_err(|e| e.to_string())?;
+                }
+            }
+            AgentOutput::Dropped { kind, reason } => self.note_drop(kind, &reason),
+        }
+        Ok(())
+    }
+
+    /// After the last iteration: the final status, then wait for `stop`.
+    async fn finish(&mut self) -> Result<(), String> {
+        self.finished = true;
+        let status = self.status();
+        self.out.send(&self.keys.status(self.id), &status).await
+    }
+
+    fn status(&self) -> Status {
+        Status {
+            iteration: self.core.completed(),
+            theta: self.core.theta().to_vec(),
+            dropped: self.rejected,
+            duplicates: self.duplicates,
+            peak_rss_mib: common::metrics::peak_rss_mib(),
+        }
+    }
+
+    /// Asks the neighbours and the env for `want`, or for everything of the iteration in
+    /// progress (None).
+    async fn request_resend(&mut self, want: Option<Want>) -> Result<(), String> {
+        self.asks[want.is_none() as usize] += 1;
+        let ask = Resend {
+            since: self.core.completed() + 1,
+            want,
+        };
+        self.out.send(&self.keys.resend(self.id), &ask).await
+    }
+
+    /// Before the start: files early inputs with the core; returns the `go` signal.
+    async fn wait_for_go(
+        &mut self,
+        inbox: &mut Inbox,
+        join: Duration,
+        hash: &str,
+    ) -> Result<Control, String> {
+        let deadline = Instant::now() + join;
+        loop {
+            let Some(m) = inbox.next_before(deadline).await else {
+                return Err(format!(
+                    "the env-server did not start run `{}` within {join:?}",
+                    self.run
+                ));
+            };
+            if m.source == CTL {
+                let Some(c) = self.control(&m) else { continue };
+                return match c.kind {
+                    ControlKind::Go if c.scenario_hash != hash => Err(format!(
+                        "the env-server runs scenario hash {}, this agent {hash}",
+                        c.scenario_hash
+                    )),
+                    ControlKind::Go => Ok(c),
+                    ControlKind::Abort => Err(format!(
+                        "the env-server aborted the run before it started: {}",
+                        c.reason.unwrap_or_default()
+                    )),
+                    ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
+                };
+            }
+            if let Some(input) = self.input(m, hash).await? {
+                let mut out = Vec::new();
+                self.core
+                    .handle(input, &mut out)
+                    .map_err(|e| e.to_string())?;
+                for o in out {
+                    if let AgentOutput::Dropped { kind, reason } = o {
+                        self.note_drop(kind, &reason);
+                    }
+                }
+            }
+        }
+    }
+
+    fn control(&mut self, m: &Incoming) -> Option<Control> {
+        match decode::<Control>(&m.key, &m.payload, &self.run, "env") {
+            Ok(c) => Some(c),
+            Err(e) => {
+                self.reject(&e);
+                None
+            }
+        }
+    }
+
+    /// Decodes a sample into a core input (None: dropped, or handled here).
+    async fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
+        self.copy = false;
+        match m.source {
+            OBS => match decode_copy::<Observation>(&m.key, &m.payload, &self.run, "env") {
+                Ok((o, copy)) => {
+                    self.copy = copy;
+                    Ok(Some(AgentInput::Observation(o)))
+                }
+                Err(e) => Ok(self.reject(&e)),
+            },
+            EDGE => {
+                let chunks = self.keys.chunks(&m.key).unwrap_or_default();
+                let (from, to, kind) = match chunks.as_slice() {
+                    ["edge", from, to, kind] => (from.parse::<usize>().ok(), to.parse::<usize>().ok(), *kind),
+                    _ => (None, None, ""),
+                };
+                let Some(from) = from else { return Ok(self.reject(&format!("key {}: not an edge key", m.key))) };
+                match decode_copy::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
+                    Ok((msg, copy)) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => {
+                        self.copy = copy;
+                        Ok(Some(AgentInput::Neighbour(msg)))
+                    }
+                    Ok(_) => Ok(self.reject(&format!("key {}: the message's sender, receiver or kind differs from its key", m.key))),
+                    Err(e) => Ok(self.reject(&e)),
+                }
+            }
+            RESEND => {
+                let chunks = self.keys.chunks(&m.key).unwrap_or_default();
+                let to = match chunks.as_slice() {
+                    ["resend", "env"] => Some(Peer::Env),
+                    ["resend", l] => l.parse().ok().map(Peer::Agent),
+                    _ => None,
+                };
+                let Some(to) = to else { return Ok(self.reject(&format!("key {}: not a resend key", m.key))) };
+                let sender = match to {
+                    Peer::Env => "env".to_string(),
+                    Peer::Agent(l) => agent_name(l),
+                };
+                let ask = match decode::<Resend>(&m.key, &m.payload, &self.run, &sender) {
+                    Ok(a) => a,
+                    Err(e) => return Ok(self.reject(&e)),
+                };
+                match ask.want {
+                    Some(want) => {
+                        // The env waits for our action of a step whose observation we still
+                        // wait for: the observation was lost on its way here. Ask for it now
+                        // (the env's timeout for actions is short) instead of at our own.
+                        let lost_obs = self.core.wanted().filter(|w| {
+                            to == Peer::Env
+                                && want.from.contains(&self.id)
+                                && w.iteration == want.iteration
+                                && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b }) if a == b)
+                        });
+                        if lost_obs.is_some() {
+                            self.request_resend(lost_obs).await?;
+                        }
+                        Ok(Some(AgentInput::Want { to, want }))
+                    }
+                    None => {
+                        if to == Peer::Env {
+                            self.resend_to_env(ask.since).await?;
+                        }
+                        Ok(Some(AgentInput::Resend { to, since: ask.since }))
+                    }
+                }
+            }
+            CTL => match self.control(&m) {
+                // Say what this agent itself waited for: after a stall, that names who held it up.
+                Some(c) if c.kind == ControlKind::Abort => Err(format!("the env-server aborted the run: {}; agent {} was waiting for {}", c.reason.unwrap_or_default(), self.id, self.core.waiting_for())),
+                Some(c) if c.kind == ControlKind::Stop && self.finished => {
+                    self.stopped = true;
+                    Ok(None)
+                }
+                _ => Ok(None),
+            },
+            ENV_ALIVE => match (m.kind, self.keys.member(&m.key)) {
+                (SampleKind::Delete, _) => {
+                    tracing::warn!("{}: the env-server left (its liveliness token is gone); waiting for it to come back", self.me);
+                    Ok(None)
+                }
+                (SampleKind::Put, Ok(Member::Env { hash: h, .. })) if h != hash => {
+                    Err(format!("the env-server runs scenario hash {h}, this agent {hash}: start every process with the same scenario and overrides"))
+                }
+                _ => Ok(None),
+            },
+            _ => Ok(None),
+        }
+    }
+
+    /// The env asked again: the telemetry and final status it may have missed (the core
+    /// answers for the actions).
+    async fn resend_to_env(&mut self, since: u64) -> Result<(), String> {
+        for r in self
+            .monitors
+            .iter()
+            .filter(|r| r.iteration >= since)
+            .cloned()
+            .collect::<Vec<_>>()
+        {
+            self.out.send(&self.keys.monitor(self.id), &r).await?;
+        }
+        if self.finished {
+            let status = self.status();
+            self.out.send(&self.keys.status(self.id), &status).await?;
+        }
+        Ok(())
+    }
+
+    fn reject(&mut self, reason: &str) -> Option<AgentInput> {
+        self.note_drop(DropKind::Invalid, reason);
+        None
+    }
+
+    fn note_drop(&mut self, kind: DropKind, reason: &str) {
+        if kind == DropKind::Invalid {
+            self.rejected += 1;
+            tracing::warn!("{}: rejected input: {reason}", self.me);
+        } else {
+            self.duplicates += 1;
+            tracing::debug!("{}: ignored ({kind:?}): {reason}", self.me);
+        }
+    }
+
+    /// Files the telemetry report of the iteration that `out` completes (if one is due) and
+    /// writes the checkpoint.
+    fn save_state_with_report(&mut self, out: &[AgentOutput]) -> Result<(), String> {
+        let go = self.go.as_ref().expect("running");
+        for o in out {
+            if let AgentOutput::Done(t) = *o {
+                if go.monitor_every > 0 && (t % go.monitor_every == 0 || t == go.iterations) {
+                    self.monitors.push(Monitor {
+                        iteration: t,
+                        theta_before: self.theta_before.clone(),
+                        theta_after: self.core.theta().to_vec(),
+                        estimates: self.core.estimates().as_slice().to_vec(),
+                    });
+                    if self.monitors.len() > 2 {
+                        self.monitors.remove(0);
+                    }
+                }
+            }
+        }
+        self.save_state()
+    }
+
+    fn save_state(&self) -> Result<(), String> {
+        let st = AgentState {
+            run: self.run.clone(),
+            core: self.core.checkpoint(),
+            go: self.go.clone().expect("running"),
+            monitors: self.monitors.clone(),
+            rejected: self.rejected,
+            duplicates: self.duplicates,
+        };
+        net::state::save(&self.state_path, &st, self.sync_state)
+    }
+
+    /// The env-server confirmed the end: the checkpoint is no longer needed.
+    async fn close(self) -> Result<(), String> {
+        net::state::remove(&self.state_path)?;
+        tracing::info!(
+            "{}: done after iteration {} ({} inputs rejected, {} copies ignored; resend requests: {} targeted, {} for everything{})",
+            self.me,
+            self.core.completed(),
+            self.rejected,
+            self.duplicates,
+            self.asks[0],
+            self.asks[1],
+            self.out
+                .fault_summary()
+                .map(|s| format!("; {s}"))
+                .unwrap_or_default()
+        );
+        let _ = self.out.session.close().await;
+        Ok(())
+    }
+}

@@ -1,0 +1,665 @@
+//! `env-server`: owns the transition model and the rewards, runs the episodes of Algorithm 1
+//! in lockstep with all agents (driving `common::env_core::EnvCore`), and sends each agent only
+//! its own state and reward. By default it holds the Zenoh router (tcp/127.0.0.1:7447), so a
+//! local run needs nothing else; `--listen/--connect/--config` join any other deployment.
+//!
+//! It also runs the join barrier (every agent's liveliness token, with the right scenario
+//! hash, once each), the end of the run (every agent's final status, then `stop`, then it
+//! waits for the agents to leave), and, opt-in, the evaluation telemetry (`--monitor-every`):
+//! exact J(theta_t), ||grad J(theta_t)|| and the estimation error into `<out>/metrics.csv`.
+//!
+//! Crash safety: at every episode boundary it writes its state atomically to `--state`
+//! (default `<out>/state/env-server.json`) before the episode's last observations leave.
+//! Restarted with the same arguments it resumes from there (the episode in flight is replayed
+//! from the agents' resent actions and the keyed random streams). An agent that leaves may
+//! come back within `--patience` seconds; lost messages are asked for again (`resend/env`)
+//! after `--resend-after` seconds without progress.
+
+mod monitor;
+
+use clap::Parser;
+use common::agent::DropKind;
+use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
+use common::rng::Who;
+use common::scenario::{EnvFactory, Setup};
+use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
+use net::codec::{agent_name, decode_copy};
+use net::keys::Member;
+use net::session::{Inbox, Incoming, Outbox};
+use net::{Keys, RunArgs};
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::sample::SampleKind;
+
+#[derive(Parser)]
+#[command(name = "env-server", about = "The DSCP environment server (Zenoh)")]
+pub struct Args {
+    #[command(flatten)]
+    common: RunArgs,
+    /// Results folder (default results/<run>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Ask agents for telemetry every this many iterations and evaluate it exactly (0: off).
+    /// The telemetry reveals every agent's parameters to this process.
+    #[arg(long, default_value_t = 100)]
+    monitor_every: u64,
+    /// Seconds to wait for all agents (and watchers) to join.
+    #[arg(long, default_value_t = 60.0)]
+    join_timeout: f64,
+    #[command(flatten)]
+    recovery: net::state::RecoveryArgs,
+    /// Also wait for this many `dscp-watch` recorders before starting.
+    #[arg(long, default_value_t = 0)]
+    expect_watchers: usize,
+    /// Checkpoint (default file <out>/state/env-server.json).
+    #[command(flatten)]
+    state: net::state::StateArgs,
+}
+
+const ACT: usize = 0;
+const STATUS: usize = 1;
+const MONITOR: usize = 2;
+const ALIVE: usize = 3;
+const RESEND: usize = 4;
+
+/// The checkpoint file of the env-server.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct EnvState {
+    run: String,
+    scenario_hash: String,
+    monitor_every: u64,
+    env: EnvCheckpoint,
+    monitor: monitor::MonitorState,
+    steps: u64,
+    rejected: u64,
+    duplicates: u64,
+    /// Wall-clock seconds of the run before this checkpoint.
+    elapsed_s: f64,
+}
+
+/// The whole `env-server` program: parses the command line and runs the env-server, with
+/// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes
+/// `common::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
+/// (examples/traffic).
+pub fn main_with(custom: EnvFactory) -> ExitCode {
+    net::init_logging();
+    let args = Args::parse();
+    let runtime = match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+    {
+        Ok(r) => r,
+        Err(e) => {
+            return net::exit_code("env-server", Err(format!("cannot start the async runtime: {e}")))
+        }
+    };
+    net::exit_code("env-server", runtime.block_on(run(args, custom)))
+}
+
+struct Server {
+    out: Outbox,
+    keys: Keys,
+    run: String,
+    setup: Arc<Setup>,
+    /// Agent id -> process nonce of the agents present.
+    members: BTreeMap<usize, String>,
+    nonce: String,
+    rejected: u64,
+    duplicates: u64,
+    /// Agents that left and joined again during the run.
+    rejoins: u64,
+    /// Resend requests sent: [targeted, for everything held].
+    asks: [u64; 2],
+    /// The last message decoded was a copy sent again on request.
+    copy: bool,
+}
+
+async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
+    let setup = Arc::new(args.common.setup_with(custom)?);
+    args.common.faults.check()?;
+    args.recovery.check()?;
+    let n = setup.n();
+    let total = setup.spec.iterations;
+    let keys = args.common.keys()?;
+    let out_dir = args
+        .out
+        .clone()
+        .unwrap_or_else(|| PathBuf::from("results").join(&args.common.net.run));
+    std::fs::create_dir_all(&out_dir)
+        .map_err(|e| format!("cannot create {}: {e}", out_dir.display()))?;
+    let (state_path, resumed): (PathBuf, Option<EnvState>) = args
+        .state
+        .load(out_dir.join("state").join("env-server.json"))?;
+    if let Some(st) = &resumed {
+        let p = state_path.display();
+        if st.run != args.common.net.run {
+            return Err(format!(
+                "checkpoint {p}: field `run` is `{}`, this run is `{}` (use --fresh to start over)",
+                st.run, args.common.net.run
+            ));
+        }
+        if st.scenario_hash != setup.hash {
+            return Err(format!("checkpoint {p}: field `scenario_hash` is {}, the scenario given has hash {}: restart with the same scenario and overrides, or --fresh", st.scenario_hash, setup.hash));
+        }
+        if st.monitor_every != args.monitor_every {
+            return Err(format!(
+                "checkpoint {p}: field `monitor_every` is {}, but --monitor-every {} was given",
+                st.monitor_every, args.monitor_every
+            ));
+        }
+    }
+    let config =
+        args.common
+            .net
+            .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
+    let join = Duration::from_secs_f64(args.join_timeout);
+    let patience = Duration::from_secs_f64(args.recovery.patience);
+    let mut timer = args.recovery.timer();
+    let session = net::session::open(config, Duration::from_secs(10)).await?;
+    let mut inbox = Inbox::default();
+    inbox.subscribe(&session, &keys.act_all(), ACT).await?;
+    inbox
+        .subscribe(&session, &keys.status_all(), STATUS)
+        .await?;
+    if args.monitor_every > 0 {
+        inbox
+            .subscribe(&session, &keys.monitor_all(), MONITOR)
+            .await?;
+    }
+    inbox
+        .subscribe(&session, &keys.resend_all(), RESEND)
+        .await?;
+    inbox
+        .watch_liveliness(&session, &keys.alive_all(), ALIVE)
+        .await?;
+    let nonce = net::process_nonce();
+    let _token = session
+        .liveliness()
+        .declare_token(keys.alive_env(&setup.hash, &nonce))
+        .await
+        .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    let faults = args
+        .common
+        .faults
+        .layer(Who::Env, &state_path, resumed.is_some())?;
+    let mut server = Server {
+        out: Outbox::new(session, &args.common.net.run, "env").with_faults(faults),
+        keys,
+        run: args.common.net.run.clone(),
+        setup: setup.clone(),
+        members: BTreeMap::new(),
+        nonce,
+        rejected: resumed.as_ref().map_or(0, |s| s.rejected),
+        duplicates: resumed.as_ref().map_or(0, |s| s.duplicates),
+        rejoins: 0,
+        asks: [0, 0],
+        copy: false,
+    };
+    match &resumed {
+        Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
+        None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
+    }
+    server
+        .join_barrier(&mut inbox, join, args.expect_watchers)
+        .await?;
+    let go = Control {
+        kind: ControlKind::Go,
+        scenario_hash: setup.hash.clone(),
+        start: 1,
+        iterations: total,
+        monitor_every: args.monitor_every,
+        reason: None,
+    };
+    server.control(&go).await?;
+    println!("env-server: all {n} agents joined; starting");
+
+    let restarted = resumed.is_some();
+    let (mut env, mut steps, elapsed_before, monitor_state) = match resumed {
+        Some(st) => {
+            let env = EnvCore::restore(setup.clone(), &st.env)
+                .map_err(|e| format!("checkpoint {}: field `env`: {e}", state_path.display()))?;
+            (env, st.steps, st.elapsed_s, Some(st.monitor))
+        }
+        None => (EnvCore::new(setup.clone()), 0, 0.0, None),
+    };
+    let mut monitor = monitor::Monitor::new(
+        &setup,
+        &out_dir,
+        args.monitor_every,
+        &args,
+        total,
+        monitor_state,
+    )?;
+    let started = Instant::now();
+    let wall = |started: Instant| elapsed_before + started.elapsed().as_secs_f64();
+    let save =
+        |env: &EnvCore, monitor: &monitor::Monitor, steps: u64, server: &Server, wall: f64| {
+            let st = EnvState {
+                run: server.run.clone(),
+                scenario_hash: setup.hash.clone(),
+                monitor_every: args.monitor_every,
+                env: env.checkpoint(),
+                monitor: monitor.state(),
+                steps,
+                rejected: server.rejected,
+                duplicates: server.duplicates,
+                elapsed_s: wall,
+            };
+            net::state::save(&state_path, &st, args.state.sync_state)
+        };
+    if restarted {
+        // A restart: the agents may hold actions, telemetry and statuses this process lost.
+        server
+            .request_resend(resend_since(&env, &monitor), None)
+            .await?;
+    } else {
+        save(&env, &monitor, steps, &server, 0.0)?;
+    }
+    let mut out = Vec::new();
+    if env.completed() < total {
+        env.handle(EnvInput::Start(env.completed() + 1), &mut out)?;
+        steps += env.horizons().map_or(0, |h| h.steps());
+    }
+    let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
+    let mut progress = Instant::now();
+    timer.waiting_for(env.wanted().as_ref());
+    let mut next_ask = progress + timer.timeout();
+    // The outputs in `out` answer a resend request.
+    let mut answered = false;
+    let mut next_line = (env.completed() / (total / 10).max(1) + 1) * (total / 10).max(1);
+    let mut summary: Option<String> = None;
+    loop {
+        // A finished episode is durable before its last observations leave.
+        if out.iter().any(|o| matches!(o, EnvOutput::Done(_))) {
+            save(&env, &monitor, steps, &server, wall(started))?;
+        }
+        for o in std::mem::take(&mut out) {
+            match o {
+                EnvOutput::Observe { to, obs } => {
+                    let key = server.keys.obs(to);
+                    server.out.send_copy(&key, &obs, answered).await?
+                }
+                EnvOutput::Done(t) => {
+                    if t >= next_line || t == total {
+                        let w = wall(started);
+                        println!(
+                            "env-server: iteration {t}/{total} ({:.0} it/s){}",
+                            t as f64 / w,
+                            monitor.last_line()
+                        );
+                        next_line = t + (total / 10).max(1);
+                    }
+                    if t < total {
+                        env.handle(EnvInput::Start(t + 1), &mut out)?;
+                        steps += env.horizons().map_or(0, |h| h.steps());
+                    }
+                }
+                EnvOutput::Dropped { kind, reason } => server.note_drop(kind, &reason),
+            }
+        }
+        answered = false;
+        if !out.is_empty() {
+            continue;
+        }
+        if summary.is_none()
+            && statuses.len() == n
+            && env.completed() == total
+            && monitor.complete()
+        {
+            let agent_rejected: u64 = statuses.values().map(|s| s.dropped).sum();
+            let agent_duplicates: u64 = statuses.values().map(|s| s.duplicates).sum();
+            let line = monitor.finish(
+                &statuses,
+                wall(started),
+                server.rejected + agent_rejected,
+                server.duplicates + agent_duplicates,
+                steps,
+            )?;
+            server
+                .control(&Control {
+                    kind: ControlKind::Stop,
+                    ..go.clone()
+                })
+                .await?;
+            summary = Some(line);
+            progress = Instant::now();
+        }
+        if summary.is_some() && server.members.is_empty() {
+            break;
+        }
+        // A message the fault layer held back goes out once this burst is over (it arrives
+        // after the ones sent behind it).
+        server.out.release_held().await?;
+        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+            if Instant::now() >= progress + patience {
+                if summary.is_some() {
+                    tracing::warn!(
+                        "env-server: agents {:?} did not leave within {patience:?} after the stop",
+                        server.members.keys().collect::<Vec<_>>()
+                    );
+                    break;
+                }
+                let waiting = if env.completed() < total {
+                    env.waiting_for()
+                } else if statuses.len() < n {
+                    format!(
+                        "the final status of agents {:?}",
+                        (0..n)
+                            .filter(|i| !statuses.contains_key(i))
+                            .collect::<Vec<_>>()
+                    )
+                } else {
+                    monitor.waiting_for()
+                };
+                let gone: Vec<usize> = (0..n).filter(|i| !server.members.contains_key(i)).collect();
+                let gone = if gone.is_empty() {
+                    String::new()
+                } else {
+                    format!(" (agents {gone:?} left and did not come back)")
+                };
+                return server
+                    .abort(format!(
+                        "waited {patience:?} without progress for {waiting}{gone}"
+                    ))
+                    .await;
+            }
+            if summary.is_some() {
+                server
+                    .control(&Control {
+                        kind: ControlKind::Stop,
+                        ..go.clone()
+                    })
+                    .await?;
+            } else {
+                // The actions missing, unless telemetry is missing too or the wait has
+                // reached --resend-after: then everything held since.
+                let since = resend_since(&env, &monitor);
+                let want = env
+                    .wanted()
+                    .filter(|_| !timer.at_bound() && since == env.completed() + 1);
+                server.request_resend(since, want).await?;
+            }
+            timer.backed_off();
+            next_ask = Instant::now() + timer.timeout();
+            continue;
+        };
+        let mut progressed = false;
+        match m.source {
+            ACT => {
+                if let Some((from, action)) = server.decode_from_agent::<Action>(&m, "act") {
+                    env.handle(EnvInput::Action { from, action }, &mut out)?;
+                    for o in out.iter_mut() {
+                        if let EnvOutput::Dropped { reason, .. } = o {
+                            *reason = format!("key {}: {reason}", m.key);
+                        }
+                    }
+                    progressed = !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. }));
+                }
+            }
+            STATUS => {
+                if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
+                    if s.iteration != total
+                        || s.theta.len() != setup.dim()
+                        || !s.theta.iter().all(|x| x.is_finite())
+                    {
+                        server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {total}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
+                    } else if statuses.contains_key(&from) {
+                        server.note_drop(
+                            DropKind::Duplicate,
+                            &format!("status of agent {from} again"),
+                        );
+                    } else {
+                        statuses.insert(from, s);
+                        progressed = true;
+                    }
+                }
+            }
+            MONITOR => {
+                if let Some((from, r)) = server.decode_from_agent::<Monitor>(&m, "monitor") {
+                    match monitor.add(from, r, wall(started)) {
+                        Ok(true) => progressed = true,
+                        Ok(false) => server.note_drop(
+                            DropKind::Duplicate,
+                            &format!("monitor report of agent {from} again"),
+                        ),
+                        Err(e) => {
+                            server.note_drop(DropKind::Invalid, &format!("key {}: {e}", m.key))
+                        }
+                    }
+                }
+            }
+            RESEND if m.key.ends_with("/resend/env") => {} // our own request
+            RESEND => {
+                if let Some((from, ask)) = server.decode_from_agent::<Resend>(&m, "resend") {
+                    if summary.is_some() {
+                        server
+                            .control(&Control {
+                                kind: ControlKind::Stop,
+                                ..go.clone()
+                            })
+                            .await?;
+                    } else {
+                        let input = match ask.want {
+                            Some(want) => EnvInput::Want { to: from, want },
+                            None => EnvInput::Resend {
+                                to: from,
+                                since: ask.since,
+                            },
+                        };
+                        env.handle(input, &mut out)?;
+                        answered = true;
+                    }
+                }
+            }
+            ALIVE => {
+                server
+                    .membership(&m, env.completed() + 1, summary.is_some())
+                    .await?
+            }
+            _ => {}
+        }
+        if progressed {
+            let now = Instant::now();
+            timer.progress(now - progress, server.copy);
+            timer.waiting_for(env.wanted().as_ref());
+            progress = now;
+            next_ask = progress + timer.timeout();
+        }
+    }
+    // Only now: a restart before the agents have left must find the finished run, not start
+    // a new one over its results.
+    net::state::remove(&state_path)?;
+    println!("{}", summary.expect("the loop ends after the summary"));
+    if let Some(f) = server.out.fault_summary() {
+        println!(
+            "env-server: {f}; resend requests: {} targeted, {} for everything; resend timer: {}",
+            server.asks[0],
+            server.asks[1],
+            timer.describe()
+        );
+    }
+    if server.rejoins > 0 {
+        println!(
+            "env-server: {} agent restarts during the run",
+            server.rejoins
+        );
+    }
+    let _ = server.out.session.close().await;
+    Ok(())
+}
+
+/// What to ask the agents for after a silence: the episode in progress, and any telemetry
+/// report still missing.
+fn resend_since(env: &EnvCore, monitor: &monitor::Monitor) -> u64 {
+    let next = env.completed() + 1;
+    monitor
+        .first_missing(env.completed())
+        .map_or(next, |m| m.min(next))
+}
+
+impl Server {
+    /// Waits until every agent (and the expected watchers) holds a liveliness token.
+    async fn join_barrier(
+        &mut self,
+        inbox: &mut Inbox,
+        join: Duration,
+        expect_watchers: usize,
+    ) -> Result<(), String> {
+        let n = self.setup.n();
+        let mut watchers = 0usize;
+        let deadline = Instant::now() + join;
+        while self.members.len() < n || watchers < expect_watchers {
+            let Some(m) = inbox.next_before(deadline).await else {
+                let missing: Vec<usize> =
+                    (0..n).filter(|i| !self.members.contains_key(i)).collect();
+                let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
+                return self.abort(e).await;
+            };
+            if m.source != ALIVE {
+                continue; // nothing else is expected before the start
+            }
+            if m.kind == SampleKind::Put && m.key.contains("/alive/watch/") {
+                watchers += 1;
+                continue;
+            }
+            self.membership(&m, 0, false).await?;
+        }
+        Ok(())
+    }
+
+    /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
+    /// two processes for one agent, a wrong id or scenario, or a second env-server abort.
+    async fn membership(
+        &mut self,
+        m: &Incoming,
+        iteration: u64,
+        ending: bool,
+    ) -> Result<(), String> {
+        let n = self.setup.n();
+        match (m.kind, self.keys.member(&m.key)) {
+            (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
+                if self.members.get(&id) == Some(&nonce) {
+                    self.members.remove(&id);
+                    if iteration > 0 && !ending {
+                        tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
+                    }
+                }
+            }
+            (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
+                if id >= n {
+                    return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;
+                }
+                if hash != self.setup.hash {
+                    return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
+                }
+                match self.members.get(&id) {
+                    Some(other) if *other != nonce => {
+                        return self
+                            .abort(format!(
+                                "two processes claim agent {id} (nonces {other} and {nonce})"
+                            ))
+                            .await;
+                    }
+                    Some(_) => {}
+                    None => {
+                        if iteration > 0 {
+                            self.rejoins += 1;
+                            tracing::info!(
+                                "env-server: agent {id} joined again at iteration {iteration}"
+                            );
+                        }
+                        self.members.insert(id, nonce);
+                    }
+                }
+            }
+            (SampleKind::Put, Ok(Member::Env { nonce, .. })) if nonce != self.nonce => {
+                return self
+                    .abort(format!(
+                        "another env-server (nonce {nonce}) is in run `{}`",
+                        self.run
+                    ))
+                    .await;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+
+    async fn control(&mut self, c: &Control) -> Result<(), String> {
+        let key = self.keys.ctl(match c.kind {
+            ControlKind::Go => "go",
+            ControlKind::Stop => "stop",
+            ControlKind::Abort => "abort",
+        });
+        self.out.send(&key, c).await
+    }
+
+    /// Asks the agents for `want` (the actions missing), or for everything since `since`.
+    async fn request_resend(&mut self, since: u64, want: Option<Want>) -> Result<(), String> {
+        self.asks[want.is_none() as usize] += 1;
+        let key = self.keys.resend_env();
+        self.out.send(&key, &Resend { since, want }).await
+    }
+
+    /// Tells every agent why the run ends, then fails with the same reason.
+    async fn abort(&mut self, reason: String) -> Result<(), String> {
+        let c = Control {
+            kind: ControlKind::Abort,
+            scenario_hash: self.setup.hash.clone(),
+            start: 0,
+            iterations: self.setup.spec.iterations,
+            monitor_every: 0,
+            reason: Some(reason.clone()),
+        };
+        let _ = self.control(&c).await;
+        let _ = self.out.session.close().await;
+        Err(reason)
+    }
+
+    fn note_drop(&mut self, kind: DropKind, reason: &str) {
+        if kind == DropKind::Invalid {
+            self.rejected += 1;
+            tracing::warn!("env-server: rejected input: {reason}");
+        } else {
+            self.duplicates += 1;
+            tracing::debug!("env-server: ignored ({kind:?}): {reason}");
+        }
+    }
+
+    /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.
+    fn decode_from_agent<T: serde::de::DeserializeOwned>(
+        &mut self,
+        m: &Incoming,
+        kind: &str,
+    ) -> Option<(usize, T)> {
+        let chunks = self.keys.chunks(&m.key).unwrap_or_default();
+        let id = match chunks.as_slice() {
+            ["env", "act", i] if kind == "act" => i.parse::<usize>().ok(),
+            [k, i] if *k == kind => i.parse::<usize>().ok(),
+            _ => None,
+        };
+        let Some(id) = id.filter(|&i| i < self.setup.n()) else {
+            self.note_drop(
+                DropKind::Invalid,
+                &format!("key {}: no agent of this run", m.key),
+            );
+            return None;
+        };
+        match decode_copy::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
+            Ok((v, copy)) => {
+                self.copy = copy;
+                Some((id, v))
+            }
+            Err(e) => {
+                self.note_drop(DropKind::Invalid, &e);
+                None
+            }
+        }
+    }
+}
