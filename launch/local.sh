@@ -142,8 +142,28 @@ log_of() { if [ "$1" = 0 ]; then echo "$out/logs/env-server.log"; else echo "$ou
 for ((k = 0; k <= n; k++)); do start_process "$k"; done
 echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
 
-# Show the env-server's progress lines while waiting (tail's own pid, so that it can be stopped).
-tail -n +1 -F "$out/logs/env-server.log" 2>/dev/null > >(grep --line-buffered '^env-server:') &
+# The env-server's progress lines (every tenth of the run, and every 2 s): on a terminal a bar
+# with the rate, the time left and the latest exact J; otherwise the lines as they are.
+progress() {
+  local re='^env-server: iteration ([0-9]+)/([0-9]+) \(([0-9.]+) it/s\)(, J\(theta_[0-9]+\) = (.*))?$'
+  local drawn=0 line
+  while IFS= read -r line; do
+    if [ -t 1 ] && [[ $line =~ $re ]]; then
+      local t=${BASH_REMATCH[1]} total=${BASH_REMATCH[2]} rate=${BASH_REMATCH[3]} j=${BASH_REMATCH[5]}
+      local fill=$(( 30 * t / total )) bar eta
+      bar=$(printf '%*s' "$fill" '' | tr ' ' '#')$(printf '%*s' $(( 30 - fill )) '' | tr ' ' '.')
+      eta=$(awk -v t="$t" -v n="$total" -v r="$rate" 'BEGIN { s = r > 0 ? (n - t) / r : 0; printf "%dm%02ds", s / 60, s % 60 }')
+      printf '\r[%s] %d/%d  %s it/s  eta %s%s   ' "$bar" "$t" "$total" "$rate" "$eta" "${j:+  J = $j}"
+      drawn=1
+    else
+      [ "$drawn" = 0 ] || echo
+      drawn=0
+      echo "$line"
+    fi
+  done
+  [ "$drawn" = 0 ] || echo
+}
+tail -n +1 -F "$out/logs/env-server.log" 2>/dev/null > >(grep --line-buffered '^env-server:' | progress) &
 tail_pid=$!
 restarts=0
 while :; do

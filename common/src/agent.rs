@@ -493,21 +493,9 @@ impl AgentCore {
 
     /// What the agent waits for, naming the missing senders (for timeout errors).
     pub fn waiting_for(&self) -> String {
-        let Some(want) = self.wanted() else {
-            return format!("the start of iteration {} (idle)", self.completed + 1);
-        };
-        let (t, from) = (want.iteration, &want.from);
-        match want.what {
-            Wanted::Mix => format!("iteration {t}: mix from agents {from:?}"),
-            Wanted::Observation { step } => {
-                format!("iteration {t}: the environment's observation of step {step}")
-            }
-            Wanted::Relay { round } => {
-                format!("iteration {t}: relay round {round} from agents {from:?}")
-            }
-            Wanted::Delta | Wanted::Action { .. } => {
-                format!("iteration {t}: delta from agents {from:?}")
-            }
+        match self.wanted() {
+            Some(want) => want.to_string(),
+            None => format!("the start of iteration {} (idle)", self.completed + 1),
         }
     }
 

@@ -291,3 +291,69 @@ impl<'a> ExactAscent<'a> {
         self.completed
     }
 }
+
+/// Where `ascend_to_stationary` stopped.
+pub struct Stationary {
+    pub theta: Params,
+    /// J(theta) and ||grad J(theta)|| there.
+    pub objective: f64,
+    pub grad_norm: f64,
+    /// Accepted ascent steps, and exact evaluations (with gradient) in all.
+    pub steps: u64,
+    pub evaluations: u64,
+    /// ||grad J|| reached the tolerance (otherwise the evaluation budget ran out).
+    pub converged: bool,
+}
+
+/// The optimum of the policy class, by exact gradient ascent from theta = 0 until
+/// ||grad J|| < `tol`: steps of eta grad J with Armijo backtracking (halve eta until
+/// J rises by at least 1e-4 eta ||grad J||^2) and growth (double eta after each accepted
+/// step), so it crosses the flat stretches that a fixed step takes tens of thousands of steps
+/// for. `progress(steps, J, ||grad J||, eta)` is called after every accepted step.
+pub fn ascend_to_stationary(
+    setup: &Setup,
+    tol: f64,
+    max_evaluations: u64,
+    mut progress: impl FnMut(u64, f64, f64, f64),
+) -> Stationary {
+    let exact = Exact::new(setup);
+    let mut theta = Params::zeros(setup.n(), setup.dim());
+    let mut ev = exact.evaluate(&theta, true);
+    let mut grad = ev.gradient.take().expect("asked for");
+    let (mut steps, mut evaluations, mut eta) = (0u64, 1u64, 1.0f64);
+    let mut trial = theta.clone();
+    while grad.norm() >= tol && evaluations < max_evaluations {
+        let g2 = grad.norm().powi(2);
+        for ((t, th), g) in trial
+            .as_mut_slice()
+            .iter_mut()
+            .zip(theta.as_slice())
+            .zip(grad.as_slice())
+        {
+            *t = th + eta * g;
+        }
+        let next = exact.evaluate(&trial, true);
+        evaluations += 1;
+        if next.objective >= ev.objective + 1e-4 * eta * g2 {
+            std::mem::swap(&mut theta, &mut trial);
+            ev = next;
+            grad = ev.gradient.take().expect("asked for");
+            steps += 1;
+            eta *= 2.0;
+            progress(steps, ev.objective, grad.norm(), eta);
+        } else {
+            eta /= 2.0;
+            if eta < 1e-12 {
+                break;
+            }
+        }
+    }
+    Stationary {
+        grad_norm: grad.norm(),
+        converged: grad.norm() < tol,
+        objective: ev.objective,
+        theta,
+        steps,
+        evaluations,
+    }
+}

@@ -289,17 +289,8 @@ impl EnvCore {
     /// What the environment waits for, naming the agents (for timeout errors).
     pub fn waiting_for(&self) -> String {
         match self.wanted() {
+            Some(want) => want.to_string(),
             None => format!("the start of iteration {} (idle)", self.completed + 1),
-            Some(w) => {
-                let step = match w.what {
-                    Wanted::Action { step } => step,
-                    _ => unreachable!("the env waits for actions"),
-                };
-                format!(
-                    "iteration {} step {step}: actions of agents {:?}",
-                    w.iteration, w.from
-                )
-            }
         }
     }
 

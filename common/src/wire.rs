@@ -157,6 +157,22 @@ pub enum Wanted {
     Action { step: u64 },
 }
 
+/// What a waiting process misses, as its logs and abort messages say it.
+impl std::fmt::Display for Want {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let (t, from) = (self.iteration, &self.from);
+        match self.what {
+            Wanted::Mix => write!(f, "iteration {t}: mix from agents {from:?}"),
+            Wanted::Relay { round } => write!(f, "iteration {t}: relay round {round} from agents {from:?}"),
+            Wanted::Delta => write!(f, "iteration {t}: delta from agents {from:?}"),
+            Wanted::Observation { step } => {
+                write!(f, "iteration {t}: the environment's observation of step {step}")
+            }
+            Wanted::Action { step } => write!(f, "iteration {t} step {step}: actions of agents {from:?}"),
+        }
+    }
+}
+
 /// One end of a message: the environment or agent i.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, PartialOrd, Ord, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]

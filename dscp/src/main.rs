@@ -41,6 +41,20 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
+    /// The optimum J* of the policy class: exact gradient ascent (Armijo steps) from theta = 0
+    /// until ||grad J|| < --tol; prints J(0), J*, the steps it took, and writes theta*.
+    Optimum {
+        #[arg(default_value = "scenarios/paper-path-planning.json")]
+        scenario: PathBuf,
+        #[arg(long, default_value_t = 1e-4)]
+        tol: f64,
+        /// Give up after this many exact evaluations (each with the gradient).
+        #[arg(long, default_value_t = 200_000)]
+        max_evaluations: u64,
+        /// Where to write theta* (final_theta.json format).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Print the number of agents N of a scenario (its graph only; any environment kind).
     Agents { scenario: PathBuf },
     /// Write a scenario with its environment as `"kind": "tabular"` tables (the same MDP):
@@ -134,6 +148,38 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
         Command::Experiment(a) => experiment::experiment(&a),
+        Command::Optimum {
+            scenario,
+            tol,
+            max_evaluations,
+            out,
+        } => {
+            let spec = load_spec(&scenario, &Overrides::default())?;
+            let setup = spec.build().map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
+            let j0 = common::exact::objective(&setup, &Params::zeros(setup.n(), setup.dim()));
+            let started = std::time::Instant::now();
+            let mut next_line = 1u64;
+            let found = common::baselines::ascend_to_stationary(&setup, tol, max_evaluations, |k, j, g, eta| {
+                if k >= next_line {
+                    eprintln!("optimum: step {k}: J = {j:.9}, ||grad J|| = {g:.3e}, eta = {eta:.3e}");
+                    next_line *= 2;
+                }
+            });
+            println!(
+                "{}: J(0) = {j0:.9}, J* = {:.9}, ||grad J|| = {:.3e} ({}), {} steps, {} exact evaluations, {:.1} s",
+                setup.spec.name,
+                found.objective,
+                found.grad_norm,
+                if found.converged { format!("below {tol:e}") } else { "evaluation budget spent".to_string() },
+                found.steps,
+                found.evaluations,
+                started.elapsed().as_secs_f64()
+            );
+            if let Some(path) = out {
+                run::write_json(&path, &run::final_theta_record(&setup, &found.theta, found.steps))?;
+            }
+            Ok(())
+        }
         Command::Agents { scenario } => {
             let spec = load_spec(&scenario, &Overrides::default())?;
             let graph = spec

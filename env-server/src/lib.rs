@@ -273,6 +273,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     // The outputs in `out` answer a resend request.
     let mut answered = false;
     let mut next_line = (env.completed() / (total / 10).max(1) + 1) * (total / 10).max(1);
+    let mut last_line_at = Instant::now();
     let mut summary: Option<String> = None;
     loop {
         // A finished episode is durable before its last observations leave.
@@ -286,14 +287,19 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     server.out.send_copy(&key, &obs, answered).await?
                 }
                 EnvOutput::Done(t) => {
-                    if t >= next_line || t == total {
+                    // Every tenth of the run, and at most every 2 s in between (the launcher's
+                    // progress bar reads these lines).
+                    if t >= next_line || t == total || last_line_at.elapsed() >= Duration::from_secs(2) {
+                        last_line_at = Instant::now();
                         let w = wall(started);
                         println!(
                             "env-server: iteration {t}/{total} ({:.0} it/s){}",
                             t as f64 / w,
                             monitor.last_line()
                         );
-                        next_line = t + (total / 10).max(1);
+                        if t >= next_line {
+                            next_line = t + (total / 10).max(1);
+                        }
                     }
                     if t < total {
                         env.handle(EnvInput::Start(t + 1), &mut out)?;

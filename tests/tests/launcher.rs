@@ -3,7 +3,9 @@
 //! stop the others and exit within seconds, non-zero, naming the failed process and the
 //! command that resumes; that command must finish the run bit-identical to the in-process run.
 
-use dscp_tests::deploy::{bin_dir, final_theta_bits, free_port, in_process_bits, serial, temp_dir};
+use dscp_tests::deploy::{
+    bin_dir, final_theta_bits, free_port, in_process_bits, serial, temp_dir, wait_child,
+};
 use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -59,19 +61,16 @@ fn launch(dir: &Path, run: &str, port: u16, extra: &[&str], log: &Path) -> std::
         .expect("bash runs the launcher")
 }
 
+/// `wait_child`, killing the launcher if it did not exit in time.
 fn wait_exit(
     child: &mut std::process::Child,
     timeout: Duration,
 ) -> Option<std::process::ExitStatus> {
-    let deadline = Instant::now() + timeout;
-    while Instant::now() < deadline {
-        if let Some(s) = child.try_wait().unwrap() {
-            return Some(s);
-        }
-        std::thread::sleep(Duration::from_millis(20));
+    let status = wait_child(child, timeout);
+    if status.is_none() {
+        let _ = child.kill();
     }
-    let _ = child.kill();
-    None
+    status
 }
 
 #[test]
