@@ -308,11 +308,15 @@ pub struct Stationary {
 /// The optimum of the policy class, by exact gradient ascent from theta = 0 until
 /// ||grad J|| < `tol`: steps of eta grad J with Armijo backtracking (halve eta until
 /// J rises by at least 1e-4 eta ||grad J||^2) and growth (double eta after each accepted
-/// step), so it crosses the flat stretches that a fixed step takes tens of thousands of steps
-/// for. `progress(steps, J, ||grad J||, eta)` is called after every accepted step.
+/// step, up to `max_step`), so it crosses the flat stretches that a fixed step takes tens of
+/// thousands of steps for. Without the cap the steps grow until the softmax saturates on a
+/// plateau where the gradient vanishes below a J that smaller steps pass (measured on the
+/// paper scenario), so a small gradient is a stationary point, not a proof of the optimum.
+/// `progress(steps, J, ||grad J||, eta)` is called after every accepted step.
 pub fn ascend_to_stationary(
     setup: &Setup,
     tol: f64,
+    max_step: f64,
     max_evaluations: u64,
     mut progress: impl FnMut(u64, f64, f64, f64),
 ) -> Stationary {
@@ -339,7 +343,7 @@ pub fn ascend_to_stationary(
             ev = next;
             grad = ev.gradient.take().expect("asked for");
             steps += 1;
-            eta *= 2.0;
+            eta = (eta * 2.0).min(max_step);
             progress(steps, ev.objective, grad.norm(), eta);
         } else {
             eta /= 2.0;

@@ -48,6 +48,9 @@ enum Command {
         scenario: PathBuf,
         #[arg(long, default_value_t = 1e-4)]
         tol: f64,
+        /// The largest step eta (the line search grows it up to this).
+        #[arg(long, default_value_t = 16.0)]
+        max_step: f64,
         /// Give up after this many exact evaluations (each with the gradient).
         #[arg(long, default_value_t = 200_000)]
         max_evaluations: u64,
@@ -151,6 +154,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Optimum {
             scenario,
             tol,
+            max_step,
             max_evaluations,
             out,
         } => {
@@ -159,7 +163,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             let j0 = common::exact::objective(&setup, &Params::zeros(setup.n(), setup.dim()));
             let started = std::time::Instant::now();
             let mut next_line = 1u64;
-            let found = common::baselines::ascend_to_stationary(&setup, tol, max_evaluations, |k, j, g, eta| {
+            let found = common::baselines::ascend_to_stationary(&setup, tol, max_step, max_evaluations, |k, j, g, eta| {
                 if k >= next_line {
                     eprintln!("optimum: step {k}: J = {j:.9}, ||grad J|| = {g:.3e}, eta = {eta:.3e}");
                     next_line *= 2;
