@@ -72,13 +72,29 @@ fn cases(t: u64, stranger: usize, n_states: usize) -> Vec<Case> {
     ]
 }
 
+
+/// The rejection of `case` (its reason, and its key when the reason names it) is in the log
+/// of the process that should have got it.
+fn rejected(dir: &std::path::Path, (key, _, who, reason): &Case) -> bool {
+    std::fs::read_dir(dir).unwrap().flatten().any(|e| {
+        e.file_name().to_string_lossy().starts_with(who)
+            && std::fs::read_to_string(e.path())
+                .unwrap_or_default()
+                .lines()
+                .filter(|l| l.contains("rejected input") && l.contains(reason))
+                .filter(|l| l.contains(key.as_str()) || !reason.contains("key"))
+                .count()
+                > 0
+    })
+}
+
 #[test]
 fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     let _one = serial();
     let run = "bad-input";
     let dir = temp_dir(run);
     let port = free_port();
-    let iterations = 200u64;
+    let iterations = 400u64; // time left after the intruder, for a second send
     let it = iterations.to_string();
     let common = common_args(
         &scenario_path("paper-path-planning"),
@@ -120,60 +136,71 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
             .declare_subscriber(format!("dscp/{run}/env/obs/1"))
             .await
             .unwrap();
-        let t = loop {
-            let sample = tokio::time::timeout(Duration::from_secs(30), sub.recv_async())
-                .await
-                .expect("no observations seen")
-                .unwrap();
-            let v: serde_json::Value =
-                serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
-            if v["msg"]["step"] == 0 && v["msg"]["iteration"].as_u64().unwrap() > 20 {
-                break v["msg"]["iteration"].as_u64().unwrap();
+        let next_iteration = |after: u64| {
+            let sub = &sub;
+            async move {
+                loop {
+                    let sample = tokio::time::timeout(Duration::from_secs(30), sub.recv_async())
+                        .await
+                        .expect("no observations seen")
+                        .unwrap();
+                    let v: serde_json::Value =
+                        serde_json::from_slice(&sample.payload().to_bytes()).unwrap();
+                    let t = v["msg"]["iteration"].as_u64().unwrap();
+                    if v["msg"]["step"] == 0 && t > after {
+                        return t;
+                    }
+                }
             }
         };
+        let t = next_iteration(20).await;
         let cases = cases(t, stranger, n_states);
         for (key, payload, _, _) in &cases {
             s.put(format!("dscp/{run}/{key}"), payload.clone())
                 .await
                 .unwrap();
         }
-        s.close().await.unwrap();
-        cases
+        // Once in CI all the messages to one agent were lost in transport (the router did
+        // not deliver them; none reached its log), which says nothing about the checks. A
+        // case that no log shows after 2 s is sent once more, for a fresh iteration.
+        tokio::time::sleep(Duration::from_secs(2)).await;
+        let missing: Vec<usize> = (0..cases.len())
+            .filter(|&k| !rejected(&dir, &cases[k]))
+            .collect();
+        let mut resent = 0;
+        if !missing.is_empty() {
+            let t = next_iteration(t).await;
+            let fresh = self::cases(t, stranger, n_states);
+            println!("{} of {} cases were not in any log after 2 s (lost in transport); sent again for iteration {t}", missing.len(), cases.len());
+            for &k in &missing {
+                let (key, payload, _, _) = &fresh[k];
+                s.put(format!("dscp/{run}/{key}"), payload.clone()).await.unwrap();
+                resent += 1;
+            }
+        }
+        // (The close may time out if the run, and with it the router, already ended.)
+        let _ = s.close().await;
+        (cases, resent)
     });
+    let (sent, resent) = sent;
     expect_success(&mut procs, Duration::from_secs(240));
 
     // Each case rejected with its key and reason, in the log of the process that got it.
-    let logs: Vec<(String, String)> = std::fs::read_dir(&dir)
-        .unwrap()
-        .flatten()
-        .map(|e| {
-            (
-                e.file_name().to_string_lossy().to_string(),
-                std::fs::read_to_string(e.path()).unwrap_or_default(),
-            )
-        })
-        .collect();
-    for (key, _, who, reason) in &sent {
-        let found = logs
-            .iter()
-            .filter(|(name, _)| name.starts_with(who))
-            .any(|(_, text)| {
-                text.lines().any(|l| {
-                    l.contains("rejected input")
-                        && l.contains(reason)
-                        && (l.contains(key.as_str()) || !reason.contains("key"))
-                })
-            });
-        assert!(found, "no rejection `{reason}` for {key} in the {who} log");
+    for case in &sent {
+        let (key, _, who, reason) = case;
+        assert!(rejected(&dir, case), "no rejection `{reason}` for {key} in the {who} log");
         println!("rejected by {who}: {key}: {reason}");
     }
     let summary: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
             .unwrap();
-    assert_eq!(
-        summary["dropped"],
-        sent.len() as u64,
-        "every bad input counted once, nothing else"
+    // Every bad input counted once, nothing else (a case sent again whose first copy did
+    // arrive late counts twice).
+    let dropped = summary["dropped"].as_u64().unwrap();
+    let n = sent.len() as u64;
+    assert!(
+        dropped >= n && dropped <= n + resent,
+        "{dropped} inputs counted as dropped, {n} bad ones sent ({resent} of them again)"
     );
     let expected = in_process_bits("paper-path-planning", iterations);
     assert_eq!(
