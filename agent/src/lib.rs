@@ -74,15 +74,7 @@ pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();
     let args = Args::parse();
     let who = format!("agent {}", args.id);
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-    {
-        Ok(r) => r,
-        Err(e) => return net::exit_code(&who, Err(format!("cannot start the async runtime: {e}"))),
-    };
-    net::exit_code(&who, runtime.block_on(run(args, custom)))
+    net::run_program(&who, run(args, custom))
 }
 
 struct Agent {

@@ -354,9 +354,10 @@ impl ScenarioSpec {
                 &graph,
                 s.kappa_r,
             )),
-            EnvSpec::Tabular(t) => Box::new(Tabular::new(t, &graph, s.kappa_r).map_err(|e| {
-                err(&format!("environment.{}", e.field), e.message)
-            })?),
+            EnvSpec::Tabular(t) => Box::new(
+                Tabular::new(t, &graph, s.kappa_r)
+                    .map_err(|e| err(&format!("environment.{}", e.field), e.message))?,
+            ),
             EnvSpec::Custom(c) => {
                 let env = custom(c, &graph, s.kappa_r).map_err(|e| err("environment", e))?;
                 if env.n_agents() != n {

@@ -163,12 +163,19 @@ impl std::fmt::Display for Want {
         let (t, from) = (self.iteration, &self.from);
         match self.what {
             Wanted::Mix => write!(f, "iteration {t}: mix from agents {from:?}"),
-            Wanted::Relay { round } => write!(f, "iteration {t}: relay round {round} from agents {from:?}"),
+            Wanted::Relay { round } => {
+                write!(f, "iteration {t}: relay round {round} from agents {from:?}")
+            }
             Wanted::Delta => write!(f, "iteration {t}: delta from agents {from:?}"),
             Wanted::Observation { step } => {
-                write!(f, "iteration {t}: the environment's observation of step {step}")
+                write!(
+                    f,
+                    "iteration {t}: the environment's observation of step {step}"
+                )
             }
-            Wanted::Action { step } => write!(f, "iteration {t} step {step}: actions of agents {from:?}"),
+            Wanted::Action { step } => {
+                write!(f, "iteration {t} step {step}: actions of agents {from:?}")
+            }
         }
     }
 }

@@ -159,16 +159,26 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             out,
         } => {
             let spec = load_spec(&scenario, &Overrides::default())?;
-            let setup = spec.build().map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
+            let setup = spec
+                .build()
+                .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
             let j0 = common::exact::objective(&setup, &Params::zeros(setup.n(), setup.dim()));
             let started = std::time::Instant::now();
             let mut next_line = 1u64;
-            let found = common::baselines::ascend_to_stationary(&setup, tol, max_step, max_evaluations, |k, j, g, eta| {
-                if k >= next_line {
-                    eprintln!("optimum: step {k}: J = {j:.9}, ||grad J|| = {g:.3e}, eta = {eta:.3e}");
-                    next_line *= 2;
-                }
-            });
+            let found = common::baselines::ascend_to_stationary(
+                &setup,
+                tol,
+                max_step,
+                max_evaluations,
+                |k, j, g, eta| {
+                    if k >= next_line {
+                        eprintln!(
+                            "optimum: step {k}: J = {j:.9}, ||grad J|| = {g:.3e}, eta = {eta:.3e}"
+                        );
+                        next_line *= 2;
+                    }
+                },
+            );
             println!(
                 "{}: J(0) = {j0:.9}, J* = {:.9}, ||grad J|| = {:.3e} ({}), {} steps, {} exact evaluations, {:.1} s",
                 setup.spec.name,
@@ -180,7 +190,10 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 started.elapsed().as_secs_f64()
             );
             if let Some(path) = out {
-                run::write_json(&path, &run::final_theta_record(&setup, &found.theta, found.steps))?;
+                run::write_json(
+                    &path,
+                    &run::final_theta_record(&setup, &found.theta, found.steps),
+                )?;
             }
             Ok(())
         }

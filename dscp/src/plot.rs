@@ -221,15 +221,45 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("dscp-plot-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         // The default launch's J: -2.594 at t = 0, rising to -1.72 (and some other ranges).
-        for (lo, hi) in [(-2.594, -1.72), (1.669, 1.681), (0.0, 3.2e-4), (-3.49, -2.09), (5.0, 5.0)] {
+        for (lo, hi) in [
+            (-2.594, -1.72),
+            (1.669, 1.681),
+            (0.0, 3.2e-4),
+            (-3.49, -2.09),
+            (5.0, 5.0),
+        ] {
             let path = dir.join("J.svg");
-            let points = (0..=20).map(|k| (k as f64 * 1000.0, lo + (hi - lo) * k as f64 / 20.0)).collect();
-            let chart = Chart { title: "J", x_label: "iteration t", y_label: "J", log_y: false, references: vec![] };
-            line_chart(&path, &chart, &[Series { name: "DSCP".into(), points, band: None }]).unwrap();
+            let points = (0..=20)
+                .map(|k| (k as f64 * 1000.0, lo + (hi - lo) * k as f64 / 20.0))
+                .collect();
+            let chart = Chart {
+                title: "J",
+                x_label: "iteration t",
+                y_label: "J",
+                log_y: false,
+                references: vec![],
+            };
+            line_chart(
+                &path,
+                &chart,
+                &[Series {
+                    name: "DSCP".into(),
+                    points,
+                    band: None,
+                }],
+            )
+            .unwrap();
             let labels = y_labels(&std::fs::read_to_string(&path).unwrap());
             assert!(labels.len() >= 3, "{lo}..{hi}: labels {labels:?}");
-            let (min, max) = labels.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| (a.min(x), b.max(x)));
-            assert!(min <= lo && max >= hi, "{lo}..{hi}: the labels {labels:?} do not span the data");
+            let (min, max) = labels
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &x| {
+                    (a.min(x), b.max(x))
+                });
+            assert!(
+                min <= lo && max >= hi,
+                "{lo}..{hi}: the labels {labels:?} do not span the data"
+            );
         }
     }
 }

@@ -88,18 +88,7 @@ struct EnvState {
 /// (examples/traffic).
 pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();
-    let args = Args::parse();
-    let runtime = match tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-    {
-        Ok(r) => r,
-        Err(e) => {
-            return net::exit_code("env-server", Err(format!("cannot start the async runtime: {e}")))
-        }
-    };
-    net::exit_code("env-server", runtime.block_on(run(args, custom)))
+    net::run_program("env-server", run(Args::parse(), custom))
 }
 
 struct Server {
@@ -289,7 +278,10 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 EnvOutput::Done(t) => {
                     // Every tenth of the run, and at most every 2 s in between (the launcher's
                     // progress bar reads these lines).
-                    if t >= next_line || t == total || last_line_at.elapsed() >= Duration::from_secs(2) {
+                    if t >= next_line
+                        || t == total
+                        || last_line_at.elapsed() >= Duration::from_secs(2)
+                    {
                         last_line_at = Instant::now();
                         let w = wall(started);
                         println!(

@@ -36,6 +36,22 @@ pub fn init_logging() {
 }
 
 /// The exit status of a process: 0, or 1 after logging the error as `who: error`.
+/// Runs a process's async body on the runtime every dscp process uses (one worker thread),
+/// and turns its result into the exit status as `exit_code` does.
+pub fn run_program(
+    who: &str,
+    body: impl std::future::Future<Output = Result<(), String>>,
+) -> std::process::ExitCode {
+    match tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+    {
+        Ok(runtime) => exit_code(who, runtime.block_on(body)),
+        Err(e) => exit_code(who, Err(format!("cannot start the async runtime: {e}"))),
+    }
+}
+
 pub fn exit_code(who: &str, result: Result<(), String>) -> std::process::ExitCode {
     match result {
         Ok(()) => std::process::ExitCode::SUCCESS,

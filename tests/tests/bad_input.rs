@@ -72,7 +72,6 @@ fn cases(t: u64, stranger: usize, n_states: usize) -> Vec<Case> {
     ]
 }
 
-
 /// The rejection of `case` (its reason, and its key when the reason names it) is in the log
 /// of the process that should have got it.
 fn rejected(dir: &std::path::Path, (key, _, who, reason): &Case) -> bool {
@@ -188,7 +187,10 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     // Each case rejected with its key and reason, in the log of the process that got it.
     for case in &sent {
         let (key, _, who, reason) = case;
-        assert!(rejected(&dir, case), "no rejection `{reason}` for {key} in the {who} log");
+        assert!(
+            rejected(&dir, case),
+            "no rejection `{reason}` for {key} in the {who} log"
+        );
         println!("rejected by {who}: {key}: {reason}");
     }
     let summary: serde_json::Value =

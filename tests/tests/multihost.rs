@@ -92,7 +92,9 @@ fn deployment_across_network_namespaces_is_bit_identical() {
 #[test]
 fn mutual_tls_across_network_namespaces_is_bit_identical() {
     if let Err(why) = namespaces_available() {
-        println!("SKIPPED: the multi-host TLS test needs network namespaces (root and iproute2): {why}");
+        println!(
+            "SKIPPED: the multi-host TLS test needs network namespaces (root and iproute2): {why}"
+        );
         return;
     }
     across_namespaces("netns-tls", 100, true);

@@ -51,8 +51,18 @@ fn the_paper_scenario_as_tables_has_the_same_exact_j_and_gradient() {
     for theta in [Params::zeros(paper.n(), paper.dim()), sim.thetas()] {
         let a = Exact::new(&paper).evaluate(&theta, true);
         let b = Exact::new(&tab).evaluate(&theta, true);
-        assert_eq!(a.objective.to_bits(), b.objective.to_bits(), "J differs: {} vs {}", a.objective, b.objective);
-        assert_eq!(bits(&a.gradient.unwrap()), bits(&b.gradient.unwrap()), "grad J differs");
+        assert_eq!(
+            a.objective.to_bits(),
+            b.objective.to_bits(),
+            "J differs: {} vs {}",
+            a.objective,
+            b.objective
+        );
+        assert_eq!(
+            bits(&a.gradient.unwrap()),
+            bits(&b.gradient.unwrap()),
+            "grad J differs"
+        );
         println!("J = {} for both kinds", a.objective);
     }
 }
@@ -133,45 +143,85 @@ fn malformed_tables_are_refused_naming_the_field_and_the_agent() {
         mine[2][1] = row(ns, &[(5, 0.5), (6, 0.4)]);
         env["agents"][3]["transition"] = mine;
     });
-    assert!(e.contains("environment.agents[3].transition[2][1]") && e.contains("agent 3") && e.contains("sum to 0.9"), "{e}");
+    assert!(
+        e.contains("environment.agents[3].transition[2][1]")
+            && e.contains("agent 3")
+            && e.contains("sum to 0.9"),
+        "{e}"
+    );
     // A negative probability in the shared initial distribution.
     let e = error_of(|env| env["agents"][4]["initial"] = row(ns, &[(0, 1.5), (1, -0.5)]));
-    assert!(e.contains("environment.agents[4].initial[1]") && e.contains("agent 4") && e.contains("non-negative"), "{e}");
+    assert!(
+        e.contains("environment.agents[4].initial[1]")
+            && e.contains("agent 4")
+            && e.contains("non-negative"),
+        "{e}"
+    );
     // Wrong shapes: a transition row over 12 states, a unary row with 2 actions.
     let e = error_of(|env| env["transition"][4][0] = json!(vec![0.0; 12]));
-    assert!(e.contains("environment.transition[4][0]") && e.contains("the shared table") && e.contains("has 12 entries, n_states is 13"), "{e}");
+    assert!(
+        e.contains("environment.transition[4][0]")
+            && e.contains("the shared table")
+            && e.contains("has 12 entries, n_states is 13"),
+        "{e}"
+    );
     let e = error_of(|env| env["unary"][7] = json!([0.0, 1.0]));
-    assert!(e.contains("environment.unary[7]") && e.contains("needs 3 (one per action)"), "{e}");
+    assert!(
+        e.contains("environment.unary[7]") && e.contains("needs 3 (one per action)"),
+        "{e}"
+    );
     let e = error_of(|env| env["pairwise"][0][0][0] = json!([0.0]));
-    assert!(e.contains("environment.pairwise[0][0][0]") && e.contains("one per action of j"), "{e}");
+    assert!(
+        e.contains("environment.pairwise[0][0][0]") && e.contains("one per action of j"),
+        "{e}"
+    );
     // A pair that is not an edge of the graph (kappa_r = 1): agents 0 and 7 are not neighbours.
     let e = error_of(|env| {
         let v = env["pairwise"].clone();
         env["pairs"] = json!([{ "i": 0, "j": 7, "v": v }]);
     });
-    assert!(e.contains("environment.pairs[0]") && e.contains("agent 7 is not within kappa_r = 1 hops of agent 0"), "{e}");
+    assert!(
+        e.contains("environment.pairs[0]")
+            && e.contains("agent 7 is not within kappa_r = 1 hops of agent 0"),
+        "{e}"
+    );
     // An agent out of range, a pair given twice.
     let e = error_of(|env| {
         let v = env["pairwise"].clone();
         env["pairs"] = json!([{ "i": 0, "j": 10, "v": v }]);
     });
-    assert!(e.contains("environment.pairs[0]") && e.contains("agents 0..=9"), "{e}");
+    assert!(
+        e.contains("environment.pairs[0]") && e.contains("agents 0..=9"),
+        "{e}"
+    );
     let e = error_of(|env| {
         let v = env["pairwise"].clone();
         env["pairs"] = json!([{ "i": 0, "j": 1, "v": v.clone() }, { "i": 0, "j": 1, "v": v }]);
     });
-    assert!(e.contains("environment.pairs[1]") && e.contains("given twice"), "{e}");
+    assert!(
+        e.contains("environment.pairs[1]") && e.contains("given twice"),
+        "{e}"
+    );
     // Per-agent tables for 3 of 10 agents; a table nobody gives.
     let e = error_of(|env| env["agents"] = json!([{}, {}, {}]));
-    assert!(e.contains("environment.agents") && e.contains("one per agent (10)"), "{e}");
+    assert!(
+        e.contains("environment.agents") && e.contains("one per agent (10)"),
+        "{e}"
+    );
     let e = error_of(|env| {
         env.as_object_mut().unwrap().remove("transition");
     });
-    assert!(e.contains("environment.agents[0].transition") && e.contains("missing"), "{e}");
+    assert!(
+        e.contains("environment.agents[0].transition") && e.contains("missing"),
+        "{e}"
+    );
     // A reward that is not a number (NaN or infinity written as null); an unknown field.
     // (serde loses the path inside the tagged `environment`; the message has line and column.)
     let e = error_of(|env| env["unary"][0][0] = json!(null));
-    assert!(e.contains("bad.json") && e.contains("environment") && e.contains("expected f64"), "{e}");
+    assert!(
+        e.contains("bad.json") && e.contains("environment") && e.contains("expected f64"),
+        "{e}"
+    );
     let e = error_of(|env| env["transitions"] = json!([]));
     assert!(e.contains("transitions"), "{e}");
 }
@@ -180,7 +230,10 @@ fn malformed_tables_are_refused_naming_the_field_and_the_agent() {
 fn an_environment_without_pairwise_rewards_has_no_tabular_form() {
     let setup = spec("power-control").build().unwrap();
     let e = to_spec(setup.env.as_ref()).unwrap_err();
-    assert!(e.contains("power_control") && e.contains("not a sum of unary and pairwise terms"), "{e}");
+    assert!(
+        e.contains("power_control") && e.contains("not a sum of unary and pairwise terms"),
+        "{e}"
+    );
 }
 
 /// The example of tools/tabular.py as shipped loads and learns (CI also regenerates it with
@@ -190,7 +243,9 @@ fn the_shipped_tabular_example_loads_and_learns() {
     let sp = spec("sensor-scheduling");
     let setup = Arc::new(sp.build().unwrap());
     assert_eq!(setup.env.name(), "tabular");
-    let j0 = Exact::new(&setup).evaluate(&Params::zeros(setup.n(), setup.dim()), false).objective;
+    let j0 = Exact::new(&setup)
+        .evaluate(&Params::zeros(setup.n(), setup.dim()), false)
+        .objective;
     let mut sim = InProcess::new(setup.clone());
     for _ in 0..2000 {
         sim.run_iteration().unwrap();

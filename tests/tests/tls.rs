@@ -8,7 +8,7 @@
 
 use dscp_tests::deploy::{
     agent_at, bin_dir, common_args, env_server_at, expect_success, final_theta_bits, free_port,
-    in_process_bits, serial, temp_dir,
+    in_process_bits, serial, temp_dir, Proc,
 };
 use dscp_tests::scenario_path;
 use net::tls::{authority_name, Authority, ProcessFiles, Validity};
@@ -35,6 +35,41 @@ fn write_configs(out: &Path, run: &str, iterations: &str, endpoint: &str, tls: b
         cmd.arg("--tls");
     }
     assert!(cmd.status().unwrap().success(), "dscp-acl failed");
+}
+
+/// The paper run `run` with the configs in `acl`: the env-server listening on `endpoint`, the
+/// agents connecting to it (agent 0 to `agent0_at` instead, when given).
+fn deploy(
+    dir: &Path,
+    run: &str,
+    iterations: &str,
+    acl: &Path,
+    endpoint: &str,
+    agent0_at: Option<&str>,
+) -> Vec<Proc> {
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        run,
+        &["--iterations", iterations],
+    );
+    let cfg = |name: &str| acl.join(format!("{name}.json5")).display().to_string();
+    let mut procs = vec![env_server_at(
+        dir,
+        &common,
+        endpoint,
+        &["--config", &cfg("env-server")],
+    )];
+    for i in 0..10 {
+        let at = agent0_at.filter(|_| i == 0).unwrap_or(endpoint);
+        procs.push(agent_at(
+            dir,
+            &common,
+            at,
+            i,
+            &["--config", &cfg(&format!("agent-{i}"))],
+        ));
+    }
+    procs
 }
 
 fn config(dir: &Path, name: &str) -> zenoh::Config {
@@ -116,25 +151,9 @@ fn mutual_tls_run_is_bit_identical_and_refuses_clients_without_a_valid_certifica
     std::fs::write(&reissued.cert, cert).unwrap();
     std::fs::write(&reissued.key, key).unwrap();
 
-    let common = common_args(
-        &scenario_path("paper-path-planning"),
-        RUN,
-        &["--iterations", &it],
-    );
-    let cfg = |name: &str| acl.join(format!("{name}.json5")).display().to_string();
-    let env_cfg = cfg("env-server");
     // The env-server listens on the tls/ endpoint only: every agent that joins went through
     // the TLS handshake with its certificate.
-    let mut procs = vec![env_server_at(
-        &dir,
-        &common,
-        &endpoint,
-        &["--config", &env_cfg],
-    )];
-    for i in 0..10 {
-        let c = cfg(&format!("agent-{i}"));
-        procs.push(agent_at(&dir, &common, &endpoint, i, &["--config", &c]));
-    }
+    let mut procs = deploy(&dir, RUN, &it, &acl, &endpoint, None);
     assert!(
         procs[0].wait_log("starting", Duration::from_secs(60)),
         "the run over TLS did not start: {}",
@@ -248,24 +267,7 @@ fn recorded_run(tls: bool, iterations: u64) -> (Vec<u8>, PathBuf) {
     write_configs(&acl, run, &it, &endpoint, tls);
     let relay = recorder(port);
     let via_relay = format!("{scheme}/127.0.0.1:{}", relay.port);
-    let common = common_args(
-        &scenario_path("paper-path-planning"),
-        run,
-        &["--iterations", &it],
-    );
-    let cfg = |name: &str| acl.join(format!("{name}.json5")).display().to_string();
-    let env_cfg = cfg("env-server");
-    let mut procs = vec![env_server_at(
-        &dir,
-        &common,
-        &endpoint,
-        &["--config", &env_cfg],
-    )];
-    for i in 0..10 {
-        let c = cfg(&format!("agent-{i}"));
-        let at = if i == 0 { &via_relay } else { &endpoint };
-        procs.push(agent_at(&dir, &common, at, i, &["--config", &c]));
-    }
+    let mut procs = deploy(&dir, run, &it, &acl, &endpoint, Some(&via_relay));
     expect_success(&mut procs, Duration::from_secs(240));
     assert_eq!(
         final_theta_bits(&dir.join("results")),
@@ -309,11 +311,17 @@ fn tls_leaves_no_key_expression_or_field_name_on_the_wire() {
     );
     let (tls, _) = recorded_run(true, iterations);
     let found = clear_text_found(&tls, "wire-tls");
-    println!("mutual TLS: {} bytes recorded, in clear: {found:?}", tls.len());
+    println!(
+        "mutual TLS: {} bytes recorded, in clear: {found:?}",
+        tls.len()
+    );
     assert!(
         tls.len() > plain.len() / 2,
         "the recorder saw too little of the TLS run ({} bytes) to tell",
         tls.len()
     );
-    assert!(found.is_empty(), "over TLS the wire shows {found:?} in clear");
+    assert!(
+        found.is_empty(),
+        "over TLS the wire shows {found:?} in clear"
+    );
 }

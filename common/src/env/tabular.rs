@@ -108,7 +108,12 @@ pub struct Tabular {
 }
 
 /// The non-zero entries of a checked distribution, in index order.
-fn distribution(field: &str, who: &str, p: &[f64], n_states: usize) -> Result<Vec<(usize, f64)>, TableError> {
+fn distribution(
+    field: &str,
+    who: &str,
+    p: &[f64],
+    n_states: usize,
+) -> Result<Vec<(usize, f64)>, TableError> {
     if p.len() != n_states {
         return Err(fail(
             field,
@@ -146,7 +151,13 @@ fn finite(field: &str, who: &str, x: f64) -> Result<f64, TableError> {
 }
 
 /// `t` has `len` rows, naming the field otherwise.
-fn rows<'a, T>(field: &str, who: &str, t: &'a [T], len: usize, what: &str) -> Result<&'a [T], TableError> {
+fn rows<'a, T>(
+    field: &str,
+    who: &str,
+    t: &'a [T],
+    len: usize,
+    what: &str,
+) -> Result<&'a [T], TableError> {
     if t.len() == len {
         Ok(t)
     } else {
@@ -208,7 +219,11 @@ impl Tabular {
             };
 
             let field = pick(a.initial.is_some(), "initial");
-            let rho = a.initial.as_ref().or(spec.initial.as_ref()).ok_or_else(|| missing("initial"))?;
+            let rho = a
+                .initial
+                .as_ref()
+                .or(spec.initial.as_ref())
+                .ok_or_else(|| missing("initial"))?;
             initial.push(distribution(&field, &who_of(a.initial.is_some()), rho, ns)?);
 
             let field = pick(a.transition.is_some(), "transition");
@@ -219,9 +234,15 @@ impl Tabular {
                 .ok_or_else(|| missing("transition"))?;
             let mut lists = Vec::with_capacity(ns * na);
             let who_p = who_of(a.transition.is_some());
-            for (s, row) in rows(&field, &who_p, p, ns, "one per state")?.iter().enumerate() {
+            for (s, row) in rows(&field, &who_p, p, ns, "one per state")?
+                .iter()
+                .enumerate()
+            {
                 let f = format!("{field}[{s}]");
-                for (act, dist) in rows(&f, &who_p, row, na, "one per action")?.iter().enumerate() {
+                for (act, dist) in rows(&f, &who_p, row, na, "one per action")?
+                    .iter()
+                    .enumerate()
+                {
                     let f = format!("{f}[{act}]");
                     let who = format!("{who_p}, state {s}, action {act}");
                     lists.push(distribution(&f, &who, dist, ns)?);
@@ -230,12 +251,22 @@ impl Tabular {
             transitions.push(lists);
 
             let field = pick(a.unary.is_some(), "unary");
-            let u = a.unary.as_ref().or(spec.unary.as_ref()).ok_or_else(|| missing("unary"))?;
+            let u = a
+                .unary
+                .as_ref()
+                .or(spec.unary.as_ref())
+                .ok_or_else(|| missing("unary"))?;
             let mut flat = Vec::with_capacity(ns * na);
             let who_u = who_of(a.unary.is_some());
-            for (s, row) in rows(&field, &who_u, u, ns, "one per state")?.iter().enumerate() {
+            for (s, row) in rows(&field, &who_u, u, ns, "one per state")?
+                .iter()
+                .enumerate()
+            {
                 let f = format!("{field}[{s}]");
-                for (act, &x) in rows(&f, &who_u, row, na, "one per action")?.iter().enumerate() {
+                for (act, &x) in rows(&f, &who_u, row, na, "one per action")?
+                    .iter()
+                    .enumerate()
+                {
                     flat.push(finite(&format!("{f}[{act}]"), &who_u, x)?);
                 }
             }
@@ -246,13 +277,25 @@ impl Tabular {
         let mut tables = Vec::new();
         let dense = |field: &str, who: &str, v: &Pairwise| -> Result<Vec<f64>, TableError> {
             let mut flat = Vec::with_capacity(ns * na * ns * na);
-            for (si, a1) in rows(field, who, v, ns, "one per state of i")?.iter().enumerate() {
+            for (si, a1) in rows(field, who, v, ns, "one per state of i")?
+                .iter()
+                .enumerate()
+            {
                 let f1 = format!("{field}[{si}]");
-                for (ai, a2) in rows(&f1, who, a1, na, "one per action of i")?.iter().enumerate() {
+                for (ai, a2) in rows(&f1, who, a1, na, "one per action of i")?
+                    .iter()
+                    .enumerate()
+                {
                     let f2 = format!("{f1}[{ai}]");
-                    for (sj, a3) in rows(&f2, who, a2, ns, "one per state of j")?.iter().enumerate() {
+                    for (sj, a3) in rows(&f2, who, a2, ns, "one per state of j")?
+                        .iter()
+                        .enumerate()
+                    {
                         let f3 = format!("{f2}[{sj}]");
-                        for (aj, &x) in rows(&f3, who, a3, na, "one per action of j")?.iter().enumerate() {
+                        for (aj, &x) in rows(&f3, who, a3, na, "one per action of j")?
+                            .iter()
+                            .enumerate()
+                        {
                             flat.push(finite(&format!("{f3}[{aj}]"), who, x)?);
                         }
                     }
@@ -270,7 +313,11 @@ impl Tabular {
         let mut pair_of: Vec<Vec<Option<usize>>> = scope
             .iter()
             .enumerate()
-            .map(|(i, sc)| sc.iter().map(|&j| if j == i { None } else { shared }).collect())
+            .map(|(i, sc)| {
+                sc.iter()
+                    .map(|&j| if j == i { None } else { shared })
+                    .collect()
+            })
             .collect();
         let mut named = std::collections::HashSet::new();
         for (k, p) in spec.pairs.iter().enumerate() {
@@ -278,13 +325,21 @@ impl Tabular {
             if p.i >= n || p.j >= n {
                 return Err(fail(
                     &field,
-                    format!("agents ({}, {}): the scenario has agents 0..={}", p.i, p.j, n - 1),
+                    format!(
+                        "agents ({}, {}): the scenario has agents 0..={}",
+                        p.i,
+                        p.j,
+                        n - 1
+                    ),
                 ));
             }
             if p.i == p.j {
                 return Err(fail(
                     &field,
-                    format!("agent {}: a pair needs two agents (put i's own term in unary)", p.i),
+                    format!(
+                        "agent {}: a pair needs two agents (put i's own term in unary)",
+                        p.i
+                    ),
                 ));
             }
             let Some(pos) = scope[p.i].iter().position(|&j| j == p.j) else {
@@ -298,9 +353,16 @@ impl Tabular {
                 ));
             };
             if !named.insert((p.i, p.j)) {
-                return Err(fail(&field, format!("the pair ({}, {}) is given twice", p.i, p.j)));
+                return Err(fail(
+                    &field,
+                    format!("the pair ({}, {}) is given twice", p.i, p.j),
+                ));
             }
-            tables.push(dense(&format!("{field}.v"), &format!("pair ({}, {})", p.i, p.j), &p.v)?);
+            tables.push(dense(
+                &format!("{field}.v"),
+                &format!("pair ({}, {})", p.i, p.j),
+                &p.v,
+            )?);
             pair_of[p.i][pos] = Some(tables.len() - 1);
         }
 
@@ -362,7 +424,9 @@ impl FactoredEnv for Tabular {
         self.unary[i][s * self.n_actions + a]
     }
     fn pairwise(&self, i: usize, j: usize, (si, ai): LocalPair, (sj, aj): LocalPair) -> f64 {
-        let k = self.scope[i].binary_search(&j).expect("j in the reward scope of i");
+        let k = self.scope[i]
+            .binary_search(&j)
+            .expect("j in the reward scope of i");
         match self.pair_of[i][k] {
             Some(t) => {
                 let sa = self.n_states * self.n_actions;
@@ -423,7 +487,11 @@ pub fn to_spec(env: &dyn FactoredEnv) -> Result<TabularSpec, String> {
                     (0..na)
                         .map(|ai| {
                             (0..ns)
-                                .map(|sj| (0..na).map(|aj| env.pairwise(i, j, (si, ai), (sj, aj))).collect())
+                                .map(|sj| {
+                                    (0..na)
+                                        .map(|aj| env.pairwise(i, j, (si, ai), (sj, aj)))
+                                        .collect()
+                                })
                                 .collect()
                         })
                         .collect()
@@ -460,7 +528,11 @@ pub fn to_spec(env: &dyn FactoredEnv) -> Result<TabularSpec, String> {
         spec.unary = u;
         spec.agents.iter_mut().for_each(|a| a.unary = None);
     }
-    if spec.agents.iter().all(|a| *a == TabularAgentSpec::default()) {
+    if spec
+        .agents
+        .iter()
+        .all(|a| *a == TabularAgentSpec::default())
+    {
         spec.agents.clear();
     }
     if let Some(v) = all_same(spec.pairs.iter().map(|p| p.v.clone())) {

@@ -44,13 +44,26 @@ pub fn factory(
     kappa_r: u32,
 ) -> Result<Box<dyn FactoredEnv>, String> {
     if spec.name != "traffic" {
-        return Err(format!("this program knows the custom environment `traffic`, not `{}`", spec.name));
+        return Err(format!(
+            "this program knows the custom environment `traffic`, not `{}`",
+            spec.name
+        ));
     }
-    let p: Params = serde_json::from_value(spec.params.clone()).map_err(|e| format!("params: {e}"))?;
+    let p: Params =
+        serde_json::from_value(spec.params.clone()).map_err(|e| format!("params: {e}"))?;
     if p.arrival.len() != graph.n() {
-        return Err(format!("params.arrival: {} entries for {} intersections", p.arrival.len(), graph.n()));
+        return Err(format!(
+            "params.arrival: {} entries for {} intersections",
+            p.arrival.len(),
+            graph.n()
+        ));
     }
-    for (name, x) in p.arrival.iter().map(|&x| ("params.arrival", x)).chain([("params.service", p.service)]) {
+    for (name, x) in p
+        .arrival
+        .iter()
+        .map(|&x| ("params.arrival", x))
+        .chain([("params.service", p.service)])
+    {
         if !(0.0..=1.0).contains(&x) {
             return Err(format!("{name}: {x} is not a probability"));
         }
@@ -71,7 +84,11 @@ pub fn factory(
                             next[q2] += pa * pd;
                         }
                     }
-                    next.iter().enumerate().filter(|(_, &x)| x > 0.0).map(|(q2, &x)| (q2, x)).collect()
+                    next.iter()
+                        .enumerate()
+                        .filter(|(_, &x)| x > 0.0)
+                        .map(|(q2, &x)| (q2, x))
+                        .collect()
                 })
                 .collect()
         })
@@ -110,13 +127,22 @@ impl FactoredEnv for Traffic {
         RewardForm::General
     }
     fn reward(&self, i: usize, local: &[LocalPair]) -> f64 {
-        let me = self.scope[i].iter().position(|&j| j == i).expect("i in its scope");
+        let me = self.scope[i]
+            .iter()
+            .position(|&j| j == i)
+            .expect("i in its scope");
         let (q, a) = local[me];
-        let others: Vec<LocalPair> = local.iter().enumerate().filter(|&(k, _)| k != me).map(|(_, &z)| z).collect();
+        let others: Vec<LocalPair> = local
+            .iter()
+            .enumerate()
+            .filter(|&(k, _)| k != me)
+            .map(|(_, &z)| z)
+            .collect();
         let same = others.iter().filter(|z| z.1 == a).count() as f64 / others.len().max(1) as f64;
         let full = LEVELS - 1;
         let spill = q == full && others.iter().any(|z| z.0 == full);
-        -(q as f64) / full as f64 - if a == 0 { self.p.cross_cost } else { 0.0 } + self.p.green_wave * same
+        -(q as f64) / full as f64 - if a == 0 { self.p.cross_cost } else { 0.0 }
+            + self.p.green_wave * same
             - if spill { self.p.gridlock } else { 0.0 }
     }
     fn reward_bound(&self) -> f64 {

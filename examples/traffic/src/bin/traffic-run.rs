@@ -13,19 +13,31 @@ fn run(scenario: &str, out: &str) -> Result<(), String> {
         spec.build_with(dscp_example_traffic::factory)
             .map_err(|e| format!("scenario {scenario}: {e}"))?,
     );
-    let j0 = Exact::new(&setup).evaluate(&Params::zeros(setup.n(), setup.dim()), false).objective;
+    let j0 = Exact::new(&setup)
+        .evaluate(&Params::zeros(setup.n(), setup.dim()), false)
+        .objective;
     let mut sim = InProcess::new(setup.clone());
     for _ in 0..spec.iterations {
         sim.run_iteration()?;
     }
     let theta = sim.thetas();
     let j = Exact::new(&setup).evaluate(&theta, false).objective;
-    let rows: Vec<Vec<f64>> = theta.as_slice().chunks(setup.dim()).map(<[f64]>::to_vec).collect();
+    let rows: Vec<Vec<f64>> = theta
+        .as_slice()
+        .chunks(setup.dim())
+        .map(<[f64]>::to_vec)
+        .collect();
     std::fs::create_dir_all(out).map_err(|e| format!("cannot create {out}: {e}"))?;
     let record = serde_json::json!({ "scenario_hash": setup.hash, "iterations": spec.iterations, "theta": rows });
-    std::fs::write(format!("{out}/final_theta.json"), serde_json::to_string_pretty(&record).unwrap() + "\n")
-        .map_err(|e| format!("cannot write {out}/final_theta.json: {e}"))?;
-    println!("traffic-run: {} iterations; J: {j0:.6} -> {j:.6}; theta in {out}/final_theta.json", spec.iterations);
+    std::fs::write(
+        format!("{out}/final_theta.json"),
+        serde_json::to_string_pretty(&record).unwrap() + "\n",
+    )
+    .map_err(|e| format!("cannot write {out}/final_theta.json: {e}"))?;
+    println!(
+        "traffic-run: {} iterations; J: {j0:.6} -> {j:.6}; theta in {out}/final_theta.json",
+        spec.iterations
+    );
     Ok(())
 }
 
