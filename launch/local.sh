@@ -4,7 +4,7 @@
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
 #                   [--port P] [--resume] [--restart-failed] [--tls DIR]
-#                   [--agent-bin FILE --env-server-bin FILE]
+#                   [--agent-bin FILE --env-server-bin FILE] [--model "COMMAND"]
 #                   [any scenario override: --iterations N --seed S ...]
 #
 # Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
@@ -21,6 +21,11 @@
 #
 # --agent-bin and --env-server-bin run other builds of the two programs, e.g. those of a crate
 # with its own environment (examples/traffic: target/release/traffic-agent, ...).
+#
+# --model "COMMAND" starts a served transition model (a scenario with "kind": "served") beside
+# them, e.g. --model "python3 tools/serve_model.py tabular FILE"; it finds the router and the
+# run in DSCP_CONNECT, DSCP_RUN and DSCP_PREFIX, logs to <out>/logs/model.log, and is stopped
+# when the run ends. A model that fails makes the env-server stop the run with its error.
 #
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
@@ -39,6 +44,8 @@ restart_failed=0
 tls=""
 agent_bin=""
 env_bin=""
+model_cmd=""
+model_pid=""
 given=("$@")
 overrides=()
 while [ $# -gt 0 ]; do
@@ -53,6 +60,7 @@ while [ $# -gt 0 ]; do
     --tls) tls="$2"; shift 2 ;;
     --agent-bin) agent_bin="$2"; shift 2 ;;
     --env-server-bin) env_bin="$2"; shift 2 ;;
+    --model) model_cmd="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates) overrides+=("$1" "$2"); shift 2 ;;
     -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
@@ -105,6 +113,7 @@ pids=()
 tail_pid=""
 stop_children() {
   [ -z "$tail_pid" ] || kill "$tail_pid" 2>/dev/null || true
+  [ -z "$model_pid" ] || kill "$model_pid" 2>/dev/null || true
   for p in "${pids[@]}"; do [ -z "$p" ] || kill "$p" 2>/dev/null || true; done
   # Wait for our own children only (a bare `wait` would also wait for the progress display),
   # at most 10 s, then SIGKILL.
@@ -140,16 +149,22 @@ start_process() { # k: 0 for the env-server, i + 1 for agent i
 name_of() { if [ "$1" = 0 ]; then echo "the env-server"; else echo "agent $(( $1 - 1 ))"; fi; }
 log_of() { if [ "$1" = 0 ]; then echo "$out/logs/env-server.log"; else echo "$out/logs/agent-$(( $1 - 1 )).log"; fi; }
 for ((k = 0; k <= n; k++)); do start_process "$k"; done
+if [ -n "$model_cmd" ]; then
+  [ -z "$tls" ] || { echo "local.sh: --model with --tls is not supported yet (the model would need its own certificate and config)" >&2; stop_children; exit 2; }
+  DSCP_CONNECT="$endpoint" DSCP_RUN="$run" DSCP_PREFIX=dscp bash -c "exec $model_cmd" >> "$out/logs/model.log" 2>&1 &
+  model_pid=$!
+  echo "local.sh: served model: $model_cmd (pid $model_pid, log $out/logs/model.log)"
+fi
 echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
 
 # The env-server's progress lines (every tenth of the run, and every 2 s): on a terminal a bar
 # with the rate, the time left and the latest exact J; otherwise the lines as they are.
 progress() {
-  local re='^env-server: iteration ([0-9]+)/([0-9]+) \(([0-9.]+) it/s\)(, J\(theta_[0-9]+\) = (.*))?$'
+  local re='^env-server: iteration ([0-9]+)/([0-9]+) \(([0-9.]+) it/s\)(, (J\(theta_[0-9]+\)|J_mc\(iterations to [0-9]+\)) = (.*))?$'
   local drawn=0 line
   while IFS= read -r line; do
     if [ -t 1 ] && [[ $line =~ $re ]]; then
-      local t=${BASH_REMATCH[1]} total=${BASH_REMATCH[2]} rate=${BASH_REMATCH[3]} j=${BASH_REMATCH[5]}
+      local t=${BASH_REMATCH[1]} total=${BASH_REMATCH[2]} rate=${BASH_REMATCH[3]} j=${BASH_REMATCH[6]}
       local fill=$(( 30 * t / total )) bar eta
       bar=$(printf '%*s' "$fill" '' | tr ' ' '#')$(printf '%*s' $(( 30 - fill )) '' | tr ' ' '.')
       eta=$(awk -v t="$t" -v n="$total" -v r="$rate" 'BEGIN { s = r > 0 ? (n - t) / r : 0; printf "%dm%02ds", s / 60, s % 60 }')
@@ -196,13 +211,17 @@ while :; do
   sleep 0.2
 done
 kill "$tail_pid" 2>/dev/null || true
+[ -z "$model_pid" ] || kill "$model_pid" 2>/dev/null || true
 if [ "$monitor_every" != 0 ]; then
   "$bin/dscp" plot "$out"
 fi
 python3 - "$out/summary.json" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
+end = s['final_j']
+if end is None and s.get('final_j_mc') is not None:
+    end = f"{s['final_j_mc']:.4f} +- {s['final_j_mc_se'] or 0:.4f} (Monte Carlo, served model)"
 print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s']:.1f} s, "
-      f"{s['iterations_per_s']:.1f} it/s; J: {s['initial_j']} -> {s['final_j']}; "
+      f"{s['iterations_per_s']:.1f} it/s; J: {s['initial_j']} -> {end}; "
       f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF

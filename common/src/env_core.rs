@@ -12,7 +12,9 @@ use crate::env::LocalPair;
 use crate::estimator::{env_step, initial_states, Horizons};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
+use crate::served::{check_reply, ModelQuery, ModelReply};
 use crate::wire::{Action, Observation, Want, Wanted};
+use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
@@ -35,6 +37,8 @@ pub enum EnvInput {
         to: usize,
         want: Want,
     },
+    /// A served model's answer to the last `EnvOutput::Ask` (the shell asks, `served`).
+    Answer(ModelReply),
 }
 
 /// The durable state at an episode boundary: the last completed iteration and the actions of
@@ -46,6 +50,18 @@ pub struct EnvCheckpoint {
     pub completed: u64,
     /// actions[tau][i] = a_{i,tau} of the episode of iteration `completed`.
     pub actions: Vec<Vec<usize>>,
+    /// With a served model: what it answered in that episode (a replay would need the model),
+    /// as sent: states[k * N + i] = s_{i,k}, rewards[k * N + i] = r_{i,k}.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub answered: Option<Answered>,
+}
+
+/// A served model's answers of one episode (part of `EnvCheckpoint`).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Answered {
+    pub states: Vec<usize>,
+    pub rewards: Vec<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -60,6 +76,8 @@ pub enum EnvOutput {
         kind: DropKind,
         reason: String,
     },
+    /// Ask the served model this (the shell answers with `EnvInput::Answer`).
+    Ask(ModelQuery),
 }
 
 /// One lockstep step as the environment saw it (kept when tracing is on).
@@ -85,6 +103,8 @@ struct Episode {
     /// Actions for later steps of this episode, (step, agent) -> action: after a restart the
     /// agents resend all their actions of the episode at once.
     early: std::collections::BTreeMap<(u64, usize), usize>,
+    /// The question to a served model that this episode waits on.
+    asked: Option<ModelQuery>,
 }
 
 pub struct EnvCore {
@@ -191,6 +211,12 @@ impl EnvCore {
             return Ok(EnvCore::new(setup));
         }
         let n = setup.n();
+        if let Some(answered) = &c.answered {
+            return EnvCore::restore_answered(setup, c, answered);
+        }
+        if setup.env.served().is_some() {
+            return Err("the checkpoint holds no model answers (field `answered`), which a served model's run needs".into());
+        }
         let mut env = EnvCore::resume(setup, c.completed - 1);
         let mut out = Vec::new();
         env.start(c.completed, &mut out)?;
@@ -232,13 +258,73 @@ impl EnvCore {
         Ok(env)
     }
 
+    /// A served model's episode is restored from its recorded answers, not replayed.
+    fn restore_answered(
+        setup: Arc<Setup>,
+        c: &EnvCheckpoint,
+        answered: &Answered,
+    ) -> Result<EnvCore, String> {
+        if setup.env.served().is_none() {
+            return Err("field `answered`: model answers, but this environment is built in".into());
+        }
+        let n = setup.n();
+        let mut rng = rng::stream(setup.spec.seed, Who::Env, c.completed);
+        let horizons = Horizons::draw(&mut rng, setup.gamma());
+        let steps = horizons.steps() as usize;
+        if c.actions.len() != steps || c.actions.iter().any(|a| a.len() != n) {
+            return Err(format!(
+                "field `actions`: iteration {}'s episode has {steps} steps of {n} actions",
+                c.completed
+            ));
+        }
+        if answered.states.len() != (steps + 1) * n || answered.rewards.len() != steps * n {
+            return Err(format!(
+                "field `answered`: {} states and {} rewards, expected {} and {} (iteration {}, {steps} steps of {n} agents)",
+                answered.states.len(),
+                answered.rewards.len(),
+                (steps + 1) * n,
+                steps * n,
+                c.completed
+            ));
+        }
+        let mut env = EnvCore::resume(setup, c.completed);
+        env.last_taken = c.actions.clone();
+        env.last_sent = SentObs {
+            t: c.completed,
+            horizons: Some(horizons),
+            n,
+            states: answered.states.clone(),
+            rewards: answered.rewards.clone(),
+        };
+        Ok(env)
+    }
+
     /// The durable state (meaningful between episodes; an episode in progress is replayed
     /// after a restart from the one before).
     pub fn checkpoint(&self) -> EnvCheckpoint {
+        let served = self.setup.env.served().is_some() && self.completed > 0;
         EnvCheckpoint {
             completed: self.completed,
             actions: self.last_taken.clone(),
+            answered: served.then(|| Answered {
+                states: self.last_sent.states.clone(),
+                rewards: self.last_sent.rewards.clone(),
+            }),
         }
+    }
+
+    /// G_t = sum_{tau=0}^{T1} (1/N) sum_i r_{i,tau} of the last completed episode: an unbiased
+    /// sample of J of the policies acted on, since P(T1 >= tau) = gamma^tau (the Monte Carlo
+    /// J of `metrics::ReturnWindow`). None before the first episode.
+    pub fn last_return(&self) -> Option<f64> {
+        let sent = &self.last_sent;
+        let h = sent.horizons.filter(|_| self.completed > 0)?;
+        let n = sent.n.max(1);
+        Some(
+            (0..=h.t1 as usize)
+                .map(|tau| sent.rewards[tau * n..(tau + 1) * n].iter().sum::<f64>() / n as f64)
+                .sum(),
+        )
     }
 
     /// Resumes after iteration `completed` (the env keeps no other state between iterations).
@@ -276,7 +362,7 @@ impl EnvCore {
     /// The actions the environment waits for and from whom (None when idle): what a
     /// targeted resend request asks for.
     pub fn wanted(&self) -> Option<Want> {
-        let ep = self.episode.as_ref()?;
+        let ep = self.episode.as_ref().filter(|ep| ep.asked.is_none())?;
         Some(Want {
             iteration: ep.t,
             what: Wanted::Action { step: ep.step },
@@ -288,6 +374,9 @@ impl EnvCore {
 
     /// What the environment waits for, naming the agents (for timeout errors).
     pub fn waiting_for(&self) -> String {
+        if let Some(q) = self.episode.as_ref().and_then(|ep| ep.asked.as_ref()) {
+            return format!("the model's answer to {}", q.describe());
+        }
         match self.wanted() {
             Some(want) => want.to_string(),
             None => format!("the start of iteration {} (idle)", self.completed + 1),
@@ -313,6 +402,7 @@ impl EnvCore {
                 }
                 Ok(())
             }
+            EnvInput::Answer(reply) => self.answer(reply, out),
         }
     }
 
@@ -346,12 +436,26 @@ impl EnvCore {
         let env = &*self.setup.env;
         let mut rng = rng::stream(self.setup.spec.seed, Who::Env, t);
         let horizons = Horizons::draw(&mut rng, self.setup.gamma());
-        let states = initial_states(env, &mut rng);
-        let n = states.len();
+        let n = self.setup.n();
+        // A served model is asked for s_0 ~ rho; a built-in one draws it here.
+        let asked = env.served().map(|m| ModelQuery {
+            iteration: t,
+            step: 0,
+            states: vec![],
+            actions: vec![],
+            uniforms: peek_uniforms(&rng, m.uniforms()),
+        });
+        let states = match asked {
+            Some(_) => vec![],
+            None => initial_states(env, &mut rng),
+        };
         // The buffers of the episode before the last are reused; the last stays answerable.
         let mut sent = std::mem::take(&mut self.spare_sent);
         sent.clear(t, horizons, n);
-        sent.send_step(&states, None, out);
+        match &asked {
+            Some(q) => out.push(EnvOutput::Ask(q.clone())),
+            None => sent.send_step(&states, None, out),
+        }
         if let Some(trace) = &mut self.trace {
             trace.clear();
         }
@@ -366,6 +470,7 @@ impl EnvCore {
             taken: Vec::new(),
             sent,
             early: Default::default(),
+            asked,
         });
         Ok(())
     }
@@ -404,8 +509,13 @@ impl EnvCore {
                 reason: format!("old action of agent {from}"),
             });
         }
+        // Actions of later steps wait; while s_0 is being asked for, so do those of step 0.
+        let filing = match &ep.asked {
+            Some(q) if q.is_reset() => ep.step,
+            _ => ep.step + 1,
+        };
         if a.iteration == ep.t
-            && a.step > ep.step
+            && a.step >= filing
             && a.step <= ep.horizons.steps()
             && a.action < n_actions
         {
@@ -442,32 +552,32 @@ impl EnvCore {
         ep.pending -= 1;
         if ep.pending == 0 {
             self.step(out);
-            // Actions filed early for the new step.
-            let Some(ep) = self.episode.as_mut() else {
-                return;
+        }
+    }
+
+    /// Files the actions that came early for the step now open.
+    fn drain_early(&mut self, out: &mut Vec<EnvOutput>) {
+        let Some(ep) = self.episode.as_mut() else {
+            return;
+        };
+        let step = ep.step;
+        let ready: Vec<(usize, usize)> = ep
+            .early
+            .range((step, 0)..(step + 1, 0))
+            .map(|(&(_, from), &action)| (from, action))
+            .collect();
+        if ready.is_empty() {
+            return;
+        }
+        ep.early.retain(|&(s, _), _| s > step);
+        let t = ep.t;
+        for (from, action) in ready {
+            let action = Action {
+                iteration: t,
+                step,
+                action,
             };
-            let step = ep.step;
-            let ready: Vec<(usize, usize)> = ep
-                .early
-                .range((step, 0)..(step + 1, 0))
-                .map(|(&(_, from), &action)| (from, action))
-                .collect();
-            if ready.is_empty() {
-                return;
-            }
-            ep.early.retain(|&(s, _), _| s > step);
-            let t = ep.t;
-            for (from, action) in ready {
-                self.act(
-                    from,
-                    Action {
-                        iteration: t,
-                        step,
-                        action,
-                    },
-                    out,
-                );
-            }
+            self.act(from, action, out);
         }
     }
 
@@ -477,6 +587,17 @@ impl EnvCore {
         self.actions.clear();
         self.actions
             .extend(ep.actions.iter().map(|a| a.expect("all actions in")));
+        if let Some(m) = env.served() {
+            let q = ModelQuery {
+                iteration: ep.t,
+                step: ep.step,
+                states: ep.states.clone(),
+                actions: self.actions.clone(),
+                uniforms: peek_uniforms(&ep.rng, m.uniforms()),
+            };
+            ep.asked = Some(q.clone());
+            return out.push(EnvOutput::Ask(q));
+        }
         env_step(
             env,
             &ep.states,
@@ -486,6 +607,46 @@ impl EnvCore {
             &mut self.next,
             &mut self.local,
         );
+        self.advance(out);
+    }
+
+    /// A served model's answer: checked against the question, the stream advanced by the
+    /// uniforms it used, then the step goes on as with a built-in model.
+    fn answer(&mut self, r: ModelReply, out: &mut Vec<EnvOutput>) -> Result<(), String> {
+        let Some(m) = self.setup.env.served() else {
+            return Err("an answer from a model, but this environment is built in".into());
+        };
+        let Some(ep) = self.episode.as_mut() else {
+            return Err("a model's answer while no episode runs".into());
+        };
+        let Some(q) = ep.asked.take() else {
+            return Err(format!(
+                "a model's answer in iteration {} step {} that nobody asked for",
+                ep.t, ep.step
+            ));
+        };
+        if let Err(e) = check_reply(m, &q, &r) {
+            ep.asked = Some(q);
+            return Err(e);
+        }
+        for _ in 0..r.used {
+            ep.rng.random::<f64>();
+        }
+        if q.is_reset() {
+            ep.states = r.next;
+            ep.sent.send_step(&ep.states, None, out);
+            self.drain_early(out);
+        } else {
+            self.rewards = r.rewards;
+            self.next = r.next;
+            self.advance(out);
+        }
+        Ok(())
+    }
+
+    /// After step tau's rewards and next states are known: record, send, open step tau + 1.
+    fn advance(&mut self, out: &mut Vec<EnvOutput>) {
+        let ep = self.episode.as_mut().expect("stepping inside an episode");
         if let Some(trace) = &mut self.trace {
             trace.push(StepRecord {
                 states: ep.states.clone(),
@@ -506,8 +667,17 @@ impl EnvCore {
             let ep = self.episode.take().expect("in an episode");
             self.last_taken = ep.taken;
             self.spare_sent = std::mem::replace(&mut self.last_sent, ep.sent);
+        } else {
+            self.drain_early(out);
         }
     }
+}
+
+/// The next `k` uniforms of the stream, without consuming them (a served model says how many
+/// it used).
+fn peek_uniforms(rng: &Stream, k: usize) -> Vec<f64> {
+    let mut ahead = rng.clone();
+    (0..k).map(|_| ahead.random::<f64>()).collect()
 }
 
 fn obs(t: u64, step: u64, state: usize, reward: Option<f64>, h: Horizons) -> Observation {

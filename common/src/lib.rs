@@ -26,5 +26,6 @@ pub mod policy;
 pub mod rng;
 pub mod scenario;
 pub mod schedule;
+pub mod served;
 pub mod sim;
 pub mod wire;

@@ -3,6 +3,7 @@
 
 use crate::params::{distance, HeldRows, Params};
 use crate::scenario::Setup;
+use serde::{Deserialize, Serialize};
 
 /// Columns of metrics.csv. Row t is taken after t completed iterations (t = 0: before any):
 /// - `iteration`: t;
@@ -14,9 +15,13 @@ use crate::scenario::Setup;
 ///   (the paper's (1/N^2) sum_{i,j}), the pairs j in N^R_i with the localized one;
 /// - `wall_time_s`: seconds since the run started (evaluation time included);
 /// - `estimation_error_used`: the same mean over the pairs an agent's update reads,
-///   j in N^{2 kappa_p}_i, for either variant (comparable between them).
+///   j in N^{2 kappa_p}_i, for either variant (comparable between them);
+/// - `J_mc`, `J_mc_se`: the Monte Carlo estimate of J from the episodes of the iterations
+///   since the row before (`ReturnWindow`), and its standard error (NaN at t = 0, and the
+///   error NaN with one episode). `J` and `grad_norm` are NaN where no exact evaluation
+///   exists (a served model): then `J_mc` is the objective's only reading.
 pub const METRICS_HEADER: &str =
-    "iteration,J,grad_norm,estimation_error,wall_time_s,estimation_error_used";
+    "iteration,J,grad_norm,estimation_error,wall_time_s,estimation_error_used,J_mc,J_mc_se";
 
 /// The two estimation errors of one iteration (see `METRICS_HEADER`).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -51,13 +56,91 @@ pub fn estimation_error<'a>(
     }
 }
 
-/// One metrics.csv row: iteration, J, grad_norm, estimation_error, wall_time_s,
-/// estimation_error_used.
-pub type Row = [f64; 6];
+/// One metrics.csv row, in `METRICS_HEADER` order.
+pub type Row = [f64; 8];
 
 /// One metrics.csv line.
 pub fn csv_row(r: &Row) -> String {
-    format!("{},{},{},{},{:.3},{}", r[0], r[1], r[2], r[3], r[4], r[5])
+    format!(
+        "{},{},{},{},{:.3},{},{},{}",
+        r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]
+    )
+}
+
+/// The episode returns G_t (`EnvCore::last_return`) of the iterations not yet in a row:
+/// E[G_t] = J of the policies acted on in iteration t (P(T1 >= tau) = gamma^tau), so their
+/// mean over a window of iterations is a Monte Carlo J of that window, with standard error
+/// sd / sqrt(k). Keyed by iteration, so a copy after a replay counts once.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReturnWindow {
+    returns: std::collections::BTreeMap<u64, f64>,
+}
+
+impl ReturnWindow {
+    pub fn push(&mut self, t: u64, g: f64) {
+        self.returns.insert(t, g);
+    }
+
+    /// (J_mc, J_mc_se) over the iterations in (after, upto], which leave the window (NaN
+    /// without any; the error NaN with one).
+    pub fn take(&mut self, after: u64, upto: u64) -> (f64, f64) {
+        let window: Vec<f64> = self
+            .returns
+            .range(after + 1..=upto)
+            .map(|(_, &g)| g)
+            .collect();
+        self.returns.retain(|&t, _| t <= after || t > upto);
+        let k = window.len() as f64;
+        if window.is_empty() {
+            return (f64::NAN, f64::NAN);
+        }
+        let mean = window.iter().sum::<f64>() / k;
+        let var = window.iter().map(|g| (g - mean) * (g - mean)).sum::<f64>() / (k - 1.0);
+        (mean, (var / k).sqrt())
+    }
+}
+
+/// The evaluation point before t, for points every `every` iterations and at the end.
+pub fn previous_point(t: u64, every: u64) -> u64 {
+    let every = every.max(1);
+    match t % every {
+        0 => t.saturating_sub(every),
+        r => t - r,
+    }
+}
+
+/// Rows in checkpoints: NaN (no value) is written as null, which JSON can hold.
+pub mod rows_serde {
+    use super::Row;
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    pub fn serialize<S: Serializer>(rows: &[Row], s: S) -> Result<S::Ok, S::Error> {
+        let v: Vec<Vec<Option<f64>>> = rows
+            .iter()
+            .map(|r| r.iter().map(|x| (!x.is_nan()).then_some(*x)).collect())
+            .collect();
+        v.serialize(s)
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<Row>, D::Error> {
+        let v: Vec<Vec<Option<f64>>> = Vec::deserialize(d)?;
+        v.into_iter()
+            .map(|r| {
+                let n = r.len();
+                let mut row = [f64::NAN; 8];
+                if n > row.len() {
+                    return Err(serde::de::Error::custom(format!(
+                        "a metrics row of {n} values, expected at most 8"
+                    )));
+                }
+                for (x, v) in row.iter_mut().zip(r) {
+                    *x = v.unwrap_or(f64::NAN);
+                }
+                Ok(row)
+            })
+            .collect()
+    }
 }
 
 /// Peak resident memory (VmHWM) of the calling process in MiB, from /proc (Linux only). The

@@ -93,7 +93,12 @@ pub fn sample_outcome(rng: &mut Stream, dist: &[(usize, f64)]) -> usize {
     if dist.len() == 1 {
         return dist[0].0;
     }
-    let u = rng.random::<f64>();
+    inverse_cdf(rng.random::<f64>(), dist)
+}
+
+/// The outcome of uniform u in [0, 1) by inverse CDF over the pairs in order (the one
+/// definition, shared with served models: `served::reference_answer`).
+pub fn inverse_cdf(u: f64, dist: &[(usize, f64)]) -> usize {
     let mut acc = 0.0;
     for &(o, p) in dist {
         acc += p;

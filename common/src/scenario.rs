@@ -84,6 +84,9 @@ pub enum EnvSpec {
     /// An environment defined in the user's own crate: built by the `EnvFactory` its programs
     /// pass to `build_with` (README "Bring your own problem", examples/traffic).
     Custom(CustomEnvSpec),
+    /// A transition model served by another process over Zenoh (`served`; only the
+    /// env-server and the agents run it).
+    Served(crate::served::ServedEnvSpec),
 }
 
 /// `{"kind": "custom", "name": ..., "params": {...}}`: the name and parameters the user's
@@ -265,8 +268,17 @@ impl ScenarioSpec {
         build_graph(&self.graph)
     }
 
-    /// Validates every value and builds the graph, environment and policy.
+    /// Validates every value and builds the graph, environment and policy, for a runner in
+    /// this process: a served model (`"kind": "served"`) is refused, it needs the env-server.
     pub fn build(&self) -> Result<Setup, ScenarioError> {
+        if matches!(self.environment, EnvSpec::Served(_)) {
+            return Err(err(
+                "environment.kind",
+                "`served`: the transition model answers over Zenoh, so only the env-server and \
+                 the agents can run this scenario (launch/local.sh --model ..., README \
+                 \"Bring your own problem\"); in-process commands need a built-in model",
+            ));
+        }
         self.build_with(no_custom_env)
     }
 
@@ -357,6 +369,10 @@ impl ScenarioSpec {
             EnvSpec::Tabular(t) => Box::new(
                 Tabular::new(t, &graph, s.kappa_r)
                     .map_err(|e| err(&format!("environment.{}", e.field), e.message))?,
+            ),
+            EnvSpec::Served(m) => Box::new(
+                crate::served::ServedEnv::new(m, &graph, s.kappa_r)
+                    .map_err(|e| err("environment", e))?,
             ),
             EnvSpec::Custom(c) => {
                 let env = custom(c, &graph, s.kappa_r).map_err(|e| err("environment", e))?;

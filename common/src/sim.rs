@@ -97,7 +97,13 @@ pub struct InProcess {
     stats: SimStats,
     agent_out: Vec<AgentOutput>,
     env_out: Vec<EnvOutput>,
+    /// Answers a served environment's questions (`set_model`), at once, as a model process
+    /// would over Zenoh.
+    model: Option<Model>,
 }
+
+/// A served model in process: the answer to each question.
+pub type Model = Arc<dyn Fn(&crate::served::ModelQuery) -> crate::served::ModelReply + Send + Sync>;
 
 impl InProcess {
     pub fn new(setup: Arc<Setup>) -> InProcess {
@@ -146,7 +152,14 @@ impl InProcess {
             stats: SimStats::default(),
             agent_out: Vec::new(),
             env_out: Vec::new(),
+            model: None,
         }
+    }
+
+    /// The model that answers a served environment's questions (tests: a built-in
+    /// environment's `served::reference_answer`, to check the served path bit for bit).
+    pub fn set_model(&mut self, model: Model) {
+        self.model = Some(model);
     }
 
     pub fn set_transport(&mut self, transport: Transport) {
@@ -450,8 +463,18 @@ impl InProcess {
                 if data && !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. })) {
                     self.stats.taken += 1;
                 }
-                for o in out.drain(..) {
+                let mut k = 0;
+                while k < out.len() {
+                    let o = std::mem::replace(&mut out[k], EnvOutput::Done(0));
+                    k += 1;
                     match o {
+                        EnvOutput::Ask(q) => {
+                            let Some(model) = &self.model else {
+                                return Err(format!("the served environment asks for {}, but no model is set (InProcess::set_model; in-process commands need a built-in model)", q.describe()));
+                            };
+                            let reply = model(&q);
+                            self.env.handle(EnvInput::Answer(reply), &mut out)?;
+                        }
                         EnvOutput::Observe { to, obs } => self
                             .queue
                             .push_back(Envelope::ToAgent(to, AgentInput::Observation(obs))),
@@ -469,6 +492,7 @@ impl InProcess {
                         }
                     }
                 }
+                out.clear();
                 self.env_out = out;
             }
         }

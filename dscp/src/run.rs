@@ -94,14 +94,26 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let every = opts.eval_every.max(1);
     let started = Instant::now();
     let elapsed = || wall_offset + started.elapsed().as_secs_f64();
-    let evaluate = |t: u64, theta: &Params, err: EstimationError| -> Row {
+    let evaluate = |t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
         let ev = exact.evaluate(theta, true);
         let gn = ev.gradient.expect("asked for").norm();
-        [t as f64, ev.objective, gn, err.held, elapsed(), err.used]
+        [
+            t as f64,
+            ev.objective,
+            gn,
+            err.held,
+            elapsed(),
+            err.used,
+            mc.0,
+            mc.1,
+        ]
     };
     if rows.is_empty() {
-        rows.push(evaluate(0, &sim.thetas(), EstimationError::default()));
+        let none = (f64::NAN, f64::NAN);
+        rows.push(evaluate(0, &sim.thetas(), EstimationError::default(), none));
     }
+    // Evaluation points are checkpoints, and each row empties the window: it needs no saving.
+    let mut returns = common::metrics::ReturnWindow::default();
     let metrics_path = dir.join("metrics.csv");
     let mut csv = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)
@@ -119,14 +131,18 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         let theta_t = at_eval.then(|| sim.thetas());
         sim.run_iteration()
             .map_err(|e| format!("{}: {e}", dir.display()))?;
+        if let Some(g) = sim.env().last_return() {
+            returns.push(t, g);
+        }
         if let Some(theta_t) = theta_t {
-            let row = evaluate(t, &sim.thetas(), sim.estimation_error(&theta_t));
+            let mc = returns.take(common::metrics::previous_point(t, every), t);
+            let row = evaluate(t, &sim.thetas(), sim.estimation_error(&theta_t), mc);
             write_row(&mut csv, &row)?;
             csv.flush().map_err(|e| e.to_string())?;
             rows.push(row);
             // Every evaluation point is also a durable checkpoint (written atomically).
             write_checkpoint(&dir, &setup, &sim, &rows, elapsed())?;
-            let [_, j, gn, err, _, _] = row;
+            let [_, j, gn, err, _, _, _, _] = row;
             bar.set_message(format!("J = {j:.4}"));
             if bar.is_hidden() && (t % (total / 10).max(1) == 0 || t == total) {
                 tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
@@ -143,11 +159,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         &dir.join("final_theta.json"),
         &final_theta_record(&setup, &thetas, total),
     )?;
-    let plot: Vec<[f64; 5]> = rows
-        .iter()
-        .map(|r| [r[0], r[1], r[2], r[3], r[5]])
-        .collect();
-    plot_rows(&dir, &plot, &setup.spec.name)?;
+    plot_rows(&dir, &rows, &setup.spec.name)?;
     let summary = Summary {
         scenario: setup.spec.name.clone(),
         scenario_hash: setup.hash.clone(),
@@ -185,6 +197,7 @@ struct RunCheckpoint {
     completed: u64,
     wall_time_s: f64,
     /// metrics.csv rows so far (`common::metrics::METRICS_HEADER`).
+    #[serde(with = "common::metrics::rows_serde")]
     rows: Vec<Row>,
     agents: Vec<AgentCheckpoint>,
 }
@@ -312,7 +325,8 @@ pub fn write_json(path: &Path, v: &impl Serialize) -> Result<(), String> {
 
 /// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error,
 /// estimation_error_used] (NaN where a file of an older run lacks the last column).
-pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 5]>, String> {
+/// The rows of a metrics.csv (columns it lacks, as in files of older versions, are NaN).
+pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let mut lines = text.lines();
@@ -335,19 +349,20 @@ pub fn read_metrics(path: &Path) -> Result<Vec<[f64; 5]>, String> {
                     k + 2
                 ));
             }
-            Ok([
-                v[0],
-                v[1],
-                v[2],
-                v[3],
-                v.get(5).copied().unwrap_or(f64::NAN),
-            ])
+            let mut row = [f64::NAN; 8];
+            for (x, v) in row.iter_mut().zip(v) {
+                *x = v;
+            }
+            Ok(row)
         })
         .collect()
 }
 
 /// The three curves of the paper's Fig. 2, 3a and 3b for one run.
-pub fn plot_rows(dir: &Path, rows: &[[f64; 5]], name: &str) -> Result<(), String> {
+/// J.svg, grad_norm.svg and estimation_error.svg of a run's rows. Without an exact J (a
+/// served model) J.svg shows the Monte Carlo J with a band of two standard errors, and there
+/// is no grad_norm.svg.
+pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
     let series = |col: usize, label: &str| {
         vec![Series {
             name: label.to_string(),
@@ -355,29 +370,60 @@ pub fn plot_rows(dir: &Path, rows: &[[f64; 5]], name: &str) -> Result<(), String
             band: None,
         }]
     };
-    line_chart(
-        &dir.join("J.svg"),
-        &Chart {
-            title: &format!("{name}: J(theta_t), exact"),
-            x_label: "iteration t",
-            y_label: "J",
-            log_y: false,
-            references: vec![],
-        },
-        &series(1, "DSCP"),
-    )?;
-    line_chart(
-        &dir.join("grad_norm.svg"),
-        &Chart {
-            title: &format!("{name}: ||grad J(theta_t)||"),
-            x_label: "iteration t",
-            y_label: "norm",
-            log_y: true,
-            references: vec![],
-        },
-        &series(2, "DSCP"),
-    )?;
-    let err_rows: Vec<[f64; 5]> = rows.iter().copied().filter(|r| r[0] > 0.0).collect();
+    let exact = rows.iter().any(|r| r[1].is_finite());
+    if exact {
+        line_chart(
+            &dir.join("J.svg"),
+            &Chart {
+                title: &format!("{name}: J(theta_t), exact"),
+                x_label: "iteration t",
+                y_label: "J",
+                log_y: false,
+                references: vec![],
+            },
+            &series(1, "DSCP"),
+        )?;
+        line_chart(
+            &dir.join("grad_norm.svg"),
+            &Chart {
+                title: &format!("{name}: ||grad J(theta_t)||"),
+                x_label: "iteration t",
+                y_label: "norm",
+                log_y: true,
+                references: vec![],
+            },
+            &series(2, "DSCP"),
+        )?;
+    } else {
+        let mc: Vec<&Row> = rows.iter().filter(|r| r[6].is_finite()).collect();
+        line_chart(
+            &dir.join("J.svg"),
+            &Chart {
+                title: &format!("{name}: Monte Carlo J of the episodes (+- 2 s.e.)"),
+                x_label: "iteration t",
+                y_label: "J (Monte Carlo)",
+                log_y: false,
+                references: vec![],
+            },
+            &[Series {
+                name: "DSCP".into(),
+                points: mc.iter().map(|r| (r[0], r[6])).collect(),
+                band: Some(
+                    mc.iter()
+                        .map(|r| {
+                            let se = if r[7].is_finite() { r[7] } else { 0.0 };
+                            (r[0], r[6] - 2.0 * se, r[6] + 2.0 * se)
+                        })
+                        .collect(),
+                ),
+            }],
+        )?;
+    }
+    let err_rows: Vec<[f64; 5]> = rows
+        .iter()
+        .filter(|r| r[0] > 0.0)
+        .map(|r| [r[0], r[1], r[2], r[3], r[5]])
+        .collect();
     let mut errors = vec![Series {
         name: "all pairs estimated".into(),
         points: err_rows.iter().map(|r| (r[0], r[3])).collect(),

@@ -21,7 +21,8 @@ use clap::Parser;
 use common::agent::DropKind;
 use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use common::rng::Who;
-use common::scenario::{EnvFactory, Setup};
+use common::scenario::{EnvFactory, EnvSpec, Setup};
+use common::served::ModelHello;
 use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
 use net::codec::{agent_name, decode_copy};
 use net::keys::Member;
@@ -52,6 +53,10 @@ pub struct Args {
     join_timeout: f64,
     #[command(flatten)]
     recovery: net::state::RecoveryArgs,
+    /// With a served model (`"kind": "served"`): seconds to wait for each answer of the model
+    /// (it has the join timeout to appear at the start).
+    #[arg(long, default_value_t = 10.0)]
+    model_timeout: f64,
     /// Also wait for this many `dscp-watch` recorders before starting.
     #[arg(long, default_value_t = 0)]
     expect_watchers: usize,
@@ -173,6 +178,19 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .declare_token(keys.alive_env(&setup.hash, &nonce))
         .await
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    if !(args.model_timeout.is_finite() && args.model_timeout > 0.0) {
+        return Err(format!(
+            "--model-timeout must be a positive number of seconds, got {}",
+            args.model_timeout
+        ));
+    }
+    let mut model = match setup.env.served() {
+        Some(_) => {
+            let timeout = Duration::from_secs_f64(args.model_timeout);
+            Some(net::model::ModelClient::new(&session, &keys, timeout).await?)
+        }
+        None => None,
+    };
     let faults = args
         .common
         .faults
@@ -193,6 +211,34 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     match &resumed {
         Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
         None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
+    }
+    if let Some(m) = model.as_mut() {
+        // The model is checked first; if it is missing or wrong the agents are told (abort).
+        let hello = ModelHello {
+            run: server.run.clone(),
+            scenario: setup.spec.name.clone(),
+            n_agents: n,
+            edges: setup.graph.edges(),
+            kappa_r: setup.spec.kappa_r,
+            params: match &setup.spec.environment {
+                EnvSpec::Served(m) => m.params.clone(),
+                _ => serde_json::Value::Null,
+            },
+        };
+        let key = server.keys.model("info");
+        println!("env-server: asking for the served model on {key}");
+        let info = match m.hello(&hello, join).await {
+            Ok(info) => info,
+            Err(e) => return server.abort(e).await,
+        };
+        let want = (n, setup.env.n_states(), setup.env.n_actions());
+        if (info.n_agents, info.n_states, info.n_actions) != want {
+            let e = format!(
+                "the model on {key} has {} agents, {} states and {} actions; the scenario {}, {} and {}",
+                info.n_agents, info.n_states, info.n_actions, want.0, want.1, want.2
+            );
+            return server.abort(e).await;
+        }
     }
     server
         .join_barrier(&mut inbox, join, args.expect_watchers)
@@ -266,7 +312,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let mut summary: Option<String> = None;
     loop {
         // A finished episode is durable before its last observations leave.
-        if out.iter().any(|o| matches!(o, EnvOutput::Done(_))) {
+        if let Some(t) = out.iter().find_map(|o| match o {
+            EnvOutput::Done(t) => Some(*t),
+            _ => None,
+        }) {
+            if let Some(g) = env.last_return() {
+                monitor.add_return(t, g);
+            }
             save(&env, &monitor, steps, &server, wall(started))?;
         }
         for o in std::mem::take(&mut out) {
@@ -299,6 +351,16 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     }
                 }
                 EnvOutput::Dropped { kind, reason } => server.note_drop(kind, &reason),
+                EnvOutput::Ask(q) => {
+                    let m = model.as_mut().expect("only a served environment asks");
+                    let answer = match m.ask(&q).await {
+                        Ok(r) => env.handle(EnvInput::Answer(r), &mut out),
+                        Err(e) => Err(e),
+                    };
+                    if let Err(e) = answer {
+                        return server.abort(e).await;
+                    }
+                }
             }
         }
         answered = false;
@@ -480,6 +542,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             server.asks[0],
             server.asks[1],
             timer.describe()
+        );
+    }
+    if let Some(m) = &model {
+        println!(
+            "env-server: served model: {} questions answered, {:.0} us each on average",
+            m.answered,
+            m.waited.as_secs_f64() * 1e6 / m.answered.max(1) as f64
         );
     }
     if server.rejoins > 0 {

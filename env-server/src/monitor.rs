@@ -4,7 +4,7 @@
 //! config.json); `dscp plot <folder>` draws the curves.
 
 use common::exact::Exact;
-use common::metrics::{csv_row, estimation_error, Row, METRICS_HEADER};
+use common::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
 use common::params::{HeldRows, Params};
 use common::scenario::Setup;
 use common::wire::{self, Status};
@@ -22,6 +22,7 @@ pub struct Monitor<'a> {
     csv: Option<std::io::BufWriter<std::fs::File>>,
     pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
     rows: Vec<Row>,
+    returns: ReturnWindow,
 }
 
 /// What a restarted env-server needs to continue the telemetry (part of its checkpoint).
@@ -29,7 +30,11 @@ pub struct Monitor<'a> {
 #[serde(deny_unknown_fields)]
 pub struct MonitorState {
     pub pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
+    #[serde(with = "common::metrics::rows_serde")]
     pub rows: Vec<Row>,
+    /// The episode returns not yet in a row (Monte Carlo J).
+    #[serde(default)]
+    pub returns: ReturnWindow,
 }
 
 impl<'a> Monitor<'a> {
@@ -67,6 +72,7 @@ impl<'a> Monitor<'a> {
             csv: None,
             pending: BTreeMap::new(),
             rows: Vec::new(),
+            returns: ReturnWindow::default(),
         };
         if every > 0 {
             let path = dir.join("metrics.csv");
@@ -75,24 +81,31 @@ impl<'a> Monitor<'a> {
                     .map_err(|e| format!("cannot write {}: {e}", path.display()))?,
             );
             writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
-            let exact = Exact::new(setup);
+            // A served model has no exact evaluation: J and grad_norm are NaN, J_mc remains.
+            let exact = setup.env.served().is_none().then(|| Exact::new(setup));
             match restored {
                 // After a restart: the rows so far are written again, the partial reports kept.
                 Some(st) if !st.rows.is_empty() => {
                     m.rows = st.rows;
                     m.pending = st.pending;
+                    m.returns = st.returns;
                 }
                 _ => {
-                    let ev = exact.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
-                    let g = ev.gradient.expect("asked for").norm();
-                    m.rows.push([0.0, ev.objective, g, 0.0, 0.0, 0.0]);
+                    let (j, g) = match &exact {
+                        Some(ex) => {
+                            let ev = ex.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
+                            (ev.objective, ev.gradient.expect("asked for").norm())
+                        }
+                        None => (f64::NAN, f64::NAN),
+                    };
+                    m.rows.push([0.0, j, g, 0.0, 0.0, 0.0, f64::NAN, f64::NAN]);
                 }
             }
             for row in &m.rows {
                 writeln!(csv, "{}", csv_row(row)).map_err(|e| e.to_string())?;
             }
             csv.flush().map_err(|e| e.to_string())?;
-            m.exact = Some(exact);
+            m.exact = exact;
             m.csv = Some(csv);
         }
         Ok(m)
@@ -102,6 +115,14 @@ impl<'a> Monitor<'a> {
         MonitorState {
             pending: self.pending.clone(),
             rows: self.rows.clone(),
+            returns: self.returns.clone(),
+        }
+    }
+
+    /// Files iteration t's episode return G_t for the Monte Carlo J of its row.
+    pub fn add_return(&mut self, t: u64, g: f64) {
+        if self.every > 0 {
+            self.returns.push(t, g);
         }
     }
 
@@ -185,20 +206,18 @@ impl<'a> Monitor<'a> {
                     (i, HeldRows::from_table(ids, Params::from_rows(&rows)))
                 })
                 .collect();
-            let ev = self
-                .exact
-                .as_ref()
-                .expect("telemetry on")
-                .evaluate(&after, true);
+            let (j, g) = match &self.exact {
+                Some(ex) => {
+                    let ev = ex.evaluate(&after, true);
+                    (ev.objective, ev.gradient.expect("asked for").norm())
+                }
+                None => (f64::NAN, f64::NAN),
+            };
             let err = estimation_error(self.setup, estimates.iter().map(|(i, e)| (*i, e)), &before);
-            let row = [
-                t as f64,
-                ev.objective,
-                ev.gradient.expect("asked for").norm(),
-                err.held,
-                wall,
-                err.used,
-            ];
+            // A row's reports come after its episode, so its iterations are all in.
+            let prev = common::metrics::previous_point(t, self.every);
+            let (j_mc, se) = self.returns.take(prev, t);
+            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se];
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
@@ -229,7 +248,13 @@ impl<'a> Monitor<'a> {
     /// A suffix for progress lines: the latest exact J.
     pub fn last_line(&self) -> String {
         match self.rows.last() {
-            Some(r) if self.every > 0 => format!(", J(theta_{}) = {:.6}", r[0] as u64, r[1]),
+            Some(r) if self.every > 0 && r[1].is_nan() && !r[6].is_nan() => format!(
+                ", J_mc(iterations to {}) = {:.4} +- {:.4}",
+                r[0] as u64, r[6], r[7]
+            ),
+            Some(r) if self.every > 0 && !r[1].is_nan() => {
+                format!(", J(theta_{}) = {:.6}", r[0] as u64, r[1])
+            }
             _ => String::new(),
         }
     }
@@ -278,6 +303,8 @@ impl<'a> Monitor<'a> {
             "iterations": self.total,
             "initial_j": self.rows.first().map(|r| r[1]),
             "final_j": if final_j.is_nan() { None } else { Some(final_j) },
+            "final_j_mc": last.map(|r| r[6]).filter(|x| !x.is_nan()),
+            "final_j_mc_se": last.map(|r| r[7]).filter(|x| !x.is_nan()),
             "final_grad_norm": last.map(|r| r[2]),
             "final_estimation_error": last.map(|r| r[3]),
             "final_estimation_error_used": last.map(|r| r[5]),
@@ -301,7 +328,18 @@ impl<'a> Monitor<'a> {
             s.spec.name,
             self.total,
             self.total as f64 / wall,
-            if final_j.is_nan() { "not evaluated (--monitor-every 0)".to_string() } else { format!("{final_j:.6}") },
+            match (final_j.is_nan(), last) {
+                (false, _) => format!("{final_j:.6}"),
+                (true, Some(r)) if !r[6].is_nan() => format!(
+                    "not evaluated exactly (a served model); Monte Carlo J of iterations {}..{} = {:.4} +- {:.4}",
+                    common::metrics::previous_point(r[0] as u64, self.every) + 1,
+                    r[0] as u64,
+                    r[6],
+                    r[7]
+                ),
+                (true, _) if self.every == 0 => "not evaluated (--monitor-every 0)".to_string(),
+                (true, _) => "not evaluated exactly (a served model)".to_string(),
+            },
             self.dir.display()
         ))
     }

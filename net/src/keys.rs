@@ -11,6 +11,7 @@
 //! | `status/<i>` | agent i -> env | `Status` (done, final theta_i) |
 //! | `monitor/<i>` | agent i -> env (opt-in) | `Monitor`: theta_i and theta-hat^i, reveals parameters |
 //! | `resend/<i>`, `resend/env` | agent i -> its neighbours and env; env -> all agents | `Resend`: ask again for what was sent since an iteration |
+//! | `model/info`, `model/reset`, `model/step` | env -> served model (queries) | `ModelHello`, `ModelQuery` -> `ModelInfo`, `ModelReply` |
 //! | `alive/env/<hash>/<nonce>`, `alive/agent/<i>/<hash>/<nonce>` | liveliness tokens | |
 
 #[derive(Clone, Debug)]
@@ -84,6 +85,10 @@ impl Keys {
     }
     pub fn resend_all(&self) -> String {
         format!("{}/resend/*", self.base)
+    }
+    /// A served model's queryable for `kind` = info, reset or step (`model.rs`).
+    pub fn model(&self, kind: &str) -> String {
+        format!("{}/model/{kind}", self.base)
     }
     pub fn alive_env(&self, hash: &str, nonce: &str) -> String {
         format!("{}/alive/env/{hash}/{nonce}", self.base)

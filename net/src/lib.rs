@@ -7,6 +7,7 @@ pub mod args;
 pub mod codec;
 pub mod faults;
 pub mod keys;
+pub mod model;
 pub mod retransmit;
 pub mod session;
 pub mod state;

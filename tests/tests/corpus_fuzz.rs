@@ -216,6 +216,7 @@ proptest! {
                 common::scenario::EnvSpec::PathPlanning(_) => true,
                 common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
                 common::scenario::EnvSpec::Custom(_) => true,
+                    common::scenario::EnvSpec::Served(_) => true,
             };
             if small && env_small && spec.kappa_p <= 4 {
                 let _ = spec.build();

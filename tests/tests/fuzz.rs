@@ -59,6 +59,7 @@ fn mutated_scenarios_never_panic() {
                     common::scenario::EnvSpec::PathPlanning(_) => true,
                     common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
                     common::scenario::EnvSpec::Custom(_) => true,
+                    common::scenario::EnvSpec::Served(_) => true,
                 };
                 if small && env_small {
                     accepted += spec.build().is_ok() as usize;

@@ -49,6 +49,11 @@ pub trait FactoredEnv: Send + Sync {
     }
     /// A bound R on |r_i| (Assumption 2), used to check inputs and size tests.
     fn reward_bound(&self) -> f64;
+    /// A served environment (its model answers over Zenoh, `served`); None for models in
+    /// this process.
+    fn served(&self) -> Option<&crate::served::ServedEnv> {
+        None
+    }
 }
 
 /// r_i for a pairwise environment, built from its unary and pairwise parts in scope order:

@@ -1,0 +1,272 @@
+//! A transition model served by another process (any language) over Zenoh: the scenario's
+//! `"environment": {"kind": "served", ...}` and the model protocol.
+//!
+//! The env-server keeps every protocol duty and every random draw. For each draw the model
+//! may need it offers `uniforms`, the next values of its keyed env stream (`rng`), and the
+//! model answers how many it `used`, in order; the env-server then advances its stream by that
+//! many. So a served model is deterministic given the query, a crash replays exactly, and a
+//! model that uses one uniform per random outcome by inverse CDF (as `rng::sample_outcome`
+//! does) reproduces a built-in model bit for bit (`reference_answer`, tools/serve_model.py).
+//!
+//! Queries (JSON, on `<prefix>/<run>/model/<kind>`):
+//! - `model/info`: `ModelHello` (the graph and the scenario's params) -> `ModelInfo` (the
+//!   model's sizes, checked against the scenario);
+//! - `model/reset`: `ModelQuery` with no states -> `ModelReply` with `next` = s_0 ~ rho;
+//! - `model/step`: `ModelQuery` (s_tau, a_tau) -> `ModelReply` (r_tau, s_{tau+1}).
+
+use crate::env::{FactoredEnv, LocalPair, RewardForm};
+use crate::graph::Graph;
+use crate::rng;
+use serde::{Deserialize, Serialize};
+
+/// `{"kind": "served", "n_states": S, "n_actions": A, "reward_bound": R, "params": {...}}`:
+/// what the agents must know of the model (the sizes of their policy tables and the bound
+/// they check rewards against); `params` go to the model in `ModelHello`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ServedEnvSpec {
+    pub n_states: usize,
+    pub n_actions: usize,
+    /// R of Assumption 2: every reward the model answers must satisfy |r_i| <= R.
+    pub reward_bound: f64,
+    /// Uniform draws offered per query (default: N, one per agent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub uniforms: Option<usize>,
+    #[serde(default, skip_serializing_if = "serde_json::Value::is_null")]
+    pub params: serde_json::Value,
+}
+
+/// The shape of a served environment, without its model: the agents' view of it.
+pub struct ServedEnv {
+    n: usize,
+    n_states: usize,
+    n_actions: usize,
+    bound: f64,
+    uniforms: usize,
+    scope: Vec<Vec<usize>>,
+}
+
+impl ServedEnv {
+    pub fn new(spec: &ServedEnvSpec, graph: &Graph, kappa_r: u32) -> Result<ServedEnv, String> {
+        if spec.n_states == 0 || spec.n_actions == 0 {
+            return Err("n_states and n_actions must be at least 1".into());
+        }
+        if !(spec.reward_bound.is_finite() && spec.reward_bound > 0.0) {
+            return Err(format!(
+                "reward_bound must be positive and finite, got {}",
+                spec.reward_bound
+            ));
+        }
+        let n = graph.n();
+        let uniforms = spec.uniforms.unwrap_or(n);
+        if uniforms > 1 << 20 {
+            return Err(format!("uniforms: {uniforms} per query is too many"));
+        }
+        Ok(ServedEnv {
+            n,
+            n_states: spec.n_states,
+            n_actions: spec.n_actions,
+            bound: spec.reward_bound,
+            uniforms,
+            scope: (0..n).map(|i| graph.k_hop(i, kappa_r)).collect(),
+        })
+    }
+
+    /// Uniform draws offered per query.
+    pub fn uniforms(&self) -> usize {
+        self.uniforms
+    }
+}
+
+const NOT_HERE: &str = "a served environment's model lives in another process (env_core asks it)";
+
+impl FactoredEnv for ServedEnv {
+    fn name(&self) -> &'static str {
+        "served"
+    }
+    fn n_agents(&self) -> usize {
+        self.n
+    }
+    fn n_states(&self) -> usize {
+        self.n_states
+    }
+    fn n_actions(&self) -> usize {
+        self.n_actions
+    }
+    fn initial(&self, _i: usize) -> &[(usize, f64)] {
+        unreachable!("{NOT_HERE}")
+    }
+    fn transition(&self, _i: usize, _s: usize, _a: usize) -> &[(usize, f64)] {
+        unreachable!("{NOT_HERE}")
+    }
+    fn reward_scope(&self, i: usize) -> &[usize] {
+        &self.scope[i]
+    }
+    fn reward_form(&self) -> RewardForm {
+        RewardForm::General
+    }
+    fn reward(&self, _i: usize, _local: &[LocalPair]) -> f64 {
+        unreachable!("{NOT_HERE}")
+    }
+    fn reward_bound(&self) -> f64 {
+        self.bound
+    }
+    fn served(&self) -> Option<&ServedEnv> {
+        Some(self)
+    }
+}
+
+/// The first query of a run (`model/info`): what the model may want to know of the problem.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelHello {
+    pub run: String,
+    pub scenario: String,
+    pub n_agents: usize,
+    /// The graph's edges, i < j.
+    pub edges: Vec<(usize, usize)>,
+    pub kappa_r: u32,
+    pub params: serde_json::Value,
+}
+
+/// The model's answer to `ModelHello`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelInfo {
+    pub n_agents: usize,
+    pub n_states: usize,
+    pub n_actions: usize,
+}
+
+/// One question to the model: the initial states of iteration t's episode (`states` and
+/// `actions` empty, on `model/reset`), or step tau's rewards and next states (`model/step`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelQuery {
+    pub iteration: u64,
+    /// tau (0 for a reset).
+    pub step: u64,
+    pub states: Vec<usize>,
+    pub actions: Vec<usize>,
+    /// The next values of the env stream, in [0, 1); the model uses a prefix of them.
+    pub uniforms: Vec<f64>,
+}
+
+impl ModelQuery {
+    pub fn is_reset(&self) -> bool {
+        self.states.is_empty()
+    }
+    /// The key chunk it is asked on.
+    pub fn kind(&self) -> &'static str {
+        if self.is_reset() {
+            "reset"
+        } else {
+            "step"
+        }
+    }
+    /// "iteration t step tau" or "the reset of iteration t", for errors.
+    pub fn describe(&self) -> String {
+        if self.is_reset() {
+            format!("the reset of iteration {}", self.iteration)
+        } else {
+            format!("iteration {} step {}", self.iteration, self.step)
+        }
+    }
+}
+
+/// The model's answer to a `ModelQuery`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelReply {
+    /// r_{i,tau} (empty for a reset).
+    #[serde(default)]
+    pub rewards: Vec<f64>,
+    /// s_{i,tau+1} (s_{i,0} for a reset).
+    pub next: Vec<usize>,
+    /// How many of the uniforms it used (a prefix).
+    pub used: usize,
+}
+
+/// Checks a reply against its query; the error names the field and the agent.
+pub fn check_reply(env: &ServedEnv, q: &ModelQuery, r: &ModelReply) -> Result<(), String> {
+    let n = env.n;
+    let what = q.describe();
+    let want_rewards = if q.is_reset() { 0 } else { n };
+    if r.rewards.len() != want_rewards {
+        return Err(format!(
+            "the model's reply to {what}: field `rewards` has {} values, expected {want_rewards}",
+            r.rewards.len()
+        ));
+    }
+    if r.next.len() != n {
+        return Err(format!(
+            "the model's reply to {what}: field `next` has {} states, expected {n}",
+            r.next.len()
+        ));
+    }
+    if r.used > q.uniforms.len() {
+        return Err(format!(
+            "the model's reply to {what}: field `used` is {}, but {} uniforms were offered",
+            r.used,
+            q.uniforms.len()
+        ));
+    }
+    if let Some(i) = r.next.iter().position(|&s| s >= env.n_states) {
+        return Err(format!(
+            "the model's reply to {what}: field `next[{i}]`: agent {i}'s state {} is outside 0..{}",
+            r.next[i], env.n_states
+        ));
+    }
+    let bound = env.bound * (1.0 + 1e-9);
+    if let Some(i) = r
+        .rewards
+        .iter()
+        .position(|x| !x.is_finite() || x.abs() > bound)
+    {
+        return Err(format!(
+            "the model's reply to {what}: field `rewards[{i}]`: agent {i}'s reward {} is outside [-{b}, {b}] (reward_bound)",
+            r.rewards[i],
+            b = env.bound
+        ));
+    }
+    Ok(())
+}
+
+/// The model protocol answered by a built-in environment, one uniform per random outcome by
+/// inverse CDF in agent order: exactly the draws `estimator::initial_states` and
+/// `estimator::env_step` make, so serving a model this way is bit-identical to building it in.
+/// The reference for model servers in other languages (tools/serve_model.py does the same).
+pub fn reference_answer(env: &dyn FactoredEnv, q: &ModelQuery) -> ModelReply {
+    let mut used = 0;
+    let mut draw = |dist: &[(usize, f64)]| -> usize {
+        if dist.len() == 1 {
+            return dist[0].0;
+        }
+        let u = q.uniforms[used];
+        used += 1;
+        rng::inverse_cdf(u, dist)
+    };
+    let n = env.n_agents();
+    if q.is_reset() {
+        let next = (0..n).map(|i| draw(env.initial(i))).collect();
+        return ModelReply {
+            rewards: vec![],
+            next,
+            used,
+        };
+    }
+    let mut local = Vec::new();
+    let rewards = (0..n)
+        .map(|i| {
+            crate::env::gather_local(env, i, &q.states, &q.actions, &mut local);
+            env.reward(i, &local)
+        })
+        .collect();
+    let next = (0..n)
+        .map(|i| draw(env.transition(i, q.states[i], q.actions[i])))
+        .collect();
+    ModelReply {
+        rewards,
+        next,
+        used,
+    }
+}

@@ -1,0 +1,476 @@
+//! A transition model served over Zenoh (`"kind": "served"`, `common::served`, README "Bring
+//! your own problem"): the env-server asks the model each step and keeps every random draw,
+//! so a model that spends the offered uniforms as the built-in ones do is bit-identical to
+//! them: in process (the model answered by `served::reference_answer`, with correlated
+//! crashes) and deployed with the Python server tools/serve_model.py. A model that answers
+//! late, wrongly shaped, with an error or not at all stops the run with a clear error within
+//! its timeout. The Monte Carlo J of the episodes (metrics.csv `J_mc`) is checked against the
+//! exact J.
+
+use common::env_core::{EnvCore, EnvInput, EnvOutput};
+use common::exact::Exact;
+use common::params::Params;
+use common::rng::{self, Who};
+use common::scenario::{no_custom_env, EnvSpec, ScenarioSpec};
+use common::served::{check_reply, reference_answer, ModelQuery, ServedEnvSpec};
+use common::sim::{Crash, InProcess};
+use common::wire::{Action, Peer};
+use dscp_tests::deploy::{
+    agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
+    temp_dir, Proc,
+};
+use dscp_tests::spec;
+use rand::Rng;
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// `base` with its environment replaced by a served one of the same sizes.
+fn served(base: &ScenarioSpec) -> ScenarioSpec {
+    let setup = base.build().unwrap();
+    let mut sp = base.clone();
+    sp.environment = EnvSpec::Served(ServedEnvSpec {
+        n_states: setup.env.n_states(),
+        n_actions: setup.env.n_actions(),
+        reward_bound: setup.env.reward_bound(),
+        uniforms: None,
+        params: serde_json::Value::Null,
+    });
+    sp
+}
+
+fn bits(p: &Params) -> Vec<u64> {
+    p.as_slice().iter().map(|x| x.to_bits()).collect()
+}
+
+/// The served twin of `base` run in process, its model answered by the built-in environment.
+fn served_sim(base: &ScenarioSpec) -> InProcess {
+    let builtin = Arc::new(base.build().unwrap());
+    let setup = Arc::new(served(base).build_with(no_custom_env).unwrap());
+    let mut sim = InProcess::new(setup);
+    sim.set_model(Arc::new(move |q: &ModelQuery| {
+        reference_answer(builtin.env.as_ref(), q)
+    }));
+    sim
+}
+
+fn builtin_bits(base: &ScenarioSpec, iterations: u64) -> Vec<u64> {
+    let mut sim = InProcess::new(Arc::new(base.build().unwrap()));
+    sim.run_to(iterations).unwrap();
+    bits(&sim.thetas())
+}
+
+#[test]
+fn a_served_model_is_bit_identical_to_the_built_in_one_in_process() {
+    // The paper scenario (deterministic moves, random starts) and the sensor example
+    // (random energy harvesting: uniforms spent on transitions every step).
+    for (name, iterations) in [("paper-path-planning", 300), ("sensor-scheduling", 300)] {
+        let base = spec(name);
+        let mut sim = served_sim(&base);
+        sim.run_to(iterations).unwrap();
+        assert_eq!(
+            bits(&sim.thetas()),
+            builtin_bits(&base, iterations),
+            "{name}: the served run differs from the built-in one"
+        );
+        println!("{name}: served and built-in bit-identical after {iterations} iterations");
+    }
+}
+
+#[test]
+fn a_served_model_survives_correlated_crashes_bit_identically() {
+    // The env-server restores a served episode from the answers in its checkpoint, not by
+    // asking the model again: crash it with groups of agents at random messages.
+    let base = spec("sensor-scheduling");
+    let reference = builtin_bits(&base, 20);
+    let mut clean = served_sim(&base);
+    clean.run_to(20).unwrap();
+    let messages = clean.stats().messages;
+    let n = base.build().unwrap().n();
+    for case in 0..24u64 {
+        let mut r = rng::stream(case, Who::Graph, 3);
+        let at = r.random_range(1..messages);
+        let mut who = vec![Peer::Env];
+        if case % 2 == 0 {
+            who.extend((0..n).map(Peer::Agent));
+        } else {
+            who.push(Peer::Agent(r.random_range(0..n)));
+        }
+        let mut sim = served_sim(&base);
+        sim.set_reorder(Some(case));
+        sim.set_crashes(
+            who.iter()
+                .map(|&who| Crash {
+                    after_messages: at,
+                    who,
+                })
+                .collect(),
+        );
+        sim.run_to(20)
+            .unwrap_or_else(|e| panic!("case {case}: {who:?} crashed at message {at}: {e}"));
+        assert_eq!(
+            sim.stats().restarts,
+            who.len() as u64,
+            "case {case}: no crash"
+        );
+        assert_eq!(
+            bits(&sim.thetas()),
+            reference,
+            "case {case}: {who:?} crashed at message {at}: the result differs"
+        );
+    }
+}
+
+#[test]
+fn in_process_commands_refuse_a_served_scenario() {
+    let e = served(&spec("paper-path-planning"))
+        .build()
+        .err()
+        .expect("refused")
+        .to_string();
+    println!("{e}");
+    assert!(e.contains("environment.kind") && e.contains("served") && e.contains("env-server"));
+    let mut sim = InProcess::new(Arc::new(
+        served(&spec("paper-path-planning"))
+            .build_with(no_custom_env)
+            .unwrap(),
+    ));
+    let e = sim.run_iteration().err().expect("no model");
+    assert!(e.contains("no model is set"), "{e}");
+}
+
+#[test]
+fn wrongly_shaped_answers_are_refused_naming_the_field_and_the_agent() {
+    let base = spec("paper-path-planning");
+    let builtin = base.build().unwrap();
+    let setup = served(&base).build_with(no_custom_env).unwrap();
+    let m = setup.env.served().unwrap();
+    let q = ModelQuery {
+        iteration: 3,
+        step: 2,
+        states: vec![0; 10],
+        actions: vec![1; 10],
+        uniforms: vec![0.5; 10],
+    };
+    let good = reference_answer(builtin.env.as_ref(), &q);
+    check_reply(m, &q, &good).unwrap();
+    let cases: Vec<(&str, Box<dyn Fn(&mut common::served::ModelReply)>)> = vec![
+        (
+            "field `rewards` has 9 values, expected 10",
+            Box::new(|r| {
+                r.rewards.pop();
+            }),
+        ),
+        ("field `next` has 11 states", Box::new(|r| r.next.push(0))),
+        (
+            "field `next[4]`: agent 4's state 13 is outside 0..13",
+            Box::new(|r| r.next[4] = 13),
+        ),
+        (
+            "field `rewards[7]`: agent 7's reward",
+            Box::new(|r| r.rewards[7] = 5.0),
+        ),
+        (
+            "field `rewards[2]`: agent 2's reward NaN",
+            Box::new(|r| r.rewards[2] = f64::NAN),
+        ),
+        (
+            "field `used` is 11, but 10 uniforms were offered",
+            Box::new(|r| r.used = 11),
+        ),
+    ];
+    for (want, edit) in cases {
+        let mut r = good.clone();
+        edit(&mut r);
+        let e = check_reply(m, &q, &r).err().expect("refused");
+        println!("{e}");
+        assert!(e.contains("iteration 3 step 2") && e.contains(want), "{e}");
+    }
+    // The core keeps the question open after a bad answer, and says what it waits for.
+    let mut env = EnvCore::new(Arc::new(setup));
+    let mut out = Vec::new();
+    env.handle(EnvInput::Start(1), &mut out).unwrap();
+    let Some(EnvOutput::Ask(q)) = out.pop() else {
+        panic!("a served env asks for s_0")
+    };
+    assert!(q.is_reset() && q.uniforms.len() == 10);
+    let mut bad = reference_answer(builtin.env.as_ref(), &q);
+    bad.next.pop();
+    assert!(env.handle(EnvInput::Answer(bad), &mut out).is_err());
+    assert_eq!(
+        env.waiting_for(),
+        "the model's answer to the reset of iteration 1"
+    );
+}
+
+/// Episodes at the uniform policy (theta = 0) driven through the env core: the mean of the
+/// returns G_t (`EnvCore::last_return`, the `J_mc` of metrics.csv) must match the exact
+/// J(0) within 4 standard errors, and the errors must be honest (a z-score, not a tolerance).
+#[test]
+fn the_monte_carlo_j_of_the_episodes_is_unbiased() {
+    for name in ["paper-path-planning", "sensor-scheduling"] {
+        let setup = Arc::new(spec(name).build().unwrap());
+        let (n, na) = (setup.n(), setup.env.n_actions());
+        let exact = Exact::new(&setup).objective(&Params::zeros(n, setup.dim()));
+        let mut window = common::metrics::ReturnWindow::default();
+        let mut env = EnvCore::new(setup.clone());
+        let episodes = 20_000u64;
+        let mut out = Vec::new();
+        for t in 1..=episodes {
+            let mut draws = rng::stream(99, Who::Agent(0), t);
+            env.handle(EnvInput::Start(t), &mut out).unwrap();
+            loop {
+                let Some(step) = out.iter().find_map(|o| match o {
+                    EnvOutput::Observe { obs, .. } if !obs.done => Some(obs.step),
+                    _ => None,
+                }) else {
+                    break;
+                };
+                out.clear();
+                for i in 0..n {
+                    let action = Action {
+                        iteration: t,
+                        step,
+                        action: draws.random_range(0..na),
+                    };
+                    env.handle(EnvInput::Action { from: i, action }, &mut out)
+                        .unwrap();
+                }
+            }
+            out.clear();
+            window.push(t, env.last_return().expect("an episode"));
+        }
+        let (mean, se) = window.take(0, episodes);
+        let z = (mean - exact) / se;
+        println!("{name}: J(0) = {exact:.5}, J_mc = {mean:.5} +- {se:.5} over {episodes} episodes (z = {z:.2})");
+        assert!(
+            z.abs() < 4.0,
+            "{name}: J_mc {mean} +- {se} vs exact {exact}"
+        );
+        assert!(
+            se < 0.05 * exact.abs().max(0.1),
+            "{name}: the error {se} is too wide to test"
+        );
+    }
+}
+
+// ---- Deployed, with the Python model server -------------------------------------------------
+
+fn repo() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A python3 that imports zenoh: the system's if it does, else a virtual environment in
+/// target/python with eclipse-zenoh 1.10.2 (the release of the Rust crates), made once, so
+/// that `cargo test` does its own set-up on a fresh machine.
+fn python() -> PathBuf {
+    static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
+    PY.get_or_init(|| {
+        let imports = |py: &Path| {
+            Command::new(py)
+                .args(["-c", "import zenoh"])
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+        };
+        let system = PathBuf::from("python3");
+        if imports(&system) {
+            return system;
+        }
+        let venv = repo().join("target/python");
+        let py = venv.join("bin/python3");
+        if !imports(&py) {
+            let run = |cmd: &mut Command| {
+                let st = cmd.status().expect("python3 runs");
+                assert!(
+                    st.success(),
+                    "setting up {} failed: {cmd:?}",
+                    venv.display()
+                );
+            };
+            run(Command::new("python3").args(["-m", "venv"]).arg(&venv));
+            run(Command::new(&py).args([
+                "-m",
+                "pip",
+                "install",
+                "--quiet",
+                "eclipse-zenoh==1.10.2",
+            ]));
+        }
+        assert!(imports(&py), "{} cannot import zenoh", py.display());
+        py
+    })
+    .clone()
+}
+
+/// The Python model server for the tabular file `tables`, connecting to `port`.
+fn python_model(dir: &Path, tables: &Path, run: &str, port: u16, misbehave: Option<&str>) -> Proc {
+    let mut args = vec![
+        repo().join("tools/serve_model.py").display().to_string(),
+        "--connect".into(),
+        format!("tcp/127.0.0.1:{port}"),
+        "--run".into(),
+        run.into(),
+    ];
+    if let Some(m) = misbehave {
+        args.extend(["--misbehave".into(), m.into()]);
+    }
+    args.extend(["tabular".into(), tables.display().to_string()]);
+    let log = dir.join("model.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let child = Command::new(python())
+        .args(&args)
+        .stdout(file.try_clone().unwrap())
+        .stderr(file)
+        .stdin(Stdio::null())
+        .spawn()
+        .expect("python3 runs");
+    Proc {
+        name: "model".into(),
+        child,
+        log,
+    }
+}
+
+/// The paper scenario written as tables (the Python model's data) and its served twin.
+fn paper_files(dir: &Path) -> (PathBuf, PathBuf) {
+    let paper = spec("paper-path-planning");
+    let setup = paper.build().unwrap();
+    let mut tab = paper.clone();
+    tab.environment = EnvSpec::Tabular(common::env::tabular::to_spec(setup.env.as_ref()).unwrap());
+    let tables = dir.join("paper-tables.json");
+    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
+    let scenario = dir.join("paper-served.json");
+    std::fs::write(&scenario, served(&paper).to_json_pretty()).unwrap();
+    (tables, scenario)
+}
+
+#[test]
+fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model() {
+    let _one = serial();
+    let dir = temp_dir("served");
+    let (tables, scenario) = paper_files(&dir);
+    let iterations = 60u64;
+    let it = iterations.to_string();
+    let common = common_args(&scenario, "served", &["--iterations", &it]);
+    let port = free_port();
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
+    let _model = python_model(&dir, &tables, "served", port, None);
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    expect_success(&mut procs, Duration::from_secs(120));
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        builtin_bits(&spec("paper-path-planning"), iterations),
+        "the Python-served run differs from the built-in model's"
+    );
+    let log = procs[0].log_text();
+    let cost = log
+        .lines()
+        .find(|l| l.contains("served model:"))
+        .expect("cost line");
+    println!("{cost}");
+    // Exact J does not exist for a served model: J is NaN, the Monte Carlo J is there.
+    let csv = std::fs::read_to_string(dir.join("results/metrics.csv")).unwrap();
+    let last: Vec<&str> = csv.lines().last().unwrap().split(',').collect();
+    assert_eq!(last[0], "60");
+    assert_eq!(last[1], "NaN");
+    let j_mc: f64 = last[6].parse().unwrap();
+    let se: f64 = last[7].parse().unwrap();
+    assert!(
+        j_mc.is_finite() && se > 0.0 && j_mc < 0.0,
+        "J_mc {j_mc} +- {se}"
+    );
+}
+
+/// The env-server with a model that misbehaves (or none): it must fail with `want` in its log
+/// within `limit`, and every process must exit.
+fn failing_run(tag: &str, misbehave: Option<&str>, model: bool, want: &str, limit: Duration) {
+    let _one = serial();
+    let dir = temp_dir(tag);
+    let (tables, scenario) = paper_files(&dir);
+    let common = common_args(&scenario, tag, &["--iterations", "30"]);
+    let port = free_port();
+    let started = Instant::now();
+    let mut env = env_server(
+        &dir,
+        &common,
+        port,
+        &["--model-timeout", "2", "--join-timeout", "4"],
+    );
+    let _model = model.then(|| python_model(&dir, &tables, tag, port, misbehave));
+    let mut agents: Vec<Proc> = (0..10)
+        .map(|i| agent(&dir, &common, port, i, &[]))
+        .collect();
+    let status = env.wait_for(limit).unwrap_or_else(|| {
+        panic!(
+            "{tag}: the env-server still runs after {limit:?}:\n{}",
+            tail(&env.log_text(), 2000)
+        )
+    });
+    let took = started.elapsed();
+    let log = env.log_text();
+    println!(
+        "{tag}: exit {status} after {took:.1?}: {}",
+        tail(&log, 400).trim()
+    );
+    assert!(!status.success(), "{tag}: the env-server succeeded");
+    assert!(
+        log.contains(want),
+        "{tag}: no `{want}` in:\n{}",
+        tail(&log, 2000)
+    );
+    for a in agents.iter_mut() {
+        assert!(
+            a.wait_for(Duration::from_secs(20)).is_some(),
+            "{tag}: {} did not exit after the abort",
+            a.name
+        );
+    }
+}
+
+#[test]
+fn a_model_that_answers_late_stops_the_run_within_its_timeout() {
+    failing_run(
+        "served-late",
+        Some("late:5"),
+        true,
+        "did not answer iteration 1 step 0 within 2s (--model-timeout)",
+        Duration::from_secs(30),
+    );
+}
+
+#[test]
+fn a_wrongly_shaped_answer_stops_the_run_naming_the_field() {
+    failing_run(
+        "served-short",
+        Some("short"),
+        true,
+        "field `rewards` has 9 values, expected 10",
+        Duration::from_secs(30),
+    );
+}
+
+#[test]
+fn a_model_error_stops_the_run_with_the_models_message() {
+    failing_run(
+        "served-error",
+        Some("error"),
+        true,
+        "the model failed on purpose",
+        Duration::from_secs(30),
+    );
+}
+
+#[test]
+fn no_model_stops_the_run_naming_the_key() {
+    failing_run(
+        "served-none",
+        None,
+        false,
+        "no model serves dscp/served-none/model/info",
+        Duration::from_secs(30),
+    );
+}

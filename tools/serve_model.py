@@ -1,0 +1,227 @@
+#!/usr/bin/env python3
+"""Serve a DSCP transition model over Zenoh (eclipse-zenoh), for an env-server whose scenario
+says `"environment": {"kind": "served", ...}`. README: "Bring your own problem".
+
+The env-server keeps the protocol (join barrier, lockstep, resends, checkpoints, results) and
+every random draw; the model answers three queries on `<prefix>/<run>/model/<kind>`:
+
+  info   {run, scenario, n_agents, edges, kappa_r, params} -> {n_agents, n_states, n_actions}
+  reset  {iteration, step: 0, states: [], actions: [], uniforms}
+         -> {next: s_0, used}
+  step   {iteration, step, states: s_tau, actions: a_tau, uniforms}
+         -> {rewards: r_tau, next: s_{tau+1}, used}
+
+`uniforms` are the next draws of the env-server's keyed random stream, in [0, 1); the model
+uses a prefix of them, in order, and says how many (`used`). With them the model is
+deterministic: a crash of the env-server replays the same answers, and a model that spends
+one uniform per random outcome by inverse CDF (below) is bit-identical to the built-in one.
+
+A model is any object with `info(hello)`, `reset(query)` and `step(query)` returning those
+dicts; `serve(model, ...)` answers for it. Raise an exception to answer with an error (the
+env-server stops the run and prints it).
+
+    python3 tools/serve_model.py --connect tcp/127.0.0.1:7447 --run RUN tabular FILE
+    launch/local.sh --scenario SERVED.json --model "python3 tools/serve_model.py tabular FILE"
+
+serves the tabular scenario FILE (`dscp tabular` writes any built-in pairwise scenario so;
+tools/tabular.py writes one from NumPy arrays). `--misbehave` makes it fail on purpose, for
+tests: `late:SECONDS` (answers steps that late), `short` (one reward missing), `error`.
+"""
+
+import argparse
+import json
+import os
+import sys
+import threading
+import time
+
+import zenoh
+
+
+def inverse_cdf(u, dist):
+    """The outcome of uniform u over [(outcome, probability), ...] in order: rng::inverse_cdf."""
+    acc = 0.0
+    for o, p in dist:
+        acc += p
+        if u < acc:
+            return o
+    return dist[-1][0]
+
+
+class Draws:
+    """Hands out the offered uniforms in order and counts them (the reply's `used`)."""
+
+    def __init__(self, uniforms):
+        self.uniforms, self.used = uniforms, 0
+
+    def outcome(self, dist):
+        # A single outcome spends no draw, as the built-in models do.
+        if len(dist) == 1:
+            return dist[0][0]
+        u = self.uniforms[self.used]
+        self.used += 1
+        return inverse_cdf(u, dist)
+
+
+def _nonzero(row):
+    return [(s, float(p)) for s, p in enumerate(row) if p > 0.0]
+
+
+class TabularModel:
+    """A `"kind": "tabular"` environment (env::tabular), answered the way the Rust one draws."""
+
+    def __init__(self, scenario_path):
+        with open(scenario_path) as f:
+            sc = json.load(f)
+        env = sc["environment"]
+        if env.get("kind") != "tabular":
+            raise SystemExit(f"{scenario_path}: environment.kind is {env.get('kind')!r}, expected 'tabular'")
+        self.env, self.path = env, scenario_path
+        self.S, self.A = env["n_states"], env["n_actions"]
+
+    def _table(self, i, key):
+        agents = self.env.get("agents") or []
+        own = agents[i].get(key) if i < len(agents) else None
+        return own if own is not None else self.env.get(key)
+
+    def info(self, hello):
+        n, kr = hello["n_agents"], hello["kappa_r"]
+        adj = [[] for _ in range(n)]
+        for i, j in hello["edges"]:
+            adj[i].append(j)
+            adj[j].append(i)
+        # N^{kappa_r}_i, sorted: the order in which env::pairwise_reward adds the terms.
+        self.scope = []
+        for i in range(n):
+            seen, frontier = {i}, [i]
+            for _ in range(kr):
+                frontier = [k for v in frontier for k in adj[v] if k not in seen]
+                seen.update(frontier)
+            self.scope.append(sorted(seen))
+        self.initial = [_nonzero(self._table(i, "initial")) for i in range(n)]
+        self.transition = [
+            [[_nonzero(row) for row in by_a] for by_a in self._table(i, "transition")] for i in range(n)
+        ]
+        self.unary = [self._table(i, "unary") for i in range(n)]
+        pairs = {(p["i"], p["j"]): p["v"] for p in self.env.get("pairs", [])}
+        shared = self.env.get("pairwise")
+        self.pair = [{j: pairs.get((i, j), shared) for j in self.scope[i] if j != i} for i in range(n)]
+        self.n = n
+        return {"n_agents": n, "n_states": self.S, "n_actions": self.A}
+
+    def reset(self, q):
+        d = Draws(q["uniforms"])
+        return {"next": [d.outcome(self.initial[i]) for i in range(self.n)], "used": d.used}
+
+    def step(self, q):
+        s, a, d = q["states"], q["actions"], Draws(q["uniforms"])
+        rewards = []
+        for i in range(self.n):
+            r = self.unary[i][s[i]][a[i]]
+            for j in self.scope[i]:
+                if j != i:
+                    v = self.pair[i][j]
+                    # An absent table adds 0.0, as the Rust one does (it keeps the sign of zero).
+                    r += v[s[i]][a[i]][s[j]][a[j]] if v is not None else 0.0
+            rewards.append(r)
+        nxt = [d.outcome(self.transition[i][s[i]][a[i]]) for i in range(self.n)]
+        return {"rewards": rewards, "next": nxt, "used": d.used}
+
+
+def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=None, quiet=False):
+    """Answers the env-server's model queries for `model` until interrupted."""
+    conf = zenoh.Config.from_file(config) if config else zenoh.Config()
+    if not config:
+        conf.insert_json5("mode", json.dumps("client"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    key = f"{prefix}/{run}/model/*"
+    answered = [0]
+
+    def on_query(query):
+        kind = str(query.key_expr).rsplit("/", 1)[-1]
+        try:
+            body = json.loads(bytes(query.payload.to_bytes())) if query.payload is not None else {}
+            if kind == "info":
+                reply = model.info(body)
+            elif kind == "reset":
+                reply = model.reset(body)
+            elif kind == "step":
+                reply = model.step(body)
+                if misbehave == "short":
+                    reply["rewards"] = reply["rewards"][:-1]
+                elif misbehave == "error":
+                    raise ValueError("the model failed on purpose (--misbehave error)")
+                elif misbehave and misbehave.startswith("late:"):
+                    time.sleep(float(misbehave.split(":", 1)[1]))
+            else:
+                raise ValueError(f"unknown query kind {kind!r}")
+            query.reply(query.key_expr, json.dumps(reply))
+            answered[0] += 1
+        except Exception as e:  # the env-server prints it and stops the run
+            query.reply_err(f"{type(e).__name__}: {e}")
+
+    session = zenoh.open(conf)
+    queryable = session.declare_queryable(key, on_query)
+    if not quiet:
+        print(f"serve_model: serving {key} via {connect or config}", flush=True)
+    try:
+        threading.Event().wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        queryable.undeclare()
+        session.close()
+        if not quiet:
+            print(f"serve_model: {answered[0]} queries answered", flush=True)
+
+
+def served_scenario(tabular_path, out_path):
+    """The scenario that runs `tabular_path` as a served model: the same fields, with the
+    environment replaced by `{"kind": "served", ...}` (sizes and a reward bound from the tables)."""
+    with open(tabular_path) as f:
+        sc = json.load(f)
+    m = TabularModel(tabular_path)
+    env = m.env
+    tables = [env.get("unary")] + [a.get("unary") for a in env.get("agents", [])]
+    u = max(max(abs(x) for row in t for x in row) for t in tables if t is not None)
+    pair_tables = [env.get("pairwise")] + [p["v"] for p in env.get("pairs", [])]
+    flat = lambda t: [abs(x) for a in t for b in a for c in b for x in c]
+    v = max([max(flat(t)) for t in pair_tables if t is not None] or [0.0])
+    n = sc["graph"].get("n") or 1000
+    # |r_i| <= max|u| + (N - 1) max|v|: loose, but the env-server checks every answer by it.
+    bound = u + max(n - 1, 0) * v
+    sc["environment"] = {"kind": "served", "n_states": m.S, "n_actions": m.A,
+                         "reward_bound": float(bound) if bound > 0 else 1.0}
+    sc["description"] = f"The tables of scenario {sc['name']!r} as a served model (tools/serve_model.py tabular)"
+    with open(out_path, "w") as f:
+        json.dump(sc, f, indent=1)
+        f.write("\n")
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
+    ap.add_argument("--config", help="a Zenoh JSON5 config file (instead of the defaults)")
+    ap.add_argument("--prefix", default=os.environ.get("DSCP_PREFIX", "dscp"))
+    ap.add_argument("--run", default=os.environ.get("DSCP_RUN", "paper"))
+    ap.add_argument("--misbehave", help="late:SECONDS, short or error (tests)")
+    sub = ap.add_subparsers(dest="model", required=True)
+    tab = sub.add_parser("tabular", help="serve a tabular scenario file")
+    tab.add_argument("file")
+    sc = sub.add_parser("scenario", help="write the served scenario of a tabular one, and exit")
+    sc.add_argument("file")
+    sc.add_argument("--out", required=True)
+    args = ap.parse_args()
+    if args.model == "scenario":
+        return served_scenario(args.file, args.out)
+    model = TabularModel(args.file)
+    if not args.connect and not args.config:
+        # launch/local.sh --model passes the router's endpoint here.
+        args.connect = [os.environ.get("DSCP_CONNECT", "tcp/127.0.0.1:7447")]
+    serve(model, args.connect, args.prefix, args.run, args.config, args.misbehave)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
