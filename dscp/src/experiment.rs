@@ -57,7 +57,13 @@ impl Method {
 /// Rows (iteration, J, ||grad J||, estimation error) of one run.
 type Rows = Vec<[f64; 4]>;
 
-fn run_one(base: &ScenarioSpec, method: &Method, seed: u64, every: u64) -> Result<Rows, String> {
+fn run_one(
+    base: &ScenarioSpec,
+    method: &Method,
+    seed: u64,
+    every: u64,
+    bar: &indicatif::ProgressBar,
+) -> Result<Rows, String> {
     let mut spec = base.clone();
     spec.seed = seed;
     let total = spec.iterations;
@@ -81,6 +87,7 @@ fn run_one(base: &ScenarioSpec, method: &Method, seed: u64, every: u64) -> Resul
                 let at = t % every == 0 || t == total;
                 let before = at.then(|| sim.thetas());
                 sim.run_iteration()?;
+                bar.inc(1);
                 if let Some(before) = before {
                     let (j, g) = eval(&sim.thetas());
                     rows.push([t as f64, j, g, sim.estimation_error(&before).held]);
@@ -105,6 +112,7 @@ fn run_one(base: &ScenarioSpec, method: &Method, seed: u64, every: u64) -> Resul
             rows.push([0.0, j, g, f64::NAN]);
             for t in 1..=total {
                 m.run_iteration();
+                bar.inc(1);
                 if t % every == 0 || t == total {
                     let (j, g) = eval(&m);
                     rows.push([t as f64, j, g, f64::NAN]);
@@ -195,6 +203,9 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
         workers,
         base.name
     );
+    // On a terminal: one bar over every iteration of every run, with the rate, the time left
+    // and the latest final J; otherwise the plain line per finished run below.
+    let bar = crate::run::progress_bar(jobs.len() as u64 * base.iterations);
     let queue = Mutex::new(jobs.into_iter());
     let results: Mutex<BTreeMap<(String, u64), Rows>> = Mutex::new(BTreeMap::new());
     let failure: Mutex<Option<String>> = Mutex::new(None);
@@ -205,14 +216,19 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
                     break;
                 };
                 let started = std::time::Instant::now();
-                match run_one(&base, &m, seed, a.eval_every) {
+                match run_one(&base, &m, seed, a.eval_every, &bar) {
                     Ok(rows) => {
-                        tracing::info!(
+                        let line = format!(
                             "{} seed {seed}: final J {:.4} ({:.1} s)",
                             m.label(),
                             rows[rows.len() - 1][1],
                             started.elapsed().as_secs_f64()
                         );
+                        if bar.is_hidden() {
+                            tracing::info!("{line}");
+                        } else {
+                            bar.set_message(line);
+                        }
                         results
                             .lock()
                             .expect("results")
@@ -226,6 +242,7 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
             });
         }
     });
+    bar.finish_and_clear();
     if let Some(e) = failure.into_inner().expect("failure") {
         return Err(e);
     }

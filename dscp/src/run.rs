@@ -255,7 +255,9 @@ fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
     Ok(cp)
 }
 
-fn progress_bar(total: u64) -> ProgressBar {
+/// A progress bar with the rate, the time left and a message (the latest J); hidden when
+/// stderr is not a terminal, where callers log plain lines instead.
+pub(crate) fn progress_bar(total: u64) -> ProgressBar {
     let bar = ProgressBar::new(total);
     bar.set_style(
         ProgressStyle::with_template(
