@@ -18,6 +18,18 @@ pub fn spec(name: &str) -> ScenarioSpec {
     ScenarioSpec::from_file(&scenario_path(name)).unwrap_or_else(|e| panic!("{e}"))
 }
 
+/// A shipped scenario with its environment written as tabular tables (`dscp tabular`): the
+/// same MDP.
+pub fn as_tables(name: &str) -> ScenarioSpec {
+    let base = spec(name);
+    let setup = base.build().unwrap_or_else(|e| panic!("{e}"));
+    let tables =
+        common::env::tabular::to_spec(setup.env.as_ref()).unwrap_or_else(|e| panic!("{e}"));
+    let mut tab = base.clone();
+    tab.environment = common::scenario::EnvSpec::Tabular(tables);
+    tab
+}
+
 pub fn setup(name: &str) -> Arc<Setup> {
     Arc::new(spec(name).build().unwrap_or_else(|e| panic!("{e}")))
 }

@@ -336,9 +336,7 @@ fn python_model(dir: &Path, tables: &Path, run: &str, port: u16, misbehave: Opti
 /// The paper scenario written as tables (the Python model's data) and its served twin.
 fn paper_files(dir: &Path) -> (PathBuf, PathBuf) {
     let paper = spec("paper-path-planning");
-    let setup = paper.build().unwrap();
-    let mut tab = paper.clone();
-    tab.environment = EnvSpec::Tabular(common::env::tabular::to_spec(setup.env.as_ref()).unwrap());
+    let tab = dscp_tests::as_tables("paper-path-planning");
     let tables = dir.join("paper-tables.json");
     std::fs::write(&tables, tab.to_json_pretty()).unwrap();
     let scenario = dir.join("paper-served.json");

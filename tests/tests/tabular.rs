@@ -6,7 +6,7 @@
 use common::env::tabular::to_spec;
 use common::exact::Exact;
 use common::params::Params;
-use common::scenario::{EnvSpec, ScenarioSpec};
+use common::scenario::ScenarioSpec;
 use common::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
@@ -17,11 +17,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 fn paper_as_tables() -> ScenarioSpec {
-    let paper = spec("paper-path-planning");
-    let setup = paper.build().unwrap();
-    let mut tab = paper.clone();
-    tab.environment = EnvSpec::Tabular(to_spec(setup.env.as_ref()).unwrap());
-    tab
+    dscp_tests::as_tables("paper-path-planning")
 }
 
 fn bits(p: &Params) -> Vec<u64> {
