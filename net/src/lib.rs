@@ -12,6 +12,7 @@ pub mod retransmit;
 pub mod session;
 pub mod state;
 pub mod tls;
+pub mod watchdog;
 
 pub use args::{NetArgs, RunArgs};
 pub use keys::Keys;
@@ -48,7 +49,10 @@ pub fn run_program(
         .enable_all()
         .build()
     {
-        Ok(runtime) => exit_code(who, runtime.block_on(body)),
+        Ok(runtime) => {
+            watchdog::start(who);
+            exit_code(who, runtime.block_on(body))
+        }
         Err(e) => exit_code(who, Err(format!("cannot start the async runtime: {e}"))),
     }
 }

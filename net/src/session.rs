@@ -129,6 +129,7 @@ impl Publishers {
         key: &str,
         payload: Vec<u8>,
     ) -> Result<(), String> {
+        let _busy = crate::watchdog::busy(format!("publishing on {key}"));
         if !self.by_key.contains_key(key) {
             let p = session
                 .declare_publisher(key.to_string())
