@@ -32,7 +32,8 @@ pub enum EnvInput {
         to: usize,
         since: u64,
     },
-    /// Agent `to` asks for the one observation it misses (a targeted resend request).
+    /// Agent `to` asks for the observation it misses (a targeted resend request); it gets that
+    /// one and any sent after it in the same episode.
     Want {
         to: usize,
         want: Want,
@@ -170,19 +171,16 @@ impl SentObs {
         }
     }
 
-    /// Everything sent to agent `to` in this episode (or the observation of step `only`), in
-    /// step order.
-    fn resend(&self, to: usize, only: Option<u64>, out: &mut Vec<EnvOutput>) {
+    /// What was sent to agent `to` in this episode from step `from` on, in step order.
+    fn resend(&self, to: usize, from: u64, out: &mut Vec<EnvOutput>) {
         if self.horizons.is_none() || to >= self.n {
             return;
         }
-        for k in 0..self.states.len() / self.n {
-            if only.is_none_or(|s| s == k as u64) {
-                out.push(EnvOutput::Observe {
-                    to,
-                    obs: self.get(k, to),
-                });
-            }
+        for k in from as usize..self.states.len() / self.n {
+            out.push(EnvOutput::Observe {
+                to,
+                obs: self.get(k, to),
+            });
         }
     }
 }
@@ -395,9 +393,13 @@ impl EnvCore {
                 Ok(())
             }
             EnvInput::Want { to, want } => {
+                // The observation asked for and those after it: in a live episode that is the
+                // one (the env is never ahead of an agent's action), but an agent that restarted
+                // behind a completed episode gets the rest of it at once instead of one step
+                // per resend timeout (which outlasted --patience on long episodes).
                 if let Wanted::Observation { step } = want.what {
                     for sent in self.held().filter(|s| s.t == want.iteration) {
-                        sent.resend(to, Some(step), out);
+                        sent.resend(to, step, out);
                     }
                 }
                 Ok(())
@@ -422,7 +424,7 @@ impl EnvCore {
             });
         }
         for sent in self.held().filter(|s| s.t >= since) {
-            sent.resend(to, None, out);
+            sent.resend(to, 0, out);
         }
     }
 

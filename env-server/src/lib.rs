@@ -505,6 +505,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                             })
                             .await?;
                     } else {
+                        tracing::debug!(
+                            "env-server: agent {from} asks again for {} (since {})",
+                            ask.want
+                                .as_ref()
+                                .map_or("everything".to_string(), |w| w.to_string()),
+                            ask.since
+                        );
                         let input = match ask.want {
                             Some(want) => EnvInput::Want { to: from, want },
                             None => EnvInput::Resend {

@@ -529,3 +529,69 @@ fn a_checkpoint_keeps_what_its_iteration_sent() {
         assert!(e.contains(&format!("`{field}")), "{field}: {e}");
     }
 }
+
+/// The whole-deployment restart stall (docs/ARCHITECTURE.md): an agent restored an iteration
+/// behind the env-server must get the rest of the env's completed episode from one targeted
+/// request, not one observation per resend timeout (at the timer's 1 s bound, a 79-step
+/// episode outlasted the env's 30 s patience). In a live episode the same request yields
+/// just the observation asked for (the env is never ahead of an agent's action).
+#[test]
+fn one_targeted_request_brings_the_rest_of_a_completed_episode() {
+    use common::env_core::EnvOutput;
+    use common::wire::{Action, Want, Wanted};
+    let s = setup_with("paper-path-planning", 2, 5);
+    let n = s.n();
+    let mut env = EnvCore::new(s.clone());
+    let mut out = Vec::new();
+    env.handle(EnvInput::Start(1), &mut out).unwrap();
+    let want = |step| Want {
+        iteration: 1,
+        what: Wanted::Observation { step },
+        from: vec![],
+    };
+    let observations = |out: &[EnvOutput], to: usize| -> Vec<u64> {
+        out.iter()
+            .filter_map(|o| match o {
+                EnvOutput::Observe { to: t, obs } if *t == to => Some(obs.step),
+                _ => None,
+            })
+            .collect()
+    };
+    // Live: at step 0, agent 3 asks for step 0 and gets exactly that.
+    let mut asked = Vec::new();
+    env.handle(
+        EnvInput::Want {
+            to: 3,
+            want: want(0),
+        },
+        &mut asked,
+    )
+    .unwrap();
+    assert_eq!(observations(&asked, 3), vec![0]);
+    // Play the episode to its end.
+    let steps = env.horizons().unwrap().steps();
+    for step in 0..steps {
+        out.clear();
+        for i in 0..n {
+            let a = Action {
+                iteration: 1,
+                step,
+                action: 0,
+            };
+            env.handle(EnvInput::Action { from: i, action: a }, &mut out)
+                .unwrap();
+        }
+    }
+    assert_eq!(env.completed(), 1);
+    // Completed: a request for step 2 brings steps 2..=T1+T2+1 at once.
+    let mut asked = Vec::new();
+    env.handle(
+        EnvInput::Want {
+            to: 3,
+            want: want(2),
+        },
+        &mut asked,
+    )
+    .unwrap();
+    assert_eq!(observations(&asked, 3), (2..=steps).collect::<Vec<_>>());
+}
