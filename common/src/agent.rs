@@ -25,6 +25,7 @@
 use crate::estimates::{all_finite, ParamEstimates, SentMix, Weights};
 use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
 use crate::params::{HeldRows, Params};
+use crate::q_baseline::{Baseline, BaselineState};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
 use crate::wire::{
@@ -106,9 +107,9 @@ pub struct AgentCheckpoint {
     pub breve: Params,
     /// p_i: a number (global push-sum) or one weight per row of `breve` (localized).
     pub p: Weights,
-    /// b_i of the Q-hat baseline (0 without one).
+    /// The Q-hat baseline's learnt means (empty without one).
     #[serde(default)]
-    pub q_baseline: f64,
+    pub q_baseline: BaselineState,
     /// What iteration `completed` sent (None before the first).
     #[serde(default)]
     pub sent: Option<SentCheckpoint>,
@@ -297,8 +298,8 @@ pub struct AgentCore {
     theta: Vec<f64>,
     /// breve-theta^i, p_i and theta-hat^i (eq. 10, 20).
     push_sum: ParamEstimates,
-    /// b_i, the running mean of past Q-hat (with `QBaseline::RunningMean`).
-    q_baseline: f64,
+    /// b_i of eq. (18) with a baseline (beyond the paper).
+    baseline: Baseline,
     completed: u64,
     /// What was sent in iteration `completed` (restored from the checkpoint after a restart).
     last_sent: Option<Sent>,
@@ -314,10 +315,16 @@ impl AgentCore {
     pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
         let s = &setup.spec;
         let push_sum = ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
+        let baseline = Baseline::new(
+            s.q_baseline,
+            setup.graph.k_hop(id, s.kappa_p).len(),
+            setup.policy.n_states(),
+        );
         AgentCore::assemble(
             setup.clone(),
             id,
             push_sum,
+            baseline,
             AgentCheckpoint {
                 id,
                 scenario_hash: String::new(),
@@ -325,7 +332,7 @@ impl AgentCore {
                 theta: vec![0.0; setup.dim()],
                 breve: Params::zeros(0, 0),
                 p: Weights::One(1.0),
-                q_baseline: 0.0,
+                q_baseline: BaselineState::default(),
                 sent: None,
             },
         )
@@ -375,7 +382,14 @@ impl AgentCore {
                 })
             }
         };
-        let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, c);
+        let baseline = Baseline::restore(
+            s.q_baseline,
+            setup.graph.k_hop(c.id, s.kappa_p).len(),
+            setup.policy.n_states(),
+            c.q_baseline.clone(),
+            "core.q_baseline",
+        )?;
+        let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, baseline, c);
         core.last_sent = last_sent;
         Ok(core)
     }
@@ -384,6 +398,7 @@ impl AgentCore {
         setup: Arc<Setup>,
         id: usize,
         push_sum: ParamEstimates,
+        baseline: Baseline,
         c: AgentCheckpoint,
     ) -> AgentCore {
         let g = &setup.graph;
@@ -405,7 +420,7 @@ impl AgentCore {
             origins,
             push_sum,
             theta: c.theta,
-            q_baseline: c.q_baseline,
+            baseline,
             completed: c.completed,
             last_sent: None,
             work: None,
@@ -425,7 +440,7 @@ impl AgentCore {
             theta: self.theta.clone(),
             breve,
             p,
-            q_baseline: self.q_baseline,
+            q_baseline: self.baseline.durable().clone(),
             sent: self.last_sent.as_ref().map(|s| {
                 let (breve, p) = self
                     .push_sum
@@ -948,11 +963,15 @@ impl AgentCore {
             })
             .collect();
         let g = g_hat(&s.policy, self.id, &snapshot, self.push_sum.estimates());
-        // Beyond the paper (optional): subtract b_i, fixed before this sample, then update it.
-        let b = self.q_baseline;
-        if let crate::schedule::QBaseline::RunningMean { rate } = s.spec.q_baseline {
-            self.q_baseline += rate * (q - b);
-        }
+        // Beyond the paper (optional): subtract b_i, fixed before this sample, then learn.
+        let b = self.baseline.take(
+            q,
+            &snapshot,
+            &self.reward_scope,
+            &rewards,
+            s.gamma().sqrt(),
+            s.n(),
+        );
         let grad = coupled_gradient(q - b, &g, s.gamma());
         let eta = s.spec.step_size.at(w.t);
         let mut change = Vec::with_capacity(grad.len());

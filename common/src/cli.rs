@@ -3,6 +3,7 @@
 //! which the scenario hash checks.
 
 use crate::estimates::EstimatesSpec;
+use crate::q_baseline::QBaseline;
 use crate::scenario::ScenarioSpec;
 use crate::schedule::StepSize;
 use clap::Args;
@@ -26,6 +27,10 @@ pub struct Overrides {
     /// (docs/LOCAL_PUSH_SUM.md).
     #[arg(long)]
     pub estimates: Option<String>,
+    /// Variance reduction of eq. (18) (beyond the paper): `none`, `running_mean:RATE` or
+    /// `state_values:RATE`.
+    #[arg(long)]
+    pub q_baseline: Option<String>,
 }
 
 impl Overrides {
@@ -47,6 +52,9 @@ impl Overrides {
         }
         if let Some(s) = &self.estimates {
             spec.estimates = parse_estimates(s)?;
+        }
+        if let Some(s) = &self.q_baseline {
+            spec.q_baseline = parse_q_baseline(s)?;
         }
         Ok(())
     }
@@ -82,6 +90,21 @@ pub fn parse_estimates(s: &str) -> Result<EstimatesSpec, String> {
         }),
         _ => Err(format!(
             "--estimates `{s}`: expected push_sum, local_push_sum or local_push_sum:R"
+        )),
+    }
+}
+
+pub fn parse_q_baseline(s: &str) -> Result<QBaseline, String> {
+    let rate = |x: &str| {
+        x.parse::<f64>()
+            .map_err(|e| format!("--q-baseline `{s}`: rate `{x}`: {e}"))
+    };
+    match s.split(':').collect::<Vec<_>>().as_slice() {
+        ["none"] => Ok(QBaseline::None),
+        ["running_mean", r] => Ok(QBaseline::RunningMean { rate: rate(r)? }),
+        ["state_values", r] => Ok(QBaseline::StateValues { rate: rate(r)? }),
+        _ => Err(format!(
+            "--q-baseline `{s}`: expected none, running_mean:RATE or state_values:RATE"
         )),
     }
 }

@@ -122,9 +122,15 @@ impl EstimatorLaw {
     }
 }
 
+/// b_i of one sample for `sample_gradients_with`: called with (i, Q-hat_i, the snapshot of
+/// N^{kappa_p}_i, N^{kappa_p+kappa_r}_i, their rewards since T1).
+pub type SampleBaseline<'a> =
+    dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> f64 + 'a;
+
 /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
 /// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
 /// (length N d). Uses the same horizon, rollout, Q-hat and g-hat code as the agent core.
+#[allow(clippy::too_many_arguments)]
 pub fn sample_gradients(
     env: &dyn FactoredEnv,
     policy: &CoupledSoftmax,
@@ -134,6 +140,35 @@ pub fn sample_gradients(
     gamma: f64,
     theta: &Params,
     law: EstimatorLaw,
+    rng: &mut Stream,
+) -> Vec<f64> {
+    sample_gradients_with(
+        env,
+        policy,
+        kappa_p,
+        reward_radius,
+        graph,
+        gamma,
+        theta,
+        law,
+        &mut |_, _, _, _, _| 0.0,
+        rng,
+    )
+}
+
+/// `sample_gradients` with a baseline b_i subtracted from Q-hat_i in eq. (18) (on top of
+/// `law.baseline`).
+#[allow(clippy::too_many_arguments)]
+pub fn sample_gradients_with(
+    env: &dyn FactoredEnv,
+    policy: &CoupledSoftmax,
+    kappa_p: u32,
+    reward_radius: u32,
+    graph: &crate::graph::Graph,
+    gamma: f64,
+    theta: &Params,
+    law: EstimatorLaw,
+    baseline: &mut SampleBaseline,
     rng: &mut Stream,
 ) -> Vec<f64> {
     let n = env.n_agents();
@@ -172,11 +207,8 @@ pub fn sample_gradients(
     }
     let mut out = Vec::with_capacity(n * policy.dim());
     for i in 0..n {
-        let scope: Vec<&[f64]> = graph
-            .k_hop(i, reward_radius)
-            .iter()
-            .map(|&j| traj[j].as_slice())
-            .collect();
+        let reward_scope = graph.k_hop(i, reward_radius);
+        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| traj[j].as_slice()).collect();
         let q = q_hat(&scope, law.q_discount, n);
         let snapshot: Vec<_> = graph
             .k_hop(i, kappa_p)
@@ -184,7 +216,8 @@ pub fn sample_gradients(
             .map(|&j| (j, snap[j].0, snap[j].1))
             .collect();
         let g = g_hat(policy, i, &snapshot, theta);
-        out.extend(coupled_gradient(q - law.baseline, &g, gamma));
+        let b = law.baseline + baseline(i, q, &snapshot, &reward_scope, &scope);
+        out.extend(coupled_gradient(q - b, &g, gamma));
     }
     out
 }

@@ -23,6 +23,7 @@ pub mod graph;
 pub mod metrics;
 pub mod params;
 pub mod policy;
+pub mod q_baseline;
 pub mod rng;
 pub mod scenario;
 pub mod schedule;

@@ -20,6 +20,19 @@ impl Params {
         }
     }
 
+    /// Every entry uniform in [-half_width, half_width), drawn from `rng` in order (for tests
+    /// and measurements at a fixed random theta).
+    pub fn uniform(n: usize, d: usize, half_width: f64, rng: &mut crate::rng::Stream) -> Params {
+        use rand::Rng;
+        Params {
+            n,
+            d,
+            data: (0..n * d)
+                .map(|_| rng.random_range(-half_width..half_width))
+                .collect(),
+        }
+    }
+
     pub fn from_rows(rows: &[Vec<f64>]) -> Params {
         let n = rows.len();
         let d = rows.first().map_or(0, |r| r.len());

@@ -9,7 +9,8 @@ use crate::env::FactoredEnv;
 use crate::estimates::EstimatesSpec;
 use crate::graph::Graph;
 use crate::policy::CoupledSoftmax;
-use crate::schedule::{QBaseline, StepSize};
+use crate::q_baseline::QBaseline;
+use crate::schedule::StepSize;
 use serde::{Deserialize, Serialize};
 use std::fmt;
 use std::path::Path;
@@ -330,7 +331,7 @@ impl ScenarioSpec {
             }
             _ => {}
         }
-        if let QBaseline::RunningMean { rate } = s.q_baseline {
+        if let Some(rate) = s.q_baseline.rate() {
             if !(rate > 0.0 && rate <= 1.0) {
                 return Err(err(
                     "q_baseline.rate",

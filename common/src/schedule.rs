@@ -20,16 +20,3 @@ impl StepSize {
         }
     }
 }
-
-/// A baseline b_i subtracted from Q-hat in eq. (18) (beyond the paper). b_i depends only on
-/// past iterations, never on the current sample, so the estimate stays unbiased while its
-/// variance drops (Q-hat on path planning is a large negative number of one sign).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
-#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
-pub enum QBaseline {
-    /// The paper's estimator.
-    #[default]
-    None,
-    /// b_i <- b_i + rate (Q-hat_i - b_i) after each iteration (b_i = 0 at the start).
-    RunningMean { rate: f64 },
-}

@@ -5,8 +5,8 @@
 use crate::plot::{line_chart, Chart, Series};
 use common::baselines::{dpg, sac, BaselineConfig, ExactAscent, LocalActorCritic};
 use common::exact::Exact;
+use common::q_baseline::QBaseline;
 use common::scenario::{ScenarioSpec, Setup};
-use common::schedule::QBaseline;
 use common::sim::InProcess;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;

@@ -5,6 +5,7 @@ mod experiment;
 mod plot;
 mod run;
 mod scale;
+mod variance;
 
 use clap::{Args, Parser, Subcommand};
 use common::params::Params;
@@ -39,6 +40,8 @@ enum Command {
     Scale(scale::ScaleArgs),
     /// Run the paper's experiments over several seeds (comparison: Fig. 2, 3; ablation: Fig. 4).
     Experiment(experiment::ExperimentArgs),
+    /// Measure the variance of eq. (18) at a fixed theta, per estimator (variance reduction).
+    Variance(variance::VarianceArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
     /// The optimum J* of the policy class: exact gradient ascent (Armijo steps) from theta = 0
@@ -150,6 +153,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         }
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
+        Command::Variance(a) => variance::variance(&a),
         Command::Experiment(a) => experiment::experiment(&a),
         Command::Optimum {
             scenario,

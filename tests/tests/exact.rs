@@ -8,15 +8,9 @@ use common::params::Params;
 use common::rng::{categorical, stream, Who};
 use common::scenario::Setup;
 use dscp_tests::{setup, spec};
-use rand::Rng;
 
 fn random_theta(s: &Setup, scale: f64, seed: u64) -> Params {
-    let mut rng = stream(seed, Who::Graph, 7);
-    let mut theta = Params::zeros(s.n(), s.dim());
-    for v in theta.as_mut_slice() {
-        *v = rng.random_range(-scale..scale);
-    }
-    theta
+    Params::uniform(s.n(), s.dim(), scale, &mut stream(seed, Who::Graph, 7))
 }
 
 #[test]

@@ -7,36 +7,55 @@
 //! Scenario: tiny-line (3 agents on a line, map s -> {u, l} -> e, gamma = 0.6), where the
 //! per-sample noise is small enough for the wrong estimators to be told apart.
 
-use common::estimator::{sample_gradients, EstimatorLaw};
+use common::estimator::{sample_gradients_with, EstimatorLaw, SampleBaseline};
 use common::exact::Exact;
 use common::params::Params;
+use common::q_baseline::{Baseline, QBaseline};
 use common::rng::{stream, Who};
 use dscp_tests::{mean_test, spec, MeanTest, Moments};
-use rand::Rng;
 
 const SAMPLES: u64 = 200_000;
 const ALPHA: f64 = 1e-4;
 
 fn random_theta(n: usize, d: usize, seed: u64) -> Params {
-    let mut rng = stream(seed, Who::Graph, 99);
-    let mut theta = Params::zeros(n, d);
-    for v in theta.as_mut_slice() {
-        *v = rng.random_range(-1.5..1.5);
-    }
-    theta
+    Params::uniform(n, d, 1.5, &mut stream(seed, Who::Graph, 99))
 }
 
 fn check(kappa_p: u32, wrong: impl Fn(f64) -> EstimatorLaw, seed: u64) -> MeanTest {
-    let mut sp = spec("tiny-line");
+    check_with(
+        "tiny-line",
+        kappa_p,
+        wrong,
+        &mut |_, _, _, _, _| 0.0,
+        seed,
+        SAMPLES,
+        None,
+    )
+}
+
+/// The mean test of `samples` estimates at a random theta, with a baseline, over the
+/// coordinates `coords` of the N d (all when None).
+#[allow(clippy::too_many_arguments)]
+fn check_with(
+    scenario: &str,
+    kappa_p: u32,
+    wrong: impl Fn(f64) -> EstimatorLaw,
+    baseline: &mut SampleBaseline,
+    seed: u64,
+    samples: u64,
+    coords: Option<std::ops::Range<usize>>,
+) -> MeanTest {
+    let mut sp = spec(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     let theta = random_theta(s.n(), s.dim(), seed);
     let exact = Exact::new(&s).evaluate(&theta, true).gradient.unwrap();
+    let coords = coords.unwrap_or(0..s.n() * s.dim());
     let law = wrong(s.gamma());
-    let mut m = Moments::new(s.n() * s.dim());
+    let mut m = Moments::new(coords.len());
     let mut rng = stream(seed, Who::Env, 1);
-    for _ in 0..SAMPLES {
-        let g = sample_gradients(
+    for _ in 0..samples {
+        let g = sample_gradients_with(
             &*s.env,
             &s.policy,
             kappa_p,
@@ -45,17 +64,35 @@ fn check(kappa_p: u32, wrong: impl Fn(f64) -> EstimatorLaw, seed: u64) -> MeanTe
             s.gamma(),
             &theta,
             law,
+            baseline,
             &mut rng,
         );
-        m.add(&g);
+        m.add(&g[coords.clone()]);
     }
-    let t = mean_test(&m, exact.as_slice(), ALPHA);
+    let t = mean_test(&m, &exact.as_slice()[coords], ALPHA);
     println!(
-        "kappa_p = {kappa_p}, {law:?}: M = {}, K = {}, naive chi2/dof = {:.2}, max|z| = {:.2} (threshold {:.2}), \
-         Hotelling = {:.1} on rank {} (threshold {:.1})",
-        t.samples, t.coordinates, t.naive_chi2_per_dof, t.max_abs_z, t.max_z_threshold, t.hotelling, t.rank, t.hotelling_threshold
+        "{scenario}, kappa_p = {kappa_p}, {law:?}: M = {}, K = {}, naive chi2/dof = {:.2}, max|z| = {:.2} (threshold {:.2}), \
+         Hotelling = {:.1} on rank {} (threshold {:.1}), total variance {:.4}",
+        t.samples, t.coordinates, t.naive_chi2_per_dof, t.max_abs_z, t.max_z_threshold, t.hotelling, t.rank, t.hotelling_threshold, t.total_variance
     );
     t
+}
+
+/// Agent-by-agent state-value baselines, learnt online from the samples by the agent core's
+/// own code (`Baseline::take`).
+fn state_values(scenario: &str, kappa_p: u32, rate: f64) -> Vec<Baseline> {
+    let mut sp = spec(scenario);
+    sp.kappa_p = kappa_p;
+    let s = sp.build().unwrap();
+    (0..s.n())
+        .map(|i| {
+            Baseline::new(
+                QBaseline::StateValues { rate },
+                s.graph.k_hop(i, kappa_p).len(),
+                s.policy.n_states(),
+            )
+        })
+        .collect()
 }
 
 #[test]
@@ -126,4 +163,93 @@ fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
         with_b.total_variance < 0.5 * plain.total_variance,
         "the baseline did not cut the variance"
     );
+}
+
+/// The state-value baseline (beyond the paper): b_i = c_i + sum_{j in N^kappa_p_i} V^i_j(s_j),
+/// learnt from earlier samples, keeps the mean (it reads the states at T1, never the
+/// actions) and cuts the spread, for every kappa_p.
+#[test]
+fn a_state_value_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
+    for kappa_p in 0..=2 {
+        let seed = 51 + kappa_p as u64;
+        let plain = check(kappa_p, EstimatorLaw::paper, seed);
+        let mut b = state_values("tiny-line", kappa_p, 0.01);
+        let (n, gamma) = (b.len(), spec("tiny-line").gamma);
+        let with_b = check_with(
+            "tiny-line",
+            kappa_p,
+            EstimatorLaw::paper,
+            &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards, gamma.sqrt(), n),
+            seed,
+            SAMPLES,
+            None,
+        );
+        assert!(
+            !with_b.rejects(),
+            "kappa_p = {kappa_p}: the state-value baseline made the estimator biased: {with_b:?}"
+        );
+        println!(
+            "kappa_p = {kappa_p}: total variance: paper {:.4}, state values {:.4} ({:.2}x less)",
+            plain.total_variance,
+            with_b.total_variance,
+            plain.total_variance / with_b.total_variance
+        );
+        assert!(
+            with_b.total_variance < 0.5 * plain.total_variance,
+            "kappa_p = {kappa_p}: the state-value baseline did not halve the variance"
+        );
+    }
+}
+
+/// The test has power against a baseline that reads agent i's own action at T1 (learnt the
+/// same way, per (s_i, a_i)): it cancels part of the gradient.
+#[test]
+fn test_rejects_a_baseline_that_reads_the_actions() {
+    let sp = spec("tiny-line");
+    let s = sp.build().unwrap();
+    let (na, ns) = (s.policy.n_actions(), s.policy.n_states());
+    let mut means = vec![vec![0.0; ns * na]; s.n()];
+    let t = check_with(
+        "tiny-line",
+        1,
+        EstimatorLaw::paper,
+        &mut |i, q, snap, _, _| {
+            let &(_, si, ai) = snap.iter().find(|e| e.0 == i).unwrap();
+            let m = &mut means[i][si * na + ai];
+            let b = *m;
+            *m += 0.01 * (q - *m);
+            b
+        },
+        61,
+        SAMPLES,
+        None,
+    );
+    assert!(
+        t.rejects(),
+        "a baseline that reads a_(i,T1) was not detected: {t:?}"
+    );
+}
+
+/// A spot check on the paper scenario (kappa_p = 2): agent 0's and agent 7's coordinates of
+/// the state-value estimate against the exact gradient at a random theta.
+#[test]
+fn the_state_value_baseline_is_unbiased_on_the_paper_scenario() {
+    let mut b = state_values("paper-path-planning", 2, 0.01);
+    let (n, gamma) = (b.len(), spec("paper-path-planning").gamma);
+    let d = spec("paper-path-planning").build().unwrap().dim();
+    for agent in [0, 7] {
+        let t = check_with(
+            "paper-path-planning",
+            2,
+            EstimatorLaw::paper,
+            &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards, gamma.sqrt(), n),
+            71 + agent as u64,
+            100_000,
+            Some(agent * d..(agent + 1) * d),
+        );
+        assert!(
+            !t.rejects(),
+            "agent {agent}: biased on the paper scenario: {t:?}"
+        );
+    }
 }

@@ -1,0 +1,177 @@
+//! `dscp variance`: the spread of one sample of eq. (18) at a fixed theta, per estimator (the
+//! paper's and each baseline of `q_baseline`), so that variance reduction is measured, not
+//! assumed. Every agent knows theta exactly (theta-hat^i = theta), so what is measured is the
+//! estimator's own noise. The baselines learn online from the samples, as in a run, after a
+//! warm-up whose samples are not counted.
+
+use clap::Args;
+use common::estimator::{sample_gradients_with, EstimatorLaw};
+use common::params::Params;
+use common::q_baseline::{Baseline, QBaseline};
+use common::rng::{stream, Who};
+use common::scenario::Setup;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct VarianceArgs {
+    /// Scenario file (JSON).
+    #[arg(default_value = "scenarios/paper-path-planning.json")]
+    scenario: PathBuf,
+    /// Samples of eq. (18) per estimator (each one rollout of all agents).
+    #[arg(long, default_value_t = 100_000)]
+    samples: u64,
+    /// Samples each baseline learns from before counting starts.
+    #[arg(long, default_value_t = 10_000)]
+    warm_up: u64,
+    /// `zero`, `random:SEED` (uniform in [-1.5, 1.5]) or a final_theta.json of a run.
+    #[arg(long, default_value = "zero")]
+    theta: String,
+    /// Estimators to compare (`none`, `running_mean:RATE`, `state_values:RATE`).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "none,running_mean:0.01,state_values:0.01,state_values:0.003"
+    )]
+    estimators: Vec<String>,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+/// The measured spread of one estimator.
+pub struct Spread {
+    pub estimator: QBaseline,
+    /// sum over the N d coordinates of the sample variance, divided by N.
+    pub variance_per_agent: f64,
+    /// ||mean of the samples - grad J||^2 / N: near variance_per_agent / samples when unbiased.
+    pub bias2_per_agent: f64,
+}
+
+/// One estimator's spread: `samples` draws after `warm_up`, from the env stream of `seed`.
+pub fn spread(
+    setup: &Setup,
+    theta: &Params,
+    grad: &Params,
+    estimator: QBaseline,
+    samples: u64,
+    warm_up: u64,
+    seed: u64,
+) -> Spread {
+    let (n, d) = (setup.n(), setup.dim());
+    let kp = setup.spec.kappa_p;
+    let mut baselines: Vec<Baseline> = (0..n)
+        .map(|i| {
+            Baseline::new(
+                estimator,
+                setup.graph.k_hop(i, kp).len(),
+                setup.policy.n_states(),
+            )
+        })
+        .collect();
+    let law = EstimatorLaw::paper(setup.gamma());
+    let mut rng = stream(seed, Who::Env, 1);
+    let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
+    for k in 0..warm_up + samples {
+        let g = sample_gradients_with(
+            &*setup.env,
+            &setup.policy,
+            kp,
+            setup.reward_radius(),
+            &setup.graph,
+            setup.gamma(),
+            theta,
+            law,
+            &mut |i, q, snapshot, scope, rewards| {
+                baselines[i].take(q, snapshot, scope, rewards, law.q_discount, n)
+            },
+            &mut rng,
+        );
+        if k < warm_up {
+            continue;
+        }
+        // Welford, per coordinate.
+        let m = (k - warm_up + 1) as f64;
+        for ((x, mu), s) in g.iter().zip(&mut mean).zip(&mut m2) {
+            let delta = x - *mu;
+            *mu += delta / m;
+            *s += delta * (x - *mu);
+        }
+    }
+    let variance: f64 = m2.iter().sum::<f64>() / (samples.max(2) - 1) as f64;
+    let bias2: f64 = mean
+        .iter()
+        .zip(grad.as_slice())
+        .map(|(m, g)| (m - g) * (m - g))
+        .sum();
+    Spread {
+        estimator,
+        variance_per_agent: variance / n as f64,
+        bias2_per_agent: bias2 / n as f64,
+    }
+}
+
+pub fn theta_from(arg: &str, setup: &Setup) -> Result<Params, String> {
+    let (n, d) = (setup.n(), setup.dim());
+    if arg == "zero" {
+        return Ok(Params::zeros(n, d));
+    }
+    if let Some(seed) = arg.strip_prefix("random:") {
+        let seed: u64 = seed
+            .parse()
+            .map_err(|e| format!("--theta `{arg}`: seed: {e}"))?;
+        // The stream of tests/unbiasedness.rs, so both measure at the same theta.
+        return Ok(Params::uniform(
+            n,
+            d,
+            1.5,
+            &mut stream(seed, Who::Graph, 99),
+        ));
+    }
+    crate::read_theta(std::path::Path::new(arg), setup)
+}
+
+pub fn variance(a: &VarianceArgs) -> Result<(), String> {
+    let spec = common::cli::load_spec(&a.scenario, &Default::default())?;
+    let setup = spec
+        .build()
+        .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?;
+    let estimators = a
+        .estimators
+        .iter()
+        .map(|s| common::cli::parse_q_baseline(s))
+        .collect::<Result<Vec<_>, _>>()?;
+    if a.samples < 2 {
+        return Err("--samples: must be at least 2".into());
+    }
+    let theta = theta_from(&a.theta, &setup)?;
+    let ev = common::exact::Exact::new(&setup).evaluate(&theta, true);
+    let grad = ev.gradient.expect("asked for");
+    let g2 = grad.as_slice().iter().map(|g| g * g).sum::<f64>() / setup.n() as f64;
+    println!(
+        "{}: theta = {}, J = {:.6}, ||grad J||^2 / N = {:.4e}; {} samples per estimator after {} warm-up samples (seed {})",
+        setup.spec.name, a.theta, ev.objective, g2, a.samples, a.warm_up, a.seed
+    );
+    println!("| estimator | variance of eq. (18) per agent | reduction | ||mean - grad J||^2 / N | variance / samples |");
+    println!("|---|---|---|---|---|");
+    let mut first = None;
+    for e in estimators {
+        let s = spread(&setup, &theta, &grad, e, a.samples, a.warm_up, a.seed);
+        let base = *first.get_or_insert(s.variance_per_agent);
+        println!(
+            "| {} | {:.4} | {:.2}x | {:.3e} | {:.3e} |",
+            label(s.estimator),
+            s.variance_per_agent,
+            base / s.variance_per_agent,
+            s.bias2_per_agent,
+            s.variance_per_agent / a.samples as f64
+        );
+    }
+    Ok(())
+}
+
+pub fn label(e: QBaseline) -> String {
+    match e {
+        QBaseline::None => "paper (none)".into(),
+        QBaseline::RunningMean { rate } => format!("running_mean:{rate}"),
+        QBaseline::StateValues { rate } => format!("state_values:{rate}"),
+    }
+}
