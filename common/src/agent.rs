@@ -23,7 +23,7 @@
 //! order in which messages arrive.
 
 use crate::estimates::{all_finite, ParamEstimates, SentMix, Weights};
-use crate::estimator::{coupled_gradient, g_hat, q_hat, Horizons};
+use crate::estimator::{baselined_gradient, q_hat, Horizons};
 use crate::params::{HeldRows, Params};
 use crate::q_baseline::{Baseline, BaselineState};
 use crate::rng::{self, Stream, Who};
@@ -315,11 +315,7 @@ impl AgentCore {
     pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
         let s = &setup.spec;
         let push_sum = ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
-        let baseline = Baseline::new(
-            s.q_baseline,
-            setup.graph.k_hop(id, s.kappa_p).len(),
-            setup.policy.n_states(),
-        );
+        let baseline = Baseline::new(s.q_baseline, setup.baseline_shape(id));
         AgentCore::assemble(
             setup.clone(),
             id,
@@ -384,8 +380,7 @@ impl AgentCore {
         };
         let baseline = Baseline::restore(
             s.q_baseline,
-            setup.graph.k_hop(c.id, s.kappa_p).len(),
-            setup.policy.n_states(),
+            setup.baseline_shape(c.id),
             c.q_baseline.clone(),
             "core.q_baseline",
         )?;
@@ -962,17 +957,19 @@ impl AgentCore {
                 (j, sj, aj)
             })
             .collect();
-        let g = g_hat(&s.policy, self.id, &snapshot, self.push_sum.estimates());
         // Beyond the paper (optional): subtract b_i, fixed before this sample, then learn.
-        let b = self.baseline.take(
-            q,
+        let b = self
+            .baseline
+            .take(q, &snapshot, &self.reward_scope, &rewards);
+        let grad = baselined_gradient(
+            &s.policy,
+            self.id,
             &snapshot,
-            &self.reward_scope,
-            &rewards,
-            s.gamma().sqrt(),
-            s.n(),
+            self.push_sum.estimates(),
+            q,
+            &b,
+            s.gamma(),
         );
-        let grad = coupled_gradient(q - b, &g, s.gamma());
         let eta = s.spec.step_size.at(w.t);
         let mut change = Vec::with_capacity(grad.len());
         for (th, gr) in self.theta.iter_mut().zip(&grad) {

@@ -27,8 +27,9 @@ pub struct Overrides {
     /// (docs/LOCAL_PUSH_SUM.md).
     #[arg(long)]
     pub estimates: Option<String>,
-    /// Variance reduction of eq. (18) (beyond the paper): `none`, `running_mean:RATE` or
-    /// `state_values:RATE`.
+    /// Variance reduction of eq. (18) (beyond the paper): `none`, `running_mean:RATE`,
+    /// `state_values:RATE`, `action_values:RATE` or `reward_profiles:RATE`
+    /// (common/src/q_baseline.rs).
     #[arg(long)]
     pub q_baseline: Option<String>,
 }
@@ -103,8 +104,10 @@ pub fn parse_q_baseline(s: &str) -> Result<QBaseline, String> {
         ["none"] => Ok(QBaseline::None),
         ["running_mean", r] => Ok(QBaseline::RunningMean { rate: rate(r)? }),
         ["state_values", r] => Ok(QBaseline::StateValues { rate: rate(r)? }),
+        ["action_values", r] => Ok(QBaseline::ActionValues { rate: rate(r)? }),
+        ["reward_profiles", r] => Ok(QBaseline::RewardProfiles { rate: rate(r)? }),
         _ => Err(format!(
-            "--q-baseline `{s}`: expected none, running_mean:RATE or state_values:RATE"
+            "--q-baseline `{s}`: expected none, running_mean:RATE, state_values:RATE, action_values:RATE or reward_profiles:RATE"
         )),
     }
 }

@@ -4,6 +4,7 @@
 use crate::env::{gather_local, FactoredEnv};
 use crate::params::{Params, Rows};
 use crate::policy::CoupledSoftmax;
+use crate::q_baseline::Subtract;
 use crate::rng::{self, Stream};
 
 /// eq. (16): neighbours' averaged Q-hat
@@ -34,13 +35,48 @@ pub fn g_hat<R: Rows + ?Sized>(
     snapshot: &[(usize, usize, usize)],
     estimates: &R,
 ) -> Vec<f64> {
+    weighted_g_hat(policy, i, snapshot, estimates, |_| 1.0)
+}
+
+/// sum_{j in N^{kappa_p}_i} w_j grad_{theta_i} log pi_j(a_{j,T1} | s_{j,T1}), with w_j the
+/// `weight` of the k-th term; g-hat of eq. (17) when every weight is 1.
+pub fn weighted_g_hat<R: Rows + ?Sized>(
+    policy: &CoupledSoftmax,
+    i: usize,
+    snapshot: &[(usize, usize, usize)],
+    estimates: &R,
+    weight: impl Fn(usize) -> f64,
+) -> Vec<f64> {
     let mut g = vec![0.0; policy.dim()];
     let mut probs = vec![0.0; policy.n_actions()];
-    for &(j, s, a) in snapshot {
+    for (k, &(j, s, a)) in snapshot.iter().enumerate() {
         policy.probs(j, s, estimates, &mut probs);
-        policy.add_grad_log_pi(j, i, s, a, &probs, 1.0, &mut g);
+        policy.add_grad_log_pi(j, i, s, a, &probs, weight(k), &mut g);
     }
     g
+}
+
+/// eq. (18) with a baseline: (1/(1-gamma)) sum_j (Q-hat - b_j) grad log pi_j. With one b for
+/// every term this is `coupled_gradient(q_hat - b, g_hat)` exactly (the paper's arithmetic,
+/// bit for bit); a per-term b_j must not read a_{j,T1} (see `q_baseline`).
+pub fn baselined_gradient<R: Rows + ?Sized>(
+    policy: &CoupledSoftmax,
+    i: usize,
+    snapshot: &[(usize, usize, usize)],
+    estimates: &R,
+    q_hat: f64,
+    b: &Subtract,
+    gamma: f64,
+) -> Vec<f64> {
+    match b {
+        Subtract::Same(b) => {
+            let g = g_hat(policy, i, snapshot, estimates);
+            coupled_gradient(q_hat - b, &g, gamma)
+        }
+        Subtract::PerTerm(b) => weighted_g_hat(policy, i, snapshot, estimates, |k| {
+            (q_hat - b[k]) / (1.0 - gamma)
+        }),
+    }
 }
 
 /// eq. (18): the coupled policy-gradient estimate (1/(1-gamma)) Q-hat g-hat.
@@ -125,7 +161,7 @@ impl EstimatorLaw {
 /// b_i of one sample for `sample_gradients_with`: called with (i, Q-hat_i, the snapshot of
 /// N^{kappa_p}_i, N^{kappa_p+kappa_r}_i, their rewards since T1).
 pub type SampleBaseline<'a> =
-    dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> f64 + 'a;
+    dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> Subtract + 'a;
 
 /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
 /// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
@@ -151,7 +187,7 @@ pub fn sample_gradients(
         gamma,
         theta,
         law,
-        &mut |_, _, _, _, _| 0.0,
+        &mut |_, _, _, _, _| Subtract::Same(0.0),
         rng,
     )
 }
@@ -215,9 +251,13 @@ pub fn sample_gradients_with(
             .iter()
             .map(|&j| (j, snap[j].0, snap[j].1))
             .collect();
-        let g = g_hat(policy, i, &snapshot, theta);
-        let b = law.baseline + baseline(i, q, &snapshot, &reward_scope, &scope);
-        out.extend(coupled_gradient(q - b, &g, gamma));
+        let b = match baseline(i, q, &snapshot, &reward_scope, &scope) {
+            Subtract::Same(b) => Subtract::Same(law.baseline + b),
+            Subtract::PerTerm(b) => Subtract::PerTerm(b.iter().map(|b| law.baseline + b).collect()),
+        };
+        out.extend(baselined_gradient(
+            policy, i, &snapshot, theta, q, &b, gamma,
+        ));
     }
     out
 }

@@ -21,24 +21,56 @@ pub enum QBaseline {
     /// iterations with s_{j,T1} = s, c_i that of the shares of N^{kappa_p+kappa_r}_i outside
     /// N^{kappa_p}_i. Each mean averages its first 1/rate samples, then moves at `rate`.
     StateValues { rate: f64 },
+    /// One baseline per term j of g-hat (an action-dependent factorized baseline):
+    /// b_{i,j} = c_i + V^i_j(s_{j,T1}) + sum_{k in N^{kappa_p}_i, k != j} Q^i_k(s_{k,T1}, a_{k,T1}),
+    /// Q^i_k(s, a) agent i's running mean of k's share over the earlier iterations with
+    /// (s_{k,T1}, a_{k,T1}) = (s, a). Term j's baseline reads the other agents' actions but
+    /// never a_j, which given s is independent of them, so it stays unbiased.
+    ActionValues { rate: f64 },
+    /// b_i(s_{T1}, T2) = (1/N) sum_{tau=0}^{T2} gamma^{tau/2} [sum_{j in N^{kappa_p}_i}
+    /// rho^i_j(s_{j,T1}, tau) + rho^i_rest(tau)]: rho^i_j(s, tau) is agent i's running mean of
+    /// r_{j,T1+tau} over the earlier iterations with s_{j,T1} = s (tau capped at H - 1, with
+    /// P(T2 >= H) <= 1 %), rho^i_rest(tau) that of the summed rewards of the rest of
+    /// N^{kappa_p+kappa_r}_i. This is E[Q-hat_i | s_{T1}, T2] when each agent's rewards
+    /// depend on its own state at T1 only. T2 is drawn independently of everything else, so
+    /// b_i may read it (every agent knows it: its reward rows have T2 + 1 entries).
+    RewardProfiles { rate: f64 },
+}
+
+/// What is subtracted from Q-hat_i in eq. (18): one b_i for every term, or one per term j of
+/// g-hat (in the order of N^{kappa_p}_i).
+#[derive(Clone, Debug, PartialEq)]
+pub enum Subtract {
+    Same(f64),
+    PerTerm(Vec<f64>),
 }
 
 impl QBaseline {
     pub fn rate(&self) -> Option<f64> {
         match *self {
             QBaseline::None => None,
-            QBaseline::RunningMean { rate } | QBaseline::StateValues { rate } => Some(rate),
+            QBaseline::RunningMean { rate }
+            | QBaseline::StateValues { rate }
+            | QBaseline::ActionValues { rate }
+            | QBaseline::RewardProfiles { rate } => Some(rate),
         }
     }
 }
 
-/// The durable part of agent i's baseline (kept in its checkpoint).
-/// `values[k * n_states + s]` is V^i_{j_k}(s) for the k-th agent j_k of N^{kappa_p}_i;
-/// `counts` how many samples each mean has seen (the last entry counts `constant`'s).
+/// The durable part of agent i's baseline (kept in its checkpoint), for agents j_k, the k-th
+/// of N^{kappa_p}_i:
+/// - `StateValues`: `values[k * n_states + s]` is V^i_{j_k}(s);
+/// - `ActionValues`: the same, then Q^i_{j_k}(s, a) at `n_v + (k * n_states + s) * n_actions
+///   + a` (n_v = |N^{kappa_p}_i| n_states);
+/// - `RewardProfiles`: rho^i_{j_k}(s, tau) at `(k * n_states + s) * H + tau`, then
+///   rho^i_rest(tau) at `n_p + tau` (n_p = |N^{kappa_p}_i| n_states H).
+///
+/// `counts` says how many samples each mean has seen, entry by entry; its last entry counts
+/// `constant`'s.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BaselineState {
-    /// c_i (with `StateValues`) or b_i (with `RunningMean`).
+    /// c_i (with `StateValues` and `ActionValues`) or b_i (with `RunningMean`).
     pub constant: f64,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub values: Vec<f64>,
@@ -46,21 +78,51 @@ pub struct BaselineState {
     pub counts: Vec<u64>,
 }
 
+/// What agent i's baseline is shaped by: |N^{kappa_p}_i|, |S|, |A|, gamma and N.
+#[derive(Clone, Copy, Debug)]
+pub struct Shape {
+    pub policy_scope: usize,
+    pub n_states: usize,
+    pub n_actions: usize,
+    pub gamma: f64,
+    pub n_agents: usize,
+}
+
+impl Shape {
+    /// H of `RewardProfiles`: the least H with P(T2 >= H) = gamma^{H/2} <= 0.01.
+    pub fn profile_horizon(&self) -> usize {
+        (2.0 * 0.01f64.ln() / self.gamma.ln()).ceil().max(1.0) as usize
+    }
+
+    fn sizes(&self, kind: QBaseline) -> (usize, usize) {
+        let cells = self.policy_scope * self.n_states;
+        let v = match kind {
+            QBaseline::None | QBaseline::RunningMean { .. } => return (0, 0),
+            QBaseline::StateValues { .. } => cells,
+            QBaseline::ActionValues { .. } => cells * (1 + self.n_actions),
+            QBaseline::RewardProfiles { .. } => (cells + 1) * self.profile_horizon(),
+        };
+        (v, v + 1)
+    }
+}
+
 /// Agent i's baseline: what it needs to compute b_i and to learn from a sample.
 #[derive(Clone, Debug)]
 pub struct Baseline {
     kind: QBaseline,
-    n_states: usize,
+    shape: Shape,
+    horizon: usize,
     state: BaselineState,
 }
 
 impl Baseline {
-    /// A fresh agent's: every mean 0, no samples seen. `policy_scope` = |N^{kappa_p}_i|.
-    pub fn new(kind: QBaseline, policy_scope: usize, n_states: usize) -> Baseline {
-        let (nv, nc) = Baseline::sizes(kind, policy_scope, n_states);
+    /// A fresh agent's: every mean 0, no samples seen.
+    pub fn new(kind: QBaseline, shape: Shape) -> Baseline {
+        let (nv, nc) = shape.sizes(kind);
         Baseline {
             kind,
-            n_states,
+            shape,
+            horizon: shape.profile_horizon(),
             state: BaselineState {
                 constant: 0.0,
                 values: vec![0.0; nv],
@@ -73,12 +135,11 @@ impl Baseline {
     /// `at`.
     pub fn restore(
         kind: QBaseline,
-        policy_scope: usize,
-        n_states: usize,
+        shape: Shape,
         state: BaselineState,
         at: &str,
     ) -> Result<Baseline, String> {
-        let (nv, nc) = Baseline::sizes(kind, policy_scope, n_states);
+        let (nv, nc) = shape.sizes(kind);
         if state.values.len() != nv || state.counts.len() != nc {
             return Err(format!(
                 "field `{at}`: expected {nv} values and {nc} counts for q_baseline {kind:?}, got {} and {}",
@@ -91,78 +152,142 @@ impl Baseline {
         }
         Ok(Baseline {
             kind,
-            n_states,
+            shape,
+            horizon: shape.profile_horizon(),
             state,
         })
-    }
-
-    fn sizes(kind: QBaseline, policy_scope: usize, n_states: usize) -> (usize, usize) {
-        match kind {
-            QBaseline::StateValues { .. } => (policy_scope * n_states, policy_scope * n_states + 1),
-            _ => (0, 0),
-        }
     }
 
     pub fn durable(&self) -> &BaselineState {
         &self.state
     }
 
-    /// b_i for this sample, fixed before it: a function of the states at T1 only.
-    /// `snapshot` lists (j, s_{j,T1}, a_{j,T1}) for N^{kappa_p}_i in order; the actions are
-    /// not read.
-    pub fn value(&self, snapshot: &[(usize, usize, usize)]) -> f64 {
+    /// b_i for this sample, fixed before it: a function of the states at T1 and of T2 (and,
+    /// with `ActionValues`, term j's of the actions at T1 other than a_j). `snapshot` lists
+    /// (j, s_{j,T1}, a_{j,T1}) for N^{kappa_p}_i in order; `steps` = T2 + 1.
+    pub fn value(&self, snapshot: &[(usize, usize, usize)], steps: usize) -> Subtract {
         let st = &self.state;
+        let ns = self.shape.n_states;
+        let v = |k: usize, s: usize| st.values[k * ns + s];
         match self.kind {
-            QBaseline::None => 0.0,
-            QBaseline::RunningMean { .. } => st.constant,
-            QBaseline::StateValues { .. } => snapshot
-                .iter()
-                .enumerate()
-                .fold(st.constant, |b, (k, &(_, s, _))| {
-                    b + st.values[k * self.n_states + s]
-                }),
+            QBaseline::None => Subtract::Same(0.0),
+            QBaseline::RunningMean { .. } => Subtract::Same(st.constant),
+            QBaseline::StateValues { .. } => Subtract::Same(
+                snapshot
+                    .iter()
+                    .enumerate()
+                    .fold(st.constant, |b, (k, &(_, s, _))| b + v(k, s)),
+            ),
+            QBaseline::ActionValues { .. } => {
+                let q: Vec<f64> = snapshot
+                    .iter()
+                    .enumerate()
+                    .map(|(k, &(_, s, a))| st.values[self.action_value_at(snapshot.len(), k, s, a)])
+                    .collect();
+                let all: f64 = q.iter().sum();
+                Subtract::PerTerm(
+                    snapshot
+                        .iter()
+                        .enumerate()
+                        .map(|(k, &(_, s, _))| st.constant + v(k, s) + (all - q[k]))
+                        .collect(),
+                )
+            }
+            QBaseline::RewardProfiles { .. } => {
+                let discount = self.shape.gamma.sqrt();
+                let (h, rest) = (self.horizon, snapshot.len() * ns * self.horizon);
+                let (mut b, mut weight) = (0.0, 1.0);
+                for tau in 0..steps {
+                    let t = tau.min(h - 1);
+                    let mut step = st.values[rest + t];
+                    for (k, &(_, s, _)) in snapshot.iter().enumerate() {
+                        step += st.values[(k * ns + s) * h + t];
+                    }
+                    b += weight * step;
+                    weight *= discount;
+                }
+                Subtract::Same(b / self.shape.n_agents as f64)
+            }
         }
     }
 
+    fn action_value_at(&self, scope: usize, k: usize, s: usize, a: usize) -> usize {
+        let ns = self.shape.n_states;
+        scope * ns + (k * ns + s) * self.shape.n_actions + a
+    }
+
     /// b_i for this sample (`value`), then learn from the sample. `q` is Q-hat_i (eq. 16);
-    /// `rewards[k]` the rewards since T1 of the k-th agent of N^{kappa_p+kappa_r}_i =
-    /// `reward_scope`, from which each agent's share of Q-hat_i is made the same way.
+    /// `rewards[k]` the rewards r_{j,T1..=T1+T2} of the k-th agent j of
+    /// N^{kappa_p+kappa_r}_i = `reward_scope`; each agent's share of Q-hat_i is made from
+    /// them the same way (eq. 16 over r_j alone).
     pub fn take(
         &mut self,
         q: f64,
         snapshot: &[(usize, usize, usize)],
         reward_scope: &[usize],
         rewards: &[&[f64]],
-        discount: f64,
-        n_agents: usize,
-    ) -> f64 {
-        let b = self.value(snapshot);
-        let st = &mut self.state;
-        match self.kind {
-            QBaseline::None => {}
-            QBaseline::RunningMean { rate } => st.constant += rate * (q - st.constant),
-            QBaseline::StateValues { rate } => {
-                // N^{kappa_p}_i is a sub-list of N^{kappa_p+kappa_r}_i, both sorted.
-                let mut k = 0;
-                let mut rest = 0.0;
-                for (&j, r) in reward_scope.iter().zip(rewards) {
-                    let share = q_hat(&[r], discount, n_agents);
-                    match snapshot.get(k) {
-                        Some(&(jk, s, _)) if jk == j => {
-                            let at = k * self.n_states + s;
-                            let step = mean_step(&mut st.counts[at], rate);
-                            st.values[at] += step * (share - st.values[at]);
-                            k += 1;
-                        }
-                        _ => rest += share,
+    ) -> Subtract {
+        let steps = rewards.first().map_or(0, |r| r.len());
+        let b = self.value(snapshot, steps);
+        let rate = match self.kind {
+            QBaseline::None => return b,
+            QBaseline::RunningMean { rate } => {
+                self.state.constant += rate * (q - self.state.constant);
+                return b;
+            }
+            QBaseline::StateValues { rate }
+            | QBaseline::ActionValues { rate }
+            | QBaseline::RewardProfiles { rate } => rate,
+        };
+        let (ns, h) = (self.shape.n_states, self.horizon);
+        let profiles = matches!(self.kind, QBaseline::RewardProfiles { .. });
+        let discount = self.shape.gamma.sqrt();
+        // N^{kappa_p}_i is a sub-list of N^{kappa_p+kappa_r}_i, both sorted.
+        let mut k = 0;
+        let mut rest = 0.0;
+        let mut rest_rewards = vec![0.0; if profiles { steps } else { 0 }];
+        for (&j, r) in reward_scope.iter().zip(rewards) {
+            let in_scope = snapshot.get(k).filter(|e| e.0 == j).copied();
+            match (in_scope, profiles) {
+                (Some((_, s, _)), true) => {
+                    for (tau, &x) in r.iter().enumerate() {
+                        self.learn_at((k * ns + s) * h + tau.min(h - 1), x, rate);
                     }
                 }
-                let last = st.counts.len() - 1;
-                let step = mean_step(&mut st.counts[last], rate);
-                st.constant += step * (rest - st.constant);
+                (None, true) => {
+                    for (acc, &x) in rest_rewards.iter_mut().zip(r.iter()) {
+                        *acc += x;
+                    }
+                }
+                (Some((_, s, a)), false) => {
+                    let share = q_hat(&[r], discount, self.shape.n_agents);
+                    self.learn_at(k * ns + s, share, rate);
+                    if matches!(self.kind, QBaseline::ActionValues { .. }) {
+                        self.learn_at(self.action_value_at(snapshot.len(), k, s, a), share, rate);
+                    }
+                }
+                (None, false) => rest += q_hat(&[r], discount, self.shape.n_agents),
             }
+            k += in_scope.is_some() as usize;
+        }
+        if profiles {
+            let at = snapshot.len() * ns * h;
+            for (tau, &x) in rest_rewards.iter().enumerate() {
+                self.learn_at(at + tau.min(h - 1), x, rate);
+            }
+        } else {
+            let st = &mut self.state;
+            let last = st.counts.len() - 1;
+            let step = mean_step(&mut st.counts[last], rate);
+            st.constant += step * (rest - st.constant);
         }
         b
+    }
+
+    fn learn_at(&mut self, at: usize, x: f64, rate: f64) {
+        let st = &mut self.state;
+        let step = mean_step(&mut st.counts[at], rate);
+        st.values[at] += step * (x - st.values[at]);
     }
 }
 

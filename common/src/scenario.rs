@@ -223,6 +223,16 @@ impl Setup {
     pub fn gamma(&self) -> f64 {
         self.spec.gamma
     }
+    /// What agent i's Q-hat baseline is shaped by (`q_baseline`).
+    pub fn baseline_shape(&self, i: usize) -> crate::q_baseline::Shape {
+        crate::q_baseline::Shape {
+            policy_scope: self.graph.k_hop(i, self.spec.kappa_p).len(),
+            n_states: self.policy.n_states(),
+            n_actions: self.policy.n_actions(),
+            gamma: self.gamma(),
+            n_agents: self.n(),
+        }
+    }
     /// The agents whose parameters agent i estimates, ascending: all N with the paper's
     /// push-sum, N^R_i with the localized one.
     pub fn estimated_ids(&self, i: usize) -> Vec<usize> {

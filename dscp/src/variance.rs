@@ -26,11 +26,11 @@ pub struct VarianceArgs {
     /// `zero`, `random:SEED` (uniform in [-1.5, 1.5]) or a final_theta.json of a run.
     #[arg(long, default_value = "zero")]
     theta: String,
-    /// Estimators to compare (`none`, `running_mean:RATE`, `state_values:RATE`).
+    /// Estimators to compare (`none`, `running_mean:RATE`, `state_values:RATE`, `action_values:RATE`).
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "none,running_mean:0.01,state_values:0.01,state_values:0.003"
+        default_value = "none,running_mean:0.01,state_values:0.01,action_values:0.01,reward_profiles:0.01"
     )]
     estimators: Vec<String>,
     #[arg(long, default_value_t = 1)]
@@ -59,13 +59,7 @@ pub fn spread(
     let (n, d) = (setup.n(), setup.dim());
     let kp = setup.spec.kappa_p;
     let mut baselines: Vec<Baseline> = (0..n)
-        .map(|i| {
-            Baseline::new(
-                estimator,
-                setup.graph.k_hop(i, kp).len(),
-                setup.policy.n_states(),
-            )
-        })
+        .map(|i| Baseline::new(estimator, setup.baseline_shape(i)))
         .collect();
     let law = EstimatorLaw::paper(setup.gamma());
     let mut rng = stream(seed, Who::Env, 1);
@@ -80,9 +74,7 @@ pub fn spread(
             setup.gamma(),
             theta,
             law,
-            &mut |i, q, snapshot, scope, rewards| {
-                baselines[i].take(q, snapshot, scope, rewards, law.q_discount, n)
-            },
+            &mut |i, q, snapshot, scope, rewards| baselines[i].take(q, snapshot, scope, rewards),
             &mut rng,
         );
         if k < warm_up {
@@ -173,5 +165,7 @@ pub fn label(e: QBaseline) -> String {
         QBaseline::None => "paper (none)".into(),
         QBaseline::RunningMean { rate } => format!("running_mean:{rate}"),
         QBaseline::StateValues { rate } => format!("state_values:{rate}"),
+        QBaseline::ActionValues { rate } => format!("action_values:{rate}"),
+        QBaseline::RewardProfiles { rate } => format!("reward_profiles:{rate}"),
     }
 }

@@ -10,7 +10,7 @@
 use common::estimator::{sample_gradients_with, EstimatorLaw, SampleBaseline};
 use common::exact::Exact;
 use common::params::Params;
-use common::q_baseline::{Baseline, QBaseline};
+use common::q_baseline::{Baseline, QBaseline, Subtract};
 use common::rng::{stream, Who};
 use dscp_tests::{mean_test, spec, MeanTest, Moments};
 
@@ -26,7 +26,7 @@ fn check(kappa_p: u32, wrong: impl Fn(f64) -> EstimatorLaw, seed: u64) -> MeanTe
         "tiny-line",
         kappa_p,
         wrong,
-        &mut |_, _, _, _, _| 0.0,
+        &mut |_, _, _, _, _| Subtract::Same(0.0),
         seed,
         SAMPLES,
         None,
@@ -78,22 +78,22 @@ fn check_with(
     t
 }
 
-/// Agent-by-agent state-value baselines, learnt online from the samples by the agent core's
+/// Agent-by-agent baselines of `kind`, learnt online from the samples by the agent core's
 /// own code (`Baseline::take`).
-fn state_values(scenario: &str, kappa_p: u32, rate: f64) -> Vec<Baseline> {
+fn learnt(scenario: &str, kappa_p: u32, kind: QBaseline) -> Vec<Baseline> {
     let mut sp = spec(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     (0..s.n())
-        .map(|i| {
-            Baseline::new(
-                QBaseline::StateValues { rate },
-                s.graph.k_hop(i, kappa_p).len(),
-                s.policy.n_states(),
-            )
-        })
+        .map(|i| Baseline::new(kind, s.baseline_shape(i)))
         .collect()
 }
+
+const LEARNT: [QBaseline; 3] = [
+    QBaseline::StateValues { rate: 0.01 },
+    QBaseline::ActionValues { rate: 0.01 },
+    QBaseline::RewardProfiles { rate: 0.01 },
+];
 
 #[test]
 fn estimator_is_unbiased_for_kappa_p_0_1_2() {
@@ -165,39 +165,40 @@ fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
     );
 }
 
-/// The state-value baseline (beyond the paper): b_i = c_i + sum_{j in N^kappa_p_i} V^i_j(s_j),
-/// learnt from earlier samples, keeps the mean (it reads the states at T1, never the
-/// actions) and cuts the spread, for every kappa_p.
+/// The learnt baselines (beyond the paper; common/src/q_baseline.rs) keep the mean (they read
+/// the states at T1 and T2, and term j's the actions other than a_j) and cut the spread, for
+/// every kappa_p.
 #[test]
-fn a_state_value_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
+fn learnt_baselines_keep_the_estimator_unbiased_and_cut_its_variance() {
     for kappa_p in 0..=2 {
         let seed = 51 + kappa_p as u64;
         let plain = check(kappa_p, EstimatorLaw::paper, seed);
-        let mut b = state_values("tiny-line", kappa_p, 0.01);
-        let (n, gamma) = (b.len(), spec("tiny-line").gamma);
-        let with_b = check_with(
-            "tiny-line",
-            kappa_p,
-            EstimatorLaw::paper,
-            &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards, gamma.sqrt(), n),
-            seed,
-            SAMPLES,
-            None,
-        );
-        assert!(
-            !with_b.rejects(),
-            "kappa_p = {kappa_p}: the state-value baseline made the estimator biased: {with_b:?}"
-        );
-        println!(
-            "kappa_p = {kappa_p}: total variance: paper {:.4}, state values {:.4} ({:.2}x less)",
-            plain.total_variance,
-            with_b.total_variance,
-            plain.total_variance / with_b.total_variance
-        );
-        assert!(
-            with_b.total_variance < 0.5 * plain.total_variance,
-            "kappa_p = {kappa_p}: the state-value baseline did not halve the variance"
-        );
+        for kind in LEARNT {
+            let mut b = learnt("tiny-line", kappa_p, kind);
+            let with_b = check_with(
+                "tiny-line",
+                kappa_p,
+                EstimatorLaw::paper,
+                &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards),
+                seed,
+                SAMPLES,
+                None,
+            );
+            assert!(
+                !with_b.rejects(),
+                "kappa_p = {kappa_p}: {kind:?} made the estimator biased: {with_b:?}"
+            );
+            println!(
+                "kappa_p = {kappa_p}: total variance: paper {:.4}, {kind:?} {:.4} ({:.2}x less)",
+                plain.total_variance,
+                with_b.total_variance,
+                plain.total_variance / with_b.total_variance
+            );
+            assert!(
+                with_b.total_variance < 0.5 * plain.total_variance,
+                "kappa_p = {kappa_p}: {kind:?} did not halve the variance"
+            );
+        }
     }
 }
 
@@ -218,7 +219,7 @@ fn test_rejects_a_baseline_that_reads_the_actions() {
             let m = &mut means[i][si * na + ai];
             let b = *m;
             *m += 0.01 * (q - *m);
-            b
+            Subtract::Same(b)
         },
         61,
         SAMPLES,
@@ -231,25 +232,26 @@ fn test_rejects_a_baseline_that_reads_the_actions() {
 }
 
 /// A spot check on the paper scenario (kappa_p = 2): agent 0's and agent 7's coordinates of
-/// the state-value estimate against the exact gradient at a random theta.
+/// each learnt baseline's estimate against the exact gradient at a random theta.
 #[test]
-fn the_state_value_baseline_is_unbiased_on_the_paper_scenario() {
-    let mut b = state_values("paper-path-planning", 2, 0.01);
-    let (n, gamma) = (b.len(), spec("paper-path-planning").gamma);
+fn the_learnt_baselines_are_unbiased_on_the_paper_scenario() {
     let d = spec("paper-path-planning").build().unwrap().dim();
-    for agent in [0, 7] {
-        let t = check_with(
-            "paper-path-planning",
-            2,
-            EstimatorLaw::paper,
-            &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards, gamma.sqrt(), n),
-            71 + agent as u64,
-            100_000,
-            Some(agent * d..(agent + 1) * d),
-        );
-        assert!(
-            !t.rejects(),
-            "agent {agent}: biased on the paper scenario: {t:?}"
-        );
+    for kind in LEARNT {
+        let mut b = learnt("paper-path-planning", 2, kind);
+        for agent in [0, 7] {
+            let t = check_with(
+                "paper-path-planning",
+                2,
+                EstimatorLaw::paper,
+                &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards),
+                71 + agent as u64,
+                100_000,
+                Some(agent * d..(agent + 1) * d),
+            );
+            assert!(
+                !t.rejects(),
+                "{kind:?}, agent {agent}: biased on the paper scenario: {t:?}"
+            );
+        }
     }
 }
