@@ -5,7 +5,7 @@
 //! `run_to` lets each process begin its next iteration as soon as it completes one, as the
 //! deployed processes do, so that crashes hit neighbours that are an iteration apart.
 
-use common::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
+use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::env_core::{EnvCore, EnvInput};
 use common::rng::{self, Who};
 use common::scenario::Setup;
@@ -594,4 +594,35 @@ fn one_targeted_request_brings_the_rest_of_a_completed_episode() {
     )
     .unwrap();
     assert_eq!(observations(&asked, 3), (2..=steps).collect::<Vec<_>>());
+}
+
+/// A learnt Q-hat baseline (reward profiles, beyond the paper) is part of each agent's
+/// checkpoint: processes killed together resume bit-identically, the checkpoint survives JSON,
+/// and one whose baseline does not fit the scenario is refused naming the field.
+#[test]
+fn a_learnt_baseline_survives_crashes_and_its_checkpoint_is_checked() {
+    let mut sp = spec("paper-path-planning");
+    sp.seed = 24;
+    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
+    let s = Arc::new(sp.build().unwrap());
+    let failed = correlated_cases(&s, 30);
+    assert!(failed.is_empty(), "{failed:#?}");
+    let mut sim = InProcess::new(s.clone());
+    for _ in 0..5 {
+        sim.run_iteration().unwrap();
+    }
+    let c = sim.agents()[2].checkpoint();
+    assert!(c.q_baseline.counts.iter().any(|&n| n > 0), "nothing learnt");
+    let text = serde_json::to_string(&c).unwrap();
+    assert_eq!(serde_json::from_str::<AgentCheckpoint>(&text).unwrap(), c);
+    let mut broken = c.clone();
+    broken.q_baseline.values.pop();
+    let e = AgentCore::restore(s.clone(), broken)
+        .err()
+        .expect("refused");
+    assert!(e.contains("`core.q_baseline`"), "{e}");
+    let mut broken = c;
+    broken.q_baseline.values[0] = f64::NAN;
+    let e = AgentCore::restore(s, broken).err().expect("refused");
+    assert!(e.contains("`core.q_baseline`"), "{e}");
 }
