@@ -266,8 +266,7 @@ impl EnvCore {
             return Err("field `answered`: model answers, but this environment is built in".into());
         }
         let n = setup.n();
-        let mut rng = rng::stream(setup.spec.seed, Who::Env, c.completed);
-        let horizons = Horizons::draw(&mut rng, setup.gamma());
+        let (_, horizons) = episode_stream(&setup, c.completed);
         let steps = horizons.steps() as usize;
         if c.actions.len() != steps || c.actions.iter().any(|a| a.len() != n) {
             return Err(format!(
@@ -436,8 +435,7 @@ impl EnvCore {
             ));
         }
         let env = &*self.setup.env;
-        let mut rng = rng::stream(self.setup.spec.seed, Who::Env, t);
-        let horizons = Horizons::draw(&mut rng, self.setup.gamma());
+        let (mut rng, horizons) = episode_stream(&self.setup, t);
         let n = self.setup.n();
         // A served model is asked for s_0 ~ rho; a built-in one draws it here.
         let asked = env.served().map(|m| ModelQuery {
@@ -692,4 +690,13 @@ fn obs(t: u64, step: u64, state: usize, reward: Option<f64>, h: Horizons) -> Obs
         t2: h.t2,
         done: false,
     }
+}
+
+/// The env stream of iteration t with its first draws, the horizons (T1, T2), taken: the
+/// episode's length T1 + T2 + 1 is known from the seed alone (used to count environment
+/// steps).
+pub fn episode_stream(setup: &Setup, t: u64) -> (rng::Stream, Horizons) {
+    let mut rng = rng::stream(setup.spec.seed, Who::Env, t);
+    let horizons = Horizons::draw(&mut rng, setup.gamma());
+    (rng, horizons)
 }

@@ -272,7 +272,7 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
     let sp = &s.spec;
     tracing::info!(
         "run {}: scenario {} (hash {}), N = {}, d = {}, env = {}, gamma = {}, kappa_p = {}, kappa_r = {}, \
-         w_self = {}, step size {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
+         w_self = {}, step size {:?}, estimates {:?}, q_baseline {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
         dir.display(),
         sp.name,
         s.hash,
@@ -284,6 +284,8 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
         sp.kappa_r,
         sp.policy_self_weight,
         sp.step_size,
+        sp.estimates,
+        sp.q_baseline,
         sp.iterations,
         sp.seed,
         opts.eval_every,
