@@ -53,12 +53,32 @@ pub struct ExperimentArgs {
 /// The variance-reduced DSCP of this repository: reward-profile baselines (common/src/q_baseline.rs).
 const VR: QBaseline = QBaseline::RewardProfiles { rate: 0.003 };
 
+/// Every DSCP variant: the paper's estimator and each baseline of `q_baseline`.
+const VARIANTS: [QBaseline; 5] = [
+    QBaseline::None,
+    QBaseline::RunningMean { rate: 0.01 },
+    QBaseline::StateValues { rate: 0.003 },
+    QBaseline::ActionValues { rate: 0.003 },
+    VR,
+];
+
+/// The label of a DSCP variant.
+fn prefix(b: QBaseline) -> &'static str {
+    match b {
+        QBaseline::None => "DSCP",
+        QBaseline::RunningMean { .. } => "DSCP-RM",
+        QBaseline::StateValues { .. } => "DSCP-SV",
+        QBaseline::ActionValues { .. } => "DSCP-AV",
+        QBaseline::RewardProfiles { .. } => "DSCP-VR",
+    }
+}
+
 /// The settings each method is run at outside `all`: the winners of the recorded sweep
 /// (docs/REPRODUCTION.md, "Step sizes"); `all` uses the winners of its own sweep.
 #[derive(Clone, Debug)]
 struct Settings {
-    paper_step: StepSize,
-    vr_step: StepSize,
+    /// The step size of each DSCP variant (`VARIANTS`).
+    steps: Vec<(QBaseline, StepSize)>,
     sac: (f64, f64),
     dpg: (f64, f64),
 }
@@ -66,10 +86,38 @@ struct Settings {
 impl Settings {
     fn recorded() -> Settings {
         Settings {
-            paper_step: StepSize::Harmonic { a: 50.0, b: 5000.0 },
-            vr_step: StepSize::Constant { value: 0.08 },
+            steps: vec![
+                (QBaseline::None, StepSize::Harmonic { a: 50.0, b: 5000.0 }),
+                (
+                    QBaseline::RunningMean { rate: 0.01 },
+                    StepSize::Constant { value: 0.01 },
+                ),
+                (
+                    QBaseline::StateValues { rate: 0.003 },
+                    StepSize::Constant { value: 0.05 },
+                ),
+                (
+                    QBaseline::ActionValues { rate: 0.003 },
+                    StepSize::Constant { value: 0.05 },
+                ),
+                (VR, StepSize::Constant { value: 0.08 }),
+            ],
             sac: (0.3, 1.0),
             dpg: (1.0, 0.1),
+        }
+    }
+
+    fn step(&self, b: QBaseline) -> StepSize {
+        self.steps
+            .iter()
+            .find(|x| x.0 == b)
+            .map(|x| x.1)
+            .expect("every variant has a step size")
+    }
+
+    fn set_step(&mut self, b: QBaseline, step: StepSize) {
+        if let Some(x) = self.steps.iter_mut().find(|x| x.0 == b) {
+            x.1 = step;
         }
     }
 }
@@ -92,29 +140,25 @@ enum Method {
 }
 
 impl Method {
-    fn paper(kappa_p: u32, s: &Settings) -> Method {
+    fn dscp(kappa_p: u32, baseline: QBaseline, s: &Settings) -> Method {
         Method::Dscp {
             kappa_p,
-            baseline: QBaseline::None,
-            step: s.paper_step,
+            baseline,
+            step: s.step(baseline),
         }
     }
+    fn paper(kappa_p: u32, s: &Settings) -> Method {
+        Method::dscp(kappa_p, QBaseline::None, s)
+    }
     fn vr(kappa_p: u32, s: &Settings) -> Method {
-        Method::Dscp {
-            kappa_p,
-            baseline: VR,
-            step: s.vr_step,
-        }
+        Method::dscp(kappa_p, VR, s)
     }
     /// The method, without its step sizes.
     fn family(&self) -> String {
         match self {
             Method::Dscp {
-                kappa_p,
-                baseline: QBaseline::None,
-                ..
-            } => format!("DSCP kappa_p={kappa_p}"),
-            Method::Dscp { kappa_p, .. } => format!("DSCP-VR kappa_p={kappa_p}"),
+                kappa_p, baseline, ..
+            } => format!("{} kappa_p={kappa_p}", prefix(*baseline)),
             Method::Sac { .. } => "SAC".into(),
             Method::Dpg { .. } => "DPG".into(),
         }
@@ -373,36 +417,32 @@ fn part(results: &Results, name: &str, opt: Optimum) -> Part {
 
 /// The grids of the step-size sweep (docs/REPRODUCTION.md, "Step sizes").
 fn sweep_methods() -> Vec<Method> {
+    let h = |a: f64, b: f64| StepSize::Harmonic { a, b };
+    let c = |value: f64| StepSize::Constant { value };
     let mut m = Vec::new();
-    for step in [
-        StepSize::Harmonic { a: 50.0, b: 5000.0 },
-        StepSize::Harmonic { a: 30.0, b: 5000.0 },
-        StepSize::Harmonic {
-            a: 100.0,
-            b: 10000.0,
-        },
-        StepSize::Constant { value: 0.003 },
-    ] {
-        m.push(Method::Dscp {
-            kappa_p: 2,
-            baseline: QBaseline::None,
-            step,
-        });
-    }
-    for step in [
-        StepSize::Constant { value: 0.04 },
-        StepSize::Constant { value: 0.08 },
-        StepSize::Constant { value: 0.12 },
-        StepSize::Harmonic {
-            a: 2400.0,
-            b: 20000.0,
-        },
-    ] {
-        m.push(Method::Dscp {
-            kappa_p: 2,
-            baseline: VR,
-            step,
-        });
+    for baseline in VARIANTS {
+        let grid = match baseline {
+            QBaseline::None => [
+                h(50.0, 5000.0),
+                h(30.0, 5000.0),
+                h(100.0, 10000.0),
+                c(0.003),
+            ],
+            QBaseline::RunningMean { .. } => {
+                [h(50.0, 5000.0), h(100.0, 10000.0), c(0.005), c(0.01)]
+            }
+            QBaseline::StateValues { .. } | QBaseline::ActionValues { .. } => {
+                [c(0.03), c(0.05), c(0.07), h(1000.0, 20000.0)]
+            }
+            QBaseline::RewardProfiles { .. } => [c(0.04), c(0.08), c(0.12), h(2400.0, 20000.0)],
+        };
+        for step in grid {
+            m.push(Method::Dscp {
+                kappa_p: 2,
+                baseline,
+                step,
+            });
+        }
     }
     for actor in [0.1, 0.3, 1.0, 3.0] {
         for critic in [0.1, 0.3, 1.0] {
@@ -535,9 +575,8 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     if comparison || ablation {
         let mut methods = Vec::new();
         if comparison {
+            methods.extend(VARIANTS.iter().map(|&b| Method::dscp(2, b, &settings)));
             methods.extend([
-                Method::paper(2, &settings),
-                Method::vr(2, &settings),
                 Method::Sac {
                     actor: settings.sac.0,
                     critic: settings.sac.1,

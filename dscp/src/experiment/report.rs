@@ -1,7 +1,6 @@
 //! The tables and verdicts of `report.md`.
 
 use super::{mean_sd, sweep_methods, Member, Method, Optimum, Part, Settings, Summary};
-use common::q_baseline::QBaseline;
 use std::fmt::Write as _;
 
 /// The sweep's tables, one per method, and the winners (highest mean final J).
@@ -47,12 +46,7 @@ pub(super) fn sweep_report(s: &mut String, p: &Part, mut settings: Settings) -> 
             .into_iter()
             .find(|m| m.family() == f && m.setting() == best);
         match winner {
-            Some(Method::Dscp {
-                baseline: QBaseline::None,
-                step,
-                ..
-            }) => settings.paper_step = step,
-            Some(Method::Dscp { step, .. }) => settings.vr_step = step,
+            Some(Method::Dscp { baseline, step, .. }) => settings.set_step(baseline, step),
             Some(Method::Sac { actor, critic }) => settings.sac = (actor, critic),
             Some(Method::Dpg { actor, critic }) => settings.dpg = (actor, critic),
             None => {}
