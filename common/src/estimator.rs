@@ -158,44 +158,18 @@ impl EstimatorLaw {
     }
 }
 
-/// b_i of one sample for `sample_gradients_with`: called with (i, Q-hat_i, the snapshot of
+/// b_i of one sample for `sample_gradients`: called with (i, Q-hat_i, the snapshot of
 /// N^{kappa_p}_i, N^{kappa_p+kappa_r}_i, their rewards since T1).
 pub type SampleBaseline<'a> =
     dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> Subtract + 'a;
 
 /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
 /// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
-/// (length N d). Uses the same horizon, rollout, Q-hat and g-hat code as the agent core.
+/// (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) on top of
+/// `law.baseline` (the paper's estimator: `|_, _, _, _, _| Subtract::Same(0.0)`). Uses the
+/// same horizon, rollout, Q-hat and g-hat code as the agent core.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_gradients(
-    env: &dyn FactoredEnv,
-    policy: &CoupledSoftmax,
-    kappa_p: u32,
-    reward_radius: u32,
-    graph: &crate::graph::Graph,
-    gamma: f64,
-    theta: &Params,
-    law: EstimatorLaw,
-    rng: &mut Stream,
-) -> Vec<f64> {
-    sample_gradients_with(
-        env,
-        policy,
-        kappa_p,
-        reward_radius,
-        graph,
-        gamma,
-        theta,
-        law,
-        &mut |_, _, _, _, _| Subtract::Same(0.0),
-        rng,
-    )
-}
-
-/// `sample_gradients` with a baseline b_i subtracted from Q-hat_i in eq. (18) (on top of
-/// `law.baseline`).
-#[allow(clippy::too_many_arguments)]
-pub fn sample_gradients_with(
     env: &dyn FactoredEnv,
     policy: &CoupledSoftmax,
     kappa_p: u32,

@@ -5,7 +5,7 @@
 //! warm-up whose samples are not counted.
 
 use clap::Args;
-use common::estimator::{sample_gradients_with, EstimatorLaw};
+use common::estimator::{sample_gradients, EstimatorLaw};
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline};
 use common::rng::{stream, Who};
@@ -65,7 +65,7 @@ pub fn spread(
     let mut rng = stream(seed, Who::Env, 1);
     let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
     for k in 0..warm_up + samples {
-        let g = sample_gradients_with(
+        let g = sample_gradients(
             &*setup.env,
             &setup.policy,
             kp,

@@ -36,6 +36,11 @@ fn in_process_bits(name: &str, kappa_p: u32, kappa_r: u32, iterations: u64) -> V
     for _ in 0..iterations {
         sim.run_iteration().unwrap();
     }
+    theta_bits(&sim)
+}
+
+/// The bits of an in-process run's final theta.
+fn theta_bits(sim: &InProcess) -> Vec<u64> {
     sim.thetas()
         .as_slice()
         .iter()
@@ -114,12 +119,7 @@ fn the_variance_reduced_deployment_is_bit_identical_to_in_process() {
     for _ in 0..100 {
         sim.run_iteration().unwrap();
     }
-    let local: Vec<u64> = sim
-        .thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect();
+    let local = theta_bits(&sim);
     assert!(
         final_theta_bits(&results) == local,
         "the variance-reduced deployment differs from the in-process run"
@@ -144,12 +144,7 @@ fn local_push_sum_deployment_is_bit_identical_and_local() {
     sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
     let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
     sim.run_to(30).unwrap();
-    let local: Vec<u64> = sim
-        .thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect();
+    let local = theta_bits(&sim);
     assert!(
         final_theta_bits(&results) == local,
         "ring-50, local push-sum: the distributed final theta differs from the in-process one"

@@ -7,7 +7,7 @@
 //! Scenario: tiny-line (3 agents on a line, map s -> {u, l} -> e, gamma = 0.6), where the
 //! per-sample noise is small enough for the wrong estimators to be told apart.
 
-use common::estimator::{sample_gradients_with, EstimatorLaw, SampleBaseline};
+use common::estimator::{sample_gradients, EstimatorLaw, SampleBaseline};
 use common::exact::Exact;
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline, Subtract};
@@ -55,7 +55,7 @@ fn check_with(
     let mut m = Moments::new(coords.len());
     let mut rng = stream(seed, Who::Env, 1);
     for _ in 0..samples {
-        let g = sample_gradients_with(
+        let g = sample_gradients(
             &*s.env,
             &s.policy,
             kappa_p,
