@@ -1,5 +1,6 @@
 //! The in-process runner's engine: N agent cores and the environment core connected by a
-//! simulated network (a FIFO queue), carrying the same wire types as the real network.
+//! simulated network (a queue delivered newest-first, or FIFO under faults), carrying the
+//! same wire types as the real network.
 //! Deterministic and IO-free; the `dscp run` command adds the clock, files and plots.
 //!
 //! Faults can be injected, seeded: lost, duplicated and delayed messages (`set_faults`) and
@@ -85,7 +86,7 @@ pub struct InProcess {
     env: EnvCore,
     queue: VecDeque<Envelope>,
     transport: Transport,
-    /// Deliver in a seeded random order instead of FIFO.
+    /// Deliver in a seeded random order instead of newest-first (FIFO with faults).
     reorder: Option<crate::rng::Stream>,
     faults: Option<(Faults, crate::rng::Stream)>,
     /// Pending crashes, soonest last; with any, the checkpoints are kept at each boundary.
@@ -166,8 +167,8 @@ impl InProcess {
         self.transport = transport;
     }
 
-    /// Deliver messages in a random order drawn from `seed` (None: FIFO). The cores must
-    /// reach bit-identical results whatever the order.
+    /// Deliver messages in a random order drawn from `seed` (None: newest-first, FIFO with
+    /// faults). The cores must reach bit-identical results whatever the order.
     pub fn set_reorder(&mut self, seed: Option<u64>) {
         self.reorder = seed.map(|s| crate::rng::stream(s, crate::rng::Who::Graph, u64::MAX));
     }
@@ -540,6 +541,12 @@ impl InProcess {
 
     fn next_message(&mut self) -> Option<Envelope> {
         match &mut self.reorder {
+            // Newest first, without faults: a message is handled while its sender's state and
+            // the message itself are still in cache (at N = 10,000 agents, FIFO order meant
+            // that every delivery touched memory last seen N messages earlier). Any order
+            // gives the same bits (`set_reorder`); with faults, FIFO keeps "delayed" meaning
+            // behind everything queued.
+            None if self.faults.is_none() => self.queue.pop_back(),
             None => self.queue.pop_front(),
             Some(rng) => {
                 use rand::Rng;
