@@ -1,8 +1,10 @@
 //! Baselines b_i subtracted from Q-hat in eq. (18) (beyond the paper; absent = the paper's
-//! estimator). Why it stays unbiased: b_i is fixed before the sample and depends at most on the
-//! states s_{T1}, never on the actions a_{T1}, and E[grad log pi_j(a_j | s) | s] = 0 for every
-//! j, so E[b_i g-hat_i] = 0. Its only effect is the spread: Q-hat on path planning is a large
-//! number of one sign whose size depends mostly on where the agents are at T1.
+//! estimator). Why it stays unbiased: b_i is fixed before the sample and reads at most the
+//! states s_{T1}, the horizon T2 and (in term j, with `ActionValues`) the actions a_{k,T1} of
+//! the other agents k != j, never a_{j,T1}; given s_{T1}, a_{j,T1} is independent of all of
+//! them and E[grad log pi_j(a_j | s) | s] = 0, so E[b grad log pi_j] = 0 term by term. Its only
+//! effect is the spread: Q-hat on path planning is a large number of one sign whose size
+//! depends mostly on where the agents are at T1 and on T2 (docs/VARIANCE_REDUCTION.md).
 
 use crate::estimator::q_hat;
 use serde::{Deserialize, Serialize};
