@@ -144,8 +144,6 @@ pub struct EstimatorLaw {
     pub q_discount: f64,
     /// Added to T1; the paper's is 0 (T1 on {0, 1, ...}).
     pub t1_offset: u64,
-    /// A constant subtracted from Q-hat (variance reduction); the paper's is 0.
-    pub baseline: f64,
 }
 
 impl EstimatorLaw {
@@ -153,7 +151,6 @@ impl EstimatorLaw {
         EstimatorLaw {
             q_discount: gamma.sqrt(),
             t1_offset: 0,
-            baseline: 0.0,
         }
     }
 }
@@ -165,8 +162,8 @@ pub type SampleBaseline<'a> =
 
 /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
 /// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
-/// (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) on top of
-/// `law.baseline` (the paper's estimator: `|_, _, _, _, _| Subtract::Same(0.0)`). Uses the
+/// (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) (the paper's
+/// estimator: `|_, _, _, _, _| Subtract::Same(0.0)`). Uses the
 /// same horizon, rollout, Q-hat and g-hat code as the agent core.
 #[allow(clippy::too_many_arguments)]
 pub fn sample_gradients(
@@ -225,10 +222,7 @@ pub fn sample_gradients(
             .iter()
             .map(|&j| (j, snap[j].0, snap[j].1))
             .collect();
-        let b = match baseline(i, q, &snapshot, &reward_scope, &scope) {
-            Subtract::Same(b) => Subtract::Same(law.baseline + b),
-            Subtract::PerTerm(b) => Subtract::PerTerm(b.iter().map(|b| law.baseline + b).collect()),
-        };
+        let b = baseline(i, q, &snapshot, &reward_scope, &scope);
         out.extend(baselined_gradient(
             policy, i, &snapshot, theta, q, &b, gamma,
         ));

@@ -113,7 +113,6 @@ fn test_rejects_gamma_tau_instead_of_gamma_half_tau() {
         |g| EstimatorLaw {
             q_discount: g,
             t1_offset: 0,
-            baseline: 0.0,
         },
         21,
     );
@@ -130,7 +129,6 @@ fn test_rejects_t1_drawn_from_one() {
         |g| EstimatorLaw {
             q_discount: g.sqrt(),
             t1_offset: 1,
-            baseline: 0.0,
         },
         31,
     );
@@ -142,13 +140,14 @@ fn test_rejects_t1_drawn_from_one() {
 #[test]
 fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
     let plain = check(1, EstimatorLaw::paper, 41);
-    let with_b = check(
+    let with_b = check_with(
+        "tiny-line",
         1,
-        |g| EstimatorLaw {
-            baseline: -0.6,
-            ..EstimatorLaw::paper(g)
-        },
+        EstimatorLaw::paper,
+        &mut |_, _, _, _, _| Subtract::Same(-0.6),
         41,
+        SAMPLES,
+        None,
     );
     assert!(
         !with_b.rejects(),
