@@ -194,6 +194,12 @@ type Results = BTreeMap<(String, String, String, u64), Rows>;
 /// Every (method family, setting) of one part of the report, summarised over its seeds.
 type Part = BTreeMap<(String, String), Summary>;
 
+/// The exact J(theta) and ||grad J(theta)|| of an evaluation row.
+fn j_and_grad_norm(exact: &Exact, theta: &common::params::Params) -> (f64, f64) {
+    let ev = exact.evaluate(theta, true);
+    (ev.objective, ev.gradient.expect("asked for").norm())
+}
+
 fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, String> {
     let mut spec = job.spec.clone();
     let total = spec.iterations;
@@ -210,10 +216,7 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
             let exact = Exact::new(&setup);
             let mut sim = InProcess::new(setup.clone());
-            let eval = |theta: &common::params::Params| {
-                let ev = exact.evaluate(theta, true);
-                (ev.objective, ev.gradient.expect("asked for").norm())
-            };
+            let eval = |theta: &common::params::Params| j_and_grad_norm(&exact, theta);
             let (j, g) = eval(&sim.thetas());
             rows.push([0.0, j, g, 0.0, 0.0]);
             let mut env_steps = 0u64;
@@ -243,10 +246,7 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
             } else {
                 dpg(setup.clone(), cfg)
             };
-            let eval = |theta: &common::params::Params| {
-                let ev = exact.evaluate(theta, true);
-                (ev.objective, ev.gradient.expect("asked for").norm())
-            };
+            let eval = |theta: &common::params::Params| j_and_grad_norm(&exact, theta);
             let (j, g) = eval(m.thetas());
             rows.push([0.0, j, g, f64::NAN, 0.0]);
             for t in 1..=total {
