@@ -1,5 +1,6 @@
 //! `dscp`: the in-process runner of Algorithm 1, the exact evaluator, benchmarks and plots.
 
+mod alloc_count;
 mod bench;
 mod experiment;
 mod plot;
@@ -11,6 +12,9 @@ use clap::{Args, Parser, Subcommand};
 use common::params::Params;
 use std::path::PathBuf;
 use std::process::ExitCode;
+
+#[global_allocator]
+static ALLOCATOR: alloc_count::Counting = alloc_count::Counting;
 
 #[derive(Parser)]
 #[command(

@@ -142,12 +142,17 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
     let setup_rss = common::metrics::peak_rss_mib();
     let n = setup.n();
     let t0 = Instant::now();
+    let (allocs0, bytes0) = crate::alloc_count::totals();
+    let messages0 = sim.stats().messages;
     let mut iterations = 0u64;
     while iterations < 2 || t0.elapsed().as_secs_f64() < a.seconds {
         sim.run_iteration()?;
         iterations += 1;
     }
     let wall = t0.elapsed().as_secs_f64();
+    let (allocs1, bytes1) = crate::alloc_count::totals();
+    let agent_iterations = (iterations * n as u64) as f64;
+    let messages = (sim.stats().messages - messages0) as f64;
     let state: usize = sim
         .agents()
         .iter()
@@ -178,7 +183,10 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
         "setup_s": setup_s,
         "iterations": iterations,
         "iterations_per_s": iterations as f64 / wall,
-        "us_per_agent_iteration": wall / (iterations as f64 * n as f64) * 1e6,
+        "us_per_agent_iteration": wall / agent_iterations * 1e6,
+        "messages_per_agent_iteration": messages / agent_iterations,
+        "allocations_per_agent_iteration": (allocs1 - allocs0) as f64 / agent_iterations,
+        "allocated_bytes_per_agent_iteration": (bytes1 - bytes0) as f64 / agent_iterations,
         "peak_rss_mib": common::metrics::peak_rss_mib(),
         "setup_rss_mib": setup_rss,
         "state_bytes_per_agent": state as f64 / n as f64,
