@@ -25,6 +25,7 @@
 use crate::estimates::{all_finite, ParamEstimates, SentMix, Weights};
 use crate::estimator::{baselined_gradient, q_hat, Horizons};
 use crate::params::{HeldRows, Params};
+use crate::prefetch;
 use crate::q_baseline::{Baseline, BaselineState};
 use crate::rng::{self, Stream, Who};
 use crate::scenario::Setup;
@@ -150,19 +151,24 @@ struct Known {
 
 /// Work of the iteration in progress. Buffers are indexed by the sender's position in the
 /// sorted neighbour list (or by agent id), and recycled from one iteration to the next.
+///
+/// `repr(C)` keeps the declaration order: the fields every rollout step reads come first and
+/// share a few cache lines. At N = 10,000 agents each env step visits every agent once, so an
+/// agent's lines are cold at each step and every extra line is a miss.
+#[repr(C)]
 struct Work {
     t: u64,
     stage: Stage,
-    own_table: Vec<f64>,
-    rng: Stream,
-    /// Observations not yet acted on, by step (the env runs at most one step ahead).
-    /// obs[k]: the observation of step next_step + k, if filed (a window: the env runs at
-    /// most a step ahead in a clean run, so it stays short whatever the horizon).
-    obs: std::collections::VecDeque<Option<Observation>>,
     next_step: u64,
     horizons: Option<Horizons>,
     snapshot: Option<(usize, usize)>,
+    /// Observations not yet acted on, by step.
+    obs: ObsWindow,
+    own_table: Vec<f64>,
     rewards: Vec<f64>,
+    rng: Stream,
+    /// What this iteration sent (its own change too, once sent).
+    sent: Sent,
     /// known[k]: what this agent holds about the k-th origin of its reward scope
     /// N^{kappa_p+kappa_r}_i (sorted) after the relay rounds so far.
     known: Vec<Option<Known>>,
@@ -172,20 +178,65 @@ struct Work {
     relay_count: Vec<usize>,
     deltas: Vec<Option<Arc<[f64]>>>,
     delta_count: usize,
-    /// What this iteration sent (its own change too, once sent).
-    sent: Sent,
+}
+
+/// Observations filed but not yet acted on: slot k holds the one of step next_step + k.
+/// In a clean run the env is never ahead of the agent (it sends step k + 1 after every
+/// action of step k), so only slot 0 is used, and it is inline: no heap line to miss at each
+/// step. Later slots (a copy arriving early after a loss) go to `later`.
+#[derive(Default)]
+struct ObsWindow {
+    front: Option<Observation>,
+    /// later[k]: slot k + 1.
+    later: std::collections::VecDeque<Option<Observation>>,
+}
+
+impl ObsWindow {
+    fn clear(&mut self) {
+        self.front = None;
+        self.later.clear();
+    }
+
+    fn is_filled(&self, slot: usize) -> bool {
+        match slot {
+            0 => self.front.is_some(),
+            k => self.later.get(k - 1).is_some_and(Option::is_some),
+        }
+    }
+
+    fn file(&mut self, slot: usize, o: Observation) {
+        if slot == 0 {
+            self.front = Some(o);
+            return;
+        }
+        if self.later.len() < slot {
+            self.later.resize(slot, None);
+        }
+        self.later[slot - 1] = Some(o);
+    }
+
+    /// Takes slot 0 (an invalid observation leaves it empty for a valid copy).
+    fn take_front(&mut self) -> Option<Observation> {
+        self.front.take()
+    }
+
+    /// The step of slot 0 is done: every slot moves down by one.
+    fn shift(&mut self) {
+        self.front = self.later.pop_front().flatten();
+    }
 }
 
 /// What an agent sent in one iteration, to answer `Resend`.
 #[derive(Default)]
+#[repr(C)]
 struct Sent {
+    /// a_{i,0}, a_{i,1}, ...: the actions sent, by step (first: a rollout step pushes here).
+    actions: Vec<usize>,
     t: u64,
     /// What the push-sum messages were made of (set at the start); each neighbour's message
     /// is made again from it for a resend.
     mix: Option<SentMix>,
     relays: Vec<Relay>,
-    /// a_{i,0}, a_{i,1}, ...: the actions sent, by step.
-    actions: Vec<usize>,
     /// The change, once sent.
     delta: Option<Arc<[f64]>>,
 }
@@ -284,9 +335,13 @@ impl Work {
     }
 }
 
+/// `repr(C)`: what `handle` reads for every input (`completed`, `work`) comes first.
+#[repr(C)]
 pub struct AgentCore {
     setup: Arc<Setup>,
     id: usize,
+    completed: u64,
+    work: Option<Work>,
     neighbours: Vec<usize>,
     /// Position of i among N_i + i (sorted).
     me: usize,
@@ -300,10 +355,8 @@ pub struct AgentCore {
     push_sum: ParamEstimates,
     /// b_i of eq. (18) with a baseline (beyond the paper).
     baseline: Baseline,
-    completed: u64,
     /// What was sent in iteration `completed` (restored from the checkpoint after a restart).
     last_sent: Option<Sent>,
-    work: Option<Work>,
     /// The buffers of the last iteration, for reuse.
     spare: Option<Work>,
     /// Inputs for the next iteration, kept until it starts.
@@ -634,7 +687,7 @@ impl AgentCore {
             AgentInput::Observation(o) => {
                 let slot = o.step as usize;
                 let slot = slot.wrapping_sub(w.next_step as usize);
-                if o.step < w.next_step || w.obs.get(slot).is_some_and(|x| x.is_some()) {
+                if o.step < w.next_step || w.obs.is_filled(slot) {
                     return drop_input(
                         out,
                         DropKind::Duplicate,
@@ -658,10 +711,7 @@ impl AgentCore {
                         format!("observation of step {}: {e}", o.step),
                     );
                 }
-                if w.obs.len() <= slot {
-                    w.obs.resize(slot + 1, None);
-                }
-                w.obs[slot] = Some(o);
+                w.obs.file(slot, o);
             }
             AgentInput::Neighbour(m) => {
                 let from = m.from;
@@ -787,7 +837,7 @@ impl AgentCore {
         let w = self.work.as_mut().expect("in an iteration");
         // Taken from its slot; the slot goes when the step is done (an invalid observation
         // leaves it empty for a valid copy).
-        let Some(o) = w.obs.front_mut().and_then(Option::take) else {
+        let Some(o) = w.obs.take_front() else {
             return false;
         };
         let h = match w.horizons {
@@ -817,7 +867,7 @@ impl AgentCore {
             }
         }
         w.next_step += 1;
-        w.obs.pop_front();
+        w.obs.shift();
         if o.done {
             let me = self
                 .reward_scope
@@ -971,13 +1021,13 @@ impl AgentCore {
             s.gamma(),
         );
         let eta = s.spec.step_size.at(w.t);
-        let mut change = Vec::with_capacity(grad.len());
-        for (th, gr) in self.theta.iter_mut().zip(&grad) {
+        let mut delta: Arc<[f64]> = std::iter::repeat_n(0.0, grad.len()).collect();
+        let change = Arc::get_mut(&mut delta).expect("just made, not shared");
+        for ((th, gr), c) in self.theta.iter_mut().zip(&grad).zip(change) {
             let new = *th + eta * gr;
-            change.push(new - *th);
+            *c = new - *th;
             *th = new;
         }
-        let delta: Arc<[f64]> = Arc::from(change);
         for &l in &self.neighbours {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: w.t,
@@ -1159,4 +1209,34 @@ fn check_relay(
         }
     }
     Ok(())
+}
+
+/// Cache hints for the in-process runner, which knows the next inputs before it delivers
+/// them. They read no value of the core and change none (`prefetch`).
+impl AgentCore {
+    /// The lines `handle` reads for every input (`completed` and the iteration's work, laid
+    /// out together by `repr(C)`), without reading them: for an input two deliveries ahead.
+    pub fn prefetch_state(&self) {
+        prefetch::line(&self.completed);
+        prefetch::lines_of(&self.work);
+    }
+
+    /// The heap lines `handle(input)` will touch, found through this core's (by now cached)
+    /// fields: for the next input. An observation's step reads one row of the own policy
+    /// table and appends to the reward and action logs.
+    pub fn prefetch_for(&self, input: &AgentInput) {
+        let Some(w) = self.work.as_ref() else { return };
+        match input {
+            AgentInput::Observation(o) => {
+                let na = self.setup.env.n_actions();
+                if let Some(row) = w.own_table.get(o.state * na) {
+                    prefetch::line(row);
+                }
+                prefetch::line(w.rewards.as_ptr().wrapping_add(w.rewards.len()));
+                prefetch::line(w.sent.actions.as_ptr().wrapping_add(w.sent.actions.len()));
+            }
+            AgentInput::Neighbour(_) => prefetch::line(self.neighbours.as_ptr()),
+            AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => {}
+        }
+    }
 }

@@ -309,14 +309,17 @@ impl ParamEstimates {
         }
         let rows = &self.layout.shared[k + (k >= self.layout.me) as usize];
         let d = self.d;
-        let mut breve = Vec::with_capacity(rows.len() * d);
-        for &r in rows {
-            breve.extend_from_slice(&sent.breve[r * d..(r + 1) * d]);
+        // One allocation, filled in place (a Vec turned into an Arc would be a second one
+        // and a second copy).
+        let mut breve: Arc<[f64]> = std::iter::repeat_n(0.0, rows.len() * d).collect();
+        let dst = Arc::get_mut(&mut breve).expect("just made, not shared");
+        for (out, &r) in dst.chunks_exact_mut(d.max(1)).zip(rows) {
+            out.copy_from_slice(&sent.breve[r * d..(r + 1) * d]);
         }
         NeighbourBody::LocalMix(Box::new(LocalMix {
             ids: self.layout.shared_ids[k].clone(),
             p: rows.iter().map(|&r| sent.p[r]).collect(),
-            breve: breve.into(),
+            breve,
         }))
     }
 

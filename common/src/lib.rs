@@ -10,6 +10,8 @@
 //! coupled softmax (Section VI-B) in [`policy`]; the environments (Section VI-A, Remark 1) in
 //! [`env`]; the exact J(theta) and gradient (scenarios.md section 5) in [`exact`].
 
+#![deny(unsafe_code)]
+
 pub mod agent;
 pub mod baselines;
 #[cfg(feature = "cli")]
@@ -23,6 +25,7 @@ pub mod graph;
 pub mod metrics;
 pub mod params;
 pub mod policy;
+mod prefetch;
 pub mod q_baseline;
 pub mod rng;
 pub mod scenario;

@@ -289,6 +289,7 @@ impl InProcess {
                 let Some(env) = self.inject_faults(env) else {
                     continue;
                 };
+                self.prefetch_upcoming();
                 self.deliver(env)?;
             }
             let t = target;
@@ -556,6 +557,22 @@ impl InProcess {
                 let k = rng.random_range(0..self.queue.len());
                 self.queue.swap_remove_back(k)
             }
+        }
+    }
+
+    /// Starts loading what the next deliveries will touch: the next receiving agent's heap
+    /// lines and the one after's own lines. Only in newest-first order, where the next
+    /// messages are known; a hint that changes no value.
+    fn prefetch_upcoming(&self) {
+        if self.reorder.is_some() || self.faults.is_some() {
+            return;
+        }
+        let len = self.queue.len();
+        if let Some(Envelope::ToAgent(j, _)) = len.checked_sub(2).and_then(|k| self.queue.get(k)) {
+            self.agents[*j].prefetch_state();
+        }
+        if let Some(Envelope::ToAgent(j, next)) = self.queue.back() {
+            self.agents[*j].prefetch_for(next);
         }
     }
 
