@@ -642,10 +642,11 @@ impl AgentCore {
                 self.setup.reward_radius(),
             )
         });
+        let old_mix = work.sent.mix.take();
         work.reset(t, rng::stream(self.setup.spec.seed, Who::Agent(self.id), t));
         // eq. (10), sending side: (p_{i,t}, breve-theta^i_t), or the entries each neighbour's
         // balls need (the global message is one vector shared by all).
-        let sent = self.push_sum.snapshot();
+        let sent = self.push_sum.snapshot_into(old_mix);
         for (k, &l) in self.neighbours.iter().enumerate() {
             out.push(AgentOutput::Send(NeighbourMsg {
                 iteration: t,

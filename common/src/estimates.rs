@@ -291,9 +291,29 @@ impl ParamEstimates {
     /// eq. (10), sending side: (p_{i,t}, breve-theta^i_t) as they are at the start of the
     /// iteration, copied once; the messages share it, and it is kept to answer `Resend`.
     pub fn snapshot(&self) -> SentMix {
+        self.snapshot_into(None)
+    }
+
+    /// `snapshot`, written into the buffers of an old one when nothing else holds them (in
+    /// process, the snapshot of two iterations ago: its messages are consumed by then), so
+    /// that no |B| d-float allocation is made per iteration.
+    pub fn snapshot_into(&self, old: Option<SentMix>) -> SentMix {
+        fn reuse(old: Option<Arc<[f64]>>, now: &[f64]) -> Arc<[f64]> {
+            match old {
+                Some(mut a) if a.len() == now.len() => match Arc::get_mut(&mut a) {
+                    Some(buf) => {
+                        buf.copy_from_slice(now);
+                        a
+                    }
+                    None => Arc::from(now),
+                },
+                _ => Arc::from(now),
+            }
+        }
+        let (p, breve) = old.map_or((None, None), |m| (Some(m.p), Some(m.breve)));
         SentMix {
-            p: self.p.clone().into(),
-            breve: Arc::from(self.breve.as_slice()),
+            p: reuse(p, &self.p),
+            breve: reuse(breve, self.breve.as_slice()),
         }
     }
 
