@@ -7,7 +7,11 @@
 //! agent-iteration (wall / (iterations N)), peak RSS, push-sum state per agent (bytes of
 //! breve-theta, theta-hat, the mix sum and p, mean over agents) and bytes per mix message
 //! (the JSON of the `NeighbourMsg` as published, without the envelope; mean over up to 200
-//! directed edges).
+//! directed edges); and the work per agent-iteration, which does not depend on the machine's
+//! load: messages delivered, and allocations made (by the counting allocator of this binary).
+//!
+//! With `--repeats K` each case runs K times in a row; the run of median time is printed,
+//! with the range of the K times (on a shared machine single runs vary by 10-20%).
 
 use clap::Args;
 use common::estimates::EstimatesSpec;
@@ -35,6 +39,9 @@ pub struct ScaleArgs {
     /// The global push-sum is skipped above this N (its state is 3 N^2 d floats).
     #[arg(long, default_value_t = 1000)]
     max_global_n: usize,
+    /// Runs of each case; the run of median time is printed, with the range.
+    #[arg(long, default_value_t = 1)]
+    repeats: usize,
 }
 
 /// A case name: `<graph>-<variant>-<N>`, e.g. `ring-local-10000`.
@@ -79,7 +86,7 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
     println!(
-        "{:<22} {:>6} {:>8} {:>8} {:>6} {:>10} {:>13} {:>10} {:>12} {:>11}",
+        "{:<22} {:>6} {:>8} {:>8} {:>6} {:>10} {:>13} {:>13} {:>10} {:>12} {:>11} {:>10} {:>10}",
         "case",
         "N",
         "degree",
@@ -87,9 +94,12 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
         "iters",
         "iter/s",
         "us/agent-it",
+        "us range",
         "RSS MiB",
         "state B/agt",
-        "B/mix msg"
+        "B/mix msg",
+        "msgs/ag-it",
+        "allocs/a-i"
     );
     for graph in ["ring", "rgg"] {
         for &n in &a.n {
@@ -114,10 +124,19 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
                     "--scenario",
                     &scenario,
                 ];
-                let v = crate::bench::child_case(&exe, &name, &args)?;
+                let us = |v: &serde_json::Value| {
+                    v["us_per_agent_iteration"].as_f64().unwrap_or(f64::NAN)
+                };
+                let mut runs = Vec::new();
+                for _ in 0..a.repeats.max(1) {
+                    runs.push(crate::bench::child_case(&exe, &name, &args)?);
+                }
+                runs.sort_by(|x, y| us(x).total_cmp(&us(y)));
+                let range = format!("{:.1}-{:.1}", us(&runs[0]), us(&runs[runs.len() - 1]));
+                let v = &runs[runs.len() / 2];
                 let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
                 println!(
-                    "{name:<22} {n:>6} {:>8.2} {:>8.2} {:>6} {:>10.2} {:>13.1} {:>10.1} {:>12.0} {:>11.0}",
+                    "{name:<22} {n:>6} {:>8.2} {:>8.2} {:>6} {:>10.2} {:>13.1} {range:>13} {:>10.1} {:>12.0} {:>11.0} {:>10.1} {:>10.1}",
                     f("mean_degree"),
                     f("setup_s"),
                     v["iterations"],
@@ -126,6 +145,8 @@ pub fn scale(a: &ScaleArgs) -> Result<(), String> {
                     f("peak_rss_mib"),
                     f("state_bytes_per_agent"),
                     f("bytes_per_mix_message"),
+                    f("messages_per_agent_iteration"),
+                    f("allocations_per_agent_iteration"),
                 );
             }
         }
