@@ -108,9 +108,15 @@ impl Horizons {
 
 /// s_0 ~ rho = prod_i rho_i.
 pub fn initial_states(env: &dyn FactoredEnv, rng: &mut Stream) -> Vec<usize> {
-    (0..env.n_agents())
-        .map(|i| rng::sample_outcome(rng, env.initial(i)))
-        .collect()
+    initial_states_by(env, |dist| rng::sample_outcome(rng, dist))
+}
+
+/// s_0 ~ rho, each agent's outcome (in agent order) chosen by `draw`.
+pub fn initial_states_by(
+    env: &dyn FactoredEnv,
+    mut draw: impl FnMut(&[(usize, f64)]) -> usize,
+) -> Vec<usize> {
+    (0..env.n_agents()).map(|i| draw(env.initial(i))).collect()
 }
 
 /// One lockstep environment step: r_{i,tau} for every agent and s_{tau+1}.
@@ -123,6 +129,21 @@ pub fn env_step(
     next: &mut Vec<usize>,
     local: &mut Vec<crate::env::LocalPair>,
 ) {
+    let draw = |dist: &[(usize, f64)]| rng::sample_outcome(rng, dist);
+    env_step_by(env, states, actions, draw, rewards, next, local);
+}
+
+/// `env_step` with each agent's next state (in agent order) chosen by `draw`: from the run's
+/// stream, or from the uniforms a served model was given (`served::reference_answer`).
+pub fn env_step_by(
+    env: &dyn FactoredEnv,
+    states: &[usize],
+    actions: &[usize],
+    mut draw: impl FnMut(&[(usize, f64)]) -> usize,
+    rewards: &mut Vec<f64>,
+    next: &mut Vec<usize>,
+    local: &mut Vec<crate::env::LocalPair>,
+) {
     rewards.clear();
     next.clear();
     for i in 0..env.n_agents() {
@@ -130,10 +151,7 @@ pub fn env_step(
         rewards.push(env.reward(i, local));
     }
     for i in 0..env.n_agents() {
-        next.push(rng::sample_outcome(
-            rng,
-            env.transition(i, states[i], actions[i]),
-        ));
+        next.push(draw(env.transition(i, states[i], actions[i])));
     }
 }
 

@@ -90,10 +90,17 @@ pub fn categorical(rng: &mut Stream, probs: &[f64]) -> usize {
 /// One draw from a finite distribution given as (outcome, probability) pairs. A single
 /// outcome uses no randomness, so deterministic models consume nothing from the stream.
 pub fn sample_outcome(rng: &mut Stream, dist: &[(usize, f64)]) -> usize {
+    outcome(|| rng.random::<f64>(), dist)
+}
+
+/// The outcome of `dist` for the uniform `u()`, which is taken only when there is a choice
+/// (a sure outcome uses no draw): how every random outcome of an environment is drawn, from
+/// a stream (`sample_outcome`) or from a served model's given uniforms.
+pub fn outcome(u: impl FnOnce() -> f64, dist: &[(usize, f64)]) -> usize {
     if dist.len() == 1 {
         return dist[0].0;
     }
-    inverse_cdf(rng.random::<f64>(), dist)
+    inverse_cdf(u(), dist)
 }
 
 /// The outcome of uniform u in [0, 1) by inverse CDF over the pairs in order (the one

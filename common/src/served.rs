@@ -15,6 +15,7 @@
 //! - `model/step`: `ModelQuery` (s_tau, a_tau) -> `ModelReply` (r_tau, s_{tau+1}).
 
 use crate::env::{FactoredEnv, LocalPair, RewardForm};
+use crate::estimator;
 use crate::graph::Graph;
 use crate::rng;
 use serde::{Deserialize, Serialize};
@@ -237,33 +238,34 @@ pub fn check_reply(env: &ServedEnv, q: &ModelQuery, r: &ModelReply) -> Result<()
 /// The reference for model servers in other languages (tools/serve_model.py does the same).
 pub fn reference_answer(env: &dyn FactoredEnv, q: &ModelQuery) -> ModelReply {
     let mut used = 0;
-    let mut draw = |dist: &[(usize, f64)]| -> usize {
-        if dist.len() == 1 {
-            return dist[0].0;
-        }
-        let u = q.uniforms[used];
-        used += 1;
-        rng::inverse_cdf(u, dist)
+    let draw = |dist: &[(usize, f64)]| {
+        rng::outcome(
+            || {
+                used += 1;
+                q.uniforms[used - 1]
+            },
+            dist,
+        )
     };
-    let n = env.n_agents();
     if q.is_reset() {
-        let next = (0..n).map(|i| draw(env.initial(i))).collect();
+        let next = estimator::initial_states_by(env, draw);
         return ModelReply {
             rewards: vec![],
             next,
             used,
         };
     }
+    let (mut rewards, mut next) = (Vec::new(), Vec::new());
     let mut local = Vec::new();
-    let rewards = (0..n)
-        .map(|i| {
-            crate::env::gather_local(env, i, &q.states, &q.actions, &mut local);
-            env.reward(i, &local)
-        })
-        .collect();
-    let next = (0..n)
-        .map(|i| draw(env.transition(i, q.states[i], q.actions[i])))
-        .collect();
+    estimator::env_step_by(
+        env,
+        &q.states,
+        &q.actions,
+        draw,
+        &mut rewards,
+        &mut next,
+        &mut local,
+    );
     ModelReply {
         rewards,
         next,
