@@ -379,16 +379,11 @@ impl Agent {
     /// progress (None).
     async fn request_resend(&mut self, want: Option<Want>) -> Result<(), String> {
         self.asks[want.is_none() as usize] += 1;
-        tracing::debug!(
-            "{}: asking again for {}",
-            self.me,
-            want.as_ref()
-                .map_or("everything".to_string(), |w| w.to_string())
-        );
         let ask = Resend {
             since: self.core.completed() + 1,
             want,
         };
+        tracing::debug!("{}: asking again for {ask}", self.me);
         self.out.send(&self.keys.resend(self.id), &ask).await
     }
 

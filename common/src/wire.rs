@@ -158,6 +158,16 @@ pub enum Wanted {
 }
 
 /// What a waiting process misses, as its logs and abort messages say it.
+/// What a resend request asks for, as the logs of both sides name it.
+impl std::fmt::Display for Resend {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match &self.want {
+            Some(w) => write!(f, "{w}"),
+            None => write!(f, "everything of iteration {} and later", self.since),
+        }
+    }
+}
+
 impl std::fmt::Display for Want {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let (t, from) = (self.iteration, &self.from);

@@ -505,13 +505,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                             })
                             .await?;
                     } else {
-                        tracing::debug!(
-                            "env-server: agent {from} asks again for {} (since {})",
-                            ask.want
-                                .as_ref()
-                                .map_or("everything".to_string(), |w| w.to_string()),
-                            ask.since
-                        );
+                        tracing::debug!("env-server: agent {from} asks again for {ask}");
                         let input = match ask.want {
                             Some(want) => EnvInput::Want { to: from, want },
                             None => EnvInput::Resend {
