@@ -18,7 +18,7 @@
 
 use crate::graph::Graph;
 use crate::params::{HeldRows, Params};
-use crate::wire::{LocalMix, Mix, NeighbourBody};
+use crate::wire::{LocalMix, Mix, NeighbourBody, Rows};
 use serde::{Deserialize, Serialize};
 use std::collections::HashMap;
 use std::sync::Arc;
@@ -80,7 +80,7 @@ struct Layout {
     w: Vec<f64>,
     /// Local: per closed l, the held-row positions of the entries shared with l (all rows
     /// for l = i) and w^(j)_il for each.
-    shared: Vec<Vec<usize>>,
+    shared: Vec<Arc<[usize]>>,
     shared_w: Vec<Vec<f64>>,
     /// Local: per neighbour position k, the ids of the entries on the edge (either way).
     shared_ids: Vec<Arc<[usize]>>,
@@ -328,18 +328,11 @@ impl ParamEstimates {
             });
         }
         let rows = &self.layout.shared[k + (k >= self.layout.me) as usize];
-        let d = self.d;
-        // One allocation, filled in place (a Vec turned into an Arc would be a second one
-        // and a second copy).
-        let mut breve: Arc<[f64]> = std::iter::repeat_n(0.0, rows.len() * d).collect();
-        let dst = Arc::get_mut(&mut breve).expect("just made, not shared");
-        for (out, &r) in dst.chunks_exact_mut(d.max(1)).zip(rows) {
-            out.copy_from_slice(&sent.breve[r * d..(r + 1) * d]);
-        }
+        // The snapshot's rows are shared, not copied; the wire carries only them.
         NeighbourBody::LocalMix(Box::new(LocalMix {
             ids: self.layout.shared_ids[k].clone(),
             p: rows.iter().map(|&r| sent.p[r]).collect(),
-            breve,
+            breve: Rows::picked(sent.breve.clone(), rows.clone(), self.d),
         }))
     }
 
@@ -404,7 +397,9 @@ impl ParamEstimates {
                         want.len()
                     ));
                 }
-                if !mix.p.iter().all(|p| p.is_finite() && *p > 0.0) || !all_finite(&mix.breve) {
+                if !mix.p.iter().all(|p| p.is_finite() && *p > 0.0)
+                    || !mix.breve.chunks().all(all_finite)
+                {
                     return Err(format!(
                         "local mix from {from}: p or breve not finite and positive"
                     ));
@@ -467,18 +462,24 @@ impl ParamEstimates {
             for c in 0..self.layout.closed.len() {
                 let rows = &self.layout.shared[c];
                 let ws = &self.layout.shared_w[c];
-                let (p_l, breve_l): (&[f64], &[f64]) = if c == me {
-                    (&self.p, self.breve.as_slice())
+                // Row m of what l sent (i's own rows are all its rows, in order).
+                let own = self.breve.as_slice();
+                let (p_l, breve_l): (&[f64], Option<&Rows>) = if c == me {
+                    (&self.p, None)
                 } else {
                     match &self.inbox[c - (c > me) as usize] {
-                        Some(Filed::Local(m)) => (&m.p, &m.breve),
+                        Some(Filed::Local(m)) => (&m.p, Some(&m.breve)),
                         _ => unreachable!("checked when filed"),
                     }
                 };
                 for (m, (&r, &w)) in rows.iter().zip(ws).enumerate() {
                     p_next[r] += w * p_l[m];
                     let acc = &mut sum[r * d..(r + 1) * d];
-                    for (a, b) in acc.iter_mut().zip(&breve_l[m * d..(m + 1) * d]) {
+                    let row = match breve_l {
+                        Some(b) => b.row(m, d),
+                        None => &own[m * d..(m + 1) * d],
+                    };
+                    for (a, b) in acc.iter_mut().zip(row) {
                         *a += w * b;
                     }
                 }
@@ -549,7 +550,7 @@ fn local_layout(graph: &Graph, id: usize, radius: u32, ids: &[usize], layout: &m
                 .shared_ids
                 .push(rows.iter().map(|&r| ids[r]).collect::<Vec<_>>().into());
         }
-        layout.shared.push(rows);
+        layout.shared.push(rows.into());
         layout.shared_w.push(ws);
     }
     layout.inject = layout

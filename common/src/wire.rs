@@ -54,7 +54,103 @@ pub struct Mix {
 pub struct LocalMix {
     pub ids: Arc<[usize]>,
     pub p: Arc<[f64]>,
-    pub breve: Arc<[f64]>,
+    pub breve: Rows,
+}
+
+/// Rows of a row-major table: on the wire (and in `values`) the selected rows one after
+/// another, a plain array of floats. A sender shares its table and the row list instead of
+/// copying the rows (in process nothing is copied); what is decoded from the wire holds
+/// exactly the rows it carries.
+#[derive(Clone)]
+pub struct Rows {
+    table: Arc<[f64]>,
+    /// The rows of `table` meant, in order, and their width; None: all of `table`.
+    pick: Option<(Arc<[usize]>, usize)>,
+}
+
+impl Rows {
+    /// All of `values`, whatever the width.
+    pub fn all(values: Arc<[f64]>) -> Rows {
+        Rows {
+            table: values,
+            pick: None,
+        }
+    }
+
+    /// Rows `rows` of `table`, each `d` values long.
+    pub fn picked(table: Arc<[f64]>, rows: Arc<[usize]>, d: usize) -> Rows {
+        debug_assert!(rows.iter().all(|&r| (r + 1) * d <= table.len()));
+        Rows {
+            table,
+            pick: Some((rows, d)),
+        }
+    }
+
+    /// The number of values.
+    pub fn len(&self) -> usize {
+        match &self.pick {
+            None => self.table.len(),
+            Some((rows, d)) => rows.len() * d,
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Row m when rows are d values long (`len` a multiple of d is checked by the receiver).
+    pub fn row(&self, m: usize, d: usize) -> &[f64] {
+        let r = match &self.pick {
+            None => m,
+            Some((rows, width)) => {
+                debug_assert_eq!(*width, d);
+                rows[m]
+            }
+        };
+        &self.table[r * d..(r + 1) * d]
+    }
+
+    /// The rows one after another, as slices.
+    pub fn chunks(&self) -> impl Iterator<Item = &[f64]> {
+        let (all, picked) = match &self.pick {
+            None => (Some(&self.table[..]), None),
+            Some((rows, d)) => (None, Some((rows, *d))),
+        };
+        all.into_iter().chain(
+            picked.into_iter().flat_map(move |(rows, d)| {
+                rows.iter().map(move |&r| &self.table[r * d..(r + 1) * d])
+            }),
+        )
+    }
+
+    /// The values, in wire order.
+    pub fn values(&self) -> impl Iterator<Item = f64> + '_ {
+        self.chunks().flat_map(|c| c.iter().copied())
+    }
+}
+
+impl PartialEq for Rows {
+    fn eq(&self, other: &Rows) -> bool {
+        self.len() == other.len() && self.values().eq(other.values())
+    }
+}
+
+impl std::fmt::Debug for Rows {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_list().entries(self.values()).finish()
+    }
+}
+
+impl Serialize for Rows {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        s.collect_seq(self.values())
+    }
+}
+
+impl<'de> Deserialize<'de> for Rows {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Rows, D::Error> {
+        Ok(Rows::all(Arc::<[f64]>::deserialize(d)?))
+    }
 }
 
 /// What one agent reports about one origin agent, relayed hop by hop along edges.

@@ -123,7 +123,7 @@ fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloa
             {
                 NeighbourBody::LocalMix(m) => NeighbourBody::LocalMix(Box::new(LocalMix {
                     p: vec(m.ids.len()),
-                    breve: vec(m.ids.len() * d),
+                    breve: common::wire::Rows::all(vec(m.ids.len() * d)),
                     ids: m.ids.clone(),
                 })),
                 _ => NeighbourBody::Mix(Mix {
