@@ -364,3 +364,30 @@ pub struct Envelope<T> {
     pub resent: bool,
     pub msg: T,
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Shared rows go on the wire exactly as the copied rows did, and decode to equal rows.
+    #[test]
+    fn picked_rows_serialise_as_the_flat_array_of_those_rows() {
+        let d = 3;
+        let table: Arc<[f64]> = (0..12).map(|x| x as f64 * 0.5 - 1.0).collect();
+        let rows: Arc<[usize]> = vec![3, 0, 2].into();
+        let picked = Rows::picked(table.clone(), rows.clone(), d);
+        let copied: Vec<f64> = rows
+            .iter()
+            .flat_map(|&r| table[r * d..(r + 1) * d].to_vec())
+            .collect();
+        let json = serde_json::to_string(&picked).unwrap();
+        assert_eq!(json, serde_json::to_string(&copied).unwrap());
+        let back: Rows = serde_json::from_str(&json).unwrap();
+        assert_eq!(back, picked);
+        assert_eq!(back.len(), 9);
+        for m in 0..3 {
+            assert_eq!(back.row(m, d), picked.row(m, d));
+            assert_eq!(picked.row(m, d), &table[rows[m] * d..(rows[m] + 1) * d]);
+        }
+    }
+}
