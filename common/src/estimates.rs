@@ -459,11 +459,11 @@ impl ParamEstimates {
         } else {
             let d = self.d;
             let mut p_next = vec![0.0; self.p.len()];
+            // i's own rows are all its rows, in order.
+            let own = self.breve.as_slice();
             for c in 0..self.layout.closed.len() {
                 let rows = &self.layout.shared[c];
                 let ws = &self.layout.shared_w[c];
-                // Row m of what l sent (i's own rows are all its rows, in order).
-                let own = self.breve.as_slice();
                 let (p_l, breve_l): (&[f64], Option<&Rows>) = if c == me {
                     (&self.p, None)
                 } else {

@@ -253,7 +253,6 @@ pub enum Wanted {
     Action { step: u64 },
 }
 
-/// What a waiting process misses, as its logs and abort messages say it.
 /// What a resend request asks for, as the logs of both sides name it.
 impl std::fmt::Display for Resend {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -264,6 +263,7 @@ impl std::fmt::Display for Resend {
     }
 }
 
+/// What a waiting process misses, as its logs and abort messages say it.
 impl std::fmt::Display for Want {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         let (t, from) = (self.iteration, &self.from);
