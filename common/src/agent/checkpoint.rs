@@ -1,0 +1,91 @@
+//! The durable state of an agent at an iteration boundary: `checkpoint` and `restore`.
+
+use super::*;
+
+impl AgentCore {
+    /// An agent resumed from a checkpoint taken at an iteration boundary; a checkpoint whose
+    /// shape does not fit the scenario is refused, naming the field.
+    pub fn restore(setup: Arc<Setup>, c: AgentCheckpoint) -> Result<AgentCore, String> {
+        let (s, d) = (&setup.spec, setup.dim());
+        if c.id >= setup.n() {
+            return Err(format!(
+                "field `core.id`: {} outside 0..{}",
+                c.id,
+                setup.n()
+            ));
+        }
+        if c.theta.len() != d {
+            return Err(format!("field `core.theta`: expected {d} values"));
+        }
+        let push_sum = ParamEstimates::restore(
+            &setup.graph,
+            s.estimates,
+            s.kappa_p,
+            c.id,
+            d,
+            &c.breve,
+            &c.p,
+        )?;
+        let last_sent = match &c.sent {
+            None => None,
+            Some(sc) => {
+                if sc.delta.len() != d {
+                    return Err(format!("field `core.sent.delta`: expected {d} values"));
+                }
+                if sc.actions.is_empty() || sc.relays.len() != setup.reward_radius() as usize {
+                    return Err(format!(
+                        "field `core.sent`: expected at least one action and {} relay rounds",
+                        setup.reward_radius()
+                    ));
+                }
+                Some(Sent {
+                    t: c.completed,
+                    mix: Some(push_sum.restore_sent(&sc.breve, &sc.p, "core.sent")?),
+                    relays: sc.relays.clone(),
+                    actions: sc.actions.clone(),
+                    delta: Some(Arc::from(&sc.delta[..])),
+                })
+            }
+        };
+        let baseline = Baseline::restore(
+            s.q_baseline,
+            setup.baseline_shape(c.id),
+            c.q_baseline.clone(),
+            "core.q_baseline",
+        )?;
+        let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, baseline, c);
+        core.last_sent = last_sent;
+        Ok(core)
+    }
+
+
+    pub fn checkpoint(&self) -> AgentCheckpoint {
+        let (breve, p) = self.push_sum.durable();
+        AgentCheckpoint {
+            id: self.id,
+            scenario_hash: self.setup.hash.clone(),
+            completed: self.completed,
+            theta: self.theta.clone(),
+            breve,
+            p,
+            q_baseline: self.baseline.durable().clone(),
+            sent: self.last_sent.as_ref().map(|s| {
+                let (breve, p) = self
+                    .push_sum
+                    .durable_sent(s.mix.as_ref().expect("an iteration's mix is kept"));
+                SentCheckpoint {
+                    p,
+                    breve,
+                    relays: s.relays.clone(),
+                    actions: s.actions.clone(),
+                    delta: s
+                        .delta
+                        .as_ref()
+                        .expect("a completed iteration's change")
+                        .to_vec(),
+                }
+            }),
+        }
+    }
+
+}

@@ -1,0 +1,86 @@
+//! Stages 1-2 of an iteration: the push-sum mix (eq. 10) and the rollout of the coupled policy.
+
+use super::*;
+
+impl AgentCore {
+    /// eq. (10): p_{i,t+1} and theta-hat^i_t from the neighbours' (p, breve-theta).
+    pub(super) fn try_mix(&mut self) -> bool {
+        if !self.push_sum.ready() {
+            return false;
+        }
+        self.push_sum.mix();
+        let w = self.work.as_mut().expect("in an iteration");
+        w.own_table.resize(self.setup.dim(), 0.0);
+        self.setup
+            .policy
+            .table_into(self.id, self.push_sum.estimates(), &mut w.own_table);
+        w.stage = Stage::Rollout;
+        true
+    }
+
+
+    /// One rollout step: act on the next observation in step order.
+    pub(super) fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
+        let na = self.setup.env.n_actions();
+        let w = self.work.as_mut().expect("in an iteration");
+        // Taken from its slot; the slot goes when the step is done (an invalid observation
+        // leaves it empty for a valid copy).
+        let Some(o) = w.obs.take_front() else {
+            return false;
+        };
+        let h = match w.horizons {
+            Some(h) => h,
+            None if o.step == 0 => {
+                let h = Horizons { t1: o.t1, t2: o.t2 };
+                w.horizons = Some(h);
+                h
+            }
+            None => unreachable!("steps are taken in order from 0"),
+        };
+        if (o.t1, o.t2) != (h.t1, h.t2) || o.done != (o.step == h.steps()) || o.step > h.steps() {
+            drop_input(
+                out,
+                DropKind::Invalid,
+                format!(
+                    "observation of step {} disagrees with T1 = {}, T2 = {}",
+                    o.step, h.t1, h.t2
+                ),
+            );
+            return true;
+        }
+        if o.step > 0 {
+            let r = o.reward.expect("checked: reward present after step 0");
+            if o.step > h.t1 {
+                w.rewards.push(r);
+            }
+        }
+        w.next_step += 1;
+        w.obs.shift();
+        if o.done {
+            let me = self
+                .reward_scope
+                .binary_search(&self.id)
+                .expect("i in its scope");
+            w.known[me] = Some(Known {
+                snapshot: w.snapshot,
+                rewards: Arc::from(w.rewards.as_slice()),
+            });
+            self.send_reports(1, vec![self.id], out);
+            return true;
+        }
+        let s = o.state;
+        let a = rng::categorical(&mut w.rng, &w.own_table[s * na..(s + 1) * na]);
+        if o.step == h.t1 {
+            w.snapshot = Some((s, a));
+        }
+        let action = Action {
+            iteration: w.t,
+            step: o.step,
+            action: a,
+        };
+        w.sent.actions.push(a);
+        out.push(AgentOutput::Act(action));
+        true
+    }
+
+}

@@ -1,0 +1,96 @@
+//! Stages 4-5: the update (eq. 16-19) and the push-sum correction with the neighbours' changes (eq. 20).
+
+use super::*;
+
+impl AgentCore {
+    /// eq. (16)-(19): the local policy update, then the change goes to the neighbours.
+    pub(super) fn update(&mut self, out: &mut Vec<AgentOutput>) {
+        let s = &self.setup;
+        let w = self.work.as_mut().expect("in an iteration");
+        let scope = &self.reward_scope;
+        let known = |j: usize| {
+            let pos = scope.binary_search(&j).expect("in scope");
+            w.known[pos]
+                .as_ref()
+                .expect("the relay reached N^(kappa_p+kappa_r)_i")
+        };
+        let rewards: Vec<&[f64]> = self
+            .reward_scope
+            .iter()
+            .map(|&j| &known(j).rewards[..])
+            .collect();
+        let q = q_hat(&rewards, s.gamma().sqrt(), s.n());
+        let snapshot: Vec<(usize, usize, usize)> = self
+            .policy_scope
+            .iter()
+            .map(|&j| {
+                let (sj, aj) = known(j).snapshot.expect("snapshots cover N^kappa_p_i");
+                (j, sj, aj)
+            })
+            .collect();
+        // Beyond the paper (optional): subtract b_i, fixed before this sample, then learn.
+        let b = self
+            .baseline
+            .take(q, &snapshot, &self.reward_scope, &rewards);
+        let grad = baselined_gradient(
+            &s.policy,
+            self.id,
+            &snapshot,
+            self.push_sum.estimates(),
+            q,
+            &b,
+            s.gamma(),
+        );
+        let eta = s.spec.step_size.at(w.t);
+        let mut delta: Arc<[f64]> = std::iter::repeat_n(0.0, grad.len()).collect();
+        let change = Arc::get_mut(&mut delta).expect("just made, not shared");
+        for ((th, gr), c) in self.theta.iter_mut().zip(&grad).zip(change) {
+            let new = *th + eta * gr;
+            *c = new - *th;
+            *th = new;
+        }
+        for &l in &self.neighbours {
+            out.push(AgentOutput::Send(NeighbourMsg {
+                iteration: w.t,
+                from: self.id,
+                to: l,
+                body: NeighbourBody::Delta(Delta {
+                    delta: delta.clone(),
+                }),
+            }));
+        }
+        w.sent.delta = Some(delta);
+        w.stage = Stage::Deltas;
+    }
+
+    /// eq. (20): breve-theta^i_{t+1}; the iteration is complete.
+    pub(super) fn try_deltas(&mut self, out: &mut Vec<AgentOutput>) -> bool {
+        let w = self.work.as_ref().expect("in an iteration");
+        if w.delta_count < self.neighbours.len() {
+            return false;
+        }
+        let mut w = self.work.take().expect("in an iteration");
+        let me = self.me;
+        self.push_sum.correct(|c| {
+            let delta = if c == me {
+                w.sent
+                    .delta
+                    .as_ref()
+                    .expect("the change was sent before the deltas stage")
+            } else {
+                w.deltas[c - (c > me) as usize]
+                    .as_ref()
+                    .expect("all deltas in")
+            };
+            &delta[..]
+        });
+        self.completed = w.t;
+        // This iteration's messages stay answerable during the next one; the buffers of the
+        // one before are recycled.
+        let last = self.last_sent.get_or_insert_with(Sent::default);
+        std::mem::swap(last, &mut w.sent);
+        out.push(AgentOutput::Done(w.t));
+        self.spare = Some(w);
+        true
+    }
+}
