@@ -156,14 +156,21 @@ impl SentObs {
         o
     }
 
-    /// Records step k's states (and rewards, for k >= 1) and sends every agent its observation.
-    fn send_step(&mut self, states: &[usize], rewards: Option<&[f64]>, out: &mut Vec<EnvOutput>) {
+    /// Records step k's states (and rewards, for k >= 1) and sends every member its
+    /// observation (ids that are not members of the epoch get none).
+    fn send_step(
+        &mut self,
+        states: &[usize],
+        rewards: Option<&[f64]>,
+        members: &[usize],
+        out: &mut Vec<EnvOutput>,
+    ) {
         let k = self.states.len() / self.n.max(1);
         self.states.extend_from_slice(states);
         if let Some(r) = rewards {
             self.rewards.extend_from_slice(r);
         }
-        for i in 0..states.len() {
+        for &i in members {
             out.push(EnvOutput::Observe {
                 to: i,
                 obs: self.get(k, i),
@@ -416,10 +423,10 @@ impl EnvCore {
     }
 
     fn resend(&self, to: usize, since: u64, out: &mut Vec<EnvOutput>) {
-        if to >= self.setup.n() {
+        if to >= self.setup.n() || !self.setup.is_member(to) {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
-                reason: format!("resend request from unknown agent {to}"),
+                reason: format!("resend request from agent {to}, which is not a member"),
             });
         }
         for sent in self.held().filter(|s| s.t >= since) {
@@ -454,7 +461,7 @@ impl EnvCore {
         sent.clear(t, horizons, n);
         match &asked {
             Some(q) => out.push(EnvOutput::Ask(q.clone())),
-            None => sent.send_step(&states, None, out),
+            None => sent.send_step(&states, None, &self.setup.members, out),
         }
         if let Some(trace) = &mut self.trace {
             trace.clear();
@@ -464,8 +471,8 @@ impl EnvCore {
             horizons,
             step: 0,
             states,
-            actions: vec![None; n],
-            pending: n,
+            actions: no_actions(&self.setup),
+            pending: self.setup.n_members(),
             rng,
             taken: Vec::new(),
             sent,
@@ -495,6 +502,15 @@ impl EnvCore {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
                 reason: format!("action from unknown agent {from}"),
+            });
+        }
+        if !self.setup.is_member(from) {
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Invalid,
+                reason: format!(
+                    "action from agent {from}, which is not a member of the epoch of iteration {}",
+                    self.setup.first
+                ),
             });
         }
         if a.action >= n_actions {
@@ -634,7 +650,7 @@ impl EnvCore {
         }
         if q.is_reset() {
             ep.states = r.next;
-            ep.sent.send_step(&ep.states, None, out);
+            ep.sent.send_step(&ep.states, None, &self.setup.members, out);
             self.drain_early(out);
         } else {
             self.rewards = r.rewards;
@@ -657,10 +673,14 @@ impl EnvCore {
         std::mem::swap(&mut ep.states, &mut self.next);
         ep.step += 1;
         let done = ep.step == ep.horizons.steps();
-        ep.sent.send_step(&ep.states, Some(&self.rewards), out);
+        ep.sent.send_step(&ep.states, Some(&self.rewards), &self.setup.members, out);
         ep.taken.push(self.actions.clone());
-        ep.actions.iter_mut().for_each(|a| *a = None);
-        ep.pending = ep.actions.len();
+        if self.setup.n_members() == ep.actions.len() {
+            ep.actions.iter_mut().for_each(|a| *a = None);
+        } else {
+            ep.actions = no_actions(&self.setup);
+        }
+        ep.pending = self.setup.n_members();
         if done {
             self.completed = ep.t;
             out.push(EnvOutput::Done(ep.t));
@@ -670,6 +690,47 @@ impl EnvCore {
         } else {
             self.drain_early(out);
         }
+    }
+}
+
+/// The actions of a step before any came in: none for members; ids that are not members of
+/// the epoch stay (action 0) without being asked (nothing reads their state: they are
+/// isolated in the epoch's graph).
+fn no_actions(setup: &Setup) -> Vec<Option<usize>> {
+    let mut a = vec![Some(0); setup.n()];
+    for &i in &setup.members {
+        a[i] = None;
+    }
+    a
+}
+
+impl EnvCore {
+    /// Switches to the setup of the next membership epoch, at the boundary before its first
+    /// iteration (the env is idle, having completed iteration `first - 1`).
+    pub fn switch_epoch(&mut self, setup: Arc<Setup>) -> Result<(), String> {
+        if self.episode.is_some() || self.completed + 1 != setup.first {
+            return Err(format!(
+                "env: the epoch of iteration {} begins after iteration {}, but the env has \
+                 completed {} and is {}in an episode",
+                setup.first,
+                setup.first.saturating_sub(1),
+                self.completed,
+                if self.episode.is_some() { "" } else { "not " }
+            ));
+        }
+        if setup.n() != self.setup.n() {
+            return Err(format!(
+                "env: an epoch over {} ids after one over {}",
+                setup.n(),
+                self.setup.n()
+            ));
+        }
+        self.setup = setup;
+        Ok(())
+    }
+
+    pub fn setup(&self) -> &Arc<Setup> {
+        &self.setup
     }
 }
 

@@ -138,7 +138,7 @@ impl ParamEstimates {
         let n = graph.n();
         let closed = graph.closed_neighbours(id);
         let me = closed.binary_search(&id).expect("closed holds i");
-        let radius = spec.radius(kappa_p);
+        let radius = ball_radius(graph, spec, kappa_p);
         let ids: Arc<[usize]> = estimated_ids(graph, spec, kappa_p, id).into();
         let mut layout = Layout {
             w: closed
@@ -514,11 +514,120 @@ impl ParamEstimates {
     }
 }
 
-/// The agents whose parameters agent i estimates, ascending (all N, or N^R_i).
+/// The agents whose parameters agent i estimates, ascending (all N, or N^R_i; under
+/// membership changes with the paper's push-sum, i's component).
 pub fn estimated_ids(graph: &Graph, spec: EstimatesSpec, kappa_p: u32, i: usize) -> Vec<usize> {
-    match spec.radius(kappa_p) {
+    match ball_radius(graph, spec, kappa_p) {
         None => (0..graph.n()).collect(),
         Some(r) => graph.k_hop(i, r),
+    }
+}
+
+/// The radius of the balls B_j = N^R_j: None for the paper's push-sum over a connected
+/// graph (one ball, everyone); where the graph of an epoch is not connected (ids that are not
+/// members are isolated, or a departure split it), the paper's push-sum runs in each
+/// component, which is the localized arithmetic with balls = components (R = infinity).
+pub fn ball_radius(graph: &Graph, spec: EstimatesSpec, kappa_p: u32) -> Option<u32> {
+    spec.radius(kappa_p)
+        .or_else(|| (!graph.is_connected()).then_some(u32::MAX))
+}
+
+/// B_j: the agents that estimate theta_j (all, N^R_j, or j's component).
+pub fn ball(graph: &Graph, spec: EstimatesSpec, kappa_p: u32, j: usize) -> Vec<usize> {
+    match ball_radius(graph, spec, kappa_p) {
+        None => (0..graph.n()).collect(),
+        Some(r) => graph.k_hop(j, r),
+    }
+}
+
+/// What `ParamEstimates::reseed` did to an agent's rows.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct Reseeded {
+    /// Rows carried over (their ball is the same set of agents as before).
+    pub kept: usize,
+    /// Rows restarted (a new ball, or one whose members changed).
+    pub restarted: usize,
+}
+
+impl ParamEstimates {
+    /// A joining agent's state: every row restarts (its balls are new to it).
+    pub fn joining(
+        graph: &Graph,
+        spec: EstimatesSpec,
+        kappa_p: u32,
+        id: usize,
+        theta_own: &[f64],
+    ) -> (ParamEstimates, Reseeded) {
+        let mut e = ParamEstimates::empty(graph, spec, kappa_p, id, theta_own.len());
+        e.p.fill(1.0);
+        let mut done = Reseeded::default();
+        if let Some(r) = e.breve.position(id) {
+            let m = ball(graph, spec, kappa_p, id).len() as f64;
+            for (b, x) in e.breve.table_mut().row_mut(r).iter_mut().zip(theta_own) {
+                *b = m * x;
+            }
+            e.estimates.table_mut().row_mut(r).copy_from_slice(theta_own);
+        }
+        done.restarted = e.breve.ids().len();
+        (e, done)
+    }
+
+    /// Agent i's push-sum state across a membership change, from `old` (under the graph
+    /// before) to the layout of `graph` (after). The invariant of every ball,
+    /// sum_{i in B_j} breve-theta^i_j = |B_j| theta_j and sum_{i in B_j} p^(j)_i = |B_j|,
+    /// holds again by construction:
+    /// - a ball whose set of members is unchanged keeps every member's row and weight (the
+    ///   sums are over the same agents; the new weights are column-stochastic again, so the
+    ///   mixing after the change keeps them);
+    /// - any other ball (new, or with agents gone or come: a departed agent's mass is lost)
+    ///   restarts from the paper's initial condition shifted to theta_j: breve-theta^j_j =
+    ///   |B_j| theta_j at j itself, breve-theta^i_j = 0 elsewhere, p^(j) = 1 everywhere.
+    ///   Every member decides this alone, from the two graphs, and reaches the same verdict.
+    pub fn reseed(
+        old: &ParamEstimates,
+        (old_graph, graph): (&Graph, &Graph),
+        spec: EstimatesSpec,
+        kappa_p: u32,
+        theta_own: &[f64],
+    ) -> (ParamEstimates, Reseeded) {
+        let (id, d) = (old.id, old.d);
+        let mut e = ParamEstimates::empty(graph, spec, kappa_p, id, d);
+        let ids: Vec<usize> = e.breve.ids().to_vec();
+        let mut done = Reseeded::default();
+        let mut p = vec![1.0; ids.len()];
+        for (r, &j) in ids.iter().enumerate() {
+            let b_new = ball(graph, spec, kappa_p, j);
+            let kept = old.breve.position(j).filter(|_| {
+                j < old_graph.n() && ball(old_graph, spec, kappa_p, j) == b_new
+            });
+            let (row, est) = match kept {
+                Some(k) => {
+                    p[r] = old.weight(j).expect("a held row has a weight");
+                    done.kept += 1;
+                    (old.breve.table().row(k).to_vec(), old.estimates.table().row(k).to_vec())
+                }
+                None => {
+                    done.restarted += 1;
+                    if j == id {
+                        let m = b_new.len() as f64;
+                        (theta_own.iter().map(|x| m * x).collect(), theta_own.to_vec())
+                    } else {
+                        (vec![0.0; d], vec![0.0; d])
+                    }
+                }
+            };
+            e.breve.table_mut().row_mut(r).copy_from_slice(&row);
+            e.estimates.table_mut().row_mut(r).copy_from_slice(&est);
+        }
+        if e.local {
+            e.p = p;
+        } else {
+            // One ball (everyone): either all rows were kept, with the one weight of before,
+            // or the ball changed and every row restarted with p = 1.
+            debug_assert!(p.iter().all(|&x| x == p[0]), "one ball: all kept or all restarted");
+            e.p = vec![p[0]];
+        }
+        (e, done)
     }
 }
 

@@ -133,11 +133,13 @@ impl<'a> Exact<'a> {
         // Expected rewards, and their partials G[j][t * sa + z] (already weighted gamma^t / N).
         let mut grads = with_gradient.then(|| vec![vec![0.0; h * sa]; n]);
         let mut objective = 0.0;
-        let mut disc = 1.0 / n as f64;
+        // J is the members' average (all N without membership changes): ids that are not
+        // members of the epoch are isolated and their rewards are nobody's.
+        let mut disc = 1.0 / s.n_members() as f64;
         let form = env.reward_form();
         for t in 0..h {
             let mut step = 0.0;
-            for i in 0..n {
+            for &i in &s.members {
                 let scope = env.reward_scope(i);
                 let slice = |j: usize| &x[j][t * sa..(t + 1) * sa];
                 let value = match form {

@@ -55,6 +55,16 @@ impl std::error::Error for GraphError {}
 impl Graph {
     /// Builds and validates an undirected graph on agents 0..n from an edge list.
     pub fn from_edges(n: usize, edges: &[(usize, usize)]) -> Result<Graph, GraphError> {
+        let g = Graph::epoch(n, edges)?;
+        if let Some(unreachable) = bfs(&g.neighbours, 0).iter().position(|&h| h == u32::MAX) {
+            return Err(GraphError::Disconnected { unreachable });
+        }
+        Ok(g)
+    }
+
+    /// The graph of one membership epoch (`membership`): validated like `from_edges`, but
+    /// it may be disconnected (isolated vertices are the ids that are not members).
+    pub fn epoch(n: usize, edges: &[(usize, usize)]) -> Result<Graph, GraphError> {
         if n == 0 {
             return Err(GraphError::Empty);
         }
@@ -76,9 +86,6 @@ impl Graph {
         }
         for list in &mut neighbours {
             list.sort_unstable();
-        }
-        if let Some(unreachable) = bfs(&neighbours, 0).iter().position(|&h| h == u32::MAX) {
-            return Err(GraphError::Disconnected { unreachable });
         }
         Ok(Graph { n, neighbours })
     }
@@ -242,7 +249,18 @@ impl Graph {
         self.neighbours[i].len()
     }
 
-    /// The graph distance between i and j (a BFS from i that stops at j).
+    /// The agents reachable from i, i included, sorted: its connected component.
+    pub fn component(&self, i: AgentId) -> Vec<AgentId> {
+        self.k_hop(i, u32::MAX)
+    }
+
+    /// True when every agent reaches every other.
+    pub fn is_connected(&self) -> bool {
+        bfs(&self.neighbours, 0).iter().all(|&h| h != u32::MAX)
+    }
+
+    /// The graph distance between i and j (a BFS from i that stops at j; u32::MAX when j
+    /// is in another component).
     pub fn hops(&self, i: AgentId, j: AgentId) -> u32 {
         let mut r = 0;
         let mut it = Bfs::new(self, i, u32::MAX);
@@ -252,7 +270,7 @@ impl Graph {
             }
             r += 1;
         }
-        unreachable!("the graph is connected")
+        u32::MAX
     }
 
     pub fn are_neighbours(&self, i: AgentId, j: AgentId) -> bool {

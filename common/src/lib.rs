@@ -22,6 +22,7 @@ pub mod estimates;
 pub mod estimator;
 pub mod exact;
 pub mod graph;
+pub mod membership;
 pub mod metrics;
 pub mod params;
 pub mod policy;

@@ -42,6 +42,10 @@ pub struct ScenarioSpec {
     /// Number of policy iterations T.
     pub iterations: u64,
     pub seed: u64,
+    /// Scripted membership changes (agents that leave, join, edges added and removed), each
+    /// at an iteration boundary (`membership`); absent = the graph is fixed for the run.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub membership: Vec<crate::membership::Change>,
 }
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -210,11 +214,42 @@ pub struct Setup {
     pub policy: CoupledSoftmax,
     /// A hash of the canonical spec: processes of one run must agree on it.
     pub hash: String,
+    /// The members of this setup's epoch, sorted (all of 0..N without membership changes;
+    /// `graph` then has the other ids of the universe as isolated vertices).
+    pub members: Vec<usize>,
+    /// The first iteration of this setup's epoch (1 for the scenario's own graph).
+    pub first: u64,
+    /// The factory of custom environments the setup was built with (for the epochs after).
+    custom: EnvFactory,
 }
 
 impl Setup {
+    /// The number of ids (the universe 0..U under membership changes; N otherwise).
     pub fn n(&self) -> usize {
         self.graph.n()
+    }
+    /// The number of members of this epoch: the N of eq. (16) and of the exact J.
+    pub fn n_members(&self) -> usize {
+        self.members.len()
+    }
+    pub fn is_member(&self, i: usize) -> bool {
+        self.members.binary_search(&i).is_ok()
+    }
+    /// The setup of a later epoch: the same spec (and hash), over the epoch's graph of
+    /// `universe` ids. Environments whose per-agent data depend on the graph's order of
+    /// construction (power control's random gains, served and custom models) are refused.
+    pub fn for_epoch(
+        &self,
+        epoch: &crate::membership::Epoch,
+        universe: usize,
+    ) -> Result<Setup, ScenarioError> {
+        let graph = epoch
+            .graph(universe)
+            .map_err(|e| err("membership", format!("epoch at iteration {}: {e}", epoch.first)))?;
+        let mut s = self.spec.build_on(graph, self.custom)?;
+        s.members = epoch.members.clone();
+        s.first = epoch.first;
+        Ok(s)
     }
     /// d = |S| |A|.
     pub fn dim(&self) -> usize {
@@ -230,7 +265,7 @@ impl Setup {
             n_states: self.policy.n_states(),
             n_actions: self.policy.n_actions(),
             gamma: self.gamma(),
-            n_agents: self.n(),
+            n_agents: self.n_members(),
         }
     }
     /// The agents whose parameters agent i estimates, ascending: all N with the paper's
@@ -365,7 +400,48 @@ impl ScenarioSpec {
             }
         }
         let graph = build_graph(&s.graph)?;
+        if s.membership.is_empty() {
+            return s.build_on(graph, custom);
+        }
+        // Under membership changes every epoch is built over the universe of ids.
+        let membership = crate::membership::Membership::scripted(&graph, &s.membership)
+            .map_err(|e| err(&e.at, e.message))?;
+        let first = membership.epochs()[0].clone();
+        let universe = membership.universe();
+        let g = first
+            .graph(universe)
+            .map_err(|e| err("membership", e.to_string()))?;
+        let mut setup = s.build_on(g, custom)?;
+        setup.members = first.members;
+        Ok(setup)
+    }
+
+    /// The membership of a run of this spec: its scripted changes over its graph.
+    pub fn membership(&self) -> Result<crate::membership::Membership, ScenarioError> {
+        let graph = build_graph(&self.graph)?;
+        crate::membership::Membership::scripted(&graph, &self.membership)
+            .map_err(|e| err(&e.at, e.message))
+    }
+
+    /// Builds the environment and policy over `graph` (validated values).
+    fn build_on(&self, graph: Graph, custom: EnvFactory) -> Result<Setup, ScenarioError> {
+        let s = self;
         let n = graph.n();
+        let changing = !s.membership.is_empty() || !graph.is_connected();
+        if changing {
+            let refused = match &s.environment {
+                EnvSpec::PowerControl(_) => Some("power_control (its cross gains are drawn in the order of the graph's scopes)"),
+                EnvSpec::Served(_) => Some("served (the model is not told the members yet)"),
+                EnvSpec::Custom(_) => Some("custom"),
+                _ => None,
+            };
+            if let Some(kind) = refused {
+                return Err(err(
+                    "membership",
+                    format!("membership changes are supported for path_planning and tabular environments, not yet for {kind}"),
+                ));
+            }
+        }
         let env: Box<dyn FactoredEnv> = match &s.environment {
             EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(
                 path_planning_params(p, n)?,
@@ -414,6 +490,9 @@ impl ScenarioSpec {
             env,
             policy,
             hash: format!("{hash:016x}"),
+            members: (0..n).collect(),
+            first: 1,
+            custom,
         })
     }
 }

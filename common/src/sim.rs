@@ -55,6 +55,11 @@ pub struct SimStats {
     pub taken: u64,
     /// Crashes injected by `set_crashes` (each followed by a restart from the checkpoint).
     pub restarts: u64,
+    /// Membership epochs switched to, and the push-sum rows kept and restarted at the
+    /// switches (`ParamEstimates::reseed`).
+    pub epochs: u64,
+    pub rows_kept: u64,
+    pub rows_restarted: u64,
     pub drop_reasons: Vec<String>,
 }
 
@@ -101,6 +106,9 @@ pub struct InProcess {
     /// Answers a served environment's questions (`set_model`), at once, as a model process
     /// would over Zenoh.
     model: Option<Model>,
+    /// The setups of the membership epochs (`with_membership`), in order; empty when the
+    /// graph is fixed. `setup` is the current one.
+    epochs: Vec<Arc<Setup>>,
 }
 
 /// A served model in process: the answer to each question.
@@ -154,7 +162,64 @@ impl InProcess {
             agent_out: Vec::new(),
             env_out: Vec::new(),
             model: None,
+            epochs: Vec::new(),
         }
+    }
+
+    /// A run whose members and graph change at the boundaries of `membership` (scripted or
+    /// replayed from a recorded `membership.jsonl`): one core per id of the universe, of
+    /// which only the current epoch's members run; at each boundary the members that stay
+    /// switch to the new epoch (`AgentCore::switch_epoch`), new members join with a fresh core
+    /// and those that left keep their last theta, idle.
+    pub fn with_membership(
+        base: &Setup,
+        membership: &crate::membership::Membership,
+    ) -> Result<InProcess, String> {
+        let universe = membership.universe();
+        let epochs = membership
+            .epochs()
+            .iter()
+            .map(|e| base.for_epoch(e, universe).map(Arc::new))
+            .collect::<Result<Vec<_>, _>>()
+            .map_err(|e| e.to_string())?;
+        let first = epochs[0].clone();
+        let mut run = InProcess::new(first);
+        run.epochs = epochs;
+        Ok(run)
+    }
+
+    /// The first iteration of the epoch after the current one, if there is one.
+    fn next_boundary(&self) -> Option<u64> {
+        self.epochs
+            .iter()
+            .map(|e| e.first)
+            .find(|&f| f > self.setup.first)
+    }
+
+    /// Moves every process to the next epoch at its boundary (all idle there).
+    fn switch_epoch(&mut self) -> Result<(), String> {
+        let first = self.next_boundary().expect("a next epoch");
+        let next = self
+            .epochs
+            .iter()
+            .find(|e| e.first == first)
+            .expect("found above")
+            .clone();
+        for &i in &next.members {
+            if self.setup.is_member(i) {
+                let r = self.agents[i].switch_epoch(next.clone())?;
+                self.stats.rows_kept += r.kept as u64;
+                self.stats.rows_restarted += r.restarted as u64;
+            } else {
+                let core = AgentCore::join(next.clone(), i, None)?;
+                self.stats.rows_restarted += core.push_sum().ids().len() as u64;
+                self.agents[i] = core;
+            }
+        }
+        self.env.switch_epoch(next.clone())?;
+        self.setup = next;
+        self.stats.epochs += 1;
+        Ok(())
     }
 
     /// The model that answers a served environment's questions (tests: a built-in
@@ -233,7 +298,10 @@ impl InProcess {
     pub fn estimation_error(&self, theta: &Params) -> crate::metrics::EstimationError {
         crate::metrics::estimation_error(
             &self.setup,
-            self.agents.iter().map(|a| (a.id(), a.estimates())),
+            self.setup
+                .members
+                .iter()
+                .map(|&i| (i, self.agents[i].estimates())),
             theta,
         )
     }
@@ -249,9 +317,21 @@ impl InProcess {
     /// Runs to the end of iteration `target` with no barrier between iterations: like the
     /// deployed processes, each one begins its next iteration as soon as it completes one,
     /// so neighbours can be an iteration apart.
+    ///
+    /// Under membership changes every process stops at each boundary on the way, and all
+    /// switch to the next epoch together.
     pub fn run_to(&mut self, target: u64) -> Result<(), String> {
+        while let Some(first) = self.next_boundary().filter(|&f| f <= target) {
+            self.run_segment(first - 1)?;
+            self.switch_epoch()?;
+        }
+        self.run_segment(target)
+    }
+
+    fn run_segment(&mut self, target: u64) -> Result<(), String> {
         self.target = target;
-        for i in 0..self.agents.len() {
+        for k in 0..self.setup.members.len() {
+            let i = self.setup.members[k];
             let a = &self.agents[i];
             if a.is_idle() && a.completed() < target {
                 let start = AgentInput::Start(a.completed() + 1);
@@ -293,13 +373,16 @@ impl InProcess {
                 self.deliver(env)?;
             }
             let t = target;
-            if self.env.completed() == t && self.agents.iter().all(|a| a.completed() == t) {
+            if self.env.completed() == t
+                && self.setup.members.iter().all(|&i| self.agents[i].completed() == t)
+            {
                 return Ok(());
             }
             rounds += 1;
             self.stats.recovery_rounds += 1;
             if rounds > MAX_RECOVERY_ROUNDS {
-                return Err(match self.agents.iter().find(|a| a.completed() != t) {
+                let members = self.setup.members.iter().map(|&i| &self.agents[i]);
+                return Err(match members.clone().find(|a| a.completed() != t) {
                     Some(a) => format!("iteration {t}: agent {} stalled after {MAX_RECOVERY_ROUNDS} rounds of resend requests: {}", a.id(), a.waiting_for()),
                     None => format!("iteration {t}: the environment stalled: {}", self.env.waiting_for()),
                 });
@@ -327,7 +410,8 @@ impl InProcess {
                     self.queue.push_back(Envelope::ToAgent(i, ask));
                 }
             }
-            for i in 0..self.agents.len() {
+            for k in 0..self.setup.members.len() {
+                let i = self.setup.members[k];
                 let Some(want) = self.agents[i].wanted() else {
                     continue;
                 };
@@ -349,7 +433,8 @@ impl InProcess {
         self.stats.full_rounds += 1;
         let t_env = self.env.completed() + 1;
         let env_waiting = !self.env.is_idle();
-        for i in 0..self.agents.len() {
+        for k in 0..self.setup.members.len() {
+            let i = self.setup.members[k];
             if env_waiting {
                 let ask = AgentInput::Resend {
                     to: Peer::Env,
@@ -409,7 +494,8 @@ impl InProcess {
                     self.queue
                         .push_back(Envelope::ToEnv(EnvInput::Start(since)));
                 }
-                for i in 0..self.agents.len() {
+                for k in 0..self.setup.members.len() {
+                    let i = self.setup.members[k];
                     let ask = AgentInput::Resend {
                         to: Peer::Env,
                         since,

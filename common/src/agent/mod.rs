@@ -29,6 +29,7 @@
 
 mod cache;
 mod checkpoint;
+mod epoch;
 mod relay;
 mod resend;
 mod rollout;

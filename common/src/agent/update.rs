@@ -19,7 +19,7 @@ impl AgentCore {
             .iter()
             .map(|&j| &known(j).rewards[..])
             .collect();
-        let q = q_hat(&rewards, s.gamma().sqrt(), s.n());
+        let q = q_hat(&rewards, s.gamma().sqrt(), s.n_members());
         let snapshot: Vec<(usize, usize, usize)> = self
             .policy_scope
             .iter()

@@ -1,0 +1,260 @@
+//! Agents that come and go, in process (`membership`): after every iteration, across leaves,
+//! joins and edge changes, every push-sum ball satisfies its invariant,
+//! (1/|B_j|) sum_{i in B_j} breve-theta^i_j = theta_j and sum_{i in B_j} p^(j)_i = |B_j|
+//! (to 1e-9), on ring-100 with the localized push-sum and on the paper scenario with the
+//! paper's push-sum (balls = components). Also: a scripted schedule is replayed bit-identically
+//! from its recorded log, a fixed membership is today's run bit for bit, bad schedules are
+//! refused naming the change, and the estimation error after each change and its recovery
+//! are reported.
+
+use common::estimates::{ball, EstimatesSpec};
+use common::exact::Exact;
+use common::membership::{Change, EdgeChange, Join, Membership};
+use common::scenario::ScenarioSpec;
+use common::sim::InProcess;
+use dscp_tests::spec;
+use std::sync::Arc;
+
+/// The largest violation of the ball invariant over every member j of the current epoch:
+/// (mean of breve rows - theta_j, sum of p - |B_j|).
+fn invariant_error(sim: &InProcess) -> (f64, f64) {
+    let s = sim.setup();
+    let theta = sim.thetas();
+    let (mut worst_mean, mut worst_p) = (0.0f64, 0.0f64);
+    for &j in &s.members {
+        let b = ball(&s.graph, s.spec.estimates, s.spec.kappa_p, j);
+        let d = s.dim();
+        let mut sum = vec![0.0; d];
+        let mut p = 0.0;
+        for &i in &b {
+            let ps = sim.agents()[i].push_sum();
+            let row = ps.breve().get(j).unwrap_or_else(|| panic!("agent {i} in B_{j} holds row {j}"));
+            for (a, x) in sum.iter_mut().zip(row) {
+                *a += x;
+            }
+            p += ps.weight(j).expect("a weight for a held row");
+        }
+        let m = b.len() as f64;
+        for (a, t) in sum.iter().zip(theta.row(j)) {
+            worst_mean = worst_mean.max((a / m - t).abs());
+        }
+        worst_p = worst_p.max((p - m).abs());
+    }
+    (worst_mean, worst_p)
+}
+
+/// On a ring of n: 10 replacements (agent 10k + 3 leaves, a new id n + k joins between its two
+/// former neighbours) and 10 edge changes (edge (10k + 5, 10k + 6) replaced by (10k + 5,
+/// 10k + 7)), spread over `iterations`.
+fn ring_churn(n: usize, iterations: u64) -> Vec<Change> {
+    let step = iterations / 11;
+    let mut out = Vec::new();
+    for k in 0..10 {
+        let at = step * (k as u64 + 1);
+        let gone = 10 * k + 3;
+        out.push(Change {
+            at,
+            leave: vec![gone],
+            join: vec![Join {
+                id: n + k,
+                edges: vec![(n + k, gone - 1), (n + k, gone + 1)],
+            }],
+            edges: None,
+        });
+        out.push(Change {
+            at: at + step / 2,
+            edges: Some(EdgeChange {
+                add: vec![(10 * k + 5, 10 * k + 7)],
+                remove: vec![(10 * k + 5, 10 * k + 6)],
+            }),
+            ..Change::default()
+        });
+    }
+    out
+}
+
+fn run_checking(sp: &ScenarioSpec, iterations: u64) -> InProcess {
+    let setup = sp.build().unwrap();
+    let m = sp.membership().unwrap();
+    let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+    for t in 1..=iterations {
+        sim.run_iteration().unwrap();
+        let (mean, p) = invariant_error(&sim);
+        assert!(
+            mean < 1e-9 && p < 1e-9,
+            "iteration {t}: the ball invariant is off by {mean:e} (theta) and {p:e} (p)"
+        );
+    }
+    sim
+}
+
+#[test]
+fn ring_100_local_push_sum_keeps_every_ball_invariant_across_30_changes() {
+    let mut sp = spec("ring-100");
+    sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
+    sp.iterations = 2000;
+    sp.membership = ring_churn(100, 2000);
+    let sim = run_checking(&sp, 2000);
+    assert_eq!(sim.completed(), 2000);
+    assert_eq!(sim.stats().epochs, 20);
+    let s = sim.setup();
+    assert_eq!(s.n_members(), 100, "10 left, 10 joined");
+    assert!(!s.is_member(3) && s.is_member(109));
+    // The local push-sum only touches the balls within reach of a change.
+    assert!(sim.stats().rows_kept > 5 * sim.stats().rows_restarted, "{:?}", sim.stats());
+}
+
+#[test]
+fn paper_scenario_global_push_sum_keeps_every_ball_invariant() {
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 600;
+    sp.membership = vec![
+        Change {
+            at: 100,
+            leave: vec![4],
+            ..Change::default()
+        },
+        Change {
+            at: 250,
+            join: vec![Join {
+                id: 10,
+                edges: vec![(10, 3), (10, 5)],
+            }],
+            ..Change::default()
+        },
+        Change {
+            at: 400,
+            edges: Some(EdgeChange {
+                add: vec![(0, 7)],
+                remove: vec![],
+            }),
+            ..Change::default()
+        },
+        Change {
+            at: 500,
+            join: vec![Join {
+                id: 4,
+                edges: vec![(4, 9)],
+            }],
+            ..Change::default()
+        },
+    ];
+    let sim = run_checking(&sp, 600);
+    assert_eq!(sim.setup().n_members(), 11);
+    let j = Exact::new(sim.setup()).evaluate(&sim.thetas(), false).objective;
+    assert!(j.is_finite());
+}
+
+#[test]
+fn a_scripted_run_replays_bit_identically_from_its_recorded_log() {
+    let mut sp = spec("ring-20");
+    sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
+    sp.iterations = 300;
+    sp.membership = ring_churn(20, 300).into_iter().take(4).collect();
+    let setup = sp.build().unwrap();
+    let scripted = sp.membership().unwrap();
+    let mut a = InProcess::with_membership(&setup, &scripted).unwrap();
+    a.run_to(300).unwrap();
+    // The log as `dscp run` writes it, read back into a spec without the schedule.
+    let log = Membership::from_jsonl(&scripted.to_jsonl(), "membership.jsonl").unwrap();
+    assert_eq!(log, scripted);
+    let mut b = InProcess::with_membership(&setup, &log).unwrap();
+    b.run_to(300).unwrap();
+    assert_eq!(bits(&a), bits(&b));
+}
+
+#[test]
+fn a_fixed_membership_is_todays_run_bit_for_bit() {
+    let sp = spec("paper-path-planning");
+    let s = Arc::new(sp.build().unwrap());
+    let mut a = InProcess::new(s.clone());
+    a.run_to(200).unwrap();
+    let mut b = InProcess::with_membership(&s, &Membership::fixed(&s.graph)).unwrap();
+    b.run_to(200).unwrap();
+    assert_eq!(bits(&a), bits(&b));
+}
+
+fn bits(sim: &InProcess) -> Vec<u64> {
+    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+}
+
+#[test]
+fn bad_schedules_are_refused_naming_the_change() {
+    let base = spec("ring-20");
+    let cases: Vec<(Vec<Change>, &str)> = vec![
+        (
+            vec![Change { at: 10, leave: vec![25], ..Change::default() }],
+            "`membership[0].leave[0]`: agent 25 is not a member",
+        ),
+        (
+            vec![Change {
+                at: 10,
+                join: vec![Join { id: 3, edges: vec![(3, 4)] }],
+                ..Change::default()
+            }],
+            "`membership[0].join[0]`: agent 3 is already a member",
+        ),
+        (
+            vec![Change {
+                at: 10,
+                join: vec![Join { id: 30, edges: vec![(30, 31)] }],
+                ..Change::default()
+            }],
+            "names agent 31, which is not a member",
+        ),
+        (
+            vec![
+                Change { at: 10, leave: vec![1], ..Change::default() },
+                Change { at: 5, leave: vec![2], ..Change::default() },
+            ],
+            "`membership[1].at`: iteration 5 is not after",
+        ),
+        (
+            vec![Change {
+                at: 10,
+                edges: Some(EdgeChange { add: vec![], remove: vec![(0, 5)] }),
+                ..Change::default()
+            }],
+            "`membership[0].edges.remove[0]`: edge (0, 5) is not in the graph",
+        ),
+    ];
+    for (changes, expected) in cases {
+        let mut sp = base.clone();
+        sp.membership = changes;
+        let e = sp.build().err().expect("refused").to_string();
+        assert!(e.contains(expected), "expected `{expected}` in: {e}");
+    }
+    let e = Membership::from_jsonl("{\"first\": 2, \"members\": [0], \"edges\": []}\n", "m.jsonl")
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("m.jsonl line 1") && e.contains("iteration 1"), "{e}");
+}
+
+/// Reported, not asserted beyond recovery: the estimation error over the used pairs just
+/// before each replacement, right after it, and how many iterations it takes to come back
+/// within 1.5x of the level before (ring-100, localized push-sum).
+#[test]
+fn estimation_error_after_each_change_and_its_recovery() {
+    let mut sp = spec("ring-100");
+    sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
+    sp.iterations = 2000;
+    sp.membership = ring_churn(100, 2000);
+    let setup = sp.build().unwrap();
+    let m = sp.membership().unwrap();
+    let changes: Vec<u64> = sp.membership.iter().filter(|c| !c.leave.is_empty()).map(|c| c.at).collect();
+    let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+    let mut errors = vec![0.0; 2001];
+    for t in 1..=2000u64 {
+        let before = sim.thetas();
+        sim.run_iteration().unwrap();
+        errors[t as usize] = sim.estimation_error(&before).used;
+    }
+    println!("change at | error before | right after | iterations to within 1.5x");
+    for &at in &changes {
+        let before = errors[at as usize - 1];
+        let after = errors[at as usize];
+        let back = (at..=2000).find(|&t| errors[t as usize] <= 1.5 * before.max(1e-12)).map(|t| t - at);
+        println!("{at} | {before:.3e} | {after:.3e} | {back:?}");
+        assert!(back.is_some(), "the estimation error after the change at {at} never recovered");
+    }
+}
