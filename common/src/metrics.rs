@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 ///   error NaN with one episode). `J` and `grad_norm` are NaN where no exact evaluation
 ///   exists (a served model): then `J_mc` is the objective's only reading.
 pub const METRICS_HEADER: &str =
-    "iteration,J,grad_norm,estimation_error,wall_time_s,estimation_error_used,J_mc,J_mc_se";
+    "iteration,J,grad_norm,estimation_error,wall_time_s,estimation_error_used,J_mc,J_mc_se,epoch,members";
 
 /// The two estimation errors of one iteration (see `METRICS_HEADER`).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
@@ -57,13 +57,18 @@ pub fn estimation_error<'a>(
 }
 
 /// One metrics.csv row, in `METRICS_HEADER` order.
-pub type Row = [f64; 8];
+/// `epoch` is the first iteration of the membership epoch the row's iteration ran under (1
+/// without membership changes) and `members` the number of members then.
+pub type Row = [f64; ROW_LEN];
+
+/// Values in a metrics row.
+pub const ROW_LEN: usize = 10;
 
 /// One metrics.csv line.
 pub fn csv_row(r: &Row) -> String {
     format!(
-        "{},{},{},{},{:.3},{},{},{}",
-        r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7]
+        "{},{},{},{},{:.3},{},{},{},{},{}",
+        r[0], r[1], r[2], r[3], r[4], r[5], r[6], r[7], r[8], r[9]
     )
 }
 
@@ -128,10 +133,11 @@ pub mod rows_serde {
         v.into_iter()
             .map(|r| {
                 let n = r.len();
-                let mut row = [f64::NAN; 8];
+                let mut row = [f64::NAN; super::ROW_LEN];
                 if n > row.len() {
                     return Err(serde::de::Error::custom(format!(
-                        "a metrics row of {n} values, expected at most 8"
+                        "a metrics row of {n} values, expected at most {}",
+                        super::ROW_LEN
                     )));
                 }
                 for (x, v) in row.iter_mut().zip(r) {

@@ -96,6 +96,10 @@ struct RunArgs {
     /// Continue the run in --out (or the default folder) from its checkpoint.json.
     #[arg(long)]
     resume: bool,
+    /// Replay a recorded membership log (a run folder's membership.jsonl: one epoch per line)
+    /// instead of the scenario's own `membership` schedule.
+    #[arg(long)]
+    membership: Option<PathBuf>,
 }
 
 use common::cli::{load_spec, Overrides};
@@ -127,6 +131,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 eval_every: a.eval_every,
                 json_transport: a.json_transport,
                 resume: a.resume,
+                membership: a.membership,
             };
             let s = run::run(spec, &opts)?;
             println!(

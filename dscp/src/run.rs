@@ -20,6 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
+use common::membership::Membership;
 use common::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
 
 #[derive(Clone, Debug, Serialize)]
@@ -30,6 +31,8 @@ pub struct RunOptions {
     pub json_transport: bool,
     /// Continue from the run folder's checkpoint.json.
     pub resume: bool,
+    /// A recorded membership.jsonl to replay instead of the scenario's schedule.
+    pub membership: Option<PathBuf>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -64,6 +67,21 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     );
     let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(&spec));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
+    let membership = match &opts.membership {
+        Some(file) => {
+            let text = std::fs::read_to_string(file)
+                .map_err(|e| format!("cannot read {}: {e}", file.display()))?;
+            Membership::from_jsonl(&text, &file.display().to_string()).map_err(|e| e.to_string())?
+        }
+        None => spec
+            .membership()
+            .map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?,
+    };
+    if !membership.is_fixed() && opts.resume {
+        return Err("--resume of a run with membership changes is not supported yet: run it again from the start (it is deterministic)".into());
+    }
+    std::fs::write(dir.join("membership.jsonl"), membership.to_jsonl())
+        .map_err(|e| format!("cannot write {}: {e}", dir.join("membership.jsonl").display()))?;
     let exact = Exact::new(&setup);
     write_json(
         &dir.join("config.json"),
@@ -84,8 +102,15 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             cp.rows,
             cp.wall_time_s,
         )
-    } else {
+    } else if membership.is_fixed() {
         (InProcess::new(setup.clone()), Vec::new(), 0.0)
+    } else {
+        (
+            InProcess::with_membership(&setup, &membership)
+                .map_err(|e| format!("{}: {e}", dir.display()))?,
+            Vec::new(),
+            0.0,
+        )
     };
     if opts.json_transport {
         sim.set_transport(Transport::Json);
@@ -94,8 +119,14 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let every = opts.eval_every.max(1);
     let started = Instant::now();
     let elapsed = || wall_offset + started.elapsed().as_secs_f64();
-    let evaluate = |t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
-        let ev = exact.evaluate(theta, true);
+    // Exact J and its gradient are per epoch, over the members of the epoch in force.
+    let evaluate = |sim: &InProcess, t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
+        let epoch = sim.setup();
+        let ev = if membership.is_fixed() {
+            exact.evaluate(theta, true)
+        } else {
+            Exact::new(epoch).evaluate(theta, true)
+        };
         let gn = ev.gradient.expect("asked for").norm();
         [
             t as f64,
@@ -106,11 +137,13 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             err.used,
             mc.0,
             mc.1,
+            epoch.first as f64,
+            epoch.n_members() as f64,
         ]
     };
     if rows.is_empty() {
         let none = (f64::NAN, f64::NAN);
-        rows.push(evaluate(0, &sim.thetas(), EstimationError::default(), none));
+        rows.push(evaluate(&sim, 0, &sim.thetas(), EstimationError::default(), none));
     }
     // Evaluation points are checkpoints, and each row empties the window: it needs no saving.
     let mut returns = common::metrics::ReturnWindow::default();
@@ -136,13 +169,13 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         }
         if let Some(theta_t) = theta_t {
             let mc = returns.take(common::metrics::previous_point(t, every), t);
-            let row = evaluate(t, &sim.thetas(), sim.estimation_error(&theta_t), mc);
+            let row = evaluate(&sim, t, &sim.thetas(), sim.estimation_error(&theta_t), mc);
             write_row(&mut csv, &row)?;
             csv.flush().map_err(|e| e.to_string())?;
             rows.push(row);
             // Every evaluation point is also a durable checkpoint (written atomically).
             write_checkpoint(&dir, &setup, &sim, &rows, elapsed())?;
-            let [_, j, gn, err, _, _, _, _] = row;
+            let [_, j, gn, err, ..] = row;
             bar.set_message(format!("J = {j:.4}"));
             if bar.is_hidden() && (t % (total / 10).max(1) == 0 || t == total) {
                 tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
@@ -353,7 +386,7 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
                     k + 2
                 ));
             }
-            let mut row = [f64::NAN; 8];
+            let mut row = [f64::NAN; common::metrics::ROW_LEN];
             for (x, v) in row.iter_mut().zip(v) {
                 *x = v;
             }

@@ -98,7 +98,7 @@ impl<'a> Monitor<'a> {
                         }
                         None => (f64::NAN, f64::NAN),
                     };
-                    m.rows.push([0.0, j, g, 0.0, 0.0, 0.0, f64::NAN, f64::NAN]);
+                    m.rows.push([0.0, j, g, 0.0, 0.0, 0.0, f64::NAN, f64::NAN, 1.0, setup.n_members() as f64]);
                 }
             }
             for row in &m.rows {
@@ -217,7 +217,7 @@ impl<'a> Monitor<'a> {
             // A row's reports come after its episode, so its iterations are all in.
             let prev = common::metrics::previous_point(t, self.every);
             let (j_mc, se) = self.returns.take(prev, t);
-            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se];
+            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se, 1.0, self.setup.n_members() as f64];
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
