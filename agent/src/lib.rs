@@ -11,6 +11,7 @@
 //! seconds (lost messages), and gives up after `--patience` seconds without progress.
 
 use clap::Parser;
+use common::membership::EpochSetups;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::rng::Who;
 use common::scenario::EnvFactory;
@@ -93,7 +94,13 @@ struct Agent {
     duplicates: u64,
     state_path: PathBuf,
     sync_state: bool,
-    /// After the last iteration: waiting for the env-server's `stop`.
+    /// The setups of the membership epochs (one without changes).
+    epochs: EpochSetups,
+    /// Not a member now, joining at this iteration (a new agent, or one that comes back).
+    pending_join: Option<u64>,
+    /// The env-server's liveliness token is there (an idle agent waits as long as it is).
+    env_alive: bool,
+    /// After the last iteration (or its last as a member): waiting for the env-server's `stop`.
     finished: bool,
     stopped: bool,
     /// Resend requests sent: [targeted, for everything held].
@@ -106,6 +113,11 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let setup = Arc::new(args.common.setup_with(custom)?);
     args.common.faults.check()?;
     args.recovery.check()?;
+    // Membership changes scripted in the scenario: every process switches at the same
+    // boundaries (ids beyond N are agents that join later).
+    let membership = setup.spec.membership().map_err(|e| e.to_string())?;
+    let epochs = EpochSetups::new(setup.clone(), &membership).map_err(|e| e.to_string())?;
+    let setup = epochs.at(0).clone();
     let n = setup.n();
     let id = args.id;
     if id >= n {
@@ -114,6 +126,14 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             n - 1
         ));
     }
+    // The agents this one ever neighbours (their resend requests concern it).
+    let mut neighbours: Vec<usize> = epochs
+        .all()
+        .iter()
+        .flat_map(|s| s.graph.neighbours(id).to_vec())
+        .collect();
+    neighbours.sort_unstable();
+    neighbours.dedup();
     let keys = args.common.keys()?;
     let run_name = args.common.net.run.clone();
     let default = PathBuf::from("results")
@@ -143,7 +163,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     inbox
         .subscribe(&session, &keys.resend_env(), RESEND)
         .await?;
-    for &l in setup.graph.neighbours(id) {
+    for &l in &neighbours {
         inbox.subscribe(&session, &keys.resend(l), RESEND).await?;
     }
     inbox
@@ -169,6 +189,9 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         me: agent_name(id),
         id,
         core: AgentCore::new(setup.clone(), id),
+        epochs,
+        pending_join: None,
+        env_alive: true,
         go: None,
         monitors: Vec::new(),
         theta_before: Vec::new(),
@@ -190,7 +213,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 st.core.completed,
                 agent.state_path.display()
             );
-            agent.core = AgentCore::restore(setup.clone(), st.core)
+            // The epoch of the completed iteration, or (an agent waiting to join) of the next.
+            let c = st.core.completed;
+            let s = match agent.epochs.at(c) {
+                s if s.is_member(id) => s.clone(),
+                _ => agent.epochs.at(c + 1).clone(),
+            };
+            agent.core = AgentCore::restore(s, st.core)
                 .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
             agent.go = Some(st.go);
             agent.monitors = st.monitors;
@@ -204,6 +233,12 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 setup.spec.name,
                 setup.hash
             );
+            if !agent.epochs.at(1).is_member(id) {
+                let s = agent.epochs.all().iter().find(|s| s.is_member(id)).expect("every id of the universe is a member once").clone();
+                tracing::info!("agent {id}: joins at iteration {}", s.first);
+                agent.pending_join = Some(s.first);
+                agent.core = AgentCore::join(s, id, None)?;
+            }
             let go = agent.wait_for_go(&mut inbox, join, &setup.hash).await?;
             agent.go = Some(go);
             // The first checkpoint: a crash before iteration 1 ends restarts without `go`.
@@ -212,12 +247,11 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     }
     agent.theta_before = agent.core.theta().to_vec();
     let last = agent.go.as_ref().expect("set").iterations;
-    if agent.core.completed() < last {
+    if agent.pending_join.is_some() {
+        // Joining later: the first input of that iteration starts it.
+    } else if agent.core.completed() < last {
         let next = agent.core.completed() + 1;
-        agent
-            .core
-            .handle(AgentInput::Start(next), &mut out)
-            .map_err(|e| e.to_string())?;
+        agent.begin(next, &mut out).await?;
     } else {
         agent.finish().await?;
     }
@@ -250,6 +284,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         // after the ones sent behind it).
         agent.out.release_held().await?;
         let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+            // Not a member now (gone for good, or joining later): nothing to wait for but the
+            // env-server, as long as it is there.
+            if (agent.pending_join.is_some() || agent.left()) && agent.env_alive && !agent.stopped {
+                progress = Instant::now();
+                next_ask = progress + patience;
+                continue;
+            }
             if Instant::now() >= progress + patience {
                 let what = if agent.finished {
                     "the env-server to confirm the end of the run".to_string()
@@ -271,10 +312,22 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             // peers that wait on each other must not keep each other waiting forever).
             let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
             answered = answer;
+            let iteration = match &input {
+                AgentInput::Observation(o) => Some(o.iteration),
+                AgentInput::Neighbour(m) => Some(m.iteration),
+                _ => None,
+            };
             agent
                 .core
                 .handle(input, &mut out)
                 .map_err(|e| e.to_string())?;
+            // A joining agent starts with the first input of its first iteration (filed
+            // early by the core: the others have begun it).
+            if let (Some(f), Some(t)) = (agent.pending_join, iteration) {
+                if t == f && agent.core.is_idle() {
+                    agent.begin(f, &mut out).await?;
+                }
+            }
             // Rejections of this input are logged with its key (later ones, of inputs filed
             // early, name the sender and kind).
             for o in out.iter_mut() {
@@ -348,14 +401,55 @@ impl Agent {
                 if t == self.go.as_ref().expect("running").iterations {
                     self.finish().await?;
                 } else {
-                    self.core
-                        .handle(AgentInput::Start(t + 1), out)
-                        .map_err(|e| e.to_string())?;
+                    self.begin(t + 1, out).await?;
                 }
             }
             AgentOutput::Dropped { kind, reason } => self.note_drop(kind, &reason),
         }
         Ok(())
+    }
+
+    /// Starts iteration t under the epoch it belongs to: at a boundary the core switches to
+    /// the new epoch, a joining agent begins with a fresh core, and one that is not a member
+    /// waits (to join later) or has left for good (its final status, then it waits for
+    /// `stop`, answering resend requests for its last iteration meanwhile).
+    async fn begin(&mut self, t: u64, out: &mut Vec<AgentOutput>) -> Result<(), String> {
+        let s = self.epochs.at(t).clone();
+        if !s.is_member(self.id) {
+            let later = self.epochs.all().iter().find(|e| e.first > t && e.is_member(self.id)).cloned();
+            return match later {
+                Some(e) => {
+                    tracing::info!("{}: not a member from iteration {t}; joins again at {}", self.me, e.first);
+                    self.pending_join = Some(e.first);
+                    self.core = AgentCore::join(e, self.id, None)?;
+                    Ok(())
+                }
+                None => {
+                    tracing::info!("{}: leaves the run after iteration {} (not a member of the epoch from {t})", self.me, t - 1);
+                    self.finish().await
+                }
+            };
+        }
+        self.pending_join = None;
+        if !Arc::ptr_eq(self.core.setup(), &s) {
+            let r = self.core.switch_epoch(s.clone())?;
+            tracing::info!(
+                "{}: iteration {t} begins a new epoch ({} members, {} neighbours): {} push-sum rows kept, {} restarted",
+                self.me,
+                s.n_members(),
+                s.graph.degree(self.id),
+                r.kept,
+                r.restarted
+            );
+        }
+        self.core
+            .handle(AgentInput::Start(t), out)
+            .map_err(|e| e.to_string())
+    }
+
+    /// Not a member any more, for good.
+    fn left(&self) -> bool {
+        self.finished && self.core.completed() < self.go.as_ref().map_or(0, |g| g.iterations)
     }
 
     /// After the last iteration: the final status, then wait for `stop`.
@@ -519,13 +613,17 @@ impl Agent {
             },
             ENV_ALIVE => match (m.kind, self.keys.member(&m.key)) {
                 (SampleKind::Delete, _) => {
+                    self.env_alive = false;
                     tracing::warn!("{}: the env-server left (its liveliness token is gone); waiting for it to come back", self.me);
                     Ok(None)
                 }
                 (SampleKind::Put, Ok(Member::Env { hash: h, .. })) if h != hash => {
                     Err(format!("the env-server runs scenario hash {h}, this agent {hash}: start every process with the same scenario and overrides"))
                 }
-                _ => Ok(None),
+                (SampleKind::Put, _) => {
+                    self.env_alive = true;
+                    Ok(None)
+                }
             },
             _ => Ok(None),
         }

@@ -325,3 +325,69 @@ impl Membership {
         self.epochs.len() == 1
     }
 }
+
+/// The setups of a run's epochs, in order (one for a fixed graph): what a process needs to
+/// switch at each boundary.
+pub struct EpochSetups {
+    setups: Vec<std::sync::Arc<crate::scenario::Setup>>,
+}
+
+impl EpochSetups {
+    /// `base` is the scenario's setup; with a fixed membership it is the one setup.
+    pub fn new(
+        base: std::sync::Arc<crate::scenario::Setup>,
+        membership: &Membership,
+    ) -> Result<EpochSetups, crate::scenario::ScenarioError> {
+        if membership.is_fixed() && base.n() == membership.universe() {
+            return Ok(EpochSetups { setups: vec![base] });
+        }
+        let u = membership.universe();
+        let setups = membership
+            .epochs()
+            .iter()
+            .map(|e| base.for_epoch(e, u).map(std::sync::Arc::new))
+            .collect::<Result<Vec<_>, _>>()?;
+        Ok(EpochSetups { setups })
+    }
+
+    /// The setup iteration t runs under (the first one for t = 0).
+    pub fn at(&self, t: u64) -> &std::sync::Arc<crate::scenario::Setup> {
+        &self.setups[self.index_at(t)]
+    }
+
+    /// The index of the epoch iteration t runs under.
+    pub fn index_at(&self, t: u64) -> usize {
+        self.setups.partition_point(|s| s.first <= t).saturating_sub(1)
+    }
+
+    /// The setup of the epoch that begins at iteration t, if one does (t >= 2).
+    pub fn beginning_at(&self, t: u64) -> Option<&std::sync::Arc<crate::scenario::Setup>> {
+        self.setups.iter().skip(1).find(|s| s.first == t)
+    }
+
+    pub fn all(&self) -> &[std::sync::Arc<crate::scenario::Setup>] {
+        &self.setups
+    }
+
+    /// The ids of the universe.
+    pub fn universe(&self) -> usize {
+        self.setups[0].n()
+    }
+
+    pub fn is_fixed(&self) -> bool {
+        self.setups.len() == 1
+    }
+
+    /// The last iteration (of 1..=total) in which `id` is a member, if any: the iteration of
+    /// its final status.
+    pub fn last_iteration(&self, id: usize, total: u64) -> Option<u64> {
+        let mut last = None;
+        for (k, s) in self.setups.iter().enumerate() {
+            let end = self.setups.get(k + 1).map_or(total, |n| n.first - 1).min(total);
+            if s.is_member(id) && s.first <= end {
+                last = Some(end);
+            }
+        }
+        last
+    }
+}

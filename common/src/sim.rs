@@ -172,16 +172,13 @@ impl InProcess {
     /// switch to the new epoch (`AgentCore::switch_epoch`), new members join with a fresh core
     /// and those that left keep their last theta, idle.
     pub fn with_membership(
-        base: &Setup,
+        base: &Arc<Setup>,
         membership: &crate::membership::Membership,
     ) -> Result<InProcess, String> {
-        let universe = membership.universe();
-        let epochs = membership
-            .epochs()
-            .iter()
-            .map(|e| base.for_epoch(e, universe).map(Arc::new))
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| e.to_string())?;
+        let epochs = crate::membership::EpochSetups::new(base.clone(), membership)
+            .map_err(|e| e.to_string())?
+            .all()
+            .to_vec();
         let first = epochs[0].clone();
         let mut run = InProcess::new(first);
         run.epochs = epochs;

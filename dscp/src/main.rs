@@ -212,10 +212,11 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         }
         Command::Agents { scenario } => {
             let spec = load_spec(&scenario, &Overrides::default())?;
-            let graph = spec
-                .build_graph()
+            // Every id that is ever a member (agents that join later included).
+            let m = spec
+                .membership()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
-            println!("{}", graph.n());
+            println!("{}", m.universe());
             Ok(())
         }
         Command::Tabular { scenario, out } => {

@@ -21,6 +21,7 @@ use clap::Parser;
 use common::agent::DropKind;
 use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use common::rng::Who;
+use common::membership::EpochSetups;
 use common::scenario::{EnvFactory, EnvSpec, Setup};
 use common::served::ModelHello;
 use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
@@ -116,6 +117,11 @@ struct Server {
 
 async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let setup = Arc::new(args.common.setup_with(custom)?);
+    // Membership changes scripted in the scenario: every process switches at the same
+    // boundaries, so each builds the epochs itself.
+    let membership = setup.spec.membership().map_err(|e| e.to_string())?;
+    let epochs = EpochSetups::new(setup.clone(), &membership).map_err(|e| e.to_string())?;
+    let setup = epochs.at(0).clone();
     args.common.faults.check()?;
     args.recovery.check()?;
     let n = setup.n();
@@ -257,14 +263,14 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let restarted = resumed.is_some();
     let (mut env, mut steps, elapsed_before, monitor_state) = match resumed {
         Some(st) => {
-            let env = EnvCore::restore(setup.clone(), &st.env)
+            let env = EnvCore::restore(epochs.at(st.env.completed).clone(), &st.env)
                 .map_err(|e| format!("checkpoint {}: field `env`: {e}", state_path.display()))?;
             (env, st.steps, st.elapsed_s, Some(st.monitor))
         }
         None => (EnvCore::new(setup.clone()), 0, 0.0, None),
     };
     let mut monitor = monitor::Monitor::new(
-        &setup,
+        &epochs,
         &out_dir,
         args.monitor_every,
         &args,
@@ -298,7 +304,8 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     }
     let mut out = Vec::new();
     if env.completed() < total {
-        env.handle(EnvInput::Start(env.completed() + 1), &mut out)?;
+        let next = env.completed() + 1;
+        start_episode(&mut env, &epochs, next, &mut out)?;
         steps += env.horizons().map_or(0, |h| h.steps());
     }
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
@@ -346,7 +353,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         }
                     }
                     if t < total {
-                        env.handle(EnvInput::Start(t + 1), &mut out)?;
+                        start_episode(&mut env, &epochs, t + 1, &mut out)?;
                         steps += env.horizons().map_or(0, |h| h.steps());
                     }
                 }
@@ -464,11 +471,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             }
             STATUS => {
                 if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
-                    if s.iteration != total
+                    // An agent that leaves for good sends its status after its last iteration.
+                    let last = epochs.last_iteration(from, total).unwrap_or(total);
+                    if s.iteration != last
                         || s.theta.len() != setup.dim()
                         || !s.theta.iter().all(|x| x.is_finite())
                     {
-                        server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {total}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
+                        server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {last}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
                     } else if statuses.contains_key(&from) {
                         server.note_drop(
                             DropKind::Duplicate,
@@ -564,6 +573,26 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
 
 /// What to ask the agents for after a silence: the episode in progress, and any telemetry
 /// report still missing.
+/// Starts episode t under the epoch it belongs to (switching at a boundary).
+fn start_episode(
+    env: &mut EnvCore,
+    epochs: &EpochSetups,
+    t: u64,
+    out: &mut Vec<EnvOutput>,
+) -> Result<(), String> {
+    if let Some(next) = epochs.beginning_at(t) {
+        if !Arc::ptr_eq(env.setup(), next) {
+            env.switch_epoch(next.clone())?;
+            println!(
+                "env-server: iteration {t} begins a new epoch: {} members, {} edges",
+                next.n_members(),
+                next.graph.edges().len()
+            );
+        }
+    }
+    env.handle(EnvInput::Start(t), out)
+}
+
 fn resend_since(env: &EnvCore, monitor: &monitor::Monitor) -> u64 {
     let next = env.completed() + 1;
     monitor

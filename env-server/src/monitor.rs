@@ -6,6 +6,7 @@
 use common::exact::Exact;
 use common::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
 use common::params::{HeldRows, Params};
+use common::membership::EpochSetups;
 use common::scenario::Setup;
 use common::wire::{self, Status};
 use serde::{Deserialize, Serialize};
@@ -15,7 +16,11 @@ use std::path::{Path, PathBuf};
 
 pub struct Monitor<'a> {
     setup: &'a Setup,
-    exact: Option<Exact<'a>>,
+    /// The setups of the membership epochs (one without changes): reports, J and the
+    /// estimation error of iteration t are those of the epoch t ran under.
+    epochs: &'a EpochSetups,
+    /// Per epoch (None: a served model, which has no exact evaluation).
+    exact: Vec<Option<Exact<'a>>>,
     dir: PathBuf,
     every: u64,
     total: u64,
@@ -39,13 +44,14 @@ pub struct MonitorState {
 
 impl<'a> Monitor<'a> {
     pub fn new(
-        setup: &'a Setup,
+        epochs: &'a EpochSetups,
         dir: &Path,
         every: u64,
         args: &crate::Args,
         total: u64,
         restored: Option<MonitorState>,
     ) -> Result<Monitor<'a>, String> {
+        let setup: &'a Setup = epochs.at(0);
         let config = serde_json::json!({
             "scenario": setup.spec,
             "scenario_file": args.common.scenario,
@@ -65,7 +71,8 @@ impl<'a> Monitor<'a> {
         write_json(&dir.join("config.json"), &config)?;
         let mut m = Monitor {
             setup,
-            exact: None,
+            epochs,
+            exact: Vec::new(),
             dir: dir.to_path_buf(),
             every,
             total,
@@ -82,7 +89,11 @@ impl<'a> Monitor<'a> {
             );
             writeln!(csv, "{METRICS_HEADER}").map_err(|e| e.to_string())?;
             // A served model has no exact evaluation: J and grad_norm are NaN, J_mc remains.
-            let exact = setup.env.served().is_none().then(|| Exact::new(setup));
+            let exact: Vec<Option<Exact>> = epochs
+                .all()
+                .iter()
+                .map(|s| s.env.served().is_none().then(|| Exact::new(s)))
+                .collect();
             match restored {
                 // After a restart: the rows so far are written again, the partial reports kept.
                 Some(st) if !st.rows.is_empty() => {
@@ -91,7 +102,7 @@ impl<'a> Monitor<'a> {
                     m.returns = st.returns;
                 }
                 _ => {
-                    let (j, g) = match &exact {
+                    let (j, g) = match &exact[0] {
                         Some(ex) => {
                             let ev = ex.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
                             (ev.objective, ev.gradient.expect("asked for").norm())
@@ -140,7 +151,15 @@ impl<'a> Monitor<'a> {
     /// Files agent `from`'s report; evaluates the iteration once all agents' are in.
     /// Ok(false): a copy of a report already filed (ignored).
     pub fn add(&mut self, from: usize, r: wire::Monitor, wall: f64) -> Result<bool, String> {
-        let (n, d) = (self.setup.n(), self.setup.dim());
+        let epoch = self.epochs.index_at(r.iteration);
+        let setup: &Setup = &self.epochs.all()[epoch];
+        let (n, d) = (setup.n_members(), setup.dim());
+        if !setup.is_member(from) {
+            return Err(format!(
+                "monitor report of agent {from} for iteration {}, when it is not a member",
+                r.iteration
+            ));
+        }
         if self.every == 0 {
             return Err(format!(
                 "monitor report from agent {from}, but telemetry is off"
@@ -155,7 +174,7 @@ impl<'a> Monitor<'a> {
                 r.iteration
             ));
         }
-        let held = self.setup.estimated_ids(from);
+        let held = setup.estimated_ids(from);
         if r.theta_before.len() != d
             || r.theta_after.len() != d
             || r.estimates.len() != held.len() * d
@@ -182,18 +201,17 @@ impl<'a> Monitor<'a> {
         }
         if slot.len() == n {
             let reports = self.pending.remove(&t).expect("present");
-            let before = Params::from_rows(
-                &reports
-                    .values()
-                    .map(|r| r.theta_before.clone())
-                    .collect::<Vec<_>>(),
-            );
-            let after = Params::from_rows(
-                &reports
-                    .values()
-                    .map(|r| r.theta_after.clone())
-                    .collect::<Vec<_>>(),
-            );
+            // Row i = theta_i; ids that are not members of the epoch are zeros (nothing
+            // reads them).
+            let dense = |f: &dyn Fn(&wire::Monitor) -> &Vec<f64>| {
+                let mut p = Params::zeros(setup.n(), d);
+                for (&i, r) in &reports {
+                    p.row_mut(i).copy_from_slice(f(r));
+                }
+                p
+            };
+            let before = dense(&|r| &r.theta_before);
+            let after = dense(&|r| &r.theta_after);
             let estimates: Vec<(usize, HeldRows)> = reports
                 .iter()
                 .map(|(&i, r)| {
@@ -202,22 +220,22 @@ impl<'a> Monitor<'a> {
                         .chunks(d)
                         .map(|c| c.to_vec())
                         .collect::<Vec<_>>();
-                    let ids = self.setup.estimated_ids(i).into();
+                    let ids = setup.estimated_ids(i).into();
                     (i, HeldRows::from_table(ids, Params::from_rows(&rows)))
                 })
                 .collect();
-            let (j, g) = match &self.exact {
+            let (j, g) = match &self.exact[epoch] {
                 Some(ex) => {
                     let ev = ex.evaluate(&after, true);
                     (ev.objective, ev.gradient.expect("asked for").norm())
                 }
                 None => (f64::NAN, f64::NAN),
             };
-            let err = estimation_error(self.setup, estimates.iter().map(|(i, e)| (*i, e)), &before);
+            let err = estimation_error(setup, estimates.iter().map(|(i, e)| (*i, e)), &before);
             // A row's reports come after its episode, so its iterations are all in.
             let prev = common::metrics::previous_point(t, self.every);
             let (j_mc, se) = self.returns.take(prev, t);
-            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se, 1.0, self.setup.n_members() as f64];
+            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se, setup.first as f64, n as f64];
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
@@ -236,7 +254,12 @@ impl<'a> Monitor<'a> {
     pub fn waiting_for(&self) -> String {
         match self.pending.iter().next() {
             Some((t, got)) => {
-                let missing: Vec<usize> = (0..self.setup.n())
+                let missing: Vec<usize> = self
+                    .epochs
+                    .at(*t)
+                    .members
+                    .iter()
+                    .copied()
                     .filter(|i| !got.contains_key(i))
                     .collect();
                 format!("the monitor reports of iteration {t} from agents {missing:?}")
@@ -287,7 +310,8 @@ impl<'a> Monitor<'a> {
             &serde_json::json!({ "scenario_hash": s.hash, "iterations": self.total, "theta": theta }),
         )?;
         let last = self.rows.last().copied();
-        let final_j = match &self.exact {
+        // J of the final epoch's members.
+        let final_j = match self.exact.last().and_then(|e| e.as_ref()) {
             Some(ex) => ex.objective(&Params::from_rows(
                 &statuses
                     .values()

@@ -126,13 +126,6 @@ impl RunArgs {
     /// `setup`, with `custom` building the environments of `"kind": "custom"`.
     pub fn setup_with(&self, custom: common::scenario::EnvFactory) -> Result<Setup, String> {
         let spec = load_spec(&self.scenario, &self.overrides)?;
-        if !spec.membership.is_empty() {
-            return Err(format!(
-                "scenario {}: field `membership`: membership changes run in one process so far \
-                 (`dscp run`); the agent and env-server processes do not switch epochs yet",
-                self.scenario.display()
-            ));
-        }
         spec.build_with(custom)
             .map_err(|e| format!("scenario {}: {e}", self.scenario.display()))
     }

@@ -252,6 +252,10 @@ impl AgentCore {
     }
 
 
+    /// The setup of the epoch this core runs under.
+    pub fn setup(&self) -> &Arc<Setup> {
+        &self.setup
+    }
     pub fn id(&self) -> usize {
         self.id
     }
