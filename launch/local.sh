@@ -160,15 +160,16 @@ echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/lo
 # The env-server's progress lines (every tenth of the run, and every 2 s): on a terminal a bar
 # with the rate, the time left and the latest exact J; otherwise the lines as they are.
 progress() {
-  local re='^env-server: iteration ([0-9]+)/([0-9]+) \(([0-9.]+) it/s\)(, (J\(theta_[0-9]+\)|J_mc\(iterations to [0-9]+\)) = (.*))?$'
+  # "(R it/s, M members)" under membership changes.
+  local re='^env-server: iteration ([0-9]+)/([0-9]+) \(([0-9.]+) it/s(, ([0-9]+) members)?\)(, (J\(theta_[0-9]+\)|J_mc\(iterations to [0-9]+\)) = (.*))?$'
   local drawn=0 line
   while IFS= read -r line; do
     if [ -t 1 ] && [[ $line =~ $re ]]; then
-      local t=${BASH_REMATCH[1]} total=${BASH_REMATCH[2]} rate=${BASH_REMATCH[3]} j=${BASH_REMATCH[6]}
+      local t=${BASH_REMATCH[1]} total=${BASH_REMATCH[2]} rate=${BASH_REMATCH[3]} members=${BASH_REMATCH[5]} j=${BASH_REMATCH[8]}
       local fill=$(( 30 * t / total )) bar eta
       bar=$(printf '%*s' "$fill" '' | tr ' ' '#')$(printf '%*s' $(( 30 - fill )) '' | tr ' ' '.')
       eta=$(awk -v t="$t" -v n="$total" -v r="$rate" 'BEGIN { s = r > 0 ? (n - t) / r : 0; printf "%dm%02ds", s / 60, s % 60 }')
-      printf '\r[%s] %d/%d  %s it/s  eta %s%s   ' "$bar" "$t" "$total" "$rate" "$eta" "${j:+  J = $j}"
+      printf '\r[%s] %d/%d  %s it/s  eta %s%s%s   ' "$bar" "$t" "$total" "$rate" "$eta" "${members:+  $members members}" "${j:+  J = $j}"
       drawn=1
     else
       [ "$drawn" = 0 ] || echo
@@ -212,16 +213,19 @@ while :; do
 done
 kill "$tail_pid" 2>/dev/null || true
 [ -z "$model_pid" ] || kill "$model_pid" 2>/dev/null || true
-if [ "$monitor_every" != 0 ]; then
-  "$bin/dscp" plot "$out"
-fi
+# With telemetry off metrics.csv still has the Monte Carlo J of the env-server's episodes.
+[ ! -s "$out/metrics.csv" ] || "$bin/dscp" plot "$out"
 python3 - "$out/summary.json" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
 end = s['final_j']
+start = s['initial_j'] if s['initial_j'] is not None else "not evaluated"
 if end is None and s.get('final_j_mc') is not None:
-    end = f"{s['final_j_mc']:.4f} +- {s['final_j_mc_se'] or 0:.4f} (Monte Carlo, served model)"
+    why = "served model" if s.get('monitor_every', 1) else "telemetry off"
+    end = f"{s['final_j_mc']:.4f} +- {s['final_j_mc_se'] or 0:.4f} (Monte Carlo, {why})"
+elif end is None:
+    end = "not evaluated"
 print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s']:.1f} s, "
-      f"{s['iterations_per_s']:.1f} it/s; J: {s['initial_j']} -> {end}; "
+      f"{s['iterations_per_s']:.1f} it/s; J: {start} -> {end}; "
       f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF

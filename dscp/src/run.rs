@@ -397,8 +397,8 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
 
 /// The three curves of the paper's Fig. 2, 3a and 3b for one run.
 /// J.svg, grad_norm.svg and estimation_error.svg of a run's rows. Without an exact J (a
-/// served model) J.svg shows the Monte Carlo J with a band of two standard errors, and there
-/// is no grad_norm.svg.
+/// served model, or telemetry off) J.svg shows the Monte Carlo J with a band of two standard
+/// errors, and there is no grad_norm.svg (nor, with telemetry off, estimation_error.svg).
 pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
     let series = |col: usize, label: &str| {
         vec![Series {
@@ -461,6 +461,10 @@ pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
         .filter(|r| r[0] > 0.0)
         .map(|r| [r[0], r[1], r[2], r[3], r[5]])
         .collect();
+    if !err_rows.iter().any(|r| r[3].is_finite()) {
+        // Telemetry off: the estimates were never seen, so there is no estimation_error.svg.
+        return Ok(());
+    }
     let mut errors = vec![Series {
         name: "all pairs estimated".into(),
         points: err_rows.iter().map(|r| (r[0], r[3])).collect(),

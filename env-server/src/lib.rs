@@ -326,6 +326,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             if let Some(g) = env.last_return() {
                 monitor.add_return(t, g);
             }
+            monitor.episode_done(t, wall(started))?;
             save(&env, &monitor, steps, &server, wall(started))?;
         }
         for o in std::mem::take(&mut out) {
@@ -344,8 +345,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         last_line_at = Instant::now();
                         let w = wall(started);
                         println!(
-                            "env-server: iteration {t}/{total} ({:.0} it/s){}",
+                            "env-server: iteration {t}/{total} ({:.0} it/s{}){}",
                             t as f64 / w,
+                            if epochs.is_fixed() {
+                                String::new()
+                            } else {
+                                format!(", {} members", epochs.at(t).n_members())
+                            },
                             monitor.last_line()
                         );
                         if t >= next_line {

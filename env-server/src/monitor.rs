@@ -14,6 +14,9 @@ use std::collections::BTreeMap;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// Without telemetry, the Monte Carlo J of every this many iterations goes to metrics.csv.
+pub const MC_EVERY: u64 = 100;
+
 pub struct Monitor<'a> {
     setup: &'a Setup,
     /// The setups of the membership epochs (one without changes): reports, J and the
@@ -81,7 +84,9 @@ impl<'a> Monitor<'a> {
             rows: Vec::new(),
             returns: ReturnWindow::default(),
         };
-        if every > 0 {
+        {
+            // Without telemetry metrics.csv still gets the Monte Carlo J of the env-server's
+            // own episodes (`MC_EVERY`): it reveals no parameter.
             let path = dir.join("metrics.csv");
             let mut csv = std::io::BufWriter::new(
                 std::fs::File::create(&path)
@@ -92,7 +97,7 @@ impl<'a> Monitor<'a> {
             let exact: Vec<Option<Exact>> = epochs
                 .all()
                 .iter()
-                .map(|s| s.env.served().is_none().then(|| Exact::new(s)))
+                .map(|s| (every > 0 && s.env.served().is_none()).then(|| Exact::new(s)))
                 .collect();
             match restored {
                 // After a restart: the rows so far are written again, the partial reports kept.
@@ -101,6 +106,7 @@ impl<'a> Monitor<'a> {
                     m.pending = st.pending;
                     m.returns = st.returns;
                 }
+                _ if every == 0 => {}
                 _ => {
                     let (j, g) = match &exact[0] {
                         Some(ex) => {
@@ -132,9 +138,30 @@ impl<'a> Monitor<'a> {
 
     /// Files iteration t's episode return G_t for the Monte Carlo J of its row.
     pub fn add_return(&mut self, t: u64, g: f64) {
-        if self.every > 0 {
-            self.returns.push(t, g);
+        self.returns.push(t, g);
+    }
+
+    /// Without telemetry: after episode t, a row of the Monte Carlo J of the episodes since
+    /// the last one, every `MC_EVERY` iterations and at the end (J, gradient and estimation
+    /// errors are not evaluated: NaN).
+    pub fn episode_done(&mut self, t: u64, wall: f64) -> Result<(), String> {
+        if self.every > 0 || (t % MC_EVERY != 0 && t != self.total) {
+            return Ok(());
         }
+        if self.rows.iter().any(|r| r[0] as u64 == t) {
+            return Ok(()); // a replayed episode after a restart
+        }
+        let (j_mc, se) = self
+            .returns
+            .take(common::metrics::previous_point(t, MC_EVERY), t);
+        let epoch = self.epochs.at(t);
+        let nan = f64::NAN;
+        let row = [t as f64, nan, nan, nan, wall, nan, j_mc, se, epoch.first as f64, epoch.n_members() as f64];
+        let csv = self.csv.as_mut().expect("metrics.csv is open");
+        writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
+        csv.flush().map_err(|e| e.to_string())?;
+        self.rows.push(row);
+        Ok(())
     }
 
     /// The earliest monitor point up to `completed` whose row is missing (to ask again).
@@ -271,7 +298,7 @@ impl<'a> Monitor<'a> {
     /// A suffix for progress lines: the latest exact J.
     pub fn last_line(&self) -> String {
         match self.rows.last() {
-            Some(r) if self.every > 0 && r[1].is_nan() && !r[6].is_nan() => format!(
+            Some(r) if r[1].is_nan() && !r[6].is_nan() => format!(
                 ", J_mc(iterations to {}) = {:.4} +- {:.4}",
                 r[0] as u64, r[6], r[7]
             ),
@@ -324,6 +351,7 @@ impl<'a> Monitor<'a> {
             "scenario": s.spec.name,
             "scenario_hash": s.hash,
             "runner": "distributed",
+            "monitor_every": self.every,
             "iterations": self.total,
             "initial_j": self.rows.first().map(|r| r[1]),
             "final_j": if final_j.is_nan() { None } else { Some(final_j) },
@@ -355,8 +383,9 @@ impl<'a> Monitor<'a> {
             match (final_j.is_nan(), last) {
                 (false, _) => format!("{final_j:.6}"),
                 (true, Some(r)) if !r[6].is_nan() => format!(
-                    "not evaluated exactly (a served model); Monte Carlo J of iterations {}..{} = {:.4} +- {:.4}",
-                    common::metrics::previous_point(r[0] as u64, self.every) + 1,
+                    "not evaluated exactly ({}); Monte Carlo J of iterations {}..{} = {:.4} +- {:.4}",
+                    if self.every == 0 { "--monitor-every 0" } else { "a served model" },
+                    common::metrics::previous_point(r[0] as u64, if self.every == 0 { MC_EVERY } else { self.every }) + 1,
                     r[0] as u64,
                     r[6],
                     r[7]
