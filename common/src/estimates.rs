@@ -363,6 +363,8 @@ impl ParamEstimates {
     }
 
     /// Validates the k-th neighbour's message (`from`) and files it.
+    // `!(p.is_finite() && p > 0.0)` reads as the check it is, NaN included.
+    #[allow(clippy::nonminimal_bool)]
     pub fn file(&mut self, k: usize, from: usize, body: NeighbourBody) -> Result<(), String> {
         let d = self.d;
         let filed = match (body, self.local) {
@@ -497,7 +499,7 @@ impl ParamEstimates {
     }
 
     /// eq. (20): breve-theta^i_{j,t+1} = sum_l w_il breve-theta^l_{j,t}
-    /// + [j in N_i + i] w_ij n_j (theta_{j,t+1} - theta_{j,t}), n_j = N (global) or |B_j|.
+    /// plus [j in N_i + i] w_ij n_j (theta_{j,t+1} - theta_{j,t}), n_j = N (global) or |B_j|.
     /// `delta(c)` is the change of the c-th agent of N_i + i (sorted), i's own included.
     pub fn correct<'a>(&mut self, delta: impl Fn(usize) -> &'a [f64]) {
         // breve-theta^i_{t+1} is built in the mix-sum buffer; the old breve becomes the next

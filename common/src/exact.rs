@@ -18,13 +18,16 @@ use crate::scenario::Setup;
 /// Tables above this many entries are not precomputed; the reward is called per term.
 const MAX_TABLE: usize = 1 << 22;
 
+/// Per other member k of a scope: the non-zero pairwise terms (z_i, z_k, v).
+type PairTerms = Vec<(usize, Vec<(usize, usize, f64)>)>;
+
 pub struct Exact<'a> {
     setup: &'a Setup,
     horizon: usize,
     /// Per agent: the reward table over its scope's local values (General and StatesOnly).
     tables: Vec<Option<Vec<f64>>>,
     /// Per agent, per other member k of the scope: non-zero pairwise terms (z_i, z_k, v).
-    pairs: Vec<Vec<(usize, Vec<(usize, usize, f64)>)>>,
+    pairs: Vec<PairTerms>,
 }
 
 /// J(theta) and, if asked, grad J(theta) (row k = dJ/dtheta_k).
@@ -96,6 +99,8 @@ impl<'a> Exact<'a> {
         self.evaluate(theta, false).objective
     }
 
+    // Indices name agents, states and actions as in the formulas; iterators would hide them.
+    #[allow(clippy::needless_range_loop)]
     pub fn evaluate(&self, theta: &Params, with_gradient: bool) -> Evaluation {
         let s = self.setup;
         let env = &*s.env;

@@ -150,6 +150,7 @@ impl Graph {
     /// As `random_geometric`; with `bridge`, every component but the largest is joined to the
     /// nearest point outside it (repeated until connected), so that sparse graphs (mean
     /// degree about 4, below the connectivity threshold) can be used.
+    #[allow(clippy::needless_range_loop)] // `a` indexes the points and names the agent
     pub fn geometric(n: usize, radius: f64, seed: u64, bridge: bool) -> Result<Graph, GraphError> {
         use rand::Rng;
         let mut rng = crate::rng::stream(seed, crate::rng::Who::Graph, 0);

@@ -128,6 +128,7 @@ impl CoupledSoftmax {
     }
 
     /// grad += scale * grad_{theta_k} log pi_j(a | s), given probs_s = pi_j(. | s).
+    #[allow(clippy::too_many_arguments)] // the formula's own arguments, on the hot path
     pub fn add_grad_log_pi(
         &self,
         j: usize,
@@ -168,6 +169,7 @@ mod tests {
     use super::*;
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn grad_log_pi_matches_finite_differences() {
         let g = Graph::line(4).unwrap();
         let pol = CoupledSoftmax::new(&g, 2, 0.9, 2, 3);

@@ -244,7 +244,7 @@ impl InProcess {
 
     /// Crashes to inject (each restarts from the crashed process's last checkpoint).
     pub fn set_crashes(&mut self, mut crashes: Vec<Crash>) {
-        crashes.sort_by(|a, b| b.after_messages.cmp(&a.after_messages));
+        crashes.sort_by_key(|c| std::cmp::Reverse(c.after_messages));
         self.crashes = crashes;
         self.durable_agents = self.checkpoints();
         self.durable_env = self.env.checkpoint();

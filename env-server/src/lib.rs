@@ -484,14 +484,14 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         || !s.theta.iter().all(|x| x.is_finite())
                     {
                         server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {last}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
-                    } else if statuses.contains_key(&from) {
+                    } else if let std::collections::btree_map::Entry::Vacant(e) = statuses.entry(from) {
+                        e.insert(s);
+                        progressed = true;
+                    } else {
                         server.note_drop(
                             DropKind::Duplicate,
                             &format!("status of agent {from} again"),
                         );
-                    } else {
-                        statuses.insert(from, s);
-                        progressed = true;
                     }
                 }
             }
@@ -646,14 +646,13 @@ impl Server {
     ) -> Result<(), String> {
         let n = self.setup.n();
         match (m.kind, self.keys.member(&m.key)) {
-            (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. })) => {
-                if self.members.get(&id) == Some(&nonce) {
+            (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. }))
+                if self.members.get(&id) == Some(&nonce) => {
                     self.members.remove(&id);
                     if iteration > 0 && !ending {
                         tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
                     }
                 }
-            }
             (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
                 if id >= n {
                     return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;

@@ -145,7 +145,7 @@ impl<'a> Monitor<'a> {
     /// the last one, every `MC_EVERY` iterations and at the end (J, gradient and estimation
     /// errors are not evaluated: NaN).
     pub fn episode_done(&mut self, t: u64, wall: f64) -> Result<(), String> {
-        if self.every > 0 || (t % MC_EVERY != 0 && t != self.total) {
+        if self.every > 0 || (!t.is_multiple_of(MC_EVERY) && t != self.total) {
             return Ok(());
         }
         if self.rows.iter().any(|r| r[0] as u64 == t) {
@@ -194,7 +194,7 @@ impl<'a> Monitor<'a> {
         }
         if r.iteration == 0
             || r.iteration > self.total
-            || (r.iteration % self.every != 0 && r.iteration != self.total)
+            || (!r.iteration.is_multiple_of(self.every) && r.iteration != self.total)
         {
             return Err(format!(
                 "monitor report of agent {from} for iteration {}, which is not a monitor point",

@@ -185,7 +185,7 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
         logs.lines()
             .filter_map(|l| l.split("faults injected: ").nth(1))
             .map(|rest| {
-                rest.split(|c: char| c == ',' || c == ';')
+                rest.split([',', ';'])
                     .find(|p| p.contains(what))
                     .and_then(|p| p.split_whitespace().next())
                     .and_then(|n| n.parse::<u64>().ok())

@@ -122,8 +122,7 @@ fn the_estimates_field_is_validated_naming_it() {
         .unwrap()
         .replacen("{", "{\"estimates\": {\"kind\": \"local\"},", 1);
     let e = ScenarioSpec::from_json(&text)
-        .err()
-        .expect("unknown kind")
+        .expect_err("unknown kind")
         .to_string();
     assert!(
         e.contains("estimates") && e.contains("local_push_sum"),

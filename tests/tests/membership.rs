@@ -74,7 +74,7 @@ fn ring_churn(n: usize, iterations: u64) -> Vec<Change> {
 }
 
 fn run_checking(sp: &ScenarioSpec, iterations: u64) -> InProcess {
-    let setup = sp.build().unwrap();
+    let setup = Arc::new(sp.build().unwrap());
     let m = sp.membership().unwrap();
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();
     for t in 1..=iterations {
@@ -151,7 +151,7 @@ fn a_scripted_run_replays_bit_identically_from_its_recorded_log() {
     sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
     sp.iterations = 300;
     sp.membership = ring_churn(20, 300).into_iter().take(4).collect();
-    let setup = sp.build().unwrap();
+    let setup = Arc::new(sp.build().unwrap());
     let scripted = sp.membership().unwrap();
     let mut a = InProcess::with_membership(&setup, &scripted).unwrap();
     a.run_to(300).unwrap();
@@ -239,7 +239,7 @@ fn estimation_error_after_each_change_and_its_recovery() {
     sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
     sp.iterations = 2000;
     sp.membership = ring_churn(100, 2000);
-    let setup = sp.build().unwrap();
+    let setup = Arc::new(sp.build().unwrap());
     let m = sp.membership().unwrap();
     let changes: Vec<u64> = sp.membership.iter().filter(|c| !c.leave.is_empty()).map(|c| c.at).collect();
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();

@@ -136,11 +136,12 @@ fn in_process_commands_refuse_a_served_scenario() {
             .build_with(no_custom_env)
             .unwrap(),
     ));
-    let e = sim.run_iteration().err().expect("no model");
+    let e = sim.run_iteration().expect_err("no model");
     assert!(e.contains("no model is set"), "{e}");
 }
 
 #[test]
+#[allow(clippy::type_complexity)]
 fn wrongly_shaped_answers_are_refused_naming_the_field_and_the_agent() {
     let base = spec("paper-path-planning");
     let builtin = base.build().unwrap();
@@ -183,7 +184,7 @@ fn wrongly_shaped_answers_are_refused_naming_the_field_and_the_agent() {
     for (want, edit) in cases {
         let mut r = good.clone();
         edit(&mut r);
-        let e = check_reply(m, &q, &r).err().expect("refused");
+        let e = check_reply(m, &q, &r).expect_err("refused");
         println!("{e}");
         assert!(e.contains("iteration 3 step 2") && e.contains(want), "{e}");
     }
@@ -220,13 +221,10 @@ fn the_monte_carlo_j_of_the_episodes_is_unbiased() {
         for t in 1..=episodes {
             let mut draws = rng::stream(99, Who::Agent(0), t);
             env.handle(EnvInput::Start(t), &mut out).unwrap();
-            loop {
-                let Some(step) = out.iter().find_map(|o| match o {
-                    EnvOutput::Observe { obs, .. } if !obs.done => Some(obs.step),
-                    _ => None,
-                }) else {
-                    break;
-                };
+            while let Some(step) = out.iter().find_map(|o| match o {
+                EnvOutput::Observe { obs, .. } if !obs.done => Some(obs.step),
+                _ => None,
+            }) {
                 out.clear();
                 for i in 0..n {
                     let action = Action {

@@ -150,6 +150,8 @@ async fn wait_acks(inbox: &mut Inbox, count: usize, timeout: Duration) -> Result
     Ok(())
 }
 
+// A ping to another than the first agent must not reach the next arm: the `if` stays inside.
+#[allow(clippy::collapsible_match)]
 async fn run(args: Args) -> Result<(), String> {
     let setup = args.common.setup()?;
     let n = setup.n();
