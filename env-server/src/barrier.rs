@@ -1,0 +1,91 @@
+//! The join barrier: every agent's liveliness token (with the scenario hash, once per id) before `go`, and the liveliness events after it.
+
+use crate::*;
+
+impl Server {
+    /// Waits until every agent (and the expected watchers) holds a liveliness token.
+    pub(crate) async fn join_barrier(
+        &mut self,
+        inbox: &mut Inbox,
+        join: Duration,
+        expect_watchers: usize,
+    ) -> Result<(), String> {
+        let n = self.setup.n();
+        let mut watchers = 0usize;
+        let deadline = Instant::now() + join;
+        while self.members.len() < n || watchers < expect_watchers {
+            let Some(m) = inbox.next_before(deadline).await else {
+                let missing: Vec<usize> =
+                    (0..n).filter(|i| !self.members.contains_key(i)).collect();
+                let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
+                return self.abort(e).await;
+            };
+            if m.source != ALIVE {
+                continue; // nothing else is expected before the start
+            }
+            if m.kind == SampleKind::Put && m.key.contains("/alive/watch/") {
+                watchers += 1;
+                continue;
+            }
+            self.membership(&m, 0, false).await?;
+        }
+        Ok(())
+    }
+
+    /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
+    /// two processes for one agent, a wrong id or scenario, or a second env-server abort.
+    pub(crate) async fn membership(
+        &mut self,
+        m: &Incoming,
+        iteration: u64,
+        ending: bool,
+    ) -> Result<(), String> {
+        let n = self.setup.n();
+        match (m.kind, self.keys.member(&m.key)) {
+            (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. }))
+                if self.members.get(&id) == Some(&nonce) => {
+                    self.members.remove(&id);
+                    if iteration > 0 && !ending {
+                        tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
+                    }
+                }
+            (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
+                if id >= n {
+                    return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;
+                }
+                if hash != self.setup.hash {
+                    return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
+                }
+                match self.members.get(&id) {
+                    Some(other) if *other != nonce => {
+                        return self
+                            .abort(format!(
+                                "two processes claim agent {id} (nonces {other} and {nonce})"
+                            ))
+                            .await;
+                    }
+                    Some(_) => {}
+                    None => {
+                        if iteration > 0 {
+                            self.rejoins += 1;
+                            tracing::info!(
+                                "env-server: agent {id} joined again at iteration {iteration}"
+                            );
+                        }
+                        self.members.insert(id, nonce);
+                    }
+                }
+            }
+            (SampleKind::Put, Ok(Member::Env { nonce, .. })) if nonce != self.nonce => {
+                return self
+                    .abort(format!(
+                        "another env-server (nonce {nonce}) is in run `{}`",
+                        self.run
+                    ))
+                    .await;
+            }
+            _ => {}
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,104 @@
+//! What the env-server holds of the session (keys, publishers, the agents present, counters) and how it talks: control messages, resend requests, decoding what agents send.
+
+use crate::*;
+
+pub(crate) struct Server {
+    pub(crate) out: Outbox,
+    pub(crate) keys: Keys,
+    pub(crate) run: String,
+    pub(crate) setup: Arc<Setup>,
+    /// Agent id -> process nonce of the agents present.
+    pub(crate) members: BTreeMap<usize, String>,
+    pub(crate) nonce: String,
+    pub(crate) rejected: u64,
+    pub(crate) duplicates: u64,
+    /// Agents that left and joined again during the run.
+    pub(crate) rejoins: u64,
+    /// Resend requests sent: [targeted, for everything held].
+    pub(crate) asks: [u64; 2],
+    /// The last message decoded was a copy sent again on request.
+    pub(crate) copy: bool,
+}
+
+impl Server {
+    /// `stop`: the end of the run (the `go` signal with its kind changed).
+    pub(crate) async fn stop(&mut self, go: &Control) -> Result<(), String> {
+        self.control(&Control {
+            kind: ControlKind::Stop,
+            ..go.clone()
+        })
+        .await
+    }
+
+    pub(crate) async fn control(&mut self, c: &Control) -> Result<(), String> {
+        let key = self.keys.ctl(match c.kind {
+            ControlKind::Go => "go",
+            ControlKind::Stop => "stop",
+            ControlKind::Abort => "abort",
+        });
+        self.out.send(&key, c).await
+    }
+
+    /// Asks the agents for `want` (the actions missing), or for everything since `since`.
+    pub(crate) async fn request_resend(&mut self, since: u64, want: Option<Want>) -> Result<(), String> {
+        self.asks[want.is_none() as usize] += 1;
+        let key = self.keys.resend_env();
+        self.out.send(&key, &Resend { since, want }).await
+    }
+
+    /// Tells every agent why the run ends, then fails with the same reason.
+    pub(crate) async fn abort(&mut self, reason: String) -> Result<(), String> {
+        let c = Control {
+            kind: ControlKind::Abort,
+            scenario_hash: self.setup.hash.clone(),
+            start: 0,
+            iterations: self.setup.spec.iterations,
+            monitor_every: 0,
+            reason: Some(reason.clone()),
+        };
+        let _ = self.control(&c).await;
+        let _ = self.out.session.close().await;
+        Err(reason)
+    }
+
+    pub(crate) fn note_drop(&mut self, kind: DropKind, reason: &str) {
+        if kind == DropKind::Invalid {
+            self.rejected += 1;
+            tracing::warn!("env-server: rejected input: {reason}");
+        } else {
+            self.duplicates += 1;
+            tracing::debug!("env-server: ignored ({kind:?}): {reason}");
+        }
+    }
+
+    /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.
+    pub(crate) fn decode_from_agent<T: serde::de::DeserializeOwned>(
+        &mut self,
+        m: &Incoming,
+        kind: &str,
+    ) -> Option<(usize, T)> {
+        let chunks = self.keys.chunks(&m.key).unwrap_or_default();
+        let id = match chunks.as_slice() {
+            ["env", "act", i] if kind == "act" => i.parse::<usize>().ok(),
+            [k, i] if *k == kind => i.parse::<usize>().ok(),
+            _ => None,
+        };
+        let Some(id) = id.filter(|&i| i < self.setup.n()) else {
+            self.note_drop(
+                DropKind::Invalid,
+                &format!("key {}: no agent of this run", m.key),
+            );
+            return None;
+        };
+        match decode_copy::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
+            Ok((v, copy)) => {
+                self.copy = copy;
+                Some((id, v))
+            }
+            Err(e) => {
+                self.note_drop(DropKind::Invalid, &e);
+                None
+            }
+        }
+    }
+}

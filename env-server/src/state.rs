@@ -1,0 +1,19 @@
+//! The env-server's checkpoint file (written at every episode boundary, atomically).
+
+use crate::*;
+
+/// The checkpoint file of the env-server.
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub(crate) struct EnvState {
+    pub(crate) run: String,
+    pub(crate) scenario_hash: String,
+    pub(crate) monitor_every: u64,
+    pub(crate) env: EnvCheckpoint,
+    pub(crate) monitor: monitor::MonitorState,
+    pub(crate) steps: u64,
+    pub(crate) rejected: u64,
+    pub(crate) duplicates: u64,
+    /// Wall-clock seconds of the run before this checkpoint.
+    pub(crate) elapsed_s: f64,
+}
