@@ -247,7 +247,12 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     }
     agent.theta_before = agent.core.theta().to_vec();
     let last = agent.go.as_ref().expect("set").iterations;
-    if agent.pending_join.is_some() {
+    if agent.pending_join.is_some_and(|f| f > last) {
+        // Its first epoch begins after this run's last iteration: a member never, it waits
+        // for the stop (the env-server expects no status from it).
+        tracing::info!("agent {id}: joins at iteration {}, after this run's last ({last}): idle until the end", agent.pending_join.unwrap_or(0));
+        agent.finished = true;
+    } else if agent.pending_join.is_some() {
         // Joining later: the first input of that iteration starts it.
     } else if agent.core.completed() < last {
         let next = agent.core.completed() + 1;

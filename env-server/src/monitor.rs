@@ -331,7 +331,11 @@ impl<'a> Monitor<'a> {
             std::fs::write(&path, text)
                 .map_err(|e| format!("cannot write {}: {e}", path.display()))?;
         }
-        let theta: Vec<&[f64]> = statuses.values().map(|st| st.theta.as_slice()).collect();
+        // Row i = theta_i for every id; one that never was a member keeps theta = 0.
+        let zeros = vec![0.0; s.dim()];
+        let theta: Vec<&[f64]> = (0..s.n())
+            .map(|i| statuses.get(&i).map_or(zeros.as_slice(), |st| st.theta.as_slice()))
+            .collect();
         write_json(
             &self.dir.join("final_theta.json"),
             &serde_json::json!({ "scenario_hash": s.hash, "iterations": self.total, "theta": theta }),
@@ -340,10 +344,7 @@ impl<'a> Monitor<'a> {
         // J of the final epoch's members.
         let final_j = match self.exact.last().and_then(|e| e.as_ref()) {
             Some(ex) => ex.objective(&Params::from_rows(
-                &statuses
-                    .values()
-                    .map(|st| st.theta.clone())
-                    .collect::<Vec<_>>(),
+                &theta.iter().map(|t| t.to_vec()).collect::<Vec<_>>(),
             )),
             None => f64::NAN,
         };

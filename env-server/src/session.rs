@@ -196,6 +196,11 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         steps += env.horizons().map_or(0, |h| h.steps());
     }
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
+    // The agents whose final status ends the run: every id that is a member in some
+    // iteration of 1..=total (under a schedule, one that joins later has none to send).
+    let expected: Vec<usize> = (0..n)
+        .filter(|&i| epochs.last_iteration(i, total).is_some())
+        .collect();
     let mut progress = Instant::now();
     timer.waiting_for(env.wanted().as_ref());
     let mut next_ask = progress + timer.timeout();
@@ -268,7 +273,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             continue;
         }
         if summary.is_none()
-            && statuses.len() == n
+            && statuses.len() == expected.len()
             && env.completed() == total
             && monitor.complete()
         {
@@ -302,10 +307,12 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
                 let waiting = if env.completed() < total {
                     env.waiting_for()
-                } else if statuses.len() < n {
+                } else if statuses.len() < expected.len() {
                     format!(
                         "the final status of agents {:?}",
-                        (0..n)
+                        expected
+                            .iter()
+                            .copied()
                             .filter(|i| !statuses.contains_key(i))
                             .collect::<Vec<_>>()
                     )
@@ -355,7 +362,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             STATUS => {
                 if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
                     // An agent that leaves for good sends its status after its last iteration.
-                    let last = epochs.last_iteration(from, total).unwrap_or(total);
+                    let Some(last) = epochs.last_iteration(from, total) else {
+                        server.note_drop(DropKind::Invalid, &format!("key {}: a status of agent {from}, which is a member in none of iterations 1..={total}", m.key));
+                        continue;
+                    };
                     if s.iteration != last
                         || s.theta.len() != setup.dim()
                         || !s.theta.iter().all(|x| x.is_finite())
