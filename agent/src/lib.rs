@@ -11,8 +11,8 @@
 //! seconds (lost messages), and gives up after `--patience` seconds without progress.
 
 use clap::Parser;
-use common::membership::EpochSetups;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
+use common::membership::EpochSetups;
 use common::rng::Who;
 use common::scenario::EnvFactory;
 use common::wire::{
@@ -234,7 +234,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 setup.hash
             );
             if !agent.epochs.at(1).is_member(id) {
-                let s = agent.epochs.all().iter().find(|s| s.is_member(id)).expect("every id of the universe is a member once").clone();
+                let s = agent
+                    .epochs
+                    .all()
+                    .iter()
+                    .find(|s| s.is_member(id))
+                    .expect("every id of the universe is a member once")
+                    .clone();
                 tracing::info!("agent {id}: joins at iteration {}", s.first);
                 agent.pending_join = Some(s.first);
                 agent.core = AgentCore::join(s, id, None)?;
@@ -250,7 +256,10 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if agent.pending_join.is_some_and(|f| f > last) {
         // Its first epoch begins after this run's last iteration: a member never, it waits
         // for the stop (the env-server expects no status from it).
-        tracing::info!("agent {id}: joins at iteration {}, after this run's last ({last}): idle until the end", agent.pending_join.unwrap_or(0));
+        tracing::info!(
+            "agent {id}: joins at iteration {}, after this run's last ({last}): idle until the end",
+            agent.pending_join.unwrap_or(0)
+        );
         agent.finished = true;
     } else if agent.pending_join.is_some() {
         // Joining later: the first input of that iteration starts it.
@@ -421,10 +430,19 @@ impl Agent {
     async fn begin(&mut self, t: u64, out: &mut Vec<AgentOutput>) -> Result<(), String> {
         let s = self.epochs.at(t).clone();
         if !s.is_member(self.id) {
-            let later = self.epochs.all().iter().find(|e| e.first > t && e.is_member(self.id)).cloned();
+            let later = self
+                .epochs
+                .all()
+                .iter()
+                .find(|e| e.first > t && e.is_member(self.id))
+                .cloned();
             return match later {
                 Some(e) => {
-                    tracing::info!("{}: not a member from iteration {t}; joins again at {}", self.me, e.first);
+                    tracing::info!(
+                        "{}: not a member from iteration {t}; joins again at {}",
+                        self.me,
+                        e.first
+                    );
                     self.pending_join = Some(e.first);
                     self.core = AgentCore::join(e, self.id, None)?;
                     Ok(())

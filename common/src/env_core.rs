@@ -650,7 +650,8 @@ impl EnvCore {
         }
         if q.is_reset() {
             ep.states = r.next;
-            ep.sent.send_step(&ep.states, None, &self.setup.members, out);
+            ep.sent
+                .send_step(&ep.states, None, &self.setup.members, out);
             self.drain_early(out);
         } else {
             self.rewards = r.rewards;
@@ -673,7 +674,8 @@ impl EnvCore {
         std::mem::swap(&mut ep.states, &mut self.next);
         ep.step += 1;
         let done = ep.step == ep.horizons.steps();
-        ep.sent.send_step(&ep.states, Some(&self.rewards), &self.setup.members, out);
+        ep.sent
+            .send_step(&ep.states, Some(&self.rewards), &self.setup.members, out);
         ep.taken.push(self.actions.clone());
         if self.setup.n_members() == ep.actions.len() {
             ep.actions.iter_mut().for_each(|a| *a = None);

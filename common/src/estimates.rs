@@ -568,7 +568,10 @@ impl ParamEstimates {
             for (b, x) in e.breve.table_mut().row_mut(r).iter_mut().zip(theta_own) {
                 *b = m * x;
             }
-            e.estimates.table_mut().row_mut(r).copy_from_slice(theta_own);
+            e.estimates
+                .table_mut()
+                .row_mut(r)
+                .copy_from_slice(theta_own);
         }
         done.restarted = e.breve.ids().len();
         (e, done)
@@ -599,20 +602,27 @@ impl ParamEstimates {
         let mut p = vec![1.0; ids.len()];
         for (r, &j) in ids.iter().enumerate() {
             let b_new = ball(graph, spec, kappa_p, j);
-            let kept = old.breve.position(j).filter(|_| {
-                j < old_graph.n() && ball(old_graph, spec, kappa_p, j) == b_new
-            });
+            let kept = old
+                .breve
+                .position(j)
+                .filter(|_| j < old_graph.n() && ball(old_graph, spec, kappa_p, j) == b_new);
             let (row, est) = match kept {
                 Some(k) => {
                     p[r] = old.weight(j).expect("a held row has a weight");
                     done.kept += 1;
-                    (old.breve.table().row(k).to_vec(), old.estimates.table().row(k).to_vec())
+                    (
+                        old.breve.table().row(k).to_vec(),
+                        old.estimates.table().row(k).to_vec(),
+                    )
                 }
                 None => {
                     done.restarted += 1;
                     if j == id {
                         let m = b_new.len() as f64;
-                        (theta_own.iter().map(|x| m * x).collect(), theta_own.to_vec())
+                        (
+                            theta_own.iter().map(|x| m * x).collect(),
+                            theta_own.to_vec(),
+                        )
                     } else {
                         (vec![0.0; d], vec![0.0; d])
                     }
@@ -626,7 +636,10 @@ impl ParamEstimates {
         } else {
             // One ball (everyone): either all rows were kept, with the one weight of before,
             // or the ball changed and every row restarted with p = 1.
-            debug_assert!(p.iter().all(|&x| x == p[0]), "one ball: all kept or all restarted");
+            debug_assert!(
+                p.iter().all(|&x| x == p[0]),
+                "one ball: all kept or all restarted"
+            );
             e.p = vec![p[0]];
         }
         (e, done)

@@ -127,7 +127,10 @@ impl Epoch {
             if !members.insert(j.id) {
                 return Err(fail(
                     format!("{at}.join[{k}]"),
-                    format!("agent {} is already a member at iteration {}", j.id, change.at),
+                    format!(
+                        "agent {} is already a member at iteration {}",
+                        j.id, change.at
+                    ),
                 ));
             }
         }
@@ -154,12 +157,18 @@ impl Epoch {
                 if e.0 != j.id && e.1 != j.id {
                     return Err(fail(
                         where_,
-                        format!("edge ({}, {}) does not name the joining agent {}", e.0, e.1, j.id),
+                        format!(
+                            "edge ({}, {}) does not name the joining agent {}",
+                            e.0, e.1, j.id
+                        ),
                     ));
                 }
                 check_edge(e, where_.clone())?;
                 if !edges.insert(norm(e)) {
-                    return Err(fail(where_, format!("edge ({}, {}) is there already", e.0, e.1)));
+                    return Err(fail(
+                        where_,
+                        format!("edge ({}, {}) is there already", e.0, e.1),
+                    ));
                 }
             }
         }
@@ -168,7 +177,10 @@ impl Epoch {
                 if !edges.remove(&norm(e)) {
                     return Err(fail(
                         format!("{at}.edges.remove[{m}]"),
-                        format!("edge ({}, {}) is not in the graph at iteration {}", e.0, e.1, change.at),
+                        format!(
+                            "edge ({}, {}) is not in the graph at iteration {}",
+                            e.0, e.1, change.at
+                        ),
                     ));
                 }
             }
@@ -176,7 +188,10 @@ impl Epoch {
                 let where_ = format!("{at}.edges.add[{m}]");
                 check_edge(e, where_.clone())?;
                 if !edges.insert(norm(e)) {
-                    return Err(fail(where_, format!("edge ({}, {}) is there already", e.0, e.1)));
+                    return Err(fail(
+                        where_,
+                        format!("edge ({}, {}) is there already", e.0, e.1),
+                    ));
                 }
             }
         }
@@ -240,7 +255,12 @@ impl Membership {
 
     /// Appends the epoch that `change` makes from the last one (a change must come after the
     /// last epoch began).
-    pub fn push(&mut self, change: &Change, at: &str, cause: &str) -> Result<&Epoch, MembershipError> {
+    pub fn push(
+        &mut self,
+        change: &Change,
+        at: &str,
+        cause: &str,
+    ) -> Result<&Epoch, MembershipError> {
         let last = self.epochs.last().expect("at least one epoch");
         if change.at <= last.first {
             return Err(fail(
@@ -262,17 +282,27 @@ impl Membership {
     /// increasing, each a valid graph among its members.
     pub fn from_jsonl(text: &str, file: &str) -> Result<Membership, MembershipError> {
         let mut epochs: Vec<Epoch> = Vec::new();
-        for (k, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        for (k, line) in text
+            .lines()
+            .enumerate()
+            .filter(|(_, l)| !l.trim().is_empty())
+        {
             let at = format!("{file} line {}", k + 1);
             let e: Epoch = serde_json::from_str(line).map_err(|e| fail(&at, e.to_string()))?;
             match epochs.last() {
                 None if e.first != 1 => {
-                    return Err(fail(at, format!("the first epoch must begin at iteration 1, not {}", e.first)))
+                    return Err(fail(
+                        at,
+                        format!("the first epoch must begin at iteration 1, not {}", e.first),
+                    ))
                 }
                 Some(p) if e.first <= p.first => {
                     return Err(fail(
                         at,
-                        format!("epoch at iteration {} is not after the one at {}", e.first, p.first),
+                        format!(
+                            "epoch at iteration {} is not after the one at {}",
+                            e.first, p.first
+                        ),
                     ))
                 }
                 _ => {}
@@ -282,7 +312,10 @@ impl Membership {
             }
             for &(a, b) in &e.edges {
                 if a >= b || !e.is_member(a) || !e.is_member(b) {
-                    return Err(fail(at, format!("edge ({a}, {b}) must join two members, smaller id first")));
+                    return Err(fail(
+                        at,
+                        format!("edge ({a}, {b}) must join two members, smaller id first"),
+                    ));
                 }
             }
             epochs.push(e);
@@ -357,7 +390,9 @@ impl EpochSetups {
 
     /// The index of the epoch iteration t runs under.
     pub fn index_at(&self, t: u64) -> usize {
-        self.setups.partition_point(|s| s.first <= t).saturating_sub(1)
+        self.setups
+            .partition_point(|s| s.first <= t)
+            .saturating_sub(1)
     }
 
     /// The setup of the epoch that begins at iteration t, if one does (t >= 2).
@@ -383,7 +418,11 @@ impl EpochSetups {
     pub fn last_iteration(&self, id: usize, total: u64) -> Option<u64> {
         let mut last = None;
         for (k, s) in self.setups.iter().enumerate() {
-            let end = self.setups.get(k + 1).map_or(total, |n| n.first - 1).min(total);
+            let end = self
+                .setups
+                .get(k + 1)
+                .map_or(total, |n| n.first - 1)
+                .min(total);
             if s.is_member(id) && s.first <= end {
                 last = Some(end);
             }

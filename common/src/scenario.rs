@@ -243,9 +243,12 @@ impl Setup {
         epoch: &crate::membership::Epoch,
         universe: usize,
     ) -> Result<Setup, ScenarioError> {
-        let graph = epoch
-            .graph(universe)
-            .map_err(|e| err("membership", format!("epoch at iteration {}: {e}", epoch.first)))?;
+        let graph = epoch.graph(universe).map_err(|e| {
+            err(
+                "membership",
+                format!("epoch at iteration {}: {e}", epoch.first),
+            )
+        })?;
         let mut s = self.spec.build_on(graph, self.custom)?;
         s.members = epoch.members.clone();
         s.first = epoch.first;
@@ -430,7 +433,9 @@ impl ScenarioSpec {
         let changing = !s.membership.is_empty() || !graph.is_connected();
         if changing {
             let refused = match &s.environment {
-                EnvSpec::PowerControl(_) => Some("power_control (its cross gains are drawn in the order of the graph's scopes)"),
+                EnvSpec::PowerControl(_) => Some(
+                    "power_control (its cross gains are drawn in the order of the graph's scopes)",
+                ),
                 EnvSpec::Served(_) => Some("served (the model is not told the members yet)"),
                 EnvSpec::Custom(_) => Some("custom"),
                 _ => None,

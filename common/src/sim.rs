@@ -371,7 +371,11 @@ impl InProcess {
             }
             let t = target;
             if self.env.completed() == t
-                && self.setup.members.iter().all(|&i| self.agents[i].completed() == t)
+                && self
+                    .setup
+                    .members
+                    .iter()
+                    .all(|&i| self.agents[i].completed() == t)
             {
                 return Ok(());
             }

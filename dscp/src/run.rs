@@ -80,8 +80,12 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     if !membership.is_fixed() && opts.resume {
         return Err("--resume of a run with membership changes is not supported yet: run it again from the start (it is deterministic)".into());
     }
-    std::fs::write(dir.join("membership.jsonl"), membership.to_jsonl())
-        .map_err(|e| format!("cannot write {}: {e}", dir.join("membership.jsonl").display()))?;
+    std::fs::write(dir.join("membership.jsonl"), membership.to_jsonl()).map_err(|e| {
+        format!(
+            "cannot write {}: {e}",
+            dir.join("membership.jsonl").display()
+        )
+    })?;
     let exact = Exact::new(&setup);
     write_json(
         &dir.join("config.json"),
@@ -120,30 +124,37 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let started = Instant::now();
     let elapsed = || wall_offset + started.elapsed().as_secs_f64();
     // Exact J and its gradient are per epoch, over the members of the epoch in force.
-    let evaluate = |sim: &InProcess, t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
-        let epoch = sim.setup();
-        let ev = if membership.is_fixed() {
-            exact.evaluate(theta, true)
-        } else {
-            Exact::new(epoch).evaluate(theta, true)
+    let evaluate =
+        |sim: &InProcess, t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
+            let epoch = sim.setup();
+            let ev = if membership.is_fixed() {
+                exact.evaluate(theta, true)
+            } else {
+                Exact::new(epoch).evaluate(theta, true)
+            };
+            let gn = ev.gradient.expect("asked for").norm();
+            [
+                t as f64,
+                ev.objective,
+                gn,
+                err.held,
+                elapsed(),
+                err.used,
+                mc.0,
+                mc.1,
+                epoch.first as f64,
+                epoch.n_members() as f64,
+            ]
         };
-        let gn = ev.gradient.expect("asked for").norm();
-        [
-            t as f64,
-            ev.objective,
-            gn,
-            err.held,
-            elapsed(),
-            err.used,
-            mc.0,
-            mc.1,
-            epoch.first as f64,
-            epoch.n_members() as f64,
-        ]
-    };
     if rows.is_empty() {
         let none = (f64::NAN, f64::NAN);
-        rows.push(evaluate(&sim, 0, &sim.thetas(), EstimationError::default(), none));
+        rows.push(evaluate(
+            &sim,
+            0,
+            &sim.thetas(),
+            EstimationError::default(),
+            none,
+        ));
     }
     // Evaluation points are checkpoints, and each row empties the window: it needs no saving.
     let mut returns = common::metrics::ReturnWindow::default();

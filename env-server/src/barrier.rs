@@ -43,12 +43,13 @@ impl Server {
         let n = self.setup.n();
         match (m.kind, self.keys.member(&m.key)) {
             (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. }))
-                if self.members.get(&id) == Some(&nonce) => {
-                    self.members.remove(&id);
-                    if iteration > 0 && !ending {
-                        tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
-                    }
+                if self.members.get(&id) == Some(&nonce) =>
+            {
+                self.members.remove(&id);
+                if iteration > 0 && !ending {
+                    tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
                 }
+            }
             (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
                 if id >= n {
                     return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;

@@ -4,9 +4,9 @@
 //! config.json); `dscp plot <folder>` draws the curves.
 
 use common::exact::Exact;
+use common::membership::EpochSetups;
 use common::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
 use common::params::{HeldRows, Params};
-use common::membership::EpochSetups;
 use common::scenario::Setup;
 use common::wire::{self, Status};
 use serde::{Deserialize, Serialize};
@@ -115,7 +115,18 @@ impl<'a> Monitor<'a> {
                         }
                         None => (f64::NAN, f64::NAN),
                     };
-                    m.rows.push([0.0, j, g, 0.0, 0.0, 0.0, f64::NAN, f64::NAN, 1.0, setup.n_members() as f64]);
+                    m.rows.push([
+                        0.0,
+                        j,
+                        g,
+                        0.0,
+                        0.0,
+                        0.0,
+                        f64::NAN,
+                        f64::NAN,
+                        1.0,
+                        setup.n_members() as f64,
+                    ]);
                 }
             }
             for row in &m.rows {
@@ -156,7 +167,18 @@ impl<'a> Monitor<'a> {
             .take(common::metrics::previous_point(t, MC_EVERY), t);
         let epoch = self.epochs.at(t);
         let nan = f64::NAN;
-        let row = [t as f64, nan, nan, nan, wall, nan, j_mc, se, epoch.first as f64, epoch.n_members() as f64];
+        let row = [
+            t as f64,
+            nan,
+            nan,
+            nan,
+            wall,
+            nan,
+            j_mc,
+            se,
+            epoch.first as f64,
+            epoch.n_members() as f64,
+        ];
         let csv = self.csv.as_mut().expect("metrics.csv is open");
         writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
         csv.flush().map_err(|e| e.to_string())?;
@@ -262,7 +284,18 @@ impl<'a> Monitor<'a> {
             // A row's reports come after its episode, so its iterations are all in.
             let prev = common::metrics::previous_point(t, self.every);
             let (j_mc, se) = self.returns.take(prev, t);
-            let row = [t as f64, j, g, err.held, wall, err.used, j_mc, se, setup.first as f64, n as f64];
+            let row = [
+                t as f64,
+                j,
+                g,
+                err.held,
+                wall,
+                err.used,
+                j_mc,
+                se,
+                setup.first as f64,
+                n as f64,
+            ];
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
@@ -334,7 +367,11 @@ impl<'a> Monitor<'a> {
         // Row i = theta_i for every id; one that never was a member keeps theta = 0.
         let zeros = vec![0.0; s.dim()];
         let theta: Vec<&[f64]> = (0..s.n())
-            .map(|i| statuses.get(&i).map_or(zeros.as_slice(), |st| st.theta.as_slice()))
+            .map(|i| {
+                statuses
+                    .get(&i)
+                    .map_or(zeros.as_slice(), |st| st.theta.as_slice())
+            })
             .collect();
         write_json(
             &self.dir.join("final_theta.json"),

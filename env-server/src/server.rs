@@ -40,7 +40,11 @@ impl Server {
     }
 
     /// Asks the agents for `want` (the actions missing), or for everything since `since`.
-    pub(crate) async fn request_resend(&mut self, since: u64, want: Option<Want>) -> Result<(), String> {
+    pub(crate) async fn request_resend(
+        &mut self,
+        since: u64,
+        want: Option<Want>,
+    ) -> Result<(), String> {
         self.asks[want.is_none() as usize] += 1;
         let key = self.keys.resend_env();
         self.out.send(&key, &Resend { since, want }).await

@@ -371,7 +371,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         || !s.theta.iter().all(|x| x.is_finite())
                     {
                         server.note_drop(DropKind::Invalid, &format!("key {}: status of agent {from} for iteration {} with {} values (expected iteration {last}, {} finite values)", m.key, s.iteration, s.theta.len(), setup.dim()));
-                    } else if let std::collections::btree_map::Entry::Vacant(e) = statuses.entry(from) {
+                    } else if let std::collections::btree_map::Entry::Vacant(e) =
+                        statuses.entry(from)
+                    {
                         e.insert(s);
                         progressed = true;
                     } else {
@@ -478,7 +480,6 @@ fn start_episode(
     }
     env.handle(EnvInput::Start(t), out)
 }
-
 
 /// What to ask the agents for after a silence: the episode in progress, and any telemetry
 /// report still missing.

@@ -28,7 +28,10 @@ fn invariant_error(sim: &InProcess) -> (f64, f64) {
         let mut p = 0.0;
         for &i in &b {
             let ps = sim.agents()[i].push_sum();
-            let row = ps.breve().get(j).unwrap_or_else(|| panic!("agent {i} in B_{j} holds row {j}"));
+            let row = ps
+                .breve()
+                .get(j)
+                .unwrap_or_else(|| panic!("agent {i} in B_{j} holds row {j}"));
             for (a, x) in sum.iter_mut().zip(row) {
                 *a += x;
             }
@@ -101,7 +104,11 @@ fn ring_100_local_push_sum_keeps_every_ball_invariant_across_30_changes() {
     assert_eq!(s.n_members(), 100, "10 left, 10 joined");
     assert!(!s.is_member(3) && s.is_member(109));
     // The local push-sum only touches the balls within reach of a change.
-    assert!(sim.stats().rows_kept > 5 * sim.stats().rows_restarted, "{:?}", sim.stats());
+    assert!(
+        sim.stats().rows_kept > 5 * sim.stats().rows_restarted,
+        "{:?}",
+        sim.stats()
+    );
 }
 
 #[test]
@@ -141,7 +148,9 @@ fn paper_scenario_global_push_sum_keeps_every_ball_invariant() {
     ];
     let sim = run_checking(&sp, 600);
     assert_eq!(sim.setup().n_members(), 11);
-    let j = Exact::new(sim.setup()).evaluate(&sim.thetas(), false).objective;
+    let j = Exact::new(sim.setup())
+        .evaluate(&sim.thetas(), false)
+        .objective;
     assert!(j.is_finite());
 }
 
@@ -175,7 +184,11 @@ fn a_fixed_membership_is_todays_run_bit_for_bit() {
 }
 
 fn bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect()
+    sim.thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect()
 }
 
 #[test]
@@ -183,13 +196,20 @@ fn bad_schedules_are_refused_naming_the_change() {
     let base = spec("ring-20");
     let cases: Vec<(Vec<Change>, &str)> = vec![
         (
-            vec![Change { at: 10, leave: vec![25], ..Change::default() }],
+            vec![Change {
+                at: 10,
+                leave: vec![25],
+                ..Change::default()
+            }],
             "`membership[0].leave[0]`: agent 25 is not a member",
         ),
         (
             vec![Change {
                 at: 10,
-                join: vec![Join { id: 3, edges: vec![(3, 4)] }],
+                join: vec![Join {
+                    id: 3,
+                    edges: vec![(3, 4)],
+                }],
                 ..Change::default()
             }],
             "`membership[0].join[0]`: agent 3 is already a member",
@@ -197,22 +217,36 @@ fn bad_schedules_are_refused_naming_the_change() {
         (
             vec![Change {
                 at: 10,
-                join: vec![Join { id: 30, edges: vec![(30, 31)] }],
+                join: vec![Join {
+                    id: 30,
+                    edges: vec![(30, 31)],
+                }],
                 ..Change::default()
             }],
             "names agent 31, which is not a member",
         ),
         (
             vec![
-                Change { at: 10, leave: vec![1], ..Change::default() },
-                Change { at: 5, leave: vec![2], ..Change::default() },
+                Change {
+                    at: 10,
+                    leave: vec![1],
+                    ..Change::default()
+                },
+                Change {
+                    at: 5,
+                    leave: vec![2],
+                    ..Change::default()
+                },
             ],
             "`membership[1].at`: iteration 5 is not after",
         ),
         (
             vec![Change {
                 at: 10,
-                edges: Some(EdgeChange { add: vec![], remove: vec![(0, 5)] }),
+                edges: Some(EdgeChange {
+                    add: vec![],
+                    remove: vec![(0, 5)],
+                }),
                 ..Change::default()
             }],
             "`membership[0].edges.remove[0]`: edge (0, 5) is not in the graph",
@@ -224,10 +258,16 @@ fn bad_schedules_are_refused_naming_the_change() {
         let e = sp.build().err().expect("refused").to_string();
         assert!(e.contains(expected), "expected `{expected}` in: {e}");
     }
-    let e = Membership::from_jsonl("{\"first\": 2, \"members\": [0], \"edges\": []}\n", "m.jsonl")
-        .unwrap_err()
-        .to_string();
-    assert!(e.contains("m.jsonl line 1") && e.contains("iteration 1"), "{e}");
+    let e = Membership::from_jsonl(
+        "{\"first\": 2, \"members\": [0], \"edges\": []}\n",
+        "m.jsonl",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        e.contains("m.jsonl line 1") && e.contains("iteration 1"),
+        "{e}"
+    );
 }
 
 /// Reported, not asserted beyond recovery: the estimation error over the used pairs just
@@ -241,7 +281,12 @@ fn estimation_error_after_each_change_and_its_recovery() {
     sp.membership = ring_churn(100, 2000);
     let setup = Arc::new(sp.build().unwrap());
     let m = sp.membership().unwrap();
-    let changes: Vec<u64> = sp.membership.iter().filter(|c| !c.leave.is_empty()).map(|c| c.at).collect();
+    let changes: Vec<u64> = sp
+        .membership
+        .iter()
+        .filter(|c| !c.leave.is_empty())
+        .map(|c| c.at)
+        .collect();
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();
     let mut errors = vec![0.0; 2001];
     for t in 1..=2000u64 {
@@ -253,8 +298,13 @@ fn estimation_error_after_each_change_and_its_recovery() {
     for &at in &changes {
         let before = errors[at as usize - 1];
         let after = errors[at as usize];
-        let back = (at..=2000).find(|&t| errors[t as usize] <= 1.5 * before.max(1e-12)).map(|t| t - at);
+        let back = (at..=2000)
+            .find(|&t| errors[t as usize] <= 1.5 * before.max(1e-12))
+            .map(|t| t - at);
         println!("{at} | {before:.3e} | {after:.3e} | {back:?}");
-        assert!(back.is_some(), "the estimation error after the change at {at} never recovered");
+        assert!(
+            back.is_some(),
+            "the estimation error after the change at {at} never recovered"
+        );
     }
 }

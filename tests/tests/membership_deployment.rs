@@ -18,7 +18,12 @@ fn in_process(sp: &ScenarioSpec) -> (Vec<u64>, InProcess) {
     let setup = Arc::new(sp.build().unwrap());
     let mut sim = InProcess::with_membership(&setup, &sp.membership().unwrap()).unwrap();
     sim.run_to(sp.iterations).unwrap();
-    let bits = sim.thetas().as_slice().iter().map(|x| x.to_bits()).collect();
+    let bits = sim
+        .thetas()
+        .as_slice()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect();
     (bits, sim)
 }
 
@@ -54,8 +59,16 @@ fn check(sp: &ScenarioSpec, run: &str) {
         .collect();
     assert_eq!(last[0], sp.iterations as f64);
     assert_eq!(last[8], sim.setup().first as f64, "{run}: the epoch column");
-    assert_eq!(last[9], sim.setup().n_members() as f64, "{run}: the members column");
-    println!("{run}: {} iterations across {} epochs, bit-identical", sp.iterations, sim.stats().epochs + 1);
+    assert_eq!(
+        last[9],
+        sim.setup().n_members() as f64,
+        "{run}: the members column"
+    );
+    println!(
+        "{run}: {} iterations across {} epochs, bit-identical",
+        sp.iterations,
+        sim.stats().epochs + 1
+    );
 }
 
 #[test]
@@ -66,20 +79,33 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     let mut paper = spec("paper-path-planning");
     paper.iterations = 160;
     paper.membership = vec![
-        Change { at: 40, leave: vec![4], ..Change::default() },
+        Change {
+            at: 40,
+            leave: vec![4],
+            ..Change::default()
+        },
         Change {
             at: 70,
-            join: vec![Join { id: 10, edges: vec![(10, 3), (10, 5)] }],
+            join: vec![Join {
+                id: 10,
+                edges: vec![(10, 3), (10, 5)],
+            }],
             ..Change::default()
         },
         Change {
             at: 100,
-            edges: Some(EdgeChange { add: vec![(0, 7)], remove: vec![] }),
+            edges: Some(EdgeChange {
+                add: vec![(0, 7)],
+                remove: vec![],
+            }),
             ..Change::default()
         },
         Change {
             at: 130,
-            join: vec![Join { id: 4, edges: vec![(4, 9)] }],
+            join: vec![Join {
+                id: 4,
+                edges: vec![(4, 9)],
+            }],
             ..Change::default()
         },
     ];
@@ -96,19 +122,32 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
         Change {
             at: 20,
             leave: vec![3],
-            join: vec![Join { id: 30, edges: vec![(30, 2), (30, 4)] }],
+            join: vec![Join {
+                id: 30,
+                edges: vec![(30, 2), (30, 4)],
+            }],
             ..Change::default()
         },
-        Change { at: 40, leave: vec![17], ..Change::default() },
+        Change {
+            at: 40,
+            leave: vec![17],
+            ..Change::default()
+        },
         Change {
             at: 60,
-            edges: Some(EdgeChange { add: vec![(8, 10)], remove: vec![(8, 9)] }),
+            edges: Some(EdgeChange {
+                add: vec![(8, 10)],
+                remove: vec![(8, 9)],
+            }),
             ..Change::default()
         },
         Change {
             at: 80,
             leave: vec![25],
-            join: vec![Join { id: 31, edges: vec![(31, 24), (31, 26)] }],
+            join: vec![Join {
+                id: 31,
+                edges: vec![(31, 24), (31, 26)],
+            }],
             ..Change::default()
         },
     ];

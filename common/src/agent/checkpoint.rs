@@ -58,7 +58,6 @@ impl AgentCore {
         Ok(core)
     }
 
-
     pub fn checkpoint(&self) -> AgentCheckpoint {
         let (breve, p) = self.push_sum.durable();
         AgentCheckpoint {
@@ -87,5 +86,4 @@ impl AgentCore {
             }),
         }
     }
-
 }

@@ -9,7 +9,11 @@ impl AgentCore {
     /// A new member, joining at the first iteration of `setup`'s epoch with theta_i = `theta`
     /// (zeros when None), breve-theta^i = 0 but its own row |B_i| theta_i, p = 1: the
     /// paper's initial condition shifted to theta_i (so the invariant of its balls holds).
-    pub fn join(setup: Arc<Setup>, id: usize, theta: Option<Vec<f64>>) -> Result<AgentCore, String> {
+    pub fn join(
+        setup: Arc<Setup>,
+        id: usize,
+        theta: Option<Vec<f64>>,
+    ) -> Result<AgentCore, String> {
         if !setup.is_member(id) {
             return Err(format!(
                 "agent {id} is not a member of the epoch of iteration {}",
@@ -77,7 +81,10 @@ impl AgentCore {
             && self.reward_scope == setup.graph.k_hop(self.id, kr)
             && self.setup.n_members() == setup.n_members();
         let baseline = if same_scopes {
-            std::mem::replace(&mut self.baseline, Baseline::new(s.q_baseline, setup.baseline_shape(self.id)))
+            std::mem::replace(
+                &mut self.baseline,
+                Baseline::new(s.q_baseline, setup.baseline_shape(self.id)),
+            )
         } else {
             Baseline::new(s.q_baseline, setup.baseline_shape(self.id))
         };

@@ -251,7 +251,6 @@ impl AgentCore {
         }
     }
 
-
     /// The setup of the epoch this core runs under.
     pub fn setup(&self) -> &Arc<Setup> {
         &self.setup
@@ -564,7 +563,6 @@ impl AgentCore {
             }
         }
     }
-
 }
 
 /// How far ahead of the step being acted on an observation may be filed.

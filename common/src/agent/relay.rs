@@ -4,7 +4,12 @@ use super::*;
 
 impl AgentCore {
     /// Sends relay round `round` carrying the given origins, and enters that round.
-    pub(super) fn send_reports(&mut self, round: u32, origins: Vec<usize>, out: &mut Vec<AgentOutput>) {
+    pub(super) fn send_reports(
+        &mut self,
+        round: u32,
+        origins: Vec<usize>,
+        out: &mut Vec<AgentOutput>,
+    ) {
         let kappa_p = self.setup.spec.kappa_p;
         let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
@@ -89,7 +94,6 @@ impl AgentCore {
         }
         true
     }
-
 }
 
 /// A relay round r from neighbour `from` carries exactly the origins at r - 1 hops from it,

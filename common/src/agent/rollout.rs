@@ -18,7 +18,6 @@ impl AgentCore {
         true
     }
 
-
     /// One rollout step: act on the next observation in step order.
     pub(super) fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
         let na = self.setup.env.n_actions();
@@ -82,5 +81,4 @@ impl AgentCore {
         out.push(AgentOutput::Act(action));
         true
     }
-
 }

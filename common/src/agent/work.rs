@@ -2,7 +2,6 @@
 
 use super::*;
 
-
 pub(super) struct Known {
     pub(super) snapshot: Option<(usize, usize)>,
     pub(super) rewards: Arc<[f64]>,
