@@ -176,13 +176,15 @@ impl InProcess {
         membership: &crate::membership::Membership,
     ) -> Result<InProcess, String> {
         let epochs = crate::membership::EpochSetups::new(base.clone(), membership)
-            .map_err(|e| e.to_string())?
-            .all()
-            .to_vec();
-        let first = epochs[0].clone();
-        let mut run = InProcess::new(first);
-        run.epochs = epochs;
-        Ok(run)
+            .map_err(|e| e.to_string())?;
+        Ok(InProcess::with_epochs(&epochs))
+    }
+
+    /// `with_membership`, from the epochs' setups built already (one epoch: `new`).
+    pub fn with_epochs(epochs: &crate::membership::EpochSetups) -> InProcess {
+        let mut run = InProcess::new(epochs.at(0).clone());
+        run.epochs = epochs.all().to_vec();
+        run
     }
 
     /// The first iteration of the epoch after the current one, if there is one.

@@ -20,7 +20,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use common::membership::Membership;
+use common::membership::{EpochSetups, Membership};
 use common::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
 
 #[derive(Clone, Debug, Serialize)]
@@ -86,10 +86,13 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             dir.join("membership.jsonl").display()
         )
     })?;
-    let exact = Exact::new(&setup);
+    let epochs = EpochSetups::new(setup.clone(), &membership)
+        .map_err(|e| format!("{}: {e}", dir.display()))?;
+    // Exact J and its gradient are per epoch, over the members of the epoch in force.
+    let exact: Vec<Exact> = epochs.all().iter().map(|s| Exact::new(s)).collect();
     write_json(
         &dir.join("config.json"),
-        &config_record(&setup, opts, exact.horizon()),
+        &config_record(&setup, opts, exact[0].horizon()),
     )?;
     log_hyperparameters(&setup, opts, &dir);
 
@@ -106,15 +109,8 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             cp.rows,
             cp.wall_time_s,
         )
-    } else if membership.is_fixed() {
-        (InProcess::new(setup.clone()), Vec::new(), 0.0)
     } else {
-        (
-            InProcess::with_membership(&setup, &membership)
-                .map_err(|e| format!("{}: {e}", dir.display()))?,
-            Vec::new(),
-            0.0,
-        )
+        (InProcess::with_epochs(&epochs), Vec::new(), 0.0)
     };
     if opts.json_transport {
         sim.set_transport(Transport::Json);
@@ -123,15 +119,10 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let every = opts.eval_every.max(1);
     let started = Instant::now();
     let elapsed = || wall_offset + started.elapsed().as_secs_f64();
-    // Exact J and its gradient are per epoch, over the members of the epoch in force.
     let evaluate =
         |sim: &InProcess, t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
             let epoch = sim.setup();
-            let ev = if membership.is_fixed() {
-                exact.evaluate(theta, true)
-            } else {
-                Exact::new(epoch).evaluate(theta, true)
-            };
+            let ev = exact[epochs.index_at(t)].evaluate(theta, true);
             let gn = ev.gradient.expect("asked for").norm();
             [
                 t as f64,
