@@ -562,19 +562,33 @@ impl ParamEstimates {
     ) -> (ParamEstimates, Reseeded) {
         let mut e = ParamEstimates::empty(graph, spec, kappa_p, id, theta_own.len());
         e.p.fill(1.0);
-        let mut done = Reseeded::default();
-        if let Some(r) = e.breve.position(id) {
-            let m = ball(graph, spec, kappa_p, id).len() as f64;
-            for (b, x) in e.breve.table_mut().row_mut(r).iter_mut().zip(theta_own) {
+        e.seed_own_row(graph, spec, kappa_p, theta_own);
+        let done = Reseeded {
+            kept: 0,
+            restarted: e.breve.ids().len(),
+        };
+        (e, done)
+    }
+
+    /// A restarted ball B_i at i itself: breve-theta^i_i = |B_i| theta_i (theta-hat^i_i =
+    /// theta_i); the other members' rows of B_i restart at 0 (as `empty` made them).
+    fn seed_own_row(
+        &mut self,
+        graph: &Graph,
+        spec: EstimatesSpec,
+        kappa_p: u32,
+        theta_own: &[f64],
+    ) {
+        if let Some(r) = self.breve.position(self.id) {
+            let m = ball(graph, spec, kappa_p, self.id).len() as f64;
+            for (b, x) in self.breve.table_mut().row_mut(r).iter_mut().zip(theta_own) {
                 *b = m * x;
             }
-            e.estimates
+            self.estimates
                 .table_mut()
                 .row_mut(r)
                 .copy_from_slice(theta_own);
         }
-        done.restarted = e.breve.ids().len();
-        (e, done)
     }
 
     /// Agent i's push-sum state across a membership change, from `old` (under the graph
@@ -600,36 +614,34 @@ impl ParamEstimates {
         let ids: Vec<usize> = e.breve.ids().to_vec();
         let mut done = Reseeded::default();
         let mut p = vec![1.0; ids.len()];
+        let mut own_restarted = false;
         for (r, &j) in ids.iter().enumerate() {
-            let b_new = ball(graph, spec, kappa_p, j);
-            let kept = old
-                .breve
-                .position(j)
-                .filter(|_| j < old_graph.n() && ball(old_graph, spec, kappa_p, j) == b_new);
-            let (row, est) = match kept {
+            let kept = old.breve.position(j).filter(|_| {
+                j < old_graph.n()
+                    && ball(old_graph, spec, kappa_p, j) == ball(graph, spec, kappa_p, j)
+            });
+            match kept {
                 Some(k) => {
                     p[r] = old.weight(j).expect("a held row has a weight");
                     done.kept += 1;
-                    (
-                        old.breve.table().row(k).to_vec(),
-                        old.estimates.table().row(k).to_vec(),
-                    )
+                    e.breve
+                        .table_mut()
+                        .row_mut(r)
+                        .copy_from_slice(old.breve.table().row(k));
+                    e.estimates
+                        .table_mut()
+                        .row_mut(r)
+                        .copy_from_slice(old.estimates.table().row(k));
                 }
+                // A restarted row stays as `empty` made it (0), but i's own.
                 None => {
                     done.restarted += 1;
-                    if j == id {
-                        let m = b_new.len() as f64;
-                        (
-                            theta_own.iter().map(|x| m * x).collect(),
-                            theta_own.to_vec(),
-                        )
-                    } else {
-                        (vec![0.0; d], vec![0.0; d])
-                    }
+                    own_restarted |= j == id;
                 }
-            };
-            e.breve.table_mut().row_mut(r).copy_from_slice(&row);
-            e.estimates.table_mut().row_mut(r).copy_from_slice(&est);
+            }
+        }
+        if own_restarted {
+            e.seed_own_row(graph, spec, kappa_p, theta_own);
         }
         if e.local {
             e.p = p;
