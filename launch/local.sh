@@ -3,7 +3,7 @@
 # router) and one agent process per agent, all on localhost.
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
-#                   [--port P] [--resume] [--restart-failed] [--tls DIR]
+#                   [--port P] [--resume] [--restart-failed] [--evict-after S] [--tls DIR]
 #                   [--agent-bin FILE --env-server-bin FILE] [--model "COMMAND"]
 #                   [any scenario override: --iterations N --seed S ...]
 #
@@ -13,6 +13,10 @@
 # When a process fails, the launcher stops the others, names the failed one and prints the
 # command that resumes; with --restart-failed it restarts the failed process instead (up to
 # 20 restarts), which resumes from its checkpoint while the others wait for it (--patience).
+# With --evict-after S an agent that fails is not waited for: the env-server removes it once
+# its process has been gone for S seconds, the others redo the iteration in flight without it
+# and the run goes on (docs/MEMBERSHIP.md); <out>/membership.jsonl records the decision, and
+# `dscp run --membership <out>/membership.jsonl` replays the run bit-identically.
 #
 # With --tls DIR every link is TLS with mutual authentication (tls/127.0.0.1:P), with
 # user/password and the ACL on top: the processes use the configs `dscp-acl --tls` wrote in
@@ -41,6 +45,7 @@ monitor_every=100
 port=7447
 resume=0
 restart_failed=0
+evict_after=""
 tls=""
 agent_bin=""
 env_bin=""
@@ -57,12 +62,13 @@ while [ $# -gt 0 ]; do
     --port) port="$2"; shift 2 ;;
     --resume) resume=1; shift ;;
     --restart-failed) restart_failed=1; shift ;;
+    --evict-after) evict_after="$2"; shift 2 ;;
     --tls) tls="$2"; shift 2 ;;
     --agent-bin) agent_bin="$2"; shift 2 ;;
     --env-server-bin) env_bin="$2"; shift 2 ;;
     --model) model_cmd="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,28p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,32p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -136,8 +142,10 @@ common_args=(--scenario "$scenario" --run "$run" "${overrides[@]}")
 start_process() { # k: 0 for the env-server, i + 1 for agent i
   local k=$1
   if [ "$k" = 0 ]; then
+    local evict=()
+    [ -z "$evict_after" ] || evict=(--evict-after "$evict_after")
     "$env_bin" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
-      "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
+      "${evict[@]}" "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
   else
     local own=()
     [ -z "$tls" ] || own=(--config "$tls/agent-$((k - 1)).json5")
@@ -194,6 +202,11 @@ while :; do
     how="exited with status $code"
     [ "$code" -gt 128 ] && how="was killed by signal $((code - 128))"
     echo "local.sh: $(name_of "$k") (pid $p) $how; its log: $(log_of "$k")" >&2
+    if [ -n "$evict_after" ] && [ "$k" -gt 0 ]; then
+      echo "local.sh: not restarting it: the env-server removes it after ${evict_after} s (--evict-after) and the others go on" >&2
+      pids[k]=""
+      continue
+    fi
     if [ "$restart_failed" = 1 ] && [ "$restarts" -lt 20 ]; then
       restarts=$((restarts + 1))
       echo "local.sh: restarting $(name_of "$k") from its checkpoint (restart $restarts of at most 20)" >&2
@@ -215,9 +228,10 @@ kill "$tail_pid" 2>/dev/null || true
 [ -z "$model_pid" ] || kill "$model_pid" 2>/dev/null || true
 # With telemetry off metrics.csv still has the Monte Carlo J of the env-server's episodes.
 [ ! -s "$out/metrics.csv" ] || "$bin/dscp" plot "$out"
-python3 - "$out/summary.json" <<'EOF'
+python3 - "$out/summary.json" "$n" <<'EOF'
 import json, sys
 s = json.load(open(sys.argv[1]))
+n = int(sys.argv[2])
 end = s['final_j']
 start = s['initial_j'] if s['initial_j'] is not None else "not evaluated"
 if end is None and s.get('final_j_mc') is not None:
@@ -225,7 +239,9 @@ if end is None and s.get('final_j_mc') is not None:
     end = f"{s['final_j_mc']:.4f} +- {s['final_j_mc_se'] or 0:.4f} (Monte Carlo, {why})"
 elif end is None:
     end = "not evaluated"
+members = s.get('final_members')
+members = f"; {members} members at the end" if members is not None and members != n else ""
 print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s']:.1f} s, "
-      f"{s['iterations_per_s']:.1f} it/s; J: {start} -> {end}; "
+      f"{s['iterations_per_s']:.1f} it/s; J: {start} -> {end}{members}; "
       f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF

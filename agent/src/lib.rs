@@ -12,17 +12,19 @@
 
 use clap::Parser;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
-use common::membership::EpochSetups;
+use common::membership::{is_current, Decision, EpochSetups};
 use common::rng::Who;
 use common::scenario::EnvFactory;
+use common::scenario::Setup;
 use common::wire::{
     Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status, Want, Wanted,
 };
-use net::codec::{agent_name, decode, decode_copy};
+use net::codec::{agent_name, decode, decode_gen};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
 use serde::{Deserialize, Serialize};
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -65,6 +67,13 @@ struct AgentState {
     monitors: Vec<Monitor>,
     rejected: u64,
     duplicates: u64,
+    /// The membership decisions of the run this agent knows (`--evict-after`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    decisions: Vec<Decision>,
+    /// While decisions are possible: the core at the boundary before `core`'s (a decision
+    /// may redo the iteration `core` completed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    previous: Option<AgentCheckpoint>,
 }
 
 /// The whole `agent` program: parses the command line and runs one agent process, with
@@ -96,6 +105,18 @@ struct Agent {
     sync_state: bool,
     /// The setups of the membership epochs (one without changes).
     epochs: EpochSetups,
+    /// The scenario's setup (the epochs are rebuilt from it after a decision).
+    base: Arc<Setup>,
+    /// The membership decisions known (their number is this agent's generation).
+    decisions: Vec<Decision>,
+    /// Decisions announced but not applied yet.
+    announced: Option<Vec<Decision>>,
+    /// While decisions are possible: the checkpoints of the last two boundaries.
+    saved: Vec<AgentCheckpoint>,
+    /// Inputs from a later generation than this agent's, kept until it learns the decision.
+    ahead: Vec<Incoming>,
+    /// Inputs to feed again (after a decision was applied).
+    replay: VecDeque<Incoming>,
     /// Not a member now, joining at this iteration (a new agent, or one that comes back).
     pending_join: Option<u64>,
     /// The env-server's liveliness token is there (an idle agent waits as long as it is).
@@ -110,13 +131,12 @@ struct Agent {
 }
 
 async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
-    let setup = Arc::new(args.common.setup_with(custom)?);
+    let base = Arc::new(args.common.setup_with(custom)?);
     args.common.faults.check()?;
     args.recovery.check()?;
     // Membership changes scripted in the scenario: every process switches at the same
     // boundaries (ids beyond N are agents that join later).
-    let membership = setup.spec.membership().map_err(|e| e.to_string())?;
-    let epochs = EpochSetups::new(setup.clone(), &membership).map_err(|e| e.to_string())?;
+    let epochs = epochs_after(&base, &[])?;
     let setup = epochs.at(0).clone();
     let n = setup.n();
     let id = args.id;
@@ -144,6 +164,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if let Some(st) = &resumed {
         check_state(st, &state_path, id, &run_name, &setup.hash)?;
     }
+    // After a restart: the decisions known so far (decisions only remove members, so the
+    // subscriptions above still cover every neighbour).
+    let decisions = resumed.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
+    let epochs = match decisions.is_empty() {
+        true => epochs,
+        false => epochs_after(&base, &decisions)?,
+    };
     let config =
         args.common
             .net
@@ -190,6 +217,12 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         id,
         core: AgentCore::new(setup.clone(), id),
         epochs,
+        base,
+        decisions,
+        announced: None,
+        saved: Vec::new(),
+        ahead: Vec::new(),
+        replay: VecDeque::new(),
         pending_join: None,
         env_alive: true,
         go: None,
@@ -219,8 +252,10 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 s if s.is_member(id) => s.clone(),
                 _ => agent.epochs.at(c + 1).clone(),
             };
+            agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
             agent.core = AgentCore::restore(s, st.core)
                 .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
+            agent.out.gen = agent.decisions.len() as u32;
             agent.go = Some(st.go);
             agent.monitors = st.monitors;
             agent.rejected = st.rejected;
@@ -297,7 +332,11 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         // A message the fault layer held back goes out once this burst is over (it arrives
         // after the ones sent behind it).
         agent.out.release_held().await?;
-        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+        let next = match agent.replay.pop_front() {
+            Some(m) => Some(m),
+            None => inbox.next_before(next_ask.min(progress + patience)).await,
+        };
+        let Some(m) = next else {
             // Not a member now (gone for good, or joining later): nothing to wait for but the
             // env-server, as long as it is there.
             if (agent.pending_join.is_some() || agent.left()) && agent.env_alive && !agent.stopped {
@@ -321,7 +360,14 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             continue;
         };
         let key = m.key.clone();
-        if let Some(input) = agent.input(m, &setup.hash).await? {
+        let input = agent.input(m, &setup.hash).await?;
+        if let Some(decisions) = agent.announced.take() {
+            agent.apply(decisions, &mut out).await?;
+            progress = Instant::now();
+            timer.waiting_for(agent.core.wanted().as_ref());
+            next_ask = progress + timer.timeout();
+        }
+        if let Some(input) = input {
             // Progress: an input the core took (answering a peer's resend request is not:
             // peers that wait on each other must not keep each other waiting forever).
             let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
@@ -358,6 +404,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             }
         }
     }
+}
+
+/// The epochs of the scenario with the run's `decisions` applied.
+fn epochs_after(base: &Arc<Setup>, decisions: &[Decision]) -> Result<EpochSetups, String> {
+    EpochSetups::decided(base.clone(), decisions)
+        .map(|(e, _)| e)
+        .map_err(|e| e.to_string())
 }
 
 /// A checkpoint must belong to this agent, run and scenario.
@@ -532,6 +585,8 @@ impl Agent {
                         c.reason.unwrap_or_default()
                     )),
                     ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
+                    ControlKind::Members => continue, // decisions come after the start
+
                 };
             }
             if let Some(input) = self.input(m, hash).await? {
@@ -562,10 +617,10 @@ impl Agent {
     async fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
         self.copy = false;
         match m.source {
-            OBS => match decode_copy::<Observation>(&m.key, &m.payload, &self.run, "env") {
-                Ok((o, copy)) => {
+            OBS => match decode_gen::<Observation>(&m.key, &m.payload, &self.run, "env") {
+                Ok((o, copy, gen)) => {
                     self.copy = copy;
-                    Ok(Some(AgentInput::Observation(o)))
+                    Ok(self.if_current(m, gen, o.iteration, AgentInput::Observation(o)))
                 }
                 Err(e) => Ok(self.reject(&e)),
             },
@@ -576,10 +631,11 @@ impl Agent {
                     _ => (None, None, ""),
                 };
                 let Some(from) = from else { return Ok(self.reject(&format!("key {}: not an edge key", m.key))) };
-                match decode_copy::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
-                    Ok((msg, copy)) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => {
+                match decode_gen::<NeighbourMsg>(&m.key, &m.payload, &self.run, &agent_name(from)) {
+                    Ok((msg, copy, gen)) if msg.from == from && Some(msg.to) == to && msg.body.kind() == kind => {
                         self.copy = copy;
-                        Ok(Some(AgentInput::Neighbour(msg)))
+                        let t = msg.iteration;
+                        Ok(self.if_current(m, gen, t, AgentInput::Neighbour(msg)))
                     }
                     Ok(_) => Ok(self.reject(&format!("key {}: the message's sender, receiver or kind differs from its key", m.key))),
                     Err(e) => Ok(self.reject(&e)),
@@ -632,6 +688,12 @@ impl Agent {
                     self.stopped = true;
                     Ok(None)
                 }
+                Some(c) if c.kind == ControlKind::Members => {
+                    if c.decisions.len() > self.decisions.len() {
+                        self.announced = Some(c.decisions);
+                    }
+                    Ok(None)
+                }
                 _ => Ok(None),
             },
             ENV_ALIVE => match (m.kind, self.keys.member(&m.key)) {
@@ -671,6 +733,33 @@ impl Agent {
         Ok(())
     }
 
+    /// `input` if it is current at this agent's generation (`membership::is_current`); one
+    /// from a later generation waits until this agent learns that decision, an earlier one
+    /// for an iteration a decision redoes is dropped.
+    fn if_current(
+        &mut self,
+        m: Incoming,
+        gen: u32,
+        t: u64,
+        input: AgentInput,
+    ) -> Option<AgentInput> {
+        let own = self.decisions.len() as u32;
+        if gen > own {
+            if self.ahead.len() < 4096 {
+                self.ahead.push(m);
+            }
+            return None;
+        }
+        if !is_current(&self.decisions, own, gen, t) {
+            self.note_drop(
+                DropKind::Stale,
+                &format!("key {}: iteration {t} from generation {gen} (this is {own}): computed before a decision that redoes it", m.key),
+            );
+            return None;
+        }
+        Some(input)
+    }
+
     fn reject(&mut self, reason: &str) -> Option<AgentInput> {
         self.note_drop(DropKind::Invalid, reason);
         None
@@ -708,16 +797,115 @@ impl Agent {
         self.save_state()
     }
 
-    fn save_state(&self) -> Result<(), String> {
+    fn save_state(&mut self) -> Result<(), String> {
+        let go = self.go.clone().expect("running");
+        let core = self.core.checkpoint();
+        if go.decisions_possible {
+            // The last two boundaries: a decision may redo the iteration just completed.
+            self.saved.retain(|c| c.completed < core.completed);
+            self.saved.push(core.clone());
+            if self.saved.len() > 2 {
+                self.saved.remove(0);
+            }
+        }
+        let previous = match self.saved.len() {
+            2 => Some(self.saved[0].clone()),
+            _ => None,
+        };
         let st = AgentState {
             run: self.run.clone(),
-            core: self.core.checkpoint(),
-            go: self.go.clone().expect("running"),
+            core,
+            go,
             monitors: self.monitors.clone(),
             rejected: self.rejected,
             duplicates: self.duplicates,
+            decisions: self.decisions.clone(),
+            previous,
         };
         net::state::save(&self.state_path, &st, self.sync_state)
+    }
+
+    /// Applies the membership decisions the env-server announced (all so far, in order):
+    /// rebuilds the epochs, goes back to the boundary before the earliest new one (the
+    /// checkpoint it holds there: the last, or the one before) and begins again from it under
+    /// the new epoch. Removed itself, it stops with the reason (a comeback is refused).
+    async fn apply(
+        &mut self,
+        decisions: Vec<Decision>,
+        out: &mut Vec<AgentOutput>,
+    ) -> Result<(), String> {
+        let known = self.decisions.len();
+        if decisions.len() <= known || decisions[..known] != self.decisions[..] {
+            return Ok(()); // old news (or not this run's history: the env-server is the authority)
+        }
+        if let Some(d) = decisions[known..]
+            .iter()
+            .find(|d| d.leave.contains(&self.id))
+        {
+            return Err(format!(
+                "the env-server removed agent {} from run `{}` at iteration {} ({}); a comeback under this id is refused",
+                self.id, self.run, d.at, d.cause
+            ));
+        }
+        let b = decisions[known..]
+            .iter()
+            .map(|d| d.at)
+            .min()
+            .expect("new decisions");
+        self.epochs = epochs_after(&self.base, &decisions)?;
+        self.decisions = decisions;
+        self.out.gen = self.decisions.len() as u32;
+        self.monitors.retain(|r| r.iteration < b);
+        out.clear();
+        self.replay.extend(self.ahead.drain(..));
+        if let (Some(f), true) = (self.pending_join, self.core.is_idle()) {
+            // Not started yet: it joins under the new epochs (at the same boundary; decisions
+            // only remove others).
+            let e = self
+                .epochs
+                .all()
+                .iter()
+                .find(|e| e.first >= f && e.is_member(self.id))
+                .cloned()
+                .ok_or_else(|| {
+                    format!("agent {}: no epoch to join after the decisions", self.id)
+                })?;
+            self.pending_join = Some(e.first);
+            self.core = AgentCore::join(e, self.id, None)?;
+            return self.save_state();
+        }
+        // Back to the boundary before b (or to the last one, if this agent is behind it).
+        let want = self.core.completed().min(b - 1);
+        let Some(c) = self.saved.iter().find(|c| c.completed == want).cloned() else {
+            return Err(format!(
+                "agent {}: the env-server redoes iteration {b}, but this agent holds no checkpoint of iteration {want} (only of {:?})",
+                self.id,
+                self.saved.iter().map(|c| c.completed).collect::<Vec<_>>()
+            ));
+        };
+        self.saved.retain(|s| s.completed <= want);
+        let s = match self.epochs.at(want) {
+            s if s.is_member(self.id) => s.clone(),
+            _ => self.epochs.at(want + 1).clone(),
+        };
+        self.core = AgentCore::restore(s, c).map_err(|e| format!("agent {}: {e}", self.id))?;
+        self.theta_before = self.core.theta().to_vec();
+        self.finished = false;
+        self.pending_join = None;
+        tracing::info!(
+            "{}: membership decision {}: {}; from iteration {b} (this agent goes on from iteration {})",
+            self.me,
+            self.decisions.len(),
+            self.decisions.last().map_or("", |d| d.cause.as_str()),
+            want + 1
+        );
+        let last = self.go.as_ref().expect("running").iterations;
+        self.save_state()?;
+        if want < last {
+            self.begin(want + 1, out).await
+        } else {
+            self.finish().await
+        }
     }
 
     /// The env-server confirmed the end: the checkpoint is no longer needed.

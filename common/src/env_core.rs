@@ -240,7 +240,11 @@ impl EnvCore {
                     actions.len()
                 ));
             }
+            // Ids that are not members of the epoch acted 0 unasked (`no_actions`).
             for (from, &action) in actions.iter().enumerate() {
+                if !env.setup.is_member(from) {
+                    continue;
+                }
                 let a = Action {
                     iteration: c.completed,
                     step: step as u64,

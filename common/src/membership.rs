@@ -67,6 +67,35 @@ pub struct Epoch {
     pub cause: String,
 }
 
+/// A change the env-server decided during a deployed run (not scripted): `leave` are no
+/// longer members from iteration `at` on. Decisions are numbered by `gen` (1, 2, ...); every
+/// message of a deployed run carries the number of decisions its sender knew (its
+/// generation), so that one computed before a decision, for an iteration the decision redoes,
+/// is never used (`is_current`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Decision {
+    pub gen: u32,
+    pub at: u64,
+    pub leave: Vec<usize>,
+    /// Why ("evicted: its process was gone for 5 s", ...): the cause of the new epoch.
+    pub cause: String,
+}
+
+/// Whether a message for iteration `t`, sent at generation `sent_gen`, is valid at
+/// generation `gen` (the first `gen` of `decisions`): no decision the sender did not know
+/// redoes iteration t. A message from a later generation than the receiver's is not current
+/// either (the receiver has yet to learn that decision).
+pub fn is_current(decisions: &[Decision], gen: u32, sent_gen: u32, t: u64) -> bool {
+    if sent_gen > gen {
+        return false;
+    }
+    decisions
+        .iter()
+        .filter(|d| d.gen > sent_gen && d.gen <= gen)
+        .all(|d| t < d.at)
+}
+
 /// What is wrong with a membership schedule or log, naming the change and the id.
 #[derive(Clone, Debug, PartialEq)]
 pub struct MembershipError {
@@ -253,6 +282,58 @@ impl Membership {
         Ok(m)
     }
 
+    /// The scenario's schedule with the env-server's decisions applied in order: each keeps
+    /// the epochs before its boundary, removes its ids from the epoch that iteration `at` ran
+    /// under, and applies the schedule's later changes again without the removed ids (their
+    /// leaves, edges and comebacks dropped: an evicted id does not come back).
+    pub fn decided(
+        graph: &Graph,
+        changes: &[Change],
+        decisions: &[Decision],
+    ) -> Result<Membership, MembershipError> {
+        let mut m = Membership::scripted(graph, changes)?;
+        let mut gone: BTreeSet<usize> = BTreeSet::new();
+        for (k, d) in decisions.iter().enumerate() {
+            let at = format!("decision {} (generation {})", k + 1, d.gen);
+            if d.at < 1 {
+                return Err(fail(
+                    at,
+                    "a decision's boundary must be iteration 1 or later",
+                ));
+            }
+            let mut next = m.at(d.at).clone();
+            for &id in &d.leave {
+                if !next.is_member(id) {
+                    return Err(fail(
+                        &at,
+                        format!("agent {id} is not a member at iteration {}", d.at),
+                    ));
+                }
+                next.members.retain(|&x| x != id);
+                next.edges.retain(|&(a, b)| a != id && b != id);
+                gone.insert(id);
+            }
+            if next.members.is_empty() {
+                return Err(fail(&at, format!("no member left from iteration {}", d.at)));
+            }
+            next.first = d.at;
+            next.cause = d.cause.clone();
+            m.epochs.retain(|e| e.first < d.at);
+            m.epochs.push(next);
+            for (c, change) in changes.iter().enumerate().filter(|(_, c)| c.at > d.at) {
+                let kept = without(change, &gone);
+                let empty = Change {
+                    at: change.at,
+                    ..Change::default()
+                };
+                if kept != empty {
+                    m.push(&kept, &format!("membership[{c}] after {at}"), "scripted")?;
+                }
+            }
+        }
+        Ok(m)
+    }
+
     /// Appends the epoch that `change` makes from the last one (a change must come after the
     /// last epoch began).
     pub fn push(
@@ -359,6 +440,37 @@ impl Membership {
     }
 }
 
+/// `change` without the ids in `gone`: their leaves, joins and edges dropped.
+fn without(change: &Change, gone: &BTreeSet<usize>) -> Change {
+    let keep = |&(a, b): &(usize, usize)| !gone.contains(&a) && !gone.contains(&b);
+    Change {
+        at: change.at,
+        leave: change
+            .leave
+            .iter()
+            .copied()
+            .filter(|i| !gone.contains(i))
+            .collect(),
+        join: change
+            .join
+            .iter()
+            .filter(|j| !gone.contains(&j.id))
+            .map(|j| Join {
+                id: j.id,
+                edges: j.edges.iter().copied().filter(keep).collect(),
+            })
+            .collect(),
+        edges: change
+            .edges
+            .as_ref()
+            .map(|e| EdgeChange {
+                add: e.add.iter().copied().filter(keep).collect(),
+                remove: e.remove.iter().copied().filter(keep).collect(),
+            })
+            .filter(|e| !e.add.is_empty() || !e.remove.is_empty()),
+    }
+}
+
 /// The setups of a run's epochs, in order (one for a fixed graph): what a process needs to
 /// switch at each boundary.
 pub struct EpochSetups {
@@ -374,13 +486,24 @@ impl EpochSetups {
         if membership.is_fixed() && base.n() == membership.universe() {
             return Ok(EpochSetups { setups: vec![base] });
         }
-        let u = membership.universe();
+        // The scenario's ids stay in the universe even when one is removed from iteration 1.
+        let u = membership.universe().max(base.n());
         let setups = membership
             .epochs()
             .iter()
             .map(|e| base.for_epoch(e, u).map(std::sync::Arc::new))
             .collect::<Result<Vec<_>, _>>()?;
         Ok(EpochSetups { setups })
+    }
+
+    /// The epochs of `base`'s scenario (its schedule) with a deployed run's `decisions`
+    /// applied, and the membership they come from (what membership.jsonl records).
+    pub fn decided(
+        base: std::sync::Arc<crate::scenario::Setup>,
+        decisions: &[Decision],
+    ) -> Result<(EpochSetups, Membership), crate::scenario::ScenarioError> {
+        let m = base.spec.membership_decided(decisions)?;
+        Ok((EpochSetups::new(base, &m)?, m))
     }
 
     /// The setup iteration t runs under (the first one for t = 0).

@@ -80,11 +80,34 @@ pub fn csv_row(r: &Row) -> String {
 #[serde(deny_unknown_fields)]
 pub struct ReturnWindow {
     returns: std::collections::BTreeMap<u64, f64>,
+    /// The returns the last `take` removed, by the row's iteration (`untake`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    last_taken: Option<(u64, std::collections::BTreeMap<u64, f64>)>,
 }
 
 impl ReturnWindow {
     pub fn push(&mut self, t: u64, g: f64) {
         self.returns.insert(t, g);
+    }
+
+    /// Drops the returns of iterations t and later (a membership decision redoes them).
+    pub fn truncate(&mut self, t: u64) {
+        self.returns.retain(|&k, _| k < t);
+    }
+
+    /// Puts back the returns that the last `take`, for the row of iteration `upto`, removed
+    /// (that row is being redone); false if the last take was for another row.
+    pub fn untake(&mut self, upto: u64) -> bool {
+        match self.last_taken.take() {
+            Some((u, taken)) if u == upto => {
+                self.returns.extend(taken);
+                true
+            }
+            other => {
+                self.last_taken = other;
+                false
+            }
+        }
     }
 
     /// (J_mc, J_mc_se) over the iterations in (after, upto], which leave the window (NaN
@@ -95,6 +118,12 @@ impl ReturnWindow {
             .range(after + 1..=upto)
             .map(|(_, &g)| g)
             .collect();
+        let taken = self
+            .returns
+            .range(after + 1..=upto)
+            .map(|(&t, &g)| (t, g))
+            .collect();
+        self.last_taken = Some((upto, taken));
         self.returns.retain(|&t, _| t <= after || t > upto);
         let k = window.len() as f64;
         if window.is_empty() {

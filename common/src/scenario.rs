@@ -426,26 +426,40 @@ impl ScenarioSpec {
             .map_err(|e| err(&e.at, e.message))
     }
 
+    /// The schedule with a deployed run's decisions applied (`Membership::decided`).
+    pub fn membership_decided(
+        &self,
+        decisions: &[crate::membership::Decision],
+    ) -> Result<crate::membership::Membership, ScenarioError> {
+        let graph = build_graph(&self.graph)?;
+        crate::membership::Membership::decided(&graph, &self.membership, decisions)
+            .map_err(|e| err(&e.at, e.message))
+    }
+
+    /// Membership changes (scripted, or decided during a deployed run) are supported for
+    /// path_planning and tabular environments; the error names the one refused.
+    pub fn check_changes_supported(&self) -> Result<(), ScenarioError> {
+        let refused = match &self.environment {
+            EnvSpec::PowerControl(_) => {
+                "power_control (its cross gains are drawn in the order of the graph's scopes)"
+            }
+            EnvSpec::Served(_) => "served (the model is not told the members yet)",
+            EnvSpec::Custom(_) => "custom",
+            _ => return Ok(()),
+        };
+        Err(err(
+            "membership",
+            format!("membership changes are supported for path_planning and tabular environments, not yet for {refused}"),
+        ))
+    }
+
     /// Builds the environment and policy over `graph` (validated values).
     fn build_on(&self, graph: Graph, custom: EnvFactory) -> Result<Setup, ScenarioError> {
         let s = self;
         let n = graph.n();
         let changing = !s.membership.is_empty() || !graph.is_connected();
         if changing {
-            let refused = match &s.environment {
-                EnvSpec::PowerControl(_) => Some(
-                    "power_control (its cross gains are drawn in the order of the graph's scopes)",
-                ),
-                EnvSpec::Served(_) => Some("served (the model is not told the members yet)"),
-                EnvSpec::Custom(_) => Some("custom"),
-                _ => None,
-            };
-            if let Some(kind) = refused {
-                return Err(err(
-                    "membership",
-                    format!("membership changes are supported for path_planning and tabular environments, not yet for {kind}"),
-                ));
-            }
+            s.check_changes_supported()?;
         }
         let env: Box<dyn FactoredEnv> = match &s.environment {
             EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(

@@ -308,6 +308,14 @@ pub struct Control {
     pub monitor_every: u64,
     /// Why, for `abort`.
     pub reason: Option<String>,
+    /// `go`: the env-server may decide membership changes during the run (`--evict-after`),
+    /// so every agent keeps the checkpoint before its last (an iteration may be redone).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub decisions_possible: bool,
+    /// `members`: every decision of the run so far, in order (a late agent learns them all
+    /// from one message).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub decisions: Vec<crate::membership::Decision>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -316,6 +324,8 @@ pub enum ControlKind {
     Go,
     Stop,
     Abort,
+    /// The membership decisions of the run (on `ctl/members`).
+    Members,
 }
 
 /// agent i -> env: the agent finished its last iteration.
@@ -362,7 +372,15 @@ pub struct Envelope<T> {
     /// can tell a late original from a recovered copy, as TCP's timestamps do).
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub resent: bool,
+    /// The sender's generation: how many membership decisions of the run it knew
+    /// (`membership::is_current`); 0, and absent, in a run without any.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub gen: u32,
     pub msg: T,
+}
+
+fn is_zero(g: &u32) -> bool {
+    *g == 0
 }
 
 #[cfg(test)]

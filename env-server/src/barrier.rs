@@ -46,6 +46,7 @@ impl Server {
                 if self.members.get(&id) == Some(&nonce) =>
             {
                 self.members.remove(&id);
+                self.left_at.insert(id, Instant::now());
                 if iteration > 0 && !ending {
                     tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
                 }
@@ -56,6 +57,14 @@ impl Server {
                 }
                 if hash != self.setup.hash {
                     return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
+                }
+                if let Some(d) = self.decisions.iter().find(|d| d.leave.contains(&id)) {
+                    tracing::warn!(
+                        "env-server: agent {id} came back, but it was removed from iteration {} ({}): refused (it is told so on ctl/members)",
+                        d.at,
+                        d.cause
+                    );
+                    return self.announce().await;
                 }
                 match self.members.get(&id) {
                     Some(other) if *other != nonce => {
@@ -74,6 +83,7 @@ impl Server {
                             );
                         }
                         self.members.insert(id, nonce);
+                        self.left_at.remove(&id);
                     }
                 }
             }

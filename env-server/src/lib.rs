@@ -16,10 +16,12 @@
 //! after `--resend-after` seconds without progress.
 //!
 //! Files: `session.rs` (the session loop), `barrier.rs` (the join barrier and liveliness),
-//! `server.rs` (what the session holds and how it talks), `state.rs` (the checkpoint),
+//! `server.rs` (what the session holds and how it talks), `decide.rs` (membership decisions:
+//! eviction, the boundary to redo from), `state.rs` (the checkpoint),
 //! `monitor.rs` (telemetry and metrics.csv).
 
 mod barrier;
+mod decide;
 mod monitor;
 mod server;
 mod session;
@@ -32,17 +34,17 @@ use state::EnvState;
 use clap::Parser;
 use common::agent::DropKind;
 use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
-use common::membership::EpochSetups;
+use common::membership::{is_current, Decision, EpochSetups};
 use common::rng::Who;
 use common::scenario::{EnvFactory, EnvSpec, Setup};
 use common::served::ModelHello;
 use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
-use net::codec::{agent_name, decode_copy};
+use net::codec::{agent_name, decode_gen};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::process::ExitCode;
 use std::sync::Arc;
@@ -66,6 +68,12 @@ pub struct Args {
     join_timeout: f64,
     #[command(flatten)]
     recovery: net::state::RecoveryArgs,
+    /// Remove an agent whose process has been gone (its liveliness token) for this many
+    /// seconds, instead of waiting --patience for it and aborting: the iteration in flight is
+    /// redone without it from a boundary every other agent holds, and the decision is written
+    /// to membership.jsonl (`dscp run --membership` replays it). Off by default.
+    #[arg(long)]
+    evict_after: Option<f64>,
     /// With a served model (`"kind": "served"`): seconds to wait for each answer of the model
     /// (it has the join timeout to appear at the start).
     #[arg(long, default_value_t = 10.0)]

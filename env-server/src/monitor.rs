@@ -31,6 +31,8 @@ pub struct Monitor<'a> {
     pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
     rows: Vec<Row>,
     returns: ReturnWindow,
+    /// Monitor points whose row cannot be made (an agent removed before its report came).
+    given_up: Vec<u64>,
 }
 
 /// What a restarted env-server needs to continue the telemetry (part of its checkpoint).
@@ -83,6 +85,7 @@ impl<'a> Monitor<'a> {
             pending: BTreeMap::new(),
             rows: Vec::new(),
             returns: ReturnWindow::default(),
+            given_up: Vec::new(),
         };
         {
             // Without telemetry metrics.csv still gets the Monte Carlo J of the env-server's
@@ -137,6 +140,66 @@ impl<'a> Monitor<'a> {
             m.csv = Some(csv);
         }
         Ok(m)
+    }
+
+    /// After a membership decision: the epochs with the decision applied, and everything of
+    /// iterations `b` and later dropped (they are redone); a row before `b` still waiting for
+    /// the report of an agent removed (`gone`) is given up (it cannot come), and said so.
+    /// metrics.csv is written again from the rows kept.
+    pub fn rollback(
+        &mut self,
+        epochs: &'a EpochSetups,
+        b: u64,
+        gone: &[usize],
+    ) -> Result<(), String> {
+        self.epochs = epochs;
+        self.setup = epochs.at(0);
+        self.exact = epochs
+            .all()
+            .iter()
+            .map(|s| (self.every > 0 && s.env.served().is_none()).then(|| Exact::new(s)))
+            .collect();
+        let dropped: Vec<u64> = self
+            .rows
+            .iter()
+            .map(|r| r[0] as u64)
+            .filter(|&t| t >= b && t > 0)
+            .collect();
+        for &t in &dropped {
+            if !self.returns.untake(t) {
+                return Err(format!(
+                    "the metrics row of iteration {t} is redone, but its episode returns are gone"
+                ));
+            }
+        }
+        self.rows.retain(|r| (r[0] as u64) < b || r[0] == 0.0);
+        self.returns.truncate(b);
+        self.pending.retain(|&t, _| t < b);
+        let lost: Vec<u64> = self
+            .pending
+            .iter()
+            .filter(|(_, got)| gone.iter().any(|i| !got.contains_key(i)))
+            .map(|(&t, _)| t)
+            .collect();
+        for t in lost {
+            self.pending.remove(&t);
+            self.given_up.push(t);
+            tracing::warn!("env-server: the metrics row of iteration {t} is left out: agents {gone:?} were removed before their report of it came");
+        }
+        let mut text = format!("{METRICS_HEADER}\n");
+        for row in &self.rows {
+            text += &csv_row(row);
+            text.push('\n');
+        }
+        let path = self.dir.join("metrics.csv");
+        std::fs::write(&path, text).map_err(|e| format!("cannot write {}: {e}", path.display()))?;
+        self.csv = Some(std::io::BufWriter::new(
+            std::fs::OpenOptions::new()
+                .append(true)
+                .open(&path)
+                .map_err(|e| format!("cannot write {}: {e}", path.display()))?,
+        ));
+        Ok(())
     }
 
     pub fn state(&self) -> MonitorState {
@@ -194,7 +257,7 @@ impl<'a> Monitor<'a> {
         let done: std::collections::BTreeSet<u64> = self.rows.iter().map(|r| r[0] as u64).collect();
         (1..=completed.min(self.total))
             .filter(|t| t % self.every == 0 || *t == self.total)
-            .find(|t| !done.contains(t))
+            .find(|t| !done.contains(t) && !self.given_up.contains(t))
     }
 
     /// Files agent `from`'s report; evaluates the iteration once all agents' are in.
@@ -410,6 +473,7 @@ impl<'a> Monitor<'a> {
                 "mean": statuses.values().filter_map(|st| st.peak_rss_mib).sum::<f64>() / statuses.len().max(1) as f64,
             },
             "env_server_peak_rss_mib": common::metrics::peak_rss_mib(),
+            "final_members": self.epochs.at(self.total).n_members(),
             "run_dir": self.dir.display().to_string(),
         });
         write_json(&self.dir.join("summary.json"), &summary)?;

@@ -18,6 +18,15 @@ pub(crate) struct Server {
     pub(crate) asks: [u64; 2],
     /// The last message decoded was a copy sent again on request.
     pub(crate) copy: bool,
+    /// The generation of the last message decoded (`Envelope::gen`).
+    pub(crate) sent_gen: u32,
+    /// The membership decisions of this run so far (`--evict-after`); their number is this
+    /// process's generation.
+    pub(crate) decisions: Vec<Decision>,
+    /// When each agent's liveliness token went away (cleared when it comes back).
+    pub(crate) left_at: BTreeMap<usize, Instant>,
+    /// Agents removed by a decision: a comeback is refused.
+    pub(crate) evicted: BTreeSet<usize>,
 }
 
 impl Server {
@@ -30,11 +39,51 @@ impl Server {
         .await
     }
 
+    /// The number of decisions this process knows (stamped on every message it sends).
+    pub(crate) fn gen(&self) -> u32 {
+        self.decisions.len() as u32
+    }
+
+    /// Tells every agent all decisions so far (on `ctl/members`): sent at each decision, and
+    /// again when an agent may have missed it (a resend request, a comeback).
+    pub(crate) async fn announce(&mut self) -> Result<(), String> {
+        if self.decisions.is_empty() {
+            return Ok(());
+        }
+        let c = Control {
+            kind: ControlKind::Members,
+            scenario_hash: self.setup.hash.clone(),
+            start: 0,
+            iterations: self.setup.spec.iterations,
+            monitor_every: 0,
+            reason: None,
+            decisions_possible: true,
+            decisions: self.decisions.clone(),
+        };
+        self.control(&c).await
+    }
+
+    /// Whether a message of agent `from` for iteration t, just decoded, is current
+    /// (`membership::is_current`); a stale one is counted and dropped.
+    pub(crate) fn current(&mut self, from: usize, what: &str, t: u64) -> bool {
+        if is_current(&self.decisions, self.gen(), self.sent_gen, t) {
+            return true;
+        }
+        let reason = format!(
+            "{what} of agent {from} for iteration {t} from generation {} (this is {}): computed before a decision that redoes it",
+            self.sent_gen,
+            self.gen()
+        );
+        self.note_drop(DropKind::Stale, &reason);
+        false
+    }
+
     pub(crate) async fn control(&mut self, c: &Control) -> Result<(), String> {
         let key = self.keys.ctl(match c.kind {
             ControlKind::Go => "go",
             ControlKind::Stop => "stop",
             ControlKind::Abort => "abort",
+            ControlKind::Members => "members",
         });
         self.out.send(&key, c).await
     }
@@ -59,6 +108,8 @@ impl Server {
             iterations: self.setup.spec.iterations,
             monitor_every: 0,
             reason: Some(reason.clone()),
+            decisions_possible: false,
+            decisions: Vec::new(),
         };
         let _ = self.control(&c).await;
         let _ = self.out.session.close().await;
@@ -94,9 +145,10 @@ impl Server {
             );
             return None;
         };
-        match decode_copy::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
-            Ok((v, copy)) => {
+        match decode_gen::<T>(&m.key, &m.payload, &self.run, &agent_name(id)) {
+            Ok((v, copy, gen)) => {
                 self.copy = copy;
+                self.sent_gen = gen;
                 Some((id, v))
             }
             Err(e) => {

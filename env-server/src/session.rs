@@ -3,14 +3,18 @@
 use crate::*;
 
 pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
-    let setup = Arc::new(args.common.setup_with(custom)?);
-    // Membership changes scripted in the scenario: every process switches at the same
-    // boundaries, so each builds the epochs itself.
-    let membership = setup.spec.membership().map_err(|e| e.to_string())?;
-    let epochs = EpochSetups::new(setup.clone(), &membership).map_err(|e| e.to_string())?;
-    let setup = epochs.at(0).clone();
+    let base = Arc::new(args.common.setup_with(custom)?);
     args.common.faults.check()?;
     args.recovery.check()?;
+    let decider = match args.evict_after {
+        Some(s) => Some(decide::Decider::new(
+            s,
+            args.recovery.patience,
+            base.clone(),
+        )?),
+        None => None,
+    };
+    let setup = base.clone();
     let n = setup.n();
     let total = setup.spec.iterations;
     let keys = args.common.keys()?;
@@ -40,7 +44,15 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 st.monitor_every, args.monitor_every
             ));
         }
+        if !st.decisions.is_empty() && decider.is_none() {
+            return Err(format!("checkpoint {p}: field `decisions` holds {} membership decisions, but --evict-after was not given", st.decisions.len()));
+        }
     }
+    // Membership changes scripted in the scenario, and those decided so far: every process
+    // switches at the same boundaries, so each builds the epochs itself.
+    let decisions = resumed.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
+    let mut epochs = decide::epochs_after(&base, &decisions, &out_dir)?;
+    let setup = epochs.at(0).clone();
     let config =
         args.common
             .net
@@ -100,7 +112,17 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         rejoins: 0,
         asks: [0, 0],
         copy: false,
+        sent_gen: 0,
+        decisions,
+        left_at: BTreeMap::new(),
+        evicted: BTreeSet::new(),
     };
+    server.out.gen = server.gen();
+    server.evicted = server
+        .decisions
+        .iter()
+        .flat_map(|d| d.leave.iter().copied())
+        .collect();
     match &resumed {
         Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
         None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
@@ -143,21 +165,30 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         iterations: total,
         monitor_every: args.monitor_every,
         reason: None,
+        decisions_possible: decider.is_some(),
+        decisions: Vec::new(),
     };
     server.control(&go).await?;
+    // A restart after decisions: agents that missed one learn it now.
+    server.announce().await?;
     println!("env-server: all {n} agents joined; starting");
 
     let restarted = resumed.is_some();
+    // The env core at the last two boundaries (the one before is kept only while decisions
+    // are possible: a decision may redo the iteration last completed).
+    let mut previous: Option<EnvCheckpoint> = None;
     let (mut env, mut steps, elapsed_before, monitor_state) = match resumed {
         Some(st) => {
             let env = EnvCore::restore(epochs.at(st.env.completed).clone(), &st.env)
                 .map_err(|e| format!("checkpoint {}: field `env`: {e}", state_path.display()))?;
+            previous = st.previous;
             (env, st.steps, st.elapsed_s, Some(st.monitor))
         }
         None => (EnvCore::new(setup.clone()), 0, 0.0, None),
     };
+    let mut last_checkpoint = env.checkpoint();
     let mut monitor = monitor::Monitor::new(
-        &epochs,
+        epochs,
         &out_dir,
         args.monitor_every,
         &args,
@@ -166,41 +197,50 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     )?;
     let started = Instant::now();
     let wall = |started: Instant| elapsed_before + started.elapsed().as_secs_f64();
-    let save =
-        |env: &EnvCore, monitor: &monitor::Monitor, steps: u64, server: &Server, wall: f64| {
-            let st = EnvState {
-                run: server.run.clone(),
-                scenario_hash: setup.hash.clone(),
-                monitor_every: args.monitor_every,
-                env: env.checkpoint(),
-                monitor: monitor.state(),
-                steps,
-                rejected: server.rejected,
-                duplicates: server.duplicates,
-                elapsed_s: wall,
-            };
-            net::state::save(&state_path, &st, args.state.sync_state)
+    let save = |env: &EnvCheckpoint,
+                previous: &Option<EnvCheckpoint>,
+                monitor: &monitor::Monitor,
+                steps: u64,
+                server: &Server,
+                wall: f64| {
+        let st = EnvState {
+            run: server.run.clone(),
+            scenario_hash: setup.hash.clone(),
+            monitor_every: args.monitor_every,
+            env: env.clone(),
+            monitor: monitor.state(),
+            steps,
+            rejected: server.rejected,
+            duplicates: server.duplicates,
+            elapsed_s: wall,
+            decisions: server.decisions.clone(),
+            previous: previous.clone(),
         };
+        net::state::save(&state_path, &st, args.state.sync_state)
+    };
     if restarted {
         // A restart: the agents may hold actions, telemetry and statuses this process lost.
         server
             .request_resend(resend_since(&env, &monitor), None)
             .await?;
     } else {
-        save(&env, &monitor, steps, &server, 0.0)?;
+        save(&last_checkpoint, &previous, &monitor, steps, &server, 0.0)?;
     }
     let mut out = Vec::new();
     if env.completed() < total {
         let next = env.completed() + 1;
-        start_episode(&mut env, &epochs, next, &mut out)?;
+        start_episode(&mut env, epochs, next, &mut out)?;
         steps += env.horizons().map_or(0, |h| h.steps());
     }
     let mut statuses: BTreeMap<usize, Status> = BTreeMap::new();
     // The agents whose final status ends the run: every id that is a member in some
     // iteration of 1..=total (under a schedule, one that joins later has none to send).
-    let expected: Vec<usize> = (0..n)
-        .filter(|&i| epochs.last_iteration(i, total).is_some())
-        .collect();
+    let expected_of = |epochs: &EpochSetups, server: &Server| -> Vec<usize> {
+        (0..n)
+            .filter(|&i| epochs.last_iteration(i, total).is_some() && !server.evicted.contains(&i))
+            .collect()
+    };
+    let mut expected = expected_of(epochs, &server);
     let mut progress = Instant::now();
     timer.waiting_for(env.wanted().as_ref());
     let mut next_ask = progress + timer.timeout();
@@ -219,7 +259,20 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 monitor.add_return(t, g);
             }
             monitor.episode_done(t, wall(started))?;
-            save(&env, &monitor, steps, &server, wall(started))?;
+            let now = env.checkpoint();
+            if decider.is_some() {
+                previous = Some(std::mem::replace(&mut last_checkpoint, now));
+            } else {
+                last_checkpoint = now;
+            }
+            save(
+                &last_checkpoint,
+                &previous,
+                &monitor,
+                steps,
+                &server,
+                wall(started),
+            )?;
         }
         for o in std::mem::take(&mut out) {
             match o {
@@ -251,7 +304,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         }
                     }
                     if t < total {
-                        start_episode(&mut env, &epochs, t + 1, &mut out)?;
+                        start_episode(&mut env, epochs, t + 1, &mut out)?;
                         steps += env.horizons().map_or(0, |h| h.steps());
                     }
                 }
@@ -293,10 +346,92 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         if summary.is_some() && server.members.is_empty() {
             break;
         }
+        // Membership decisions (--evict-after): members of the epoch in flight whose process
+        // has been gone long enough are removed, and the run is redone from a boundary.
+        if let (Some(d), None) = (&decider, &summary) {
+            let flight = epochs.at((env.completed() + 1).min(total));
+            let due = d.due(&server, flight);
+            if !due.is_empty() {
+                let b = decide::boundary(&env, &server.decisions, &due);
+                let cause = format!(
+                    "evicted {due:?}: process gone for {:.1} s or more during iteration {}",
+                    d.after.as_secs_f64(),
+                    (env.completed() + 1).min(total)
+                );
+                let mut decisions = server.decisions.clone();
+                decisions.push(Decision {
+                    gen: server.gen() + 1,
+                    at: b,
+                    leave: due.clone(),
+                    cause: cause.clone(),
+                });
+                let next = match d.epochs(&decisions, &out_dir) {
+                    Ok(e) => e,
+                    Err(e) => {
+                        return server
+                            .abort(format!("cannot remove agents {due:?}: {e}"))
+                            .await
+                    }
+                };
+                // The env core at the boundary before b: the last checkpoint, or the one
+                // before it.
+                let target = b - 1;
+                if last_checkpoint.completed != target {
+                    match previous.take().filter(|p| p.completed == target) {
+                        Some(p) => last_checkpoint = p,
+                        None => {
+                            return server
+                                .abort(format!("cannot redo iteration {b}: the env-server holds no checkpoint of iteration {target}"))
+                                .await
+                        }
+                    }
+                }
+                env = EnvCore::restore(next.at(target).clone(), &last_checkpoint)?;
+                epochs = next;
+                server.decisions = decisions;
+                server.out.gen = server.gen();
+                for i in &due {
+                    server.evicted.insert(*i);
+                    server.left_at.remove(i);
+                }
+                monitor.rollback(epochs, b, &due)?;
+                statuses.retain(|_, s| s.iteration < b);
+                expected = expected_of(epochs, &server);
+                save(
+                    &last_checkpoint,
+                    &previous,
+                    &monitor,
+                    steps,
+                    &server,
+                    wall(started),
+                )?;
+                server.announce().await?;
+                println!(
+                    "env-server: decision {}: {cause}; iteration {b} is redone by the {} members left",
+                    server.gen(),
+                    epochs.at(b).n_members()
+                );
+                start_episode(&mut env, epochs, b, &mut out)?;
+                steps += env.horizons().map_or(0, |h| h.steps());
+                progress = Instant::now();
+                timer.waiting_for(env.wanted().as_ref());
+                next_ask = progress + timer.timeout();
+                continue;
+            }
+        }
         // A message the fault layer held back goes out once this burst is over (it arrives
         // after the ones sent behind it).
         server.out.release_held().await?;
-        let Some(m) = inbox.next_before(next_ask.min(progress + patience)).await else {
+        let evict_at = decider
+            .as_ref()
+            .filter(|_| summary.is_none())
+            .and_then(|d| d.next_due(&server, epochs.at((env.completed() + 1).min(total))));
+        let deadline = next_ask.min(progress + patience);
+        let deadline = evict_at.map_or(deadline, |e| deadline.min(e));
+        let Some(m) = inbox.next_before(deadline).await else {
+            if evict_at.is_some_and(|e| Instant::now() >= e) {
+                continue;
+            }
             if Instant::now() >= progress + patience {
                 if summary.is_some() {
                     tracing::warn!(
@@ -341,6 +476,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     .wanted()
                     .filter(|_| !timer.at_bound() && since == env.completed() + 1);
                 server.request_resend(since, want).await?;
+                // An agent that missed a decision waits for the wrong messages.
+                server.announce().await?;
             }
             timer.backed_off();
             next_ask = Instant::now() + timer.timeout();
@@ -349,7 +486,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         let mut progressed = false;
         match m.source {
             ACT => {
-                if let Some((from, action)) = server.decode_from_agent::<Action>(&m, "act") {
+                if let Some((from, action)) = server
+                    .decode_from_agent::<Action>(&m, "act")
+                    .filter(|(from, a)| server.current(*from, "action", a.iteration))
+                {
                     env.handle(EnvInput::Action { from, action }, &mut out)?;
                     for o in out.iter_mut() {
                         if let EnvOutput::Dropped { reason, .. } = o {
@@ -360,7 +500,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
             }
             STATUS => {
-                if let Some((from, s)) = server.decode_from_agent::<Status>(&m, "status") {
+                if let Some((from, s)) = server
+                    .decode_from_agent::<Status>(&m, "status")
+                    .filter(|(from, s)| server.current(*from, "status", s.iteration))
+                {
                     // An agent that leaves for good sends its status after its last iteration.
                     let Some(last) = epochs.last_iteration(from, total) else {
                         server.note_drop(DropKind::Invalid, &format!("key {}: a status of agent {from}, which is a member in none of iterations 1..={total}", m.key));
@@ -385,7 +528,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
             }
             MONITOR => {
-                if let Some((from, r)) = server.decode_from_agent::<Monitor>(&m, "monitor") {
+                if let Some((from, r)) = server
+                    .decode_from_agent::<Monitor>(&m, "monitor")
+                    .filter(|(from, r)| server.current(*from, "monitor report", r.iteration))
+                {
                     match monitor.add(from, r, wall(started)) {
                         Ok(true) => progressed = true,
                         Ok(false) => server.note_drop(
@@ -405,6 +551,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         server.stop(&go).await?;
                     } else {
                         tracing::debug!("env-server: agent {from} asks again for {ask}");
+                        server.announce().await?;
                         let input = match ask.want {
                             Some(want) => EnvInput::Want { to: from, want },
                             None => EnvInput::Resend {

@@ -16,4 +16,11 @@ pub(crate) struct EnvState {
     pub(crate) duplicates: u64,
     /// Wall-clock seconds of the run before this checkpoint.
     pub(crate) elapsed_s: f64,
+    /// The membership decisions so far (`--evict-after`).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub(crate) decisions: Vec<Decision>,
+    /// With `--evict-after`: the env core at the boundary before `env`'s (a decision may redo
+    /// the iteration `env` completed).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub(crate) previous: Option<EnvCheckpoint>,
 }

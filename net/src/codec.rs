@@ -11,6 +11,11 @@ pub fn encode<T: Serialize>(run: &str, from: &str, msg: &T) -> Vec<u8> {
 
 /// `encode`, marking the payload as a copy sent again on request when `resent`.
 pub fn encode_copy<T: Serialize>(run: &str, from: &str, msg: &T, resent: bool) -> Vec<u8> {
+    encode_gen(run, from, msg, resent, 0)
+}
+
+/// `encode_copy` at the sender's generation `gen` (membership decisions it knows).
+pub fn encode_gen<T: Serialize>(run: &str, from: &str, msg: &T, resent: bool, gen: u32) -> Vec<u8> {
     #[derive(Serialize)]
     struct Out<'a, T> {
         v: u32,
@@ -18,13 +23,19 @@ pub fn encode_copy<T: Serialize>(run: &str, from: &str, msg: &T, resent: bool) -
         from: &'a str,
         #[serde(skip_serializing_if = "std::ops::Not::not")]
         resent: bool,
+        #[serde(skip_serializing_if = "is_zero")]
+        gen: u32,
         msg: &'a T,
+    }
+    fn is_zero(g: &u32) -> bool {
+        *g == 0
     }
     serde_json::to_vec(&Out {
         v: SCHEMA_VERSION,
         run,
         from,
         resent,
+        gen,
         msg,
     })
     .expect("wire types serialise")
@@ -48,6 +59,16 @@ pub fn decode_copy<T: DeserializeOwned>(
     run: &str,
     expected_from: &str,
 ) -> Result<(T, bool), String> {
+    decode_gen(key, bytes, run, expected_from).map(|(msg, copy, _)| (msg, copy))
+}
+
+/// `decode_copy`, also returning the sender's generation (`Envelope::gen`).
+pub fn decode_gen<T: DeserializeOwned>(
+    key: &str,
+    bytes: &[u8],
+    run: &str,
+    expected_from: &str,
+) -> Result<(T, bool, u32), String> {
     let env: Envelope<T> = serde_json::from_slice(bytes).map_err(|e| {
         // A better reason when the header itself is off.
         #[derive(Deserialize)]
@@ -79,7 +100,7 @@ pub fn decode_copy<T: DeserializeOwned>(
             env.from
         ));
     }
-    Ok((env.msg, env.resent))
+    Ok((env.msg, env.resent, env.gen))
 }
 
 pub fn agent_name(i: usize) -> String {

@@ -7,7 +7,7 @@
 //! | `edge/<from>/<to>/mix` | agent -> graph neighbour | `NeighbourMsg` (eq. 10) |
 //! | `edge/<from>/<to>/relay` | agent -> graph neighbour | `NeighbourMsg` (snapshots, rewards) |
 //! | `edge/<from>/<to>/delta` | agent -> graph neighbour | `NeighbourMsg` (eq. 20) |
-//! | `ctl/go`, `ctl/stop`, `ctl/abort` | env -> all | `Control` |
+//! | `ctl/go`, `ctl/stop`, `ctl/abort`, `ctl/members` (membership decisions) | env -> all | `Control` |
 //! | `status/<i>` | agent i -> env | `Status` (done, final theta_i) |
 //! | `monitor/<i>` | agent i -> env (opt-in) | `Monitor`: theta_i and theta-hat^i, reveals parameters |
 //! | `resend/<i>`, `resend/env` | agent i -> its neighbours and env; env -> all agents | `Resend`: ask again for what was sent since an iteration |

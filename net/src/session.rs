@@ -155,6 +155,8 @@ pub struct Outbox {
     from: String,
     faults: Option<crate::faults::FaultLayer>,
     held: Vec<(String, Vec<u8>)>,
+    /// The generation every message is stamped with (`Envelope::gen`).
+    pub gen: u32,
 }
 
 impl Outbox {
@@ -166,6 +168,7 @@ impl Outbox {
             from: from.to_string(),
             faults: None,
             held: Vec::new(),
+            gen: 0,
         }
     }
 
@@ -187,7 +190,7 @@ impl Outbox {
         resent: bool,
     ) -> Result<(), String> {
         use crate::faults::Fate;
-        let payload = crate::codec::encode_copy(&self.run, &self.from, msg, resent);
+        let payload = crate::codec::encode_gen(&self.run, &self.from, msg, resent, self.gen);
         let fate = match &mut self.faults {
             Some(f) if !key.contains("/ctl/") => f.fate(key)?,
             _ => Fate::Send,

@@ -73,23 +73,32 @@ impl RecoveryArgs {
 /// Writes `value` to `path` atomically. With `sync`, the data is on disk before the rename
 /// (survives power loss; a process crash is survived without it).
 pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), String> {
+    let text =
+        serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
+    write_file(path, &text, sync)
+        .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
+}
+
+/// Writes `bytes` to `path` atomically (a reader sees the old file or the new one).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
+    write_file(path, bytes, false).map_err(|e| format!("cannot write {}: {e}", path.display()))
+}
+
+fn write_file(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
         .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
-    let tmp = path.with_extension("json.tmp");
-    let text =
-        serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(&text)?;
-        if sync {
-            f.sync_all()?;
-        }
-        std::fs::rename(&tmp, path)
-    };
-    write().map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
+    std::fs::create_dir_all(dir)?;
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".tmp");
+    let tmp = std::path::PathBuf::from(tmp);
+    let mut f = std::fs::File::create(&tmp)?;
+    f.write_all(bytes)?;
+    if sync {
+        f.sync_all()?;
+    }
+    std::fs::rename(&tmp, path)
 }
 
 /// Reads a checkpoint; None if there is none. A file that does not parse is an error naming

@@ -21,7 +21,30 @@ pub fn bin_dir() -> PathBuf {
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         // The same selection as `cargo test --workspace` builds (all targets): a narrower
         // one unifies dependency features differently and rebuilds zenoh for minutes.
-        let status = Command::new(cargo)
+        let mut build = Command::new(cargo);
+        // Without the variables cargo sets for this test process: ring's build script reruns
+        // when CARGO_MANIFEST_DIR changes, and with it ring, rustls, zenoh and every crate
+        // above them were rebuilt (minutes) by this nested build, then again by the next
+        // top-level one.
+        for (k, _) in std::env::vars_os() {
+            let k = k.to_string_lossy().into_owned();
+            let set_by_cargo = k.starts_with("CARGO_PKG_")
+                || k.starts_with("CARGO_BIN_EXE_")
+                || matches!(
+                    k.as_str(),
+                    "CARGO_MANIFEST_DIR"
+                        | "CARGO_MANIFEST_PATH"
+                        | "CARGO_CRATE_NAME"
+                        | "CARGO_BIN_NAME"
+                        | "CARGO_PRIMARY_PACKAGE"
+                        | "CARGO_TARGET_TMPDIR"
+                        | "OUT_DIR"
+                );
+            if set_by_cargo {
+                build.env_remove(&k);
+            }
+        }
+        let status = build
             .args(["build", "--release", "--workspace", "--all-targets"])
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .status()

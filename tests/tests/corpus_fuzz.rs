@@ -342,6 +342,8 @@ fn regenerate_wire_corpus() {
                 iterations: 10,
                 monitor_every: 5,
                 reason: None,
+                decisions_possible: false,
+                decisions: Vec::new(),
             },
         ),
     );

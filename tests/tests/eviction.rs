@@ -1,0 +1,153 @@
+//! Loss of an agent for good (`env-server --evict-after S`): an agent SIGKILLed and never
+//! restarted is removed once its process has been gone for S seconds; the iteration in flight
+//! is redone without it by the others, the run completes, and the decision is recorded in
+//! membership.jsonl. `dscp run --membership` of that log must end bit-identical to the
+//! deployed run: every survivor's final theta, and every metrics.csv value but wall time.
+//! The evicted agent, started again, is refused with a message naming the decision.
+
+use common::membership::Membership;
+use dscp_tests::deploy::{
+    agent, bin_dir, common_args, env_server, free_port, serial, tail, temp_dir,
+};
+use dscp_tests::spec;
+use std::path::Path;
+use std::process::Command;
+use std::time::Duration;
+
+fn theta_rows(results: &Path) -> Vec<Vec<u64>> {
+    let text = std::fs::read_to_string(results.join("final_theta.json")).expect("final_theta.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v["theta"].clone()).expect("theta rows");
+    rows.iter()
+        .map(|r| r.iter().map(|x| x.to_bits()).collect())
+        .collect()
+}
+
+/// metrics.csv rows without the wall-time column, keyed by iteration.
+fn metrics(results: &Path) -> Vec<(u64, Vec<String>)> {
+    let text = std::fs::read_to_string(results.join("metrics.csv")).expect("metrics.csv");
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let mut cols: Vec<String> = l.split(',').map(str::to_string).collect();
+            cols.remove(4); // wall_time_s
+            (cols[0].parse().expect("iteration"), cols)
+        })
+        .collect()
+}
+
+#[test]
+fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {
+    let _one = serial();
+    let run = "evict-paper";
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 300;
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let mut env = env_server(
+        &dir,
+        &common,
+        port,
+        &["--monitor-every", "20", "--evict-after", "1.5"],
+    );
+    let mut agents: Vec<_> = (0..10)
+        .map(|i| agent(&dir, &common, port, i, &[]))
+        .collect();
+    assert!(
+        env.wait_log("env-server: iteration", Duration::from_secs(120)),
+        "no progress; env-server log:\n{}",
+        tail(&env.log_text(), 3000)
+    );
+    // SIGKILL: no goodbye, its checkpoint stays behind.
+    agents[4].child.kill().unwrap();
+    let _ = agents[4].child.wait();
+    assert!(
+        env.wait_log("decision 1:", Duration::from_secs(60)),
+        "agent 4 was not evicted; env-server log:\n{}",
+        tail(&env.log_text(), 3000)
+    );
+    // Started again after its eviction, it is refused and says why.
+    let mut back = agent(&dir, &common, port, 4, &[]);
+    let status = back.wait_for(Duration::from_secs(60));
+    let text = back.log_text();
+    assert!(
+        status.is_some_and(|s| !s.success())
+            && text.contains("a comeback under this id is refused"),
+        "the evicted agent's comeback ended with {status:?}; log:\n{}",
+        tail(&text, 3000)
+    );
+    for p in std::iter::once(&mut env).chain(
+        agents
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| *i != 4)
+            .map(|(_, p)| p),
+    ) {
+        match p.wait_for(Duration::from_secs(300)) {
+            Some(s) if s.success() => {}
+            other => panic!(
+                "{} ended with {other:?}; log:\n{}",
+                p.name,
+                tail(&p.log_text(), 3000)
+            ),
+        }
+    }
+    let results = dir.join("results");
+    let log_path = results.join("membership.jsonl");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
+    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
+    let e = &m.epochs()[1];
+    assert!(!e.is_member(4) && e.members.len() == 9, "{log}");
+    assert!(e.cause.contains("evicted [4]"), "{log}");
+    println!("agent 4 evicted from iteration {}", e.first);
+
+    // The replay of the recorded log in one process.
+    let replay = dir.join("replay");
+    let out = Command::new(bin_dir().join("dscp"))
+        .args([
+            "run",
+            file.to_str().unwrap(),
+            "--eval-every",
+            "20",
+            "--membership",
+        ])
+        .arg(&log_path)
+        .arg("--out")
+        .arg(&replay)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "dscp run: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
+    for i in (0..10).filter(|&i| i != 4) {
+        assert!(
+            deployed[i] == local[i],
+            "agent {i}: the deployed final theta differs from the replay's"
+        );
+    }
+    // Every row the deployment wrote equals the replay's; at most one row is left out (a
+    // monitor point whose report agent 4 never sent).
+    let (dm, lm) = (metrics(&results), metrics(&replay));
+    for (t, row) in &dm {
+        let other = lm.iter().find(|(u, _)| u == t).map(|(_, r)| r);
+        assert_eq!(Some(row), other, "metrics.csv row of iteration {t}");
+    }
+    assert!(
+        dm.len() + 1 >= lm.len(),
+        "{} rows deployed, {} replayed",
+        dm.len(),
+        lm.len()
+    );
+    assert_eq!(dm.last().map(|r| r.0), Some(300));
+    println!(
+        "survivors' final theta and {} metrics rows bit-identical to the replay",
+        dm.len()
+    );
+}
