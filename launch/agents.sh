@@ -42,7 +42,9 @@ bin="${CARGO_TARGET_DIR:-$root/target}/release"
 export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
 mkdir -p "results/$run/logs"
 pids=()
-trap 'for p in "${pids[@]}"; do kill "$p" 2>/dev/null || true; done' INT TERM EXIT
+# SIGKILL, not SIGTERM: an agent takes SIGTERM as a request to leave the run for good (its
+# checkpoint, written atomically, survives a kill; background jobs ignore SIGINT).
+trap 'for p in "${pids[@]}"; do kill -KILL "$p" 2>/dev/null || true; done' INT TERM EXIT
 for ((i = first; i <= last; i++)); do
   own=()
   [ -n "$acl" ] && own=(--config "$acl/agent-$i.json5")

@@ -120,7 +120,10 @@ tail_pid=""
 stop_children() {
   [ -z "$tail_pid" ] || kill "$tail_pid" 2>/dev/null || true
   [ -z "$model_pid" ] || kill "$model_pid" 2>/dev/null || true
-  for p in "${pids[@]}"; do [ -z "$p" ] || kill "$p" 2>/dev/null || true; done
+  # SIGKILL, not SIGTERM: an agent takes SIGTERM as a request to leave the run for good,
+  # while a stop must keep every process's checkpoint for --resume (they are written
+  # atomically, so a kill is safe); background jobs of a script ignore SIGINT.
+  for p in "${pids[@]}"; do [ -z "$p" ] || kill -KILL "$p" 2>/dev/null || true; done
   # Wait for our own children only (a bare `wait` would also wait for the progress display),
   # at most 10 s, then SIGKILL.
   for _ in $(seq 1 50); do

@@ -57,7 +57,7 @@ export RUST_LOG="${RUST_LOG:-info}"
 
 br="br$tag"
 cleanup() {
-  for p in $(jobs -p); do kill "$p" 2>/dev/null || true; done
+  for p in $(jobs -p); do kill -KILL "$p" 2>/dev/null || true; done  # SIGTERM would be a leave
   wait 2>/dev/null || true
   for ((h = 0; h <= hosts; h++)); do ip netns del "$tag-h$h" 2>/dev/null || true; done
   ip link del "$br" 2>/dev/null || true

@@ -47,6 +47,11 @@ struct Args {
     /// Checkpoint (default file results/<run>/state/agent-<id>.json).
     #[command(flatten)]
     state: net::state::StateArgs,
+    /// Leave the run after iteration T (as on SIGTERM): ask the env-server, which removes
+    /// this agent from its next boundary on; send the final status; exit 0 once nobody needs
+    /// this agent's messages any more.
+    #[arg(long)]
+    leave_at: Option<u64>,
 }
 
 const OBS: usize = 0;
@@ -117,6 +122,11 @@ struct Agent {
     ahead: Vec<Incoming>,
     /// Inputs to feed again (after a decision was applied).
     replay: VecDeque<Incoming>,
+    /// `--leave-at`, and whether the request to leave was sent.
+    leave_at: Option<u64>,
+    asked_to_leave: bool,
+    /// The env-server released this agent (it left on request; nobody needs it any more).
+    released: bool,
     /// Not a member now, joining at this iteration (a new agent, or one that comes back).
     pending_join: Option<u64>,
     /// The env-server's liveliness token is there (an idle agent waits as long as it is).
@@ -223,6 +233,9 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         saved: Vec::new(),
         ahead: Vec::new(),
         replay: VecDeque::new(),
+        leave_at: args.leave_at,
+        asked_to_leave: false,
+        released: false,
         pending_join: None,
         env_alive: true,
         go: None,
@@ -304,6 +317,17 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     } else {
         agent.finish().await?;
     }
+    // SIGTERM: a request to leave the run (graceful), not a crash.
+    let terminated = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    {
+        let flag = terminated.clone();
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .map_err(|e| format!("cannot handle SIGTERM: {e}"))?;
+        tokio::spawn(async move {
+            term.recv().await;
+            flag.store(true, std::sync::atomic::Ordering::SeqCst);
+        });
+    }
     let mut progress = Instant::now();
     // The outputs in `out` answer a resend request.
     let mut answered = false;
@@ -321,6 +345,13 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         if !out.is_empty() {
             continue;
         }
+        if agent.finished && agent.released && !agent.stopped {
+            tracing::info!(
+                "{}: left the run; nobody needs its messages any more",
+                agent.me
+            );
+            agent.stopped = true;
+        }
         if agent.stopped {
             tracing::info!(
                 "{}: resend timer at the end: {}",
@@ -332,6 +363,10 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         // A message the fault layer held back goes out once this burst is over (it arrives
         // after the ones sent behind it).
         agent.out.release_held().await?;
+        let due = agent.leave_at.is_some_and(|t| agent.core.completed() >= t);
+        if (due || terminated.load(std::sync::atomic::Ordering::SeqCst)) && !agent.asked_to_leave {
+            agent.ask_to_leave().await?;
+        }
         let next = match agent.replay.pop_front() {
             Some(m) => Some(m),
             None => inbox.next_before(next_ask.min(progress + patience)).await,
@@ -507,7 +542,9 @@ impl Agent {
             };
         }
         self.pending_join = None;
-        if !Arc::ptr_eq(self.core.setup(), &s) {
+        // A new epoch begins at t (compared by its first iteration: after a decision the
+        // epochs before it are built again, the same).
+        if self.core.setup().first != s.first {
             let r = self.core.switch_epoch(s.clone())?;
             tracing::info!(
                 "{}: iteration {t} begins a new epoch ({} members, {} neighbours): {} push-sum rows kept, {} restarted",
@@ -521,6 +558,25 @@ impl Agent {
         self.core
             .handle(AgentInput::Start(t), out)
             .map_err(|e| e.to_string())
+    }
+
+    /// SIGTERM or `--leave-at`: asks the env-server to remove this agent at its next
+    /// boundary (a status marked `leaving`); the agent goes on until the decision comes.
+    async fn ask_to_leave(&mut self) -> Result<(), String> {
+        self.asked_to_leave = true;
+        if self.finished {
+            return Ok(()); // already done: nothing to leave
+        }
+        tracing::info!(
+            "{}: asks to leave the run after iteration {}",
+            self.me,
+            self.core.completed()
+        );
+        let status = Status {
+            leaving: true,
+            ..self.status()
+        };
+        self.out.send(&self.keys.status(self.id), &status).await
     }
 
     /// Not a member any more, for good.
@@ -542,6 +598,7 @@ impl Agent {
             dropped: self.rejected,
             duplicates: self.duplicates,
             peak_rss_mib: common::metrics::peak_rss_mib(),
+            leaving: false,
         }
     }
 
@@ -692,6 +749,9 @@ impl Agent {
                     if c.decisions.len() > self.decisions.len() {
                         self.announced = Some(c.decisions);
                     }
+                    if c.released.contains(&self.id) {
+                        self.released = true;
+                    }
                     Ok(None)
                 }
                 _ => Ok(None),
@@ -800,13 +860,14 @@ impl Agent {
     fn save_state(&mut self) -> Result<(), String> {
         let go = self.go.clone().expect("running");
         let core = self.core.checkpoint();
-        if go.decisions_possible {
-            // The last two boundaries: a decision may redo the iteration just completed.
-            self.saved.retain(|c| c.completed < core.completed);
-            self.saved.push(core.clone());
-            if self.saved.len() > 2 {
-                self.saved.remove(0);
-            }
+        // The last boundary (a leave decided there restarts the iteration begun since), and
+        // while decisions are possible the one before (an eviction may redo the iteration
+        // just completed).
+        self.saved.retain(|c| c.completed < core.completed);
+        self.saved.push(core.clone());
+        let keep = if go.decisions_possible { 2 } else { 1 };
+        while self.saved.len() > keep {
+            self.saved.remove(0);
         }
         let previous = match self.saved.len() {
             2 => Some(self.saved[0].clone()),
@@ -840,7 +901,7 @@ impl Agent {
         }
         if let Some(d) = decisions[known..]
             .iter()
-            .find(|d| d.leave.contains(&self.id))
+            .find(|d| d.leave.contains(&self.id) && !(d.requested && self.asked_to_leave))
         {
             return Err(format!(
                 "the env-server removed agent {} from run `{}` at iteration {} ({}); a comeback under this id is refused",
@@ -856,7 +917,6 @@ impl Agent {
         self.decisions = decisions;
         self.out.gen = self.decisions.len() as u32;
         self.monitors.retain(|r| r.iteration < b);
-        out.clear();
         self.replay.extend(self.ahead.drain(..));
         if let (Some(f), true) = (self.pending_join, self.core.is_idle()) {
             // Not started yet: it joins under the new epochs (at the same boundary; decisions
@@ -874,8 +934,22 @@ impl Agent {
             self.core = AgentCore::join(e, self.id, None)?;
             return self.save_state();
         }
-        // Back to the boundary before b (or to the last one, if this agent is behind it).
-        let want = self.core.completed().min(b - 1);
+        // Nothing of iteration b or later begun (behind b, or idle after b - 1): what it has
+        // is current; it goes on and switches at b like at any boundary.
+        let begun = self.core.completed() + u64::from(!self.core.is_idle());
+        if begun < b {
+            tracing::info!(
+                "{}: membership decision {}: {}; from iteration {b}",
+                self.me,
+                self.decisions.len(),
+                self.decisions.last().map_or("", |d| d.cause.as_str())
+            );
+            return Ok(());
+        }
+        // Back to the boundary before b: what this agent was about to send of iteration b or
+        // later is not current any more.
+        out.clear();
+        let want = b - 1;
         let Some(c) = self.saved.iter().find(|c| c.completed == want).cloned() else {
             return Err(format!(
                 "agent {}: the env-server redoes iteration {b}, but this agent holds no checkpoint of iteration {want} (only of {:?})",

@@ -508,6 +508,13 @@ impl EnvCore {
                 reason: format!("action from unknown agent {from}"),
             });
         }
+        // An old action first (a copy from an agent that has left since is harmless).
+        if a.iteration < ep.t || (a.iteration == ep.t && a.step < ep.step) {
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Stale,
+                reason: format!("old action of agent {from}"),
+            });
+        }
         if !self.setup.is_member(from) {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
@@ -521,12 +528,6 @@ impl EnvCore {
             return out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
                 reason: format!("action {} of agent {from} outside 0..{n_actions}", a.action),
-            });
-        }
-        if a.iteration < ep.t || (a.iteration == ep.t && a.step < ep.step) {
-            return out.push(EnvOutput::Dropped {
-                kind: DropKind::Stale,
-                reason: format!("old action of agent {from}"),
             });
         }
         // Actions of later steps wait; while s_0 is being asked for, so do those of step 0.

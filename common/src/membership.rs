@@ -80,6 +80,10 @@ pub struct Decision {
     pub leave: Vec<usize>,
     /// Why ("evicted: its process was gone for 5 s", ...): the cause of the new epoch.
     pub cause: String,
+    /// The agents removed asked to leave (SIGTERM, `--leave-at`): they finish their last
+    /// iteration and send their final status, instead of being refused as after an eviction.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub requested: bool,
 }
 
 /// Whether a message for iteration `t`, sent at generation `sent_gen`, is valid at

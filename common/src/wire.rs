@@ -316,6 +316,10 @@ pub struct Control {
     /// from one message).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub decisions: Vec<crate::membership::Decision>,
+    /// `members`: agents that left on request and are no longer needed by anyone (every
+    /// other member has completed their last iteration): they may exit.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub released: Vec<usize>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -342,6 +346,11 @@ pub struct Status {
     pub duplicates: u64,
     /// The agent process's peak resident memory (VmHWM), MiB, where known.
     pub peak_rss_mib: Option<f64>,
+    /// Not a final status but a request to leave the run (SIGTERM, `--leave-at`): the
+    /// env-server removes the agent at its next boundary, after which the agent sends its
+    /// final status.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub leaving: bool,
 }
 
 /// agent i -> monitor, opt-in telemetry (it reveals parameters): after iteration t.

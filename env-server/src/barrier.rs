@@ -58,7 +58,11 @@ impl Server {
                 if hash != self.setup.hash {
                     return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
                 }
-                if let Some(d) = self.decisions.iter().find(|d| d.leave.contains(&id)) {
+                if let Some(d) = self
+                    .decisions
+                    .iter()
+                    .find(|d| d.leave.contains(&id) && !d.requested)
+                {
                     tracing::warn!(
                         "env-server: agent {id} came back, but it was removed from iteration {} ({}): refused (it is told so on ctl/members)",
                         d.at,

@@ -18,13 +18,12 @@ use common::wire::Wanted;
 
 pub(crate) struct Decider {
     pub(crate) after: Duration,
-    base: Arc<Setup>,
 }
 
 impl Decider {
     /// `--evict-after S`: S must be a positive number of seconds below --patience, and the
     /// environment one whose model can change members.
-    pub(crate) fn new(after: f64, patience: f64, base: Arc<Setup>) -> Result<Decider, String> {
+    pub(crate) fn new(after: f64, patience: f64, base: &Setup) -> Result<Decider, String> {
         if !(after.is_finite() && after > 0.0) {
             return Err(format!(
                 "--evict-after must be a positive number of seconds, got {after}"
@@ -40,7 +39,6 @@ impl Decider {
             .map_err(|e| format!("--evict-after: {e}"))?;
         Ok(Decider {
             after: Duration::from_secs_f64(after),
-            base,
         })
     }
 
@@ -80,14 +78,26 @@ pub(crate) fn epochs_after(
     Ok(Box::leak(Box::new(e)))
 }
 
-impl Decider {
-    pub(crate) fn epochs(
-        &self,
-        decisions: &[Decision],
-        out: &std::path::Path,
-    ) -> Result<&'static EpochSetups, String> {
-        epochs_after(&self.base, decisions, out)
-    }
+/// One more decision, (at, leave, cause, requested): the epochs after it (membership.jsonl
+/// written); the server takes it (its decisions and generation) only if they can be made.
+pub(crate) fn decide(
+    server: &mut Server,
+    base: &Arc<Setup>,
+    out: &std::path::Path,
+    (at, leave, cause, requested): (u64, Vec<usize>, String, bool),
+) -> Result<&'static EpochSetups, String> {
+    let mut decisions = server.decisions.clone();
+    decisions.push(Decision {
+        gen: server.gen() + 1,
+        at,
+        leave,
+        cause,
+        requested,
+    });
+    let next = epochs_after(base, &decisions, out)?;
+    server.decisions = decisions;
+    server.out.gen = server.gen();
+    Ok(next)
 }
 
 /// The boundary b a decision removing `leaving` takes effect at (see the module doc).

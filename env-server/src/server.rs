@@ -27,6 +27,10 @@ pub(crate) struct Server {
     pub(crate) left_at: BTreeMap<usize, Instant>,
     /// Agents removed by a decision: a comeback is refused.
     pub(crate) evicted: BTreeSet<usize>,
+    /// Members that asked to leave (SIGTERM, `--leave-at`), not yet decided.
+    pub(crate) leaving: BTreeSet<usize>,
+    /// Agents that left on request and may exit (`Control::released`).
+    pub(crate) released: Vec<usize>,
 }
 
 impl Server {
@@ -59,6 +63,7 @@ impl Server {
             reason: None,
             decisions_possible: true,
             decisions: self.decisions.clone(),
+            released: self.released.clone(),
         };
         self.control(&c).await
     }
@@ -110,6 +115,7 @@ impl Server {
             reason: Some(reason.clone()),
             decisions_possible: false,
             decisions: Vec::new(),
+            released: Vec::new(),
         };
         let _ = self.control(&c).await;
         let _ = self.out.session.close().await;

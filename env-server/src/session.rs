@@ -7,11 +7,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     args.common.faults.check()?;
     args.recovery.check()?;
     let decider = match args.evict_after {
-        Some(s) => Some(decide::Decider::new(
-            s,
-            args.recovery.patience,
-            base.clone(),
-        )?),
+        Some(s) => Some(decide::Decider::new(s, args.recovery.patience, &base)?),
         None => None,
     };
     let setup = base.clone();
@@ -116,6 +112,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         decisions,
         left_at: BTreeMap::new(),
         evicted: BTreeSet::new(),
+        leaving: BTreeSet::new(),
+        released: Vec::new(),
     };
     server.out.gen = server.gen();
     server.evicted = server
@@ -167,6 +165,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         reason: None,
         decisions_possible: decider.is_some(),
         decisions: Vec::new(),
+        released: Vec::new(),
     };
     server.control(&go).await?;
     // A restart after decisions: agents that missed one learn it now.
@@ -303,6 +302,55 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                             next_line = t + (total / 10).max(1);
                         }
                     }
+                    // Agents that left on request at this boundary are needed by nobody now
+                    // (every member acted in all of episode t, so has completed t - 1).
+                    let done: Vec<usize> = server
+                        .decisions
+                        .iter()
+                        .filter(|d| d.at == t && d.requested)
+                        .flat_map(|d| d.leave.iter().copied())
+                        .filter(|i| !server.released.contains(i))
+                        .collect();
+                    if !done.is_empty() {
+                        server.released.extend(done);
+                        server.announce().await?;
+                    }
+                    // Members that asked to leave: removed from iteration t + 1 on, decided
+                    // before its episode starts (nothing is redone; they complete t).
+                    let asked: Vec<usize> = std::mem::take(&mut server.leaving)
+                        .into_iter()
+                        .filter(|&i| t < total && epochs.at(t + 1).is_member(i))
+                        .collect();
+                    if !asked.is_empty() {
+                        let cause = format!("left on request after iteration {t}: {asked:?}");
+                        let d = (t + 1, asked.clone(), cause.clone(), true);
+                        epochs = match decide::decide(&mut server, &base, &out_dir, d) {
+                            Ok(e) => e,
+                            Err(e) => {
+                                return server
+                                    .abort(format!("cannot let agents {asked:?} leave: {e}"))
+                                    .await
+                            }
+                        };
+                        monitor.rollback(epochs, t + 1, &[])?;
+                        statuses.retain(|_, s| s.iteration <= t);
+                        expected = expected_of(epochs, &server);
+                        save(
+                            &last_checkpoint,
+                            &previous,
+                            &monitor,
+                            steps,
+                            &server,
+                            wall(started),
+                        )?;
+                        server.announce().await?;
+                        println!(
+                            "env-server: decision {}: {cause}; {} members from iteration {}",
+                            server.gen(),
+                            epochs.at(t + 1).n_members(),
+                            t + 1
+                        );
+                    }
                     if t < total {
                         start_episode(&mut env, epochs, t + 1, &mut out)?;
                         steps += env.horizons().map_or(0, |h| h.steps());
@@ -358,14 +406,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     d.after.as_secs_f64(),
                     (env.completed() + 1).min(total)
                 );
-                let mut decisions = server.decisions.clone();
-                decisions.push(Decision {
-                    gen: server.gen() + 1,
-                    at: b,
-                    leave: due.clone(),
-                    cause: cause.clone(),
-                });
-                let next = match d.epochs(&decisions, &out_dir) {
+                let decision = (b, due.clone(), cause.clone(), false);
+                let next = match decide::decide(&mut server, &base, &out_dir, decision) {
                     Ok(e) => e,
                     Err(e) => {
                         return server
@@ -388,8 +430,6 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
                 env = EnvCore::restore(next.at(target).clone(), &last_checkpoint)?;
                 epochs = next;
-                server.decisions = decisions;
-                server.out.gen = server.gen();
                 for i in &due {
                     server.evicted.insert(*i);
                     server.left_at.remove(i);
@@ -504,6 +544,17 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     .decode_from_agent::<Status>(&m, "status")
                     .filter(|(from, s)| server.current(*from, "status", s.iteration))
                 {
+                    if s.leaving {
+                        if epochs.at((env.completed() + 1).min(total)).is_member(from)
+                            && server.leaving.insert(from)
+                        {
+                            println!(
+                                "env-server: agent {from} asks to leave after iteration {}",
+                                s.iteration
+                            );
+                        }
+                        continue;
+                    }
                     // An agent that leaves for good sends its status after its last iteration.
                     let Some(last) = epochs.last_iteration(from, total) else {
                         server.note_drop(DropKind::Invalid, &format!("key {}: a status of agent {from}, which is a member in none of iterations 1..={total}", m.key));

@@ -303,6 +303,7 @@ fn regenerate_wire_corpus() {
                 dropped: 0,
                 duplicates: 0,
                 peak_rss_mib: Some(12.5),
+                leaving: false,
             },
         ),
     );
@@ -344,6 +345,7 @@ fn regenerate_wire_corpus() {
                 reason: None,
                 decisions_possible: false,
                 decisions: Vec::new(),
+                released: Vec::new(),
             },
         ),
     );

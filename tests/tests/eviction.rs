@@ -36,6 +36,30 @@ fn metrics(results: &Path) -> Vec<(u64, Vec<String>)> {
         .collect()
 }
 
+/// `dscp run --membership` of a recorded log, into `<dir>/replay`.
+fn replay(scenario: &Path, log: &Path, dir: &Path) -> std::path::PathBuf {
+    let replay = dir.join("replay");
+    let out = Command::new(bin_dir().join("dscp"))
+        .args([
+            "run",
+            scenario.to_str().unwrap(),
+            "--eval-every",
+            "20",
+            "--membership",
+        ])
+        .arg(log)
+        .arg("--out")
+        .arg(&replay)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "dscp run: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    replay
+}
+
 #[test]
 fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {
     let _one = serial();
@@ -106,25 +130,7 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     println!("agent 4 evicted from iteration {}", e.first);
 
     // The replay of the recorded log in one process.
-    let replay = dir.join("replay");
-    let out = Command::new(bin_dir().join("dscp"))
-        .args([
-            "run",
-            file.to_str().unwrap(),
-            "--eval-every",
-            "20",
-            "--membership",
-        ])
-        .arg(&log_path)
-        .arg("--out")
-        .arg(&replay)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "dscp run: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let replay = replay(&file, &log_path, &dir);
     let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
     for i in (0..10).filter(|&i| i != 4) {
         assert!(
@@ -149,5 +155,48 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     println!(
         "survivors' final theta and {} metrics rows bit-identical to the replay",
         dm.len()
+    );
+}
+
+/// A graceful leave (`agent --leave-at T`, as on SIGTERM): the agent asks the env-server,
+/// which removes it from the boundary after the episode in flight (nothing is redone); it
+/// sends its final status and exits 0; the run completes with the others, bit-identical to
+/// the replay of its log, the leaver's own final theta included.
+#[test]
+fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
+    let _one = serial();
+    let run = "leave-paper";
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 160;
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
+    for i in 0..10 {
+        let extra: &[&str] = if i == 3 { &["--leave-at", "50"] } else { &[] };
+        procs.push(agent(&dir, &common, port, i, extra));
+    }
+    dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
+    let results = dir.join("results");
+    let log_path = results.join("membership.jsonl");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
+    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
+    let e = &m.epochs()[1];
+    assert!(
+        !e.is_member(3) && e.first > 50 && e.cause.contains("left on request"),
+        "{log}"
+    );
+    let replay = replay(&file, &log_path, &dir);
+    assert!(
+        theta_rows(&results) == theta_rows(&replay),
+        "the final theta (the leaver's included) differs from the replay's"
+    );
+    assert_eq!(metrics(&results), metrics(&replay), "metrics.csv");
+    println!(
+        "agent 3 left from iteration {}; bit-identical to the replay",
+        e.first
     );
 }
