@@ -52,13 +52,23 @@ struct Args {
     /// this agent's messages any more.
     #[arg(long)]
     leave_at: Option<u64>,
+    /// Join a running deployment as a new agent (an id beyond the run's, or a former member
+    /// that left): the env-server admits it at its next boundary, with edges to
+    /// `--neighbours`, and it starts from theta = 0.
+    #[arg(long, requires = "neighbours")]
+    join: bool,
+    /// With --join: the members this agent is connected to (comma-separated ids).
+    #[arg(long, value_delimiter = ',')]
+    neighbours: Vec<usize>,
 }
 
 const OBS: usize = 0;
 const EDGE: usize = 1;
-const CTL: usize = 2;
-const ENV_ALIVE: usize = 3;
+pub(crate) const CTL: usize = 2;
+pub(crate) const ENV_ALIVE: usize = 3;
 const RESEND: usize = 4;
+
+mod join;
 
 /// The checkpoint file of an agent process.
 #[derive(Serialize, Deserialize)]
@@ -144,26 +154,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let base = Arc::new(args.common.setup_with(custom)?);
     args.common.faults.check()?;
     args.recovery.check()?;
-    // Membership changes scripted in the scenario: every process switches at the same
-    // boundaries (ids beyond N are agents that join later).
-    let epochs = epochs_after(&base, &[])?;
-    let setup = epochs.at(0).clone();
-    let n = setup.n();
     let id = args.id;
-    if id >= n {
-        return Err(format!(
-            "agent id {id} is out of range: the scenario has {n} agents (ids 0..={})",
-            n - 1
-        ));
-    }
-    // The agents this one ever neighbours (their resend requests concern it).
-    let mut neighbours: Vec<usize> = epochs
-        .all()
-        .iter()
-        .flat_map(|s| s.graph.neighbours(id).to_vec())
-        .collect();
-    neighbours.sort_unstable();
-    neighbours.dedup();
     let keys = args.common.keys()?;
     let run_name = args.common.net.run.clone();
     let default = PathBuf::from("results")
@@ -172,15 +163,33 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .join(format!("agent-{id}.json"));
     let (state_path, resumed): (PathBuf, Option<AgentState>) = args.state.load(default)?;
     if let Some(st) = &resumed {
-        check_state(st, &state_path, id, &run_name, &setup.hash)?;
+        check_state(st, &state_path, id, &run_name, &base.hash)?;
     }
-    // After a restart: the decisions known so far (decisions only remove members, so the
-    // subscriptions above still cover every neighbour).
+    // Membership changes scripted in the scenario and, after a restart, the decisions known
+    // so far: every process switches at the same boundaries (ids beyond N are agents that
+    // join later).
     let decisions = resumed.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
-    let epochs = match decisions.is_empty() {
-        true => epochs,
-        false => epochs_after(&base, &decisions)?,
+    let epochs = epochs_after(&base, &decisions)?;
+    let setup = epochs.at(0).clone();
+    let n = setup.n();
+    // A new agent joins with --join (it is in the epochs once admitted).
+    let joining = args.join && resumed.is_none();
+    if id >= n && !joining {
+        return Err(format!(
+            "agent id {id} is out of range: the scenario has {n} agents (ids 0..={}); a new agent joins a running deployment with --join --neighbours",
+            n - 1
+        ));
+    }
+    if joining && args.neighbours.is_empty() {
+        return Err("--join needs --neighbours (at least one member to connect to)".into());
+    }
+    // The agents this one ever neighbours (their resend requests concern it).
+    let mut neighbours = match joining {
+        true => args.neighbours.clone(),
+        false => neighbours_ever(&epochs, id),
     };
+    neighbours.sort_unstable();
+    neighbours.dedup();
     let config =
         args.common
             .net
@@ -211,21 +220,42 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         )
         .await?;
     let nonce = net::process_nonce();
-    let _token = session
-        .liveliness()
-        .declare_token(keys.alive_agent(id, &setup.hash, &nonce))
-        .await
-        .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    let alive = keys.alive_agent(id, &setup.hash, &nonce);
+    // A new agent declares its token once admitted: a request with a wrong id (one already
+    // taken) is refused, instead of aborting the run as a second process for that id.
+    let mut _token = match joining {
+        true => None,
+        false => Some(net::session::declare_token(&session, &alive).await?),
+    };
     let faults = args
         .common
         .faults
         .layer(Who::Agent(id), &state_path, resumed.is_some())?;
+    let mut outbox = Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults);
+    let who = (run_name.as_str(), id, setup.hash.as_str());
+    let admitted = match joining {
+        true => {
+            Some(join::ask_to_join(&mut outbox, &mut inbox, &keys, who, &neighbours, join).await?)
+        }
+        false => None,
+    };
+    if admitted.is_some() {
+        _token = Some(net::session::declare_token(&outbox.session, &alive).await?);
+    }
+    let (epochs, decisions, core) = match &admitted {
+        Some(a) => {
+            let epochs = epochs_after(&base, &a.decisions)?;
+            let core = AgentCore::join(epochs.at(a.first).clone(), id, None)?;
+            (epochs, a.decisions.clone(), core)
+        }
+        None => (epochs, decisions, AgentCore::new(setup.clone(), id)),
+    };
     let mut agent = Agent {
-        out: Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults),
+        out: outbox,
         run: run_name.clone(),
         me: agent_name(id),
         id,
-        core: AgentCore::new(setup.clone(), id),
+        core,
         epochs,
         base,
         decisions,
@@ -252,8 +282,19 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         copy: false,
     };
     let mut out = Vec::new();
-    match resumed {
-        Some(st) => {
+    match (resumed, admitted) {
+        (_, Some(a)) => {
+            tracing::info!(
+                "agent {id}: admitted to run `{run_name}` from iteration {} with edges to {neighbours:?}",
+                a.first
+            );
+            agent.out.gen = agent.decisions.len() as u32;
+            agent.pending_join = Some(a.first);
+            agent.go = Some(a.go);
+            agent.replay.extend(a.early);
+            agent.save_state()?;
+        }
+        (Some(st), None) => {
             tracing::info!(
                 "agent {id}: resuming run `{run_name}` after iteration {} from {}",
                 st.core.completed,
@@ -275,7 +316,7 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             agent.duplicates = st.duplicates;
             agent.request_resend(None).await?;
         }
-        None => {
+        (None, None) => {
             tracing::info!(
                 "agent {id}: joined run `{run_name}` (scenario {} hash {}), waiting for the start",
                 setup.spec.name,
@@ -398,6 +439,14 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         let input = agent.input(m, &setup.hash).await?;
         if let Some(decisions) = agent.announced.take() {
             agent.apply(decisions, &mut out).await?;
+            // A new agent may neighbour this one: its resend requests concern us.
+            for l in neighbours_ever(&agent.epochs, id) {
+                if !neighbours.contains(&l) {
+                    neighbours.push(l);
+                    let key = agent.keys.resend(l);
+                    inbox.subscribe(&agent.out.session, &key, RESEND).await?;
+                }
+            }
             progress = Instant::now();
             timer.waiting_for(agent.core.wanted().as_ref());
             next_ask = progress + timer.timeout();
@@ -439,6 +488,19 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             }
         }
     }
+}
+
+/// The agents `id` neighbours in some epoch (their resend requests concern it).
+fn neighbours_ever(epochs: &EpochSetups, id: usize) -> Vec<usize> {
+    let mut l: Vec<usize> = epochs
+        .all()
+        .iter()
+        .filter(|s| id < s.n())
+        .flat_map(|s| s.graph.neighbours(id).to_vec())
+        .collect();
+    l.sort_unstable();
+    l.dedup();
+    l
 }
 
 /// The epochs of the scenario with the run's `decisions` applied.
@@ -599,6 +661,7 @@ impl Agent {
             duplicates: self.duplicates,
             peak_rss_mib: common::metrics::peak_rss_mib(),
             leaving: false,
+            join: None,
         }
     }
 

@@ -234,7 +234,9 @@ impl EnvCore {
             ));
         }
         for (step, actions) in c.actions.iter().enumerate() {
-            if actions.len() != n {
+            // Fewer: taken before the universe grew (the ids beyond were no members then).
+            let short = actions.len() < n && env.setup.members.iter().all(|&i| i < actions.len());
+            if actions.len() != n && !short {
                 return Err(format!(
                     "the checkpoint's step {step} has {} actions, expected {n}",
                     actions.len()
@@ -323,14 +325,19 @@ impl EnvCore {
 
     /// G_t = sum_{tau=0}^{T1} (1/N) sum_i r_{i,tau} of the last completed episode: an unbiased
     /// sample of J of the policies acted on, since P(T1 >= tau) = gamma^tau (the Monte Carlo
-    /// J of `metrics::ReturnWindow`). None before the first episode.
+    /// J of `metrics::ReturnWindow`). N and i range over the members of the episode's epoch
+    /// (ids that are not members are not in the problem). None before the first episode.
     pub fn last_return(&self) -> Option<f64> {
         let sent = &self.last_sent;
         let h = sent.horizons.filter(|_| self.completed > 0)?;
         let n = sent.n.max(1);
+        let members = &self.setup.members;
         Some(
             (0..=h.t1 as usize)
-                .map(|tau| sent.rewards[tau * n..(tau + 1) * n].iter().sum::<f64>() / n as f64)
+                .map(|tau| {
+                    let r = &sent.rewards[tau * n..(tau + 1) * n];
+                    members.iter().map(|&i| r[i]).sum::<f64>() / members.len().max(1) as f64
+                })
                 .sum(),
         )
     }
@@ -725,7 +732,8 @@ impl EnvCore {
                 if self.episode.is_some() { "" } else { "not " }
             ));
         }
-        if setup.n() != self.setup.n() {
+        // The universe may grow (a new id joins); ids are never taken away.
+        if setup.n() < self.setup.n() {
             return Err(format!(
                 "env: an epoch over {} ids after one over {}",
                 setup.n(),

@@ -68,7 +68,8 @@ pub struct Epoch {
 }
 
 /// A change the env-server decided during a deployed run (not scripted): `leave` are no
-/// longer members from iteration `at` on. Decisions are numbered by `gen` (1, 2, ...); every
+/// longer members from iteration `at` on, `join` are new members from `at` on (a live join:
+/// `agent --join`). Decisions are numbered by `gen` (1, 2, ...); every
 /// message of a deployed run carries the number of decisions its sender knew (its
 /// generation), so that one computed before a decision, for an iteration the decision redoes,
 /// is never used (`is_current`).
@@ -77,7 +78,12 @@ pub struct Epoch {
 pub struct Decision {
     pub gen: u32,
     pub at: u64,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub leave: Vec<usize>,
+    /// New agents admitted at `at`, each with its edges to members (ids beyond the universe
+    /// so far grow it: nothing before `at` reads them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub join: Vec<Join>,
     /// Why ("evicted: its process was gone for 5 s", ...): the cause of the new epoch.
     pub cause: String,
     /// The agents removed asked to leave (SIGTERM, `--leave-at`): they finish their last
@@ -297,6 +303,7 @@ impl Membership {
     ) -> Result<Membership, MembershipError> {
         let mut m = Membership::scripted(graph, changes)?;
         let mut gone: BTreeSet<usize> = BTreeSet::new();
+        let mut evicted: BTreeSet<usize> = BTreeSet::new();
         for (k, d) in decisions.iter().enumerate() {
             let at = format!("decision {} (generation {})", k + 1, d.gen);
             if d.at < 1 {
@@ -316,9 +323,32 @@ impl Membership {
                 next.members.retain(|&x| x != id);
                 next.edges.retain(|&(a, b)| a != id && b != id);
                 gone.insert(id);
+                if !d.requested {
+                    evicted.insert(id);
+                }
             }
             if next.members.is_empty() {
                 return Err(fail(&at, format!("no member left from iteration {}", d.at)));
+            }
+            if let Some(j) = d.join.iter().find(|j| evicted.contains(&j.id)) {
+                return Err(fail(
+                    &at,
+                    format!(
+                        "agent {} was evicted by a decision: it cannot join again",
+                        j.id
+                    ),
+                ));
+            }
+            if !d.join.is_empty() {
+                let change = Change {
+                    at: d.at,
+                    join: d.join.clone(),
+                    ..Change::default()
+                };
+                next = next.apply(&change, &at)?;
+                for j in &d.join {
+                    gone.remove(&j.id);
+                }
             }
             next.first = d.at;
             next.cause = d.cause.clone();

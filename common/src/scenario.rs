@@ -249,7 +249,8 @@ impl Setup {
                 format!("epoch at iteration {}: {e}", epoch.first),
             )
         })?;
-        let mut s = self.spec.build_on(graph, self.custom)?;
+        let scenario_n = build_graph(&self.spec.graph)?.n();
+        let mut s = self.spec.build_on(graph, self.custom, scenario_n)?;
         s.members = epoch.members.clone();
         s.first = epoch.first;
         Ok(s)
@@ -404,7 +405,8 @@ impl ScenarioSpec {
         }
         let graph = build_graph(&s.graph)?;
         if s.membership.is_empty() {
-            return s.build_on(graph, custom);
+            let n = graph.n();
+            return s.build_on(graph, custom, n);
         }
         // Under membership changes every epoch is built over the universe of ids.
         let membership = crate::membership::Membership::scripted(&graph, &s.membership)
@@ -414,7 +416,7 @@ impl ScenarioSpec {
         let g = first
             .graph(universe)
             .map_err(|e| err("membership", e.to_string()))?;
-        let mut setup = s.build_on(g, custom)?;
+        let mut setup = s.build_on(g, custom, graph.n())?;
         setup.members = first.members;
         Ok(setup)
     }
@@ -454,16 +456,24 @@ impl ScenarioSpec {
     }
 
     /// Builds the environment and policy over `graph` (validated values).
-    fn build_on(&self, graph: Graph, custom: EnvFactory) -> Result<Setup, ScenarioError> {
+    /// `scenario_n` is the scenario's own N (`graph` is over the universe of ids under
+    /// membership changes).
+    fn build_on(
+        &self,
+        graph: Graph,
+        custom: EnvFactory,
+        scenario_n: usize,
+    ) -> Result<Setup, ScenarioError> {
         let s = self;
         let n = graph.n();
         let changing = !s.membership.is_empty() || !graph.is_connected();
+
         if changing {
             s.check_changes_supported()?;
         }
         let env: Box<dyn FactoredEnv> = match &s.environment {
             EnvSpec::PathPlanning(p) => Box::new(PathPlanning::new(
-                path_planning_params(p, n)?,
+                path_planning_params(p, n, scenario_n)?,
                 &graph,
                 s.kappa_r,
             )),
@@ -555,6 +565,7 @@ fn non_negative(field: &str, x: f64) -> Result<f64, ScenarioError> {
 fn path_planning_params(
     p: &PathPlanningSpec,
     n: usize,
+    collision_n: usize,
 ) -> Result<PathPlanningParams, ScenarioError> {
     let names: Vec<String> = p.locations.iter().map(|l| l.name.clone()).collect();
     if names.is_empty() {
@@ -623,6 +634,7 @@ fn path_planning_params(
         r_eps: non_negative("environment.r_eps", p.r_eps)?,
         w_c: non_negative("environment.w_c", p.w_c)?,
         arrival_is_free: p.arrival_is_free,
+        collision_n,
     })
 }
 

@@ -320,6 +320,10 @@ pub struct Control {
     /// other member has completed their last iteration): they may exit.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub released: Vec<usize>,
+    /// `members`: requests to join that the env-server refused, id -> why (the agent exits
+    /// with the reason).
+    #[serde(default, skip_serializing_if = "std::collections::BTreeMap::is_empty")]
+    pub refused: std::collections::BTreeMap<usize, String>,
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -351,6 +355,11 @@ pub struct Status {
     /// final status.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub leaving: bool,
+    /// Not a final status but a request to join the run as a new member (`agent --join`),
+    /// with edges to these members: the env-server admits it at its next boundary (a
+    /// decision on `ctl/members`) or refuses it (`Control::refused`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub join: Option<Vec<usize>>,
 }
 
 /// agent i -> monitor, opt-in telemetry (it reveals parameters): after iteration t.

@@ -13,7 +13,8 @@ impl Server {
         let n = self.setup.n();
         let mut watchers = 0usize;
         let deadline = Instant::now() + join;
-        while self.members.len() < n || watchers < expect_watchers {
+        // (A process for an id beyond N would be an agent asking to join: it joins later.)
+        while self.members.keys().filter(|&&i| i < n).count() < n || watchers < expect_watchers {
             let Some(m) = inbox.next_before(deadline).await else {
                 let missing: Vec<usize> =
                     (0..n).filter(|i| !self.members.contains_key(i)).collect();
@@ -40,20 +41,24 @@ impl Server {
         iteration: u64,
         ending: bool,
     ) -> Result<(), String> {
-        let n = self.setup.n();
         match (m.kind, self.keys.member(&m.key)) {
             (SampleKind::Delete, Ok(Member::Agent { id, nonce, .. }))
                 if self.members.get(&id) == Some(&nonce) =>
             {
                 self.members.remove(&id);
+                if self.joining.remove(&id).is_some() {
+                    tracing::warn!("env-server: agent {id} went away before it was admitted");
+                }
                 self.left_at.insert(id, Instant::now());
                 if iteration > 0 && !ending {
                     tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
                 }
             }
             (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {
-                if id >= n {
-                    return self.abort(format!("a process claims agent {id}, but the scenario has {n} agents (ids 0..={})", n - 1)).await;
+                let n = self.universe;
+                if id >= n + MAX_NEW_IDS {
+                    tracing::warn!("env-server: a process claims agent {id}, but the run has {n} ids (0..={}) and a new agent's id must be below {}: ignored", n - 1, n + MAX_NEW_IDS);
+                    return Ok(());
                 }
                 if hash != self.setup.hash {
                     return self.abort(format!("agent {id} runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
@@ -80,7 +85,8 @@ impl Server {
                     }
                     Some(_) => {}
                     None => {
-                        if iteration > 0 {
+                        // (A new agent's first token is no rejoin.)
+                        if iteration > 0 && self.left_at.contains_key(&id) {
                             self.rejoins += 1;
                             tracing::info!(
                                 "env-server: agent {id} joined again at iteration {iteration}"

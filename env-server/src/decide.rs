@@ -14,6 +14,7 @@
 //! before a decision, for an iteration the decision redoes, is dropped (`is_current`).
 
 use crate::*;
+use common::membership::Join;
 use common::wire::Wanted;
 
 pub(crate) struct Decider {
@@ -78,25 +79,23 @@ pub(crate) fn epochs_after(
     Ok(Box::leak(Box::new(e)))
 }
 
-/// One more decision, (at, leave, cause, requested): the epochs after it (membership.jsonl
+/// One more decision (its `gen` is set here): the epochs after it (membership.jsonl
 /// written); the server takes it (its decisions and generation) only if they can be made.
 pub(crate) fn decide(
     server: &mut Server,
     base: &Arc<Setup>,
     out: &std::path::Path,
-    (at, leave, cause, requested): (u64, Vec<usize>, String, bool),
+    d: Decision,
 ) -> Result<&'static EpochSetups, String> {
     let mut decisions = server.decisions.clone();
     decisions.push(Decision {
         gen: server.gen() + 1,
-        at,
-        leave,
-        cause,
-        requested,
+        ..d
     });
     let next = epochs_after(base, &decisions, out)?;
     server.decisions = decisions;
     server.out.gen = server.gen();
+    server.universe = next.universe();
     Ok(next)
 }
 
@@ -117,5 +116,126 @@ pub(crate) fn boundary(env: &EnvCore, decisions: &[Decision], leaving: &[usize])
         c + 1
     } else {
         c.max(1)
+    }
+}
+
+/// A request to join from agent `id` with edges to `neighbours` (`agent --join`), while
+/// iteration `flight` runs: kept until the next boundary, or refused at once with the reason
+/// (told on `ctl/members`). `done`: the run has no iteration left to join.
+pub(crate) fn ask_to_join(
+    server: &mut Server,
+    epochs: &EpochSetups,
+    flight: u64,
+    id: usize,
+    neighbours: Vec<usize>,
+    done: bool,
+) {
+    if server
+        .decisions
+        .iter()
+        .any(|d| d.join.iter().any(|j| j.id == id))
+        || server.refused.contains_key(&id)
+        || server.joining.get(&id) == Some(&neighbours)
+    {
+        return; // decided already (it is told again), or asked again
+    }
+    let refusal = if done {
+        Some("the run has no iteration left to join".to_string())
+    } else if server.evicted.contains(&id) {
+        Some(format!(
+            "agent {id} was removed from this run: a comeback under this id is refused"
+        ))
+    } else if epochs.at(flight).is_member(id) {
+        Some(format!(
+            "agent {id} is a member already (of iteration {flight})"
+        ))
+    } else if let Some(s) = epochs
+        .all()
+        .iter()
+        .find(|s| s.first > flight && s.is_member(id))
+    {
+        Some(format!(
+            "agent {id} joins at iteration {} by the scenario's schedule: start it without --join",
+            s.first
+        ))
+    } else if neighbours.is_empty() {
+        Some("a new agent needs at least one neighbour (--neighbours)".to_string())
+    } else {
+        None
+    };
+    match refusal {
+        Some(why) => {
+            tracing::warn!("env-server: refused agent {id}'s request to join: {why}");
+            server.refused.insert(id, why);
+        }
+        None => {
+            println!("env-server: agent {id} asks to join with edges to {neighbours:?}");
+            server.joining.insert(id, neighbours);
+        }
+    }
+}
+
+/// The requests to join that can be decided at the boundary before iteration `at` (`next`:
+/// the epoch it runs under, `leaving` about to leave it); the others are refused.
+pub(crate) fn admissible(
+    server: &mut Server,
+    (at, next): (u64, &Setup),
+    leaving: &[usize],
+) -> Vec<Join> {
+    let mut joins = Vec::new();
+    for (id, neighbours) in std::mem::take(&mut server.joining) {
+        let bad = neighbours
+            .iter()
+            .find(|&&l| l == id || !next.is_member(l) || leaving.contains(&l));
+        let twice = (1..neighbours.len()).any(|k| neighbours[..k].contains(&neighbours[k]));
+        let why = match (bad, twice) {
+            (Some(l), _) if *l == id => Some(format!("agent {id} names itself as a neighbour")),
+            (Some(l), _) => Some(format!("neighbour {l} is not a member at iteration {at}")),
+            (None, true) => Some(format!("a neighbour is named twice in {neighbours:?}")),
+            (None, false) => None,
+        };
+        match why {
+            Some(why) => refuse(server, &[Join { id, edges: vec![] }], &why),
+            None => joins.push(Join {
+                id,
+                edges: neighbours.iter().map(|&l| (id, l)).collect(),
+            }),
+        }
+    }
+    joins
+}
+
+/// Refuses the requests of `joins` with the reason (told on `ctl/members`).
+pub(crate) fn refuse(server: &mut Server, joins: &[Join], why: &str) {
+    for j in joins {
+        tracing::warn!(
+            "env-server: refused agent {}'s request to join: {why}",
+            j.id
+        );
+        server.refused.insert(j.id, why.to_string());
+    }
+}
+
+/// The decision after a completed episode t for agents that asked to leave and new agents
+/// that asked to join: they are out (in) from iteration t + 1 on.
+pub(crate) fn requested(t: u64, leave: Vec<usize>, join: Vec<Join>) -> Decision {
+    let mut cause = Vec::new();
+    if !leave.is_empty() {
+        cause.push(format!("left on request after iteration {t}: {leave:?}"));
+    }
+    for j in &join {
+        let with: Vec<usize> = j.edges.iter().map(|e| e.1).collect();
+        cause.push(format!(
+            "agent {} joined after iteration {t} with edges to {with:?}",
+            j.id
+        ));
+    }
+    Decision {
+        gen: 0,
+        at: t + 1,
+        leave,
+        join,
+        cause: cause.join("; "),
+        requested: true,
     }
 }

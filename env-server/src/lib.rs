@@ -27,7 +27,7 @@ mod server;
 mod session;
 mod state;
 
-use server::Server;
+use server::{Server, MAX_NEW_IDS};
 use session::run;
 use state::EnvState;
 

@@ -31,7 +31,17 @@ pub(crate) struct Server {
     pub(crate) leaving: BTreeSet<usize>,
     /// Agents that left on request and may exit (`Control::released`).
     pub(crate) released: Vec<usize>,
+    /// New agents that asked to join (`agent --join`), id -> neighbours, not yet decided.
+    pub(crate) joining: BTreeMap<usize, Vec<usize>>,
+    /// Requests to join refused, id -> why (`Control::refused`).
+    pub(crate) refused: BTreeMap<usize, String>,
+    /// The ids of the run so far, 0..U (grows when a new id joins).
+    pub(crate) universe: usize,
 }
+
+/// How far beyond the ids of the run a new id may be (the graph of every epoch holds a
+/// vertex per id of the universe).
+pub(crate) const MAX_NEW_IDS: usize = 1024;
 
 impl Server {
     /// `stop`: the end of the run (the `go` signal with its kind changed).
@@ -51,7 +61,7 @@ impl Server {
     /// Tells every agent all decisions so far (on `ctl/members`): sent at each decision, and
     /// again when an agent may have missed it (a resend request, a comeback).
     pub(crate) async fn announce(&mut self) -> Result<(), String> {
-        if self.decisions.is_empty() {
+        if self.decisions.is_empty() && self.refused.is_empty() {
             return Ok(());
         }
         let c = Control {
@@ -64,6 +74,7 @@ impl Server {
             decisions_possible: true,
             decisions: self.decisions.clone(),
             released: self.released.clone(),
+            refused: self.refused.clone(),
         };
         self.control(&c).await
     }
@@ -116,6 +127,7 @@ impl Server {
             decisions_possible: false,
             decisions: Vec::new(),
             released: Vec::new(),
+            refused: Default::default(),
         };
         let _ = self.control(&c).await;
         let _ = self.out.session.close().await;
@@ -144,7 +156,9 @@ impl Server {
             [k, i] if *k == kind => i.parse::<usize>().ok(),
             _ => None,
         };
-        let Some(id) = id.filter(|&i| i < self.setup.n()) else {
+        // An id beyond the run's may be a new agent asking to join.
+        let known = |i: &usize| *i < self.universe + MAX_NEW_IDS;
+        let Some(id) = id.filter(known) else {
             self.note_drop(
                 DropKind::Invalid,
                 &format!("key {}: no agent of this run", m.key),

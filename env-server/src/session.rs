@@ -40,8 +40,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 st.monitor_every, args.monitor_every
             ));
         }
-        if !st.decisions.is_empty() && decider.is_none() {
-            return Err(format!("checkpoint {p}: field `decisions` holds {} membership decisions, but --evict-after was not given", st.decisions.len()));
+        let evictions = st.decisions.iter().filter(|d| !d.requested).count();
+        if evictions > 0 && decider.is_none() {
+            return Err(format!("checkpoint {p}: field `decisions` holds {evictions} evictions, but --evict-after was not given"));
         }
     }
     // Membership changes scripted in the scenario, and those decided so far: every process
@@ -114,6 +115,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         evicted: BTreeSet::new(),
         leaving: BTreeSet::new(),
         released: Vec::new(),
+        joining: BTreeMap::new(),
+        refused: BTreeMap::new(),
+        universe: epochs.universe(),
     };
     server.out.gen = server.gen();
     server.evicted = server
@@ -166,6 +170,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         decisions_possible: decider.is_some(),
         decisions: Vec::new(),
         released: Vec::new(),
+        refused: Default::default(),
     };
     server.control(&go).await?;
     // A restart after decisions: agents that missed one learn it now.
@@ -235,7 +240,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     // The agents whose final status ends the run: every id that is a member in some
     // iteration of 1..=total (under a schedule, one that joins later has none to send).
     let expected_of = |epochs: &EpochSetups, server: &Server| -> Vec<usize> {
-        (0..n)
+        (0..epochs.universe())
             .filter(|&i| epochs.last_iteration(i, total).is_some() && !server.evicted.contains(&i))
             .collect()
     };
@@ -315,23 +320,44 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         server.released.extend(done);
                         server.announce().await?;
                     }
-                    // Members that asked to leave: removed from iteration t + 1 on, decided
-                    // before its episode starts (nothing is redone; they complete t).
+                    // Members that asked to leave and new agents that asked to join: out
+                    // of (or in) the run from iteration t + 1 on, decided before its episode
+                    // starts (nothing is redone; the leavers complete t).
                     let asked: Vec<usize> = std::mem::take(&mut server.leaving)
                         .into_iter()
                         .filter(|&i| t < total && epochs.at(t + 1).is_member(i))
                         .collect();
-                    if !asked.is_empty() {
-                        let cause = format!("left on request after iteration {t}: {asked:?}");
-                        let d = (t + 1, asked.clone(), cause.clone(), true);
-                        epochs = match decide::decide(&mut server, &base, &out_dir, d) {
-                            Ok(e) => e,
-                            Err(e) => {
-                                return server
-                                    .abort(format!("cannot let agents {asked:?} leave: {e}"))
-                                    .await
+                    let joins = match t < total {
+                        true => decide::admissible(&mut server, (t + 1, epochs.at(t + 1)), &asked),
+                        false => Vec::new(),
+                    };
+                    let decided = match (asked.is_empty() && joins.is_empty(), t < total) {
+                        (false, true) => {
+                            let d = decide::requested(t, asked.clone(), joins.clone());
+                            match decide::decide(&mut server, &base, &out_dir, d) {
+                                Ok(e) => Some(e),
+                                // A join that cannot be made is refused; the run goes on.
+                                Err(e) if asked.is_empty() => {
+                                    let why = format!("cannot join at iteration {}: {e}", t + 1);
+                                    decide::refuse(&mut server, &joins, &why);
+                                    server.announce().await?;
+                                    None
+                                }
+                                Err(e) => {
+                                    return server
+                                        .abort(format!("cannot let agents {asked:?} leave: {e}"))
+                                        .await
+                                }
                             }
-                        };
+                        }
+                        _ => None,
+                    };
+                    if let Some(next) = decided {
+                        epochs = next;
+                        let cause = server
+                            .decisions
+                            .last()
+                            .map_or(String::new(), |d| d.cause.clone());
                         monitor.rollback(epochs, t + 1, &[])?;
                         statuses.retain(|_, s| s.iteration <= t);
                         expected = expected_of(epochs, &server);
@@ -406,7 +432,14 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     d.after.as_secs_f64(),
                     (env.completed() + 1).min(total)
                 );
-                let decision = (b, due.clone(), cause.clone(), false);
+                let decision = Decision {
+                    gen: 0,
+                    at: b,
+                    leave: due.clone(),
+                    join: Vec::new(),
+                    cause: cause.clone(),
+                    requested: false,
+                };
                 let next = match decide::decide(&mut server, &base, &out_dir, decision) {
                     Ok(e) => e,
                     Err(e) => {
@@ -544,6 +577,15 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     .decode_from_agent::<Status>(&m, "status")
                     .filter(|(from, s)| server.current(*from, "status", s.iteration))
                 {
+                    if let Some(neighbours) = s.join {
+                        let flight = (env.completed() + 1).min(total);
+                        let done = summary.is_some() || env.completed() >= total;
+                        decide::ask_to_join(&mut server, epochs, flight, from, neighbours, done);
+                        // It needs the start signal, and the decisions if one admitted it.
+                        server.control(&go).await?;
+                        server.announce().await?;
+                        continue;
+                    }
                     if s.leaving {
                         if epochs.at((env.completed() + 1).min(total)).is_member(from)
                             && server.leaving.insert(from)

@@ -34,6 +34,18 @@ pub async fn open(config: Config, timeout: Duration) -> Result<Session, String> 
     }
 }
 
+/// Declares the liveliness token `key` (held until dropped).
+pub async fn declare_token(
+    session: &Session,
+    key: &str,
+) -> Result<zenoh::liveliness::LivelinessToken, String> {
+    session
+        .liveliness()
+        .declare_token(key.to_string())
+        .await
+        .map_err(|e| format!("cannot declare the liveliness token: {e}"))
+}
+
 /// Subscriptions that all deliver into one inbox. Keep it alive: dropping it undeclares them.
 pub struct Inbox {
     tx: UnboundedSender<Incoming>,

@@ -196,13 +196,15 @@ pub fn agent_at(dir: &Path, common: &[String], endpoint: &str, id: usize, extra:
     let mut args = vec!["--id".to_string(), id.to_string()];
     args.extend(common.iter().cloned());
     args.extend(["--connect".into(), endpoint.to_string()]);
-    args.extend([
-        "--state".into(),
-        dir.join("state")
-            .join(format!("agent-{id}.json"))
-            .display()
-            .to_string(),
-    ]);
+    if !extra.contains(&"--state") {
+        args.extend([
+            "--state".into(),
+            dir.join("state")
+                .join(format!("agent-{id}.json"))
+                .display()
+                .to_string(),
+        ]);
+    }
     args.extend(extra.iter().map(|s| s.to_string()));
     Proc::spawn(
         &format!("agent {id}"),
@@ -234,6 +236,53 @@ pub fn tail(s: &str, max: usize) -> &str {
         .find(|&i| s.is_char_boundary(i))
         .unwrap_or(s.len());
     &s[start..]
+}
+
+/// The final theta of a run folder, row by row, as f64 bits.
+pub fn theta_rows(results: &Path) -> Vec<Vec<u64>> {
+    let text = std::fs::read_to_string(results.join("final_theta.json")).expect("final_theta.json");
+    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
+    let rows: Vec<Vec<f64>> = serde_json::from_value(v["theta"].clone()).expect("theta rows");
+    rows.iter()
+        .map(|r| r.iter().map(|x| x.to_bits()).collect())
+        .collect()
+}
+
+/// metrics.csv rows without the wall-time column, keyed by iteration.
+pub fn metrics_rows(results: &Path) -> Vec<(u64, Vec<String>)> {
+    let text = std::fs::read_to_string(results.join("metrics.csv")).expect("metrics.csv");
+    text.lines()
+        .skip(1)
+        .map(|l| {
+            let mut cols: Vec<String> = l.split(',').map(str::to_string).collect();
+            cols.remove(4); // wall_time_s
+            (cols[0].parse().expect("iteration"), cols)
+        })
+        .collect()
+}
+
+/// `dscp run --membership` of a recorded log, into `<dir>/replay`.
+pub fn replay_membership(scenario: &Path, log: &Path, dir: &Path) -> std::path::PathBuf {
+    let replay = dir.join("replay");
+    let out = Command::new(bin_dir().join("dscp"))
+        .args([
+            "run",
+            scenario.to_str().unwrap(),
+            "--eval-every",
+            "20",
+            "--membership",
+        ])
+        .arg(log)
+        .arg("--out")
+        .arg(&replay)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "dscp run: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    replay
 }
 
 /// The final theta of a run folder, as f64 bits.

@@ -304,6 +304,7 @@ fn regenerate_wire_corpus() {
                 duplicates: 0,
                 peak_rss_mib: Some(12.5),
                 leaving: false,
+                join: None,
             },
         ),
     );
@@ -346,6 +347,7 @@ fn regenerate_wire_corpus() {
                 decisions_possible: false,
                 decisions: Vec::new(),
                 released: Vec::new(),
+                refused: Default::default(),
             },
         ),
     );

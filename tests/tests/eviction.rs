@@ -7,58 +7,11 @@
 
 use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, bin_dir, common_args, env_server, free_port, serial, tail, temp_dir,
+    agent, common_args, env_server, free_port, metrics_rows as metrics,
+    replay_membership as replay, serial, tail, temp_dir, theta_rows,
 };
 use dscp_tests::spec;
-use std::path::Path;
-use std::process::Command;
 use std::time::Duration;
-
-fn theta_rows(results: &Path) -> Vec<Vec<u64>> {
-    let text = std::fs::read_to_string(results.join("final_theta.json")).expect("final_theta.json");
-    let v: serde_json::Value = serde_json::from_str(&text).expect("json");
-    let rows: Vec<Vec<f64>> = serde_json::from_value(v["theta"].clone()).expect("theta rows");
-    rows.iter()
-        .map(|r| r.iter().map(|x| x.to_bits()).collect())
-        .collect()
-}
-
-/// metrics.csv rows without the wall-time column, keyed by iteration.
-fn metrics(results: &Path) -> Vec<(u64, Vec<String>)> {
-    let text = std::fs::read_to_string(results.join("metrics.csv")).expect("metrics.csv");
-    text.lines()
-        .skip(1)
-        .map(|l| {
-            let mut cols: Vec<String> = l.split(',').map(str::to_string).collect();
-            cols.remove(4); // wall_time_s
-            (cols[0].parse().expect("iteration"), cols)
-        })
-        .collect()
-}
-
-/// `dscp run --membership` of a recorded log, into `<dir>/replay`.
-fn replay(scenario: &Path, log: &Path, dir: &Path) -> std::path::PathBuf {
-    let replay = dir.join("replay");
-    let out = Command::new(bin_dir().join("dscp"))
-        .args([
-            "run",
-            scenario.to_str().unwrap(),
-            "--eval-every",
-            "20",
-            "--membership",
-        ])
-        .arg(log)
-        .arg("--out")
-        .arg(&replay)
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "dscp run: {}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    replay
-}
 
 #[test]
 fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {

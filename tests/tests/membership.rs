@@ -172,6 +172,47 @@ fn a_scripted_run_replays_bit_identically_from_its_recorded_log() {
     assert_eq!(bits(&a), bits(&b));
 }
 
+/// An id beyond the universe that joins later changes nothing before it joins: the universe
+/// can grow mid-run (a live join of a new id) and the replay of the log, built over the
+/// larger universe from iteration 1, is the same run. (The collision charge w_c / N uses the
+/// scenario's N and the Monte Carlo J sums over members only, so no non-member is read.)
+#[test]
+fn a_later_join_beyond_the_universe_changes_nothing_before_it() {
+    let mut sp = spec("ring-20");
+    sp.estimates = EstimatesSpec::LocalPushSum { radius: None };
+    sp.membership = ring_churn(20, 300).into_iter().take(4).collect();
+    let run = |sp: &ScenarioSpec| {
+        let setup = Arc::new(sp.build().unwrap());
+        let mut sim = InProcess::with_membership(&setup, &sp.membership().unwrap()).unwrap();
+        let mut returns = Vec::new();
+        for _ in 1..200 {
+            sim.run_iteration().unwrap();
+            returns.push(sim.env().last_return().unwrap().to_bits());
+        }
+        let th = sim.thetas();
+        let rows: Vec<u64> = (0..22)
+            .flat_map(|i| th.row(i).iter().map(|x| x.to_bits()).collect::<Vec<_>>())
+            .collect();
+        (sim.setup().n(), rows, returns)
+    };
+    let a = run(&sp);
+    sp.membership.push(Change {
+        at: 200,
+        join: vec![Join {
+            id: 60,
+            edges: vec![(60, 0), (60, 10)],
+        }],
+        ..Change::default()
+    });
+    let b = run(&sp);
+    assert_eq!((a.0, b.0), (22, 61), "the universes");
+    assert!(a.1 == b.1, "theta after iteration 199 differs");
+    assert!(
+        a.2 == b.2,
+        "the Monte Carlo returns of iterations 1..199 differ"
+    );
+}
+
 #[test]
 fn a_fixed_membership_is_todays_run_bit_for_bit() {
     let sp = spec("paper-path-planning");

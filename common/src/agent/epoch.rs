@@ -60,7 +60,8 @@ impl AgentCore {
                 self.id, setup.first
             ));
         }
-        if setup.n() != self.setup.n() {
+        // The universe may grow (a new id joins); ids are never taken away.
+        if setup.n() < self.setup.n() {
             return Err(format!(
                 "agent {}: an epoch over {} ids after one over {}",
                 self.id,

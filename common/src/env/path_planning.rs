@@ -68,6 +68,10 @@ pub struct PathPlanningParams {
     pub r_eps: f64,
     pub w_c: f64,
     pub arrival_is_free: bool,
+    /// The N of the collision charge w_c / N: the scenario's number of agents, not the
+    /// universe of ids under membership changes (an id that never joins, or joins later,
+    /// changes nobody's reward).
+    pub collision_n: usize,
 }
 
 pub struct PathPlanning {
@@ -148,7 +152,7 @@ impl FactoredEnv for PathPlanning {
     fn pairwise(&self, _i: usize, _j: usize, zi: LocalPair, zj: LocalPair) -> f64 {
         let same_edge = zi.0 == zj.0 && self.p.map.next(zi.0, zi.1) == self.p.map.next(zj.0, zj.1);
         if self.moves(zi) && same_edge {
-            -self.p.w_c / self.n as f64
+            -self.p.w_c / self.p.collision_n as f64
         } else {
             0.0
         }

@@ -1,0 +1,109 @@
+//! A live join (`agent --id K --join --neighbours a,b`): a new process started in the middle
+//! of a deployed run asks the env-server to admit it; it becomes a member at the env-server's
+//! next boundary (a decision recorded in membership.jsonl) with edges to its neighbours and
+//! theta = 0, and the run completes with it. `dscp run --membership` of the log ends
+//! bit-identical to the deployed run: every agent's final theta, the new one's included, and
+//! every metrics.csv value but wall time (the universe of ids grows at the join; nothing
+//! before it reads the new id, so the replay, built over the larger universe from the start,
+//! is the same run). Bad requests (an id already a member, a neighbour that is not a member)
+//! are refused with the reason, and the run goes on.
+
+use common::membership::Membership;
+use dscp_tests::deploy::{
+    agent, common_args, env_server, free_port, metrics_rows, replay_membership, serial, tail,
+    temp_dir, theta_rows, Proc,
+};
+use dscp_tests::spec;
+use std::time::Duration;
+
+fn expect_refusal(p: &mut Proc, needle: &str) {
+    let status = p.wait_for(Duration::from_secs(60));
+    let text = p.log_text();
+    assert!(
+        status.is_some_and(|s| !s.success()) && text.contains(needle),
+        "{} ended with {status:?}, expected a refusal naming `{needle}`; log:\n{}",
+        p.name,
+        tail(&text, 3000)
+    );
+}
+
+#[test]
+fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_log() {
+    let _one = serial();
+    let run = "join-paper";
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 240;
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    assert!(
+        procs[0].wait_log("env-server: iteration", Duration::from_secs(120)),
+        "no progress; env-server log:\n{}",
+        tail(&procs[0].log_text(), 3000)
+    );
+    // Refused: an id that is a member already, and a neighbour that is not a member.
+    let dup = dir.join("dup-3.json");
+    let dup = [
+        "--join",
+        "--neighbours",
+        "1",
+        "--state",
+        dup.to_str().unwrap(),
+    ];
+    let mut member = agent(&dir, &common, port, 3, &dup);
+    member.name = "agent 3 --join".into();
+    let mut stranger = agent(&dir, &common, port, 11, &["--join", "--neighbours", "42"]);
+    stranger.name = "agent 11 --join".into();
+    expect_refusal(&mut member, "is a member already");
+    expect_refusal(&mut stranger, "neighbour 42 is not a member");
+    // Admitted: agent 10, between 3 and 7.
+    procs.push(agent(
+        &dir,
+        &common,
+        port,
+        10,
+        &["--join", "--neighbours", "3,7"],
+    ));
+    dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
+    let results = dir.join("results");
+    let log_path = results.join("membership.jsonl");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
+    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
+    let e = &m.epochs()[1];
+    assert!(
+        e.is_member(10)
+            && e.members.len() == 11
+            && e.edges.contains(&(3, 10))
+            && e.edges.contains(&(7, 10))
+            && e.cause.contains("agent 10 joined"),
+        "{log}"
+    );
+    assert!(e.first > 1 && e.first <= 240, "{log}");
+    let replay = replay_membership(&file, &log_path, &dir);
+    let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
+    assert_eq!(
+        deployed.len(),
+        11,
+        "final_theta.json holds the new agent's row"
+    );
+    assert!(
+        deployed == local,
+        "the final theta (the new agent's included) differs from the replay's"
+    );
+    assert!(
+        deployed[10].iter().any(|&b| b != 0),
+        "the new agent learnt nothing"
+    );
+    assert_eq!(metrics_rows(&results), metrics_rows(&replay), "metrics.csv");
+    println!(
+        "agent 10 joined from iteration {}; final theta of 11 agents and every metrics row bit-identical to the replay",
+        e.first
+    );
+}
