@@ -25,9 +25,34 @@ struct Grants {
     routes: Vec<String>,
 }
 
-fn agent_grants(keys: &Keys, g: &Graph, i: usize) -> Grants {
+/// The ids each identity may exchange edge messages with: for an agent of the run, its
+/// neighbours in every epoch of `graphs` (the scenario's graph, and the epochs of its
+/// membership schedule) and every spare id; for a spare id (an agent not yet in the graph,
+/// which joins with `agent --join`: its neighbours are chosen then), every other id. The
+/// env-server checks a join and receivers reject a message from a non-neighbour of the
+/// epoch, so a spare's wider grant lets it reach no agent that does not neighbour it.
+pub fn peers(graphs: &[Graph], spares: usize) -> Vec<Vec<usize>> {
+    let u = graphs.iter().map(|g| g.n()).max().unwrap_or(0);
+    let total = u + spares;
+    (0..total)
+        .map(|i| {
+            let mut l: Vec<usize> = match i < u {
+                true => graphs
+                    .iter()
+                    .flat_map(|g| g.neighbours(i).to_vec())
+                    .chain(u..total)
+                    .collect(),
+                false => (0..total).filter(|&j| j != i).collect(),
+            };
+            l.sort_unstable();
+            l.dedup();
+            l
+        })
+        .collect()
+}
+
+fn agent_grants(keys: &Keys, ns: &[usize], i: usize) -> Grants {
     let b = keys.base();
-    let ns = g.neighbours(i);
     let mut publish = vec![keys.act(i), keys.status(i), keys.monitor(i), keys.resend(i)];
     publish.extend(ns.iter().map(|&l| format!("{b}/edge/{i}/{l}/*")));
     let mut receive = vec![keys.obs(i), keys.ctl_all(), keys.resend_env()];
@@ -150,22 +175,22 @@ pub struct Deployment {
     pub dictionary: String,
 }
 
-/// `password(user)` supplies each process's secret; `dictionary_file` is where the router will
-/// read the dictionary.
+/// `peers[i]`: the ids agent i may exchange edge messages with (`peers`), one entry per
+/// identity; `password(user)` supplies each process's secret; `dictionary_file` is where the
+/// router will read the dictionary.
 pub fn generate(
     keys: &Keys,
-    g: &Graph,
+    peers: &[Vec<usize>],
     listen: &str,
     connect: &str,
     dictionary_file: &str,
     mut password: impl FnMut(&str) -> String,
 ) -> Deployment {
-    let n = g.n();
     let mut creds: Vec<(Credential, Grants)> = vec![(cred("env", &mut password), env_grants(keys))];
-    for i in 0..n {
+    for (i, ns) in peers.iter().enumerate() {
         creds.push((
             cred(&format!("agent-{i}"), &mut password),
-            agent_grants(keys, g, i),
+            agent_grants(keys, ns, i),
         ));
     }
     creds.push((cred("watch", &mut password), watch_grants(keys)));

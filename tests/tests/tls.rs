@@ -8,7 +8,7 @@
 
 use dscp_tests::deploy::{
     agent_at, bin_dir, common_args, env_server_at, expect_success, final_theta_bits, free_port,
-    in_process_bits, serial, temp_dir, Proc,
+    in_process_bits, replay_membership, serial, tail, temp_dir, theta_rows, Proc,
 };
 use dscp_tests::scenario_path;
 use net::tls::{authority_name, Authority, ProcessFiles, Validity};
@@ -23,6 +23,17 @@ const RUN: &str = "tls";
 /// Runs `dscp-acl` for run `run` into `out`, with `--tls` when `tls` (then `endpoint` must be
 /// a `tls/` one).
 fn write_configs(out: &Path, run: &str, iterations: &str, endpoint: &str, tls: bool) {
+    write_configs_with(out, run, iterations, endpoint, tls, &[]);
+}
+
+fn write_configs_with(
+    out: &Path,
+    run: &str,
+    iterations: &str,
+    endpoint: &str,
+    tls: bool,
+    extra: &[&str],
+) {
     let mut cmd = std::process::Command::new(bin_dir().join("dscp-acl"));
     cmd.current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
         .args(["--scenario"])
@@ -34,6 +45,7 @@ fn write_configs(out: &Path, run: &str, iterations: &str, endpoint: &str, tls: b
     if tls {
         cmd.arg("--tls");
     }
+    cmd.args(extra);
     assert!(cmd.status().unwrap().success(), "dscp-acl failed");
 }
 
@@ -213,6 +225,60 @@ fn mutual_tls_run_is_bit_identical_and_refuses_clients_without_a_valid_certifica
         in_process_bits("paper-path-planning", iterations),
         "the run over TLS differs from the in-process run"
     );
+}
+
+/// A live join in the authenticated deployment: `dscp-acl --tls --spares 1` provisions
+/// agent 10 (user/password, ACL rules, a certificate) before it is in the graph; started
+/// mid-run with `--join --neighbours 3,7` and its own config, it is admitted, and the run
+/// ends bit-identical to the in-process replay of its membership log.
+#[test]
+fn a_spare_identity_joins_the_running_deployment_over_mutual_tls() {
+    let _one = serial();
+    let run = "tls-join";
+    let dir = temp_dir(run);
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let it = "200";
+    let acl = dir.join("acl");
+    write_configs_with(&acl, run, it, &endpoint, true, &["--spares", "1"]);
+    assert!(acl.join("agent-10.json5").is_file() && acl.join("tls/agent-10.pem").is_file());
+    let mut procs = deploy(&dir, run, it, &acl, &endpoint, None);
+    assert!(
+        procs[0].wait_log("env-server: iteration", Duration::from_secs(60)),
+        "the run over TLS did not start: {}",
+        tail(&procs[0].log_text(), 3000)
+    );
+    let common = common_args(
+        &scenario_path("paper-path-planning"),
+        run,
+        &["--iterations", it],
+    );
+    let cfg = acl.join("agent-10.json5").display().to_string();
+    procs.push(agent_at(
+        &dir,
+        &common,
+        &endpoint,
+        10,
+        &["--config", &cfg, "--join", "--neighbours", "3,7"],
+    ));
+    expect_success(&mut procs, Duration::from_secs(240));
+    let results = dir.join("results");
+    let log = results.join("membership.jsonl");
+    let text = std::fs::read_to_string(&log).unwrap();
+    assert!(
+        text.contains("agent 10 joined"),
+        "membership.jsonl:\n{text}"
+    );
+    let file = dir.join("scenario.json");
+    let mut sp = dscp_tests::spec("paper-path-planning");
+    sp.iterations = 200;
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let replay = replay_membership(&file, &log, &dir);
+    assert!(
+        theta_rows(&results) == theta_rows(&replay),
+        "the run over TLS with a join differs from the replay of its log"
+    );
+    println!("agent 10 joined over mutual TLS; bit-identical to the replay");
 }
 
 /// A TCP relay on 127.0.0.1 that forwards every connection to `to` and records the bytes of

@@ -44,6 +44,11 @@ struct Args {
     /// process in <out>/tls/ (use tls/HOST:PORT endpoints).
     #[arg(long)]
     tls: bool,
+    /// Also this many spare identities, ids N.. beyond the run's (its universe under a
+    /// schedule): credentials, ACL rules and certificates for agents that join the running
+    /// deployment later (`agent --id K --join --neighbours ...`).
+    #[arg(long, default_value_t = 0)]
+    spares: usize,
 }
 
 fn main() -> ExitCode {
@@ -77,9 +82,23 @@ fn run(args: &Args) -> Result<(), String> {
     let out = args.out.canonicalize().map_err(|e| e.to_string())?;
     let dict_path = out.join("passwords.txt");
     let mut err = None;
+    // The graph of every epoch of the schedule (the edges an agent may ever use).
+    let m = spec
+        .membership()
+        .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
+    let u = setup.n();
+    let graphs = m
+        .epochs()
+        .iter()
+        .map(|e| {
+            e.graph(u)
+                .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let peers = net::acl::peers(&graphs, args.spares);
     let d = net::acl::generate(
         &keys,
-        &setup.graph,
+        &peers,
         &args.listen,
         &args.connect,
         &dict_path.display().to_string(),
@@ -137,7 +156,7 @@ fn run(args: &Args) -> Result<(), String> {
         )?;
     }
     println!(
-        "dscp-acl: wrote {} configs and passwords.txt{} to {} (run `{}`, {} agents; deny by default)",
+        "dscp-acl: wrote {} configs and passwords.txt{} to {} (run `{}`, {} agents{}; deny by default)",
         configs.len(),
         if args.tls {
             ", a certificate authority and a certificate per process (tls/)"
@@ -146,7 +165,11 @@ fn run(args: &Args) -> Result<(), String> {
         },
         out.display(),
         args.run,
-        setup.n()
+        setup.n(),
+        match args.spares {
+            0 => String::new(),
+            k => format!(" and {k} spare identities, ids {u}..={}", u + k - 1),
+        }
     );
     Ok(())
 }
