@@ -167,6 +167,10 @@ if [ -n "$model_cmd" ]; then
   echo "local.sh: served model: $model_cmd (pid $model_pid, log $out/logs/model.log)"
 fi
 echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
+# How a user adds a new agent to the running deployment (docs/MEMBERSHIP.md, "A live join").
+join_cmd=("${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-K.json")
+[ -z "$tls" ] || join_cmd+=(--config "$tls/agent-K.json5")
+echo "local.sh: to add an agent while it runs (K a new id, I,J members it connects to): $(printf '%q' "$agent_bin") --id K --join --neighbours I,J $(printf '%q ' "${join_cmd[@]}")"
 
 # The env-server's progress lines (every tenth of the run, and every 2 s): on a terminal a bar
 # with the rate, the time left and the latest exact J; otherwise the lines as they are.
