@@ -4,6 +4,7 @@
 //! `dscp/<run>/**`), and end every failure in a clear error within its timeout.
 
 use common::graph::Graph;
+use common::membership::{Change, EdgeChange, Join};
 use common::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
@@ -151,10 +152,65 @@ fn local_push_sum_deployment_is_bit_identical_and_local() {
     );
 }
 
+/// The locality audit across membership changes: the paper scenario with a leave, a join of
+/// a new id, an edge added and a comeback (11 processes); every message is checked against
+/// the graph of the epoch of its iteration.
+#[test]
+fn locality_audit_holds_within_every_epoch() {
+    let _one = serial();
+    let mut sp = spec("paper-path-planning");
+    sp.name = "paper-audit-churn".into();
+    sp.membership = vec![
+        Change {
+            at: 8,
+            leave: vec![4],
+            ..Change::default()
+        },
+        Change {
+            at: 14,
+            join: vec![Join {
+                id: 10,
+                edges: vec![(10, 3), (10, 5)],
+            }],
+            ..Change::default()
+        },
+        Change {
+            at: 20,
+            edges: Some(EdgeChange {
+                add: vec![(0, 7)],
+                remove: vec![(1, 2)],
+            }),
+            ..Change::default()
+        },
+        Change {
+            at: 26,
+            join: vec![Join {
+                id: 4,
+                edges: vec![(4, 9)],
+            }],
+            ..Change::default()
+        },
+    ];
+    let dir = temp_dir("audit-churn-spec");
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    audit_spec(sp, &file, "audit-churn", &["--iterations", "32"]);
+}
+
 /// Runs `name` with a recorder on `dscp/<run>/**` and checks every recorded message against
 /// the information structure; returns the results folder.
 fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
-    let mut sp = spec(name);
+    audit_spec(spec(name), &scenario_path(name), run, overrides)
+}
+
+/// `audit` of the scenario `sp` (written in `file`): each message is checked against the
+/// graph of the membership epoch of its iteration.
+fn audit_spec(
+    mut sp: common::scenario::ScenarioSpec,
+    file: &std::path::Path,
+    run: &str,
+    overrides: &[&str],
+) -> std::path::PathBuf {
     common::cli::Overrides {
         estimates: overrides
             .windows(2)
@@ -167,10 +223,22 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
     let s = sp.build().unwrap();
     let (kp, kr) = (s.spec.kappa_p, s.spec.kappa_r);
     let radius = s.spec.estimates.radius(kp);
-    let g: &Graph = &s.graph;
+    // The graph and members of the epoch of iteration t.
+    let membership = sp.membership().unwrap();
+    let graphs: Vec<Graph> = membership
+        .epochs()
+        .iter()
+        .map(|e| e.graph(s.n()).unwrap())
+        .collect();
+    let epoch_of = |t: u64| {
+        let k = membership.epochs().partition_point(|e| e.first <= t).max(1) - 1;
+        (&graphs[k], &membership.epochs()[k])
+    };
+    let iteration = |v: &serde_json::Value| v["iteration"].as_u64().expect("an iteration");
+    let name = sp.name.clone();
     let dir = temp_dir(run);
     let port = free_port();
-    let common = common_args(&scenario_path(name), run, overrides);
+    let common = common_args(file, run, overrides);
     let record = dir.join("traffic.jsonl");
     let mut procs = vec![env_server(
         &dir,
@@ -208,6 +276,7 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
         match &chunks[2..] {
             ["edge", from, to, kind] => {
                 let (from, to): (usize, usize) = (from.parse().unwrap(), to.parse().unwrap());
+                let (g, _) = epoch_of(iteration(&p["msg"]));
                 assert!(g.are_neighbours(from, to), "{key}: not a graph edge");
                 assert_eq!(p["from"], format!("agent/{from}"), "{key}");
                 let m = &p["msg"];
@@ -223,15 +292,24 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
                 };
                 assert!(m["body"].get(body_kind).is_some(), "{key}: body kind");
                 if let Some(mix) = m["body"].get("local_mix") {
-                    let r = radius.expect("a local mix only with the local push-sum");
+                    // (Under membership changes the paper's push-sum runs as the localized
+                    // arithmetic with balls = components.)
+                    assert!(
+                        radius.is_some() || !membership.is_fixed(),
+                        "{key}: a local mix in a run with the paper's push-sum on a fixed graph"
+                    );
                     local_entries += 1;
                     for j in mix["ids"].as_array().unwrap() {
                         let j = j.as_u64().unwrap() as usize;
                         // The entry of ball B_j travels only between members of B_j.
-                        assert!(
-                            g.hops(from, j) <= r && g.hops(to, j) <= r,
-                            "{key}: entry {j} outside B_j (R = {r})"
-                        );
+                        let inside = match radius {
+                            Some(r) => g.hops(from, j) <= r && g.hops(to, j) <= r,
+                            None => {
+                                let c = g.component(j);
+                                c.contains(&from) && c.contains(&to)
+                            }
+                        };
+                        assert!(inside, "{key}: entry {j} outside B_j (R = {radius:?})");
                     }
                 }
                 if m["body"].get("mix").is_some() {
@@ -262,6 +340,8 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
             }
             ["env", "obs", i] => {
                 obs += 1;
+                let (_, e) = epoch_of(iteration(&p["msg"]));
+                assert!(e.is_member(i.parse().unwrap()), "{key}: to a non-member");
                 assert_eq!(p["from"], "env", "{key}");
                 let fields: Vec<&str> = p["msg"]
                     .as_object()
@@ -282,7 +362,7 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
                 acts += 1;
                 assert_eq!(p["from"], format!("agent/{i}"), "{key}");
             }
-            ["ctl", "go" | "stop"] => assert_eq!(p["from"], "env"),
+            ["ctl", "go" | "stop" | "members"] => assert_eq!(p["from"], "env"),
             ["status", i] => assert_eq!(p["from"], format!("agent/{i}")),
             // Resend requests (the adaptive timer may fire in a clean run): from their own
             // process, and a targeted one names only the sender's graph neighbours (the env
@@ -295,6 +375,10 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
                 } else {
                     let i: usize = who.parse().unwrap();
                     assert_eq!(p["from"], format!("agent/{i}"), "{key}");
+                    let g = match want.is_null() {
+                        true => &graphs[0],
+                        false => epoch_of(iteration(want)).0,
+                    };
                     for l in want["from"].as_array().into_iter().flatten() {
                         let l = l.as_u64().unwrap() as usize;
                         assert!(g.are_neighbours(i, l), "{key}: asks agent {l}");
@@ -312,7 +396,7 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
         "the recording is incomplete"
     );
     assert_eq!(
-        radius.is_some(),
+        radius.is_some() || !membership.is_fixed(),
         local_entries > 0,
         "local mix messages recorded"
     );
