@@ -18,6 +18,9 @@ pub struct Chart<'a> {
     pub log_y: bool,
     /// Horizontal reference lines (label, y).
     pub references: Vec<(String, f64)>,
+    /// Vertical lines at the iterations where a membership epoch begins (agents left or
+    /// joined, edges changed).
+    pub changes: Vec<f64>,
 }
 
 const PALETTE: [RGBColor; 6] = [
@@ -187,6 +190,19 @@ pub fn line_chart(path: &Path, chart: &Chart, series: &[Series]) -> Result<(), S
                     PathElement::new(vec![(x, yy), (x + 20, yy)], BLACK.mix(0.6))
                 });
             }
+            for (k, &x) in chart.changes.iter().enumerate() {
+                let grey = BLACK.mix(0.35);
+                let line = ctx
+                    .draw_series(LineSeries::new(
+                        vec![(x, y0), (x, y1)],
+                        grey.stroke_width(1),
+                    ))
+                    .map_err(e)?;
+                if k == 0 {
+                    line.label("membership change")
+                        .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], grey));
+                }
+            }
             ctx.configure_series_labels()
                 .background_style(WHITE.mix(0.85))
                 .border_style(BLACK)
@@ -238,6 +254,7 @@ mod tests {
                 y_label: "J",
                 log_y: false,
                 references: vec![],
+                changes: vec![],
             };
             line_chart(
                 &path,

@@ -402,6 +402,9 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
 /// served model, or telemetry off) J.svg shows the Monte Carlo J with a band of two standard
 /// errors, and there is no grad_norm.svg (nor, with telemetry off, estimation_error.svg).
 pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
+    // Where a membership epoch begins (the `epoch` column: its first iteration).
+    let mut changes: Vec<f64> = rows.iter().map(|r| r[8]).filter(|&e| e > 1.0).collect();
+    changes.dedup();
     let series = |col: usize, label: &str| {
         vec![Series {
             name: label.to_string(),
@@ -419,6 +422,7 @@ pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
                 y_label: "J",
                 log_y: false,
                 references: vec![],
+                changes: changes.clone(),
             },
             &series(1, "DSCP"),
         )?;
@@ -430,6 +434,7 @@ pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
                 y_label: "norm",
                 log_y: true,
                 references: vec![],
+                changes: changes.clone(),
             },
             &series(2, "DSCP"),
         )?;
@@ -443,6 +448,7 @@ pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
                 y_label: "J (Monte Carlo)",
                 log_y: false,
                 references: vec![],
+                changes: changes.clone(),
             },
             &[Series {
                 name: "DSCP".into(),
@@ -487,6 +493,7 @@ pub fn plot_rows(dir: &Path, rows: &[Row], name: &str) -> Result<(), String> {
             y_label: "error",
             log_y: true,
             references: vec![],
+            changes: changes.clone(),
         },
         &errors,
     )

@@ -64,6 +64,7 @@ pub(super) fn plots(
                 y_label: "J",
                 log_y: false,
                 references: j_star.clone(),
+                changes: vec![],
             },
             &s,
         )?;
@@ -75,6 +76,7 @@ pub(super) fn plots(
                 y_label: "J",
                 log_y: false,
                 references: j_star.clone(),
+                changes: vec![],
             },
             &pick(&methods, 4, 1),
         )?;
@@ -96,6 +98,7 @@ pub(super) fn plots(
                 y_label: "error",
                 log_y: true,
                 references: vec![],
+                changes: vec![],
             },
             &without_zero(pick(&dscp, 0, 3)),
         )?;
@@ -107,6 +110,7 @@ pub(super) fn plots(
                 y_label: "norm",
                 log_y: true,
                 references: vec![],
+                changes: vec![],
             },
             &pick(&dscp, 0, 2),
         )?;
@@ -120,6 +124,7 @@ pub(super) fn plots(
                 y_label: "J",
                 log_y: false,
                 references: j_star,
+                changes: vec![],
             },
             &pick(
                 &[
