@@ -79,6 +79,15 @@ print(f"epochs from iterations {[e['first'] for e in log]}; {len(log[-1]['member
 EOF
 }
 
+# The agents 0..N-1 not killed and not left: into `alive`.
+alive_agents() {
+  alive=()
+  for ((i = 0; i < n; i++)); do
+    case " $killed $left " in *" $i "*) continue ;; esac
+    alive+=("$i")
+  done
+}
+
 ok=0; bad=0; t0=$(date +%s)
 for ((k = 1; k <= trials; k++)); do
   dir="$out/trial-$k"
@@ -90,11 +99,7 @@ for ((k = 1; k <= trials; k++)); do
   for ((j = 0; j < kills + leaves; j++)); do
     sleep "$(python3 -c "import random; random.seed($RANDOM); print(round(random.uniform(0.5, $it / 60 / ($kills + $leaves)), 2))")"
     kill -0 "$launcher" 2>/dev/null || break
-    alive=()
-    for ((i = 0; i < n; i++)); do
-      case " $killed $left " in *" $i "*) continue ;; esac
-      alive+=("$i")
-    done
+    alive_agents
     id=${alive[$((RANDOM % ${#alive[@]}))]}
     pid=$(pgrep -f -- "/agent --id $id --scenario .* --run $run " || true)
     [ -n "$pid" ] || continue
@@ -110,11 +115,7 @@ for ((k = 1; k <= trials; k++)); do
   for ((j = 0; j < joins; j++)); do
     sleep "$(python3 -c "import random; random.seed($RANDOM); print(round(random.uniform(0.3, 1.5), 2))")"
     kill -0 "$launcher" 2>/dev/null || break
-    alive=()
-    for ((i = 0; i < n; i++)); do
-      case " $killed $left " in *" $i "*) continue ;; esac
-      alive+=("$i")
-    done
+    alive_agents
     a=${alive[$((RANDOM % ${#alive[@]}))]}; b=$a
     [ ${#alive[@]} -lt 2 ] || while [ "$b" = "$a" ]; do b=${alive[$((RANDOM % ${#alive[@]}))]}; done
     id=$((n + j))

@@ -307,3 +307,28 @@ pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
         .map(|x| x.to_bits())
         .collect()
 }
+
+/// A deployment of the paper scenario for `iterations` as run `run`: its folder, the scenario
+/// file written there, the port, the processes' common arguments, and the env-server (with
+/// `env_extra`) followed by agents 0..10 (agent i with `agent_extra(i)`).
+pub fn paper_deployment(
+    run: &str,
+    iterations: u64,
+    env_extra: &[&str],
+    agent_extra: impl Fn(usize) -> Vec<String>,
+) -> (PathBuf, PathBuf, u16, Vec<String>, Vec<Proc>) {
+    let mut sp = crate::spec("paper-path-planning");
+    sp.iterations = iterations;
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).expect("scenario file");
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let mut procs = vec![env_server(&dir, &common, port, env_extra)];
+    for i in 0..10 {
+        let extra = agent_extra(i);
+        let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+        procs.push(agent(&dir, &common, port, i, &extra));
+    }
+    (dir, file, port, common, procs)
+}

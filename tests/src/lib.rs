@@ -308,6 +308,44 @@ pub fn mean_test(m: &Moments, exact: &[f64], alpha: f64) -> MeanTest {
     }
 }
 
+/// The paper scenario's membership changes used by the tests, at iterations `at`: agent 4
+/// leaves, a new agent 10 joins between 3 and 5, the edge (0, 7) is added, and agent 4 comes
+/// back (as a join, from theta = 0) next to 9.
+pub fn paper_churn(at: [u64; 4]) -> Vec<common::membership::Change> {
+    use common::membership::{Change, EdgeChange, Join};
+    vec![
+        Change {
+            at: at[0],
+            leave: vec![4],
+            ..Change::default()
+        },
+        Change {
+            at: at[1],
+            join: vec![Join {
+                id: 10,
+                edges: vec![(10, 3), (10, 5)],
+            }],
+            ..Change::default()
+        },
+        Change {
+            at: at[2],
+            edges: Some(EdgeChange {
+                add: vec![(0, 7)],
+                remove: vec![],
+            }),
+            ..Change::default()
+        },
+        Change {
+            at: at[3],
+            join: vec![Join {
+                id: 4,
+                edges: vec![(4, 9)],
+            }],
+            ..Change::default()
+        },
+    ]
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

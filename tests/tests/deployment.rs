@@ -4,7 +4,6 @@
 //! `dscp/<run>/**`), and end every failure in a clear error within its timeout.
 
 use common::graph::Graph;
-use common::membership::{Change, EdgeChange, Join};
 use common::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
@@ -160,37 +159,7 @@ fn locality_audit_holds_within_every_epoch() {
     let _one = serial();
     let mut sp = spec("paper-path-planning");
     sp.name = "paper-audit-churn".into();
-    sp.membership = vec![
-        Change {
-            at: 8,
-            leave: vec![4],
-            ..Change::default()
-        },
-        Change {
-            at: 14,
-            join: vec![Join {
-                id: 10,
-                edges: vec![(10, 3), (10, 5)],
-            }],
-            ..Change::default()
-        },
-        Change {
-            at: 20,
-            edges: Some(EdgeChange {
-                add: vec![(0, 7)],
-                remove: vec![(1, 2)],
-            }),
-            ..Change::default()
-        },
-        Change {
-            at: 26,
-            join: vec![Join {
-                id: 4,
-                edges: vec![(4, 9)],
-            }],
-            ..Change::default()
-        },
-    ];
+    sp.membership = dscp_tests::paper_churn([8, 14, 20, 26]);
     let dir = temp_dir("audit-churn-spec");
     let file = dir.join("scenario.json");
     std::fs::write(&file, sp.to_json_pretty()).unwrap();

@@ -7,32 +7,18 @@
 
 use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, common_args, env_server, free_port, metrics_rows as metrics,
-    replay_membership as replay, serial, tail, temp_dir, theta_rows,
+    agent, metrics_rows as metrics, paper_deployment, replay_membership as replay, serial, tail,
+    theta_rows,
 };
-use dscp_tests::spec;
 use std::time::Duration;
 
 #[test]
 fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {
     let _one = serial();
-    let run = "evict-paper";
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = 300;
-    let dir = temp_dir(run);
-    let file = dir.join("scenario.json");
-    std::fs::write(&file, sp.to_json_pretty()).unwrap();
-    let port = free_port();
-    let common = common_args(&file, run, &[]);
-    let mut env = env_server(
-        &dir,
-        &common,
-        port,
-        &["--monitor-every", "20", "--evict-after", "1.5"],
-    );
-    let mut agents: Vec<_> = (0..10)
-        .map(|i| agent(&dir, &common, port, i, &[]))
-        .collect();
+    let env_extra = ["--monitor-every", "20", "--evict-after", "1.5"];
+    let (dir, file, port, common, mut agents) =
+        paper_deployment("evict-paper", 300, &env_extra, |_| vec![]);
+    let mut env = agents.remove(0);
     assert!(
         env.wait_log("env-server: iteration", Duration::from_secs(120)),
         "no progress; env-server log:\n{}",
@@ -118,19 +104,12 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
 #[test]
 fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
     let _one = serial();
-    let run = "leave-paper";
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = 160;
-    let dir = temp_dir(run);
-    let file = dir.join("scenario.json");
-    std::fs::write(&file, sp.to_json_pretty()).unwrap();
-    let port = free_port();
-    let common = common_args(&file, run, &[]);
-    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
-    for i in 0..10 {
-        let extra: &[&str] = if i == 3 { &["--leave-at", "50"] } else { &[] };
-        procs.push(agent(&dir, &common, port, i, extra));
-    }
+    let leave = |i: usize| match i {
+        3 => vec!["--leave-at".to_string(), "50".to_string()],
+        _ => vec![],
+    };
+    let (dir, file, _, _, mut procs) =
+        paper_deployment("leave-paper", 160, &["--monitor-every", "20"], leave);
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");

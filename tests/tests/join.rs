@@ -10,10 +10,8 @@
 
 use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, common_args, env_server, free_port, metrics_rows, replay_membership, serial, tail,
-    temp_dir, theta_rows, Proc,
+    agent, metrics_rows, paper_deployment, replay_membership, serial, tail, theta_rows, Proc,
 };
-use dscp_tests::spec;
 use std::time::Duration;
 
 fn expect_refusal(p: &mut Proc, needle: &str) {
@@ -30,18 +28,8 @@ fn expect_refusal(p: &mut Proc, needle: &str) {
 #[test]
 fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_log() {
     let _one = serial();
-    let run = "join-paper";
-    let mut sp = spec("paper-path-planning");
-    sp.iterations = 240;
-    let dir = temp_dir(run);
-    let file = dir.join("scenario.json");
-    std::fs::write(&file, sp.to_json_pretty()).unwrap();
-    let port = free_port();
-    let common = common_args(&file, run, &[]);
-    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
-    for i in 0..10 {
-        procs.push(agent(&dir, &common, port, i, &[]));
-    }
+    let (dir, file, port, common, mut procs) =
+        paper_deployment("join-paper", 240, &["--monitor-every", "20"], |_| vec![]);
     assert!(
         procs[0].wait_log("env-server: iteration", Duration::from_secs(120)),
         "no progress; env-server log:\n{}",

@@ -115,37 +115,7 @@ fn ring_100_local_push_sum_keeps_every_ball_invariant_across_30_changes() {
 fn paper_scenario_global_push_sum_keeps_every_ball_invariant() {
     let mut sp = spec("paper-path-planning");
     sp.iterations = 600;
-    sp.membership = vec![
-        Change {
-            at: 100,
-            leave: vec![4],
-            ..Change::default()
-        },
-        Change {
-            at: 250,
-            join: vec![Join {
-                id: 10,
-                edges: vec![(10, 3), (10, 5)],
-            }],
-            ..Change::default()
-        },
-        Change {
-            at: 400,
-            edges: Some(EdgeChange {
-                add: vec![(0, 7)],
-                remove: vec![],
-            }),
-            ..Change::default()
-        },
-        Change {
-            at: 500,
-            join: vec![Join {
-                id: 4,
-                edges: vec![(4, 9)],
-            }],
-            ..Change::default()
-        },
-    ];
+    sp.membership = dscp_tests::paper_churn([100, 250, 400, 500]);
     let sim = run_checking(&sp, 600);
     assert_eq!(sim.setup().n_members(), 11);
     let j = Exact::new(sim.setup())

@@ -78,37 +78,7 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     // comes back (as a join, from theta = 0).
     let mut paper = spec("paper-path-planning");
     paper.iterations = 160;
-    paper.membership = vec![
-        Change {
-            at: 40,
-            leave: vec![4],
-            ..Change::default()
-        },
-        Change {
-            at: 70,
-            join: vec![Join {
-                id: 10,
-                edges: vec![(10, 3), (10, 5)],
-            }],
-            ..Change::default()
-        },
-        Change {
-            at: 100,
-            edges: Some(EdgeChange {
-                add: vec![(0, 7)],
-                remove: vec![],
-            }),
-            ..Change::default()
-        },
-        Change {
-            at: 130,
-            join: vec![Join {
-                id: 4,
-                edges: vec![(4, 9)],
-            }],
-            ..Change::default()
-        },
-    ];
+    paper.membership = dscp_tests::paper_churn([40, 70, 100, 130]);
     check(&paper, "members-paper");
 
     // A ring of 30 with the localized push-sum: two replacements, a departure for good and
