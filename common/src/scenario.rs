@@ -442,16 +442,13 @@ impl ScenarioSpec {
     /// path_planning and tabular environments; the error names the one refused.
     pub fn check_changes_supported(&self) -> Result<(), ScenarioError> {
         let refused = match &self.environment {
-            EnvSpec::PowerControl(_) => {
-                "power_control (its cross gains are drawn in the order of the graph's scopes)"
-            }
             EnvSpec::Served(_) => "served (the model is not told the members yet)",
             EnvSpec::Custom(_) => "custom",
             _ => return Ok(()),
         };
         Err(err(
             "membership",
-            format!("membership changes are supported for path_planning and tabular environments, not yet for {refused}"),
+            format!("membership changes are supported for path_planning, power_control and tabular environments, not yet for {refused}"),
         ))
     }
 

@@ -167,4 +167,16 @@ fn power_control_follows_remark_1() {
     assert_eq!(rewards(&env, &states, &[2; 4]), r);
     // Silence: zero rate, zero cost.
     assert_eq!(rewards(&env, &[0; 4], &[0; 4]), vec![0.0; 4]);
+    // A pair's gain does not depend on the graph (membership changes redraw nothing): with
+    // the edge 0-3 added, every pair of before keeps its gain and the new pair has one.
+    let wider = Graph::from_edges(4, &[(0, 1), (0, 2), (1, 3), (2, 3), (0, 3)]).unwrap();
+    let env2 = PowerControl::new(env.params().clone(), &wider, 1);
+    for i in 0..4 {
+        for j in 0..4 {
+            if let Some(x) = env.gain(i, j) {
+                assert_eq!(env2.gain(i, j), Some(x), "g_{i}{j} changed with the graph");
+            }
+        }
+    }
+    assert!(env2.gain(0, 3).is_some_and(|x| (0.1..=0.3).contains(&x)));
 }

@@ -124,6 +124,41 @@ fn paper_scenario_global_push_sum_keeps_every_ball_invariant() {
     assert!(j.is_finite());
 }
 
+/// Power control (Remark 1, a 4 x 4 grid) across a leave, a join of a new link and an edge
+/// change: every ball's invariant after every iteration, and exact J per epoch.
+#[test]
+fn power_control_runs_across_membership_changes() {
+    let mut sp = spec("power-control");
+    sp.iterations = 300;
+    sp.membership = vec![
+        Change {
+            at: 80,
+            leave: vec![5],
+            ..Change::default()
+        },
+        Change {
+            at: 150,
+            join: vec![Join {
+                id: 16,
+                edges: vec![(16, 4), (16, 6)],
+            }],
+            ..Change::default()
+        },
+        Change {
+            at: 220,
+            edges: Some(EdgeChange {
+                add: vec![(3, 12)],
+                remove: vec![(2, 3)],
+            }),
+            ..Change::default()
+        },
+    ];
+    let sim = run_checking(&sp, 300);
+    assert_eq!(sim.setup().n_members(), 16);
+    let ev = Exact::new(sim.setup()).evaluate(&sim.thetas(), true);
+    assert!(ev.objective.is_finite() && ev.gradient.unwrap().norm().is_finite());
+}
+
 #[test]
 fn a_scripted_run_replays_bit_identically_from_its_recorded_log() {
     let mut sp = spec("ring-20");

@@ -35,26 +35,26 @@ pub struct PowerControl {
     transitions: Vec<[(usize, f64); 1]>,
 }
 
+/// g_ij: g_ii, or a cross gain ~ U[low, high] from the stream keyed by `gain_seed` and the
+/// ordered pair (i, j), so that a pair's gain does not depend on the graph (an edge change
+/// or a new link under membership changes leaves every other gain as it was).
+fn pair_gain(p: &PowerControlParams, i: usize, j: usize) -> f64 {
+    if i == j {
+        return p.direct_gain;
+    }
+    let pair = ((i as u64) << 32) | j as u64;
+    let u: f64 = stream(p.gain_seed, Who::EnvParams, pair).random();
+    p.cross_gain_low + (p.cross_gain_high - p.cross_gain_low) * u
+}
+
 impl PowerControl {
     pub fn new(p: PowerControlParams, graph: &Graph, kappa_r: u32) -> PowerControl {
         let n = graph.n();
         let scope: Vec<Vec<usize>> = (0..n).map(|i| graph.k_hop(i, kappa_r)).collect();
-        let mut rng = stream(p.gain_seed, Who::EnvParams, 0);
         let gains = scope
             .iter()
             .enumerate()
-            .map(|(i, sc)| {
-                sc.iter()
-                    .map(|&j| {
-                        if j == i {
-                            p.direct_gain
-                        } else {
-                            p.cross_gain_low
-                                + (p.cross_gain_high - p.cross_gain_low) * rng.random::<f64>()
-                        }
-                    })
-                    .collect()
-            })
+            .map(|(i, sc)| sc.iter().map(|&j| pair_gain(&p, i, j)).collect())
             .collect();
         let n_states = p.p_max + 1;
         let transitions = (0..n_states * N_ACTIONS)
@@ -76,6 +76,10 @@ impl PowerControl {
             gains,
             transitions,
         }
+    }
+
+    pub fn params(&self) -> &PowerControlParams {
+        &self.p
     }
 
     /// g_ij for j in N^kr_i (None outside the scope).
