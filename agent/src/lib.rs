@@ -12,7 +12,7 @@
 
 use clap::Parser;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
-use common::membership::{is_current, Decision, EpochSetups};
+use common::membership::{Decision, EpochSetups};
 use common::rng::Who;
 use common::scenario::EnvFactory;
 use common::scenario::Setup;
@@ -68,7 +68,10 @@ pub(crate) const CTL: usize = 2;
 pub(crate) const ENV_ALIVE: usize = 3;
 const RESEND: usize = 4;
 
+mod decisions;
 mod join;
+
+use decisions::{epochs_after, neighbours_ever};
 
 /// The checkpoint file of an agent process.
 #[derive(Serialize, Deserialize)]
@@ -490,26 +493,6 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     }
 }
 
-/// The agents `id` neighbours in some epoch (their resend requests concern it).
-fn neighbours_ever(epochs: &EpochSetups, id: usize) -> Vec<usize> {
-    let mut l: Vec<usize> = epochs
-        .all()
-        .iter()
-        .filter(|s| id < s.n())
-        .flat_map(|s| s.graph.neighbours(id).to_vec())
-        .collect();
-    l.sort_unstable();
-    l.dedup();
-    l
-}
-
-/// The epochs of the scenario with the run's `decisions` applied.
-fn epochs_after(base: &Arc<Setup>, decisions: &[Decision]) -> Result<EpochSetups, String> {
-    EpochSetups::decided(base.clone(), decisions)
-        .map(|(e, _)| e)
-        .map_err(|e| e.to_string())
-}
-
 /// A checkpoint must belong to this agent, run and scenario.
 fn check_state(
     st: &AgentState,
@@ -620,30 +603,6 @@ impl Agent {
         self.core
             .handle(AgentInput::Start(t), out)
             .map_err(|e| e.to_string())
-    }
-
-    /// SIGTERM or `--leave-at`: asks the env-server to remove this agent at its next
-    /// boundary (a status marked `leaving`); the agent goes on until the decision comes.
-    async fn ask_to_leave(&mut self) -> Result<(), String> {
-        self.asked_to_leave = true;
-        if self.finished {
-            return Ok(()); // already done: nothing to leave
-        }
-        tracing::info!(
-            "{}: asks to leave the run after iteration {}",
-            self.me,
-            self.core.completed()
-        );
-        let status = Status {
-            leaving: true,
-            ..self.status()
-        };
-        self.out.send(&self.keys.status(self.id), &status).await
-    }
-
-    /// Not a member any more, for good.
-    fn left(&self) -> bool {
-        self.finished && self.core.completed() < self.go.as_ref().map_or(0, |g| g.iterations)
     }
 
     /// After the last iteration: the final status, then wait for `stop`.
@@ -856,33 +815,6 @@ impl Agent {
         Ok(())
     }
 
-    /// `input` if it is current at this agent's generation (`membership::is_current`); one
-    /// from a later generation waits until this agent learns that decision, an earlier one
-    /// for an iteration a decision redoes is dropped.
-    fn if_current(
-        &mut self,
-        m: Incoming,
-        gen: u32,
-        t: u64,
-        input: AgentInput,
-    ) -> Option<AgentInput> {
-        let own = self.decisions.len() as u32;
-        if gen > own {
-            if self.ahead.len() < 4096 {
-                self.ahead.push(m);
-            }
-            return None;
-        }
-        if !is_current(&self.decisions, own, gen, t) {
-            self.note_drop(
-                DropKind::Stale,
-                &format!("key {}: iteration {t} from generation {gen} (this is {own}): computed before a decision that redoes it", m.key),
-            );
-            return None;
-        }
-        Some(input)
-    }
-
     fn reject(&mut self, reason: &str) -> Option<AgentInput> {
         self.note_drop(DropKind::Invalid, reason);
         None
@@ -947,102 +879,6 @@ impl Agent {
             previous,
         };
         net::state::save(&self.state_path, &st, self.sync_state)
-    }
-
-    /// Applies the membership decisions the env-server announced (all so far, in order):
-    /// rebuilds the epochs, goes back to the boundary before the earliest new one (the
-    /// checkpoint it holds there: the last, or the one before) and begins again from it under
-    /// the new epoch. Removed itself, it stops with the reason (a comeback is refused).
-    async fn apply(
-        &mut self,
-        decisions: Vec<Decision>,
-        out: &mut Vec<AgentOutput>,
-    ) -> Result<(), String> {
-        let known = self.decisions.len();
-        if decisions.len() <= known || decisions[..known] != self.decisions[..] {
-            return Ok(()); // old news (or not this run's history: the env-server is the authority)
-        }
-        if let Some(d) = decisions[known..]
-            .iter()
-            .find(|d| d.leave.contains(&self.id) && !(d.requested && self.asked_to_leave))
-        {
-            return Err(format!(
-                "the env-server removed agent {} from run `{}` at iteration {} ({}); a comeback under this id is refused",
-                self.id, self.run, d.at, d.cause
-            ));
-        }
-        let b = decisions[known..]
-            .iter()
-            .map(|d| d.at)
-            .min()
-            .expect("new decisions");
-        self.epochs = epochs_after(&self.base, &decisions)?;
-        self.decisions = decisions;
-        self.out.gen = self.decisions.len() as u32;
-        self.monitors.retain(|r| r.iteration < b);
-        self.replay.extend(self.ahead.drain(..));
-        if let (Some(f), true) = (self.pending_join, self.core.is_idle()) {
-            // Not started yet: it joins under the new epochs (at the same boundary; decisions
-            // only remove others).
-            let e = self
-                .epochs
-                .all()
-                .iter()
-                .find(|e| e.first >= f && e.is_member(self.id))
-                .cloned()
-                .ok_or_else(|| {
-                    format!("agent {}: no epoch to join after the decisions", self.id)
-                })?;
-            self.pending_join = Some(e.first);
-            self.core = AgentCore::join(e, self.id, None)?;
-            return self.save_state();
-        }
-        // Nothing of iteration b or later begun (behind b, or idle after b - 1): what it has
-        // is current; it goes on and switches at b like at any boundary.
-        let begun = self.core.completed() + u64::from(!self.core.is_idle());
-        if begun < b {
-            tracing::info!(
-                "{}: membership decision {}: {}; from iteration {b}",
-                self.me,
-                self.decisions.len(),
-                self.decisions.last().map_or("", |d| d.cause.as_str())
-            );
-            return Ok(());
-        }
-        // Back to the boundary before b: what this agent was about to send of iteration b or
-        // later is not current any more.
-        out.clear();
-        let want = b - 1;
-        let Some(c) = self.saved.iter().find(|c| c.completed == want).cloned() else {
-            return Err(format!(
-                "agent {}: the env-server redoes iteration {b}, but this agent holds no checkpoint of iteration {want} (only of {:?})",
-                self.id,
-                self.saved.iter().map(|c| c.completed).collect::<Vec<_>>()
-            ));
-        };
-        self.saved.retain(|s| s.completed <= want);
-        let s = match self.epochs.at(want) {
-            s if s.is_member(self.id) => s.clone(),
-            _ => self.epochs.at(want + 1).clone(),
-        };
-        self.core = AgentCore::restore(s, c).map_err(|e| format!("agent {}: {e}", self.id))?;
-        self.theta_before = self.core.theta().to_vec();
-        self.finished = false;
-        self.pending_join = None;
-        tracing::info!(
-            "{}: membership decision {}: {}; from iteration {b} (this agent goes on from iteration {})",
-            self.me,
-            self.decisions.len(),
-            self.decisions.last().map_or("", |d| d.cause.as_str()),
-            want + 1
-        );
-        let last = self.go.as_ref().expect("running").iterations;
-        self.save_state()?;
-        if want < last {
-            self.begin(want + 1, out).await
-        } else {
-            self.finish().await
-        }
     }
 
     /// The env-server confirmed the end: the checkpoint is no longer needed.
