@@ -11,6 +11,10 @@ every random draw; the model answers three queries on `<prefix>/<run>/model/<kin
   step   {iteration, step, states: s_tau, actions: a_tau, uniforms}
          -> {rewards: r_tau, next: s_{tau+1}, used}
 
+Under membership changes every reset and step also carries `epoch` ({first, members, edges})
+and `universe` (U, the number of ids): the reward scopes come from those edges, and states,
+actions and the answer cover ids 0..U (an id that is not a member is isolated).
+
 `uniforms` are the next draws of the env-server's keyed random stream, in [0, 1); the model
 uses a prefix of them, in order, and says how many (`used`). With them the model is
 deterministic: a crash of the env-server replays the same answers, and a model that spends
@@ -85,9 +89,26 @@ class TabularModel:
         return own if own is not None else self.env.get(key)
 
     def info(self, hello):
-        n, kr = hello["n_agents"], hello["kappa_r"]
+        self.kr, self.hello = hello["kappa_r"], (hello["n_agents"], hello["edges"])
+        self.key = None
+        self._graph(None, *self.hello)
+        return {"n_agents": self.n, "n_states": self.S, "n_actions": self.A}
+
+    def _epoch(self, q):
+        # Under membership changes every query says its epoch (members, edges) and the number
+        # of ids U; otherwise the graph is the one of `info`.
+        e = q.get("epoch")
+        if e is None:
+            self._graph(None, *self.hello)
+        else:
+            self._graph((q["universe"], tuple(map(tuple, e["edges"]))), q["universe"], e["edges"])
+
+    def _graph(self, key, n, edges):
+        if key == self.key and hasattr(self, "scope"):
+            return
+        self.key, kr = key, self.kr
         adj = [[] for _ in range(n)]
-        for i, j in hello["edges"]:
+        for i, j in edges:
             adj[i].append(j)
             adj[j].append(i)
         # N^{kappa_r}_i, sorted: the order in which env::pairwise_reward adds the terms.
@@ -107,13 +128,14 @@ class TabularModel:
         shared = self.env.get("pairwise")
         self.pair = [{j: pairs.get((i, j), shared) for j in self.scope[i] if j != i} for i in range(n)]
         self.n = n
-        return {"n_agents": n, "n_states": self.S, "n_actions": self.A}
 
     def reset(self, q):
+        self._epoch(q)
         d = Draws(q["uniforms"])
         return {"next": [d.outcome(self.initial[i]) for i in range(self.n)], "used": d.used}
 
     def step(self, q):
+        self._epoch(q)
         s, a, d = q["states"], q["actions"], Draws(q["uniforms"])
         rewards = []
         for i in range(self.n):

@@ -456,12 +456,15 @@ impl EnvCore {
         let (mut rng, horizons) = episode_stream(&self.setup, t);
         let n = self.setup.n();
         // A served model is asked for s_0 ~ rho; a built-in one draws it here.
+        let epoch = env.served().and_then(|_| self.setup.changed_epoch());
         let asked = env.served().map(|m| ModelQuery {
             iteration: t,
             step: 0,
             states: vec![],
             actions: vec![],
             uniforms: peek_uniforms(&rng, m.uniforms()),
+            universe: epoch.as_ref().map(|_| n),
+            epoch,
         });
         let states = match asked {
             Some(_) => vec![],
@@ -616,12 +619,15 @@ impl EnvCore {
         self.actions
             .extend(ep.actions.iter().map(|a| a.expect("all actions in")));
         if let Some(m) = env.served() {
+            let epoch = self.setup.changed_epoch();
             let q = ModelQuery {
                 iteration: ep.t,
                 step: ep.step,
                 states: ep.states.clone(),
                 actions: self.actions.clone(),
                 uniforms: peek_uniforms(&ep.rng, m.uniforms()),
+                universe: epoch.as_ref().map(|_| self.setup.n()),
+                epoch,
             };
             ep.asked = Some(q.clone());
             return out.push(EnvOutput::Ask(q));

@@ -235,9 +235,19 @@ impl Setup {
     pub fn is_member(&self, i: usize) -> bool {
         self.members.binary_search(&i).is_ok()
     }
+    /// This setup's epoch, unless it is the scenario's own graph with every id a member (a
+    /// served model is told the epoch in every query when it is not).
+    pub fn changed_epoch(&self) -> Option<crate::membership::Epoch> {
+        (self.first > 1 || self.members.len() != self.n()).then(|| crate::membership::Epoch {
+            first: self.first,
+            members: self.members.clone(),
+            edges: self.graph.edges(),
+            cause: String::new(),
+        })
+    }
     /// The setup of a later epoch: the same spec (and hash), over the epoch's graph of
-    /// `universe` ids. Environments whose per-agent data depend on the graph's order of
-    /// construction (power control's random gains, served and custom models) are refused.
+    /// `universe` ids. Custom environments are refused (their per-agent data may depend on
+    /// the graph they were built on).
     pub fn for_epoch(
         &self,
         epoch: &crate::membership::Epoch,
@@ -442,13 +452,12 @@ impl ScenarioSpec {
     /// path_planning and tabular environments; the error names the one refused.
     pub fn check_changes_supported(&self) -> Result<(), ScenarioError> {
         let refused = match &self.environment {
-            EnvSpec::Served(_) => "served (the model is not told the members yet)",
             EnvSpec::Custom(_) => "custom",
             _ => return Ok(()),
         };
         Err(err(
             "membership",
-            format!("membership changes are supported for path_planning, power_control and tabular environments, not yet for {refused}"),
+            format!("membership changes are supported for path_planning, power_control, tabular and served environments, not yet for {refused}"),
         ))
     }
 

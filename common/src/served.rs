@@ -150,6 +150,15 @@ pub struct ModelQuery {
     pub actions: Vec<usize>,
     /// The next values of the env stream, in [0, 1); the model uses a prefix of them.
     pub uniforms: Vec<f64>,
+    /// Under membership changes: the epoch this iteration runs under (its members, and the
+    /// edges among them that make the reward scopes N^{kappa_r}_i); `states`, `actions` and
+    /// the answer cover every id 0..U of the run (ids that are not members are isolated).
+    /// Absent while the graph is the one `ModelHello` gave.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epoch: Option<crate::membership::Epoch>,
+    /// With `epoch`: U, the number of ids (it grows when a new id joins).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub universe: Option<usize>,
 }
 
 impl ModelQuery {

@@ -27,20 +27,31 @@ class Coverage:
     def info(self, hello):
         p = hello["params"] or {}
         self.recharge, self.cost = p.get("recharge", 0.5), p.get("cost", 0.3)
-        self.n = hello["n_agents"]
-        self.around = [[i] for i in range(self.n)]
-        for i, j in hello["edges"]:
-            self.around[i].append(j)
-            self.around[j].append(i)
+        self.hello = (hello["n_agents"], hello["edges"])
+        self._graph(*self.hello)
         return {"n_agents": self.n, "n_states": 4, "n_actions": 2}
 
+    def _graph(self, n, edges):
+        self.n = n
+        self.around = [[i] for i in range(self.n)]
+        for i, j in edges:
+            self.around[i].append(j)
+            self.around[j].append(i)
+
+    def _epoch(self, q):
+        # Under membership changes each query says its epoch's edges and the number of ids.
+        e = q.get("epoch")
+        self._graph(*((q["universe"], e["edges"]) if e else self.hello))
+
     def reset(self, q):
+        self._epoch(q)
         d = serve_model.Draws(q["uniforms"])
         # Charge drawn uniformly from 0..3.
         start = [(s, 0.25) for s in range(4)]
         return {"next": [d.outcome(start) for _ in range(self.n)], "used": d.used}
 
     def step(self, q):
+        self._epoch(q)
         s, a, d = q["states"], q["actions"], serve_model.Draws(q["uniforms"])
         sensing = [a[j] == 1 and s[j] > 0 for j in range(self.n)]
         rewards = [

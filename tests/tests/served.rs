@@ -153,6 +153,8 @@ fn wrongly_shaped_answers_are_refused_naming_the_field_and_the_agent() {
         states: vec![0; 10],
         actions: vec![1; 10],
         uniforms: vec![0.5; 10],
+        epoch: None,
+        universe: None,
     };
     let good = reference_answer(builtin.env.as_ref(), &q);
     check_reply(m, &q, &good).unwrap();
@@ -255,6 +257,50 @@ fn the_monte_carlo_j_of_the_episodes_is_unbiased() {
 
 // ---- Deployed, with the Python model server -------------------------------------------------
 
+/// A served model under membership changes: the model is told each iteration's epoch in the
+/// query (`ModelQuery::epoch`) and answers from it alone, building the environment of that
+/// epoch's graph; the run is bit-identical to the built-in one under the same schedule.
+#[test]
+fn a_served_model_follows_membership_changes_told_in_each_query() {
+    let mut base = spec("paper-path-planning");
+    base.iterations = 200;
+    base.membership = dscp_tests::paper_churn([40, 80, 120, 160]);
+    let builtin = Arc::new(base.build().unwrap());
+    let told = Arc::new(std::sync::Mutex::new(std::collections::BTreeSet::new()));
+    let model = {
+        let (builtin, told) = (builtin.clone(), told.clone());
+        move |q: &ModelQuery| {
+            let e = q
+                .epoch
+                .as_ref()
+                .expect("a run with changes tells every query its epoch");
+            told.lock().unwrap().insert(e.first);
+            let u = q.universe.expect("told with the epoch");
+            let epoch = builtin.for_epoch(e, u).expect("the epoch told");
+            reference_answer(epoch.env.as_ref(), q)
+        }
+    };
+    let setup = Arc::new(served(&base).build_with(no_custom_env).unwrap());
+    let m = base.membership().unwrap();
+    let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+    sim.set_model(Arc::new(model));
+    sim.run_to(200).unwrap();
+    let mut local = InProcess::with_membership(&builtin, &m).unwrap();
+    local.run_to(200).unwrap();
+    assert_eq!(
+        bits(&sim.thetas()),
+        bits(&local.thetas()),
+        "the served run under changes differs from the built-in one"
+    );
+    let told: Vec<u64> = told.lock().unwrap().iter().copied().collect();
+    assert_eq!(
+        told,
+        vec![1, 40, 80, 120, 160],
+        "the epochs told to the model"
+    );
+    println!("served under 4 membership changes: bit-identical to the built-in run");
+}
+
 fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
@@ -340,6 +386,61 @@ fn paper_files(dir: &Path) -> (PathBuf, PathBuf) {
     let scenario = dir.join("paper-served.json");
     std::fs::write(&scenario, served(&paper).to_json_pretty()).unwrap();
     (tables, scenario)
+}
+
+/// The Python model under a schedule (agent 4 leaves, an edge is added, 4 comes back): told
+/// the epoch in every query, it answers from its edges; the deployed run is bit-identical to
+/// the built-in model's in process under the same schedule.
+#[test]
+fn the_python_model_follows_membership_changes_bit_identically() {
+    use common::membership::{Change, EdgeChange, Join};
+    let _one = serial();
+    let dir = temp_dir("served-churn");
+    let (tables, _) = paper_files(&dir);
+    let mut paper = spec("paper-path-planning");
+    paper.iterations = 60;
+    paper.membership = vec![
+        Change {
+            at: 20,
+            leave: vec![4],
+            ..Change::default()
+        },
+        Change {
+            at: 35,
+            edges: Some(EdgeChange {
+                add: vec![(0, 7)],
+                remove: vec![],
+            }),
+            ..Change::default()
+        },
+        Change {
+            at: 50,
+            join: vec![Join {
+                id: 4,
+                edges: vec![(4, 9)],
+            }],
+            ..Change::default()
+        },
+    ];
+    let scenario = dir.join("paper-served-churn.json");
+    std::fs::write(&scenario, served(&paper).to_json_pretty()).unwrap();
+    let common = common_args(&scenario, "served-churn", &[]);
+    let port = free_port();
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
+    let _model = python_model(&dir, &tables, "served-churn", port, None);
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    expect_success(&mut procs, Duration::from_secs(120));
+    let setup = Arc::new(paper.build().unwrap());
+    let mut local = InProcess::with_membership(&setup, &paper.membership().unwrap()).unwrap();
+    local.run_to(60).unwrap();
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        bits(&local.thetas()),
+        "the Python-served run under changes differs from the built-in model's"
+    );
+    println!("the Python model across 3 membership changes: bit-identical to the built-in one");
 }
 
 #[test]
