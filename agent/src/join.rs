@@ -2,7 +2,8 @@
 //! running deployment to admit it. The env-server decides the join at its next boundary b (a
 //! `Decision` with `join`, announced on `ctl/members`, or a refusal with the reason) and sends
 //! the start signal again; the agent then builds the run's epochs from the decisions and
-//! begins iteration b from theta = 0 with the push-sum of a new member
+//! begins iteration b from theta = 0 (or `--initial-theta`, recorded in the decision) with the
+//! push-sum of a new member
 //! (`AgentCore::join`), like an agent whose join the scenario scripts.
 
 use crate::{CTL, ENV_ALIVE};
@@ -31,13 +32,13 @@ pub(crate) async fn ask_to_join(
     inbox: &mut Inbox,
     keys: &Keys,
     (run, id, hash): (&str, usize, &str),
-    neighbours: &[usize],
+    (neighbours, theta): (&[usize], &[f64]),
     timeout: Duration,
 ) -> Result<Admitted, String> {
     let deadline = Instant::now() + timeout;
     let request = Status {
         iteration: 0,
-        theta: Vec::new(),
+        theta: theta.to_vec(),
         dropped: 0,
         duplicates: 0,
         peak_rss_mib: None,
@@ -121,4 +122,33 @@ pub(crate) async fn ask_to_join(
             }
         }
     }
+}
+
+/// `--initial-theta FILE`: a JSON array of `d` finite numbers, or (with `row`) a run's
+/// final_theta.json (`{"theta": [[...], ...]}`) and the row to take.
+pub(crate) fn read_theta(
+    file: &std::path::Path,
+    row: Option<usize>,
+    d: usize,
+) -> Result<Vec<f64>, String> {
+    let f = file.display();
+    let text = std::fs::read_to_string(file).map_err(|e| format!("cannot read {f}: {e}"))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).map_err(|e| format!("{f}: not JSON: {e}"))?;
+    let values = match row {
+        Some(k) => v["theta"]
+            .get(k)
+            .cloned()
+            .ok_or_else(|| format!("{f}: field `theta` has no row {k} (--initial-theta-row)"))?,
+        None => v,
+    };
+    let theta: Vec<f64> = serde_json::from_value(values)
+        .map_err(|e| format!("{f}: expected an array of numbers: {e}"))?;
+    if theta.len() != d || !theta.iter().all(|x| x.is_finite()) {
+        return Err(format!(
+            "{f}: the initial theta must be {d} finite numbers (|S| |A| of the scenario), got {}",
+            theta.len()
+        ));
+    }
+    Ok(theta)
 }

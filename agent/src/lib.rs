@@ -60,6 +60,14 @@ struct Args {
     /// With --join: the members this agent is connected to (comma-separated ids).
     #[arg(long, value_delimiter = ',')]
     neighbours: Vec<usize>,
+    /// With --join: start from this theta instead of 0 (a JSON array of |S| |A| numbers, or
+    /// a run's final_theta.json and `--initial-theta-row`); it is recorded in the decision,
+    /// so the replay of the log starts the agent from it too.
+    #[arg(long, requires = "join")]
+    initial_theta: Option<PathBuf>,
+    /// With --initial-theta FILE of a run (final_theta.json): the row (agent id) to take.
+    #[arg(long, requires = "initial_theta")]
+    initial_theta_row: Option<usize>,
 }
 
 const OBS: usize = 0;
@@ -186,6 +194,10 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if joining && args.neighbours.is_empty() {
         return Err("--join needs --neighbours (at least one member to connect to)".into());
     }
+    let initial_theta = match &args.initial_theta {
+        Some(f) => join::read_theta(f, args.initial_theta_row, setup.dim())?,
+        None => Vec::new(),
+    };
     // The agents this one ever neighbours (their resend requests concern it).
     let mut neighbours = match joining {
         true => args.neighbours.clone(),
@@ -237,9 +249,17 @@ async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let mut outbox = Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults);
     let who = (run_name.as_str(), id, setup.hash.as_str());
     let admitted = match joining {
-        true => {
-            Some(join::ask_to_join(&mut outbox, &mut inbox, &keys, who, &neighbours, join).await?)
-        }
+        true => Some(
+            join::ask_to_join(
+                &mut outbox,
+                &mut inbox,
+                &keys,
+                who,
+                (&neighbours, &initial_theta),
+                join,
+            )
+            .await?,
+        ),
         false => None,
     };
     if admitted.is_some() {

@@ -13,7 +13,7 @@
 
 use crate::graph::{Graph, GraphError};
 use serde::{Deserialize, Serialize};
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::fmt;
 
 /// A scripted change, applied at the boundary before iteration `at` (`at` >= 2: iteration 1
@@ -39,6 +39,9 @@ pub struct Change {
 pub struct Join {
     pub id: usize,
     pub edges: Vec<(usize, usize)>,
+    /// theta_i to start from (`agent --join --initial-theta FILE`); absent: 0.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub theta: Option<Vec<f64>>,
 }
 
 /// Edges added and removed at a change.
@@ -65,6 +68,10 @@ pub struct Epoch {
     /// Why the epoch began ("scenario", "scripted", "evicted 4 after 30 s", ...).
     #[serde(default, skip_serializing_if = "String::is_empty")]
     pub cause: String,
+    /// The theta of agents that join at `first` with one of their own (the others start
+    /// from 0).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub start_theta: BTreeMap<usize, Vec<f64>>,
 }
 
 /// A change the env-server decided during a deployed run (not scripted): `leave` are no
@@ -141,6 +148,7 @@ impl Epoch {
             members: (0..graph.n()).collect(),
             edges: graph.edges(),
             cause: "scenario".into(),
+            start_theta: BTreeMap::new(),
         }
     }
 
@@ -242,6 +250,11 @@ impl Epoch {
             members: members.into_iter().collect(),
             edges: edges.into_iter().collect(),
             cause: String::new(),
+            start_theta: change
+                .join
+                .iter()
+                .filter_map(|j| Some((j.id, j.theta.clone()?)))
+                .collect(),
         })
     }
 
@@ -313,6 +326,7 @@ impl Membership {
                 ));
             }
             let mut next = m.at(d.at).clone();
+            next.start_theta.clear(); // (those of the boundary it began at)
             for &id in &d.leave {
                 if !next.is_member(id) {
                     return Err(fail(
@@ -425,6 +439,19 @@ impl Membership {
             if e.members.windows(2).any(|w| w[0] >= w[1]) || e.members.is_empty() {
                 return Err(fail(at, "members must be non-empty, sorted and distinct"));
             }
+            if let Some((id, th)) = e
+                .start_theta
+                .iter()
+                .find(|(id, th)| !e.is_member(**id) || !th.iter().all(|x| x.is_finite()))
+            {
+                return Err(fail(
+                    at,
+                    format!(
+                        "start_theta of agent {id} ({} values): not a member, or not all finite",
+                        th.len()
+                    ),
+                ));
+            }
             for &(a, b) in &e.edges {
                 if a >= b || !e.is_member(a) || !e.is_member(b) {
                     return Err(fail(
@@ -492,6 +519,7 @@ fn without(change: &Change, gone: &BTreeSet<usize>) -> Change {
             .map(|j| Join {
                 id: j.id,
                 edges: j.edges.iter().copied().filter(keep).collect(),
+                theta: j.theta.clone(),
             })
             .collect(),
         edges: change

@@ -219,6 +219,8 @@ pub struct Setup {
     pub members: Vec<usize>,
     /// The first iteration of this setup's epoch (1 for the scenario's own graph).
     pub first: u64,
+    /// The theta of agents that join at `first` with one of their own (`Epoch::start_theta`).
+    pub start_theta: std::collections::BTreeMap<usize, Vec<f64>>,
     /// The factory of custom environments the setup was built with (for the epochs after).
     custom: EnvFactory,
 }
@@ -243,6 +245,7 @@ impl Setup {
             members: self.members.clone(),
             edges: self.graph.edges(),
             cause: String::new(),
+            start_theta: self.start_theta.clone(),
         })
     }
     /// The setup of a later epoch: the same spec (and hash), over the epoch's graph of
@@ -263,6 +266,7 @@ impl Setup {
         let mut s = self.spec.build_on(graph, self.custom, scenario_n)?;
         s.members = epoch.members.clone();
         s.first = epoch.first;
+        s.start_theta = epoch.start_theta.clone();
         Ok(s)
     }
     /// d = |S| |A|.
@@ -527,6 +531,7 @@ impl ScenarioSpec {
             hash: format!("{hash:016x}"),
             members: (0..n).collect(),
             first: 1,
+            start_theta: Default::default(),
             custom,
         })
     }

@@ -127,7 +127,7 @@ pub(crate) fn ask_to_join(
     epochs: &EpochSetups,
     flight: u64,
     id: usize,
-    neighbours: Vec<usize>,
+    (neighbours, theta): (Vec<usize>, Vec<f64>),
     done: bool,
 ) {
     if server
@@ -135,7 +135,10 @@ pub(crate) fn ask_to_join(
         .iter()
         .any(|d| d.join.iter().any(|j| j.id == id))
         || server.refused.contains_key(&id)
-        || server.joining.get(&id) == Some(&neighbours)
+        || server
+            .joining
+            .get(&id)
+            .is_some_and(|(l, _)| *l == neighbours)
     {
         return; // decided already (it is told again), or asked again
     }
@@ -170,7 +173,7 @@ pub(crate) fn ask_to_join(
         }
         None => {
             println!("env-server: agent {id} asks to join with edges to {neighbours:?}");
-            server.joining.insert(id, neighbours);
+            server.joining.insert(id, (neighbours, theta));
         }
     }
 }
@@ -183,22 +186,37 @@ pub(crate) fn admissible(
     leaving: &[usize],
 ) -> Vec<Join> {
     let mut joins = Vec::new();
-    for (id, neighbours) in std::mem::take(&mut server.joining) {
+    for (id, (neighbours, theta)) in std::mem::take(&mut server.joining) {
         let bad = neighbours
             .iter()
             .find(|&&l| l == id || !next.is_member(l) || leaving.contains(&l));
         let twice = (1..neighbours.len()).any(|k| neighbours[..k].contains(&neighbours[k]));
+        let d = next.dim();
+        let bad_theta =
+            !theta.is_empty() && (theta.len() != d || !theta.iter().all(|x| x.is_finite()));
         let why = match (bad, twice) {
+            _ if bad_theta => Some(format!(
+                "its initial theta has {} values, not {d} finite ones",
+                theta.len()
+            )),
             (Some(l), _) if *l == id => Some(format!("agent {id} names itself as a neighbour")),
             (Some(l), _) => Some(format!("neighbour {l} is not a member at iteration {at}")),
             (None, true) => Some(format!("a neighbour is named twice in {neighbours:?}")),
             (None, false) => None,
         };
         match why {
-            Some(why) => refuse(server, &[Join { id, edges: vec![] }], &why),
+            Some(why) => {
+                let j = Join {
+                    id,
+                    edges: vec![],
+                    theta: None,
+                };
+                refuse(server, &[j], &why)
+            }
             None => joins.push(Join {
                 id,
                 edges: neighbours.iter().map(|&l| (id, l)).collect(),
+                theta: (!theta.is_empty()).then_some(theta),
             }),
         }
     }

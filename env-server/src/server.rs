@@ -31,8 +31,9 @@ pub(crate) struct Server {
     pub(crate) leaving: BTreeSet<usize>,
     /// Agents that left on request and may exit (`Control::released`).
     pub(crate) released: Vec<usize>,
-    /// New agents that asked to join (`agent --join`), id -> neighbours, not yet decided.
-    pub(crate) joining: BTreeMap<usize, Vec<usize>>,
+    /// New agents that asked to join (`agent --join`), id -> (neighbours, initial theta or
+    /// empty), not yet decided.
+    pub(crate) joining: BTreeMap<usize, (Vec<usize>, Vec<f64>)>,
     /// Requests to join refused, id -> why (`Control::refused`).
     pub(crate) refused: BTreeMap<usize, String>,
     /// The ids of the run so far, 0..U (grows when a new id joins).

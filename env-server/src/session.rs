@@ -580,7 +580,14 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     if let Some(neighbours) = s.join {
                         let flight = (env.completed() + 1).min(total);
                         let done = summary.is_some() || env.completed() >= total;
-                        decide::ask_to_join(&mut server, epochs, flight, from, neighbours, done);
+                        decide::ask_to_join(
+                            &mut server,
+                            epochs,
+                            flight,
+                            from,
+                            (neighbours, s.theta),
+                            done,
+                        );
                         // It needs the start signal, and the decisions if one admitted it.
                         server.control(&go).await?;
                         server.announce().await?;

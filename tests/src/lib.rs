@@ -324,6 +324,7 @@ pub fn paper_churn(at: [u64; 4]) -> Vec<common::membership::Change> {
             join: vec![Join {
                 id: 10,
                 edges: vec![(10, 3), (10, 5)],
+                theta: None,
             }],
             ..Change::default()
         },
@@ -340,6 +341,7 @@ pub fn paper_churn(at: [u64; 4]) -> Vec<common::membership::Change> {
             join: vec![Join {
                 id: 4,
                 edges: vec![(4, 9)],
+                theta: None,
             }],
             ..Change::default()
         },

@@ -1,7 +1,7 @@
 //! A live join (`agent --id K --join --neighbours a,b`): a new process started in the middle
 //! of a deployed run asks the env-server to admit it; it becomes a member at the env-server's
 //! next boundary (a decision recorded in membership.jsonl) with edges to its neighbours and
-//! theta = 0, and the run completes with it. `dscp run --membership` of the log ends
+//! the theta of its `--initial-theta` file (recorded with the decision), and the run completes with it. `dscp run --membership` of the log ends
 //! bit-identical to the deployed run: every agent's final theta, the new one's included, and
 //! every metrics.csv value but wall time (the universe of ids grows at the join; nothing
 //! before it reads the new id, so the replay, built over the larger universe from the start,
@@ -50,14 +50,17 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
     stranger.name = "agent 11 --join".into();
     expect_refusal(&mut member, "is a member already");
     expect_refusal(&mut stranger, "neighbour 42 is not a member");
-    // Admitted: agent 10, between 3 and 7.
-    procs.push(agent(
-        &dir,
-        &common,
-        port,
-        10,
-        &["--join", "--neighbours", "3,7"],
-    ));
+    // Admitted: agent 10, between 3 and 7, from a theta of its own.
+    let d = dscp_tests::spec("paper-path-planning")
+        .build()
+        .unwrap()
+        .dim();
+    let theta: Vec<f64> = (0..d).map(|k| 0.01 * (k % 7) as f64 - 0.02).collect();
+    let theta_file = dir.join("theta-10.json");
+    std::fs::write(&theta_file, serde_json::to_string(&theta).unwrap()).unwrap();
+    let from = ["--initial-theta", theta_file.to_str().unwrap()];
+    let args = [&["--join", "--neighbours", "3,7"][..], &from].concat();
+    procs.push(agent(&dir, &common, port, 10, &args));
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
@@ -74,6 +77,11 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
         "{log}"
     );
     assert!(e.first > 1 && e.first <= 240, "{log}");
+    assert_eq!(
+        e.start_theta.get(&10),
+        Some(&theta),
+        "the recorded initial theta"
+    );
     let replay = replay_membership(&file, &log_path, &dir);
     let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
     assert_eq!(

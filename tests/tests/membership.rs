@@ -61,6 +61,7 @@ fn ring_churn(n: usize, iterations: u64) -> Vec<Change> {
             join: vec![Join {
                 id: n + k,
                 edges: vec![(n + k, gone - 1), (n + k, gone + 1)],
+                theta: None,
             }],
             edges: None,
         });
@@ -141,6 +142,7 @@ fn power_control_runs_across_membership_changes() {
             join: vec![Join {
                 id: 16,
                 edges: vec![(16, 4), (16, 6)],
+                theta: None,
             }],
             ..Change::default()
         },
@@ -206,6 +208,7 @@ fn a_later_join_beyond_the_universe_changes_nothing_before_it() {
         join: vec![Join {
             id: 60,
             edges: vec![(60, 0), (60, 10)],
+            theta: None,
         }],
         ..Change::default()
     });
@@ -255,6 +258,7 @@ fn bad_schedules_are_refused_naming_the_change() {
                 join: vec![Join {
                     id: 3,
                     edges: vec![(3, 4)],
+                    theta: None,
                 }],
                 ..Change::default()
             }],
@@ -266,6 +270,7 @@ fn bad_schedules_are_refused_naming_the_change() {
                 join: vec![Join {
                     id: 30,
                     edges: vec![(30, 31)],
+                    theta: None,
                 }],
                 ..Change::default()
             }],

@@ -95,6 +95,7 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
             join: vec![Join {
                 id: 30,
                 edges: vec![(30, 2), (30, 4)],
+                theta: None,
             }],
             ..Change::default()
         },
@@ -117,6 +118,7 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
             join: vec![Join {
                 id: 31,
                 edges: vec![(31, 24), (31, 26)],
+                theta: None,
             }],
             ..Change::default()
         },

@@ -418,6 +418,7 @@ fn the_python_model_follows_membership_changes_bit_identically() {
             join: vec![Join {
                 id: 4,
                 edges: vec![(4, 9)],
+                theta: None,
             }],
             ..Change::default()
         },

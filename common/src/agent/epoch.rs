@@ -7,7 +7,7 @@ use crate::estimates::Reseeded;
 
 impl AgentCore {
     /// A new member, joining at the first iteration of `setup`'s epoch with theta_i = `theta`
-    /// (zeros when None), breve-theta^i = 0 but its own row |B_i| theta_i, p = 1: the
+    /// (when None: the theta its join brought, `Setup::start_theta`, else 0), breve-theta^i = 0 but its own row |B_i| theta_i, p = 1: the
     /// paper's initial condition shifted to theta_i (so the invariant of its balls holds).
     pub fn join(
         setup: Arc<Setup>,
@@ -21,7 +21,10 @@ impl AgentCore {
             ));
         }
         let d = setup.dim();
-        let theta = theta.unwrap_or_else(|| vec![0.0; d]);
+        // Given, or the one its join brought (`Setup::start_theta`), or 0.
+        let theta = theta
+            .or_else(|| setup.start_theta.get(&id).cloned())
+            .unwrap_or_else(|| vec![0.0; d]);
         if theta.len() != d || !all_finite(&theta) {
             return Err(format!(
                 "agent {id}: the initial theta must be {d} finite values, got {}",
