@@ -157,8 +157,10 @@ impl Server {
             [k, i] if *k == kind => i.parse::<usize>().ok(),
             _ => None,
         };
-        // An id beyond the run's may be a new agent asking to join.
-        let known = |i: &usize| *i < self.universe + MAX_NEW_IDS;
+        // An id beyond the run's may be a new agent asking to join (on `status/<id>` only).
+        let known = |i: &usize| {
+            *i < self.universe || (kind == "status" && *i < self.universe + MAX_NEW_IDS)
+        };
         let Some(id) = id.filter(known) else {
             self.note_drop(
                 DropKind::Invalid,
