@@ -3,6 +3,8 @@
 //! which the scenario hash checks.
 
 use crate::estimates::EstimatesSpec;
+use crate::estimator::GradientEstimator;
+use crate::optimizer::Optimizer;
 use crate::q_baseline::QBaseline;
 use crate::scenario::ScenarioSpec;
 use crate::schedule::StepSize;
@@ -32,6 +34,14 @@ pub struct Overrides {
     /// (common/src/q_baseline.rs).
     #[arg(long)]
     pub q_baseline: Option<String>,
+    /// How the gradient uses the episode: `paper` (eq. 18, one sample at T1) or `every_step`
+    /// (beyond the paper; docs/VARIANCE_REDUCTION.md).
+    #[arg(long)]
+    pub gradient_estimator: Option<String>,
+    /// The local update of theta_i: `sgd` (eq. 19), `adam` (beta1 0.9, beta2 0.999, epsilon
+    /// 1e-8), `adam:B1:B2:EPS`, `rms_prop:BETA:EPS` (beyond the paper; common/src/optimizer.rs).
+    #[arg(long)]
+    pub optimizer: Option<String>,
 }
 
 impl Overrides {
@@ -56,6 +66,12 @@ impl Overrides {
         }
         if let Some(s) = &self.q_baseline {
             spec.q_baseline = parse_q_baseline(s)?;
+        }
+        if let Some(s) = &self.gradient_estimator {
+            spec.gradient_estimator = parse_gradient_estimator(s)?;
+        }
+        if let Some(s) = &self.optimizer {
+            spec.optimizer = parse_optimizer(s)?;
         }
         Ok(())
     }
@@ -108,6 +124,39 @@ pub fn parse_q_baseline(s: &str) -> Result<QBaseline, String> {
         ["reward_profiles", r] => Ok(QBaseline::RewardProfiles { rate: rate(r)? }),
         _ => Err(format!(
             "--q-baseline `{s}`: expected none, running_mean:RATE, state_values:RATE, action_values:RATE or reward_profiles:RATE"
+        )),
+    }
+}
+
+pub fn parse_gradient_estimator(s: &str) -> Result<GradientEstimator, String> {
+    match s {
+        "paper" => Ok(GradientEstimator::Paper),
+        "every_step" => Ok(GradientEstimator::EveryStep),
+        _ => Err(format!(
+            "--gradient-estimator `{s}`: expected paper or every_step"
+        )),
+    }
+}
+
+pub fn parse_optimizer(s: &str) -> Result<Optimizer, String> {
+    let num = |x: &str| {
+        x.parse::<f64>()
+            .map_err(|e| format!("--optimizer `{s}`: `{x}`: {e}"))
+    };
+    match s.split(':').collect::<Vec<_>>().as_slice() {
+        ["sgd"] => Ok(Optimizer::Sgd),
+        ["adam"] => Ok(Optimizer::adam()),
+        ["adam", b1, b2, eps] => Ok(Optimizer::Adam {
+            beta1: num(b1)?,
+            beta2: num(b2)?,
+            epsilon: num(eps)?,
+        }),
+        ["rms_prop", beta, eps] => Ok(Optimizer::RmsProp {
+            beta: num(beta)?,
+            epsilon: num(eps)?,
+        }),
+        _ => Err(format!(
+            "--optimizer `{s}`: expected sgd, adam, adam:B1:B2:EPS or rms_prop:BETA:EPS"
         )),
     }
 }

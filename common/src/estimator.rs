@@ -6,6 +6,7 @@ use crate::params::{Params, Rows};
 use crate::policy::CoupledSoftmax;
 use crate::q_baseline::Subtract;
 use crate::rng::{self, Stream};
+use serde::{Deserialize, Serialize};
 
 /// eq. (16): neighbours' averaged Q-hat
 /// (1/N) sum_{tau=0}^{T2} gamma^{tau/2} sum_{j in N^{kappa_p+kappa_r}_i} r_{j,T1+tau}.
@@ -49,9 +50,80 @@ pub fn weighted_g_hat<R: Rows + ?Sized>(
 ) -> Vec<f64> {
     let mut g = vec![0.0; policy.dim()];
     let mut probs = vec![0.0; policy.n_actions()];
+    add_weighted_g_hat(policy, i, snapshot, estimates, weight, &mut probs, &mut g);
+    g
+}
+
+/// Adds sum_k w_k grad_{theta_i} log pi_{j_k}(a_k | s_k) to `g` (`probs`: scratch of |A|).
+fn add_weighted_g_hat<R: Rows + ?Sized>(
+    policy: &CoupledSoftmax,
+    i: usize,
+    snapshot: &[(usize, usize, usize)],
+    estimates: &R,
+    weight: impl Fn(usize) -> f64,
+    probs: &mut [f64],
+    g: &mut [f64],
+) {
     for (k, &(j, s, a)) in snapshot.iter().enumerate() {
-        policy.probs(j, s, estimates, &mut probs);
-        policy.add_grad_log_pi(j, i, s, a, &probs, weight(k), &mut g);
+        policy.probs(j, s, estimates, probs);
+        policy.add_grad_log_pi(j, i, s, a, probs, weight(k), g);
+    }
+}
+
+/// How an agent's gradient uses its episode (scenario field `gradient_estimator`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum GradientEstimator {
+    /// eq. (18): the one sample (s_{T1}, a_{T1}), scaled by 1/(1-gamma).
+    #[default]
+    Paper,
+    /// Beyond the paper: the sum over every step tau = 0..=T1 of the episode
+    /// (`every_step_gradient`; docs/VARIANCE_REDUCTION.md, "Every step").
+    EveryStep,
+}
+
+impl GradientEstimator {
+    pub fn every_step(self) -> bool {
+        self == GradientEstimator::EveryStep
+    }
+}
+
+/// Beyond the paper (`every_step`): eq. (16) started at each tau = 0..=T1,
+/// Q-hat_{i,tau} = (1/N) sum_{k=0}^{T2} gamma^{k/2} sum_j r_{j,tau+k}. `rewards[k]` holds
+/// r_{j_k, 0..=T1+T2} for the k-th agent of the scope; entry tau is Q-hat_{i,tau}.
+pub fn q_hats(rewards: &[&[f64]], h: Horizons, discount: f64, n_agents: usize) -> Vec<f64> {
+    let len = h.t2 as usize + 1;
+    let mut slices: Vec<&[f64]> = Vec::with_capacity(rewards.len());
+    (0..=h.t1 as usize)
+        .map(|tau| {
+            slices.clear();
+            slices.extend(rewards.iter().map(|r| &r[tau..tau + len]));
+            q_hat(&slices, discount, n_agents)
+        })
+        .collect()
+}
+
+/// Beyond the paper (`every_step`): sum_{tau=0}^{T1} sum_{j in N^{kappa_p}_i}
+/// (Q-hat_{i,tau} - b_{j,tau}) grad_{theta_i} log pi_j(a_{j,tau} | s_{j,tau}), without eq.
+/// (18)'s 1/(1-gamma): P(T1 >= tau) = gamma^tau gives it eq. (18)'s mean
+/// (docs/VARIANCE_REDUCTION.md). `snapshots[tau]` lists (j, s_{j,tau}, a_{j,tau}) for
+/// N^{kappa_p}_i, `q[tau]` is Q-hat_{i,tau} (`q_hats`), `b[tau]` the baseline at tau.
+pub fn every_step_gradient<R: Rows + ?Sized>(
+    policy: &CoupledSoftmax,
+    i: usize,
+    snapshots: &[Vec<(usize, usize, usize)>],
+    estimates: &R,
+    q: &[f64],
+    b: &[Subtract],
+) -> Vec<f64> {
+    let mut g = vec![0.0; policy.dim()];
+    let mut probs = vec![0.0; policy.n_actions()];
+    for ((snapshot, &q), b) in snapshots.iter().zip(q).zip(b) {
+        let weight = |k: usize| match b {
+            Subtract::Same(b) => q - b,
+            Subtract::PerTerm(b) => q - b[k],
+        };
+        add_weighted_g_hat(policy, i, snapshot, estimates, weight, &mut probs, &mut g);
     }
     g
 }
@@ -178,6 +250,71 @@ impl EstimatorLaw {
 pub type SampleBaseline<'a> =
     dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> Subtract + 'a;
 
+/// One episode of every agent under a common parameter table: the horizons, and s_tau, a_tau
+/// (agent by agent) and r_{j,tau} (`rewards[j][tau]`) for tau = 0..=T1+T2.
+struct Episode {
+    h: Horizons,
+    states: Vec<Vec<usize>>,
+    actions: Vec<Vec<usize>>,
+    rewards: Vec<Vec<f64>>,
+}
+
+fn sample_episode(
+    env: &dyn FactoredEnv,
+    policy: &CoupledSoftmax,
+    gamma: f64,
+    theta: &Params,
+    law: EstimatorLaw,
+    rng: &mut Stream,
+) -> Episode {
+    let n = env.n_agents();
+    let tables: Vec<Vec<f64>> = (0..n).map(|j| policy.table(j, theta)).collect();
+    let mut h = Horizons::draw(rng, gamma);
+    h.t1 += law.t1_offset;
+    let mut states = initial_states(env, rng);
+    let na = policy.n_actions();
+    let mut actions = vec![0; n];
+    let (mut rewards, mut next, mut local) = (Vec::new(), Vec::new(), Vec::new());
+    let mut ep = Episode {
+        h,
+        states: Vec::new(),
+        actions: Vec::new(),
+        rewards: vec![Vec::new(); n],
+    };
+    for _ in 0..h.steps() {
+        for j in 0..n {
+            let s = states[j];
+            actions[j] = rng::categorical(rng, &tables[j][s * na..(s + 1) * na]);
+        }
+        ep.states.push(states.clone());
+        ep.actions.push(actions.clone());
+        env_step(
+            env,
+            &states,
+            &actions,
+            rng,
+            &mut rewards,
+            &mut next,
+            &mut local,
+        );
+        for (row, &r) in ep.rewards.iter_mut().zip(&rewards) {
+            row.push(r);
+        }
+        std::mem::swap(&mut states, &mut next);
+    }
+    ep
+}
+
+impl Episode {
+    /// (j, s_{j,tau}, a_{j,tau}) for the agents of `scope`.
+    fn snapshot(&self, tau: usize, scope: &[usize]) -> Vec<(usize, usize, usize)> {
+        scope
+            .iter()
+            .map(|&j| (j, self.states[tau][j], self.actions[tau][j]))
+            .collect()
+    }
+}
+
 /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
 /// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
 /// (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) (the paper's
@@ -196,54 +333,62 @@ pub fn sample_gradients(
     baseline: &mut SampleBaseline,
     rng: &mut Stream,
 ) -> Vec<f64> {
-    let n = env.n_agents();
-    let tables: Vec<Vec<f64>> = (0..n).map(|j| policy.table(j, theta)).collect();
-    let mut h = Horizons::draw(rng, gamma);
-    h.t1 += law.t1_offset;
-    let mut states = initial_states(env, rng);
-    let na = policy.n_actions();
-    let mut actions = vec![0; n];
-    let (mut rewards, mut next, mut local) = (Vec::new(), Vec::new(), Vec::new());
-    let mut snap = Vec::new();
-    let mut traj: Vec<Vec<f64>> = vec![Vec::new(); n];
-    for tau in 0..h.steps() {
-        for j in 0..n {
-            let s = states[j];
-            actions[j] = rng::categorical(rng, &tables[j][s * na..(s + 1) * na]);
-        }
-        if tau == h.t1 {
-            snap = states.iter().zip(&actions).map(|(&s, &a)| (s, a)).collect();
-        }
-        env_step(
-            env,
-            &states,
-            &actions,
-            rng,
-            &mut rewards,
-            &mut next,
-            &mut local,
-        );
-        if tau >= h.t1 {
-            for j in 0..n {
-                traj[j].push(rewards[j]);
-            }
-        }
-        std::mem::swap(&mut states, &mut next);
-    }
-    let mut out = Vec::with_capacity(n * policy.dim());
-    for i in 0..n {
+    let ep = sample_episode(env, policy, gamma, theta, law, rng);
+    let t1 = ep.h.t1 as usize;
+    let mut out = Vec::with_capacity(env.n_agents() * policy.dim());
+    for i in 0..env.n_agents() {
         let reward_scope = graph.k_hop(i, reward_radius);
-        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| traj[j].as_slice()).collect();
-        let q = q_hat(&scope, law.q_discount, n);
-        let snapshot: Vec<_> = graph
-            .k_hop(i, kappa_p)
-            .iter()
-            .map(|&j| (j, snap[j].0, snap[j].1))
-            .collect();
+        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][t1..]).collect();
+        let q = q_hat(&scope, law.q_discount, env.n_agents());
+        let snapshot = ep.snapshot(t1, &graph.k_hop(i, kappa_p));
         let b = baseline(i, q, &snapshot, &reward_scope, &scope);
         out.extend(baselined_gradient(
             policy, i, &snapshot, theta, q, &b, gamma,
         ));
+    }
+    out
+}
+
+/// b_{i,tau} for tau = 0..=T1 of one sample for `sample_every_step_gradients`: called with
+/// (i, Q-hat_{i,tau} by tau, the snapshots of N^{kappa_p}_i by tau, N^{kappa_p+kappa_r}_i,
+/// their rewards r_{0..=T1+T2}, the horizons); see `Baseline::take_every_step`.
+pub type EveryStepBaseline<'a> = dyn FnMut(
+        usize,
+        &[f64],
+        &[Vec<(usize, usize, usize)>],
+        &[usize],
+        &[&[f64]],
+        Horizons,
+    ) -> Vec<Subtract>
+    + 'a;
+
+/// `sample_gradients` for the every-step estimator (beyond the paper,
+/// `every_step_gradient`): the same episode, every tau <= T1 used.
+#[allow(clippy::too_many_arguments)]
+pub fn sample_every_step_gradients(
+    env: &dyn FactoredEnv,
+    policy: &CoupledSoftmax,
+    kappa_p: u32,
+    reward_radius: u32,
+    graph: &crate::graph::Graph,
+    gamma: f64,
+    theta: &Params,
+    law: EstimatorLaw,
+    baseline: &mut EveryStepBaseline,
+    rng: &mut Stream,
+) -> Vec<f64> {
+    let ep = sample_episode(env, policy, gamma, theta, law, rng);
+    let mut out = Vec::with_capacity(env.n_agents() * policy.dim());
+    for i in 0..env.n_agents() {
+        let reward_scope = graph.k_hop(i, reward_radius);
+        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][..]).collect();
+        let q = q_hats(&scope, ep.h, law.q_discount, env.n_agents());
+        let policy_scope = graph.k_hop(i, kappa_p);
+        let snapshots: Vec<_> = (0..=ep.h.t1 as usize)
+            .map(|tau| ep.snapshot(tau, &policy_scope))
+            .collect();
+        let b = baseline(i, &q, &snapshots, &reward_scope, &scope, ep.h);
+        out.extend(every_step_gradient(policy, i, &snapshots, theta, &q, &b));
     }
     out
 }

@@ -24,6 +24,7 @@ pub mod exact;
 pub mod graph;
 pub mod membership;
 pub mod metrics;
+pub mod optimizer;
 pub mod params;
 pub mod policy;
 mod prefetch;

@@ -231,11 +231,48 @@ impl Baseline {
     ) -> Subtract {
         let steps = rewards.first().map_or(0, |r| r.len());
         let b = self.value(snapshot, steps);
+        self.learn(q, snapshot, reward_scope, rewards);
+        b
+    }
+
+    /// Beyond the paper (`every_step`): b_{i,tau} for every tau = 0..=T1 of this sample, all
+    /// fixed before it (`value` at the snapshot of each tau), then the means learn from each
+    /// tau as from one sample of `take`. Learning between two taus would let b_{i,tau} read
+    /// rewards that depend on a_{j,tau}, which would bias the estimate. `q[tau]` is
+    /// Q-hat_{i,tau}, `snapshots[tau]` the snapshot at tau, `rewards[k]` r_{j_k, 0..=T1+T2}.
+    pub fn take_every_step(
+        &mut self,
+        q: &[f64],
+        snapshots: &[Vec<(usize, usize, usize)>],
+        reward_scope: &[usize],
+        rewards: &[&[f64]],
+        t2: u64,
+    ) -> Vec<Subtract> {
+        let len = t2 as usize + 1;
+        let b = snapshots.iter().map(|s| self.value(s, len)).collect();
+        let mut slices: Vec<&[f64]> = Vec::with_capacity(rewards.len());
+        for (tau, (&q, snapshot)) in q.iter().zip(snapshots).enumerate() {
+            slices.clear();
+            slices.extend(rewards.iter().map(|r| &r[tau..tau + len]));
+            self.learn(q, snapshot, reward_scope, &slices);
+        }
+        b
+    }
+
+    /// The means learn from one sample (see `take`).
+    fn learn(
+        &mut self,
+        q: f64,
+        snapshot: &[(usize, usize, usize)],
+        reward_scope: &[usize],
+        rewards: &[&[f64]],
+    ) {
+        let steps = rewards.first().map_or(0, |r| r.len());
         let rate = match self.kind {
-            QBaseline::None => return b,
+            QBaseline::None => return,
             QBaseline::RunningMean { rate } => {
                 self.state.constant += rate * (q - self.state.constant);
-                return b;
+                return;
             }
             QBaseline::StateValues { rate }
             | QBaseline::ActionValues { rate }
@@ -283,7 +320,6 @@ impl Baseline {
             let step = mean_step(&mut st.counts[last], rate);
             st.constant += step * (rest - st.constant);
         }
-        b
     }
 
     fn learn_at(&mut self, at: usize, x: f64, rate: f64) {

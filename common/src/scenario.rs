@@ -7,7 +7,9 @@ use crate::env::power_control::{PowerControl, PowerControlParams};
 use crate::env::tabular::{Tabular, TabularSpec};
 use crate::env::FactoredEnv;
 use crate::estimates::EstimatesSpec;
+use crate::estimator::GradientEstimator;
 use crate::graph::Graph;
+use crate::optimizer::Optimizer;
 use crate::policy::CoupledSoftmax;
 use crate::q_baseline::QBaseline;
 use crate::schedule::StepSize;
@@ -39,6 +41,14 @@ pub struct ScenarioSpec {
     /// Variance reduction of eq. (18) (beyond the paper); absent = the paper's estimator.
     #[serde(default, skip_serializing_if = "is_no_baseline")]
     pub q_baseline: QBaseline,
+    /// How the gradient uses the episode (beyond the paper): absent = eq. (18)'s one sample at
+    /// T1, `"every_step"` = every tau <= T1 (docs/VARIANCE_REDUCTION.md).
+    #[serde(default, skip_serializing_if = "is_paper_gradient")]
+    pub gradient_estimator: GradientEstimator,
+    /// The local update of theta_i (beyond the paper): absent = eq. (19), or
+    /// `{"kind": "adam", ...}` / `{"kind": "rms_prop", ...}` (common/src/optimizer.rs).
+    #[serde(default, skip_serializing_if = "is_sgd")]
+    pub optimizer: Optimizer,
     /// Number of policy iterations T.
     pub iterations: u64,
     pub seed: u64,
@@ -152,6 +162,14 @@ fn is_false(b: &bool) -> bool {
 
 fn is_paper_estimates(e: &EstimatesSpec) -> bool {
     *e == EstimatesSpec::PushSum
+}
+
+fn is_paper_gradient(g: &GradientEstimator) -> bool {
+    *g == GradientEstimator::Paper
+}
+
+fn is_sgd(o: &Optimizer) -> bool {
+    *o == Optimizer::Sgd
 }
 
 fn is_no_baseline(b: &QBaseline) -> bool {
@@ -401,6 +419,9 @@ impl ScenarioSpec {
                     format!("must be in (0, 1], got {rate}"),
                 ));
             }
+        }
+        if let Some((field, why)) = s.optimizer.invalid() {
+            return Err(err(field, why));
         }
         if s.iterations == 0 {
             return Err(err("iterations", "must be at least 1"));

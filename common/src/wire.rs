@@ -160,8 +160,13 @@ pub struct Report {
     pub origin: usize,
     /// (s_{origin,T1}, a_{origin,T1}); present only within kappa_p hops of the origin.
     pub snapshot: Option<(usize, usize)>,
-    /// r_{origin,T1..=T1+T2}; relayed within kappa_p + kappa_r hops.
+    /// r_{origin,T1..=T1+T2}; relayed within kappa_p + kappa_r hops. With the every-step
+    /// estimator (beyond the paper) r_{origin,0..=T1+T2}.
     pub rewards: Arc<[f64]>,
+    /// Every-step estimator only (beyond the paper): (s_{origin,tau}, a_{origin,tau}) for
+    /// tau = 0..T1, beside `snapshot` (so present within kappa_p hops); absent otherwise.
+    #[serde(default, skip_serializing_if = "<[_]>::is_empty")]
+    pub earlier: Arc<[(usize, usize)]>,
 }
 
 /// One relay round: the reports of origins the sender learnt in the previous round.

@@ -307,7 +307,7 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
     let sp = &s.spec;
     tracing::info!(
         "run {}: scenario {} (hash {}), N = {}, d = {}, env = {}, gamma = {}, kappa_p = {}, kappa_r = {}, \
-         w_self = {}, step size {:?}, estimates {:?}, q_baseline {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
+         w_self = {}, step size {:?}, estimates {:?}, q_baseline {:?}, gradient estimator {:?}, optimizer {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
         dir.display(),
         sp.name,
         s.hash,
@@ -321,6 +321,8 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
         sp.step_size,
         sp.estimates,
         sp.q_baseline,
+        sp.gradient_estimator,
+        sp.optimizer,
         sp.iterations,
         sp.seed,
         opts.eval_every,

@@ -1,11 +1,11 @@
 //! `dscp variance`: the spread of one sample of eq. (18) at a fixed theta, per estimator (the
-//! paper's and each baseline of `q_baseline`), so that variance reduction is measured, not
-//! assumed. Every agent knows theta exactly (theta-hat^i = theta), so what is measured is the
+//! paper's, each baseline of `q_baseline`, and the every-step estimator with each), so that
+//! variance reduction is measured, not assumed. Every agent knows theta exactly (theta-hat^i = theta), so what is measured is the
 //! estimator's own noise. The baselines learn online from the samples, as in a run, after a
 //! warm-up whose samples are not counted.
 
 use clap::Args;
-use common::estimator::{sample_gradients, EstimatorLaw};
+use common::estimator::{sample_every_step_gradients, sample_gradients, EstimatorLaw};
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline};
 use common::rng::{stream, Who};
@@ -26,20 +26,42 @@ pub struct VarianceArgs {
     /// `zero`, `random:SEED` (uniform in [-1.5, 1.5]) or a final_theta.json of a run.
     #[arg(long, default_value = "zero")]
     theta: String,
-    /// Estimators to compare (`none`, `running_mean:RATE`, `state_values:RATE`, `action_values:RATE`).
+    /// Estimators to compare: a baseline (`none`, `running_mean:RATE`, `state_values:RATE`,
+    /// `action_values:RATE`, `reward_profiles:RATE`) for eq. (18), or `every_step+BASELINE`
+    /// for the every-step estimator with it. The first is the reference of "reduction".
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "none,running_mean:0.01,state_values:0.01,action_values:0.01,reward_profiles:0.01"
+        default_value = "none,running_mean:0.01,state_values:0.01,action_values:0.01,reward_profiles:0.01,every_step+none,every_step+reward_profiles:0.01"
     )]
     estimators: Vec<String>,
     #[arg(long, default_value_t = 1)]
     seed: u64,
 }
 
+/// One estimator of `dscp variance`: eq. (18) or every step, with a baseline.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Estimator {
+    pub every_step: bool,
+    pub baseline: QBaseline,
+}
+
+impl Estimator {
+    pub fn parse(s: &str) -> Result<Estimator, String> {
+        let (every_step, b) = match s.strip_prefix("every_step+") {
+            Some(b) => (true, b),
+            None => (false, s),
+        };
+        Ok(Estimator {
+            every_step,
+            baseline: common::cli::parse_q_baseline(b)?,
+        })
+    }
+}
+
 /// The measured spread of one estimator.
 pub struct Spread {
-    pub estimator: QBaseline,
+    pub estimator: Estimator,
     /// sum over the N d coordinates of the sample variance, divided by N.
     pub variance_per_agent: f64,
     /// ||mean of the samples - grad J||^2 / N: near variance_per_agent / samples when unbiased.
@@ -51,7 +73,7 @@ pub fn spread(
     setup: &Setup,
     theta: &Params,
     grad: &Params,
-    estimator: QBaseline,
+    estimator: Estimator,
     samples: u64,
     warm_up: u64,
     seed: u64,
@@ -59,24 +81,45 @@ pub fn spread(
     let (n, d) = (setup.n(), setup.dim());
     let kp = setup.spec.kappa_p;
     let mut baselines: Vec<Baseline> = (0..n)
-        .map(|i| Baseline::new(estimator, setup.baseline_shape(i)))
+        .map(|i| Baseline::new(estimator.baseline, setup.baseline_shape(i)))
         .collect();
     let law = EstimatorLaw::paper(setup.gamma());
     let mut rng = stream(seed, Who::Env, 1);
     let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
     for k in 0..warm_up + samples {
-        let g = sample_gradients(
-            &*setup.env,
-            &setup.policy,
-            kp,
-            setup.reward_radius(),
-            &setup.graph,
-            setup.gamma(),
-            theta,
-            law,
-            &mut |i, q, snapshot, scope, rewards| baselines[i].take(q, snapshot, scope, rewards),
-            &mut rng,
-        );
+        let (env, policy, graph) = (&*setup.env, &setup.policy, &setup.graph);
+        let (radius, gamma) = (setup.reward_radius(), setup.gamma());
+        let g = if estimator.every_step {
+            sample_every_step_gradients(
+                env,
+                policy,
+                kp,
+                radius,
+                graph,
+                gamma,
+                theta,
+                law,
+                &mut |i, q, snapshots, scope, rewards, h| {
+                    baselines[i].take_every_step(q, snapshots, scope, rewards, h.t2)
+                },
+                &mut rng,
+            )
+        } else {
+            sample_gradients(
+                env,
+                policy,
+                kp,
+                radius,
+                graph,
+                gamma,
+                theta,
+                law,
+                &mut |i, q, snapshot, scope, rewards| {
+                    baselines[i].take(q, snapshot, scope, rewards)
+                },
+                &mut rng,
+            )
+        };
         if k < warm_up {
             continue;
         }
@@ -129,7 +172,7 @@ pub fn variance(a: &VarianceArgs) -> Result<(), String> {
     let estimators = a
         .estimators
         .iter()
-        .map(|s| common::cli::parse_q_baseline(s))
+        .map(|s| Estimator::parse(s))
         .collect::<Result<Vec<_>, _>>()?;
     if a.samples < 2 {
         return Err("--samples: must be at least 2".into());
@@ -142,7 +185,7 @@ pub fn variance(a: &VarianceArgs) -> Result<(), String> {
         "{}: theta = {}, J = {:.6}, ||grad J||^2 / N = {:.4e}; {} samples per estimator after {} warm-up samples (seed {})",
         setup.spec.name, a.theta, ev.objective, g2, a.samples, a.warm_up, a.seed
     );
-    println!("| estimator | variance of eq. (18) per agent | reduction | ||mean - grad J||^2 / N | variance / samples |");
+    println!("| estimator | variance per agent | reduction | ||mean - grad J||^2 / N | variance / samples |");
     println!("|---|---|---|---|---|");
     let mut first = None;
     for e in estimators {
@@ -160,9 +203,17 @@ pub fn variance(a: &VarianceArgs) -> Result<(), String> {
     Ok(())
 }
 
-pub fn label(e: QBaseline) -> String {
+pub fn label(e: Estimator) -> String {
+    let b = baseline_label(e.baseline);
+    match e.every_step {
+        false => format!("eq. (18) + {b}"),
+        true => format!("every step + {b}"),
+    }
+}
+
+fn baseline_label(e: QBaseline) -> String {
     match e {
-        QBaseline::None => "paper (none)".into(),
+        QBaseline::None => "none".into(),
         QBaseline::RunningMean { rate } => format!("running_mean:{rate}"),
         QBaseline::StateValues { rate } => format!("state_values:{rate}"),
         QBaseline::ActionValues { rate } => format!("action_values:{rate}"),

@@ -110,3 +110,47 @@ fn delivery_order_changes_no_bit() {
         }
     }
 }
+
+/// The every-step estimator with reward profiles under Adam (beyond the paper): resumed from
+/// JSON checkpoints (the optimizer's moments and the baseline's means in them), its messages
+/// through JSON (the earlier snapshots in the relays) and delivered out of order, it ends
+/// bit-identical to the plain run.
+#[test]
+fn every_step_adam_is_deterministic_and_resumable() {
+    let mut sp = spec("paper-path-planning");
+    sp.seed = 5;
+    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
+    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
+    sp.optimizer = common::optimizer::Optimizer::adam();
+    sp.step_size = common::schedule::StepSize::Constant { value: 0.01 };
+    let s = Arc::new(sp.build().unwrap());
+    let full = run(&s, 200, Transport::Direct);
+    let first = run(&s, 77, Transport::Direct);
+    let saved = serde_json::to_string(&first.checkpoints()).unwrap();
+    assert!(
+        saved.contains("\"optimizer\""),
+        "no moments in the checkpoint"
+    );
+    let restored: Vec<AgentCheckpoint> = serde_json::from_str(&saved).unwrap();
+    let mut resumed = InProcess::restore(s.clone(), restored).unwrap();
+    while resumed.completed() < 200 {
+        resumed.run_iteration().unwrap();
+    }
+    assert_eq!(bits(&resumed), bits(&full), "resumed run differs");
+    let json = run(&s, 200, Transport::Json);
+    assert_eq!(bits(&json), bits(&full), "JSON transport changed a bit");
+    let mut sim = InProcess::new(s.clone());
+    sim.set_reorder(Some(4));
+    for _ in 0..200 {
+        sim.run_iteration().unwrap();
+    }
+    assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
+    assert_eq!(bits(&sim), bits(&full), "delivery order changed a bit");
+    // And it is not the paper's run.
+    let paper = run(
+        &setup_with("paper-path-planning", 2, 5),
+        200,
+        Transport::Direct,
+    );
+    assert_ne!(bits(&paper), bits(&full));
+}

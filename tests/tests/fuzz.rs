@@ -136,6 +136,10 @@ fn random_input(
                                 .map(|_| val(rng))
                                 .collect::<Vec<_>>()
                                 .into(),
+                            earlier: (0..rng.random_range(0..3))
+                                .map(|_| (rng.random_range(0..15), rng.random_range(0..4)))
+                                .collect::<Vec<_>>()
+                                .into(),
                         })
                         .collect(),
                 }),

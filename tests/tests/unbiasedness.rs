@@ -7,7 +7,9 @@
 //! Scenario: tiny-line (3 agents on a line, map s -> {u, l} -> e, gamma = 0.6), where the
 //! per-sample noise is small enough for the wrong estimators to be told apart.
 
-use common::estimator::{sample_gradients, EstimatorLaw, SampleBaseline};
+use common::estimator::{
+    sample_every_step_gradients, sample_gradients, EstimatorLaw, SampleBaseline,
+};
 use common::exact::Exact;
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline, Subtract};
@@ -16,6 +18,9 @@ use dscp_tests::{mean_test, spec, MeanTest, Moments};
 
 const SAMPLES: u64 = 200_000;
 const ALPHA: f64 = 1e-4;
+/// Fewer for the every-step estimator: each sample costs about T1 + 1 times more, and its
+/// spread is smaller (the wrong estimators are still rejected many times over).
+const EVERY_STEP_SAMPLES: u64 = 100_000;
 
 fn random_theta(n: usize, d: usize, seed: u64) -> Params {
     Params::uniform(n, d, 1.5, &mut stream(seed, Who::Graph, 99))
@@ -252,5 +257,150 @@ fn the_learnt_baselines_are_unbiased_on_the_paper_scenario() {
                 "{kind:?}, agent {agent}: biased on the paper scenario: {t:?}"
             );
         }
+    }
+}
+
+/// The mean test of `samples` every-step estimates (beyond the paper,
+/// `every_step_gradient`) at a random theta, with agent-by-agent baselines of `kind` learnt
+/// online (`Baseline::take_every_step`, the agent core's own code), over `coords` (all when
+/// None).
+fn check_every_step(
+    scenario: &str,
+    kappa_p: u32,
+    law: impl Fn(f64) -> EstimatorLaw,
+    kind: QBaseline,
+    seed: u64,
+    samples: u64,
+    coords: Option<std::ops::Range<usize>>,
+) -> MeanTest {
+    let mut sp = spec(scenario);
+    sp.kappa_p = kappa_p;
+    let s = sp.build().unwrap();
+    let theta = random_theta(s.n(), s.dim(), seed);
+    let exact = Exact::new(&s).evaluate(&theta, true).gradient.unwrap();
+    let coords = coords.unwrap_or(0..s.n() * s.dim());
+    let law = law(s.gamma());
+    let mut b = learnt(scenario, kappa_p, kind);
+    let mut m = Moments::new(coords.len());
+    let mut rng = stream(seed, Who::Env, 1);
+    for _ in 0..samples {
+        let g = sample_every_step_gradients(
+            &*s.env,
+            &s.policy,
+            kappa_p,
+            s.reward_radius(),
+            &s.graph,
+            s.gamma(),
+            &theta,
+            law,
+            &mut |i, q, snaps, scope, rewards, h| {
+                b[i].take_every_step(q, snaps, scope, rewards, h.t2)
+            },
+            &mut rng,
+        );
+        m.add(&g[coords.clone()]);
+    }
+    let t = mean_test(&m, &exact.as_slice()[coords], ALPHA);
+    println!(
+        "every step, {scenario}, kappa_p = {kappa_p}, {kind:?}, {law:?}: M = {}, K = {}, max|z| = {:.2} (threshold {:.2}), \
+         Hotelling = {:.1} on rank {} (threshold {:.1}), total variance {:.4}",
+        t.samples, t.coordinates, t.max_abs_z, t.max_z_threshold, t.hotelling, t.rank, t.hotelling_threshold, t.total_variance
+    );
+    t
+}
+
+/// The every-step estimator (beyond the paper) is unbiased for kappa_p = 0, 1, 2, alone and
+/// with each learnt baseline evaluated at every tau, and uses the same episodes with less
+/// spread than eq. (18).
+#[test]
+fn every_step_estimator_is_unbiased_with_and_without_baselines() {
+    for kappa_p in 0..=2 {
+        let seed = 81 + kappa_p as u64;
+        let paper = check(kappa_p, EstimatorLaw::paper, seed);
+        for kind in [QBaseline::None].into_iter().chain(LEARNT) {
+            let t = check_every_step(
+                "tiny-line",
+                kappa_p,
+                EstimatorLaw::paper,
+                kind,
+                seed,
+                EVERY_STEP_SAMPLES,
+                None,
+            );
+            assert!(
+                !t.rejects(),
+                "kappa_p = {kappa_p}: the every-step estimator with {kind:?} is rejected: {t:?}"
+            );
+            println!(
+                "kappa_p = {kappa_p}: total variance: eq. (18) {:.4}, every step with {kind:?} {:.4} ({:.2}x less)",
+                paper.total_variance,
+                t.total_variance,
+                paper.total_variance / t.total_variance
+            );
+            assert!(
+                t.total_variance < paper.total_variance,
+                "kappa_p = {kappa_p}: every step with {kind:?} did not cut the variance"
+            );
+        }
+    }
+}
+
+/// The every-step test has power: T1 drawn from 1 (a shifted start) and the wrong discount
+/// of eq. (16) are both rejected.
+#[test]
+fn every_step_test_rejects_wrong_estimators() {
+    let shifted = check_every_step(
+        "tiny-line",
+        1,
+        |g| EstimatorLaw {
+            q_discount: g.sqrt(),
+            t1_offset: 1,
+        },
+        QBaseline::None,
+        91,
+        EVERY_STEP_SAMPLES / 2,
+        None,
+    );
+    assert!(
+        shifted.rejects(),
+        "every step with T1 on {{1, 2, ...}} was not detected: {shifted:?}"
+    );
+    let discount = check_every_step(
+        "tiny-line",
+        1,
+        |g| EstimatorLaw {
+            q_discount: g,
+            t1_offset: 0,
+        },
+        QBaseline::None,
+        92,
+        EVERY_STEP_SAMPLES / 2,
+        None,
+    );
+    assert!(
+        discount.rejects(),
+        "every step with gamma^tau in eq. (16) was not detected: {discount:?}"
+    );
+}
+
+/// A spot check on the paper scenario (kappa_p = 2): agents 0 and 7, the every-step
+/// estimator with reward profiles (the variant of docs/REPRODUCTION.md).
+#[test]
+fn the_every_step_estimator_is_unbiased_on_the_paper_scenario() {
+    let d = spec("paper-path-planning").build().unwrap().dim();
+    for agent in [0, 7] {
+        let t = check_every_step(
+            "paper-path-planning",
+            2,
+            EstimatorLaw::paper,
+            QBaseline::RewardProfiles { rate: 0.01 },
+            101 + agent as u64,
+            30_000,
+            Some(agent * d..(agent + 1) * d),
+        );
+        assert!(
+            !t.rejects(),
+            "every step with reward profiles, agent {agent}: biased on the paper scenario: {t:?}"
+        );
     }
 }

@@ -53,6 +53,7 @@ impl AgentCore {
             c.q_baseline.clone(),
             "core.q_baseline",
         )?;
+        c.optimizer.check(s.optimizer, d, "core.optimizer")?;
         let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, baseline, c);
         core.last_sent = last_sent;
         Ok(core)
@@ -68,6 +69,7 @@ impl AgentCore {
             breve,
             p,
             q_baseline: self.baseline.durable().clone(),
+            optimizer: self.optimizer.clone(),
             sent: self.last_sent.as_ref().map(|s| {
                 let (breve, p) = self
                     .push_sum

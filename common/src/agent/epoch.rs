@@ -108,6 +108,7 @@ impl AgentCore {
                 breve: Params::zeros(0, 0),
                 p: Weights::One(1.0),
                 q_baseline: BaselineState::default(),
+                optimizer: std::mem::take(&mut self.optimizer),
                 sent: None,
             },
         );

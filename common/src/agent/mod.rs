@@ -41,7 +41,8 @@ use resend::Sent;
 use work::{Known, Work};
 
 use crate::estimates::{all_finite, ParamEstimates, SentMix, Weights};
-use crate::estimator::{baselined_gradient, q_hat, Horizons};
+use crate::estimator::{baselined_gradient, every_step_gradient, q_hat, q_hats, Horizons};
+use crate::optimizer::OptimizerState;
 use crate::params::{HeldRows, Params};
 use crate::prefetch;
 use crate::q_baseline::{Baseline, BaselineState};
@@ -129,6 +130,9 @@ pub struct AgentCheckpoint {
     /// The Q-hat baseline's learnt means (empty without one).
     #[serde(default)]
     pub q_baseline: BaselineState,
+    /// The optimizer's moments (beyond the paper; empty with eq. (19)).
+    #[serde(default, skip_serializing_if = "OptimizerState::is_empty")]
+    pub optimizer: OptimizerState,
     /// What iteration `completed` sent (None before the first).
     #[serde(default)]
     pub sent: Option<SentCheckpoint>,
@@ -182,6 +186,8 @@ pub struct AgentCore {
     push_sum: ParamEstimates,
     /// b_i of eq. (18) with a baseline (beyond the paper).
     baseline: Baseline,
+    /// The moments of an adaptive step (beyond the paper; `optimizer`).
+    optimizer: OptimizerState,
     /// What was sent in iteration `completed` (restored from the checkpoint after a restart).
     last_sent: Option<Sent>,
     /// The buffers of the last iteration, for reuse.
@@ -209,6 +215,7 @@ impl AgentCore {
                 breve: Params::zeros(0, 0),
                 p: Weights::One(1.0),
                 q_baseline: BaselineState::default(),
+                optimizer: OptimizerState::default(),
                 sent: None,
             },
         )
@@ -241,6 +248,7 @@ impl AgentCore {
             push_sum,
             theta: c.theta,
             baseline,
+            optimizer: c.optimizer,
             completed: c.completed,
             last_sent: None,
             work: None,
@@ -511,10 +519,11 @@ impl AgentCore {
                                 format!("relay round {r} from {from} again"),
                             );
                         }
-                        let t2 = w.horizons.map(|h| h.t2);
+                        let h = w.horizons;
                         let expected = &self.origins[pos][r as usize - 1];
+                        let estimator = (kappa_p, self.setup.spec.gradient_estimator.every_step());
                         if let Err(e) =
-                            check_relay(&relay, from, expected, kappa_p, n_states, n_actions, t2)
+                            check_relay(&relay, from, expected, estimator, n_states, n_actions, h)
                         {
                             return drop_input(
                                 out,
@@ -522,7 +531,7 @@ impl AgentCore {
                                 format!("relay round {r} from {from}: {e}"),
                             );
                         }
-                        *slot = Some((relay, t2.is_some()));
+                        *slot = Some((relay, h.is_some()));
                         w.relay_count[r as usize - 1] += 1;
                     }
                     NeighbourBody::Delta(delta) => {

@@ -20,10 +20,16 @@ impl AgentCore {
                     .binary_search(o)
                     .expect("reported origins are in scope");
                 let k = w.known[pos].as_ref().expect("reported origins are known");
+                let within = round <= kappa_p;
                 Report {
                     origin: *o,
-                    snapshot: if round <= kappa_p { k.snapshot } else { None },
+                    snapshot: if within { k.snapshot } else { None },
                     rewards: k.rewards.clone(),
+                    earlier: if within {
+                        k.earlier.clone()
+                    } else {
+                        Arc::from([])
+                    },
                 }
             })
             .collect();
@@ -46,7 +52,8 @@ impl AgentCore {
         let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
         let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
-        let t2 = w.horizons.expect("relay follows the rollout").t2;
+        let h = w.horizons.expect("relay follows the rollout");
+        let every_step = self.setup.spec.gradient_estimator.every_step();
         let idx = r as usize - 1;
         // Messages filed before T2 was known are checked now.
         for (k, slot) in w.relays[idx].iter_mut().enumerate() {
@@ -54,9 +61,15 @@ impl AgentCore {
                 *checked = true;
                 let from = self.neighbours[k];
                 let expected = &self.origins[k][idx];
-                if let Err(e) =
-                    check_relay(m, from, expected, kappa_p, n_states, n_actions, Some(t2))
-                {
+                if let Err(e) = check_relay(
+                    m,
+                    from,
+                    expected,
+                    (kappa_p, every_step),
+                    n_states,
+                    n_actions,
+                    Some(h),
+                ) {
                     drop_input(
                         out,
                         DropKind::Invalid,
@@ -82,6 +95,7 @@ impl AgentCore {
                     w.known[pos] = Some(Known {
                         snapshot: rep.snapshot,
                         rewards: rep.rewards.clone(),
+                        earlier: rep.earlier.clone(),
                     });
                 }
             }
@@ -97,15 +111,17 @@ impl AgentCore {
 }
 
 /// A relay round r from neighbour `from` carries exactly the origins at r - 1 hops from it,
-/// with snapshots iff r <= kappa_p and T2 + 1 rewards each (checked once T2 is known).
+/// with snapshots iff r <= kappa_p and T2 + 1 rewards each (checked once T2 is known). With
+/// the every-step estimator (`every_step`), T1 + T2 + 1 rewards, and T1 earlier snapshots
+/// beside each snapshot (checked once T1 is known).
 pub(super) fn check_relay(
     m: &Relay,
     from: usize,
     expected: &[usize],
-    kappa_p: u32,
+    (kappa_p, every_step): (u32, bool),
     n_states: usize,
     n_actions: usize,
-    t2: Option<u64>,
+    h: Option<Horizons>,
 ) -> Result<(), String> {
     if !m
         .reports
@@ -135,13 +151,41 @@ pub(super) fn check_relay(
         if !all_finite(&rep.rewards) {
             return Err(format!("non-finite reward of {}", rep.origin));
         }
-        if let Some(t2) = t2 {
-            if rep.rewards.len() as u64 != t2 + 1 {
+        if rep
+            .earlier
+            .iter()
+            .any(|&(s, a)| s >= n_states || a >= n_actions)
+        {
+            return Err(format!("earlier snapshot of {} out of range", rep.origin));
+        }
+        if !every_step && !rep.earlier.is_empty() {
+            return Err(format!(
+                "earlier snapshots of {} under the paper's estimator",
+                rep.origin
+            ));
+        }
+        if let Some(h) = h {
+            let (len, what) = match every_step {
+                false => (h.t2 + 1, "T2 + 1"),
+                true => (h.steps(), "T1 + T2 + 1"),
+            };
+            if rep.rewards.len() as u64 != len {
                 return Err(format!(
-                    "{} rewards of {}, expected T2 + 1 = {}",
+                    "{} rewards of {}, expected {what} = {len}",
                     rep.rewards.len(),
                     rep.origin,
-                    t2 + 1
+                ));
+            }
+            let earlier = if every_step && rep.snapshot.is_some() {
+                h.t1
+            } else {
+                0
+            };
+            if rep.earlier.len() as u64 != earlier {
+                return Err(format!(
+                    "{} earlier snapshots of {}, expected {earlier}",
+                    rep.earlier.len(),
+                    rep.origin,
                 ));
             }
         }

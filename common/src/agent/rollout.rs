@@ -21,6 +21,7 @@ impl AgentCore {
     /// One rollout step: act on the next observation in step order.
     pub(super) fn try_step(&mut self, out: &mut Vec<AgentOutput>) -> bool {
         let na = self.setup.env.n_actions();
+        let every_step = self.setup.spec.gradient_estimator.every_step();
         let w = self.work.as_mut().expect("in an iteration");
         // Taken from its slot; the slot goes when the step is done (an invalid observation
         // leaves it empty for a valid copy).
@@ -49,7 +50,7 @@ impl AgentCore {
         }
         if o.step > 0 {
             let r = o.reward.expect("checked: reward present after step 0");
-            if o.step > h.t1 {
+            if o.step > h.t1 || every_step {
                 w.rewards.push(r);
             }
         }
@@ -63,6 +64,7 @@ impl AgentCore {
             w.known[me] = Some(Known {
                 snapshot: w.snapshot,
                 rewards: Arc::from(w.rewards.as_slice()),
+                earlier: Arc::from(w.earlier.as_slice()),
             });
             self.send_reports(1, vec![self.id], out);
             return true;
@@ -71,6 +73,8 @@ impl AgentCore {
         let a = rng::categorical(&mut w.rng, &w.own_table[s * na..(s + 1) * na]);
         if o.step == h.t1 {
             w.snapshot = Some((s, a));
+        } else if every_step && o.step < h.t1 {
+            w.earlier.push((s, a));
         }
         let action = Action {
             iteration: w.t,

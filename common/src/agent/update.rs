@@ -19,33 +19,68 @@ impl AgentCore {
             .iter()
             .map(|&j| &known(j).rewards[..])
             .collect();
-        let q = q_hat(&rewards, s.gamma().sqrt(), s.n_members());
-        let snapshot: Vec<(usize, usize, usize)> = self
-            .policy_scope
-            .iter()
-            .map(|&j| {
-                let (sj, aj) = known(j).snapshot.expect("snapshots cover N^kappa_p_i");
-                (j, sj, aj)
-            })
-            .collect();
-        // Beyond the paper (optional): subtract b_i, fixed before this sample, then learn.
-        let b = self
-            .baseline
-            .take(q, &snapshot, &self.reward_scope, &rewards);
-        let grad = baselined_gradient(
-            &s.policy,
-            self.id,
-            &snapshot,
-            self.push_sum.estimates(),
-            q,
-            &b,
-            s.gamma(),
-        );
+        let grad = if s.spec.gradient_estimator.every_step() {
+            // Beyond the paper: every tau <= T1 (`every_step_gradient`).
+            let h = w.horizons.expect("the update follows the rollout");
+            let q = q_hats(&rewards, h, s.gamma().sqrt(), s.n_members());
+            let snapshots: Vec<Vec<(usize, usize, usize)>> = (0..=h.t1 as usize)
+                .map(|tau| {
+                    self.policy_scope
+                        .iter()
+                        .map(|&j| {
+                            let k = known(j);
+                            let (sj, aj) = match k.earlier.get(tau) {
+                                Some(&e) => e,
+                                None => k.snapshot.expect("snapshots cover N^kappa_p_i"),
+                            };
+                            (j, sj, aj)
+                        })
+                        .collect()
+                })
+                .collect();
+            let b =
+                self.baseline
+                    .take_every_step(&q, &snapshots, &self.reward_scope, &rewards, h.t2);
+            every_step_gradient(
+                &s.policy,
+                self.id,
+                &snapshots,
+                self.push_sum.estimates(),
+                &q,
+                &b,
+            )
+        } else {
+            let q = q_hat(&rewards, s.gamma().sqrt(), s.n_members());
+            let snapshot: Vec<(usize, usize, usize)> = self
+                .policy_scope
+                .iter()
+                .map(|&j| {
+                    let (sj, aj) = known(j).snapshot.expect("snapshots cover N^kappa_p_i");
+                    (j, sj, aj)
+                })
+                .collect();
+            // Beyond the paper (optional): subtract b_i, fixed before this sample, then learn.
+            let b = self
+                .baseline
+                .take(q, &snapshot, &self.reward_scope, &rewards);
+            baselined_gradient(
+                &s.policy,
+                self.id,
+                &snapshot,
+                self.push_sum.estimates(),
+                q,
+                &b,
+                s.gamma(),
+            )
+        };
         let eta = s.spec.step_size.at(w.t);
         let mut delta: Arc<[f64]> = std::iter::repeat_n(0.0, grad.len()).collect();
         let change = Arc::get_mut(&mut delta).expect("just made, not shared");
-        for ((th, gr), c) in self.theta.iter_mut().zip(&grad).zip(change) {
-            let new = *th + eta * gr;
+        // eq. (19), theta_i + eta g_i, or (beyond the paper) an adaptive step on g_i alone;
+        // what is sent is the change as applied, theta_{i,t+1} - theta_{i,t}.
+        self.optimizer.step(s.spec.optimizer, &grad, eta, change);
+        for (th, c) in self.theta.iter_mut().zip(change) {
+            let new = *th + *c;
             *c = new - *th;
             *th = new;
         }

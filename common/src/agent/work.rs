@@ -5,6 +5,8 @@ use super::*;
 pub(super) struct Known {
     pub(super) snapshot: Option<(usize, usize)>,
     pub(super) rewards: Arc<[f64]>,
+    /// Every-step estimator: (s_tau, a_tau) for tau < T1 (empty otherwise).
+    pub(super) earlier: Arc<[(usize, usize)]>,
 }
 
 /// Work of the iteration in progress. Buffers are indexed by the sender's position in the
@@ -20,6 +22,8 @@ pub(super) struct Work {
     pub(super) next_step: u64,
     pub(super) horizons: Option<Horizons>,
     pub(super) snapshot: Option<(usize, usize)>,
+    /// Every-step estimator: this agent's (s_tau, a_tau) for tau < T1.
+    pub(super) earlier: Vec<(usize, usize)>,
     /// Observations not yet acted on, by step.
     pub(super) obs: ObsWindow,
     pub(super) own_table: Vec<f64>,
@@ -95,6 +99,7 @@ impl Work {
             next_step: 0,
             horizons: None,
             snapshot: None,
+            earlier: Vec::new(),
             rewards: Vec::new(),
             known: (0..scope).map(|_| None).collect(),
             relays: vec![vec![None; degree]; rounds as usize],
@@ -114,6 +119,7 @@ impl Work {
         self.next_step = 0;
         self.horizons = None;
         self.snapshot = None;
+        self.earlier.clear();
         self.rewards.clear();
         self.known.iter_mut().for_each(|k| *k = None);
         self.relays.iter_mut().flatten().for_each(|r| *r = None);

@@ -9,11 +9,13 @@ mod figures;
 mod report;
 
 use figures::plots;
-use report::{claims, family_report, main_table, sweep_report};
+use report::{claims, family_report, main_table, sweep_report, transfer_report};
 
 use common::baselines::{ascend_to_stationary, dpg, sac, BaselineConfig, ExactAscent};
 use common::env_core::episode_stream;
+use common::estimator::GradientEstimator;
 use common::exact::Exact;
+use common::optimizer::Optimizer;
 use common::q_baseline::QBaseline;
 use common::scenario::{EnvSpec, ScenarioSpec, Setup};
 use common::schedule::StepSize;
@@ -26,8 +28,9 @@ use std::sync::{Arc, Mutex};
 #[derive(clap::Args)]
 pub struct ExperimentArgs {
     /// comparison (Fig. 2, 3a, 3b), ablation (Fig. 4), both, sweep (step sizes), family
-    /// (claims 4 and 5 across scenarios) or all (sweep, then the rest at its winners).
-    #[arg(value_parser = ["comparison", "ablation", "both", "sweep", "family", "all"])]
+    /// (claims 4 and 5 across scenarios), transfer (the comparison on the `--transfer`
+    /// scenarios, not swept on) or all (sweep, then the rest at its winners).
+    #[arg(value_parser = ["comparison", "ablation", "both", "sweep", "family", "transfer", "all"])]
     name: String,
     #[arg(long, default_value = "scenarios/paper-path-planning.json")]
     scenario: PathBuf,
@@ -48,37 +51,124 @@ pub struct ExperimentArgs {
     optimum_evaluations: u64,
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Run only the methods whose label starts with this (for example `DSCP-ES` or `DPG`);
+    /// the report then covers those alone.
+    #[arg(long)]
+    only: Option<String>,
+    /// The scenarios of `transfer`, each run at the paper scenario's settings.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "scenarios/sensor-scheduling.json,scenarios/power-control.json"
+    )]
+    transfer: Vec<PathBuf>,
+    /// Seeds per method on each `transfer` scenario.
+    #[arg(long, default_value_t = 3)]
+    transfer_seeds: u64,
 }
 
-/// The variance-reduced DSCP of this repository: reward-profile baselines (common/src/q_baseline.rs).
-const VR: QBaseline = QBaseline::RewardProfiles { rate: 0.003 };
+/// A DSCP variant: how the gradient uses the episode, the baseline subtracted from Q-hat and
+/// the local update (the paper's: eq. (18), none, eq. (19)).
+#[derive(Clone, Copy, Debug, PartialEq)]
+struct Variant {
+    estimator: GradientEstimator,
+    baseline: QBaseline,
+    optimizer: Optimizer,
+}
 
-/// Every DSCP variant: the paper's estimator and each baseline of `q_baseline`.
-const VARIANTS: [QBaseline; 5] = [
-    QBaseline::None,
-    QBaseline::RunningMean { rate: 0.01 },
-    QBaseline::StateValues { rate: 0.003 },
-    QBaseline::ActionValues { rate: 0.003 },
-    VR,
-];
-
-/// The label of a DSCP variant.
-fn prefix(b: QBaseline) -> &'static str {
-    match b {
-        QBaseline::None => "DSCP",
-        QBaseline::RunningMean { .. } => "DSCP-RM",
-        QBaseline::StateValues { .. } => "DSCP-SV",
-        QBaseline::ActionValues { .. } => "DSCP-AV",
-        QBaseline::RewardProfiles { .. } => "DSCP-VR",
+const fn variant(
+    estimator: GradientEstimator,
+    baseline: QBaseline,
+    optimizer: Optimizer,
+) -> Variant {
+    Variant {
+        estimator,
+        baseline,
+        optimizer,
     }
 }
+
+const PAPER_ESTIMATOR: GradientEstimator = GradientEstimator::Paper;
+const EVERY_STEP: GradientEstimator = GradientEstimator::EveryStep;
+const ADAM: Optimizer = Optimizer::Adam {
+    beta1: 0.9,
+    beta2: 0.999,
+    epsilon: 1e-8,
+};
+
+/// The paper's DSCP.
+const PAPER: Variant = variant(PAPER_ESTIMATOR, QBaseline::None, Optimizer::Sgd);
+/// The variance-reduced DSCP of this repository: reward-profile baselines (common/src/q_baseline.rs).
+const VR: Variant = variant(
+    PAPER_ESTIMATOR,
+    QBaseline::RewardProfiles { rate: 0.003 },
+    Optimizer::Sgd,
+);
+/// The every-step estimator with reward-profile baselines (docs/VARIANCE_REDUCTION.md).
+const ES_VR: Variant = variant(
+    EVERY_STEP,
+    QBaseline::RewardProfiles { rate: 0.003 },
+    Optimizer::Sgd,
+);
+
+/// Every DSCP variant: the paper's estimator, each baseline of `q_baseline`, and the
+/// every-step estimator alone, with reward profiles, and with reward profiles under Adam.
+const VARIANTS: [Variant; 8] = [
+    PAPER,
+    variant(
+        PAPER_ESTIMATOR,
+        QBaseline::RunningMean { rate: 0.01 },
+        Optimizer::Sgd,
+    ),
+    variant(
+        PAPER_ESTIMATOR,
+        QBaseline::StateValues { rate: 0.003 },
+        Optimizer::Sgd,
+    ),
+    variant(
+        PAPER_ESTIMATOR,
+        QBaseline::ActionValues { rate: 0.003 },
+        Optimizer::Sgd,
+    ),
+    VR,
+    variant(EVERY_STEP, QBaseline::None, Optimizer::Sgd),
+    ES_VR,
+    variant(EVERY_STEP, QBaseline::RewardProfiles { rate: 0.003 }, ADAM),
+];
+
+/// The label of a DSCP variant: DSCP, then -ES for the every-step estimator, the baseline's
+/// suffix and -Adam / -RMSprop for an adaptive step.
+fn prefix(v: Variant) -> String {
+    let mut s = String::from("DSCP");
+    if v.estimator.every_step() {
+        s.push_str("-ES");
+    }
+    s.push_str(match v.baseline {
+        QBaseline::None => "",
+        QBaseline::RunningMean { .. } => "-RM",
+        QBaseline::StateValues { .. } => "-SV",
+        QBaseline::ActionValues { .. } => "-AV",
+        QBaseline::RewardProfiles { .. } => "-VR",
+    });
+    s.push_str(match v.optimizer {
+        Optimizer::Sgd => "",
+        Optimizer::Adam { .. } => "-Adam",
+        Optimizer::RmsProp { .. } => "-RMSprop",
+    });
+    s
+}
+
+/// The recorded sweep winners of the every-step variants (docs/REPRODUCTION.md).
+const RECORDED_ES: StepSize = StepSize::Constant { value: 0.03 };
+const RECORDED_ES_VR: StepSize = StepSize::Constant { value: 0.2 };
+const RECORDED_ES_VR_ADAM: StepSize = StepSize::Constant { value: 0.01 };
 
 /// The settings each method is run at outside `all`: the winners of the recorded sweep
 /// (docs/REPRODUCTION.md, "Step sizes"); `all` uses the winners of its own sweep.
 #[derive(Clone, Debug)]
 struct Settings {
     /// The step size of each DSCP variant (`VARIANTS`).
-    steps: Vec<(QBaseline, StepSize)>,
+    steps: Vec<(Variant, StepSize)>,
     sac: (f64, f64),
     dpg: (f64, f64),
 }
@@ -86,28 +176,26 @@ struct Settings {
 impl Settings {
     fn recorded() -> Settings {
         Settings {
-            steps: vec![
-                (QBaseline::None, StepSize::Harmonic { a: 50.0, b: 5000.0 }),
-                (
-                    QBaseline::RunningMean { rate: 0.01 },
+            steps: VARIANTS
+                .iter()
+                .zip([
+                    StepSize::Harmonic { a: 50.0, b: 5000.0 },
                     StepSize::Constant { value: 0.01 },
-                ),
-                (
-                    QBaseline::StateValues { rate: 0.003 },
                     StepSize::Constant { value: 0.05 },
-                ),
-                (
-                    QBaseline::ActionValues { rate: 0.003 },
                     StepSize::Constant { value: 0.05 },
-                ),
-                (VR, StepSize::Constant { value: 0.08 }),
-            ],
+                    StepSize::Constant { value: 0.08 },
+                    RECORDED_ES,
+                    RECORDED_ES_VR,
+                    RECORDED_ES_VR_ADAM,
+                ])
+                .map(|(&v, s)| (v, s))
+                .collect(),
             sac: (0.3, 1.0),
             dpg: (1.0, 0.1),
         }
     }
 
-    fn step(&self, b: QBaseline) -> StepSize {
+    fn step(&self, b: Variant) -> StepSize {
         self.steps
             .iter()
             .find(|x| x.0 == b)
@@ -115,7 +203,7 @@ impl Settings {
             .expect("every variant has a step size")
     }
 
-    fn set_step(&mut self, b: QBaseline, step: StepSize) {
+    fn set_step(&mut self, b: Variant, step: StepSize) {
         if let Some(x) = self.steps.iter_mut().find(|x| x.0 == b) {
             x.1 = step;
         }
@@ -126,7 +214,7 @@ impl Settings {
 enum Method {
     Dscp {
         kappa_p: u32,
-        baseline: QBaseline,
+        variant: Variant,
         step: StepSize,
     },
     Sac {
@@ -140,15 +228,15 @@ enum Method {
 }
 
 impl Method {
-    fn dscp(kappa_p: u32, baseline: QBaseline, s: &Settings) -> Method {
+    fn dscp(kappa_p: u32, variant: Variant, s: &Settings) -> Method {
         Method::Dscp {
             kappa_p,
-            baseline,
-            step: s.step(baseline),
+            variant,
+            step: s.step(variant),
         }
     }
     fn paper(kappa_p: u32, s: &Settings) -> Method {
-        Method::dscp(kappa_p, QBaseline::None, s)
+        Method::dscp(kappa_p, PAPER, s)
     }
     fn vr(kappa_p: u32, s: &Settings) -> Method {
         Method::dscp(kappa_p, VR, s)
@@ -157,8 +245,8 @@ impl Method {
     fn family(&self) -> String {
         match self {
             Method::Dscp {
-                kappa_p, baseline, ..
-            } => format!("{} kappa_p={kappa_p}", prefix(*baseline)),
+                kappa_p, variant, ..
+            } => format!("{} kappa_p={kappa_p}", prefix(*variant)),
             Method::Sac { .. } => "SAC".into(),
             Method::Dpg { .. } => "DPG".into(),
         }
@@ -207,11 +295,13 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
     match &job.method {
         Method::Dscp {
             kappa_p,
-            baseline,
+            variant,
             step,
         } => {
             spec.kappa_p = *kappa_p;
-            spec.q_baseline = *baseline;
+            spec.q_baseline = variant.baseline;
+            spec.gradient_estimator = variant.estimator;
+            spec.optimizer = variant.optimizer;
             spec.step_size = *step;
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
             let exact = Exact::new(&setup);
@@ -420,26 +510,43 @@ fn sweep_methods() -> Vec<Method> {
     let h = |a: f64, b: f64| StepSize::Harmonic { a, b };
     let c = |value: f64| StepSize::Constant { value };
     let mut m = Vec::new();
-    for baseline in VARIANTS {
-        let grid = match baseline {
-            QBaseline::None => [
+    for variant in VARIANTS {
+        let grid: Vec<StepSize> = match (variant.estimator, variant.baseline, variant.optimizer) {
+            (_, _, Optimizer::Adam { .. } | Optimizer::RmsProp { .. }) => {
+                vec![c(0.01), c(0.03), h(200.0, 10000.0), h(300.0, 10000.0)]
+            }
+            (GradientEstimator::EveryStep, QBaseline::None, _) => {
+                vec![c(0.03), c(0.1), c(0.2), h(500.0, 5000.0)]
+            }
+            (GradientEstimator::EveryStep, _, _) => {
+                vec![
+                    c(0.1),
+                    c(0.2),
+                    c(0.4),
+                    h(2500.0, 5000.0),
+                    h(4000.0, 10000.0),
+                ]
+            }
+            (_, QBaseline::None, _) => vec![
                 h(50.0, 5000.0),
                 h(30.0, 5000.0),
                 h(100.0, 10000.0),
                 c(0.003),
             ],
-            QBaseline::RunningMean { .. } => {
-                [h(50.0, 5000.0), h(100.0, 10000.0), c(0.005), c(0.01)]
+            (_, QBaseline::RunningMean { .. }, _) => {
+                vec![h(50.0, 5000.0), h(100.0, 10000.0), c(0.005), c(0.01)]
             }
-            QBaseline::StateValues { .. } | QBaseline::ActionValues { .. } => {
-                [c(0.03), c(0.05), c(0.07), h(1000.0, 20000.0)]
+            (_, QBaseline::StateValues { .. } | QBaseline::ActionValues { .. }, _) => {
+                vec![c(0.03), c(0.05), c(0.07), h(1000.0, 20000.0)]
             }
-            QBaseline::RewardProfiles { .. } => [c(0.04), c(0.08), c(0.12), h(2400.0, 20000.0)],
+            (_, QBaseline::RewardProfiles { .. }, _) => {
+                vec![c(0.04), c(0.08), c(0.12), h(2400.0, 20000.0)]
+            }
         };
         for step in grid {
             m.push(Method::Dscp {
                 kappa_p: 2,
-                baseline,
+                variant,
                 step,
             });
         }
@@ -451,6 +558,22 @@ fn sweep_methods() -> Vec<Method> {
         }
     }
     m
+}
+
+/// The methods of the comparison: every DSCP variant (kappa_p = 2), SAC and DPG, at `s`.
+fn compared(s: &Settings) -> Vec<Method> {
+    let mut methods: Vec<Method> = VARIANTS.iter().map(|&b| Method::dscp(2, b, s)).collect();
+    methods.extend([
+        Method::Sac {
+            actor: s.sac.0,
+            critic: s.sac.1,
+        },
+        Method::Dpg {
+            actor: s.dpg.0,
+            critic: s.dpg.1,
+        },
+    ]);
+    methods
 }
 
 /// One scenario of the family.
@@ -484,9 +607,16 @@ fn family_specs(base: &ScenarioSpec) -> Result<Vec<Member>, String> {
     Ok(out)
 }
 
-fn jobs_for(part: &str, spec: &ScenarioSpec, methods: &[Method], seeds: u64) -> Vec<Job> {
+fn jobs_for(
+    part: &str,
+    spec: &ScenarioSpec,
+    methods: &[Method],
+    seeds: u64,
+    only: Option<&str>,
+) -> Vec<Job> {
     methods
         .iter()
+        .filter(|m| only.is_none_or(|o| m.family().starts_with(o)))
         .flat_map(|m| {
             (1..=seeds).map(move |seed| {
                 let mut spec = spec.clone();
@@ -517,6 +647,7 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     let comparison = matches!(n, "comparison" | "both" | "all");
     let ablation = matches!(n, "ablation" | "both" | "all");
     let family = matches!(n, "family" | "all");
+    let transfer = matches!(n, "transfer" | "all");
     let workers = a
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
@@ -526,7 +657,15 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
         base.iterations,
         base.name
     );
-    let opt = optimum(&base, a.optimum_evaluations)?;
+    // J* of the class the DSCP rows of the comparison run (kappa_p = 2), whatever the file's
+    // kappa_p (the ablation's rows are measured against the same J*).
+    let opt = optimum(
+        &ScenarioSpec {
+            kappa_p: 2,
+            ..base.clone()
+        },
+        a.optimum_evaluations,
+    )?;
     tracing::info!(
         "J(0) = {:.6}, J* = {:.6} ({} ascent steps)",
         opt.j0,
@@ -551,11 +690,12 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     );
     let _ = writeln!(
         report,
-        "J(0) = {:.5}; J* = {:.5}, the optimum of the kappa_p = {} policy class (exact Armijo ascent, \
-         {} steps, ||grad J|| {} 1e-4); J* - J(0) = {:.4}. \"Fraction\" is (J - J(0)) / (J* - J(0)).\n",
+        "J(0) = {:.5}; J* = {:.5}, the optimum of the kappa_p = 2 policy class, the class of the DSCP rows \
+         of the comparison (exact Armijo ascent, {} steps, ||grad J|| {} 1e-4; SAC and DPG run independent \
+         policies, kappa_p = 0, and the ablation's rows are measured against the same J*); J* - J(0) = {:.4}. \
+         \"Fraction\" is (J - J(0)) / (J* - J(0)).\n",
         opt.j0,
         opt.j_star,
-        base.kappa_p,
         opt.steps,
         if opt.converged { "<" } else { "not yet <" },
         opt.j_star - opt.j0
@@ -564,7 +704,7 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     let mut settings = Settings::recorded();
     if sweep {
         let results = run_all(
-            jobs_for("sweep", &base, &sweep_methods(), a.seeds),
+            jobs_for("sweep", &base, &sweep_methods(), a.seeds, a.only.as_deref()),
             a.eval_every,
             workers,
         )?;
@@ -575,17 +715,7 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     if comparison || ablation {
         let mut methods = Vec::new();
         if comparison {
-            methods.extend(VARIANTS.iter().map(|&b| Method::dscp(2, b, &settings)));
-            methods.extend([
-                Method::Sac {
-                    actor: settings.sac.0,
-                    critic: settings.sac.1,
-                },
-                Method::Dpg {
-                    actor: settings.dpg.0,
-                    critic: settings.dpg.1,
-                },
-            ]);
+            methods.extend(compared(&settings));
         }
         if ablation {
             for kp in [0, 1] {
@@ -596,13 +726,15 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
             }
             for kp in [0, 1] {
                 methods.push(Method::vr(kp, &settings));
+                methods.push(Method::dscp(kp, ES_VR, &settings));
             }
             if !comparison {
                 methods.push(Method::vr(2, &settings));
+                methods.push(Method::dscp(2, ES_VR, &settings));
             }
         }
         let results = run_all(
-            jobs_for("main", &base, &methods, a.seeds),
+            jobs_for("main", &base, &methods, a.seeds, a.only.as_deref()),
             a.eval_every,
             workers,
         )?;
@@ -622,7 +754,13 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
             methods.push(Method::vr(kp, &settings));
         }
         for m in &specs {
-            jobs.extend(jobs_for(&m.name, &m.spec, &methods, a.seeds));
+            jobs.extend(jobs_for(
+                &m.name,
+                &m.spec,
+                &methods,
+                a.seeds,
+                a.only.as_deref(),
+            ));
         }
         let results = run_all(jobs, a.eval_every, workers)?;
         let mut rows = Vec::new();
@@ -631,6 +769,36 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
             rows.push((m, o, part(&results, &m.name, o)));
         }
         family_report(&mut report, &rows, a.seeds);
+        all.extend(results);
+    }
+    if transfer {
+        let mut rows = Vec::new();
+        let mut jobs = Vec::new();
+        let mut specs = Vec::new();
+        for path in &a.transfer {
+            let mut spec = ScenarioSpec::from_file(path)
+                .map_err(|e| format!("--transfer {}: {e}", path.display()))?;
+            spec.iterations = base.iterations;
+            let name = format!("transfer {}", spec.name);
+            jobs.extend(jobs_for(
+                &name,
+                &spec,
+                &compared(&settings),
+                a.transfer_seeds,
+                a.only.as_deref(),
+            ));
+            specs.push((name, spec));
+        }
+        let results = run_all(jobs, a.eval_every, workers)?;
+        for (name, spec) in specs {
+            // J* of the class the DSCP rows run (kappa_p = 2), whatever the file's kappa_p.
+            let mut class = spec.clone();
+            class.kappa_p = 2;
+            let o = optimum(&class, a.optimum_evaluations)?;
+            let p = part(&results, &name, o);
+            rows.push((spec.name.clone(), o, p));
+        }
+        transfer_report(&mut report, &rows, a.transfer_seeds);
         all.extend(results);
     }
     write_data(&out, &all)?;

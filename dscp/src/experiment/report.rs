@@ -46,7 +46,7 @@ pub(super) fn sweep_report(s: &mut String, p: &Part, mut settings: Settings) -> 
             .into_iter()
             .find(|m| m.family() == f && m.setting() == best);
         match winner {
-            Some(Method::Dscp { baseline, step, .. }) => settings.set_step(baseline, step),
+            Some(Method::Dscp { variant, step, .. }) => settings.set_step(variant, step),
             Some(Method::Sac { actor, critic }) => settings.sac = (actor, critic),
             Some(Method::Dpg { actor, critic }) => settings.dpg = (actor, critic),
             None => {}
@@ -105,6 +105,7 @@ pub(super) fn claims(s: &mut String, p: &Part, comparison: bool, ablation: bool)
             t("DPG"),
             if ok { "Reproduced (in final J)." } else { "Not reproduced: DSCP's final J is not above both baselines'." }
         );
+        best_variant(s, p);
         if let Some(v) = get("DSCP kappa_p=2") {
             let runs = &v.runs;
             let err_first = mean_sd(&runs.iter().map(|r| r[1][3]).collect::<Vec<_>>()).0;
@@ -138,7 +139,7 @@ pub(super) fn claims(s: &mut String, p: &Part, comparison: bool, ablation: bool)
         }
     }
     if ablation {
-        for prefix in ["DSCP", "DSCP-VR"] {
+        for prefix in ["DSCP", "DSCP-VR", "DSCP-ES-VR"] {
             let f = |kp: u32| format!("{prefix} kappa_p={kp}");
             let (t0, t1, t2) = (t(&f(0)), t(&f(1)), t(&f(2)));
             let _ = writeln!(
@@ -155,6 +156,99 @@ pub(super) fn claims(s: &mut String, p: &Part, comparison: bool, ablation: bool)
                 if j1 > j0 && j2 >= j1 - 0.02 && (j1 - j0) > (j2 - j1) { "Reproduced." } else { "Not reproduced as stated." }
             );
         }
+    }
+}
+
+/// The DSCP variant (kappa_p = 2) with the highest mean final J against DPG and SAC: final
+/// fraction, seeds reaching 95% of J* - J(0) and the environment steps they took.
+fn best_variant(s: &mut String, p: &Part) {
+    let best = p
+        .iter()
+        .filter(|(k, _)| k.0.starts_with("DSCP") && k.0.ends_with("kappa_p=2"))
+        .max_by(|x, y| x.1.final_j.0.total_cmp(&y.1.final_j.0));
+    let Some(((f, setting), v)) = best else {
+        return;
+    };
+    let line = |name: &str, v: &Summary| {
+        format!(
+            "{name} {:.1}% ({}/{} seeds reach 95%{})",
+            100.0 * v.fraction,
+            v.reached,
+            v.runs.len(),
+            if v.reached > 0 {
+                format!(", after {:.0} environment steps on average", v.steps95_star)
+            } else {
+                String::new()
+            }
+        )
+    };
+    let mut parts = vec![line(&format!("{f} ({setting})"), v)];
+    let mut beats = Vec::new();
+    for other in ["DPG", "SAC"] {
+        if let Some((_, o)) = p.iter().find(|(k, _)| k.0 == other) {
+            parts.push(line(other, o));
+            let all_reach = v.reached == v.runs.len();
+            let faster = o.reached == 0 || (all_reach && v.steps95_star < o.steps95_star);
+            beats.push(format!(
+                "{} {other} in final J and {} in environment steps to 95%",
+                if v.fraction >= o.fraction {
+                    "at or above"
+                } else {
+                    "below"
+                },
+                if all_reach && faster {
+                    "faster"
+                } else {
+                    "not faster"
+                }
+            ));
+        }
+    }
+    let _ = writeln!(
+        s,
+        "1b. **The best DSCP variant of this repository (beyond the paper) against the baselines.** Fraction of J* - J(0): {}. **It is {}.**\n",
+        parts.join("; "),
+        beats.join("; ")
+    );
+}
+
+/// The ranking on scenarios the step sizes were not swept on: each method at the paper
+/// scenario's settings, by mean final J.
+pub(super) fn transfer_report(s: &mut String, rows: &[(String, Optimum, Part)], seeds: u64) {
+    let _ = writeln!(
+        s,
+        "## The ranking on scenarios that were not tuned on\n\n         Each method at the setting the sweep chose on the paper scenario, {seeds} seeds, same iterations.          J* is the optimum of the kappa_p = 2 policy class (the class of the DSCP rows; SAC and DPG run          independent policies, kappa_p = 0), by the same exact ascent.\n"
+    );
+    for (name, o, p) in rows {
+        let mut ranked: Vec<(&(String, String), &Summary)> = p.iter().collect();
+        ranked.sort_by(|x, y| y.1.final_j.0.total_cmp(&x.1.final_j.0));
+        let _ = writeln!(
+            s,
+            "**{name}**: J(0) = {:.5}, J* = {:.5} ({} ascent steps{}).\n\n             | rank | method | setting | final J (mean +- sd) | fraction of J* - J(0) | seeds reaching 95% | environment steps to it (mean of those) |\n|---|---|---|---|---|---|---|",
+            o.j0,
+            o.j_star,
+            o.steps,
+            if o.converged { "" } else { ", not converged" }
+        );
+        for (rank, ((f, setting), v)) in ranked.iter().enumerate() {
+            let _ = writeln!(
+                s,
+                "| {} | {f} | {setting} | {:.4} +- {:.4} | {:.1}% | {}/{} | {} |",
+                rank + 1,
+                v.final_j.0,
+                v.final_j.1,
+                100.0 * v.fraction,
+                v.reached,
+                v.runs.len(),
+                if v.reached > 0 {
+                    format!("{:.0}", v.steps95_star)
+                } else {
+                    "-".into()
+                }
+            );
+        }
+        let order: Vec<&str> = ranked.iter().map(|(k, _)| k.0.as_str()).collect();
+        let _ = writeln!(s, "\nRanking by final J: {}.\n", order.join(" > "));
     }
 }
 

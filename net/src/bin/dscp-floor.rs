@@ -84,6 +84,7 @@ fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloa
             origin: o,
             snapshot: Some((3, 1)),
             rewards: vec(19),
+            earlier: Arc::from([]),
         })
         .collect();
     Payloads {
