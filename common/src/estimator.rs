@@ -227,7 +227,7 @@ pub fn env_step_by(
     }
 }
 
-/// Knobs of `sample_gradients` that deliberately break the estimator, for testing the tests.
+/// Knobs of `Sampler` that deliberately break the estimator, for testing the tests.
 #[derive(Clone, Copy, Debug)]
 pub struct EstimatorLaw {
     /// Per-step discount of eq. (16); the paper's is gamma^{1/2}.
@@ -245,7 +245,7 @@ impl EstimatorLaw {
     }
 }
 
-/// b_i of one sample for `sample_gradients`: called with (i, Q-hat_i, the snapshot of
+/// b_i of one sample for `Sampler::gradients`: called with (i, Q-hat_i, the snapshot of
 /// N^{kappa_p}_i, N^{kappa_p+kappa_r}_i, their rewards since T1).
 pub type SampleBaseline<'a> =
     dyn FnMut(usize, f64, &[(usize, usize, usize)], &[usize], &[&[f64]]) -> Subtract + 'a;
@@ -315,41 +315,86 @@ impl Episode {
     }
 }
 
-/// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter table
-/// theta that every agent knows exactly (theta-hat^i = theta), concatenated agent by agent
-/// (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) (the paper's
-/// estimator: `|_, _, _, _, _| Subtract::Same(0.0)`). Uses the
-/// same horizon, rollout, Q-hat and g-hat code as the agent core.
-#[allow(clippy::too_many_arguments)]
-pub fn sample_gradients(
-    env: &dyn FactoredEnv,
-    policy: &CoupledSoftmax,
-    kappa_p: u32,
-    reward_radius: u32,
-    graph: &crate::graph::Graph,
-    gamma: f64,
-    theta: &Params,
-    law: EstimatorLaw,
-    baseline: &mut SampleBaseline,
-    rng: &mut Stream,
-) -> Vec<f64> {
-    let ep = sample_episode(env, policy, gamma, theta, law, rng);
-    let t1 = ep.h.t1 as usize;
-    let mut out = Vec::with_capacity(env.n_agents() * policy.dim());
-    for i in 0..env.n_agents() {
-        let reward_scope = graph.k_hop(i, reward_radius);
-        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][t1..]).collect();
-        let q = q_hat(&scope, law.q_discount, env.n_agents());
-        let snapshot = ep.snapshot(t1, &graph.k_hop(i, kappa_p));
-        let b = baseline(i, q, &snapshot, &reward_scope, &scope);
-        out.extend(baselined_gradient(
-            policy, i, &snapshot, theta, q, &b, gamma,
-        ));
-    }
-    out
+/// What drawing gradient samples at a fixed theta needs of a scenario: its environment,
+/// policy, graph, gamma and radii (`Sampler::of` a built setup).
+pub struct Sampler<'a> {
+    pub env: &'a dyn FactoredEnv,
+    pub policy: &'a CoupledSoftmax,
+    pub graph: &'a crate::graph::Graph,
+    pub kappa_p: u32,
+    pub reward_radius: u32,
+    pub gamma: f64,
 }
 
-/// b_{i,tau} for tau = 0..=T1 of one sample for `sample_every_step_gradients`: called with
+impl<'a> Sampler<'a> {
+    pub fn of(setup: &'a crate::scenario::Setup) -> Sampler<'a> {
+        Sampler {
+            env: &*setup.env,
+            policy: &setup.policy,
+            graph: &setup.graph,
+            kappa_p: setup.spec.kappa_p,
+            reward_radius: setup.reward_radius(),
+            gamma: setup.gamma(),
+        }
+    }
+
+    /// One draw of every agent's gradient estimate (eq. 16-18) under a common parameter
+    /// table theta that every agent knows exactly (theta-hat^i = theta), concatenated agent
+    /// by agent (length N d), with `baseline`'s b_i subtracted from Q-hat_i in eq. (18) (the
+    /// paper's estimator: `|_, _, _, _, _| Subtract::Same(0.0)`). Uses the same horizon,
+    /// rollout, Q-hat and g-hat code as the agent core.
+    pub fn gradients(
+        &self,
+        theta: &Params,
+        law: EstimatorLaw,
+        baseline: &mut SampleBaseline,
+        rng: &mut Stream,
+    ) -> Vec<f64> {
+        let ep = sample_episode(self.env, self.policy, self.gamma, theta, law, rng);
+        let t1 = ep.h.t1 as usize;
+        self.per_agent(|i, reward_scope, policy_scope| {
+            let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][t1..]).collect();
+            let q = q_hat(&scope, law.q_discount, self.env.n_agents());
+            let snapshot = ep.snapshot(t1, policy_scope);
+            let b = baseline(i, q, &snapshot, reward_scope, &scope);
+            baselined_gradient(self.policy, i, &snapshot, theta, q, &b, self.gamma)
+        })
+    }
+
+    /// `gradients` for the every-step estimator (beyond the paper, `every_step_gradient`):
+    /// the same episode, every tau <= T1 used.
+    pub fn every_step_gradients(
+        &self,
+        theta: &Params,
+        law: EstimatorLaw,
+        baseline: &mut EveryStepBaseline,
+        rng: &mut Stream,
+    ) -> Vec<f64> {
+        let ep = sample_episode(self.env, self.policy, self.gamma, theta, law, rng);
+        self.per_agent(|i, reward_scope, policy_scope| {
+            let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][..]).collect();
+            let q = q_hats(&scope, ep.h, law.q_discount, self.env.n_agents());
+            let snapshots: Vec<_> = (0..=ep.h.t1 as usize)
+                .map(|tau| ep.snapshot(tau, policy_scope))
+                .collect();
+            let b = baseline(i, &q, &snapshots, reward_scope, &scope, ep.h);
+            every_step_gradient(self.policy, i, &snapshots, theta, &q, &b)
+        })
+    }
+
+    /// Agent by agent: `grad(i, N^{kappa_p+kappa_r}_i, N^{kappa_p}_i)`, concatenated.
+    fn per_agent(&self, mut grad: impl FnMut(usize, &[usize], &[usize]) -> Vec<f64>) -> Vec<f64> {
+        let mut out = Vec::with_capacity(self.env.n_agents() * self.policy.dim());
+        for i in 0..self.env.n_agents() {
+            let reward_scope = self.graph.k_hop(i, self.reward_radius);
+            let policy_scope = self.graph.k_hop(i, self.kappa_p);
+            out.extend(grad(i, &reward_scope, &policy_scope));
+        }
+        out
+    }
+}
+
+/// b_{i,tau} for tau = 0..=T1 of one sample for `Sampler::every_step_gradients`: called with
 /// (i, Q-hat_{i,tau} by tau, the snapshots of N^{kappa_p}_i by tau, N^{kappa_p+kappa_r}_i,
 /// their rewards r_{0..=T1+T2}, the horizons); see `Baseline::take_every_step`.
 pub type EveryStepBaseline<'a> = dyn FnMut(
@@ -361,34 +406,3 @@ pub type EveryStepBaseline<'a> = dyn FnMut(
         Horizons,
     ) -> Vec<Subtract>
     + 'a;
-
-/// `sample_gradients` for the every-step estimator (beyond the paper,
-/// `every_step_gradient`): the same episode, every tau <= T1 used.
-#[allow(clippy::too_many_arguments)]
-pub fn sample_every_step_gradients(
-    env: &dyn FactoredEnv,
-    policy: &CoupledSoftmax,
-    kappa_p: u32,
-    reward_radius: u32,
-    graph: &crate::graph::Graph,
-    gamma: f64,
-    theta: &Params,
-    law: EstimatorLaw,
-    baseline: &mut EveryStepBaseline,
-    rng: &mut Stream,
-) -> Vec<f64> {
-    let ep = sample_episode(env, policy, gamma, theta, law, rng);
-    let mut out = Vec::with_capacity(env.n_agents() * policy.dim());
-    for i in 0..env.n_agents() {
-        let reward_scope = graph.k_hop(i, reward_radius);
-        let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][..]).collect();
-        let q = q_hats(&scope, ep.h, law.q_discount, env.n_agents());
-        let policy_scope = graph.k_hop(i, kappa_p);
-        let snapshots: Vec<_> = (0..=ep.h.t1 as usize)
-            .map(|tau| ep.snapshot(tau, &policy_scope))
-            .collect();
-        let b = baseline(i, &q, &snapshots, &reward_scope, &scope, ep.h);
-        out.extend(every_step_gradient(policy, i, &snapshots, theta, &q, &b));
-    }
-    out
-}

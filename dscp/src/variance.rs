@@ -5,7 +5,7 @@
 //! warm-up whose samples are not counted.
 
 use clap::Args;
-use common::estimator::{sample_every_step_gradients, sample_gradients, EstimatorLaw};
+use common::estimator::{EstimatorLaw, Sampler};
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline};
 use common::rng::{stream, Who};
@@ -79,24 +79,16 @@ pub fn spread(
     seed: u64,
 ) -> Spread {
     let (n, d) = (setup.n(), setup.dim());
-    let kp = setup.spec.kappa_p;
     let mut baselines: Vec<Baseline> = (0..n)
         .map(|i| Baseline::new(estimator.baseline, setup.baseline_shape(i)))
         .collect();
     let law = EstimatorLaw::paper(setup.gamma());
+    let sampler = Sampler::of(setup);
     let mut rng = stream(seed, Who::Env, 1);
     let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
     for k in 0..warm_up + samples {
-        let (env, policy, graph) = (&*setup.env, &setup.policy, &setup.graph);
-        let (radius, gamma) = (setup.reward_radius(), setup.gamma());
         let g = if estimator.every_step {
-            sample_every_step_gradients(
-                env,
-                policy,
-                kp,
-                radius,
-                graph,
-                gamma,
+            sampler.every_step_gradients(
                 theta,
                 law,
                 &mut |i, q, snapshots, scope, rewards, h| {
@@ -105,13 +97,7 @@ pub fn spread(
                 &mut rng,
             )
         } else {
-            sample_gradients(
-                env,
-                policy,
-                kp,
-                radius,
-                graph,
-                gamma,
+            sampler.gradients(
                 theta,
                 law,
                 &mut |i, q, snapshot, scope, rewards| {

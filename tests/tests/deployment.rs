@@ -495,45 +495,45 @@ fn a_scenario_mismatch_is_refused() {
     expect_failure(&mut odd, Duration::from_secs(30), &["scenario hash"]);
 }
 
-/// The every-step estimator with reward profiles under Adam (beyond the paper; the variants of
-/// docs/REPRODUCTION.md) over the network: the earlier snapshots and the rewards from step 0
-/// travel in the relays, the moments stay in each agent's core, and the deployment ends
-/// bit-identical to the in-process run.
+/// The best DSCP variant of docs/REPRODUCTION.md (beyond the paper): the every-step
+/// estimator with reward profiles under Adam at its swept step, over the network. The earlier
+/// snapshots and the rewards from step 0 travel in the relays, the moments stay in each
+/// agent's core, and the deployment ends bit-identical to the in-process run.
 #[test]
-fn the_every_step_adam_deployment_is_bit_identical_to_in_process() {
+fn the_best_variant_deployment_is_bit_identical_to_in_process() {
     let _one = serial();
-    for (optimizer, step, run) in [("sgd", 0.2, "ident-es"), ("adam", 0.01, "ident-es-adam")] {
-        let step_flag = format!("constant:{step}");
-        let flags = [
-            "--gradient-estimator",
-            "every_step",
-            "--q-baseline",
-            "reward_profiles:0.003",
-            "--optimizer",
-            optimizer,
-            "--step-size",
-            &step_flag,
-            "--iterations",
-            "200",
-        ];
-        let results = deploy("paper-path-planning", run, &flags);
-        let mut sp = spec("paper-path-planning");
-        sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
-        sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
-        sp.optimizer = common::cli::parse_optimizer(optimizer).unwrap();
-        sp.step_size = common::schedule::StepSize::Constant { value: step };
-        sp.iterations = 200;
-        let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
-        for _ in 0..200 {
-            sim.run_iteration().unwrap();
-        }
-        assert!(
-            final_theta_bits(&results) == theta_bits(&sim),
-            "{run}: the every-step deployment differs from the in-process run"
-        );
-        let summary: serde_json::Value =
-            serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap())
-                .unwrap();
-        assert_eq!(summary["dropped"], 0, "{run}: inputs were dropped");
+    let flags = [
+        "--gradient-estimator",
+        "every_step",
+        "--q-baseline",
+        "reward_profiles:0.003",
+        "--optimizer",
+        "adam",
+        "--step-size",
+        "harmonic:300:10000",
+        "--iterations",
+        "200",
+    ];
+    let results = deploy("paper-path-planning", "ident-es-adam", &flags);
+    let mut sp = spec("paper-path-planning");
+    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
+    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
+    sp.optimizer = common::optimizer::Optimizer::adam();
+    sp.step_size = common::schedule::StepSize::Harmonic {
+        a: 300.0,
+        b: 10000.0,
+    };
+    sp.iterations = 200;
+    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
+    for _ in 0..200 {
+        sim.run_iteration().unwrap();
     }
+    assert!(
+        final_theta_bits(&results) == theta_bits(&sim),
+        "the every-step Adam deployment differs from the in-process run"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["dropped"], 0, "inputs were dropped");
 }

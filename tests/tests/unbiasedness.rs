@@ -7,9 +7,7 @@
 //! Scenario: tiny-line (3 agents on a line, map s -> {u, l} -> e, gamma = 0.6), where the
 //! per-sample noise is small enough for the wrong estimators to be told apart.
 
-use common::estimator::{
-    sample_every_step_gradients, sample_gradients, EstimatorLaw, SampleBaseline,
-};
+use common::estimator::{EstimatorLaw, SampleBaseline, Sampler};
 use common::exact::Exact;
 use common::params::Params;
 use common::q_baseline::{Baseline, QBaseline, Subtract};
@@ -50,33 +48,37 @@ fn check_with(
     samples: u64,
     coords: Option<std::ops::Range<usize>>,
 ) -> MeanTest {
+    mean_test_of(scenario, kappa_p, seed, samples, coords, |s, theta, rng| {
+        s.gradients(theta, wrong(s.gamma), baseline, rng)
+    })
+}
+
+/// The mean test of `samples` draws of `draw` at a random theta (seeded by `seed`) against
+/// the exact gradient, over `coords` of the N d (all when None).
+fn mean_test_of(
+    scenario: &str,
+    kappa_p: u32,
+    seed: u64,
+    samples: u64,
+    coords: Option<std::ops::Range<usize>>,
+    mut draw: impl FnMut(&Sampler, &Params, &mut common::rng::Stream) -> Vec<f64>,
+) -> MeanTest {
     let mut sp = spec(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     let theta = random_theta(s.n(), s.dim(), seed);
     let exact = Exact::new(&s).evaluate(&theta, true).gradient.unwrap();
     let coords = coords.unwrap_or(0..s.n() * s.dim());
-    let law = wrong(s.gamma());
+    let sampler = Sampler::of(&s);
     let mut m = Moments::new(coords.len());
     let mut rng = stream(seed, Who::Env, 1);
     for _ in 0..samples {
-        let g = sample_gradients(
-            &*s.env,
-            &s.policy,
-            kappa_p,
-            s.reward_radius(),
-            &s.graph,
-            s.gamma(),
-            &theta,
-            law,
-            baseline,
-            &mut rng,
-        );
+        let g = draw(&sampler, &theta, &mut rng);
         m.add(&g[coords.clone()]);
     }
     let t = mean_test(&m, &exact.as_slice()[coords], ALPHA);
     println!(
-        "{scenario}, kappa_p = {kappa_p}, {law:?}: M = {}, K = {}, naive chi2/dof = {:.2}, max|z| = {:.2} (threshold {:.2}), \
+        "{scenario}, kappa_p = {kappa_p}: M = {}, K = {}, naive chi2/dof = {:.2}, max|z| = {:.2} (threshold {:.2}), \
          Hotelling = {:.1} on rank {} (threshold {:.1}), total variance {:.4}",
         t.samples, t.coordinates, t.naive_chi2_per_dof, t.max_abs_z, t.max_z_threshold, t.hotelling, t.rank, t.hotelling_threshold, t.total_variance
     );
@@ -273,40 +275,18 @@ fn check_every_step(
     samples: u64,
     coords: Option<std::ops::Range<usize>>,
 ) -> MeanTest {
-    let mut sp = spec(scenario);
-    sp.kappa_p = kappa_p;
-    let s = sp.build().unwrap();
-    let theta = random_theta(s.n(), s.dim(), seed);
-    let exact = Exact::new(&s).evaluate(&theta, true).gradient.unwrap();
-    let coords = coords.unwrap_or(0..s.n() * s.dim());
-    let law = law(s.gamma());
     let mut b = learnt(scenario, kappa_p, kind);
-    let mut m = Moments::new(coords.len());
-    let mut rng = stream(seed, Who::Env, 1);
-    for _ in 0..samples {
-        let g = sample_every_step_gradients(
-            &*s.env,
-            &s.policy,
-            kappa_p,
-            s.reward_radius(),
-            &s.graph,
-            s.gamma(),
-            &theta,
-            law,
+    println!("every step with {kind:?}:");
+    mean_test_of(scenario, kappa_p, seed, samples, coords, |s, theta, rng| {
+        s.every_step_gradients(
+            theta,
+            law(s.gamma),
             &mut |i, q, snaps, scope, rewards, h| {
                 b[i].take_every_step(q, snaps, scope, rewards, h.t2)
             },
-            &mut rng,
-        );
-        m.add(&g[coords.clone()]);
-    }
-    let t = mean_test(&m, &exact.as_slice()[coords], ALPHA);
-    println!(
-        "every step, {scenario}, kappa_p = {kappa_p}, {kind:?}, {law:?}: M = {}, K = {}, max|z| = {:.2} (threshold {:.2}), \
-         Hotelling = {:.1} on rank {} (threshold {:.1}), total variance {:.4}",
-        t.samples, t.coordinates, t.max_abs_z, t.max_z_threshold, t.hotelling, t.rank, t.hotelling_threshold, t.total_variance
-    );
-    t
+            rng,
+        )
+    })
 }
 
 /// The every-step estimator (beyond the paper) is unbiased for kappa_p = 0, 1, 2, alone and

@@ -49,7 +49,14 @@ pub(super) fn plots(
     };
     let j_star = vec![("J* (optimum of the policy class)".to_string(), opt.j_star)];
     if comparison {
-        let methods = ["DSCP kappa_p=2", "DSCP-VR kappa_p=2", "SAC", "DPG"];
+        let methods = [
+            "DSCP kappa_p=2",
+            "DSCP-VR kappa_p=2",
+            "DSCP-ES-VR kappa_p=2",
+            "DSCP-ES-VR-Adam kappa_p=2",
+            "SAC",
+            "DPG",
+        ];
         let mut s = pick(&methods, 0, 1);
         s.push(Series {
             name: "exact ascent, eta = 1 (x = ascent step)".into(),
@@ -80,7 +87,12 @@ pub(super) fn plots(
             },
             &pick(&methods, 4, 1),
         )?;
-        let dscp = ["DSCP kappa_p=2", "DSCP-VR kappa_p=2"];
+        let dscp = [
+            "DSCP kappa_p=2",
+            "DSCP-VR kappa_p=2",
+            "DSCP-ES-VR kappa_p=2",
+            "DSCP-ES-VR-Adam kappa_p=2",
+        ];
         let without_zero = |mut s: Vec<Series>| {
             for x in &mut s {
                 x.points.retain(|p| p.0 > 0.0);
@@ -134,6 +146,9 @@ pub(super) fn plots(
                     "DSCP-VR kappa_p=0",
                     "DSCP-VR kappa_p=1",
                     "DSCP-VR kappa_p=2",
+                    "DSCP-ES-VR kappa_p=0",
+                    "DSCP-ES-VR kappa_p=1",
+                    "DSCP-ES-VR kappa_p=2",
                 ],
                 0,
                 1,

@@ -159,9 +159,12 @@ fn prefix(v: Variant) -> String {
 }
 
 /// The recorded sweep winners of the every-step variants (docs/REPRODUCTION.md).
-const RECORDED_ES: StepSize = StepSize::Constant { value: 0.03 };
-const RECORDED_ES_VR: StepSize = StepSize::Constant { value: 0.2 };
-const RECORDED_ES_VR_ADAM: StepSize = StepSize::Constant { value: 0.01 };
+const RECORDED_ES: StepSize = StepSize::Constant { value: 0.1 };
+const RECORDED_ES_VR: StepSize = StepSize::Constant { value: 0.4 };
+const RECORDED_ES_VR_ADAM: StepSize = StepSize::Harmonic {
+    a: 300.0,
+    b: 10000.0,
+};
 
 /// The settings each method is run at outside `all`: the winners of the recorded sweep
 /// (docs/REPRODUCTION.md, "Step sizes"); `all` uses the winners of its own sweep.
