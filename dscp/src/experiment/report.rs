@@ -217,14 +217,14 @@ fn best_variant(s: &mut String, p: &Part) {
 pub(super) fn transfer_report(s: &mut String, rows: &[(String, Optimum, Part)], seeds: u64) {
     let _ = writeln!(
         s,
-        "## The ranking on scenarios that were not tuned on\n\n         Each method at the setting the sweep chose on the paper scenario, {seeds} seeds, same iterations.          J* is the optimum of the kappa_p = 2 policy class (the class of the DSCP rows; SAC and DPG run          independent policies, kappa_p = 0), by the same exact ascent.\n"
+        "## The ranking on scenarios that were not tuned on\n\nEach method at the setting the sweep chose on the paper scenario, {seeds} seeds, same iterations. J* is the optimum of the kappa_p = 2 policy class (the class of the DSCP rows; SAC and DPG run independent policies, kappa_p = 0), by the same exact ascent.\n"
     );
     for (name, o, p) in rows {
         let mut ranked: Vec<(&(String, String), &Summary)> = p.iter().collect();
         ranked.sort_by(|x, y| y.1.final_j.0.total_cmp(&x.1.final_j.0));
         let _ = writeln!(
             s,
-            "**{name}**: J(0) = {:.5}, J* = {:.5} ({} ascent steps{}).\n\n             | rank | method | setting | final J (mean +- sd) | fraction of J* - J(0) | seeds reaching 95% | environment steps to it (mean of those) |\n|---|---|---|---|---|---|---|",
+            "**{name}**: J(0) = {:.5}, J* = {:.5} ({} ascent steps{}).\n\n| rank | method | setting | final J (mean +- sd) | fraction of J* - J(0) | seeds reaching 95% | environment steps to it (mean of those) |\n|---|---|---|---|---|---|---|",
             o.j0,
             o.j_star,
             o.steps,
