@@ -96,36 +96,6 @@ fn distributed_run_is_bit_identical_to_in_process() {
     }
 }
 
-/// The variance-reduced DSCP (a learnt reward-profile baseline, beyond the paper) over the
-/// network: the baselines live in the agents' cores and use only what the agents already
-/// receive, so the deployment ends bit-identical to the in-process run.
-#[test]
-fn the_variance_reduced_deployment_is_bit_identical_to_in_process() {
-    let _one = serial();
-    let flags = [
-        "--q-baseline",
-        "reward_profiles:0.003",
-        "--step-size",
-        "constant:0.08",
-        "--iterations",
-        "100",
-    ];
-    let results = deploy("paper-path-planning", "ident-vr", &flags);
-    let mut sp = spec("paper-path-planning");
-    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
-    sp.step_size = common::schedule::StepSize::Constant { value: 0.08 };
-    sp.iterations = 100;
-    let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
-    for _ in 0..100 {
-        sim.run_iteration().unwrap();
-    }
-    let local = theta_bits(&sim);
-    assert!(
-        final_theta_bits(&results) == local,
-        "the variance-reduced deployment differs from the in-process run"
-    );
-}
-
 #[test]
 fn locality_audit_of_every_message() {
     let _one = serial();

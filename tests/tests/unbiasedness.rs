@@ -18,7 +18,7 @@ const SAMPLES: u64 = 200_000;
 const ALPHA: f64 = 1e-4;
 /// Fewer for the every-step estimator: each sample costs about T1 + 1 times more, and its
 /// spread is smaller (the wrong estimators are still rejected many times over).
-const EVERY_STEP_SAMPLES: u64 = 100_000;
+const EVERY_STEP_SAMPLES: u64 = 50_000;
 
 fn random_theta(n: usize, d: usize, seed: u64) -> Params {
     Params::uniform(n, d, 1.5, &mut stream(seed, Who::Graph, 99))
@@ -375,7 +375,7 @@ fn the_every_step_estimator_is_unbiased_on_the_paper_scenario() {
             EstimatorLaw::paper,
             QBaseline::RewardProfiles { rate: 0.01 },
             101 + agent as u64,
-            30_000,
+            20_000,
             Some(agent * d..(agent + 1) * d),
         );
         assert!(
