@@ -2,6 +2,7 @@
 //! boundary to go on from or to redo from, the epochs rebuilt), messages of another
 //! generation held or dropped (`membership::is_current`), and a graceful leave asked for.
 
+use crate::host::{Admit, Delivery};
 use crate::Agent;
 use common::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
 use common::membership::{is_current, Decision, EpochSetups};
@@ -68,21 +69,39 @@ impl Agent {
         t: u64,
         input: AgentInput,
     ) -> Option<AgentInput> {
+        match self.admit(gen, t, &|| format!("key {}", m.key)) {
+            Admit::Yes => Some(input),
+            Admit::Later => {
+                self.hold(Delivery::Wire(m));
+                None
+            }
+            Admit::No => None,
+        }
+    }
+
+    /// Whether an input of iteration t from generation `gen` is current (Yes), from a later
+    /// generation (Later: hold it), or computed before a decision that redoes t (No: dropped
+    /// and counted; `label` names it in the log).
+    pub(crate) fn admit(&mut self, gen: u32, t: u64, label: &dyn Fn() -> String) -> Admit {
         let own = self.decisions.len() as u32;
         if gen > own {
-            if self.ahead.len() < 4096 {
-                self.ahead.push(m);
-            }
-            return None;
+            return Admit::Later;
         }
         if !is_current(&self.decisions, own, gen, t) {
             self.note_drop(
                 DropKind::Stale,
-                &format!("key {}: iteration {t} from generation {gen} (this is {own}): computed before a decision that redoes it", m.key),
+                &format!("{}: iteration {t} from generation {gen} (this is {own}): computed before a decision that redoes it", label()),
             );
-            return None;
+            return Admit::No;
         }
-        Some(input)
+        Admit::Yes
+    }
+
+    /// Keeps an input of a later generation until this agent learns that decision.
+    pub(crate) fn hold(&mut self, d: Delivery) {
+        if self.ahead.len() < 4096 {
+            self.ahead.push(d);
+        }
     }
 
     /// Applies the membership decisions the env-server announced (all so far, in order):

@@ -13,30 +13,47 @@
 use clap::Parser;
 use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::membership::{Decision, EpochSetups};
-use common::rng::Who;
 use common::scenario::EnvFactory;
 use common::scenario::Setup;
 use common::wire::{
-    Control, ControlKind, Monitor, NeighbourMsg, Observation, Peer, Resend, Status, Want, Wanted,
+    Control, ControlKind, HostedAction, Monitor, NeighbourMsg, Observation, Peer, Resend, Status,
+    Want, Wanted,
 };
+use host::{Admit, Delivery, Links, Local};
 use net::codec::{agent_name, decode, decode_gen};
 use net::keys::Member;
-use net::session::{Inbox, Incoming, Outbox};
+use net::session::{Incoming, Outbox};
 use net::{Keys, RunArgs};
 use serde::{Deserialize, Serialize};
+use std::cell::RefCell;
 use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::rc::Rc;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
 use zenoh::sample::SampleKind;
 
 #[derive(Parser)]
 #[command(name = "agent", about = "One DSCP agent process (Zenoh)")]
 struct Args {
-    /// This agent's id, 0..N-1.
+    /// This agent's id, 0..N-1 (one agent in this process).
+    #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
+    id: Option<usize>,
+    /// An agent host: run these agents (ids and ranges, `0-249` or `0-9,20-29`) in this one
+    /// process with one Zenoh session. Edges between them are delivered in memory, edges to
+    /// other processes go over Zenoh on the usual keys, and the env-server sends and takes
+    /// one message per host per step (`env/obs/host/<h>`, `env/act/host/<h>`). Checkpoints
+    /// are the agents' own files (`--state` is then a folder), so a host restarts like any
+    /// agent, and an agent may move between hosts and processes of its own across restarts.
     #[arg(long)]
-    id: usize,
+    ids: Option<String>,
+    /// With --ids: the host's name in its keys (default `h<first id>`).
+    #[arg(long, requires = "ids")]
+    host_name: Option<String>,
+    /// With --ids: also publish the edge messages delivered in memory, so that Zenoh tools
+    /// see every message (the receivers in this host ignore those copies).
+    #[arg(long, requires = "ids")]
+    publish_internal: bool,
     #[command(flatten)]
     common: RunArgs,
     /// Seconds to wait for the router and for the env-server's start signal.
@@ -44,7 +61,8 @@ struct Args {
     join_timeout: f64,
     #[command(flatten)]
     recovery: net::state::RecoveryArgs,
-    /// Checkpoint (default file results/<run>/state/agent-<id>.json).
+    /// Checkpoint (default file results/<run>/state/agent-<id>.json; with --ids a folder,
+    /// default results/<run>/state, holding agent-<id>.json of each agent).
     #[command(flatten)]
     state: net::state::StateArgs,
     /// Leave the run after iteration T (as on SIGTERM): ask the env-server, which removes
@@ -77,9 +95,8 @@ pub(crate) const ENV_ALIVE: usize = 3;
 const RESEND: usize = 4;
 
 mod decisions;
+mod host;
 mod join;
-
-use decisions::{epochs_after, neighbours_ever};
 
 /// The checkpoint file of an agent process.
 #[derive(Serialize, Deserialize)]
@@ -109,8 +126,11 @@ struct AgentState {
 pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();
     let args = Args::parse();
-    let who = format!("agent {}", args.id);
-    net::run_program(&who, run(args, custom))
+    let who = match (&args.id, &args.ids) {
+        (Some(i), _) => format!("agent {i}"),
+        (None, ids) => format!("agent host {}", ids.as_deref().unwrap_or("")),
+    };
+    net::run_program(&who, host::run(args, custom))
 }
 
 struct Agent {
@@ -140,9 +160,11 @@ struct Agent {
     /// While decisions are possible: the checkpoints of the last two boundaries.
     saved: Vec<AgentCheckpoint>,
     /// Inputs from a later generation than this agent's, kept until it learns the decision.
-    ahead: Vec<Incoming>,
+    ahead: Vec<Delivery>,
     /// Inputs to feed again (after a decision was applied).
-    replay: VecDeque<Incoming>,
+    replay: VecDeque<Delivery>,
+    /// The other agents of this process and the messages between them (`host.rs`).
+    links: Rc<RefCell<Links>>,
     /// `--leave-at`, and whether the request to leave was sent.
     leave_at: Option<u64>,
     asked_to_leave: bool,
@@ -159,358 +181,6 @@ struct Agent {
     asks: [u64; 2],
     /// The last input decoded was a copy sent again on request.
     copy: bool,
-}
-
-async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
-    let base = Arc::new(args.common.setup_with(custom)?);
-    args.common.faults.check()?;
-    args.recovery.check()?;
-    let id = args.id;
-    let keys = args.common.keys()?;
-    let run_name = args.common.net.run.clone();
-    let default = PathBuf::from("results")
-        .join(&run_name)
-        .join("state")
-        .join(format!("agent-{id}.json"));
-    let (state_path, resumed): (PathBuf, Option<AgentState>) = args.state.load(default)?;
-    if let Some(st) = &resumed {
-        check_state(st, &state_path, id, &run_name, &base.hash)?;
-    }
-    // Membership changes scripted in the scenario and, after a restart, the decisions known
-    // so far: every process switches at the same boundaries (ids beyond N are agents that
-    // join later).
-    let decisions = resumed.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
-    let epochs = epochs_after(&base, &decisions)?;
-    let setup = epochs.at(0).clone();
-    let n = setup.n();
-    // A new agent joins with --join (it is in the epochs once admitted).
-    let joining = args.join && resumed.is_none();
-    if id >= n && !joining {
-        return Err(format!(
-            "agent id {id} is out of range: the scenario has {n} agents (ids 0..={}); a new agent joins a running deployment with --join --neighbours",
-            n - 1
-        ));
-    }
-    if joining && args.neighbours.is_empty() {
-        return Err("--join needs --neighbours (at least one member to connect to)".into());
-    }
-    let initial_theta = match &args.initial_theta {
-        Some(f) => join::read_theta(f, args.initial_theta_row, setup.dim())?,
-        None => Vec::new(),
-    };
-    // The agents this one ever neighbours (their resend requests concern it).
-    let mut neighbours = match joining {
-        true => args.neighbours.clone(),
-        false => neighbours_ever(&epochs, id),
-    };
-    neighbours.sort_unstable();
-    neighbours.dedup();
-    let config =
-        args.common
-            .net
-            .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
-    let join = Duration::from_secs_f64(args.join_timeout);
-    let patience = Duration::from_secs_f64(args.recovery.patience);
-    let mut timer = args.recovery.timer();
-    let session = net::session::open(config, join).await?;
-    let mut inbox = Inbox::default();
-    // Subscriptions first, then the token: once the env-server sees the token, the
-    // subscriptions are in place (the start-up barrier needs no sleeps).
-    inbox.subscribe(&session, &keys.obs(id), OBS).await?;
-    inbox
-        .subscribe(&session, &keys.edges_into(id), EDGE)
-        .await?;
-    inbox.subscribe(&session, &keys.ctl_all(), CTL).await?;
-    inbox
-        .subscribe(&session, &keys.resend_env(), RESEND)
-        .await?;
-    for &l in &neighbours {
-        inbox.subscribe(&session, &keys.resend(l), RESEND).await?;
-    }
-    inbox
-        .watch_liveliness(
-            &session,
-            &format!("{}/alive/env/**", keys.base()),
-            ENV_ALIVE,
-        )
-        .await?;
-    let nonce = net::process_nonce();
-    let alive = keys.alive_agent(id, &setup.hash, &nonce);
-    // A new agent declares its token once admitted: a request with a wrong id (one already
-    // taken) is refused, instead of aborting the run as a second process for that id.
-    let mut _token = match joining {
-        true => None,
-        false => Some(net::session::declare_token(&session, &alive).await?),
-    };
-    let faults = args
-        .common
-        .faults
-        .layer(Who::Agent(id), &state_path, resumed.is_some())?;
-    let mut outbox = Outbox::new(session, &run_name, &agent_name(id)).with_faults(faults);
-    let who = (run_name.as_str(), id, setup.hash.as_str());
-    let admitted = match joining {
-        true => Some(
-            join::ask_to_join(
-                &mut outbox,
-                &mut inbox,
-                &keys,
-                who,
-                (&neighbours, &initial_theta),
-                join,
-            )
-            .await?,
-        ),
-        false => None,
-    };
-    if admitted.is_some() {
-        _token = Some(net::session::declare_token(&outbox.session, &alive).await?);
-    }
-    let (epochs, decisions, core) = match &admitted {
-        Some(a) => {
-            let epochs = epochs_after(&base, &a.decisions)?;
-            let core = AgentCore::join(epochs.at(a.first).clone(), id, None)?;
-            (epochs, a.decisions.clone(), core)
-        }
-        None => (epochs, decisions, AgentCore::new(setup.clone(), id)),
-    };
-    let mut agent = Agent {
-        out: outbox,
-        run: run_name.clone(),
-        me: agent_name(id),
-        id,
-        core,
-        epochs,
-        base,
-        decisions,
-        announced: None,
-        saved: Vec::new(),
-        ahead: Vec::new(),
-        replay: VecDeque::new(),
-        leave_at: args.leave_at,
-        asked_to_leave: false,
-        released: false,
-        pending_join: None,
-        env_alive: true,
-        go: None,
-        monitors: Vec::new(),
-        theta_before: Vec::new(),
-        keys,
-        rejected: 0,
-        duplicates: 0,
-        state_path,
-        sync_state: args.state.sync_state,
-        finished: false,
-        stopped: false,
-        asks: [0, 0],
-        copy: false,
-    };
-    let mut out = Vec::new();
-    match (resumed, admitted) {
-        (_, Some(a)) => {
-            tracing::info!(
-                "agent {id}: admitted to run `{run_name}` from iteration {} with edges to {neighbours:?}",
-                a.first
-            );
-            agent.out.gen = agent.decisions.len() as u32;
-            agent.pending_join = Some(a.first);
-            agent.go = Some(a.go);
-            agent.replay.extend(a.early);
-            agent.save_state()?;
-        }
-        (Some(st), None) => {
-            tracing::info!(
-                "agent {id}: resuming run `{run_name}` after iteration {} from {}",
-                st.core.completed,
-                agent.state_path.display()
-            );
-            // The epoch of the completed iteration, or (an agent waiting to join) of the next.
-            let c = st.core.completed;
-            let s = match agent.epochs.at(c) {
-                s if s.is_member(id) => s.clone(),
-                _ => agent.epochs.at(c + 1).clone(),
-            };
-            agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
-            agent.core = AgentCore::restore(s, st.core)
-                .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
-            agent.out.gen = agent.decisions.len() as u32;
-            agent.go = Some(st.go);
-            agent.monitors = st.monitors;
-            agent.rejected = st.rejected;
-            agent.duplicates = st.duplicates;
-            agent.request_resend(None).await?;
-        }
-        (None, None) => {
-            tracing::info!(
-                "agent {id}: joined run `{run_name}` (scenario {} hash {}), waiting for the start",
-                setup.spec.name,
-                setup.hash
-            );
-            if !agent.epochs.at(1).is_member(id) {
-                let s = agent
-                    .epochs
-                    .all()
-                    .iter()
-                    .find(|s| s.is_member(id))
-                    .expect("every id of the universe is a member once")
-                    .clone();
-                tracing::info!("agent {id}: joins at iteration {}", s.first);
-                agent.pending_join = Some(s.first);
-                agent.core = AgentCore::join(s, id, None)?;
-            }
-            let go = agent.wait_for_go(&mut inbox, join, &setup.hash).await?;
-            agent.go = Some(go);
-            // The first checkpoint: a crash before iteration 1 ends restarts without `go`.
-            agent.save_state()?;
-        }
-    }
-    agent.theta_before = agent.core.theta().to_vec();
-    let last = agent.go.as_ref().expect("set").iterations;
-    if agent.pending_join.is_some_and(|f| f > last) {
-        // Its first epoch begins after this run's last iteration: a member never, it waits
-        // for the stop (the env-server expects no status from it).
-        tracing::info!(
-            "agent {id}: joins at iteration {}, after this run's last ({last}): idle until the end",
-            agent.pending_join.unwrap_or(0)
-        );
-        agent.finished = true;
-    } else if agent.pending_join.is_some() {
-        // Joining later: the first input of that iteration starts it.
-    } else if agent.core.completed() < last {
-        let next = agent.core.completed() + 1;
-        agent.begin(next, &mut out).await?;
-    } else {
-        agent.finish().await?;
-    }
-    // SIGTERM: a request to leave the run (graceful), not a crash.
-    let terminated = Arc::new(std::sync::atomic::AtomicBool::new(false));
-    {
-        let flag = terminated.clone();
-        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
-            .map_err(|e| format!("cannot handle SIGTERM: {e}"))?;
-        tokio::spawn(async move {
-            term.recv().await;
-            flag.store(true, std::sync::atomic::Ordering::SeqCst);
-        });
-    }
-    let mut progress = Instant::now();
-    // The outputs in `out` answer a resend request.
-    let mut answered = false;
-    timer.waiting_for(agent.core.wanted().as_ref());
-    let mut next_ask = Instant::now() + timer.timeout();
-    loop {
-        // A finished iteration is durable before anything of the next one leaves.
-        if out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
-            agent.save_state_with_report(&out)?;
-        }
-        for o in std::mem::take(&mut out) {
-            agent.publish(o, &mut out, answered).await?;
-        }
-        answered = false;
-        if !out.is_empty() {
-            continue;
-        }
-        if agent.finished && agent.released && !agent.stopped {
-            tracing::info!(
-                "{}: left the run; nobody needs its messages any more",
-                agent.me
-            );
-            agent.stopped = true;
-        }
-        if agent.stopped {
-            tracing::info!(
-                "{}: resend timer at the end: {}",
-                agent.me,
-                timer.describe()
-            );
-            return agent.close().await;
-        }
-        // A message the fault layer held back goes out once this burst is over (it arrives
-        // after the ones sent behind it).
-        agent.out.release_held().await?;
-        let due = agent.leave_at.is_some_and(|t| agent.core.completed() >= t);
-        if (due || terminated.load(std::sync::atomic::Ordering::SeqCst)) && !agent.asked_to_leave {
-            agent.ask_to_leave().await?;
-        }
-        let next = match agent.replay.pop_front() {
-            Some(m) => Some(m),
-            None => inbox.next_before(next_ask.min(progress + patience)).await,
-        };
-        let Some(m) = next else {
-            // Not a member now (gone for good, or joining later): nothing to wait for but the
-            // env-server, as long as it is there.
-            if (agent.pending_join.is_some() || agent.left()) && agent.env_alive && !agent.stopped {
-                progress = Instant::now();
-                next_ask = progress + patience;
-                continue;
-            }
-            if Instant::now() >= progress + patience {
-                let what = if agent.finished {
-                    "the env-server to confirm the end of the run".to_string()
-                } else {
-                    agent.core.waiting_for()
-                };
-                return Err(format!("waited {patience:?} without progress for {what}"));
-            }
-            // The one message missing, unless the wait has reached --resend-after.
-            let want = agent.core.wanted().filter(|_| !timer.at_bound());
-            agent.request_resend(want).await?;
-            timer.backed_off();
-            next_ask = Instant::now() + timer.timeout();
-            continue;
-        };
-        let key = m.key.clone();
-        let input = agent.input(m, &setup.hash).await?;
-        if let Some(decisions) = agent.announced.take() {
-            agent.apply(decisions, &mut out).await?;
-            // A new agent may neighbour this one: its resend requests concern us.
-            for l in neighbours_ever(&agent.epochs, id) {
-                if !neighbours.contains(&l) {
-                    neighbours.push(l);
-                    let key = agent.keys.resend(l);
-                    inbox.subscribe(&agent.out.session, &key, RESEND).await?;
-                }
-            }
-            progress = Instant::now();
-            timer.waiting_for(agent.core.wanted().as_ref());
-            next_ask = progress + timer.timeout();
-        }
-        if let Some(input) = input {
-            // Progress: an input the core took (answering a peer's resend request is not:
-            // peers that wait on each other must not keep each other waiting forever).
-            let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
-            answered = answer;
-            let iteration = match &input {
-                AgentInput::Observation(o) => Some(o.iteration),
-                AgentInput::Neighbour(m) => Some(m.iteration),
-                _ => None,
-            };
-            agent
-                .core
-                .handle(input, &mut out)
-                .map_err(|e| e.to_string())?;
-            // A joining agent starts with the first input of its first iteration (filed
-            // early by the core: the others have begun it).
-            if let (Some(f), Some(t)) = (agent.pending_join, iteration) {
-                if t == f && agent.core.is_idle() {
-                    agent.begin(f, &mut out).await?;
-                }
-            }
-            // Rejections of this input are logged with its key (later ones, of inputs filed
-            // early, name the sender and kind).
-            for o in out.iter_mut() {
-                if let AgentOutput::Dropped { reason, .. } = o {
-                    *reason = format!("key {key}: {reason}");
-                }
-            }
-            if !answer && !out.iter().any(|o| matches!(o, AgentOutput::Dropped { .. })) {
-                let now = Instant::now();
-                timer.progress(now - progress, agent.copy);
-                timer.waiting_for(agent.core.wanted().as_ref());
-                progress = now;
-                next_ask = progress + timer.timeout();
-            }
-        }
-    }
 }
 
 /// A checkpoint must belong to this agent, run and scenario.
@@ -553,12 +223,36 @@ impl Agent {
     ) -> Result<(), String> {
         match o {
             AgentOutput::Act(a) => {
-                let key = self.keys.act(self.id);
-                self.out.send_copy(&key, &a, resent).await?
+                let batched = self.links.borrow().batch.is_some();
+                if batched && !resent {
+                    // In the host's batch of this burst (a copy goes on its own).
+                    let gen = self.out.gen;
+                    self.links.borrow_mut().acts.push(HostedAction {
+                        id: self.id,
+                        gen,
+                        act: a,
+                    });
+                } else {
+                    let key = self.keys.act(self.id);
+                    self.out.send_copy(&key, &a, resent).await?
+                }
             }
             AgentOutput::Send(m) => {
-                let key = self.keys.edge(m.from, m.to, m.body.kind());
-                self.out.send_copy(&key, &m, resent).await?
+                let local = self.links.borrow().local.get(&m.to).copied();
+                if local.is_none() || self.links.borrow().publish_internal {
+                    let key = self.keys.edge(m.from, m.to, m.body.kind());
+                    self.out.send_copy(&key, &m, resent).await?
+                }
+                if let Some(slot) = local {
+                    // In memory to an agent of this host (the same message, no fault layer).
+                    let gen = self.out.gen;
+                    let d = Delivery::Edge {
+                        msg: m,
+                        copy: resent,
+                        gen,
+                    };
+                    self.links.borrow_mut().queue.push_back(Local::To(slot, d));
+                }
             }
             AgentOutput::Done(t) => {
                 if let Some(r) = self.monitors.last().filter(|r| r.iteration == t).cloned() {
@@ -653,53 +347,19 @@ impl Agent {
             want,
         };
         tracing::debug!("{}: asking again for {ask}", self.me);
-        self.out.send(&self.keys.resend(self.id), &ask).await
-    }
-
-    /// Before the start: files early inputs with the core; returns the `go` signal.
-    async fn wait_for_go(
-        &mut self,
-        inbox: &mut Inbox,
-        join: Duration,
-        hash: &str,
-    ) -> Result<Control, String> {
-        let deadline = Instant::now() + join;
-        loop {
-            let Some(m) = inbox.next_before(deadline).await else {
-                return Err(format!(
-                    "the env-server did not start run `{}` within {join:?}",
-                    self.run
-                ));
+        let key = self.keys.resend(self.id);
+        if self.links.borrow().local.len() > 1 {
+            // The neighbours in this host hear it in memory.
+            let payload = net::codec::encode_gen(&self.run, &self.me, &ask, false, self.out.gen);
+            let m = Incoming {
+                key: key.clone(),
+                payload,
+                kind: SampleKind::Put,
+                source: RESEND,
             };
-            if m.source == CTL {
-                let Some(c) = self.control(&m) else { continue };
-                return match c.kind {
-                    ControlKind::Go if c.scenario_hash != hash => Err(format!(
-                        "the env-server runs scenario hash {}, this agent {hash}",
-                        c.scenario_hash
-                    )),
-                    ControlKind::Go => Ok(c),
-                    ControlKind::Abort => Err(format!(
-                        "the env-server aborted the run before it started: {}",
-                        c.reason.unwrap_or_default()
-                    )),
-                    ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
-                    ControlKind::Members => continue, // decisions come after the start
-
-                };
-            }
-            if let Some(input) = self.input(m, hash).await? {
-                let mut out = Vec::new();
-                self.core
-                    .handle(input, &mut out)
-                    .map_err(|e| e.to_string())?;
-                for o in out {
-                    if let AgentOutput::Dropped { kind, reason } = o {
-                        self.note_drop(kind, &reason);
-                    }
-                }
-            }
+            self.links.borrow_mut().queue.push_back(Local::Route(m));
         }
+        self.out.send(&key, &ask).await
     }
 
     fn control(&mut self, m: &Incoming) -> Option<Control> {
@@ -712,9 +372,37 @@ impl Agent {
         }
     }
 
-    /// Decodes a sample into a core input (None: dropped, or handled here).
-    async fn input(&mut self, m: Incoming, hash: &str) -> Result<Option<AgentInput>, String> {
+    /// Turns a delivery into a core input (None: dropped, held for later, or handled here).
+    async fn input(&mut self, d: Delivery, hash: &str) -> Result<Option<AgentInput>, String> {
         self.copy = false;
+        let m = match d {
+            Delivery::Wire(m) => m,
+            Delivery::Edge { msg, copy, gen } => {
+                self.copy = copy;
+                let t = msg.iteration;
+                return Ok(match self.admit(gen, t, &|| d_label(&msg)) {
+                    Admit::Yes => Some(AgentInput::Neighbour(msg)),
+                    Admit::Later => {
+                        self.hold(Delivery::Edge { msg, copy, gen });
+                        None
+                    }
+                    Admit::No => None,
+                });
+            }
+            Delivery::Obs { obs, copy, gen } => {
+                self.copy = copy;
+                let t = obs.iteration;
+                let label = || format!("observation of step {} in a host batch", obs.step);
+                return Ok(match self.admit(gen, t, &label) {
+                    Admit::Yes => Some(AgentInput::Observation(obs)),
+                    Admit::Later => {
+                        self.hold(Delivery::Obs { obs, copy, gen });
+                        None
+                    }
+                    Admit::No => None,
+                });
+            }
+        };
         match m.source {
             OBS => match decode_gen::<Observation>(&m.key, &m.payload, &self.run, "env") {
                 Ok((o, copy, gen)) => {
@@ -901,8 +589,9 @@ impl Agent {
         net::state::save(&self.state_path, &st, self.sync_state)
     }
 
-    /// The env-server confirmed the end: the checkpoint is no longer needed.
-    async fn close(self) -> Result<(), String> {
+    /// The env-server confirmed the end: the checkpoint is no longer needed (the host closes
+    /// the session once all its agents are done).
+    fn close(&mut self) -> Result<(), String> {
         net::state::remove(&self.state_path)?;
         tracing::info!(
             "{}: done after iteration {} ({} inputs rejected, {} copies ignored; resend requests: {} targeted, {} for everything{})",
@@ -917,7 +606,11 @@ impl Agent {
                 .map(|s| format!("; {s}"))
                 .unwrap_or_default()
         );
-        let _ = self.out.session.close().await;
         Ok(())
     }
+}
+
+/// How an in-memory edge message is named in a log line.
+fn d_label(m: &NeighbourMsg) -> String {
+    format!("edge/{}/{}/{} (in memory)", m.from, m.to, m.body.kind())
 }

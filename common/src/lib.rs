@@ -26,6 +26,7 @@ pub mod membership;
 pub mod metrics;
 pub mod optimizer;
 pub mod params;
+pub mod placement;
 pub mod policy;
 mod prefetch;
 pub mod q_baseline;

@@ -37,6 +37,35 @@ pub struct Action {
     pub action: usize,
 }
 
+/// env -> an agent host (`env/obs/host/<h>`): the observations of one burst for the agents
+/// that host runs, one message instead of one per agent (the host checks that every id is
+/// one of its own).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ObsBatch {
+    /// (agent id, its observation), in the order the env core produced them.
+    pub obs: Vec<(usize, Observation)>,
+}
+
+/// An agent host -> env (`env/act/host/<h>`): the actions of its agents of one burst (the env
+/// checks that every id is one the host declared in its liveliness token).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActBatch {
+    pub acts: Vec<HostedAction>,
+}
+
+/// One agent's action in an `ActBatch`, with the generation that agent is at (its
+/// membership decisions known, `Envelope::gen` of a single message).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HostedAction {
+    pub id: usize,
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub gen: u32,
+    pub act: Action,
+}
+
 /// Push-sum round (eq. 10): the sender l's p_{l,t} and breve-theta^l_t (N x d, row-major).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -389,7 +418,7 @@ pub struct Monitor {
 pub struct Envelope<T> {
     pub v: u32,
     pub run: String,
-    /// `env` or `agent/<i>`.
+    /// `env`, `agent/<i>` or `host/<h>` (an agent host's batches).
     pub from: String,
     /// True when this copy answers a resend request (so a receiver's retransmission timer
     /// can tell a late original from a recovered copy, as TCP's timestamps do).

@@ -67,6 +67,14 @@ enum Command {
     },
     /// Print the number of agents N of a scenario (its graph only; any environment kind).
     Agents { scenario: PathBuf },
+    /// Place the agents of a scenario on H hosts (`agent --ids`): one line per host, its
+    /// name and its ids (`h0 0-24`), regions of the graph grown breadth-first so that most
+    /// edges stay inside a host; the number of edges between hosts on standard error.
+    Hosts {
+        scenario: PathBuf,
+        #[arg(long)]
+        hosts: usize,
+    },
     /// Write a scenario with its environment as `"kind": "tabular"` tables (the same MDP):
     /// a template for your own problem, and the check of the tabular kind.
     Tabular {
@@ -217,6 +225,23 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 .membership()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
             println!("{}", m.universe());
+            Ok(())
+        }
+        Command::Hosts { scenario, hosts } => {
+            let spec = load_spec(&scenario, &Overrides::default())?;
+            let graph = spec
+                .build_graph()
+                .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
+            let parts = common::placement::bfs_parts(&graph, hosts)?;
+            for p in &parts {
+                println!("h{} {}", p[0], common::placement::format_ids(p));
+            }
+            eprintln!(
+                "dscp hosts: {} agents on {hosts} hosts, {} of {} edges between hosts",
+                graph.n(),
+                common::placement::cut_edges(&graph, &parts),
+                graph.edges().len()
+            );
             Ok(())
         }
         Command::Tabular { scenario, out } => {

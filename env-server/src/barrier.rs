@@ -97,6 +97,67 @@ impl Server {
                     }
                 }
             }
+            (
+                SampleKind::Put,
+                Ok(Member::Host {
+                    name,
+                    hash,
+                    nonce,
+                    ids,
+                }),
+            ) => {
+                if hash != self.setup.hash {
+                    return self.abort(format!("agent host `{name}` runs scenario hash {hash}, the env-server {}: start every process with the same scenario and overrides", self.setup.hash)).await;
+                }
+                if let Some(&i) = ids.iter().find(|&&i| i >= self.universe) {
+                    return self.abort(format!("agent host `{name}` claims agent {i}, but the run has {} ids (0..={}); new agents join as processes of their own", self.universe, self.universe - 1)).await;
+                }
+                if let Some((other, _)) = self.hosts.get(&name).filter(|(o, _)| *o != nonce) {
+                    return self
+                        .abort(format!(
+                            "two processes claim agent host `{name}` (nonces {other} and {nonce})"
+                        ))
+                        .await;
+                }
+                if let Some(i) = ids
+                    .iter()
+                    .copied()
+                    .find(|i| self.members.get(i).is_some_and(|o| *o != nonce))
+                {
+                    return self
+                        .abort(format!(
+                            "agent host `{name}` claims agent {i}, which another process runs"
+                        ))
+                        .await;
+                }
+                if let Some((i, h)) = ids.iter().find_map(|i| {
+                    self.host_of
+                        .get(i)
+                        .filter(|h| **h != name)
+                        .map(|h| (*i, h.clone()))
+                }) {
+                    return self
+                        .abort(format!(
+                            "agent hosts `{h}` and `{name}` both claim agent {i}"
+                        ))
+                        .await;
+                }
+                for &i in &ids {
+                    self.host_of.insert(i, name.clone());
+                }
+                tracing::info!("env-server: agent host `{name}` runs {} agents ({}); their observations go in one batch per step", ids.len(), common::placement::format_ids(&ids));
+                self.hosts.insert(name, (nonce, ids.into_iter().collect()));
+            }
+            (SampleKind::Delete, Ok(Member::Host { name, nonce, .. }))
+                if self.hosts.get(&name).is_some_and(|(n, _)| *n == nonce) =>
+            {
+                // Gone (a crash): its agents' tokens go too; a restarted host declares again.
+                if let Some((_, ids)) = self.hosts.remove(&name) {
+                    for i in ids {
+                        self.host_of.remove(&i);
+                    }
+                }
+            }
             (SampleKind::Put, Ok(Member::Env { nonce, .. })) if nonce != self.nonce => {
                 return self
                     .abort(format!(

@@ -38,8 +38,10 @@ use common::membership::{is_current, Decision, EpochSetups};
 use common::rng::Who;
 use common::scenario::{EnvFactory, EnvSpec, Setup};
 use common::served::ModelHello;
-use common::wire::{Action, Control, ControlKind, Monitor, Resend, Status, Want};
-use net::codec::{agent_name, decode_gen};
+use common::wire::{
+    ActBatch, Action, Control, ControlKind, Monitor, ObsBatch, Observation, Resend, Status, Want,
+};
+use net::codec::{agent_name, decode_gen, host_name};
 use net::keys::Member;
 use net::session::{Inbox, Incoming, Outbox};
 use net::{Keys, RunArgs};
@@ -91,6 +93,7 @@ const STATUS: usize = 1;
 const MONITOR: usize = 2;
 const ALIVE: usize = 3;
 const RESEND: usize = 4;
+const ACT_HOST: usize = 5;
 
 /// The whole `env-server` program: parses the command line and runs the env-server, with
 /// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes

@@ -9,6 +9,10 @@ pub(crate) struct Server {
     pub(crate) setup: Arc<Setup>,
     /// Agent id -> process nonce of the agents present.
     pub(crate) members: BTreeMap<usize, String>,
+    /// Agent hosts present (`agent --ids`), name -> (process nonce, the ids it runs).
+    pub(crate) hosts: BTreeMap<String, (String, BTreeSet<usize>)>,
+    /// Agent id -> the host that runs it (its observations go in that host's batch).
+    pub(crate) host_of: std::collections::HashMap<usize, String>,
     pub(crate) nonce: String,
     pub(crate) rejected: u64,
     pub(crate) duplicates: u64,
@@ -143,6 +147,66 @@ impl Server {
             self.duplicates += 1;
             tracing::debug!("env-server: ignored ({kind:?}): {reason}");
         }
+    }
+
+    /// Sends the observations gathered per host, one `ObsBatch` each (`env/obs/host/<h>`).
+    pub(crate) async fn send_batches(
+        &mut self,
+        batches: &mut BTreeMap<String, Vec<(usize, Observation)>>,
+        resent: bool,
+    ) -> Result<(), String> {
+        for (h, obs) in std::mem::take(batches) {
+            let key = self.keys.obs_host(&h);
+            self.out.send_copy(&key, &ObsBatch { obs }, resent).await?;
+        }
+        Ok(())
+    }
+
+    /// Decodes an `ActBatch` on `env/act/host/<h>`: from a host present, sent by it, and
+    /// naming only ids that host declared; otherwise the whole batch is rejected (counted and
+    /// logged with the reason) and nothing of it is used.
+    pub(crate) fn decode_batch(&mut self, m: &Incoming) -> Vec<(usize, Action)> {
+        let h = match self.keys.chunks(&m.key).as_deref() {
+            Some(["env", "act", "host", h]) => h.to_string(),
+            _ => String::new(),
+        };
+        let Some((_, ids)) = self.hosts.get(&h) else {
+            let why = format!(
+                "key {}: no agent host `{h}` in this run (no liveliness token of it)",
+                m.key
+            );
+            self.note_drop(DropKind::Invalid, &why);
+            return Vec::new();
+        };
+        let batch = match decode_gen::<ActBatch>(&m.key, &m.payload, &self.run, &host_name(&h)) {
+            Ok((b, copy, _)) => {
+                self.copy = copy;
+                b
+            }
+            Err(e) => {
+                self.note_drop(DropKind::Invalid, &e);
+                return Vec::new();
+            }
+        };
+        if let Some(a) = batch.acts.iter().find(|a| !ids.contains(&a.id)) {
+            let why = format!(
+                "key {}: host `{h}` sent an action of agent {}, which it does not run (its token declares {}): the batch is refused",
+                m.key,
+                a.id,
+                common::placement::format_ids(&ids.iter().copied().collect::<Vec<_>>())
+            );
+            self.note_drop(DropKind::Invalid, &why);
+            return Vec::new();
+        }
+        // (Each entry's generation is checked as that agent's own message would be.)
+        let mut acts = Vec::with_capacity(batch.acts.len());
+        for a in batch.acts {
+            self.sent_gen = a.gen;
+            if self.current(a.id, "action", a.act.iteration) {
+                acts.push((a.id, a.act));
+            }
+        }
+        acts
     }
 
     /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.

@@ -61,6 +61,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let mut inbox = Inbox::default();
     inbox.subscribe(&session, &keys.act_all(), ACT).await?;
     inbox
+        .subscribe(&session, &keys.act_hosts_all(), ACT_HOST)
+        .await?;
+    inbox
         .subscribe(&session, &keys.status_all(), STATUS)
         .await?;
     if args.monitor_every > 0 {
@@ -103,6 +106,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         run: args.common.net.run.clone(),
         setup: setup.clone(),
         members: BTreeMap::new(),
+        hosts: BTreeMap::new(),
+        host_of: std::collections::HashMap::new(),
         nonce,
         rejected: resumed.as_ref().map_or(0, |s| s.rejected),
         duplicates: resumed.as_ref().map_or(0, |s| s.duplicates),
@@ -278,12 +283,21 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 wall(started),
             )?;
         }
+        // The observations for the agents of a host go in one message per host, sent before
+        // anything else of the burst that follows them (the order of sends is kept).
+        let mut batches: BTreeMap<String, Vec<(usize, Observation)>> = BTreeMap::new();
         for o in std::mem::take(&mut out) {
+            if !matches!(o, EnvOutput::Observe { .. }) {
+                server.send_batches(&mut batches, answered).await?;
+            }
             match o {
-                EnvOutput::Observe { to, obs } => {
-                    let key = server.keys.obs(to);
-                    server.out.send_copy(&key, &obs, answered).await?
-                }
+                EnvOutput::Observe { to, obs } => match server.host_of.get(&to) {
+                    Some(h) => batches.entry(h.clone()).or_default().push((to, obs)),
+                    None => {
+                        let key = server.keys.obs(to);
+                        server.out.send_copy(&key, &obs, answered).await?
+                    }
+                },
                 EnvOutput::Done(t) => {
                     // Every tenth of the run, and at most every 2 s in between (the launcher's
                     // progress bar reads these lines).
@@ -395,6 +409,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
             }
         }
+        server.send_batches(&mut batches, answered).await?;
         answered = false;
         if !out.is_empty() {
             continue;
@@ -570,6 +585,20 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                         }
                     }
                     progressed = !out.iter().any(|o| matches!(o, EnvOutput::Dropped { .. }));
+                }
+            }
+            ACT_HOST => {
+                for (from, action) in server.decode_batch(&m) {
+                    let before = out.len();
+                    env.handle(EnvInput::Action { from, action }, &mut out)?;
+                    for o in out[before..].iter_mut() {
+                        if let EnvOutput::Dropped { reason, .. } = o {
+                            *reason = format!("key {} (agent {from}): {reason}", m.key);
+                        }
+                    }
+                    progressed |= !out[before..]
+                        .iter()
+                        .any(|o| matches!(o, EnvOutput::Dropped { .. }));
                 }
             }
             STATUS => {

@@ -106,3 +106,8 @@ pub fn decode_gen<T: DeserializeOwned>(
 pub fn agent_name(i: usize) -> String {
     format!("agent/{i}")
 }
+
+/// The sender name of an agent host's batches.
+pub fn host_name(h: &str) -> String {
+    format!("host/{h}")
+}

@@ -4,6 +4,8 @@
 //! |---|---|---|
 //! | `env/obs/<i>` | env -> agent i | `Observation`: its own state and reward only |
 //! | `env/act/<i>` | agent i -> env | `Action` |
+//! | `env/obs/host/<h>` | env -> agent host h | `ObsBatch`: the observations of its agents |
+//! | `env/act/host/<h>` | agent host h -> env | `ActBatch`: its agents' actions |
 //! | `edge/<from>/<to>/mix` | agent -> graph neighbour | `NeighbourMsg` (eq. 10) |
 //! | `edge/<from>/<to>/relay` | agent -> graph neighbour | `NeighbourMsg` (snapshots, rewards) |
 //! | `edge/<from>/<to>/delta` | agent -> graph neighbour | `NeighbourMsg` (eq. 20) |
@@ -13,6 +15,7 @@
 //! | `resend/<i>`, `resend/env` | agent i -> its neighbours and env; env -> all agents | `Resend`: ask again for what was sent since an iteration |
 //! | `model/info`, `model/reset`, `model/step` | env -> served model (queries) | `ModelHello`, `ModelQuery` -> `ModelInfo`, `ModelReply` |
 //! | `alive/env/<hash>/<nonce>`, `alive/agent/<i>/<hash>/<nonce>` | liveliness tokens | |
+//! | `alive/host/<h>/<hash>/<nonce>/<ids>` | an agent host's token: the ids it runs (`0-249`) | |
 
 #[derive(Clone, Debug)]
 pub struct Keys {
@@ -49,6 +52,17 @@ impl Keys {
     }
     pub fn act_all(&self) -> String {
         format!("{}/env/act/*", self.base)
+    }
+    /// The observations for the agents of host h, one batch per burst.
+    pub fn obs_host(&self, h: &str) -> String {
+        format!("{}/env/obs/host/{h}", self.base)
+    }
+    /// The actions of the agents of host h, one batch per burst.
+    pub fn act_host(&self, h: &str) -> String {
+        format!("{}/env/act/host/{h}", self.base)
+    }
+    pub fn act_hosts_all(&self) -> String {
+        format!("{}/env/act/host/*", self.base)
     }
     pub fn edge(&self, from: usize, to: usize, kind: &str) -> String {
         format!("{}/edge/{from}/{to}/{kind}", self.base)
@@ -96,6 +110,11 @@ impl Keys {
     pub fn alive_agent(&self, i: usize, hash: &str, nonce: &str) -> String {
         format!("{}/alive/agent/{i}/{hash}/{nonce}", self.base)
     }
+    /// An agent host's token: its name, and the ids it runs (`placement::format_ids`).
+    pub fn alive_host(&self, h: &str, hash: &str, nonce: &str, ids: &[usize]) -> String {
+        let ids = common::placement::format_ids(ids);
+        format!("{}/alive/host/{h}/{hash}/{nonce}/{ids}", self.base)
+    }
     pub fn alive_all(&self) -> String {
         format!("{}/alive/**", self.base)
     }
@@ -120,6 +139,23 @@ pub enum Member {
         hash: String,
         nonce: String,
     },
+    /// An agent host (`agent --ids`): the ids it runs, in batches on `env/*/host/<name>`.
+    Host {
+        name: String,
+        hash: String,
+        nonce: String,
+        ids: Vec<usize>,
+    },
+}
+
+/// A host name is one key chunk.
+pub fn check_host_name(h: &str) -> Result<(), String> {
+    if h.is_empty() || h.contains(['/', '*', '$', '?', '#']) {
+        return Err(format!(
+            "--host-name `{h}` must be one non-empty key chunk without / * $ ? #"
+        ));
+    }
+    Ok(())
 }
 
 impl Keys {
@@ -136,6 +172,13 @@ impl Keys {
                 })?,
                 hash: hash.to_string(),
                 nonce: nonce.to_string(),
+            }),
+            Some(["alive", "host", name, hash, nonce, ids]) => Ok(Member::Host {
+                name: name.to_string(),
+                hash: hash.to_string(),
+                nonce: nonce.to_string(),
+                ids: common::placement::parse_ids(ids)
+                    .map_err(|e| format!("liveliness token `{key}`: {e}"))?,
             }),
             _ => Err(format!(
                 "liveliness token `{key}` is not of this run's form"

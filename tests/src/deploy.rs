@@ -214,6 +214,39 @@ pub fn agent_at(dir: &Path, common: &[String], endpoint: &str, id: usize, extra:
     )
 }
 
+/// An agent host running `ids` (`agent --ids`, checkpoints in `<dir>/state/`), connecting
+/// to `endpoint` only.
+pub fn host_at(dir: &Path, common: &[String], endpoint: &str, ids: &str, extra: &[&str]) -> Proc {
+    let mut args = vec!["--ids".to_string(), ids.to_string()];
+    args.extend(common.iter().cloned());
+    args.extend(["--connect".into(), endpoint.to_string()]);
+    args.extend(["--state".into(), dir.join("state").display().to_string()]);
+    args.extend(extra.iter().map(|s| s.to_string()));
+    Proc::spawn(
+        &format!("agent host {ids}"),
+        "agent",
+        &args,
+        dir.join(format!("host-{ids}-{}.log", free_port())),
+    )
+}
+
+/// The final theta bits of `dscp run SCENARIO OVERRIDES` (the in-process runner) into
+/// `<dir>/in-process`.
+pub fn dscp_run_bits(scenario: &Path, overrides: &[&str], dir: &Path) -> Vec<u64> {
+    let out = dir.join("in-process");
+    let status = Command::new(bin_dir().join("dscp"))
+        .arg("run")
+        .arg(scenario)
+        .args(overrides)
+        .args(["--eval-every", "1000000", "--out"])
+        .arg(&out)
+        .stdout(Stdio::null())
+        .status()
+        .expect("dscp runs");
+    assert!(status.success(), "dscp run {} failed", scenario.display());
+    final_theta_bits(&out)
+}
+
 /// Waits for every process to exit successfully within `timeout`, or panics with the logs.
 pub fn expect_success(procs: &mut [Proc], timeout: Duration) {
     let deadline = Instant::now() + timeout;

@@ -1,0 +1,860 @@
+//! The process around the agent cores: one Zenoh session and one event loop for the agents
+//! this process runs, one (`--id i`) or many (`--ids 0-249`, an agent host).
+//!
+//! Each agent keeps its own shell (`Agent`: core, checkpoint file, resend timer, membership
+//! decisions), driven exactly as a process of its own would drive it; what the host adds is
+//! the routing. A sample off Zenoh goes to the agents it concerns (an edge message to its
+//! receiver, `ctl/*` and the env's requests to all, a neighbour's resend request to the
+//! agents that neighbour it, an `ObsBatch` split into its observations); an edge message
+//! between two agents of the host goes in memory (`Links::queue`), with the envelope's copy
+//! flag and generation, so the cores see the same inputs as over the network; the actions of
+//! one burst go to the env-server in one `ActBatch`. Nothing here changes what a core
+//! computes: a host ends bit-identical to one process per agent (tested).
+
+use crate::{check_state, Agent, AgentState, Args, CTL, EDGE, ENV_ALIVE, OBS, RESEND};
+use common::agent::{AgentCore, AgentInput, AgentOutput};
+use common::placement::{format_ids, parse_ids};
+use common::rng::Who;
+use common::scenario::EnvFactory;
+use common::wire::Observation;
+use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch};
+use net::codec::{agent_name, decode, decode_gen, host_name};
+use net::retransmit::ResendTimers;
+use net::session::{Inbox, Incoming, Outbox};
+use std::cell::RefCell;
+use std::collections::{HashMap, HashSet, VecDeque};
+use std::path::PathBuf;
+use std::rc::Rc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+/// The observations of a host, one batch per burst.
+pub(crate) const OBS_HOST: usize = 5;
+
+/// What reaches one agent: a sample off Zenoh, or a message from the same process (in
+/// memory, with the envelope fields a sample would carry).
+pub(crate) enum Delivery {
+    Wire(Incoming),
+    Edge {
+        msg: NeighbourMsg,
+        copy: bool,
+        gen: u32,
+    },
+    Obs {
+        obs: Observation,
+        copy: bool,
+        gen: u32,
+    },
+}
+
+/// An input's standing at the receiver's generation (`Agent::admit`).
+pub(crate) enum Admit {
+    Yes,
+    Later,
+    No,
+}
+
+/// An in-memory delivery waiting: to one agent, or a resend request to route like a sample.
+pub(crate) enum Local {
+    To(usize, Delivery),
+    Route(Incoming),
+}
+
+/// What the agents of one process share.
+#[derive(Default)]
+pub(crate) struct Links {
+    /// Agent id -> its slot in this process.
+    pub local: HashMap<usize, usize>,
+    pub queue: VecDeque<Local>,
+    /// The host's name, when its env messages go in batches.
+    pub batch: Option<String>,
+    /// The actions of this burst, for the host's batch.
+    pub acts: Vec<HostedAction>,
+    pub publish_internal: bool,
+}
+
+/// One agent and the state of its wait (what a process of its own keeps on its stack).
+struct Slot {
+    agent: Agent,
+    out: Vec<AgentOutput>,
+    /// The outputs in `out` answer a resend request.
+    answered: bool,
+    progress: Instant,
+    next_ask: Instant,
+    timer: ResendTimers,
+    /// The agents this one neighbours in some epoch (their resend requests concern it).
+    neighbours: Vec<usize>,
+    closed: bool,
+}
+
+impl Slot {
+    fn deadline(&self, patience: Duration) -> Instant {
+        self.next_ask.min(self.progress + patience)
+    }
+}
+
+struct Host {
+    slots: Vec<Slot>,
+    inbox: Inbox,
+    session: zenoh::Session,
+    keys: net::Keys,
+    run: String,
+    hash: String,
+    links: Rc<RefCell<Links>>,
+    /// Agent id l -> the slots of the agents that neighbour l.
+    hearers: HashMap<usize, Vec<usize>>,
+    subscribed: HashSet<String>,
+    /// Slots with outputs to publish or checks to make.
+    dirty: VecDeque<usize>,
+    patience: Duration,
+    terminated: Arc<AtomicBool>,
+    /// `--ids`: errors and log lines name the agent.
+    hosted: bool,
+}
+
+pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
+    let base = Arc::new(args.common.setup_with(custom)?);
+    args.common.faults.check()?;
+    args.recovery.check()?;
+    let ids = match (&args.id, &args.ids) {
+        (Some(i), None) => vec![*i],
+        (None, Some(list)) => parse_ids(list).map_err(|e| format!("--ids: {e}"))?,
+        _ => return Err("give --id I (one agent) or --ids LIST (an agent host)".into()),
+    };
+    let hosted = args.ids.is_some();
+    if hosted && (args.join || args.initial_theta.is_some()) {
+        return Err("--join is for a new agent in a process of its own (--id), not for an agent host (--ids)".into());
+    }
+    let host = args.host_name.clone().unwrap_or(format!("h{}", ids[0]));
+    net::keys::check_host_name(&host)?;
+    let keys = args.common.keys()?;
+    let run_name = args.common.net.run.clone();
+    let state_dir = PathBuf::from("results").join(&run_name).join("state");
+    let state_of = |id: usize| match (&args.state.state, hosted) {
+        (Some(p), false) => p.clone(),
+        (Some(dir), true) => dir.join(format!("agent-{id}.json")),
+        (None, _) => state_dir.join(format!("agent-{id}.json")),
+    };
+    // Every agent's checkpoint, checked before anything joins the network.
+    let mut states: Vec<(PathBuf, Option<AgentState>)> = Vec::with_capacity(ids.len());
+    for &id in &ids {
+        let path = state_of(id);
+        let found = match args.state.fresh {
+            true => None,
+            false => net::state::load::<AgentState>(&path)?,
+        };
+        if let Some(st) = &found {
+            check_state(st, &path, id, &run_name, &base.hash)?;
+        }
+        states.push((path, found));
+    }
+    let joining = args.join && states[0].1.is_none();
+    let n = base.n();
+    if let Some(&id) = ids.iter().find(|&&id| id >= n) {
+        if !joining {
+            return Err(format!(
+                "agent id {id} is out of range: the scenario has {n} agents (ids 0..={}); a new agent joins a running deployment with --join --neighbours",
+                n - 1
+            ));
+        }
+    }
+    if joining && args.neighbours.is_empty() {
+        return Err("--join needs --neighbours (at least one member to connect to)".into());
+    }
+    let initial_theta = match &args.initial_theta {
+        Some(f) => crate::join::read_theta(f, args.initial_theta_row, base.dim())?,
+        None => Vec::new(),
+    };
+    let config =
+        args.common
+            .net
+            .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let join = Duration::from_secs_f64(args.join_timeout);
+    let session = net::session::open(config, join).await?;
+    let links = Rc::new(RefCell::new(Links {
+        local: ids.iter().enumerate().map(|(k, &i)| (i, k)).collect(),
+        batch: hosted.then(|| host.clone()),
+        publish_internal: args.publish_internal,
+        ..Links::default()
+    }));
+    let mut h = Host {
+        slots: Vec::with_capacity(ids.len()),
+        inbox: Inbox::default(),
+        session: session.clone(),
+        keys: keys.clone(),
+        run: run_name.clone(),
+        hash: base.hash.clone(),
+        links: links.clone(),
+        hearers: HashMap::new(),
+        subscribed: HashSet::new(),
+        dirty: VecDeque::new(),
+        patience: Duration::from_secs_f64(args.recovery.patience),
+        terminated: Arc::new(AtomicBool::new(false)),
+        hosted,
+    };
+    let mut resumed = Vec::with_capacity(ids.len());
+    for (&id, (state_path, st)) in ids.iter().zip(states) {
+        let decisions = st.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
+        let epochs = crate::decisions::epochs_after(&base, &decisions)?;
+        let setup = epochs.at(0).clone();
+        let mut neighbours = match joining {
+            true => args.neighbours.clone(),
+            false => crate::decisions::neighbours_ever(&epochs, id),
+        };
+        neighbours.sort_unstable();
+        neighbours.dedup();
+        let faults = args
+            .common
+            .faults
+            .layer(Who::Agent(id), &state_path, st.is_some())?;
+        let out = Outbox::new(session.clone(), &run_name, &agent_name(id)).with_faults(faults);
+        let core = AgentCore::new(setup.clone(), id);
+        let agent = Agent {
+            out,
+            run: run_name.clone(),
+            me: agent_name(id),
+            id,
+            core,
+            epochs,
+            base: base.clone(),
+            decisions,
+            announced: None,
+            saved: Vec::new(),
+            ahead: Vec::new(),
+            replay: VecDeque::new(),
+            links: links.clone(),
+            leave_at: args.leave_at,
+            asked_to_leave: false,
+            released: false,
+            pending_join: None,
+            env_alive: true,
+            go: None,
+            monitors: Vec::new(),
+            theta_before: Vec::new(),
+            keys: keys.clone(),
+            rejected: 0,
+            duplicates: 0,
+            state_path,
+            sync_state: args.state.sync_state,
+            finished: false,
+            stopped: false,
+            asks: [0, 0],
+            copy: false,
+        };
+        let now = Instant::now();
+        h.slots.push(Slot {
+            agent,
+            out: Vec::new(),
+            answered: false,
+            progress: now,
+            next_ask: now,
+            timer: args.recovery.timer(),
+            neighbours,
+            closed: false,
+        });
+        resumed.push(st);
+    }
+    // Subscriptions first, then the tokens: once the env-server sees a token, the
+    // subscriptions are in place (the start-up barrier needs no sleeps).
+    h.subscribe_all().await?;
+    let nonce = net::process_nonce();
+    let mut _tokens = Vec::new();
+    if hosted {
+        // Before the agents' own: the env-server knows the batch before any agent counts.
+        let key = keys.alive_host(&host, &base.hash, &nonce, &ids);
+        _tokens.push(net::session::declare_token(&session, &key).await?);
+        tracing::info!(
+            "agent host `{host}`: runs agents {} ({} of them) in one session",
+            format_ids(&ids),
+            ids.len()
+        );
+    }
+    if !joining {
+        for &id in &ids {
+            let key = keys.alive_agent(id, &base.hash, &nonce);
+            _tokens.push(net::session::declare_token(&session, &key).await?);
+        }
+    }
+    // A new agent (alone in its process) asks to be admitted first.
+    if joining {
+        let s = &mut h.slots[0];
+        let a = crate::join::ask_to_join(
+            &mut s.agent.out,
+            &mut h.inbox,
+            &keys,
+            (run_name.as_str(), s.agent.id, base.hash.as_str()),
+            (&s.neighbours, &initial_theta),
+            join,
+        )
+        .await?;
+        let key = keys.alive_agent(s.agent.id, &base.hash, &nonce);
+        _tokens.push(net::session::declare_token(&session, &key).await?);
+        let agent = &mut s.agent;
+        agent.epochs = crate::decisions::epochs_after(&base, &a.decisions)?;
+        agent.decisions = a.decisions.clone();
+        agent.core = AgentCore::join(agent.epochs.at(a.first).clone(), agent.id, None)?;
+        tracing::info!(
+            "agent {}: admitted to run `{run_name}` from iteration {} with edges to {:?}",
+            agent.id,
+            a.first,
+            s.neighbours
+        );
+        agent.out.gen = agent.decisions.len() as u32;
+        agent.pending_join = Some(a.first);
+        agent.go = Some(a.go);
+        agent.replay.extend(a.early.into_iter().map(Delivery::Wire));
+        agent.save_state()?;
+    }
+    let mut fresh = false;
+    for (s, st) in h.slots.iter_mut().zip(resumed) {
+        let agent = &mut s.agent;
+        let id = agent.id;
+        match st {
+            _ if joining => {}
+            Some(st) => {
+                tracing::info!(
+                    "agent {id}: resuming run `{run_name}` after iteration {} from {}",
+                    st.core.completed,
+                    agent.state_path.display()
+                );
+                // The epoch of the completed iteration, or (an agent waiting to join) of the next.
+                let c = st.core.completed;
+                let e = match agent.epochs.at(c) {
+                    e if e.is_member(id) => e.clone(),
+                    _ => agent.epochs.at(c + 1).clone(),
+                };
+                agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
+                agent.core = AgentCore::restore(e, st.core)
+                    .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
+                agent.out.gen = agent.decisions.len() as u32;
+                agent.go = Some(st.go);
+                agent.monitors = st.monitors;
+                agent.rejected = st.rejected;
+                agent.duplicates = st.duplicates;
+                agent.request_resend(None).await?;
+            }
+            None => {
+                fresh = true;
+                let setup = agent.epochs.at(0);
+                tracing::info!(
+                    "agent {id}: joined run `{run_name}` (scenario {} hash {}), waiting for the start",
+                    setup.spec.name,
+                    setup.hash
+                );
+                if !agent.epochs.at(1).is_member(id) {
+                    let e = agent
+                        .epochs
+                        .all()
+                        .iter()
+                        .find(|e| e.is_member(id))
+                        .expect("every id of the universe is a member once")
+                        .clone();
+                    tracing::info!("agent {id}: joins at iteration {}", e.first);
+                    agent.pending_join = Some(e.first);
+                    agent.core = AgentCore::join(e, id, None)?;
+                }
+            }
+        }
+    }
+    if fresh {
+        h.wait_for_go(join).await?;
+    }
+    for k in 0..h.slots.len() {
+        h.start(k).await?;
+    }
+    // SIGTERM: a request to leave the run (graceful), not a crash; in a host, for every agent.
+    {
+        let flag = h.terminated.clone();
+        let mut term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate())
+            .map_err(|e| format!("cannot handle SIGTERM: {e}"))?;
+        tokio::spawn(async move {
+            term.recv().await;
+            flag.store(true, Ordering::SeqCst);
+        });
+    }
+    let result = h.event_loop().await;
+    let _ = session.close().await;
+    result
+}
+
+impl Host {
+    /// The subscriptions of this process: one agent as always (its observations, its edges,
+    /// the resend requests of its neighbours); a host its batch key, the edges into its agents
+    /// that neighbour another process, and the resend requests of those other agents.
+    async fn subscribe_all(&mut self) -> Result<(), String> {
+        let keys = self.keys.clone();
+        let batch = self.links.borrow().batch.clone();
+        match batch {
+            Some(host) => self.subscribe(keys.obs_host(&host), OBS_HOST).await?,
+            None => {
+                self.subscribe(keys.obs(self.slots[0].agent.id), OBS)
+                    .await?
+            }
+        };
+        for k in 0..self.slots.len() {
+            self.track_neighbours(k).await?;
+        }
+        self.subscribe(keys.ctl_all(), CTL).await?;
+        self.subscribe(keys.resend_env(), RESEND).await?;
+        self.inbox
+            .watch_liveliness(
+                &self.session,
+                &format!("{}/alive/env/**", keys.base()),
+                ENV_ALIVE,
+            )
+            .await
+    }
+
+    async fn subscribe(&mut self, key: String, source: usize) -> Result<(), String> {
+        if self.subscribed.insert(key.clone()) {
+            self.inbox.subscribe(&self.session, &key, source).await?;
+        }
+        Ok(())
+    }
+
+    /// Slot k's neighbours (in some epoch): it hears their resend requests, and its edges
+    /// come over Zenoh from those in other processes.
+    async fn track_neighbours(&mut self, k: usize) -> Result<(), String> {
+        let id = self.slots[k].agent.id;
+        let mut ever = crate::decisions::neighbours_ever(&self.slots[k].agent.epochs, id);
+        ever.extend(self.slots[k].neighbours.iter().copied());
+        ever.sort_unstable();
+        ever.dedup();
+        self.slots[k].neighbours = ever.clone();
+        let remote: Vec<usize> = {
+            let links = self.links.borrow();
+            ever.iter()
+                .copied()
+                .filter(|l| !links.local.contains_key(l))
+                .collect()
+        };
+        for &l in &ever {
+            let hearers = self.hearers.entry(l).or_default();
+            if !hearers.contains(&k) {
+                hearers.push(k);
+            }
+        }
+        // One agent alone always hears its edges over Zenoh (a neighbour may join later).
+        if !remote.is_empty() || !self.hosted {
+            self.subscribe(self.keys.edges_into(id), EDGE).await?;
+        }
+        for l in remote {
+            self.subscribe(self.keys.resend(l), RESEND).await?;
+        }
+        Ok(())
+    }
+
+    /// Before the start: early inputs are filed with the cores of the agents that wait for
+    /// `go` (a resumed agent keeps its own for later); then each of them gets `go`.
+    async fn wait_for_go(&mut self, join: Duration) -> Result<(), String> {
+        let deadline = Instant::now() + join;
+        loop {
+            let Some(m) = self.inbox.next_before(deadline).await else {
+                return Err(format!(
+                    "the env-server did not start run `{}` within {join:?}",
+                    self.run
+                ));
+            };
+            if m.source == CTL {
+                let c = match decode::<Control>(&m.key, &m.payload, &self.run, "env") {
+                    Ok(c) => c,
+                    Err(e) => {
+                        self.slots[0].agent.reject(&e);
+                        continue;
+                    }
+                };
+                return match c.kind {
+                    ControlKind::Go if c.scenario_hash != self.hash => Err(format!(
+                        "the env-server runs scenario hash {}, this agent {}",
+                        c.scenario_hash, self.hash
+                    )),
+                    ControlKind::Go => {
+                        for s in self.slots.iter_mut().filter(|s| s.agent.go.is_none()) {
+                            s.agent.go = Some(c.clone());
+                            // The first checkpoint: a crash before iteration 1 ends restarts
+                            // without `go`.
+                            s.agent.save_state()?;
+                        }
+                        Ok(())
+                    }
+                    ControlKind::Abort => Err(format!(
+                        "the env-server aborted the run before it started: {}",
+                        c.reason.unwrap_or_default()
+                    )),
+                    ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
+                    ControlKind::Members => continue, // decisions come after the start
+                };
+            }
+            for (k, d) in self.route(m) {
+                let hash = self.hash.clone();
+                let agent = &mut self.slots[k].agent;
+                if agent.go.is_some() {
+                    agent.replay.push_back(d);
+                    continue;
+                }
+                if let Some(input) = agent.input(d, &hash).await? {
+                    let mut out = Vec::new();
+                    agent
+                        .core
+                        .handle(input, &mut out)
+                        .map_err(|e| e.to_string())?;
+                    for o in out {
+                        if let AgentOutput::Dropped { kind, reason } = o {
+                            agent.note_drop(kind, &reason);
+                        }
+                    }
+                }
+            }
+            // (What the early inputs sent in memory waits for the start.)
+        }
+    }
+
+    /// Slot k after the set-up: begins its next iteration, or waits to join, or is done.
+    async fn start(&mut self, k: usize) -> Result<(), String> {
+        let s = &mut self.slots[k];
+        let agent = &mut s.agent;
+        agent.theta_before = agent.core.theta().to_vec();
+        let last = agent.go.as_ref().expect("set").iterations;
+        if agent.pending_join.is_some_and(|f| f > last) {
+            // Its first epoch begins after this run's last iteration: a member never, it waits
+            // for the stop (the env-server expects no status from it).
+            tracing::info!(
+                "agent {}: joins at iteration {}, after this run's last ({last}): idle until the end",
+                agent.id,
+                agent.pending_join.unwrap_or(0)
+            );
+            agent.finished = true;
+        } else if agent.pending_join.is_some() {
+            // Joining later: the first input of that iteration starts it.
+        } else if agent.core.completed() < last {
+            let next = agent.core.completed() + 1;
+            agent.begin(next, &mut s.out).await?;
+        } else {
+            agent.finish().await?;
+        }
+        let now = Instant::now();
+        s.progress = now;
+        s.timer.waiting_for(s.agent.core.wanted().as_ref());
+        s.next_ask = now + s.timer.timeout();
+        self.dirty.push_back(k);
+        Ok(())
+    }
+
+    async fn event_loop(&mut self) -> Result<(), String> {
+        loop {
+            while let Some(k) = self.dirty.pop_front() {
+                self.flush(k).await?;
+            }
+            if self.slots.iter().all(|s| s.closed) {
+                return Ok(());
+            }
+            let next = self.links.borrow_mut().queue.pop_front();
+            match next {
+                Some(Local::To(k, d)) => {
+                    self.deliver(k, d).await?;
+                    continue;
+                }
+                Some(Local::Route(m)) => {
+                    for (k, d) in self.route(m) {
+                        self.deliver(k, d).await?;
+                    }
+                    continue;
+                }
+                None => {}
+            }
+            // Everything of this burst is done: the host's actions go in one message.
+            self.send_acts().await?;
+            if let Some(k) = self.slots.iter().position(|s| !s.agent.replay.is_empty()) {
+                let d = self.slots[k].agent.replay.pop_front().expect("not empty");
+                self.deliver(k, d).await?;
+                continue;
+            }
+            let deadline = self
+                .slots
+                .iter()
+                .filter(|s| !s.closed)
+                .map(|s| s.deadline(self.patience))
+                .min()
+                .expect("an agent is running");
+            match self.inbox.next_before(deadline).await {
+                Some(m) => {
+                    for (k, d) in self.route(m) {
+                        // (A batch's observations go through the queue, in order.)
+                        self.links.borrow_mut().queue.push_back(Local::To(k, d));
+                    }
+                }
+                // A wait runs out only when nothing is left to take: what an agent of a busy
+                // host waits for may be in the queue behind the others' messages.
+                None => self.timeouts(Instant::now()).await?,
+            }
+        }
+    }
+
+    /// The host's actions of this burst, in one `ActBatch`.
+    async fn send_acts(&mut self) -> Result<(), String> {
+        let (host, acts) = {
+            let mut links = self.links.borrow_mut();
+            if links.acts.is_empty() {
+                return Ok(());
+            }
+            let host = links.batch.clone().expect("batched");
+            (host, std::mem::take(&mut links.acts))
+        };
+        let payload =
+            net::codec::encode_gen(&self.run, &host_name(&host), &ActBatch { acts }, false, 0);
+        let key = self.keys.act_host(&host);
+        self.session
+            .put(&key, payload)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .express(true)
+            .await
+            .map_err(|e| format!("cannot publish on {key}: {e}"))
+    }
+
+    /// The agents a sample concerns, and what each gets.
+    fn route(&mut self, m: Incoming) -> Vec<(usize, Delivery)> {
+        let local = |links: &Links, i: usize| links.local.get(&i).copied();
+        match m.source {
+            OBS_HOST => {
+                let batch = match decode_gen::<ObsBatch>(&m.key, &m.payload, &self.run, "env") {
+                    Ok(b) => b,
+                    Err(e) => {
+                        self.slots[0].agent.reject(&e);
+                        return Vec::new();
+                    }
+                };
+                let (b, copy, gen) = batch;
+                let links = self.links.borrow();
+                if let Some((i, _)) = b.obs.iter().find(|(i, _)| local(&links, *i).is_none()) {
+                    let why = format!("key {}: the batch holds an observation for agent {i}, which this host does not run: the batch is refused", m.key);
+                    drop(links);
+                    self.slots[0].agent.reject(&why);
+                    return Vec::new();
+                }
+                b.obs
+                    .into_iter()
+                    .map(|(i, obs)| (links.local[&i], Delivery::Obs { obs, copy, gen }))
+                    .collect()
+            }
+            EDGE => {
+                let to_from = match self.keys.chunks(&m.key).as_deref() {
+                    Some(["edge", from, to, _]) => {
+                        from.parse::<usize>().ok().zip(to.parse::<usize>().ok())
+                    }
+                    _ => None,
+                };
+                let links = self.links.borrow();
+                match to_from {
+                    // A copy of a message this host delivered in memory (--publish-internal).
+                    Some((from, _)) if self.hosted && links.local.contains_key(&from) => Vec::new(),
+                    Some((_, to)) if local(&links, to).is_some() => {
+                        vec![(links.local[&to], Delivery::Wire(m))]
+                    }
+                    // The agent's own checks name what is wrong with it.
+                    _ => vec![(0, Delivery::Wire(m))],
+                }
+            }
+            RESEND => {
+                let from = match self.keys.chunks(&m.key).as_deref() {
+                    Some(["resend", "env"]) => None,
+                    Some(["resend", l]) => l.parse::<usize>().ok(),
+                    _ => return vec![(0, Delivery::Wire(m))],
+                };
+                let to: Vec<usize> = match from {
+                    None => (0..self.slots.len()).collect(),
+                    Some(l) => self.hearers.get(&l).cloned().unwrap_or_default(),
+                };
+                fan_out(m, &to)
+            }
+            // ctl/*, the env's liveliness: every agent.
+            CTL | ENV_ALIVE => fan_out(m, &(0..self.slots.len()).collect::<Vec<_>>()),
+            _ => vec![(0, Delivery::Wire(m))],
+        }
+    }
+
+    /// One delivery to slot k: the core's input, and what follows from it (what a process of
+    /// one agent does with each message it takes).
+    async fn deliver(&mut self, k: usize, d: Delivery) -> Result<(), String> {
+        if self.slots[k].closed {
+            return Ok(());
+        }
+        let hash = self.hash.clone();
+        let s = &mut self.slots[k];
+        let label = match &d {
+            Delivery::Wire(m) => m.key.clone(),
+            Delivery::Edge { msg, .. } => crate::d_label(msg),
+            Delivery::Obs { obs, .. } => format!(
+                "{} (observation of step {})",
+                self.keys.obs(s.agent.id),
+                obs.step
+            ),
+        };
+        let input = s.agent.input(d, &hash).await.map_err(|e| self.name(k, e))?;
+        let s = &mut self.slots[k];
+        if let Some(decisions) = s.agent.announced.take() {
+            s.agent
+                .apply(decisions, &mut s.out)
+                .await
+                .map_err(|e| self.name(k, e))?;
+            // A new agent may neighbour this one: its resend requests concern us.
+            self.track_neighbours(k).await?;
+            let s = &mut self.slots[k];
+            s.progress = Instant::now();
+            s.timer.waiting_for(s.agent.core.wanted().as_ref());
+            s.next_ask = s.progress + s.timer.timeout();
+        }
+        let s = &mut self.slots[k];
+        if let Some(input) = input {
+            // Progress: an input the core took (answering a peer's resend request is not:
+            // peers that wait on each other must not keep each other waiting forever).
+            let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
+            s.answered = answer;
+            let iteration = match &input {
+                AgentInput::Observation(o) => Some(o.iteration),
+                AgentInput::Neighbour(m) => Some(m.iteration),
+                _ => None,
+            };
+            let before = s.out.len();
+            s.agent
+                .core
+                .handle(input, &mut s.out)
+                .map_err(|e| e.to_string())?;
+            // A joining agent starts with the first input of its first iteration (filed
+            // early by the core: the others have begun it).
+            if let (Some(f), Some(t)) = (s.agent.pending_join, iteration) {
+                if t == f && s.agent.core.is_idle() {
+                    s.agent.begin(f, &mut s.out).await?;
+                }
+            }
+            // Rejections of this input are logged with its key (later ones, of inputs filed
+            // early, name the sender and kind).
+            let mut dropped = false;
+            for o in s.out[before..].iter_mut() {
+                if let AgentOutput::Dropped { reason, .. } = o {
+                    *reason = format!("key {label}: {reason}");
+                    dropped = true;
+                }
+            }
+            if !answer && !dropped {
+                let now = Instant::now();
+                s.timer.progress(now - s.progress, s.agent.copy);
+                s.timer.waiting_for(s.agent.core.wanted().as_ref());
+                s.progress = now;
+                s.next_ask = now + s.timer.timeout();
+            }
+        }
+        self.dirty.push_back(k);
+        Ok(())
+    }
+
+    /// Publishes what slot k's core gave (a finished iteration is durable before anything of
+    /// the next one leaves), then the checks that follow a burst.
+    async fn flush(&mut self, k: usize) -> Result<(), String> {
+        let terminated = self.terminated.load(Ordering::SeqCst);
+        let s = &mut self.slots[k];
+        if s.closed {
+            return Ok(());
+        }
+        let result: Result<(), String> = async {
+            while !s.out.is_empty() {
+                if s.out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
+                    s.agent.save_state_with_report(&s.out)?;
+                }
+                let mut more = Vec::new();
+                for o in std::mem::take(&mut s.out) {
+                    s.agent.publish(o, &mut more, s.answered).await?;
+                }
+                s.answered = false;
+                s.out = more;
+            }
+            let agent = &mut s.agent;
+            if agent.finished && agent.released && !agent.stopped {
+                tracing::info!(
+                    "{}: left the run; nobody needs its messages any more",
+                    agent.me
+                );
+                agent.stopped = true;
+            }
+            if agent.stopped {
+                tracing::info!(
+                    "{}: resend timer at the end: {}",
+                    agent.me,
+                    s.timer.describe()
+                );
+                s.closed = true;
+                return agent.close();
+            }
+            // A message the fault layer held back goes out once this burst is over (it
+            // arrives after the ones sent behind it).
+            agent.out.release_held().await?;
+            let due = agent.leave_at.is_some_and(|t| agent.core.completed() >= t);
+            if (due || terminated) && !agent.asked_to_leave {
+                agent.ask_to_leave().await?;
+            }
+            Ok(())
+        }
+        .await;
+        result.map_err(|e| self.name(k, e))
+    }
+
+    /// The slots whose wait has run out: ask again for what is missing, or give up.
+    async fn timeouts(&mut self, now: Instant) -> Result<(), String> {
+        for k in 0..self.slots.len() {
+            let s = &mut self.slots[k];
+            if s.closed || now < s.deadline(self.patience) {
+                continue;
+            }
+            let agent = &mut s.agent;
+            // Not a member now (gone for good, or joining later): nothing to wait for but the
+            // env-server, as long as it is there.
+            if (agent.pending_join.is_some() || agent.left()) && agent.env_alive && !agent.stopped {
+                s.progress = now;
+                s.next_ask = now + self.patience;
+                continue;
+            }
+            if now >= s.progress + self.patience {
+                let what = if agent.finished {
+                    "the env-server to confirm the end of the run".to_string()
+                } else {
+                    agent.core.waiting_for()
+                };
+                let e = format!("waited {:?} without progress for {what}", self.patience);
+                return Err(self.name(k, e));
+            }
+            // The one message missing, unless the wait has reached --resend-after.
+            let want = agent.core.wanted().filter(|_| !s.timer.at_bound());
+            agent.request_resend(want).await?;
+            s.timer.backed_off();
+            s.next_ask = Instant::now() + s.timer.timeout();
+            self.dirty.push_back(k);
+        }
+        Ok(())
+    }
+
+    /// An error of slot k: in a host, it names the agent.
+    fn name(&self, k: usize, e: String) -> String {
+        match self.hosted {
+            true => format!("agent {}: {e}", self.slots[k].agent.id),
+            false => e,
+        }
+    }
+}
+
+/// The same sample for each of `to` (the last gets the original).
+fn fan_out(m: Incoming, to: &[usize]) -> Vec<(usize, Delivery)> {
+    let mut v = Vec::with_capacity(to.len());
+    if let Some((&last, rest)) = to.split_last() {
+        for &k in rest {
+            let copy = Incoming {
+                key: m.key.clone(),
+                payload: m.payload.clone(),
+                kind: m.kind,
+                source: m.source,
+            };
+            v.push((k, Delivery::Wire(copy)));
+        }
+        v.push((last, Delivery::Wire(m)));
+    }
+    v
+}

@@ -1,0 +1,235 @@
+//! Agent hosts (`agent --ids`): many agents in one process with one Zenoh session, edges
+//! inside a host in memory, one observation and one action message per host per step. Each
+//! deployment must end bit-identical to the in-process runner: hosts only, hosts mixed with
+//! processes of one agent, a host killed with SIGKILL and restarted; a batch naming an agent
+//! its sender does not run is refused by the env-server and by a host.
+
+use common::placement::{bfs_parts, format_ids};
+use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation};
+use dscp_tests::deploy::{
+    agent_at, common_args, dscp_run_bits, env_server, expect_success, final_theta_bits, free_port,
+    host_at, serial, temp_dir, Proc,
+};
+use dscp_tests::{scenario_path, spec};
+use net::codec::encode;
+use std::time::Duration;
+
+/// The env-server and one host per part of the scenario's graph (`dscp hosts` placement).
+fn hosts_deployment(
+    name: &str,
+    run: &str,
+    hosts: usize,
+    overrides: &[&str],
+) -> (std::path::PathBuf, Vec<Proc>) {
+    let dir = temp_dir(run);
+    let port = free_port();
+    let common = common_args(&scenario_path(name), run, overrides);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
+    let graph = spec(name).build_graph().unwrap();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    for part in bfs_parts(&graph, hosts).unwrap() {
+        procs.push(host_at(&dir, &common, &endpoint, &format_ids(&part), &[]));
+    }
+    (dir, procs)
+}
+
+fn summary(dir: &std::path::Path) -> serde_json::Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
+        .unwrap()
+}
+
+#[test]
+fn ring_100_in_4_hosts_and_the_paper_in_3_hosts_are_bit_identical() {
+    let _one = serial();
+    for (name, hosts, overrides) in [
+        (
+            "ring-100",
+            4,
+            &["--iterations", "40", "--estimates", "local_push_sum"][..],
+        ),
+        ("paper-path-planning", 3, &["--iterations", "200"][..]),
+    ] {
+        let run = format!("hosts-{name}");
+        let (dir, mut procs) = hosts_deployment(name, &run, hosts, overrides);
+        expect_success(&mut procs, Duration::from_secs(240));
+        let local = dscp_run_bits(&scenario_path(name), overrides, &dir);
+        assert!(
+            final_theta_bits(&dir.join("results")) == local,
+            "{name} in {hosts} hosts: the final theta differs from the in-process run"
+        );
+        assert_eq!(summary(&dir)["dropped"], 0, "{name}: inputs rejected");
+        let log = procs[0].log_text();
+        assert_eq!(
+            log.matches("their observations go in one batch per step")
+                .count(),
+            hosts,
+            "{name}: the env-server did not batch for every host"
+        );
+        println!("{name} in {hosts} hosts: bit-identical to the in-process run");
+    }
+}
+
+#[test]
+fn a_mixed_deployment_is_bit_identical() {
+    let _one = serial();
+    let run = "hosts-mixed";
+    let dir = temp_dir(run);
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let overrides = ["--iterations", "150"];
+    let scenario = scenario_path("paper-path-planning");
+    let common = common_args(&scenario, run, &overrides);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "50"])];
+    // Agents 0-3 in one host, 4-6 in another, 7, 8 and 9 in processes of their own.
+    procs.push(host_at(&dir, &common, &endpoint, "0-3", &[]));
+    procs.push(host_at(
+        &dir,
+        &common,
+        &endpoint,
+        "4-6",
+        &["--publish-internal"],
+    ));
+    for i in 7..10 {
+        procs.push(agent_at(&dir, &common, &endpoint, i, &[]));
+    }
+    expect_success(&mut procs, Duration::from_secs(240));
+    let local = dscp_run_bits(&scenario, &overrides, &dir);
+    assert!(
+        final_theta_bits(&dir.join("results")) == local,
+        "the mixed deployment differs from the in-process run"
+    );
+    assert_eq!(summary(&dir)["dropped"], 0, "inputs rejected");
+}
+
+#[test]
+fn a_host_killed_with_sigkill_resumes_bit_identically() {
+    let _one = serial();
+    let name = "paper-path-planning";
+    let run = "hosts-kill";
+    let overrides = ["--iterations", "300"];
+    let (dir, mut procs) = hosts_deployment(name, run, 3, &overrides);
+    assert!(
+        procs[0].wait_log("iteration 30/300", Duration::from_secs(120)),
+        "the run did not get going"
+    );
+    // The last host (agents 6, 8, 9) dies with all its agents at once, and comes back.
+    let victim = procs.pop().unwrap();
+    let ids = victim.name.trim_start_matches("agent host ").to_string();
+    drop(victim); // SIGKILL
+    let common = common_args(&scenario_path(name), run, &overrides);
+    let endpoint = endpoint_of(&procs[0]);
+    procs.push(host_at(&dir, &common, &endpoint, &ids, &[]));
+    expect_success(&mut procs, Duration::from_secs(240));
+    assert!(
+        procs[3].log_text().contains("resuming run"),
+        "the restarted host did not resume from its agents' checkpoints"
+    );
+    let local = dscp_run_bits(&scenario_path(name), &overrides, &dir);
+    assert!(
+        final_theta_bits(&dir.join("results")) == local,
+        "the run with a host killed and restarted differs from the in-process run"
+    );
+}
+
+/// The endpoint the env-server of `p` listens on (from its command line).
+fn endpoint_of(p: &Proc) -> String {
+    let args = std::fs::read_to_string(format!("/proc/{}/cmdline", p.child.id())).unwrap();
+    let args: Vec<&str> = args.split('\0').collect();
+    let k = args.iter().position(|a| *a == "--listen").unwrap();
+    args[k + 1].to_string()
+}
+
+#[test]
+fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
+    let _one = serial();
+    let run = "hosts-bad-batch";
+    let dir = temp_dir(run);
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let overrides = ["--iterations", "300"];
+    let scenario = scenario_path("paper-path-planning");
+    let common = common_args(&scenario, run, &overrides);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
+    procs.push(host_at(&dir, &common, &endpoint, "0-4", &[]));
+    procs.push(host_at(&dir, &common, &endpoint, "5-9", &[]));
+    assert!(
+        procs[0].wait_log("starting", Duration::from_secs(60)),
+        "the run did not start"
+    );
+    let rt = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .unwrap();
+    rt.block_on(async {
+        let mut c = zenoh::Config::default();
+        c.insert_json5("mode", "\"client\"").unwrap();
+        c.insert_json5("scouting/multicast/enabled", "false")
+            .unwrap();
+        c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+            .unwrap();
+        let s = zenoh::open(c).await.unwrap();
+        // Host h0 (agents 0-4) "sends" an action of agent 7; the "env" sends host h5 (agents
+        // 5-9) an observation for agent 2.
+        let act = ActBatch {
+            acts: vec![HostedAction {
+                id: 7,
+                gen: 0,
+                act: Action {
+                    iteration: 50,
+                    step: 0,
+                    action: 0,
+                },
+            }],
+        };
+        let obs = ObsBatch {
+            obs: vec![(
+                2,
+                Observation {
+                    iteration: 50,
+                    step: 0,
+                    state: 0,
+                    reward: None,
+                    t1: 1,
+                    t2: 1,
+                    done: false,
+                },
+            )],
+        };
+        for _ in 0..3 {
+            s.put(
+                format!("dscp/{run}/env/act/host/h0"),
+                encode(run, "host/h0", &act),
+            )
+            .await
+            .unwrap();
+            s.put(
+                format!("dscp/{run}/env/obs/host/h5"),
+                encode(run, "env", &obs),
+            )
+            .await
+            .unwrap();
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        let _ = s.close().await;
+    });
+    expect_success(&mut procs, Duration::from_secs(240));
+    assert!(
+        procs[0]
+            .log_text()
+            .contains("host `h0` sent an action of agent 7, which it does not run"),
+        "the env-server did not refuse the batch:\n{}",
+        dscp_tests::deploy::tail(&procs[0].log_text(), 3000)
+    );
+    assert!(
+        procs[2]
+            .log_text()
+            .contains("the batch holds an observation for agent 2, which this host does not run"),
+        "host h5 did not refuse the batch"
+    );
+    let local = dscp_run_bits(&scenario, &overrides, &dir);
+    assert!(
+        final_theta_bits(&dir.join("results")) == local,
+        "the refused batches changed the run"
+    );
+}
