@@ -4,7 +4,7 @@
 #
 #   launch/local.sh [--scenario FILE] [--run NAME] [--out DIR] [--monitor-every K]
 #                   [--port P] [--resume] [--restart-failed] [--evict-after S] [--tls DIR]
-#                   [--agent-bin FILE --env-server-bin FILE] [--model "COMMAND"]
+#                   [--agent-bin FILE --env-server-bin FILE] [--model "COMMAND"] [--hosts H]
 #                   [any scenario override: --iterations N --seed S ...]
 #
 # Every process keeps its checkpoint in <out>/state/; a fresh run clears it first. With
@@ -31,6 +31,10 @@
 # run in DSCP_CONNECT, DSCP_RUN and DSCP_PREFIX, logs to <out>/logs/model.log, and is stopped
 # when the run ends. A model that fails makes the env-server stop the run with its error.
 #
+# --hosts H runs the agents in H agent hosts instead of a process each (`agent --ids`, placed
+# by `dscp hosts`: regions of the graph, so most edges stay inside a host): one Zenoh session
+# per host, edges inside a host in memory, one env message per host per step.
+#
 # With no arguments: the paper scenario (N = 10, kappa_p = 2, 20,000 iterations).
 # Writes every process's log and the results into results/<run>/ (metrics.csv, plots,
 # final_theta.json, summary.json), prints a summary, and stops all children on Ctrl-C.
@@ -51,6 +55,7 @@ agent_bin=""
 env_bin=""
 model_cmd=""
 model_pid=""
+hosts=0
 given=("$@")
 overrides=()
 while [ $# -gt 0 ]; do
@@ -67,8 +72,9 @@ while [ $# -gt 0 ]; do
     --agent-bin) agent_bin="$2"; shift 2 ;;
     --env-server-bin) env_bin="$2"; shift 2 ;;
     --model) model_cmd="$2"; shift 2 ;;
+    --hosts) hosts="$2"; shift 2 ;;
     --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline) overrides+=("$1" "$2"); shift 2 ;;
-    -h|--help) sed -n '2,32p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,37p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -91,6 +97,16 @@ n=$("$bin/dscp" agents "$scenario")
 [ -n "$n" ] || { echo "local.sh: cannot read the number of agents of $scenario" >&2; exit 2; }
 run="${run:-$name}"
 out="${out:-results/$run}"
+# The processes after the env-server: one per agent, or one per host (--hosts).
+procs=()
+if [ "$hosts" -gt 0 ]; then
+  [ -z "$tls" ] || { echo "local.sh: --hosts with --tls is not supported yet (dscp-acl writes one identity per agent)" >&2; exit 2; }
+  mapfile -t procs < <("$bin/dscp" hosts "$scenario" --hosts "$hosts")
+  [ "${#procs[@]}" = "$hosts" ] || { echo "local.sh: cannot place $n agents on $hosts hosts" >&2; exit 2; }
+else
+  for ((i = 0; i < n; i++)); do procs+=("$i"); done
+fi
+np=${#procs[@]}
 [ "$resume" = 1 ] || rm -rf "$out/state" "$out/logs"
 mkdir -p "$out/logs" "$out/state"
 endpoint="tcp/127.0.0.1:$port"
@@ -149,6 +165,11 @@ start_process() { # k: 0 for the env-server, i + 1 for agent i
     [ -z "$evict_after" ] || evict=(--evict-after "$evict_after")
     "$env_bin" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
       "${evict[@]}" "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
+  elif [ "$hosts" -gt 0 ]; then
+    local h ids
+    read -r h ids <<< "${procs[k - 1]}"
+    "$agent_bin" --ids "$ids" --host-name "$h" "${common_args[@]}" --connect "$endpoint" --state "$out/state" \
+      >> "$out/logs/host-$h.log" 2>&1 &
   else
     local own=()
     [ -z "$tls" ] || own=(--config "$tls/agent-$((k - 1)).json5")
@@ -157,16 +178,28 @@ start_process() { # k: 0 for the env-server, i + 1 for agent i
   fi
   pids[k]=$!
 }
-name_of() { if [ "$1" = 0 ]; then echo "the env-server"; else echo "agent $(( $1 - 1 ))"; fi; }
-log_of() { if [ "$1" = 0 ]; then echo "$out/logs/env-server.log"; else echo "$out/logs/agent-$(( $1 - 1 )).log"; fi; }
-for ((k = 0; k <= n; k++)); do start_process "$k"; done
+name_of() {
+  if [ "$1" = 0 ]; then echo "the env-server"
+  elif [ "$hosts" -gt 0 ]; then echo "agent host ${procs[$1 - 1]}"
+  else echo "agent $(( $1 - 1 ))"; fi
+}
+log_of() {
+  if [ "$1" = 0 ]; then echo "$out/logs/env-server.log"
+  elif [ "$hosts" -gt 0 ]; then echo "$out/logs/host-${procs[$1 - 1]%% *}.log"
+  else echo "$out/logs/agent-$(( $1 - 1 )).log"; fi
+}
+for ((k = 0; k <= np; k++)); do start_process "$k"; done
 if [ -n "$model_cmd" ]; then
   [ -z "$tls" ] || { echo "local.sh: --model with --tls is not supported yet (the model would need its own certificate and config)" >&2; stop_children; exit 2; }
   DSCP_CONNECT="$endpoint" DSCP_RUN="$run" DSCP_PREFIX=dscp bash -c "exec $model_cmd" >> "$out/logs/model.log" 2>&1 &
   model_pid=$!
   echo "local.sh: served model: $model_cmd (pid $model_pid, log $out/logs/model.log)"
 fi
-echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
+if [ "$hosts" -gt 0 ]; then
+  echo "local.sh: run $run: env-server and $n agents in $hosts hosts on $endpoint; logs in $out/logs/"
+else
+  echo "local.sh: run $run: env-server and $n agents on $endpoint; logs in $out/logs/"
+fi
 # How a user adds a new agent to the running deployment (docs/MEMBERSHIP.md, "A live join").
 join_cmd=("${common_args[@]}" --connect "$endpoint" --state "$out/state/agent-K.json")
 [ -z "$tls" ] || join_cmd+=(--config "$tls/agent-K.json5")
@@ -199,7 +232,7 @@ tail_pid=$!
 restarts=0
 while :; do
   running=0
-  for ((k = 0; k <= n; k++)); do
+  for ((k = 0; k <= np; k++)); do
     p="${pids[k]}"
     [ -n "$p" ] || continue
     if kill -0 "$p" 2>/dev/null; then running=1; continue; fi

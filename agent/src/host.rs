@@ -17,7 +17,7 @@ use common::placement::{format_ids, parse_ids};
 use common::rng::Who;
 use common::scenario::EnvFactory;
 use common::wire::Observation;
-use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch};
+use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch, Resend};
 use net::codec::{agent_name, decode, decode_gen, host_name};
 use net::retransmit::ResendTimers;
 use net::session::{Inbox, Incoming, Outbox};
@@ -69,8 +69,9 @@ pub(crate) struct Links {
     pub queue: VecDeque<Local>,
     /// The host's name, when its env messages go in batches.
     pub batch: Option<String>,
-    /// The actions of this burst, for the host's batch.
+    /// The actions of this burst, for the host's batch, and the copies sent on request.
     pub acts: Vec<HostedAction>,
+    pub copies: Vec<HostedAction>,
     pub publish_internal: bool,
 }
 
@@ -86,6 +87,9 @@ struct Slot {
     /// The agents this one neighbours in some epoch (their resend requests concern it).
     neighbours: Vec<usize>,
     closed: bool,
+    /// In a host: the wait in progress (iteration, what) and when it began.
+    waited: Option<(u64, common::wire::Wanted)>,
+    wait_began: Instant,
 }
 
 impl Slot {
@@ -111,6 +115,23 @@ struct Host {
     terminated: Arc<AtomicBool>,
     /// `--ids`: errors and log lines name the agent.
     hosted: bool,
+    /// The agents not done yet.
+    open: usize,
+    /// Some agent may have inputs to feed again (`Agent::replay`).
+    replays: bool,
+    /// A host's own wait (`--ids`): an agent of a busy host waits for its turn as much as for
+    /// the network, so its own timer alone would ask again for messages that are on their way.
+    /// An agent asks only once its own timeout has passed and the whole host has taken no
+    /// input that made progress for the host's timeout (measured over the host's gaps).
+    quiet: Quiet,
+}
+
+/// The host's silence: since when it has waited with nothing to do (None: busy), and the
+/// timer of those waits (each sample: from the start of a wait to the input that ended it
+/// with progress; the gaps between inputs of one burst are not waits).
+struct Quiet {
+    idle: Option<Instant>,
+    timer: ResendTimers,
 }
 
 pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
@@ -192,6 +213,12 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         patience: Duration::from_secs_f64(args.recovery.patience),
         terminated: Arc::new(AtomicBool::new(false)),
         hosted,
+        open: ids.len(),
+        replays: true,
+        quiet: Quiet {
+            idle: None,
+            timer: args.recovery.timer(),
+        },
     };
     let mut resumed = Vec::with_capacity(ids.len());
     for (&id, (state_path, st)) in ids.iter().zip(states) {
@@ -252,6 +279,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             timer: args.recovery.timer(),
             neighbours,
             closed: false,
+            waited: None,
+            wait_began: now,
         });
         resumed.push(st);
     }
@@ -546,7 +575,7 @@ impl Host {
             while let Some(k) = self.dirty.pop_front() {
                 self.flush(k).await?;
             }
-            if self.slots.iter().all(|s| s.closed) {
+            if self.open == 0 {
                 return Ok(());
             }
             let next = self.links.borrow_mut().queue.pop_front();
@@ -565,18 +594,20 @@ impl Host {
             }
             // Everything of this burst is done: the host's actions go in one message.
             self.send_acts().await?;
-            if let Some(k) = self.slots.iter().position(|s| !s.agent.replay.is_empty()) {
-                let d = self.slots[k].agent.replay.pop_front().expect("not empty");
-                self.deliver(k, d).await?;
-                continue;
+            if self.replays {
+                match self.slots.iter().position(|s| !s.agent.replay.is_empty()) {
+                    Some(k) => {
+                        let d = self.slots[k].agent.replay.pop_front().expect("not empty");
+                        self.deliver(k, d).await?;
+                        continue;
+                    }
+                    None => self.replays = false,
+                }
             }
-            let deadline = self
-                .slots
-                .iter()
-                .filter(|s| !s.closed)
-                .map(|s| s.deadline(self.patience))
-                .min()
-                .expect("an agent is running");
+            if self.hosted && self.quiet.idle.is_none() {
+                self.quiet.idle = Some(Instant::now());
+            }
+            let deadline = self.deadline();
             match self.inbox.next_before(deadline).await {
                 Some(m) => {
                     for (k, d) in self.route(m) {
@@ -591,25 +622,30 @@ impl Host {
         }
     }
 
-    /// The host's actions of this burst, in one `ActBatch`.
+    /// The host's actions of this burst, in one `ActBatch` (and the copies in another).
     async fn send_acts(&mut self) -> Result<(), String> {
-        let (host, acts) = {
+        let (host, batches) = {
             let mut links = self.links.borrow_mut();
-            if links.acts.is_empty() {
+            if links.acts.is_empty() && links.copies.is_empty() {
                 return Ok(());
             }
             let host = links.batch.clone().expect("batched");
-            (host, std::mem::take(&mut links.acts))
+            let acts = std::mem::take(&mut links.acts);
+            let copies = std::mem::take(&mut links.copies);
+            (host, [(acts, false), (copies, true)])
         };
-        let payload =
-            net::codec::encode_gen(&self.run, &host_name(&host), &ActBatch { acts }, false, 0);
         let key = self.keys.act_host(&host);
-        self.session
-            .put(&key, payload)
-            .congestion_control(zenoh::qos::CongestionControl::Block)
-            .express(true)
-            .await
-            .map_err(|e| format!("cannot publish on {key}: {e}"))
+        for (acts, resent) in batches.into_iter().filter(|(a, _)| !a.is_empty()) {
+            let from = host_name(&host);
+            let payload = net::codec::encode_gen(&self.run, &from, &ActBatch { acts }, resent, 0);
+            self.session
+                .put(&key, payload)
+                .congestion_control(zenoh::qos::CongestionControl::Block)
+                .express(true)
+                .await
+                .map_err(|e| format!("cannot publish on {key}: {e}"))?;
+        }
+        Ok(())
     }
 
     /// The agents a sample concerns, and what each gets.
@@ -662,6 +698,20 @@ impl Host {
                     _ => return vec![(0, Delivery::Wire(m))],
                 };
                 let to: Vec<usize> = match from {
+                    // The env's targeted request concerns the agents it names only (in a
+                    // host, decoded once here instead of by each agent).
+                    None if self.hosted => {
+                        match decode::<Resend>(&m.key, &m.payload, &self.run, "env") {
+                            Ok(Resend { want: Some(w), .. }) => {
+                                let links = self.links.borrow();
+                                w.from
+                                    .iter()
+                                    .filter_map(|i| links.local.get(i).copied())
+                                    .collect()
+                            }
+                            _ => (0..self.slots.len()).collect(),
+                        }
+                    }
                     None => (0..self.slots.len()).collect(),
                     Some(l) => self.hearers.get(&l).cloned().unwrap_or_default(),
                 };
@@ -679,20 +729,21 @@ impl Host {
         if self.slots[k].closed {
             return Ok(());
         }
-        let hash = self.hash.clone();
         let s = &mut self.slots[k];
+        // (Named only if the core drops it.)
         let label = match &d {
-            Delivery::Wire(m) => m.key.clone(),
-            Delivery::Edge { msg, .. } => crate::d_label(msg),
-            Delivery::Obs { obs, .. } => format!(
-                "{} (observation of step {})",
-                self.keys.obs(s.agent.id),
-                obs.step
-            ),
+            Delivery::Wire(m) => Label::Key(m.key.clone()),
+            Delivery::Edge { msg, .. } => Label::Edge(msg.from, msg.to, msg.body.kind()),
+            Delivery::Obs { obs, .. } => Label::Obs(s.agent.id, obs.step),
         };
-        let input = s.agent.input(d, &hash).await.map_err(|e| self.name(k, e))?;
+        let input = s
+            .agent
+            .input(d, &self.hash)
+            .await
+            .map_err(|e| self.name(k, e))?;
         let s = &mut self.slots[k];
         if let Some(decisions) = s.agent.announced.take() {
+            self.replays = true;
             s.agent
                 .apply(decisions, &mut s.out)
                 .await
@@ -732,16 +783,30 @@ impl Host {
             let mut dropped = false;
             for o in s.out[before..].iter_mut() {
                 if let AgentOutput::Dropped { reason, .. } = o {
-                    *reason = format!("key {label}: {reason}");
+                    *reason = format!("key {}: {reason}", label.name(&self.keys));
                     dropped = true;
                 }
             }
             if !answer && !dropped {
                 let now = Instant::now();
-                s.timer.progress(now - s.progress, s.agent.copy);
-                s.timer.waiting_for(s.agent.core.wanted().as_ref());
+                let want = s.agent.core.wanted();
+                let wait = want.as_ref().map(|w| (w.iteration, w.what));
+                if !self.hosted {
+                    s.timer.progress(now - s.progress, s.agent.copy);
+                } else if wait != s.waited {
+                    // In a host the inputs of one wait come in bursts: sampled from the start
+                    // of a wait to the input that completes it (as the env-server does with
+                    // hosts), not the gaps inside a burst.
+                    s.timer.progress(now - s.wait_began, s.agent.copy);
+                    s.wait_began = now;
+                }
+                s.waited = wait;
+                s.timer.waiting_for(want.as_ref());
                 s.progress = now;
                 s.next_ask = now + s.timer.timeout();
+                if let Some(t) = self.quiet.idle.take() {
+                    self.quiet.timer.progress(now - t, s.agent.copy);
+                }
             }
         }
         self.dirty.push_back(k);
@@ -752,6 +817,7 @@ impl Host {
     /// the next one leaves), then the checks that follow a burst.
     async fn flush(&mut self, k: usize) -> Result<(), String> {
         let terminated = self.terminated.load(Ordering::SeqCst);
+        let open = &mut self.open;
         let s = &mut self.slots[k];
         if s.closed {
             return Ok(());
@@ -783,6 +849,7 @@ impl Host {
                     s.timer.describe()
                 );
                 s.closed = true;
+                *open -= 1;
                 return agent.close();
             }
             // A message the fault layer held back goes out once this burst is over (it
@@ -798,8 +865,33 @@ impl Host {
         result.map_err(|e| self.name(k, e))
     }
 
+    /// When the next wait runs out: the earliest agent's; in a host not before the host has
+    /// been quiet for its timeout (but every agent's patience holds).
+    fn deadline(&self) -> Instant {
+        let running = || self.slots.iter().filter(|s| !s.closed);
+        let first = running()
+            .map(|s| s.deadline(self.patience))
+            .min()
+            .expect("an agent is running");
+        if !self.hosted {
+            return first;
+        }
+        let patience = running()
+            .map(|s| s.progress + self.patience)
+            .min()
+            .expect("an agent is running");
+        let idle = self.quiet.idle.unwrap_or_else(Instant::now);
+        first.max(idle + self.quiet.timer.timeout()).min(patience)
+    }
+
     /// The slots whose wait has run out: ask again for what is missing, or give up.
     async fn timeouts(&mut self, now: Instant) -> Result<(), String> {
+        let quiet = !self.hosted
+            || self
+                .quiet
+                .idle
+                .is_some_and(|t| now >= t + self.quiet.timer.timeout());
+        let mut asked = false;
         for k in 0..self.slots.len() {
             let s = &mut self.slots[k];
             if s.closed || now < s.deadline(self.patience) {
@@ -822,12 +914,19 @@ impl Host {
                 let e = format!("waited {:?} without progress for {what}", self.patience);
                 return Err(self.name(k, e));
             }
+            if !quiet {
+                continue; // (the host is still busy: what it waits for may be on its way)
+            }
             // The one message missing, unless the wait has reached --resend-after.
             let want = agent.core.wanted().filter(|_| !s.timer.at_bound());
             agent.request_resend(want).await?;
             s.timer.backed_off();
             s.next_ask = Instant::now() + s.timer.timeout();
             self.dirty.push_back(k);
+            asked = true;
+        }
+        if asked && self.hosted {
+            self.quiet.timer.backed_off();
         }
         Ok(())
     }
@@ -837,6 +936,26 @@ impl Host {
         match self.hosted {
             true => format!("agent {}: {e}", self.slots[k].agent.id),
             false => e,
+        }
+    }
+}
+
+/// What a delivery is, for a log line (formatted only when one is written).
+enum Label {
+    Key(String),
+    Edge(usize, usize, &'static str),
+    Obs(usize, u64),
+}
+
+impl Label {
+    fn name(&self, keys: &net::Keys) -> String {
+        match self {
+            Label::Key(k) => k.clone(),
+            Label::Edge(from, to, kind) => format!("{} (in memory)", keys.edge(*from, *to, kind)),
+            Label::Obs(i, step) => format!(
+                "{} (observation of step {step} in a host batch)",
+                keys.obs(*i)
+            ),
         }
     }
 }

@@ -224,10 +224,16 @@ impl Agent {
         match o {
             AgentOutput::Act(a) => {
                 let batched = self.links.borrow().batch.is_some();
-                if batched && !resent {
-                    // In the host's batch of this burst (a copy goes on its own).
+                if batched {
+                    // In the host's batch of this burst (copies sent on request in a batch
+                    // of their own, marked as copies).
                     let gen = self.out.gen;
-                    self.links.borrow_mut().acts.push(HostedAction {
+                    let mut links = self.links.borrow_mut();
+                    let to = match resent {
+                        false => &mut links.acts,
+                        true => &mut links.copies,
+                    };
+                    to.push(HostedAction {
                         id: self.id,
                         gen,
                         act: a,
@@ -380,7 +386,15 @@ impl Agent {
             Delivery::Edge { msg, copy, gen } => {
                 self.copy = copy;
                 let t = msg.iteration;
-                return Ok(match self.admit(gen, t, &|| d_label(&msg)) {
+                let label = || {
+                    format!(
+                        "edge/{}/{}/{} (in memory)",
+                        msg.from,
+                        msg.to,
+                        msg.body.kind()
+                    )
+                };
+                return Ok(match self.admit(gen, t, &label) {
                     Admit::Yes => Some(AgentInput::Neighbour(msg)),
                     Admit::Later => {
                         self.hold(Delivery::Edge { msg, copy, gen });
@@ -608,9 +622,4 @@ impl Agent {
         );
         Ok(())
     }
-}
-
-/// How an in-memory edge message is named in a log line.
-fn d_label(m: &NeighbourMsg) -> String {
-    format!("edge/{}/{}/{} (in memory)", m.from, m.to, m.body.kind())
 }

@@ -251,6 +251,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     };
     let mut expected = expected_of(epochs, &server);
     let mut progress = Instant::now();
+    // The wait in progress (iteration, what) and when it began (agent hosts, below).
+    let mut waited = env.wanted().map(|w| (w.iteration, w.what));
+    let mut wait_began = progress;
     timer.waiting_for(env.wanted().as_ref());
     let mut next_ask = progress + timer.timeout();
     // The outputs in `out` answer a resend request.
@@ -702,7 +705,19 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         }
         if progressed {
             let now = Instant::now();
-            timer.progress(now - progress, server.copy);
+            let wait = env.wanted().map(|w| (w.iteration, w.what));
+            if server.hosts.is_empty() {
+                timer.progress(now - progress, server.copy);
+            } else if wait != waited {
+                // With agent hosts the actions of a step come in a few batches close
+                // together: the gaps between them say nothing of how long a whole wait takes,
+                // and a timer fed with them asks again in every long wait (and, by Karn's
+                // rule, never learns otherwise). Sampled instead: from the start of a wait to
+                // the input that completes it.
+                timer.progress(now - wait_began, server.copy);
+                wait_began = now;
+            }
+            waited = wait;
             timer.waiting_for(env.wanted().as_ref());
             progress = now;
             next_ask = progress + timer.timeout();
@@ -715,6 +730,13 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if let Some(f) = server.out.fault_summary() {
         println!(
             "env-server: {f}; resend requests: {} targeted, {} for everything; resend timer: {}",
+            server.asks[0],
+            server.asks[1],
+            timer.describe()
+        );
+    } else if server.asks != [0, 0] {
+        println!(
+            "env-server: resend requests: {} targeted, {} for everything; resend timer: {}",
             server.asks[0],
             server.asks[1],
             timer.describe()
