@@ -55,6 +55,14 @@ pub(crate) enum Admit {
     No,
 }
 
+/// A host's checkpoint file (`<state>/host-<h>.json`): its agents' checkpoints.
+#[derive(serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+struct HostState {
+    host: String,
+    agents: Vec<AgentState>,
+}
+
 /// An in-memory delivery waiting: to one agent, or a resend request to route like a sample.
 pub(crate) enum Local {
     To(usize, Delivery),
@@ -87,6 +95,9 @@ struct Slot {
     /// The agents this one neighbours in some epoch (their resend requests concern it).
     neighbours: Vec<usize>,
     closed: bool,
+    /// The last completed iteration whose checkpoint was taken (in a host the outputs that
+    /// follow it wait for the host's file).
+    saved_done: Option<u64>,
     /// In a host: the wait in progress (iteration, what) and when it began.
     waited: Option<(u64, common::wire::Wanted)>,
     wait_began: Instant,
@@ -119,6 +130,12 @@ struct Host {
     open: usize,
     /// Some agent may have inputs to feed again (`Agent::replay`).
     replays: bool,
+    /// A host's checkpoint: its agents' in one file, written once per burst in which any
+    /// completed an iteration, before anything of theirs leaves (`parked` wait for it).
+    host_file: Option<(PathBuf, bool)>,
+    parked: Vec<usize>,
+    /// Host checkpoints written, and their bytes.
+    writes: (u64, u64),
     /// A host's own wait (`--ids`): an agent of a busy host waits for its turn as much as for
     /// the network, so its own timer alone would ask again for messages that are on their way.
     /// An agent asks only once its own timeout has passed and the whole host has taken no
@@ -157,16 +174,42 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         (Some(dir), true) => dir.join(format!("agent-{id}.json")),
         (None, _) => state_dir.join(format!("agent-{id}.json")),
     };
-    // Every agent's checkpoint, checked before anything joins the network.
+    // Every agent's checkpoint, checked before anything joins the network: a host's file
+    // (its agents' together), or the agents' own (from processes of their own before).
+    let host_file = args
+        .state
+        .state
+        .clone()
+        .unwrap_or(state_dir.clone())
+        .join(format!("host-{host}.json"));
+    let mut in_host: HashMap<usize, AgentState> = HashMap::new();
+    if hosted && !args.state.fresh {
+        if let Some(h) = net::state::load::<HostState>(&host_file)? {
+            let p = host_file.display();
+            if h.host != host {
+                return Err(format!(
+                    "checkpoint {p}: field `host` is `{}`, this host is `{host}`",
+                    h.host
+                ));
+            }
+            for st in h.agents {
+                if !ids.contains(&st.core.id) {
+                    return Err(format!("checkpoint {p}: it holds agent {}, which this host (--ids {}) does not run: restart the host with the ids it had, or --fresh", st.core.id, format_ids(&ids)));
+                }
+                in_host.insert(st.core.id, st);
+            }
+        }
+    }
     let mut states: Vec<(PathBuf, Option<AgentState>)> = Vec::with_capacity(ids.len());
     for &id in &ids {
         let path = state_of(id);
-        let found = match args.state.fresh {
-            true => None,
-            false => net::state::load::<AgentState>(&path)?,
+        let (found, from) = match (args.state.fresh, in_host.remove(&id)) {
+            (true, _) => (None, path.clone()),
+            (false, Some(st)) => (Some(st), host_file.clone()),
+            (false, None) => (net::state::load::<AgentState>(&path)?, path.clone()),
         };
         if let Some(st) = &found {
-            check_state(st, &path, id, &run_name, &base.hash)?;
+            check_state(st, &from, id, &run_name, &base.hash)?;
         }
         states.push((path, found));
     }
@@ -215,6 +258,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         hosted,
         open: ids.len(),
         replays: true,
+        host_file: hosted.then(|| (host_file.clone(), args.state.sync_state)),
+        parked: Vec::new(),
+        writes: (0, 0),
         quiet: Quiet {
             idle: None,
             timer: args.recovery.timer(),
@@ -268,6 +314,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             stopped: false,
             asks: [0, 0],
             copy: false,
+            encoded: None,
+            unsaved: false,
         };
         let now = Instant::now();
         h.slots.push(Slot {
@@ -279,6 +327,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             timer: args.recovery.timer(),
             neighbours,
             closed: false,
+            saved_done: None,
             waited: None,
             wait_began: now,
         });
@@ -353,6 +402,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     e if e.is_member(id) => e.clone(),
                     _ => agent.epochs.at(c + 1).clone(),
                 };
+                if hosted {
+                    // As it is on disk, until it completes an iteration here.
+                    agent.encoded = serde_json::to_vec(&st).ok();
+                }
                 agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
                 agent.core = AgentCore::restore(e, st.core)
                     .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
@@ -389,6 +442,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if fresh {
         h.wait_for_go(join).await?;
     }
+    h.save_host()?;
     for k in 0..h.slots.len() {
         h.start(k).await?;
     }
@@ -576,6 +630,16 @@ impl Host {
                 self.flush(k).await?;
             }
             if self.open == 0 {
+                // The run is over: the checkpoints are no longer needed.
+                if let Some((path, _)) = &self.host_file {
+                    net::state::remove(path)?;
+                    tracing::info!(
+                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB)",
+                        self.slots.len(),
+                        self.writes.0,
+                        self.writes.1 as f64 / 1e6
+                    );
+                }
                 return Ok(());
             }
             let next = self.links.borrow_mut().queue.pop_front();
@@ -592,7 +656,22 @@ impl Host {
                 }
                 None => {}
             }
-            // Everything of this burst is done: the host's actions go in one message.
+            // Everything of this burst is done: the checkpoints of the agents that completed
+            // an iteration are durable (one file), then what they hold back goes out.
+            // (Written when nothing else is ready to take, so that the agents completing an
+            // iteration in several bursts share a write.)
+            if !self.parked.is_empty() {
+                if let Ok(m) = self.inbox.rx.try_recv() {
+                    for (k, d) in self.route(m) {
+                        self.links.borrow_mut().queue.push_back(Local::To(k, d));
+                    }
+                    continue;
+                }
+                self.save_host()?;
+                self.dirty.extend(std::mem::take(&mut self.parked));
+                continue;
+            }
+            // The host's actions go in one message.
             self.send_acts().await?;
             if self.replays {
                 match self.slots.iter().position(|s| !s.agent.replay.is_empty()) {
@@ -620,6 +699,37 @@ impl Host {
                 None => self.timeouts(Instant::now()).await?,
             }
         }
+    }
+
+    /// A host's checkpoint: every agent's latest, in one file written atomically.
+    fn save_host(&mut self) -> Result<(), String> {
+        let Some((path, sync)) = &self.host_file else {
+            return Ok(());
+        };
+        if !self.slots.iter().any(|s| s.agent.unsaved) {
+            return Ok(());
+        }
+        let host = self.links.borrow().batch.clone().unwrap_or_default();
+        let mut bytes =
+            serde_json::to_vec(&serde_json::json!({ "host": host })).expect("a string encodes");
+        bytes.pop(); // the closing brace
+        bytes.extend_from_slice(b",\"agents\":[");
+        let mut first = true;
+        for s in self.slots.iter().filter(|s| s.agent.encoded.is_some()) {
+            if !first {
+                bytes.push(b',');
+            }
+            first = false;
+            bytes.extend_from_slice(s.agent.encoded.as_deref().expect("filtered"));
+        }
+        bytes.extend_from_slice(b"]}");
+        net::state::save_bytes(path, &bytes, *sync)?;
+        self.writes.0 += 1;
+        self.writes.1 += bytes.len() as u64;
+        for s in self.slots.iter_mut() {
+            s.agent.unsaved = false;
+        }
+        Ok(())
     }
 
     /// The host's actions of this burst, in one `ActBatch` (and the copies in another).
@@ -822,10 +932,21 @@ impl Host {
         if s.closed {
             return Ok(());
         }
+        let parked = &mut self.parked;
         let result: Result<(), String> = async {
             while !s.out.is_empty() {
-                if s.out.iter().any(|o| matches!(o, AgentOutput::Done(_))) {
+                let done = s.out.iter().find_map(|o| match o {
+                    AgentOutput::Done(t) => Some(*t),
+                    _ => None,
+                });
+                if done.is_some() && done != s.saved_done {
                     s.agent.save_state_with_report(&s.out)?;
+                    s.saved_done = done;
+                }
+                if s.agent.unsaved {
+                    // In a host: once the host's file holds this checkpoint.
+                    parked.push(k);
+                    return Ok(());
                 }
                 let mut more = Vec::new();
                 for o in std::mem::take(&mut s.out) {

@@ -181,6 +181,10 @@ struct Agent {
     asks: [u64; 2],
     /// The last input decoded was a copy sent again on request.
     copy: bool,
+    /// In a host: this agent's checkpoint, encoded, for the host's file (`host.rs`), and
+    /// whether it is newer than the file on disk.
+    encoded: Option<Vec<u8>>,
+    unsaved: bool,
 }
 
 /// A checkpoint must belong to this agent, run and scenario.
@@ -600,6 +604,14 @@ impl Agent {
             decisions: self.decisions.clone(),
             previous,
         };
+        if self.links.borrow().batch.is_some() {
+            // In a host: written with the others' in one file before anything leaves.
+            let bytes = serde_json::to_vec(&st)
+                .map_err(|e| format!("cannot encode the checkpoint of {}: {e}", self.me))?;
+            self.encoded = Some(bytes);
+            self.unsaved = true;
+            return Ok(());
+        }
         net::state::save(&self.state_path, &st, self.sync_state)
     }
 

@@ -79,6 +79,12 @@ pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), Stri
         .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
 }
 
+/// Writes an encoded checkpoint to `path` atomically; with `sync`, on disk before the rename.
+pub fn save_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
+    write_file(path, bytes, sync)
+        .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
+}
+
 /// Writes `bytes` to `path` atomically (a reader sees the old file or the new one).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
     write_file(path, bytes, false).map_err(|e| format!("cannot write {}: {e}", path.display()))
