@@ -12,9 +12,72 @@
 # bit for bit with the in-process runner's on the same scenario and overrides.
 #
 #   launch/bench.sh [ITERATIONS]        (default 500 for N = 10; fewer for N = 20, 50, 100)
+#
+# Agent hosts (`agent --ids`, launch/local.sh --hosts H):
+#
+#   launch/bench.sh --hosts [--ns 100,1000] [--hs 1,2,4] [--iterations K]
+#
+# For each N (rings of the paper map, localized push-sum; N = 10,000 when asked) and each
+# number of hosts H: the deployment of H host processes and the env-server (telemetry off),
+# and the in-process runner on the same scenario in the same invocation (its rate from
+# `dscp scale`, its final theta from `dscp run` of the same iterations);
+# prints iterations/s, the ratio to the in-process rate, the peak RSS per host and in all,
+# the host checkpoint bytes per iteration, and checks the final theta bit for bit.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
+if [ "${1:-}" = "--hosts" ]; then
+  shift
+  ns="100,1000"; hs="1,2,4"; k=""
+  while [ $# -gt 0 ]; do
+    case "$1" in
+      --ns) ns="$2"; shift 2 ;;
+      --hs) hs="$2"; shift 2 ;;
+      --iterations) k="$2"; shift 2 ;;
+      *) echo "bench.sh --hosts: unknown argument $1" >&2; exit 2 ;;
+    esac
+  done
+  # (The workspace selection: a narrower one unifies features differently and rebuilds zenoh.)
+  cargo build --release --workspace --all-targets >/dev/null
+  bin="${CARGO_TARGET_DIR:-$root/target}/release"
+  touch "$bin"/{agent,env-server,dscp,dscp-acl}
+  out="results/bench-hosts"
+  mkdir -p "$out"
+  printf "%-16s %6s %3s %6s %8s %11s %7s %14s %14s %10s\n" case N H iters "it/s" "in-process" ratio "RSS/host MiB" "all hosts MiB" "ckpt MB/it"
+  for n in ${ns//,/ }; do
+    scenario="$out/ring-$n.json"
+    python3 -c 'import json,sys; s=json.load(open("scenarios/ring-1000.json")); s["name"]="ring-"+sys.argv[1]; s["graph"]["n"]=int(sys.argv[1]); json.dump(s, open(sys.argv[2],"w"), indent=2)' "$n" "$scenario"
+    iters="${k:-$(( n >= 10000 ? 5 : (n >= 1000 ? 40 : 200) ))}"
+    "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/ring-$n-inprocess" > /dev/null 2>&1
+    # The in-process rate of the same work: dscp scale's clean measure (iterations until 3 s
+    # have passed; dscp run's wall time also holds its exact evaluations).
+    local_rate=$("$bin/dscp" scale --case "ring-local-$n" --scenario "$scenario" --seconds 3 | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["iterations_per_s"])')
+    for h in ${hs//,/ }; do
+      name="ring-$n-h$h"
+      RUST_LOG=info launch/local.sh --scenario "$scenario" --hosts "$h" --iterations "$iters" --estimates local_push_sum --monitor-every 0 \
+        --run "bench-$name" --out "$out/$name" --port 7453 > "$out/$name.log" 2>&1 \
+        || { echo "bench: the run of $name failed, see $out/$name.log" >&2; exit 1; }
+      python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); sys.exit(a!=b)' \
+        "$out/$name/final_theta.json" "$out/ring-$n-inprocess/final_theta.json" \
+        || { echo "bench: $name: the final theta differs from the in-process one" >&2; exit 1; }
+      python3 - "$name" "$n" "$h" "$out/$name" "$local_rate" <<'EOF'
+import glob, json, re, sys
+name, n, h, run, local = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
+s = json.load(open(f"{run}/summary.json"))
+rss = s["agent_peak_rss_mib"]
+mb = 0.0
+for log in glob.glob(f"{run}/logs/host-*.log"):
+    m = re.search(r"host checkpoints written \(([0-9.]+) MB\)", open(log).read())
+    mb += float(m.group(1)) if m else 0.0
+it = s["iterations"]
+print(f"{name:<16} {n:>6} {h:>3} {it:>6} {s['iterations_per_s']:>8.2f} {local:>11.1f} {s['iterations_per_s'] / local:>7.3f} "
+      f"{rss['mean']:>7.1f}/{rss['max']:.1f} {rss['mean'] * h:>14.0f} {mb / it:>10.1f}")
+EOF
+    done
+  done
+  echo "  (every run's final theta bit-identical to the in-process runner's)"
+  exit 0
+fi
 iters="${1:-500}"
 cargo build --release -p agent -p env-server -p dscp -p dscp-net >/dev/null
 bin="${CARGO_TARGET_DIR:-$root/target}/release"

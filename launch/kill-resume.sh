@@ -3,7 +3,7 @@
 # bit-identical to the uninterrupted in-process run:
 #
 #   launch/kill-resume.sh [--trials N (20)] [--mode all|groups|both (both)] [--iterations I (150)]
-#                         [--scenario FILE] [--port P] [--out DIR] [--seed S]
+#                         [--scenario FILE] [--port P] [--out DIR] [--seed S] [--hosts H]
 #
 # all:    `launch/local.sh` runs the scenario; at a random moment its whole process group
 #         (the env-server and every agent, as in a power cut) gets SIGKILL; then the same
@@ -11,13 +11,15 @@
 # groups: `launch/local.sh --restart-failed`; at a random moment a connected group of agents
 #         (a ball of radius 0-2 around a random agent; with the env-server in every other
 #         trial) gets SIGKILL at once, and the launcher restarts them.
+# --hosts H: the agents run in H agent hosts (launch/local.sh --hosts); in `groups` a random
+#         host (all its agents at once) is the group killed.
 # Trials alternate between the modes with `both`. Prints a line per trial and a total; exits
 # non-zero if any trial fails or differs. The graph must be of kind edges, ring or line.
 set -uo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 trials=20; mode=both; it=150; scenario=scenarios/paper-path-planning.json; port=7496
-out=results/kill-resume; seed=1
+out=results/kill-resume; seed=1; hosts=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --trials) trials="$2"; shift 2 ;;
@@ -27,7 +29,8 @@ while [ $# -gt 0 ]; do
     --port) port="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --seed) seed="$2"; shift 2 ;;
-    -h|--help) sed -n '2,16p' "$0"; exit 0 ;;
+    --hosts) hosts="$2"; shift 2 ;;
+    -h|--help) sed -n '2,18p' "$0"; exit 0 ;;
     *) echo "kill-resume.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -71,7 +74,8 @@ c = collections.Counter()
 for f in glob.glob(sys.argv[1] + "/*.json"):
     try: s = json.load(open(f))
     except (OSError, ValueError): continue
-    c[(s.get("core") or s.get("env") or {}).get("completed", -1)] += 1
+    for a in s.get("agents") or [s]:  # a host's file holds its agents'
+        c[(a.get("core") or a.get("env") or {}).get("completed", -1)] += 1
 print(", ".join(f"{n} at {k}" for k, n in sorted(c.items())))
 EOF
 }
@@ -86,6 +90,7 @@ for ((k = 1; k <= trials; k++)); do
   [ "$mode" = both ] && { [ $((k % 2)) = 1 ] && m=all || m=groups; }
   dir="$out/trial-$k"
   args=(--scenario "$scenario" --iterations "$it" --monitor-every 0 --run "$run" --out "$dir" --port "$port")
+  [ "$hosts" = 0 ] || args+=(--hosts "$hosts")
   at=$(pause)
   if [ "$m" = all ]; then
     setsid launch/local.sh "${args[@]}" > "$dir.launch.log" 2>&1 &
@@ -115,10 +120,17 @@ for ((k = 1; k <= trials; k++)); do
     launcher=$!
     wait_start "$dir" || { echo "kill-resume.sh: trial $k: the run did not start" >&2; bad=$((bad + 1)); kill "$launcher"; continue; }
     sleep "$at"
-    ids=$(group $((RANDOM % n)) $((RANDOM % 3)))
     victims=()
-    for i in $ids; do victims+=($(pgrep -f -- "/agent --id $i --scenario .* --run $run " || true)); done
-    who="agents [$ids]"
+    if [ "$hosts" = 0 ]; then
+      ids=$(group $((RANDOM % n)) $((RANDOM % 3)))
+      for i in $ids; do victims+=($(pgrep -f -- "/agent --id $i --scenario .* --run $run " || true)); done
+      who="agents [$ids]"
+    else
+      mapfile -t parts < <("$bin/dscp" hosts "$scenario" --hosts "$hosts" 2>/dev/null)
+      read -r h ids <<< "${parts[$((RANDOM % hosts))]}"
+      victims+=($(pgrep -f -- "/agent --ids $ids --host-name $h .*--run $run " || true))
+      who="agent host $h (agents $ids)"
+    fi
     groups=$((groups + 1))
     if [ $((groups % 2)) = 0 ]; then
       victims+=($(pgrep -f -- "/env-server .*--run $run " || true)); who="$who and the env-server"

@@ -134,6 +134,7 @@ struct Host {
     /// completed an iteration, before anything of theirs leaves (`parked` wait for it).
     host_file: Option<(PathBuf, bool)>,
     parked: Vec<usize>,
+    parked_since: Option<Instant>,
     /// Host checkpoints written, and their bytes.
     writes: (u64, u64),
     /// A host's own wait (`--ids`): an agent of a busy host waits for its turn as much as for
@@ -230,10 +231,12 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         Some(f) => crate::join::read_theta(f, args.initial_theta_row, base.dim())?,
         None => Vec::new(),
     };
-    let config =
-        args.common
-            .net
-            .zenoh_config(net::args::Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
+    let config = args.common.net.zenoh_config_patient(
+        net::args::Mode::Client,
+        &[],
+        &["tcp/127.0.0.1:7447"],
+        args.recovery.patience,
+    )?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let session = net::session::open(config, join).await?;
     let links = Rc::new(RefCell::new(Links {
@@ -260,6 +263,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         replays: true,
         host_file: hosted.then(|| (host_file.clone(), args.state.sync_state)),
         parked: Vec::new(),
+        parked_since: None,
         writes: (0, 0),
         quiet: Quiet {
             idle: None,
@@ -282,7 +286,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             .faults
             .layer(Who::Agent(id), &state_path, st.is_some())?;
         let out = Outbox::new(session.clone(), &run_name, &agent_name(id)).with_faults(faults);
-        let core = AgentCore::new(setup.clone(), id);
+        // A new agent (--join) gets its core once admitted (`AgentCore::join`, below); until
+        // then it holds agent 0's, which nothing drives.
+        let core = AgentCore::new(setup.clone(), if joining { 0 } else { id });
         let agent = Agent {
             out,
             run: run_name.clone(),
@@ -661,13 +667,17 @@ impl Host {
             // (Written when nothing else is ready to take, so that the agents completing an
             // iteration in several bursts share a write.)
             if !self.parked.is_empty() {
-                if let Ok(m) = self.inbox.rx.try_recv() {
+                // (At most a few ms: a host that keeps receiving must not hold them forever.)
+                let since = *self.parked_since.get_or_insert_with(Instant::now);
+                let fresh = since.elapsed() < Duration::from_millis(5);
+                if let Some(m) = fresh.then(|| self.inbox.rx.try_recv().ok()).flatten() {
                     for (k, d) in self.route(m) {
                         self.links.borrow_mut().queue.push_back(Local::To(k, d));
                     }
                     continue;
                 }
                 self.save_host()?;
+                self.parked_since = None;
                 self.dirty.extend(std::mem::take(&mut self.parked));
                 continue;
             }

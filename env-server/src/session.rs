@@ -50,10 +50,12 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let decisions = resumed.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
     let mut epochs = decide::epochs_after(&base, &decisions, &out_dir)?;
     let setup = epochs.at(0).clone();
-    let config =
-        args.common
-            .net
-            .zenoh_config(net::args::Mode::Router, &["tcp/127.0.0.1:7447"], &[])?;
+    let config = args.common.net.zenoh_config_patient(
+        net::args::Mode::Router,
+        &["tcp/127.0.0.1:7447"],
+        &[],
+        args.recovery.patience,
+    )?;
     let join = Duration::from_secs_f64(args.join_timeout);
     let patience = Duration::from_secs_f64(args.recovery.patience);
     let mut timer = args.recovery.timer();

@@ -97,6 +97,31 @@ impl NetArgs {
     }
 }
 
+impl NetArgs {
+    /// `zenoh_config`, and (without a config file of the user's) a blocked publication waits
+    /// `patience` seconds for room before Zenoh closes the link, instead of its default 5 s:
+    /// a peer busy for seconds (an agent host of thousands writing its checkpoint) is a slow
+    /// peer, not a dead one, and the run's own `--patience` decides when waiting is over.
+    pub fn zenoh_config_patient(
+        &self,
+        default_mode: Mode,
+        default_listen: &[&str],
+        default_connect: &[&str],
+        patience: f64,
+    ) -> Result<Config, String> {
+        let mut c = self.zenoh_config(default_mode, default_listen, default_connect)?;
+        if self.config.is_none() {
+            let us = (patience * 1e6).round().max(1.0) as u64;
+            set(
+                &mut c,
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                &us.to_string(),
+            )?;
+        }
+        Ok(c)
+    }
+}
+
 fn set(c: &mut Config, key: &str, value: &str) -> Result<(), String> {
     c.insert_json5(key, value)
         .map_err(|e| format!("zenoh config `{key}` = {value}: {e}"))

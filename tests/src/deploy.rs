@@ -365,3 +365,23 @@ pub fn paper_deployment(
     }
     (dir, file, port, common, procs)
 }
+
+/// A tokio runtime for a test's own Zenoh client (one worker, like the processes').
+pub fn client_runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(1)
+        .enable_all()
+        .build()
+        .expect("a tokio runtime")
+}
+
+/// The config of a plain Zenoh client (no scouting) that connects to `endpoint` only.
+pub fn client_config(endpoint: &str) -> zenoh::Config {
+    let mut c = zenoh::Config::default();
+    c.insert_json5("mode", "\"client\"").expect("mode");
+    c.insert_json5("scouting/multicast/enabled", "false")
+        .expect("scouting");
+    c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
+        .expect("endpoints");
+    c
+}

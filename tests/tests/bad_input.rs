@@ -6,8 +6,8 @@
 
 use common::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
 use dscp_tests::deploy::{
-    agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits,
-    serial, temp_dir,
+    agent, client_config, client_runtime, common_args, env_server, expect_success,
+    final_theta_bits, free_port, in_process_bits, serial, temp_dir,
 };
 use dscp_tests::{scenario_path, spec};
 use net::codec::encode;
@@ -115,19 +115,10 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     );
 
     // The intruder: a plain Zenoh client on the same router.
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = client_runtime();
     let sent = rt.block_on(async {
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", "\"client\"").unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        c.insert_json5("connect/endpoints", &format!("[\"tcp/127.0.0.1:{port}\"]"))
-            .unwrap();
-        let s = zenoh::open(c).await.unwrap();
+        let endpoint = format!("tcp/127.0.0.1:{port}");
+        let s = zenoh::open(client_config(&endpoint)).await.unwrap();
         // Learn the iteration in progress from agent 1's observations: right after step 0 of
         // episode t, agent 1 is finishing t - 1 or in t, so inputs of iteration t reach its
         // checks (not the stale-input path).

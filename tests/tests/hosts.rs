@@ -7,8 +7,8 @@
 use common::placement::{bfs_parts, format_ids};
 use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation};
 use dscp_tests::deploy::{
-    agent_at, common_args, dscp_run_bits, env_server, expect_success, final_theta_bits, free_port,
-    host_at, serial, temp_dir, Proc,
+    agent_at, client_config, client_runtime, common_args, dscp_run_bits, env_server,
+    expect_success, final_theta_bits, free_port, host_at, serial, temp_dir, Proc,
 };
 use dscp_tests::{scenario_path, spec};
 use net::codec::encode;
@@ -156,19 +156,9 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
         procs[0].wait_log("starting", Duration::from_secs(60)),
         "the run did not start"
     );
-    let rt = tokio::runtime::Builder::new_multi_thread()
-        .worker_threads(1)
-        .enable_all()
-        .build()
-        .unwrap();
+    let rt = client_runtime();
     rt.block_on(async {
-        let mut c = zenoh::Config::default();
-        c.insert_json5("mode", "\"client\"").unwrap();
-        c.insert_json5("scouting/multicast/enabled", "false")
-            .unwrap();
-        c.insert_json5("connect/endpoints", &format!("[\"{endpoint}\"]"))
-            .unwrap();
-        let s = zenoh::open(c).await.unwrap();
+        let s = zenoh::open(client_config(&endpoint)).await.unwrap();
         // Host h0 (agents 0-4) "sends" an action of agent 7; the "env" sends host h5 (agents
         // 5-9) an observation for agent 2.
         let act = ActBatch {
