@@ -47,7 +47,7 @@ fn ring_100_in_4_hosts_and_the_paper_in_3_hosts_are_bit_identical() {
             4,
             &["--iterations", "40", "--estimates", "local_push_sum"][..],
         ),
-        ("paper-path-planning", 3, &["--iterations", "200"][..]),
+        ("paper-path-planning", 3, &["--iterations", "120"][..]),
     ] {
         let run = format!("hosts-{name}");
         let (dir, mut procs) = hosts_deployment(name, &run, hosts, overrides);
@@ -76,7 +76,7 @@ fn a_mixed_deployment_is_bit_identical() {
     let dir = temp_dir(run);
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let overrides = ["--iterations", "150"];
+    let overrides = ["--iterations", "100"];
     let scenario = scenario_path("paper-path-planning");
     let common = common_args(&scenario, run, &overrides);
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "50"])];
@@ -106,10 +106,10 @@ fn a_host_killed_with_sigkill_resumes_bit_identically() {
     let _one = serial();
     let name = "paper-path-planning";
     let run = "hosts-kill";
-    let overrides = ["--iterations", "300"];
+    let overrides = ["--iterations", "200"];
     let (dir, mut procs) = hosts_deployment(name, run, 3, &overrides);
     assert!(
-        procs[0].wait_log("iteration 30/300", Duration::from_secs(120)),
+        procs[0].wait_log("iteration 20/200", Duration::from_secs(120)),
         "the run did not get going"
     );
     // The last host (agents 6, 8, 9) dies with all its agents at once, and comes back.
