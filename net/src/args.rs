@@ -95,9 +95,7 @@ impl NetArgs {
         }
         Ok(c)
     }
-}
 
-impl NetArgs {
     /// `zenoh_config`, and (without a config file of the user's) a blocked publication waits
     /// `patience` seconds for room before Zenoh closes the link, instead of its default 5 s:
     /// a peer busy for seconds (an agent host of thousands writing its checkpoint) is a slow
