@@ -93,6 +93,9 @@ pub struct ParamEstimates {
     id: usize,
     d: usize,
     local: bool,
+    /// Local with balls = components (R = infinity: the paper's push-sum on a graph that is
+    /// not connected): every ball i holds is i's component.
+    components: bool,
     layout: Layout,
     /// breve-theta^i (held rows).
     breve: HeldRows,
@@ -168,6 +171,7 @@ impl ParamEstimates {
             id,
             d,
             local: radius.is_some(),
+            components: radius == Some(u32::MAX),
             layout,
             estimates: HeldRows::zeros(ids.clone(), d),
             breve: HeldRows::zeros(ids, d),
@@ -226,6 +230,11 @@ impl ParamEstimates {
         let p = match (p, self.local) {
             (Weights::One(p), false) => vec![*p],
             (Weights::PerBall(p), true) if p.len() == rows => p.clone(),
+            // The paper's push-sum over a connected graph, restored where the same members
+            // are one component of a larger universe (an id that joins later is isolated in
+            // the epochs before it): every ball held is that one set, mixed with the same
+            // weights, so each p^(j)_i is the one p_i (as `reseed` keeps it at a boundary).
+            (Weights::One(p), true) if self.components => vec![*p; rows],
             _ => {
                 return Err(format!(
                     "field `{field}.p`: expected {}",

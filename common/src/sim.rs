@@ -288,6 +288,23 @@ impl InProcess {
         )
     }
 
+    /// theta_t of the next iteration t (row i = theta_{i,t}): `thetas`, but an agent that joins
+    /// at t (the first iteration of the next epoch) starts from its joining theta
+    /// (`AgentCore::joining_theta`), which its core takes only at the boundary.
+    pub fn thetas_at_next(&self) -> Params {
+        let mut theta = self.thetas();
+        let t = self.completed() + 1;
+        let next = self.next_boundary().filter(|&f| f == t);
+        if let Some(next) = next.and_then(|f| self.epochs.iter().find(|e| e.first == f)) {
+            for &i in next.members.iter().filter(|&&i| !self.setup.is_member(i)) {
+                theta
+                    .row_mut(i)
+                    .copy_from_slice(&AgentCore::joining_theta(next, i));
+            }
+        }
+        theta
+    }
+
     pub fn checkpoints(&self) -> Vec<AgentCheckpoint> {
         self.agents.iter().map(|a| a.checkpoint()).collect()
     }

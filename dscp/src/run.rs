@@ -163,7 +163,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     bar.set_position(sim.completed());
     for t in sim.completed() + 1..=total {
         let at_eval = t % every == 0 || t == total;
-        let theta_t = at_eval.then(|| sim.thetas());
+        let theta_t = at_eval.then(|| sim.thetas_at_next());
         sim.run_iteration()
             .map_err(|e| format!("{}: {e}", dir.display()))?;
         if let Some(g) = sim.env().last_return() {

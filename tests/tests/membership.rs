@@ -221,6 +221,94 @@ fn a_later_join_beyond_the_universe_changes_nothing_before_it() {
     );
 }
 
+/// A checkpoint written before a live join (under the run's own universe of 10, the paper's
+/// push-sum over a connected graph: one p) restores under the epochs rebuilt after the
+/// decision (a universe of 11 in which the new id is isolated until it joins: the push-sum of
+/// one component, a p per ball) as exactly the state of the replay built over the larger
+/// universe from the start. An agent that had begun the iteration the join redoes goes back
+/// to this checkpoint (CI caught every agent refusing it: "expected 10 weights").
+#[test]
+fn a_checkpoint_from_before_a_join_restores_under_the_epochs_after_it() {
+    let sp = spec("paper-path-planning");
+    let setup = Arc::new(sp.build().unwrap());
+    let mut before = InProcess::new(setup.clone());
+    before.run_to(26).unwrap();
+    let mut joined = sp.clone();
+    joined.membership.push(Change {
+        at: 27,
+        join: vec![Join {
+            id: 10,
+            edges: vec![(3, 10), (7, 10)],
+            theta: None,
+        }],
+        ..Change::default()
+    });
+    let with_join = Arc::new(joined.build().unwrap());
+    let m = joined.membership().unwrap();
+    let epochs = common::membership::EpochSetups::new(with_join.clone(), &m).unwrap();
+    let mut replay = InProcess::with_membership(&with_join, &m).unwrap();
+    replay.run_to(26).unwrap();
+    let strip = |mut c: common::agent::AgentCheckpoint| {
+        c.scenario_hash.clear();
+        c
+    };
+    for (c, r) in before.checkpoints().into_iter().zip(replay.checkpoints()) {
+        let id = c.id;
+        let core = common::agent::AgentCore::restore(epochs.at(26).clone(), c)
+            .unwrap_or_else(|e| panic!("agent {id}: {e}"));
+        assert_eq!(
+            strip(core.checkpoint()),
+            strip(r),
+            "agent {id}: restored state differs from the replay's"
+        );
+    }
+}
+
+/// theta_t of an evaluation point at which an agent joins (the truth of its estimation
+/// error, `InProcess::thetas_at_next`) holds the joiner's initial theta, as the deployed
+/// agent reports it: with a step of 1e-300 no theta moves in iteration t, so theta_{t+1}
+/// (read after it) is theta_t. (`dscp run` read the joiner's row before its core existed, 0,
+/// and its replay of a join at a monitor point differed from the deployment's metrics.csv.)
+#[test]
+fn theta_at_the_start_of_a_join_iteration_holds_the_joiners_initial_theta() {
+    let mut sp = spec("paper-path-planning");
+    sp.step_size = common::schedule::StepSize::Constant { value: 1e-300 };
+    let d = sp.build().unwrap().dim();
+    let theta: Vec<f64> = (0..d).map(|k| 0.01 * (k % 7) as f64 - 0.02).collect();
+    sp.membership.push(Change {
+        at: 20,
+        join: vec![Join {
+            id: 10,
+            edges: vec![(3, 10), (7, 10)],
+            theta: Some(theta.clone()),
+        }],
+        ..Change::default()
+    });
+    let setup = Arc::new(sp.build().unwrap());
+    let mut sim = InProcess::with_membership(&setup, &sp.membership().unwrap()).unwrap();
+    sim.run_to(19).unwrap();
+    let (stale, at_next) = (sim.thetas(), sim.thetas_at_next());
+    sim.run_iteration().unwrap();
+    let after = sim.thetas();
+    assert_eq!(at_next.row(10), &theta[..]);
+    let gap = |a: &common::params::Params| {
+        a.as_slice()
+            .iter()
+            .zip(after.as_slice())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max)
+    };
+    assert!(
+        gap(&at_next) < 1e-100,
+        "theta_20 vs theta_21: {}",
+        gap(&at_next)
+    );
+    assert!(
+        gap(&stale) > 1e-3,
+        "the joiner's row before the boundary should be 0"
+    );
+}
+
 #[test]
 fn a_fixed_membership_is_todays_run_bit_for_bit() {
     let sp = spec("paper-path-planning");

@@ -21,10 +21,7 @@ impl AgentCore {
             ));
         }
         let d = setup.dim();
-        // Given, or the one its join brought (`Setup::start_theta`), or 0.
-        let theta = theta
-            .or_else(|| setup.start_theta.get(&id).cloned())
-            .unwrap_or_else(|| vec![0.0; d]);
+        let theta = theta.unwrap_or_else(|| AgentCore::joining_theta(&setup, id));
         if theta.len() != d || !all_finite(&theta) {
             return Err(format!(
                 "agent {id}: the initial theta must be {d} finite values, got {}",
@@ -39,6 +36,16 @@ impl AgentCore {
         core.push_sum = push_sum;
         core.theta = theta;
         Ok(core)
+    }
+
+    /// theta_i of a member that joins at the first iteration of `setup`'s epoch without a
+    /// theta of its own: the one its join brought (`Setup::start_theta`), else 0.
+    pub fn joining_theta(setup: &Setup, id: usize) -> Vec<f64> {
+        setup
+            .start_theta
+            .get(&id)
+            .cloned()
+            .unwrap_or_else(|| vec![0.0; setup.dim()])
     }
 
     /// Switches to the setup of the next epoch at the boundary before its first iteration
