@@ -68,12 +68,16 @@ n=$("$bin/dscp" agents "$scenario")
 pause() { python3 -c "import random; random.seed($RANDOM); print(round(random.uniform(0.05, $it / 50), 2))"; }
 # The iterations of the checkpoints a kill left ("9 at 57, 2 at 58": 9 processes had completed 57).
 spread() {
-  python3 - "$1" <<'EOF'
-import collections, glob, json, sys
+  python3 - "$1" "$bin/agent" <<'EOF'
+import collections, glob, json, subprocess, sys
 c = collections.Counter()
-for f in glob.glob(sys.argv[1] + "/*.json"):
-    try: s = json.load(open(f))
-    except (OSError, ValueError): continue
+for f in glob.glob(sys.argv[1] + "/*.json") + glob.glob(sys.argv[1] + "/*.msgpack"):
+    try:
+        if f.endswith(".msgpack"):  # a host's (binary): read by `agent --show-checkpoint`
+            s = json.loads(subprocess.run([sys.argv[2], "--show-checkpoint", f], capture_output=True, check=True).stdout)
+        else:
+            s = json.load(open(f))
+    except (OSError, ValueError, subprocess.CalledProcessError): continue
     for a in s.get("agents") or [s]:  # a host's file holds its agents'
         c[(a.get("core") or a.get("env") or {}).get("completed", -1)] += 1
 print(", ".join(f"{n} at {k}" for k, n in sorted(c.items())))

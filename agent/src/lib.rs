@@ -37,16 +37,21 @@ use zenoh::sample::SampleKind;
 #[command(name = "agent", about = "One DSCP agent process (Zenoh)")]
 struct Args {
     /// This agent's id, 0..N-1 (one agent in this process).
-    #[arg(long, required_unless_present = "ids", conflicts_with = "ids")]
+    #[arg(long, required_unless_present_any = ["ids", "show_checkpoint"], conflicts_with = "ids")]
     id: Option<usize>,
     /// An agent host: run these agents (ids and ranges, `0-249` or `0-9,20-29`) in this one
     /// process with one Zenoh session. Edges between them are delivered in memory, edges to
     /// other processes go over Zenoh on the usual keys, and the env-server sends and takes
     /// one message per host per step (`env/obs/host/<h>`, `env/act/host/<h>`). Checkpoints
-    /// are the agents' own files (`--state` is then a folder), so a host restarts like any
-    /// agent, and an agent may move between hosts and processes of its own across restarts.
+    /// are one file per host (`--state` is then a folder; `<state>/host-<h>.msgpack`, every
+    /// agent's), so a host restarts like any agent; a host also resumes agents from their own
+    /// files (`agent-<id>.json`, of processes of their own before).
     #[arg(long)]
     ids: Option<String>,
+    /// Print a checkpoint file as JSON and exit: an agent's (`agent-<id>.json`) or a host's
+    /// (`host-<h>.msgpack`, binary).
+    #[arg(long, value_name = "FILE")]
+    show_checkpoint: Option<PathBuf>,
     /// With --ids: the host's name in its keys (default `h<first id>`).
     #[arg(long, requires = "ids")]
     host_name: Option<String>,
@@ -101,7 +106,7 @@ mod join;
 /// The checkpoint file of an agent process.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct AgentState {
+pub(crate) struct AgentState {
     run: String,
     core: AgentCheckpoint,
     /// The env-server's start signal (iterations, telemetry), so a restart needs no new one.
@@ -126,6 +131,18 @@ struct AgentState {
 pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();
     let args = Args::parse();
+    if let Some(file) = &args.show_checkpoint {
+        return match host::show_checkpoint(file) {
+            Ok(json) => {
+                println!("{json}");
+                ExitCode::SUCCESS
+            }
+            Err(e) => {
+                eprintln!("agent: {e}");
+                ExitCode::FAILURE
+            }
+        };
+    }
     let who = match (&args.id, &args.ids) {
         (Some(i), _) => format!("agent {i}"),
         (None, ids) => format!("agent host {}", ids.as_deref().unwrap_or("")),
@@ -606,7 +623,7 @@ impl Agent {
         };
         if self.links.borrow().batch.is_some() {
             // In a host: written with the others' in one file before anything leaves.
-            let bytes = serde_json::to_vec(&st)
+            let bytes = net::state::to_msgpack(&st)
                 .map_err(|e| format!("cannot encode the checkpoint of {}: {e}", self.me))?;
             self.encoded = Some(bytes);
             self.unsaved = true;

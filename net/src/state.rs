@@ -110,25 +110,51 @@ fn write_file(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
 /// Reads a checkpoint; None if there is none. A file that does not parse is an error naming
 /// the file and the field.
 pub fn load<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
-    let text = match std::fs::read(path) {
-        Ok(t) => t,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
-        Err(e) => {
-            return Err(format!(
-                "cannot read the checkpoint {}: {e}",
-                path.display()
-            ))
-        }
+    let Some(text) = read(path)? else {
+        return Ok(None);
     };
     let de = &mut serde_json::Deserializer::from_slice(&text);
-    serde_path_to_error::deserialize(de).map(Some).map_err(|e| {
-        format!(
-            "checkpoint {}: field `{}`: {}",
-            path.display(),
-            e.path(),
-            e.inner()
-        )
-    })
+    serde_path_to_error::deserialize(de)
+        .map(Some)
+        .map_err(|e| field_error(path, e.path(), e.inner()))
+}
+
+/// `value` in MessagePack, the binary form of a checkpoint (an agent host's: its agents' in
+/// one file, written at every iteration; JSON's decimal text of every float was most of a
+/// host's work). Structs are maps with their field names, as in JSON.
+pub fn to_msgpack<T: Serialize>(value: &T) -> Result<Vec<u8>, String> {
+    rmp_serde::to_vec_named(value).map_err(|e| e.to_string())
+}
+
+/// `load` of a checkpoint in MessagePack (`to_msgpack`): None if there is none; a file that
+/// does not parse is an error naming the file and the field.
+pub fn load_msgpack<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
+    let Some(bytes) = read(path)? else {
+        return Ok(None);
+    };
+    let de = &mut rmp_serde::Deserializer::from_read_ref(&bytes[..]);
+    serde_path_to_error::deserialize(de)
+        .map(Some)
+        .map_err(|e| field_error(path, e.path(), e.inner()))
+}
+
+fn read(path: &Path) -> Result<Option<Vec<u8>>, String> {
+    match std::fs::read(path) {
+        Ok(t) => Ok(Some(t)),
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => Ok(None),
+        Err(e) => Err(format!(
+            "cannot read the checkpoint {}: {e}",
+            path.display()
+        )),
+    }
+}
+
+fn field_error(
+    path: &Path,
+    field: &serde_path_to_error::Path,
+    e: &dyn std::fmt::Display,
+) -> String {
+    format!("checkpoint {}: field `{field}`: {e}", path.display())
 }
 
 /// Removes a checkpoint after a clean end (a missing file is fine).

@@ -4,11 +4,11 @@
 //! processes of one agent, a host killed with SIGKILL and restarted; a batch naming an agent
 //! its sender does not run is refused by the env-server and by a host.
 
-use common::placement::{bfs_parts, format_ids};
+use common::placement::{bfs_parts, format_ids, parse_ids};
 use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation};
 use dscp_tests::deploy::{
-    agent_at, client_config, client_runtime, common_args, dscp_run_bits, env_server,
-    expect_success, final_theta_bits, free_port, host_at, serial, temp_dir, Proc,
+    agent_at, bin_dir, client_config, client_runtime, common_args, dscp_run_bits, env_server,
+    expect_success, final_theta_bits, free_port, host_at, serial, tail, temp_dir, Proc,
 };
 use dscp_tests::{scenario_path, spec};
 use net::codec::encode;
@@ -116,13 +116,42 @@ fn a_host_killed_with_sigkill_resumes_bit_identically() {
     let victim = procs.pop().unwrap();
     let ids = victim.name.trim_start_matches("agent host ").to_string();
     drop(victim); // SIGKILL
+                  // What it left: one binary file of all its agents, which `agent --show-checkpoint` reads.
+    let held = parse_ids(&ids).unwrap();
+    let file = dir.join(format!("state/host-h{}.msgpack", held[0]));
+    let out = std::process::Command::new(bin_dir().join("agent"))
+        .arg("--show-checkpoint")
+        .arg(&file)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "agent --show-checkpoint {}: {}",
+        file.display(),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let agents = v["agents"].as_array().unwrap();
+    let in_file: Vec<usize> = agents
+        .iter()
+        .map(|a| a["core"]["id"].as_u64().unwrap() as usize)
+        .collect();
+    assert_eq!(in_file, held, "the agents of the host's checkpoint");
+    assert!(
+        agents
+            .iter()
+            .all(|a| a["core"]["completed"].as_u64().unwrap() >= 20),
+        "the host's checkpoint is behind the run"
+    );
     let common = common_args(&scenario_path(name), run, &overrides);
     let endpoint = endpoint_of(&procs[0]);
     procs.push(host_at(&dir, &common, &endpoint, &ids, &[]));
     expect_success(&mut procs, Duration::from_secs(240));
+    let log = procs[3].log_text();
     assert!(
-        procs[3].log_text().contains("resuming run"),
-        "the restarted host did not resume from its agents' checkpoints"
+        log.contains("resuming run") && log.contains(&file.display().to_string()),
+        "the restarted host did not resume from its host checkpoint; log:\n{}",
+        tail(&log, 3000)
     );
     let local = dscp_run_bits(&scenario_path(name), &overrides, &dir);
     assert!(

@@ -49,10 +49,10 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .state
         .clone()
         .unwrap_or(state_dir.clone())
-        .join(format!("host-{host}.json"));
+        .join(format!("host-{host}.msgpack"));
     let mut in_host: HashMap<usize, AgentState> = HashMap::new();
     if hosted && !args.state.fresh {
-        if let Some(h) = net::state::load::<HostState>(&host_file)? {
+        if let Some(h) = net::state::load_msgpack::<HostState>(&host_file)? {
             let p = host_file.display();
             if h.host != host {
                 return Err(format!(
@@ -68,7 +68,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             }
         }
     }
-    let mut states: Vec<(PathBuf, Option<AgentState>)> = Vec::with_capacity(ids.len());
+    // (the agent's own file, its checkpoint if any, and the file it came from)
+    let mut states: Vec<(PathBuf, Option<AgentState>, PathBuf)> = Vec::with_capacity(ids.len());
     for &id in &ids {
         let path = state_of(id);
         let (found, from) = match (args.state.fresh, in_host.remove(&id)) {
@@ -79,7 +80,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         if let Some(st) = &found {
             check_state(st, &from, id, &run_name, &base.hash)?;
         }
-        states.push((path, found));
+        states.push((path, found, from));
     }
     let joining = args.join && states[0].1.is_none();
     let n = base.n();
@@ -139,7 +140,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         },
     };
     let mut resumed = Vec::with_capacity(ids.len());
-    for (&id, (state_path, st)) in ids.iter().zip(states) {
+    for (&id, (state_path, st, from)) in ids.iter().zip(states) {
         let decisions = st.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
         let epochs = crate::decisions::epochs_after(&base, &decisions)?;
         let setup = epochs.at(0).clone();
@@ -205,7 +206,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             waited: None,
             wait_began: now,
         });
-        resumed.push(st);
+        resumed.push(st.map(|st| (st, from)));
     }
     // Subscriptions first, then the tokens: once the env-server sees a token, the
     // subscriptions are in place (the start-up barrier needs no sleeps).
@@ -264,11 +265,11 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         let id = agent.id;
         match st {
             _ if joining => {}
-            Some(st) => {
+            Some((st, from)) => {
                 tracing::info!(
                     "agent {id}: resuming run `{run_name}` after iteration {} from {}",
                     st.core.completed,
-                    agent.state_path.display()
+                    from.display()
                 );
                 // The epoch of the completed iteration, or (an agent waiting to join) of the next.
                 let c = st.core.completed;
@@ -278,11 +279,11 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 };
                 if hosted {
                     // As it is on disk, until it completes an iteration here.
-                    agent.encoded = serde_json::to_vec(&st).ok();
+                    agent.encoded = net::state::to_msgpack(&st).ok();
                 }
                 agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
                 agent.core = AgentCore::restore(e, st.core)
-                    .map_err(|e| format!("checkpoint {}: {e}", agent.state_path.display()))?;
+                    .map_err(|e| format!("checkpoint {}: {e}", from.display()))?;
                 agent.out.gen = agent.decisions.len() as u32;
                 agent.go = Some(st.go);
                 agent.monitors = st.monitors;
