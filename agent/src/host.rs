@@ -13,8 +13,8 @@
 
 use crate::{Agent, AgentState, CTL, EDGE, ENV_ALIVE, OBS, RESEND};
 use common::agent::{AgentInput, AgentOutput};
-use common::wire::Observation;
 use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch, Resend};
+use common::wire::{Observation, Wanted};
 use net::codec::{decode, decode_gen, host_name};
 use net::retransmit::ResendTimers;
 use net::session::{Inbox, Incoming, Publishers};
@@ -174,6 +174,8 @@ struct Host {
     parked_since: Option<Instant>,
     /// Host checkpoints written, and their bytes.
     writes: (u64, u64),
+    /// The host's requests for its agents' observations (`resend/host/<h>`).
+    env_asks: u64,
     /// A host's own wait (`--ids`): an agent of a busy host waits for its turn as much as for
     /// the network, so its own timer alone would ask again for messages that are on their way.
     /// An agent asks only once its own timeout has passed and the whole host has taken no
@@ -362,10 +364,11 @@ impl Host {
                 if let Some((path, _)) = &self.host_file {
                     net::state::remove(path)?;
                     tracing::info!(
-                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB)",
+                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB); {} requests for the agents' observations",
                         self.slots.len(),
                         self.writes.0,
-                        self.writes.1 as f64 / 1e6
+                        self.writes.1 as f64 / 1e6,
+                        self.env_asks
                     );
                 }
                 return Ok(());
@@ -733,6 +736,8 @@ impl Host {
                 .idle
                 .is_some_and(|t| now >= t + self.quiet.timer.timeout());
         let mut asked = false;
+        let batched = self.links.borrow().batch.is_some();
+        let mut env_ask: Option<(Resend, u32)> = None;
         for k in 0..self.slots.len() {
             let s = &mut self.slots[k];
             if s.closed || now < s.deadline(self.patience) {
@@ -760,11 +765,45 @@ impl Host {
             }
             // The one message missing, unless the wait has reached --resend-after.
             let want = agent.core.wanted().filter(|_| !s.timer.at_bound());
-            agent.request_resend(want).await?;
+            match want {
+                // In a host whose observations come in batches: the host asks once for the
+                // observations of all its agents (below), not each agent for its own.
+                Some(w) if batched && matches!(w.what, Wanted::Observation { .. }) => {
+                    let first = env_ask.as_ref().and_then(|(a, _)| a.want.as_ref());
+                    if first.is_none_or(|f| (w.iteration, step_of(&w)) < (f.iteration, step_of(f)))
+                    {
+                        let ask = Resend {
+                            since: agent.core.completed() + 1,
+                            want: Some(w),
+                        };
+                        env_ask = Some((ask, agent.out.gen));
+                    }
+                }
+                // Done, waiting for the env-server to confirm the end: one request of the
+                // host's says so for all of them.
+                None if batched && agent.finished => {
+                    if env_ask.is_none() {
+                        let ask = Resend {
+                            since: agent.core.completed() + 1,
+                            want: None,
+                        };
+                        env_ask = Some((ask, agent.out.gen));
+                    }
+                }
+                want => agent.request_resend(want).await?,
+            }
             s.timer.backed_off();
             s.next_ask = Instant::now() + s.timer.timeout();
             self.dirty.push_back(k);
             asked = true;
+        }
+        if let Some((ask, gen)) = env_ask {
+            let host = self.links.borrow().batch.clone().expect("batched");
+            tracing::debug!("agent host {host}: asking again for {ask}");
+            self.env_asks += 1;
+            let payload = net::codec::encode_gen(&self.run, &host_name(&host), &ask, false, gen);
+            let key = self.keys.resend_host(&host);
+            self.publishers.put(&self.session, &key, payload).await?;
         }
         if asked && self.hosted {
             self.quiet.timer.backed_off();
@@ -817,4 +856,12 @@ fn fan_out(m: Incoming, to: &[usize]) -> Vec<(usize, Delivery)> {
         v.push((last, Delivery::Wire(m)));
     }
     v
+}
+
+/// The step of an observation asked for (0 for anything else).
+fn step_of(w: &common::wire::Want) -> u64 {
+    match w.what {
+        Wanted::Observation { step } => step,
+        _ => 0,
+    }
 }

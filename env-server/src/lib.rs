@@ -94,6 +94,7 @@ const MONITOR: usize = 2;
 const ALIVE: usize = 3;
 const RESEND: usize = 4;
 const ACT_HOST: usize = 5;
+const RESEND_HOST: usize = 6;
 
 /// The whole `env-server` program: parses the command line and runs the env-server, with
 /// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes

@@ -209,6 +209,38 @@ impl Server {
         acts
     }
 
+    /// A request on `resend/host/<h>` from agent host h: its name, the members among its
+    /// agents (those the env answers), and the request.
+    pub(crate) fn decode_host_resend(
+        &mut self,
+        m: &Incoming,
+    ) -> Option<(String, Vec<usize>, Resend)> {
+        let h = match self.keys.chunks(&m.key).as_deref() {
+            Some(["resend", "host", h]) => h.to_string(),
+            _ => String::new(),
+        };
+        let Some((_, ids)) = self.hosts.get(&h) else {
+            let why = format!(
+                "key {}: no agent host `{h}` in this run (no liveliness token of it)",
+                m.key
+            );
+            self.note_drop(DropKind::Invalid, &why);
+            return None;
+        };
+        let ids: Vec<usize> = ids.iter().copied().collect();
+        match decode_gen::<Resend>(&m.key, &m.payload, &self.run, &host_name(&h)) {
+            Ok((ask, copy, gen)) => {
+                self.copy = copy;
+                self.sent_gen = gen;
+                Some((h, ids, ask))
+            }
+            Err(e) => {
+                self.note_drop(DropKind::Invalid, &e);
+                None
+            }
+        }
+    }
+
     /// Decodes a payload on `<kind>/<i>`, checking that it comes from agent i.
     pub(crate) fn decode_from_agent<T: serde::de::DeserializeOwned>(
         &mut self,

@@ -77,6 +77,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .subscribe(&session, &keys.resend_all(), RESEND)
         .await?;
     inbox
+        .subscribe(&session, &keys.resend_hosts_all(), RESEND_HOST)
+        .await?;
+    inbox
         .watch_liveliness(&session, &keys.alive_all(), ALIVE)
         .await?;
     let nonce = net::process_nonce();
@@ -694,6 +697,31 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                             },
                         };
                         env.handle(input, &mut out)?;
+                        answered = true;
+                    }
+                }
+            }
+            RESEND_HOST => {
+                // An agent host asks once for the observations of all its agents.
+                if let Some((h, ids, ask)) = server.decode_host_resend(&m) {
+                    if summary.is_some() {
+                        server.stop(&go).await?;
+                    } else {
+                        tracing::debug!("env-server: agent host `{h}` asks again for {ask}");
+                        server.announce().await?;
+                        for to in ids {
+                            let input = match &ask.want {
+                                Some(want) => EnvInput::Want {
+                                    to,
+                                    want: want.clone(),
+                                },
+                                None => EnvInput::Resend {
+                                    to,
+                                    since: ask.since,
+                                },
+                            };
+                            env.handle(input, &mut out)?;
+                        }
                         answered = true;
                     }
                 }

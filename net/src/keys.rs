@@ -93,6 +93,14 @@ impl Keys {
     pub fn resend(&self, i: usize) -> String {
         format!("{}/resend/{i}", self.base)
     }
+    /// An agent host's requests for the env's observations of its agents (one request for
+    /// all of them: the env sends the host's observations in one batch).
+    pub fn resend_host(&self, h: &str) -> String {
+        format!("{}/resend/host/{h}", self.base)
+    }
+    pub fn resend_hosts_all(&self) -> String {
+        format!("{}/resend/host/*", self.base)
+    }
     /// Resend requests of the env (heard by every agent).
     pub fn resend_env(&self) -> String {
         format!("{}/resend/env", self.base)

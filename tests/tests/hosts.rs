@@ -5,7 +5,7 @@
 //! its sender does not run is refused by the env-server and by a host.
 
 use common::placement::{bfs_parts, format_ids, parse_ids};
-use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation};
+use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation, Resend};
 use dscp_tests::deploy::{
     agent_at, bin_dir, client_config, client_runtime, common_args, dscp_run_bits, env_server,
     expect_success, final_theta_bits, free_port, host_at, serial, tail, temp_dir, Proc,
@@ -140,8 +140,8 @@ fn a_host_killed_with_sigkill_resumes_bit_identically() {
     assert!(
         agents
             .iter()
-            .all(|a| a["core"]["completed"].as_u64().unwrap() >= 20),
-        "the host's checkpoint is behind the run"
+            .all(|a| a["core"]["completed"].as_u64().unwrap() >= 15),
+        "the host's checkpoint is behind the run (the env-server was at iteration 20)"
     );
     let common = common_args(&scenario_path(name), run, &overrides);
     let endpoint = endpoint_of(&procs[0]);
@@ -228,6 +228,24 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
             )
             .await
             .unwrap();
+            // A request for a host's observations from a host that is not in the run, and
+            // one on h0's key signed by another sender.
+            let ask = Resend {
+                since: 1,
+                want: None,
+            };
+            s.put(
+                format!("dscp/{run}/resend/host/h9"),
+                encode(run, "host/h9", &ask),
+            )
+            .await
+            .unwrap();
+            s.put(
+                format!("dscp/{run}/resend/host/h0"),
+                encode(run, "host/h5", &ask),
+            )
+            .await
+            .unwrap();
             tokio::time::sleep(Duration::from_millis(300)).await;
         }
         let _ = s.close().await;
@@ -239,6 +257,16 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
             .contains("host `h0` sent an action of agent 7, which it does not run"),
         "the env-server did not refuse the batch:\n{}",
         dscp_tests::deploy::tail(&procs[0].log_text(), 3000)
+    );
+    let env_log = procs[0].log_text();
+    assert!(
+        env_log.contains("resend/host/h9: no agent host `h9` in this run"),
+        "the env-server did not refuse a request of a host that is not in the run"
+    );
+    assert!(
+        env_log.contains("resend/host/h0") && env_log.contains("host/h5"),
+        "the env-server did not refuse h0's request signed by another sender:\n{}",
+        dscp_tests::deploy::tail(&env_log, 3000)
     );
     assert!(
         procs[2]

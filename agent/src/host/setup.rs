@@ -134,6 +134,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         parked: Vec::new(),
         parked_since: None,
         writes: (0, 0),
+        env_asks: 0,
         quiet: Quiet {
             idle: None,
             timer: args.recovery.timer(),
