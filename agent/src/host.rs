@@ -82,7 +82,9 @@ pub(crate) fn show_checkpoint(file: &std::path::Path) -> Result<String, String> 
 /// (`Agent::encoded`, made when each completes an iteration): a map of `host` and `agents`.
 fn host_file_bytes(host: &str, agents: &[&[u8]]) -> Result<Vec<u8>, String> {
     let len = u32::try_from(agents.len()).map_err(|_| "too many agents".to_string())?;
-    let mut bytes = vec![0x82]; // a map of 2 entries
+    let mut bytes =
+        Vec::with_capacity(64 + host.len() + agents.iter().map(|a| a.len()).sum::<usize>());
+    bytes.push(0x82); // a map of 2 entries
     for part in [
         net::state::to_msgpack(&"host")?,
         net::state::to_msgpack(&host)?,

@@ -623,7 +623,8 @@ impl Agent {
         };
         if self.links.borrow().batch.is_some() {
             // In a host: written with the others' in one file before anything leaves.
-            let bytes = net::state::to_msgpack(&st)
+            let last = self.encoded.as_ref().map_or(0, Vec::len);
+            let bytes = net::state::to_msgpack_sized(&st, last + last / 8)
                 .map_err(|e| format!("cannot encode the checkpoint of {}: {e}", self.me))?;
             self.encoded = Some(bytes);
             self.unsaved = true;

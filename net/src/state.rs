@@ -123,7 +123,15 @@ pub fn load<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
 /// one file, written at every iteration; JSON's decimal text of every float was most of a
 /// host's work). Structs are maps with their field names, as in JSON.
 pub fn to_msgpack<T: Serialize>(value: &T) -> Result<Vec<u8>, String> {
-    rmp_serde::to_vec_named(value).map_err(|e| e.to_string())
+    to_msgpack_sized(value, 0)
+}
+
+/// `to_msgpack` into a buffer of `capacity` bytes to begin with (the size of the last
+/// encoding of the same state: no growing and copying on the way).
+pub fn to_msgpack_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Vec<u8>, String> {
+    let mut bytes = Vec::with_capacity(capacity);
+    rmp_serde::encode::write_named(&mut bytes, value).map_err(|e| e.to_string())?;
+    Ok(bytes)
 }
 
 /// `load` of a checkpoint in MessagePack (`to_msgpack`): None if there is none; a file that
