@@ -22,7 +22,9 @@
 # and the in-process runner on the same scenario in the same invocation (its rate from
 # `dscp scale`, its final theta from `dscp run` of the same iterations);
 # prints iterations/s, the ratio to the in-process rate, the peak RSS per host and in all,
-# the host checkpoint bytes per iteration, and checks the final theta bit for bit.
+# the host checkpoint bytes per iteration, the payloads published per iteration by the
+# env-server and all hosts (MB and messages, before Zenoh's framing: what crosses the wire;
+# edges inside a host stay in memory), and checks the final theta bit for bit.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
@@ -43,7 +45,7 @@ if [ "${1:-}" = "--hosts" ]; then
   touch "$bin"/{agent,env-server,dscp,dscp-acl}
   out="results/bench-hosts"
   mkdir -p "$out"
-  printf "%-16s %6s %3s %6s %8s %11s %7s %14s %14s %10s\n" case N H iters "it/s" "in-process" ratio "RSS/host MiB" "all hosts MiB" "ckpt MB/it"
+  printf "%-16s %6s %3s %6s %8s %11s %7s %14s %14s %10s %10s %9s\n" case N H iters "it/s" "in-process" ratio "RSS/host MiB" "all hosts MiB" "ckpt MB/it" "wire MB/it" "msgs/it"
   for n in ${ns//,/ }; do
     scenario="$out/ring-$n.json"
     python3 -c 'import json,sys; s=json.load(open("scenarios/ring-1000.json")); s["name"]="ring-"+sys.argv[1]; s["graph"]["n"]=int(sys.argv[1]); json.dump(s, open(sys.argv[2],"w"), indent=2)' "$n" "$scenario"
@@ -66,12 +68,17 @@ name, n, h, run, local = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.ar
 s = json.load(open(f"{run}/summary.json"))
 rss = s["agent_peak_rss_mib"]
 mb = 0.0
-for log in glob.glob(f"{run}/logs/host-*.log"):
-    m = re.search(r"host checkpoints written \(([0-9.]+) MB\)", open(log).read())
+wire = [0, 0.0]  # payloads published by the env-server and every host (messages, MB)
+for log in glob.glob(f"{run}/logs/*.log"):
+    text = open(log).read()
+    m = re.search(r"host checkpoints written \(([0-9.]+) MB\)", text)
     mb += float(m.group(1)) if m else 0.0
+    m = re.search(r"published ([0-9]+) messages, ([0-9.]+) MB of payloads", text)
+    if m:
+        wire[0] += int(m.group(1)); wire[1] += float(m.group(2))
 it = s["iterations"]
 print(f"{name:<16} {n:>6} {h:>3} {it:>6} {s['iterations_per_s']:>8.2f} {local:>11.1f} {s['iterations_per_s'] / local:>7.3f} "
-      f"{rss['mean']:>7.1f}/{rss['max']:.1f} {rss['mean'] * h:>14.0f} {mb / it:>10.1f}")
+      f"{rss['mean']:>7.1f}/{rss['max']:.1f} {rss['mean'] * h:>14.0f} {mb / it:>10.1f} {wire[1] / it:>10.2f} {wire[0] / it:>9.0f}")
 EOF
     done
   done

@@ -366,11 +366,12 @@ impl Host {
                 if let Some((path, _)) = &self.host_file {
                     net::state::remove(path)?;
                     tracing::info!(
-                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB); {} requests for the agents' observations",
+                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB); {} requests for the agents' observations; {}",
                         self.slots.len(),
                         self.writes.0,
                         self.writes.1 as f64 / 1e6,
-                        self.env_asks
+                        self.env_asks,
+                        net::session::published_line()
                     );
                 }
                 return Ok(());

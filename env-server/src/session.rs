@@ -757,6 +757,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     // a new one over its results.
     net::state::remove(&state_path)?;
     println!("{}", summary.expect("the loop ends after the summary"));
+    println!("env-server: {}", net::session::published_line());
     if let Some(f) = server.out.fault_summary() {
         println!(
             "env-server: {f}; resend requests: {} targeted, {} for everything; resend timer: {}",

@@ -126,6 +126,25 @@ impl Inbox {
     }
 }
 
+/// The payloads this process published: messages and bytes, before Zenoh's framing (what
+/// `launch/bench.sh --hosts` adds up over the processes of a run, per iteration).
+static PUBLISHED: [std::sync::atomic::AtomicU64; 2] = [
+    std::sync::atomic::AtomicU64::new(0),
+    std::sync::atomic::AtomicU64::new(0),
+];
+
+/// (messages, bytes) this process published so far (`Publishers::put`).
+pub fn published() -> (u64, u64) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (PUBLISHED[0].load(Relaxed), PUBLISHED[1].load(Relaxed))
+}
+
+/// "published M messages, B MB of payloads": the log line's form of `published`.
+pub fn published_line() -> String {
+    let (m, b) = published();
+    format!("published {m} messages, {:.2} MB of payloads", b as f64 / 1e6)
+}
+
 /// Declared publishers, one per key, created on first use: a declared publisher keeps its
 /// route, so a put costs no key-expression matching. Reliable, blocking congestion control,
 /// no batching (latency first).
@@ -151,6 +170,8 @@ impl Publishers {
                 .map_err(|e| format!("cannot declare a publisher on {key}: {e}"))?;
             self.by_key.insert(key.to_string(), p);
         }
+        PUBLISHED[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        PUBLISHED[1].fetch_add(payload.len() as u64, std::sync::atomic::Ordering::Relaxed);
         self.by_key[key]
             .put(payload)
             .await
