@@ -142,7 +142,10 @@ pub fn published() -> (u64, u64) {
 /// "published M messages, B MB of payloads": the log line's form of `published`.
 pub fn published_line() -> String {
     let (m, b) = published();
-    format!("published {m} messages, {:.2} MB of payloads", b as f64 / 1e6)
+    format!(
+        "published {m} messages, {:.2} MB of payloads",
+        b as f64 / 1e6
+    )
 }
 
 /// Declared publishers, one per key, created on first use: a declared publisher keeps its

@@ -280,3 +280,114 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
         "the refused batches changed the run"
     );
 }
+
+/// The locality audit: ring-100 in 4 hosts, every message on the wire recorded by
+/// `dscp-watch`. An edge between two agents of one host never goes on the wire; every edge
+/// between hosts does (each direction, each kind: mix, relay, delta), so Zenoh tools see all
+/// cross-host traffic; the env-server and the hosts exchange only batches (no per-agent
+/// `env/obs/<i>` or `env/act/<i>`), each naming exactly the agents of its host.
+#[test]
+fn only_the_edges_between_hosts_cross_the_wire() {
+    let _one = serial();
+    let (name, run) = ("ring-100", "hosts-audit");
+    let overrides = ["--iterations", "15", "--estimates", "local_push_sum"];
+    let dir = temp_dir(run);
+    let port = free_port();
+    let common = common_args(&scenario_path(name), run, &overrides);
+    let record = dir.join("traffic.jsonl");
+    let extra = ["--monitor-every", "0", "--expect-watchers", "1"];
+    let mut procs = vec![env_server(&dir, &common, port, &extra)];
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    procs.push(Proc::spawn(
+        "watch",
+        "dscp-watch",
+        &[
+            "--run".into(),
+            run.into(),
+            "--connect".into(),
+            endpoint.clone(),
+            "--out".into(),
+            record.display().to_string(),
+        ],
+        dir.join("watch.log"),
+    ));
+    let graph = spec(name).build_graph().unwrap();
+    let parts = bfs_parts(&graph, 4).unwrap();
+    let mut host_of = vec![String::new(); graph.n()];
+    for part in &parts {
+        for &i in part {
+            host_of[i] = format!("h{}", part[0]);
+        }
+        procs.push(host_at(&dir, &common, &endpoint, &format_ids(part), &[]));
+    }
+    expect_success(&mut procs, Duration::from_secs(120));
+    let mut crossed = std::collections::BTreeSet::new();
+    let mut batches = 0;
+    for line in std::fs::read_to_string(&record).unwrap().lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        let key = v["key"].as_str().unwrap();
+        let chunks: Vec<&str> = key.split('/').skip(2).collect();
+        match chunks.as_slice() {
+            ["edge", from, to, kind] => {
+                let (a, b): (usize, usize) = (from.parse().unwrap(), to.parse().unwrap());
+                assert!(graph.are_neighbours(a, b), "{key}: not a graph edge");
+                assert_ne!(
+                    host_of[a], host_of[b],
+                    "{key}: an edge inside host {} on the wire",
+                    host_of[a]
+                );
+                crossed.insert((a, b, kind.to_string()));
+            }
+            ["env", "obs" | "act", "host", h] => {
+                let msg = &v["payload"]["msg"];
+                let ids: Vec<usize> = match msg.get("obs") {
+                    Some(obs) => obs
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|p| p[0].as_u64().unwrap() as usize)
+                        .collect(),
+                    None => msg["acts"]
+                        .as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|a| a["id"].as_u64().unwrap() as usize)
+                        .collect(),
+                };
+                assert!(
+                    ids.iter().all(|&i| host_of[i] == *h),
+                    "{key}: a batch naming agents of other hosts"
+                );
+                batches += 1;
+            }
+            ["env", "obs" | "act", i] => {
+                panic!("{key}: a per-agent env message of agent {i} in a host")
+            }
+            _ => {}
+        }
+    }
+    let cut: Vec<(usize, usize)> = (0..graph.n())
+        .flat_map(|a| graph.neighbours(a).iter().map(move |&b| (a, b)))
+        .filter(|&(a, b)| host_of[a] != host_of[b])
+        .collect();
+    assert_eq!(
+        cut.len(),
+        8,
+        "ring-100 in 4 arcs: 4 edges between hosts, both directions"
+    );
+    for &(a, b) in &cut {
+        for kind in ["mix", "relay", "delta"] {
+            assert!(
+                crossed.contains(&(a, b, kind.to_string())),
+                "edge {a} -> {b} ({kind}) between hosts {} and {} never crossed the wire",
+                host_of[a],
+                host_of[b]
+            );
+        }
+    }
+    assert!(
+        batches >= 15 * 2 * 4,
+        "{batches} batches in 15 iterations of 4 hosts"
+    );
+    println!("{} (edge, kind) pairs between hosts on the wire (of {} directed cut edges), {batches} env batches; none inside a host", crossed.len(), cut.len());
+}
