@@ -4,8 +4,11 @@
 # router) runs on host 0; the agents are spread over hosts 1..K. Only the endpoints differ
 # from a localhost run: --listen tcp/<host0>:7447 on the env-server, --connect on the agents.
 #
-#   sudo launch/netns.sh [--hosts K] [--out DIR] [--net N] [--monitor-every K] [--tls DIR]
-#                        [-- flags for every process: --scenario F --run R --iterations N ...]
+#   sudo launch/netns.sh [--hosts K] [--agent-hosts] [--out DIR] [--net N] [--monitor-every K]
+#                        [--tls DIR] [-- flags for every process: --scenario F --run R ...]
+#
+# With --agent-hosts each of hosts 1..K runs one agent host process (`agent --ids`, the
+# regions of `dscp hosts SCENARIO --hosts K`) instead of a process per agent.
 #
 # With --tls DIR the links are TLS with mutual authentication (tls/<host0>:7447) plus
 # user/password and ACL: the configs of `dscp-acl --tls` in DIR, written there first (for
@@ -22,6 +25,7 @@ net=$(( ($$ % 200) + 20 ))
 extra=()
 monitor_every=100
 tls=""
+agent_hosts=0
 while [ $# -gt 0 ]; do
   case "$1" in
     --hosts) hosts="$2"; shift 2 ;;
@@ -29,8 +33,9 @@ while [ $# -gt 0 ]; do
     --net) net="$2"; shift 2 ;;
     --monitor-every) monitor_every="$2"; shift 2 ;;
     --tls) tls="$2"; shift 2 ;;
+    --agent-hosts) agent_hosts=1; shift ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
     *) echo "netns.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -93,6 +98,18 @@ ip netns exec "$tag-h0" "$bin/env-server" "${extra[@]}" --listen "$endpoint" --o
   > "$out/logs/env-server.log" 2>&1 &
 env_pid=$!
 agent_pids=()
+if [ "$agent_hosts" = 1 ]; then
+  [ -z "$tls" ] || { echo "netns.sh: --agent-hosts with --tls is not supported yet (dscp-acl writes one identity per agent)" >&2; exit 2; }
+  mapfile -t parts < <("$bin/dscp" hosts "$scenario" --hosts "$hosts")
+  [ "${#parts[@]}" = "$hosts" ] || { echo "netns.sh: cannot place $n agents on $hosts hosts" >&2; exit 2; }
+  n=0 # (no process per agent below)
+  for ((h = 1; h <= hosts; h++)); do
+    read -r name ids <<< "${parts[h - 1]}"
+    ip netns exec "$tag-h$h" "$bin/agent" --ids "$ids" --host-name "$name" "${extra[@]}" --connect "$endpoint" \
+      --state "$out/state" > "$out/logs/host-$name.log" 2>&1 &
+    agent_pids+=("$!")
+  done
+fi
 for ((i = 0; i < n; i++)); do
   h=$(( i % hosts + 1 ))
   own=()

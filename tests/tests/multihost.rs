@@ -99,3 +99,60 @@ fn mutual_tls_across_network_namespaces_is_bit_identical() {
     }
     across_namespaces("netns-tls", 100, true);
 }
+
+/// Agent hosts across network hosts (`launch/netns.sh --hosts 4 --agent-hosts`): ring-100 in
+/// 4 `agent --ids` processes, one per namespace, the edges between them over the bridge;
+/// bit-identical to the in-process run. (N = 1,000 the same way is in the README's figures.)
+#[test]
+fn agent_hosts_across_network_namespaces_are_bit_identical() {
+    if let Err(why) = namespaces_available() {
+        println!("SKIPPED: the multi-host test of agent hosts needs network namespaces: {why}");
+        return;
+    }
+    let _one = serial();
+    let run = "netns-hosts";
+    let dir = temp_dir(run);
+    let out = dir.join("results");
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let net = (std::process::id() % 200 + 22).to_string();
+    let scenario = dscp_tests::scenario_path("ring-100");
+    let overrides = ["--iterations", "30", "--estimates", "local_push_sum"];
+    let o = Command::new("bash")
+        .current_dir(&root)
+        .env(
+            "CARGO_TARGET_DIR",
+            dscp_tests::deploy::bin_dir().parent().unwrap(),
+        )
+        .args([
+            "launch/netns.sh",
+            "--hosts",
+            "4",
+            "--agent-hosts",
+            "--net",
+            &net,
+        ])
+        .args(["--monitor-every", "0", "--out", &out.display().to_string()])
+        .args(["--", "--run", run, "--scenario", scenario.to_str().unwrap()])
+        .args(overrides)
+        .output()
+        .unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "netns.sh --agent-hosts failed:\n{text}");
+    let hosts: Vec<_> = std::fs::read_dir(out.join("logs"))
+        .unwrap()
+        .filter_map(|e| e.ok())
+        .filter(|e| e.file_name().to_string_lossy().starts_with("host-"))
+        .collect();
+    assert_eq!(hosts.len(), 4, "one agent host log per network host");
+    let expected = dscp_tests::deploy::dscp_run_bits(&scenario, &overrides, &dir);
+    assert_eq!(
+        final_theta_bits(&out),
+        expected,
+        "ring-100 in 4 agent hosts across namespaces differs from the in-process run"
+    );
+    println!("ring-100 in 4 agent hosts on 4 network hosts: bit-identical to the in-process run");
+}
