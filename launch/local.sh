@@ -20,7 +20,7 @@
 #
 # With --tls DIR every link is TLS with mutual authentication (tls/127.0.0.1:P), with
 # user/password and the ACL on top: the processes use the configs `dscp-acl --tls` wrote in
-# DIR (env-server.json5, agent-<i>.json5, tls/); if DIR has none, they are written there
+# DIR (env-server.json5, agent-<i>.json5, with --hosts host-<h>.json5, tls/); if DIR has none, they are written there
 # first for this run (a new certificate authority and a certificate per process).
 #
 # --agent-bin and --env-server-bin run other builds of the two programs, e.g. those of a crate
@@ -100,7 +100,6 @@ out="${out:-results/$run}"
 # The processes after the env-server: one per agent, or one per host (--hosts).
 procs=()
 if [ "$hosts" -gt 0 ]; then
-  [ -z "$tls" ] || { echo "local.sh: --hosts with --tls is not supported yet (dscp-acl writes one identity per agent)" >&2; exit 2; }
   mapfile -t procs < <("$bin/dscp" hosts "$scenario" --hosts "$hosts")
   [ "${#procs[@]}" = "$hosts" ] || { echo "local.sh: cannot place $n agents on $hosts hosts" >&2; exit 2; }
 else
@@ -114,10 +113,12 @@ env_config=()
 if [ -n "$tls" ]; then
   endpoint="tls/127.0.0.1:$port"
   if [ ! -f "$tls/env-server.json5" ]; then
-    "$bin/dscp-acl" --scenario "$scenario" --run "$run" "${overrides[@]}" --tls \
+    "$bin/dscp-acl" --scenario "$scenario" --run "$run" "${overrides[@]}" --tls --hosts "$hosts" \
       --listen "$endpoint" --connect "$endpoint" --out "$tls"
   fi
-  for f in env-server.json5 agent-$((n - 1)).json5 tls/ca.pem; do
+  need=(env-server.json5 "agent-$((n - 1)).json5" tls/ca.pem)
+  for p in "${procs[@]}"; do [ "$hosts" = 0 ] || need+=("host-${p%% *}.json5"); done
+  for f in "${need[@]}"; do
     [ -f "$tls/$f" ] || { echo "local.sh: --tls $tls has no $f (write the folder with dscp-acl --tls, or give an empty one)" >&2; exit 2; }
   done
   grep -q "/$run/" "$tls/env-server.json5" \
@@ -168,8 +169,10 @@ start_process() { # k: 0 for the env-server, i + 1 for agent i
   elif [ "$hosts" -gt 0 ]; then
     local h ids
     read -r h ids <<< "${procs[k - 1]}"
+    local own=()
+    [ -z "$tls" ] || own=(--config "$tls/host-$h.json5")
     "$agent_bin" --ids "$ids" --host-name "$h" "${common_args[@]}" --connect "$endpoint" --state "$out/state" \
-      >> "$out/logs/host-$h.log" 2>&1 &
+      "${own[@]}" >> "$out/logs/host-$h.log" 2>&1 &
   else
     local own=()
     [ -z "$tls" ] || own=(--config "$tls/agent-$((k - 1)).json5")

@@ -76,16 +76,59 @@ fn agent_grants(keys: &Keys, ns: &[usize], i: usize) -> Grants {
     }
 }
 
+/// An agent host (`agent --ids`): the union of its agents' grants (its session speaks for all
+/// of them), and its batch keys: the host's observations in, its actions and its requests for
+/// them out, its liveliness token.
+fn host_grants(keys: &Keys, peers: &[Vec<usize>], name: &str, ids: &[usize]) -> Grants {
+    let b = keys.base();
+    let mut g = Grants {
+        publish: vec![keys.act_host(name), keys.resend_host(name)],
+        receive: vec![keys.obs_host(name)],
+        subscribe: vec![keys.obs_host(name)],
+        tokens: vec![format!("{b}/alive/host/{name}/**")],
+        watch_tokens: vec![],
+        routes: vec![],
+    };
+    for &i in ids {
+        let a = agent_grants(keys, &peers[i], i);
+        g.publish.extend(a.publish);
+        g.receive.extend(a.receive);
+        g.subscribe.extend(a.subscribe);
+        g.tokens.extend(a.tokens);
+        g.watch_tokens.extend(a.watch_tokens);
+        g.routes.extend(a.routes);
+    }
+    for v in [
+        &mut g.publish,
+        &mut g.receive,
+        &mut g.subscribe,
+        &mut g.tokens,
+        &mut g.watch_tokens,
+        &mut g.routes,
+    ] {
+        v.sort();
+        v.dedup();
+    }
+    g
+}
+
 fn env_grants(keys: &Keys) -> Grants {
     let b = keys.base();
     let subscribe = vec![
         keys.act_all(),
+        keys.act_hosts_all(),
         keys.status_all(),
         keys.monitor_all(),
         keys.resend_all(),
+        keys.resend_hosts_all(),
     ];
     Grants {
-        publish: vec![format!("{b}/env/obs/*"), keys.ctl_all(), keys.resend_env()],
+        publish: vec![
+            format!("{b}/env/obs/*"),
+            format!("{b}/env/obs/host/*"),
+            keys.ctl_all(),
+            keys.resend_env(),
+        ],
         receive: subscribe.clone(),
         subscribe,
         tokens: vec![format!("{b}/alive/env/**")],
@@ -176,11 +219,13 @@ pub struct Deployment {
 }
 
 /// `peers[i]`: the ids agent i may exchange edge messages with (`peers`), one entry per
-/// identity; `password(user)` supplies each process's secret; `dictionary_file` is where the
-/// router will read the dictionary.
+/// identity; `hosts`: the agent hosts (name, ids), one identity `host-<name>` each besides the
+/// agents' own; `password(user)` supplies each process's secret; `dictionary_file` is where
+/// the router will read the dictionary.
 pub fn generate(
     keys: &Keys,
     peers: &[Vec<usize>],
+    hosts: &[(String, Vec<usize>)],
     listen: &str,
     connect: &str,
     dictionary_file: &str,
@@ -191,6 +236,12 @@ pub fn generate(
         creds.push((
             cred(&format!("agent-{i}"), &mut password),
             agent_grants(keys, ns, i),
+        ));
+    }
+    for (name, ids) in hosts {
+        creds.push((
+            cred(&format!("host-{name}"), &mut password),
+            host_grants(keys, peers, name, ids),
         ));
     }
     creds.push((cred("watch", &mut password), watch_grants(keys)));

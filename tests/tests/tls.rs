@@ -391,3 +391,95 @@ fn tls_leaves_no_key_expression_or_field_name_on_the_wire() {
         "over TLS the wire shows {found:?} in clear"
     );
 }
+
+/// Agent hosts in the authenticated deployment: `dscp-acl --tls --hosts 3` writes one identity
+/// per host (its ACL the union of its agents' and its batch keys, a certificate of its own);
+/// the paper scenario in 3 hosts over mutual TLS ends bit-identical to the in-process run, and
+/// host h0's identity cannot speak for another host: a batch it puts on another host's key
+/// never reaches the env-server, while the same batch on its own key does (the positive
+/// control: refused there for naming agent 99, which h0 does not run).
+#[test]
+fn agent_hosts_run_over_mutual_tls_with_an_identity_per_host() {
+    use common::placement::{bfs_parts, format_ids};
+    use common::wire::{ActBatch, Action, HostedAction};
+    let _one = serial();
+    let run = "tls-hosts";
+    let dir = temp_dir(run);
+    let port = free_port();
+    let endpoint = format!("tls/127.0.0.1:{port}");
+    let (iterations, it) = (200u64, "200");
+    let acl = dir.join("acl");
+    write_configs_with(&acl, run, it, &endpoint, true, &["--hosts", "3"]);
+    let scenario = scenario_path("paper-path-planning");
+    let common = common_args(&scenario, run, &["--iterations", it]);
+    let cfg = |name: &str| acl.join(format!("{name}.json5")).display().to_string();
+    let env_args = ["--config", &cfg("env-server"), "--monitor-every", "0"];
+    let mut procs = vec![env_server_at(&dir, &common, &endpoint, &env_args)];
+    let graph = dscp_tests::spec("paper-path-planning")
+        .build_graph()
+        .unwrap();
+    let parts = bfs_parts(&graph, 3).unwrap();
+    for p in &parts {
+        assert!(acl
+            .join("tls")
+            .join(format!("host-h{}.pem", p[0]))
+            .is_file());
+        let own = cfg(&format!("host-h{}", p[0]));
+        let ids = format_ids(p);
+        procs.push(dscp_tests::deploy::host_at(
+            &dir,
+            &common,
+            &endpoint,
+            &ids,
+            &["--config", &own],
+        ));
+    }
+    assert!(
+        procs[0].wait_log("starting", Duration::from_secs(60)),
+        "the run over TLS with hosts did not start: {}",
+        tail(&procs[0].log_text(), 3000)
+    );
+    let other = format!("h{}", parts[2][0]);
+    let batch = ActBatch {
+        acts: vec![HostedAction {
+            id: 99,
+            gen: 0,
+            act: Action {
+                iteration: 50,
+                step: 0,
+                action: 0,
+            },
+        }],
+    };
+    dscp_tests::deploy::client_runtime().block_on(async {
+        let s = zenoh::open(config(&acl, "host-h0")).await.unwrap();
+        for _ in 0..3 {
+            for h in ["h0", other.as_str()] {
+                let from = format!("host/{h}");
+                s.put(
+                    format!("dscp/{run}/env/act/host/{h}"),
+                    net::codec::encode(run, &from, &batch),
+                )
+                .await
+                .unwrap();
+            }
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+        let _ = s.close().await;
+    });
+    expect_success(&mut procs, Duration::from_secs(240));
+    let env_log = procs[0].log_text();
+    assert!(
+        env_log.contains("host `h0` sent an action of agent 99"),
+        "h0's identity could not reach the env-server on its own key: the check proves nothing"
+    );
+    assert!(
+        !env_log.contains(&format!("host `{other}` sent an action of agent 99")),
+        "h0's identity put a batch on host {other}'s key past the ACL"
+    );
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        in_process_bits("paper-path-planning", iterations),
+        "the paper in 3 hosts over TLS differs from the in-process run"
+    );
+}

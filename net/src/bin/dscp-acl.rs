@@ -49,6 +49,11 @@ struct Args {
     /// deployment later (`agent --id K --join --neighbours ...`).
     #[arg(long, default_value_t = 0)]
     spares: usize,
+    /// Also one identity per agent host, `host-<h>.json5` (and its certificate), for the
+    /// placement of `dscp hosts SCENARIO --hosts H` (`agent --ids`): its ACL rules are the
+    /// union of its agents' and its batch keys.
+    #[arg(long, default_value_t = 0)]
+    hosts: usize,
 }
 
 fn main() -> ExitCode {
@@ -96,9 +101,18 @@ fn run(args: &Args) -> Result<(), String> {
         })
         .collect::<Result<Vec<_>, _>>()?;
     let peers = net::acl::peers(&graphs, args.spares);
+    let hosts: Vec<(String, Vec<usize>)> = match args.hosts {
+        0 => Vec::new(),
+        h => common::placement::bfs_parts(&setup.graph, h)
+            .map_err(|e| format!("--hosts {h}: {e}"))?
+            .into_iter()
+            .map(|p| (format!("h{}", p[0]), p))
+            .collect(),
+    };
     let d = net::acl::generate(
         &keys,
         &peers,
+        &hosts,
         &args.listen,
         &args.connect,
         &dict_path.display().to_string(),
