@@ -162,20 +162,36 @@ impl Server {
         Ok(())
     }
 
+    /// The agent host h of a key `<a>/<b>/host/<h>` (`<a>/host/<h>` when b is empty) and the
+    /// ids its token declared; None (refused, counted and logged) for a host not in the run.
+    fn host_of_key(
+        &mut self,
+        m: &Incoming,
+        [a, b]: [&str; 2],
+    ) -> Option<(String, BTreeSet<usize>)> {
+        let h = match self.keys.chunks(&m.key).as_deref() {
+            Some([x, y, "host", h]) if *x == a && *y == b => Some(h.to_string()),
+            Some([x, "host", h]) if *x == a && b.is_empty() => Some(h.to_string()),
+            _ => None,
+        };
+        let found = h.as_ref().and_then(|h| self.hosts.get(h));
+        let Some((_, ids)) = found else {
+            let why = format!(
+                "key {}: no agent host `{}` in this run (no liveliness token of it)",
+                m.key,
+                h.unwrap_or_default()
+            );
+            self.note_drop(DropKind::Invalid, &why);
+            return None;
+        };
+        Some((h.expect("found"), ids.clone()))
+    }
+
     /// Decodes an `ActBatch` on `env/act/host/<h>`: from a host present, sent by it, and
     /// naming only ids that host declared; otherwise the whole batch is rejected (counted and
     /// logged with the reason) and nothing of it is used.
     pub(crate) fn decode_batch(&mut self, m: &Incoming) -> Vec<(usize, Action)> {
-        let h = match self.keys.chunks(&m.key).as_deref() {
-            Some(["env", "act", "host", h]) => h.to_string(),
-            _ => String::new(),
-        };
-        let Some((_, ids)) = self.hosts.get(&h) else {
-            let why = format!(
-                "key {}: no agent host `{h}` in this run (no liveliness token of it)",
-                m.key
-            );
-            self.note_drop(DropKind::Invalid, &why);
+        let Some((h, ids)) = self.host_of_key(m, ["env", "act"]) else {
             return Vec::new();
         };
         let batch = match decode_gen::<ActBatch>(&m.key, &m.payload, &self.run, &host_name(&h)) {
@@ -215,19 +231,8 @@ impl Server {
         &mut self,
         m: &Incoming,
     ) -> Option<(String, Vec<usize>, Resend)> {
-        let h = match self.keys.chunks(&m.key).as_deref() {
-            Some(["resend", "host", h]) => h.to_string(),
-            _ => String::new(),
-        };
-        let Some((_, ids)) = self.hosts.get(&h) else {
-            let why = format!(
-                "key {}: no agent host `{h}` in this run (no liveliness token of it)",
-                m.key
-            );
-            self.note_drop(DropKind::Invalid, &why);
-            return None;
-        };
-        let ids: Vec<usize> = ids.iter().copied().collect();
+        let (h, ids) = self.host_of_key(m, ["resend", ""])?;
+        let ids: Vec<usize> = ids.into_iter().collect();
         match decode_gen::<Resend>(&m.key, &m.payload, &self.run, &host_name(&h)) {
             Ok((ask, copy, gen)) => {
                 self.copy = copy;

@@ -230,6 +230,24 @@ pub fn host_at(dir: &Path, common: &[String], endpoint: &str, ids: &str, extra: 
     )
 }
 
+/// `dscp-watch` recording every message of run `run` (reached at `endpoint`) into `record`
+/// (the env-server waits for it with `--expect-watchers 1`).
+pub fn watcher(dir: &Path, run: &str, endpoint: &str, record: &Path) -> Proc {
+    Proc::spawn(
+        "watch",
+        "dscp-watch",
+        &[
+            "--run".into(),
+            run.into(),
+            "--connect".into(),
+            endpoint.to_string(),
+            "--out".into(),
+            record.display().to_string(),
+        ],
+        dir.join("watch.log"),
+    )
+}
+
 /// The final theta bits of `dscp run SCENARIO OVERRIDES` (the in-process runner) into
 /// `<dir>/in-process`.
 pub fn dscp_run_bits(scenario: &Path, overrides: &[&str], dir: &Path) -> Vec<u64> {

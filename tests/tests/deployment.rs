@@ -185,18 +185,11 @@ fn audit_spec(
         port,
         &["--monitor-every", "0", "--expect-watchers", "1"],
     )];
-    procs.push(Proc::spawn(
-        "watch",
-        "dscp-watch",
-        &[
-            "--run".into(),
-            run.into(),
-            "--connect".into(),
-            format!("tcp/127.0.0.1:{port}"),
-            "--out".into(),
-            record.display().to_string(),
-        ],
-        dir.join("watch.log"),
+    procs.push(dscp_tests::deploy::watcher(
+        &dir,
+        run,
+        &format!("tcp/127.0.0.1:{port}"),
+        &record,
     ));
     for i in 0..s.n() {
         procs.push(agent(&dir, &common, port, i, &[]));

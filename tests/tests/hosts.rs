@@ -298,19 +298,7 @@ fn only_the_edges_between_hosts_cross_the_wire() {
     let extra = ["--monitor-every", "0", "--expect-watchers", "1"];
     let mut procs = vec![env_server(&dir, &common, port, &extra)];
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    procs.push(Proc::spawn(
-        "watch",
-        "dscp-watch",
-        &[
-            "--run".into(),
-            run.into(),
-            "--connect".into(),
-            endpoint.clone(),
-            "--out".into(),
-            record.display().to_string(),
-        ],
-        dir.join("watch.log"),
-    ));
+    procs.push(dscp_tests::deploy::watcher(&dir, run, &endpoint, &record));
     let graph = spec(name).build_graph().unwrap();
     let parts = bfs_parts(&graph, 4).unwrap();
     let mut host_of = vec![String::new(); graph.n()];

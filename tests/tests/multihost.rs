@@ -26,6 +26,19 @@ fn namespaces_available() -> Result<(), String> {
     Ok(())
 }
 
+/// Runs `cmd` (a `launch/netns.sh` invocation) and returns what it printed; panics with it
+/// if it failed.
+fn netns_output(cmd: &mut Command) -> String {
+    let o = cmd.output().unwrap();
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    assert!(o.status.success(), "netns.sh failed:\n{text}");
+    text
+}
+
 /// Runs `launch/netns.sh` (4 hosts: the env-server on host 0, agents on hosts 1-3) for run
 /// `run`, with `--tls` when `tls`, and checks that the env-server listened on host 0's address
 /// with the expected scheme, that no agent used loopback, and that the result is bit-identical
@@ -47,17 +60,9 @@ fn across_namespaces(run: &str, iterations: u64, tls: bool) {
     if tls {
         cmd.arg("--tls").arg(dir.join("acl"));
     }
-    let o = cmd
-        .args(["--", "--run", run, "--iterations", &iterations.to_string()])
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
+    cmd.args(["--", "--run", run, "--iterations", &iterations.to_string()]);
+    let text = netns_output(&mut cmd);
     println!("{text}");
-    assert!(o.status.success(), "netns.sh failed:\n{text}");
     let env_log = std::fs::read_to_string(out.join("logs/env-server.log")).unwrap();
     let scheme = if tls { "tls" } else { "tcp" };
     let address = format!("{scheme}/10.231.{net}.1:7447");
@@ -117,8 +122,8 @@ fn agent_hosts_across_network_namespaces_are_bit_identical() {
     let net = (std::process::id() % 200 + 22).to_string();
     let scenario = dscp_tests::scenario_path("ring-100");
     let overrides = ["--iterations", "30", "--estimates", "local_push_sum"];
-    let o = Command::new("bash")
-        .current_dir(&root)
+    let mut cmd = Command::new("bash");
+    cmd.current_dir(&root)
         .env(
             "CARGO_TARGET_DIR",
             dscp_tests::deploy::bin_dir().parent().unwrap(),
@@ -133,15 +138,8 @@ fn agent_hosts_across_network_namespaces_are_bit_identical() {
         ])
         .args(["--monitor-every", "0", "--out", &out.display().to_string()])
         .args(["--", "--run", run, "--scenario", scenario.to_str().unwrap()])
-        .args(overrides)
-        .output()
-        .unwrap();
-    let text = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
-    );
-    assert!(o.status.success(), "netns.sh --agent-hosts failed:\n{text}");
+        .args(overrides);
+    netns_output(&mut cmd);
     let hosts: Vec<_> = std::fs::read_dir(out.join("logs"))
         .unwrap()
         .filter_map(|e| e.ok())
