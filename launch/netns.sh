@@ -8,7 +8,8 @@
 #                        [--tls DIR] [-- flags for every process: --scenario F --run R ...]
 #
 # With --agent-hosts each of hosts 1..K runs one agent host process (`agent --ids`, the
-# regions of `dscp hosts SCENARIO --hosts K`) instead of a process per agent.
+# regions of `dscp hosts SCENARIO --hosts K`) instead of a process per agent (with --tls,
+# each with its own identity: `dscp-acl --hosts K`).
 #
 # With --tls DIR the links are TLS with mutual authentication (tls/<host0>:7447) plus
 # user/password and ACL: the configs of `dscp-acl --tls` in DIR, written there first (for
@@ -35,7 +36,7 @@ while [ $# -gt 0 ]; do
     --tls) tls="$2"; shift 2 ;;
     --agent-hosts) agent_hosts=1; shift ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,17p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
     *) echo "netns.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -87,7 +88,8 @@ env_config=()
 if [ -n "$tls" ]; then
   endpoint="tls/$server:7447"
   [ -f "$tls/env-server.json5" ] \
-    || "$bin/dscp-acl" "${acl_args[@]}" --tls --listen "$endpoint" --connect "$endpoint" --out "$tls"
+    || "$bin/dscp-acl" "${acl_args[@]}" --tls --hosts "$(( agent_hosts * hosts ))" \
+         --listen "$endpoint" --connect "$endpoint" --out "$tls"
   [ -f "$tls/tls/ca.pem" ] || { echo "netns.sh: --tls $tls has no tls/ca.pem (write it with dscp-acl --tls)" >&2; exit 2; }
   env_config=(--config "$tls/env-server.json5")
 fi
@@ -99,14 +101,16 @@ ip netns exec "$tag-h0" "$bin/env-server" "${extra[@]}" --listen "$endpoint" --o
 env_pid=$!
 agent_pids=()
 if [ "$agent_hosts" = 1 ]; then
-  [ -z "$tls" ] || { echo "netns.sh: --agent-hosts with --tls is not supported yet (dscp-acl writes one identity per agent)" >&2; exit 2; }
   mapfile -t parts < <("$bin/dscp" hosts "$scenario" --hosts "$hosts")
   [ "${#parts[@]}" = "$hosts" ] || { echo "netns.sh: cannot place $n agents on $hosts hosts" >&2; exit 2; }
   n=0 # (no process per agent below)
   for ((h = 1; h <= hosts; h++)); do
     read -r name ids <<< "${parts[h - 1]}"
+    own=()
+    [ -z "$tls" ] || own=(--config "$tls/host-$name.json5")
+    [ -z "$tls" ] || [ -f "${own[1]}" ] || { echo "netns.sh: --tls $tls has no host-$name.json5 (write it with dscp-acl --hosts $hosts)" >&2; exit 2; }
     ip netns exec "$tag-h$h" "$bin/agent" --ids "$ids" --host-name "$name" "${extra[@]}" --connect "$endpoint" \
-      --state "$out/state" > "$out/logs/host-$name.log" 2>&1 &
+      --state "$out/state" "${own[@]}" > "$out/logs/host-$name.log" 2>&1 &
     agent_pids+=("$!")
   done
 fi
