@@ -36,7 +36,7 @@ while [ $# -gt 0 ]; do
     --tls) tls="$2"; shift 2 ;;
     --agent-hosts) agent_hosts=1; shift ;;
     --) shift; extra=("$@"); break ;;
-    -h|--help) sed -n '2,20p' "$0"; exit 0 ;;
+    -h|--help) sed -n '2,19p' "$0"; exit 0 ;;
     *) echo "netns.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
