@@ -682,32 +682,21 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                 }
             }
             RESEND if m.key.ends_with("/resend/env") => {} // our own request
-            RESEND => {
-                if let Some((from, ask)) = server.decode_from_agent::<Resend>(&m, "resend") {
+            RESEND | RESEND_HOST => {
+                // An agent asks again for what it missed; an agent host once for all its agents.
+                let asked = match m.source {
+                    RESEND => server
+                        .decode_from_agent::<Resend>(&m, "resend")
+                        .map(|(from, ask)| (format!("agent {from}"), vec![from], ask)),
+                    _ => server
+                        .decode_host_resend(&m)
+                        .map(|(h, ids, ask)| (format!("agent host `{h}`"), ids, ask)),
+                };
+                if let Some((who, ids, ask)) = asked {
                     if summary.is_some() {
                         server.stop(&go).await?;
                     } else {
-                        tracing::debug!("env-server: agent {from} asks again for {ask}");
-                        server.announce().await?;
-                        let input = match ask.want {
-                            Some(want) => EnvInput::Want { to: from, want },
-                            None => EnvInput::Resend {
-                                to: from,
-                                since: ask.since,
-                            },
-                        };
-                        env.handle(input, &mut out)?;
-                        answered = true;
-                    }
-                }
-            }
-            RESEND_HOST => {
-                // An agent host asks once for the observations of all its agents.
-                if let Some((h, ids, ask)) = server.decode_host_resend(&m) {
-                    if summary.is_some() {
-                        server.stop(&go).await?;
-                    } else {
-                        tracing::debug!("env-server: agent host `{h}` asks again for {ask}");
+                        tracing::debug!("env-server: {who} asks again for {ask}");
                         server.announce().await?;
                         for to in ids {
                             let input = match &ask.want {
