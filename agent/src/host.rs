@@ -20,7 +20,6 @@ use net::retransmit::ResendTimers;
 use net::session::{Inbox, Incoming, Publishers};
 use std::cell::RefCell;
 use std::collections::{HashMap, HashSet, VecDeque};
-use std::path::PathBuf;
 use std::rc::Rc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -28,7 +27,7 @@ use std::time::{Duration, Instant};
 
 mod checkpoint;
 mod setup;
-pub(crate) use checkpoint::{show_checkpoint, HostState};
+pub(crate) use checkpoint::{load_host_file, show_checkpoint, HostFile};
 pub(crate) use setup::run;
 
 /// The observations of a host, one batch per burst.
@@ -128,11 +127,9 @@ struct Host {
     replays: bool,
     /// A host's checkpoint: its agents' in one file, written once per burst in which any
     /// completed an iteration, before anything of theirs leaves (`parked` wait for it).
-    host_file: Option<(PathBuf, bool)>,
+    host_file: Option<HostFile>,
     parked: Vec<usize>,
     parked_since: Option<Instant>,
-    /// Host checkpoints written, and their bytes.
-    writes: (u64, u64),
     /// The host's requests for its agents' observations (`resend/host/<h>`).
     env_asks: u64,
     /// A host's own wait (`--ids`): an agent of a busy host waits for its turn as much as for
@@ -320,13 +317,14 @@ impl Host {
             }
             if self.open == 0 {
                 // The run is over: the checkpoints are no longer needed.
-                if let Some((path, _)) = &self.host_file {
-                    net::state::remove(path)?;
+                if let Some(file) = &self.host_file {
+                    net::state::remove(&file.path)?;
                     tracing::info!(
-                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB); {} requests for the agents' observations; {}",
+                        "agent host: {} agents done; {} host checkpoints written ({:.1} MB), {} of them appended updates; {} requests for the agents' observations; {}",
                         self.slots.len(),
-                        self.writes.0,
-                        self.writes.1 as f64 / 1e6,
+                        file.writes,
+                        file.bytes as f64 / 1e6,
+                        file.appends,
                         self.env_asks,
                         net::session::published_line()
                     );

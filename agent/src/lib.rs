@@ -653,3 +653,44 @@ impl Agent {
         Ok(())
     }
 }
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// A real agent's checkpoint (a fresh core of the paper scenario, its `completed` set).
+    pub(crate) fn agent_state(id: usize, completed: u64) -> AgentState {
+        let path = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../scenarios/paper-path-planning.json"
+        );
+        let spec = common::scenario::ScenarioSpec::from_file(std::path::Path::new(path)).unwrap();
+        let setup = Arc::new(spec.build().unwrap());
+        let mut core = AgentCore::new(setup.clone(), id).checkpoint();
+        core.completed = completed;
+        core.theta
+            .iter_mut()
+            .for_each(|x| *x = completed as f64 + 0.25);
+        AgentState {
+            run: "test".into(),
+            core,
+            go: Control {
+                kind: ControlKind::Go,
+                scenario_hash: setup.hash.clone(),
+                start: 1,
+                iterations: 10,
+                monitor_every: 0,
+                reason: None,
+                decisions_possible: false,
+                decisions: Vec::new(),
+                released: Vec::new(),
+                refused: Default::default(),
+            },
+            monitors: Vec::new(),
+            rejected: 0,
+            duplicates: 0,
+            decisions: Vec::new(),
+            previous: None,
+        }
+    }
+}

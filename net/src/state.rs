@@ -134,16 +134,78 @@ pub fn to_msgpack_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Vec<
     Ok(bytes)
 }
 
-/// `load` of a checkpoint in MessagePack (`to_msgpack`): None if there is none; a file that
-/// does not parse is an error naming the file and the field.
-pub fn load_msgpack<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
+/// Appends `bytes` to the checkpoint at `path` in one write (with `sync`, on disk before it
+/// returns). A process killed during the write leaves a prefix of them at the end of the
+/// file, which `load_msgpack_stream` recognises as a cut-short tail.
+pub fn append_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
+    let append = || -> std::io::Result<()> {
+        let mut f = std::fs::OpenOptions::new().append(true).open(path)?;
+        f.write_all(bytes)?;
+        if sync {
+            f.sync_data()?;
+        }
+        Ok(())
+    };
+    append().map_err(|e| format!("cannot append to the checkpoint {}: {e}", path.display()))
+}
+
+/// A checkpoint written as a stream of MessagePack values: a `H` (written atomically), then
+/// the `U`s appended since (`append_bytes`), in order.
+pub struct Stream<H, U> {
+    pub head: H,
+    pub updates: Vec<U>,
+    /// Where a last value cut short by a crash during its append begins (it is ignored: what
+    /// it held was not yet durable, so nothing of it had left the process).
+    pub torn_at: Option<u64>,
+}
+
+/// Reads a `Stream` checkpoint: None if there is none. A value that does not parse is an
+/// error naming the file, the value and the field, except a last value that ends before its
+/// bytes do (the write a crash interrupted), reported in `torn_at`.
+pub fn load_msgpack_stream<H: DeserializeOwned, U: DeserializeOwned>(
+    path: &Path,
+) -> Result<Option<Stream<H, U>>, String> {
     let Some(bytes) = read(path)? else {
         return Ok(None);
     };
-    let de = &mut rmp_serde::Deserializer::from_read_ref(&bytes[..]);
-    serde_path_to_error::deserialize(de)
-        .map(Some)
-        .map_err(|e| field_error(path, e.path(), e.inner()))
+    let len = bytes.len() as u64;
+    let mut cursor = std::io::Cursor::new(&bytes[..]);
+    let mut de = rmp_serde::Deserializer::new(&mut cursor);
+    let head: H = serde_path_to_error::deserialize(&mut de)
+        .map_err(|e| field_error(path, e.path(), e.inner()))?;
+    let mut stream = Stream {
+        head,
+        updates: Vec::new(),
+        torn_at: None,
+    };
+    while cursor.position() < len {
+        let at = cursor.position();
+        let mut de = rmp_serde::Deserializer::new(&mut cursor);
+        match serde_path_to_error::deserialize::<_, U>(&mut de) {
+            Ok(u) => stream.updates.push(u),
+            Err(e) if ends_early(e.inner()) => {
+                stream.torn_at = Some(at);
+                break;
+            }
+            Err(e) => {
+                let n = stream.updates.len() + 1;
+                return Err(format!(
+                    "checkpoint {}: update {n} (byte {at}): field `{}`: {}",
+                    path.display(),
+                    e.path(),
+                    e.inner()
+                ));
+            }
+        }
+    }
+    Ok(Some(stream))
+}
+
+/// The value ran into the end of the bytes (MessagePack values carry their lengths, so a
+/// value cut short always does).
+fn ends_early(e: &rmp_serde::decode::Error) -> bool {
+    use rmp_serde::decode::Error::{InvalidDataRead, InvalidMarkerRead};
+    matches!(e, InvalidMarkerRead(io) | InvalidDataRead(io) if io.kind() == std::io::ErrorKind::UnexpectedEof)
 }
 
 fn read(path: &Path) -> Result<Option<Vec<u8>>, String> {

@@ -1,11 +1,22 @@
-//! A host's checkpoint file (`<state>/host-<h>.msgpack`): every agent's `AgentState` in one
-//! file, written atomically when the host has nothing else ready to take (`Host::save_host`).
+//! A host's checkpoint file (`<state>/host-<h>.msgpack`): every agent's `AgentState`, kept
+//! durable before anything of a completed iteration leaves (`Host::save_host`).
+//!
+//! The file is a stream of MessagePack values: a `HostState` (all the agents), written
+//! atomically, then the `AgentState`s of the agents that completed an iteration since, each
+//! appended when it changed; the last one of an agent is its checkpoint. Agents with a
+//! neighbour in another host complete an iteration in later bursts than the others, and each
+//! burst made the file durable again: rewriting all of it each time cost several times the
+//! file per iteration (and a rename each), appending costs each agent's state once. When the
+//! appended updates outgrow `COMPACT_AFTER` times the agents' states, the file is rewritten
+//! whole (atomically), and so it is at the first write of a (restarted) process.
 
 use super::Host;
 use crate::AgentState;
+use std::path::{Path, PathBuf};
 
-/// A host's checkpoint file (`<state>/host-<h>.msgpack`): its agents' checkpoints, in
-/// MessagePack (`net::state::to_msgpack`; `agent --show-checkpoint FILE` prints it as JSON).
+/// A host's checkpoint file (`<state>/host-<h>.msgpack`) as first written: its agents'
+/// checkpoints, in MessagePack (`net::state::to_msgpack`; `agent --show-checkpoint FILE`
+/// prints it, with the updates appended since applied, as JSON).
 #[derive(serde::Serialize, serde::Deserialize)]
 #[serde(deny_unknown_fields)]
 pub(crate) struct HostState {
@@ -13,12 +24,68 @@ pub(crate) struct HostState {
     pub agents: Vec<AgentState>,
 }
 
-/// `agent --show-checkpoint FILE`: a host's checkpoint (MessagePack) or an agent's (JSON),
-/// as pretty JSON.
-pub(crate) fn show_checkpoint(file: &std::path::Path) -> Result<String, String> {
+/// The file is rewritten whole once the updates appended to it exceed this many times the
+/// size of the agents' states (so it holds at most this many iterations of updates, and a
+/// restart reads at most that much more than one state per agent).
+const COMPACT_AFTER: u64 = 3;
+
+/// The host's file and what this process wrote to it.
+pub(crate) struct HostFile {
+    pub path: PathBuf,
+    sync: bool,
+    /// Bytes of the whole `HostState` last written, and of the updates appended since (None:
+    /// not written by this process yet, so the next write is a whole one).
+    written: Option<(u64, u64)>,
+    /// Writes (whole or appended), of them appended, and the bytes of all.
+    pub writes: u64,
+    pub appends: u64,
+    pub bytes: u64,
+    /// The updates of one write, gathered for one append.
+    buf: Vec<u8>,
+}
+
+impl HostFile {
+    pub fn new(path: PathBuf, sync: bool) -> HostFile {
+        HostFile {
+            path,
+            sync,
+            written: None,
+            writes: 0,
+            appends: 0,
+            bytes: 0,
+            buf: Vec::new(),
+        }
+    }
+}
+
+/// A host's checkpoint as on disk: the `HostState` with every update applied (the last state
+/// of each agent, in the order first seen); None if there is none.
+pub(crate) fn load_host_file(path: &Path) -> Result<Option<HostState>, String> {
+    let Some(stream) = net::state::load_msgpack_stream::<HostState, AgentState>(path)? else {
+        return Ok(None);
+    };
+    if let Some(at) = stream.torn_at {
+        tracing::warn!(
+            "checkpoint {}: its last update (from byte {at}) was cut short by a crash and is ignored (nothing that followed it had left the host)",
+            path.display()
+        );
+    }
+    let mut h = stream.head;
+    for u in stream.updates {
+        match h.agents.iter_mut().find(|a| a.core.id == u.core.id) {
+            Some(a) => *a = u,
+            None => h.agents.push(u),
+        }
+    }
+    Ok(Some(h))
+}
+
+/// `agent --show-checkpoint FILE`: a host's checkpoint (MessagePack, its updates applied) or
+/// an agent's (JSON), as pretty JSON.
+pub(crate) fn show_checkpoint(file: &Path) -> Result<String, String> {
     let missing = || format!("no checkpoint at {}", file.display());
     let json = if file.extension().is_some_and(|e| e == "msgpack") {
-        let h = net::state::load_msgpack::<HostState>(file)?.ok_or_else(missing)?;
+        let h = load_host_file(file)?.ok_or_else(missing)?;
         serde_json::to_string_pretty(&h)
     } else {
         let a = net::state::load::<AgentState>(file)?.ok_or_else(missing)?;
@@ -50,27 +117,99 @@ fn host_file_bytes(host: &str, agents: &[&[u8]]) -> Result<Vec<u8>, String> {
 }
 
 impl Host {
-    /// A host's checkpoint: every agent's latest, in one file written atomically.
+    /// A host's checkpoint: the states of the agents that changed since the last write
+    /// appended to the host's file, or every agent's latest written whole (atomically).
     pub(super) fn save_host(&mut self) -> Result<(), String> {
-        let Some((path, sync)) = &self.host_file else {
+        let Some(file) = &mut self.host_file else {
             return Ok(());
         };
         if !self.slots.iter().any(|s| s.agent.unsaved) {
             return Ok(());
         }
-        let host = self.links.borrow().batch.clone().unwrap_or_default();
-        let agents: Vec<&[u8]> = self
-            .slots
-            .iter()
-            .filter_map(|s| s.agent.encoded.as_deref())
-            .collect();
-        let bytes = host_file_bytes(&host, &agents)?;
-        net::state::save_bytes(path, &bytes, *sync)?;
-        self.writes.0 += 1;
-        self.writes.1 += bytes.len() as u64;
+        let encoded = || self.slots.iter().filter_map(|s| s.agent.encoded.as_deref());
+        let size: u64 = encoded().map(|a| a.len() as u64).sum();
+        let changed = || {
+            self.slots
+                .iter()
+                .filter(|s| s.agent.unsaved)
+                .filter_map(|s| s.agent.encoded.as_deref())
+        };
+        let update: u64 = changed().map(|a| a.len() as u64).sum();
+        let wrote = match file.written {
+            Some((whole, appended)) if appended + update <= COMPACT_AFTER * size.max(whole) => {
+                file.buf.clear();
+                changed().for_each(|a| file.buf.extend_from_slice(a));
+                net::state::append_bytes(&file.path, &file.buf, file.sync)?;
+                file.written = Some((whole, appended + update));
+                file.appends += 1;
+                update
+            }
+            _ => {
+                let host = self.links.borrow().batch.clone().unwrap_or_default();
+                let bytes = host_file_bytes(&host, &encoded().collect::<Vec<_>>())?;
+                net::state::save_bytes(&file.path, &bytes, file.sync)?;
+                file.written = Some((bytes.len() as u64, 0));
+                bytes.len() as u64
+            }
+        };
+        file.writes += 1;
+        file.bytes += wrote;
         for s in self.slots.iter_mut() {
             s.agent.unsaved = false;
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Every prefix of the file that a crash during an append can leave loads as the file
+    /// before that append (the cut-short update ignored), and the updates replace the states
+    /// they name.
+    #[test]
+    fn an_update_cut_short_anywhere_leaves_the_checkpoint_before_it() {
+        let dir = std::env::temp_dir().join(format!("dscp-hostfile-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("host-h0.msgpack");
+        let state = |id: usize, completed: u64| crate::tests::agent_state(id, completed);
+        let encode = |st: &AgentState| net::state::to_msgpack(st).unwrap();
+        let (a0, b0) = (encode(&state(3, 0)), encode(&state(7, 0)));
+        net::state::save_bytes(&path, &host_file_bytes("h0", &[&a0, &b0]).unwrap(), false).unwrap();
+        let b1 = encode(&state(7, 1));
+        net::state::append_bytes(&path, &b1, false).unwrap();
+        let before = std::fs::read(&path).unwrap();
+        let completed = |h: &HostState| {
+            h.agents
+                .iter()
+                .map(|a| (a.core.id, a.core.completed))
+                .collect::<Vec<_>>()
+        };
+        let h = load_host_file(&path).unwrap().unwrap();
+        assert_eq!(completed(&h), [(3, 0), (7, 1)]);
+        // The next write: agent 3's state of iteration 1, cut short at every byte.
+        let a1 = encode(&state(3, 1));
+        for cut in 0..=a1.len() {
+            let mut bytes = before.clone();
+            bytes.extend_from_slice(&a1[..cut]);
+            std::fs::write(&path, &bytes).unwrap();
+            let h = load_host_file(&path).unwrap().unwrap();
+            let want: &[(usize, u64)] = match cut == a1.len() {
+                true => &[(3, 1), (7, 1)],
+                false => &[(3, 0), (7, 1)],
+            };
+            assert_eq!(completed(&h), want, "cut after {cut} of {} bytes", a1.len());
+        }
+        // A damaged update (not cut short) is an error that names it.
+        let mut bytes = before.clone();
+        bytes.extend_from_slice(&[0x93, 1, 2, 3]);
+        std::fs::write(&path, &bytes).unwrap();
+        let e = load_host_file(&path).err().unwrap();
+        assert!(
+            e.contains("update 2") && e.contains("host-h0.msgpack"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

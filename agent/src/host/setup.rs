@@ -2,7 +2,7 @@
 //! shell per agent, the subscriptions and liveliness tokens, a new agent's admission, the
 //! resumed or fresh start; then the event loop of `host.rs` runs to the end.
 
-use super::{Host, HostState, Links, Quiet, Slot};
+use super::{load_host_file, Host, HostFile, Links, Quiet, Slot};
 use crate::host::Delivery;
 use crate::{check_state, Agent, AgentState, Args};
 use common::agent::AgentCore;
@@ -52,7 +52,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .join(format!("host-{host}.msgpack"));
     let mut in_host: HashMap<usize, AgentState> = HashMap::new();
     if hosted && !args.state.fresh {
-        if let Some(h) = net::state::load_msgpack::<HostState>(&host_file)? {
+        if let Some(h) = load_host_file(&host_file)? {
             let p = host_file.display();
             if h.host != host {
                 return Err(format!(
@@ -130,10 +130,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         hosted,
         open: ids.len(),
         replays: true,
-        host_file: hosted.then(|| (host_file.clone(), args.state.sync_state)),
+        host_file: hosted.then(|| HostFile::new(host_file.clone(), args.state.sync_state)),
         parked: Vec::new(),
         parked_since: None,
-        writes: (0, 0),
         env_asks: 0,
         quiet: Quiet {
             idle: None,
