@@ -5,6 +5,8 @@
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
+mod batch_wire;
+
 // Vectors are `Arc<[f64]>`: one agent sends the same vector to each neighbour, and in
 // process the copies are shared. On the wire they are plain JSON arrays.
 
@@ -39,18 +41,19 @@ pub struct Action {
 
 /// env -> an agent host (`env/obs/host/<h>`): the observations of one burst for the agents
 /// that host runs, one message instead of one per agent (the host checks that every id is
-/// one of its own).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// one of its own). On the wire in columns (`batch_wire`).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(try_from = "batch_wire::ObsColumns")]
 pub struct ObsBatch {
     /// (agent id, its observation), in the order the env core produced them.
     pub obs: Vec<(usize, Observation)>,
 }
 
 /// An agent host -> env (`env/act/host/<h>`): the actions of its agents of one burst (the env
-/// checks that every id is one the host declared in its liveliness token).
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+/// checks that every id is one the host declared in its liveliness token). On the wire in
+/// columns (`batch_wire`).
+#[derive(Clone, Debug, PartialEq, Deserialize)]
+#[serde(try_from = "batch_wire::ActColumns")]
 pub struct ActBatch {
     pub acts: Vec<HostedAction>,
 }

@@ -326,20 +326,20 @@ fn only_the_edges_between_hosts_cross_the_wire() {
                 );
                 crossed.insert((a, b, kind.to_string()));
             }
-            ["env", "obs" | "act", "host", h] => {
-                let msg = &v["payload"]["msg"];
-                let ids: Vec<usize> = match msg.get("obs") {
-                    Some(obs) => obs
-                        .as_array()
+            ["env", dir @ ("obs" | "act"), "host", h] => {
+                let msg = v["payload"]["msg"].clone();
+                let ids: Vec<usize> = match *dir {
+                    "obs" => serde_json::from_value::<ObsBatch>(msg)
                         .unwrap()
+                        .obs
                         .iter()
-                        .map(|p| p[0].as_u64().unwrap() as usize)
+                        .map(|(i, _)| *i)
                         .collect(),
-                    None => msg["acts"]
-                        .as_array()
+                    _ => serde_json::from_value::<ActBatch>(msg)
                         .unwrap()
+                        .acts
                         .iter()
-                        .map(|a| a["id"].as_u64().unwrap() as usize)
+                        .map(|a| a.id)
                         .collect(),
                 };
                 assert!(
