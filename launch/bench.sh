@@ -15,10 +15,11 @@
 #
 # Agent hosts (`agent --ids`, launch/local.sh --hosts H):
 #
-#   launch/bench.sh --hosts [--ns 100,1000] [--hs 1,2,4] [--iterations K]
+#   launch/bench.sh --hosts [--ns 100,1000] [--hs 1,2,4] [--graphs ring,rgg] [--iterations K]
 #
-# For each N (rings of the paper map, localized push-sum; N = 10,000 when asked) and each
-# number of hosts H: the deployment of H host processes and the env-server (telemetry off),
+# For each graph (ring; rgg: a random geometric graph of mean degree about 4 in the unit
+# square, seed 1, bridged, the one of `dscp scale`), each N (the paper map, localized
+# push-sum; N = 10,000 when asked) and each number of hosts H: the deployment of H host processes and the env-server (telemetry off),
 # and the in-process runner on the same scenario in the same invocation (its rate from
 # `dscp scale`, its final theta from `dscp run` of the same iterations);
 # prints iterations/s, the ratio to the in-process rate, the peak RSS per host and in all,
@@ -30,11 +31,12 @@ root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 if [ "${1:-}" = "--hosts" ]; then
   shift
-  ns="100,1000"; hs="1,2,4"; k=""
+  ns="100,1000"; hs="1,2,4"; graphs="ring"; k=""
   while [ $# -gt 0 ]; do
     case "$1" in
       --ns) ns="$2"; shift 2 ;;
       --hs) hs="$2"; shift 2 ;;
+      --graphs) graphs="$2"; shift 2 ;;
       --iterations) k="$2"; shift 2 ;;
       *) echo "bench.sh --hosts: unknown argument $1" >&2; exit 2 ;;
     esac
@@ -46,21 +48,31 @@ if [ "${1:-}" = "--hosts" ]; then
   out="results/bench-hosts"
   mkdir -p "$out"
   printf "%-16s %6s %3s %6s %8s %11s %7s %14s %14s %10s %10s %9s\n" case N H iters "it/s" "in-process" ratio "RSS/host MiB" "all hosts MiB" "ckpt MB/it" "wire MB/it" "msgs/it"
+  for graph in ${graphs//,/ }; do
+  case "$graph" in ring|rgg) ;; *) echo "bench.sh --hosts: unknown graph $graph (ring, rgg)" >&2; exit 2 ;; esac
   for n in ${ns//,/ }; do
-    scenario="$out/ring-$n.json"
-    python3 -c 'import json,sys; s=json.load(open("scenarios/ring-1000.json")); s["name"]="ring-"+sys.argv[1]; s["graph"]["n"]=int(sys.argv[1]); json.dump(s, open(sys.argv[2],"w"), indent=2)' "$n" "$scenario"
+    scenario="$out/$graph-$n.json"
+    # (The rgg radius is dscp scale's: N pi r^2 = 4.4.)
+    python3 -c '
+import json, math, sys
+graph, n, path = sys.argv[1], int(sys.argv[2]), sys.argv[3]
+s = json.load(open("scenarios/ring-1000.json"))
+s["name"] = f"{graph}-{n}"
+s["graph"] = {"kind": "ring", "n": n} if graph == "ring" else \
+    {"kind": "random_geometric", "n": n, "radius": math.sqrt(4.4 / (math.pi * n)), "seed": 1, "bridge": True}
+json.dump(s, open(path, "w"), indent=2)' "$graph" "$n" "$scenario"
     iters="${k:-$(( n >= 10000 ? 5 : (n >= 1000 ? 40 : 200) ))}"
-    "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/ring-$n-inprocess" > /dev/null 2>&1
+    "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/$graph-$n-inprocess" > /dev/null 2>&1
     # The in-process rate of the same work: dscp scale's clean measure (iterations until 3 s
     # have passed; dscp run's wall time also holds its exact evaluations).
-    local_rate=$("$bin/dscp" scale --case "ring-local-$n" --scenario "$scenario" --seconds 3 | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["iterations_per_s"])')
+    local_rate=$("$bin/dscp" scale --case "$graph-local-$n" --scenario "$scenario" --seconds 3 | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["iterations_per_s"])')
     for h in ${hs//,/ }; do
-      name="ring-$n-h$h"
+      name="$graph-$n-h$h"
       RUST_LOG=info launch/local.sh --scenario "$scenario" --hosts "$h" --iterations "$iters" --estimates local_push_sum --monitor-every 0 \
         --run "bench-$name" --out "$out/$name" --port 7453 > "$out/$name.log" 2>&1 \
         || { echo "bench: the run of $name failed, see $out/$name.log" >&2; exit 1; }
       python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); sys.exit(a!=b)' \
-        "$out/$name/final_theta.json" "$out/ring-$n-inprocess/final_theta.json" \
+        "$out/$name/final_theta.json" "$out/$graph-$n-inprocess/final_theta.json" \
         || { echo "bench: $name: the final theta differs from the in-process one" >&2; exit 1; }
       python3 - "$name" "$n" "$h" "$out/$name" "$local_rate" <<'EOF'
 import glob, json, re, sys
@@ -81,6 +93,7 @@ print(f"{name:<16} {n:>6} {h:>3} {it:>6} {s['iterations_per_s']:>8.2f} {local:>1
       f"{rss['mean']:>7.1f}/{rss['max']:.1f} {rss['mean'] * h:>14.0f} {mb / it:>10.1f} {wire[1] / it:>10.2f} {wire[0] / it:>9.0f}")
 EOF
     done
+  done
   done
   echo "  (every run's final theta bit-identical to the in-process runner's)"
   exit 0
