@@ -19,8 +19,10 @@
 #
 # For each graph (ring; rgg: a random geometric graph of mean degree about 4 in the unit
 # square, seed 1, bridged, the one of `dscp scale`), each N (the paper map, localized
-# push-sum; N = 10,000 when asked) and each number of hosts H: the deployment of H host processes and the env-server (telemetry off),
-# and the in-process runner on the same scenario in the same invocation (its rate from
+# push-sum; N = 10,000 when asked) and each number of hosts H: the deployment of H host
+# processes and the env-server (telemetry off; 200 iterations, 30 at N = 10,000: the rate is
+# over the whole run from the start signal, and the first iterations, while the resend timers
+# learn the run's gaps, are slower), and the in-process runner on the same scenario in the same invocation (its rate from
 # `dscp scale`, its final theta from `dscp run` of the same iterations);
 # prints iterations/s, the ratio to the in-process rate, the peak RSS per host and in all,
 # the host checkpoint bytes per iteration, the payloads published per iteration by the
@@ -61,7 +63,7 @@ s["name"] = f"{graph}-{n}"
 s["graph"] = {"kind": "ring", "n": n} if graph == "ring" else \
     {"kind": "random_geometric", "n": n, "radius": math.sqrt(4.4 / (math.pi * n)), "seed": 1, "bridge": True}
 json.dump(s, open(path, "w"), indent=2)' "$graph" "$n" "$scenario"
-    iters="${k:-$(( n >= 10000 ? 5 : (n >= 1000 ? 40 : 200) ))}"
+    iters="${k:-$(( n >= 10000 ? 30 : 200 ))}"
     "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/$graph-$n-inprocess" > /dev/null 2>&1
     # The in-process rate of the same work: dscp scale's clean measure (iterations until 3 s
     # have passed; dscp run's wall time also holds its exact evaluations).
