@@ -16,7 +16,7 @@ use common::agent::{AgentInput, AgentOutput};
 use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch, Resend};
 use common::wire::{Observation, Wanted};
 use net::codec::{decode, decode_gen, host_name};
-use net::retransmit::ResendTimers;
+use net::retransmit::{ResendTimers, WaitSampler};
 use net::session::{Inbox, Incoming, Publishers};
 use std::cell::RefCell;
 use std::collections::{HashMap, HashSet, VecDeque};
@@ -91,9 +91,8 @@ struct Slot {
     /// The last completed iteration whose checkpoint was taken (in a host the outputs that
     /// follow it wait for the host's file).
     saved_done: Option<u64>,
-    /// In a host: the wait in progress (iteration, what) and when it began.
-    waited: Option<(u64, common::wire::Wanted)>,
-    wait_began: Instant,
+    /// In a host: the wait in progress, for sampling `timer` once per wait.
+    waits: WaitSampler,
 }
 
 impl Slot {
@@ -558,16 +557,14 @@ impl Host {
                 let now = Instant::now();
                 let want = s.agent.core.wanted();
                 let wait = want.as_ref().map(|w| (w.iteration, w.what));
-                if !self.hosted {
-                    s.timer.progress(now - s.progress, s.agent.copy);
-                } else if wait != s.waited {
-                    // In a host the inputs of one wait come in bursts: sampled from the start
-                    // of a wait to the input that completes it (as the env-server does with
-                    // hosts), not the gaps inside a burst.
-                    s.timer.progress(now - s.wait_began, s.agent.copy);
-                    s.wait_began = now;
-                }
-                s.waited = wait;
+                s.waits.progress(
+                    &mut s.timer,
+                    self.hosted,
+                    now,
+                    s.progress,
+                    wait,
+                    s.agent.copy,
+                );
                 s.timer.waiting_for(want.as_ref());
                 s.progress = now;
                 s.next_ask = now + s.timer.timeout();

@@ -257,8 +257,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     let mut expected = expected_of(epochs, &server);
     let mut progress = Instant::now();
     // The wait in progress (iteration, what) and when it began (agent hosts, below).
-    let mut waited = env.wanted().map(|w| (w.iteration, w.what));
-    let mut wait_began = progress;
+    let mut waits =
+        net::retransmit::WaitSampler::new(progress, env.wanted().map(|w| (w.iteration, w.what)));
     timer.waiting_for(env.wanted().as_ref());
     let mut next_ask = progress + timer.timeout();
     // The outputs in `out` answer a resend request.
@@ -725,18 +725,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         if progressed {
             let now = Instant::now();
             let wait = env.wanted().map(|w| (w.iteration, w.what));
-            if server.hosts.is_empty() {
-                timer.progress(now - progress, server.copy);
-            } else if wait != waited {
-                // With agent hosts the actions of a step come in a few batches close
-                // together: the gaps between them say nothing of how long a whole wait takes,
-                // and a timer fed with them asks again in every long wait (and, by Karn's
-                // rule, never learns otherwise). Sampled instead: from the start of a wait to
-                // the input that completes it.
-                timer.progress(now - wait_began, server.copy);
-                wait_began = now;
-            }
-            waited = wait;
+            // (With agent hosts the actions of a step come in a few batches: sampled per wait.)
+            let bursts = !server.hosts.is_empty();
+            waits.progress(&mut timer, bursts, now, progress, wait, server.copy);
             timer.waiting_for(env.wanted().as_ref());
             progress = now;
             next_ask = progress + timer.timeout();

@@ -170,6 +170,43 @@ impl ResendTimers {
     }
 }
 
+/// What a receiver waits for, to sample its timer per wait when its inputs come in bursts (an
+/// agent host's agents, the env-server with agent hosts): the inputs of one burst come close
+/// together, and the gaps between them say nothing of how long a whole wait takes; a timer fed
+/// with them asks again in every long wait (and, by Karn's rule, never learns otherwise). In
+/// bursts the sample runs from the start of a wait to the input that completes it.
+pub struct WaitSampler {
+    waited: Option<(u64, Wanted)>,
+    began: std::time::Instant,
+}
+
+impl WaitSampler {
+    /// Waiting since `now` for `waited`.
+    pub fn new(now: std::time::Instant, waited: Option<(u64, Wanted)>) -> WaitSampler {
+        WaitSampler { waited, began: now }
+    }
+
+    /// An input that made progress at `now` (the last one at `last`); `wait`: what the
+    /// receiver waits for after it (iteration, what). Without bursts every gap is a sample.
+    pub fn progress(
+        &mut self,
+        timer: &mut ResendTimers,
+        bursts: bool,
+        now: std::time::Instant,
+        last: std::time::Instant,
+        wait: Option<(u64, Wanted)>,
+        copy: bool,
+    ) {
+        if !bursts {
+            timer.progress(now - last, copy);
+        } else if wait != self.waited {
+            timer.progress(now - self.began, copy);
+            self.began = now;
+        }
+        self.waited = wait;
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -242,5 +279,29 @@ mod tests {
             j.progress(ms(if k % 2 == 0 { 1 } else { 9 }), false);
         }
         assert!(j.timeout() > ms(15), "{:?}", j.timeout());
+    }
+
+    /// In bursts, the inputs inside one wait are no samples; the input that changes the wait
+    /// is one, from the wait's start. Without bursts every gap is.
+    #[test]
+    fn waits_in_bursts_are_sampled_from_their_start() {
+        let ms = Duration::from_millis;
+        let t0 = std::time::Instant::now();
+        let step = |k| Some((1, Wanted::Action { step: k }));
+        let mut timer = ResendTimers::new(ms(1), ms(1000));
+        let mut w = WaitSampler::new(t0, step(0));
+        // Three batches of step 0's actions 1 ms apart, 200 ms into the wait: one sample.
+        w.progress(&mut timer, true, t0 + ms(200), t0, step(0), false);
+        w.progress(&mut timer, true, t0 + ms(201), t0 + ms(200), step(0), false);
+        assert!(
+            timer.kinds.iter().all(|e| e.srtt.is_none()),
+            "no sample inside a wait"
+        );
+        w.progress(&mut timer, true, t0 + ms(202), t0 + ms(201), step(1), false);
+        assert_eq!(timer.pooled.srtt, Some(0.202));
+        let mut gaps = ResendTimers::new(ms(1), ms(1000));
+        let mut w = WaitSampler::new(t0, step(0));
+        w.progress(&mut gaps, false, t0 + ms(200), t0 + ms(199), step(0), false);
+        assert_eq!(gaps.pooled.srtt, Some(0.001));
     }
 }

@@ -203,8 +203,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             neighbours,
             closed: false,
             saved_done: None,
-            waited: None,
-            wait_began: now,
+            waits: net::retransmit::WaitSampler::new(now, None),
         });
         resumed.push(st.map(|st| (st, from)));
     }
