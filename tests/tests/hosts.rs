@@ -379,3 +379,55 @@ fn only_the_edges_between_hosts_cross_the_wire() {
     );
     println!("{} (edge, kind) pairs between hosts on the wire (of {} directed cut edges), {batches} env batches; none inside a host", crossed.len(), cut.len());
 }
+
+/// `launch/agents.sh --hosts 3 --part ...` (the multi-machine launcher): two invocations, as on
+/// two machines, start the parts of `launch/local.sh --hosts 3`'s placement; the run ends
+/// bit-identical to the in-process one.
+#[test]
+fn agents_sh_starts_the_named_parts_of_a_host_placement() {
+    let _one = serial();
+    let name = "paper-path-planning";
+    let run = format!("agents-sh-hosts-{}", std::process::id());
+    let overrides = ["--iterations", "60"];
+    let dir = temp_dir(&run);
+    let port = free_port();
+    let common = common_args(&scenario_path(name), &run, &overrides);
+    let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let script = root.join("launch/agents.sh").display().to_string();
+    for part in ["h0,h2", "h6"] {
+        let mut args = vec!["bash".to_string(), script.clone()];
+        for a in [
+            "--connect",
+            &format!("tcp/127.0.0.1:{port}"),
+            "--hosts",
+            "3",
+            "--part",
+            part,
+        ] {
+            args.push(a.to_string());
+        }
+        args.extend(common.iter().cloned());
+        let log = dir.join(format!("agents-sh-{part}.log"));
+        procs.push(Proc::spawn(
+            &format!("agents.sh --part {part}"),
+            "/usr/bin/env",
+            &args,
+            log,
+        ));
+    }
+    expect_success(&mut procs, Duration::from_secs(240));
+    let started = std::fs::read_to_string(dir.join("agents-sh-h0,h2.log")).unwrap();
+    assert!(
+        started.contains("agent hosts h0 (0-1,4-5) h2 (2-3,7)"),
+        "agents.sh --part h0,h2: {}",
+        tail(&started, 2000)
+    );
+    assert!(
+        final_theta_bits(&dir.join("results"))
+            == dscp_run_bits(&scenario_path(name), &overrides, &dir),
+        "the final theta differs from the in-process run"
+    );
+    // (agents.sh keeps its logs under the repository's results/<run>/.)
+    let _ = std::fs::remove_dir_all(root.join("results").join(&run));
+}
