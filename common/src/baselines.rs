@@ -305,8 +305,8 @@ pub struct Stationary {
     pub converged: bool,
 }
 
-/// The optimum of the policy class, by exact gradient ascent from theta = 0 until
-/// ||grad J|| < `tol`: steps of eta grad J with Armijo backtracking (halve eta until
+/// The optimum of the policy class, by exact gradient ascent from `start` (theta = 0 for
+/// J*; a run's final theta for `dscp optimum --from`) until ||grad J|| < `tol`: steps of eta grad J with Armijo backtracking (halve eta until
 /// J rises by at least 1e-4 eta ||grad J||^2) and growth (double eta after each accepted
 /// step, up to `max_step`), so it crosses the flat stretches that a fixed step takes tens of
 /// thousands of steps for. Without the cap the steps grow until the softmax saturates on a
@@ -315,13 +315,14 @@ pub struct Stationary {
 /// `progress(steps, J, ||grad J||, eta)` is called after every accepted step.
 pub fn ascend_to_stationary(
     setup: &Setup,
+    start: Params,
     tol: f64,
     max_step: f64,
     max_evaluations: u64,
     mut progress: impl FnMut(u64, f64, f64, f64),
 ) -> Stationary {
     let exact = Exact::new(setup);
-    let mut theta = Params::zeros(setup.n(), setup.dim());
+    let mut theta = start;
     let mut ev = exact.evaluate(&theta, true);
     let mut grad = ev.gradient.take().expect("asked for");
     let (mut steps, mut evaluations, mut eta) = (0u64, 1u64, 1.0f64);

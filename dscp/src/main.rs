@@ -64,6 +64,10 @@ enum Command {
         /// Where to write theta* (final_theta.json format).
         #[arg(long)]
         out: Option<PathBuf>,
+        /// Start the ascent at this theta (a run's final_theta.json) instead of 0: tells a
+        /// run that stopped short at a local optimum from one on a slow plateau.
+        #[arg(long)]
+        from: Option<PathBuf>,
     },
     /// Print the number of agents N of a scenario (its graph only; any environment kind).
     Agents { scenario: PathBuf },
@@ -178,16 +182,30 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             max_step,
             max_evaluations,
             out,
+            from,
         } => {
             let spec = load_spec(&scenario, &Overrides::default())?;
             let setup = spec
                 .build()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
             let j0 = common::exact::objective(&setup, &Params::zeros(setup.n(), setup.dim()));
+            let start = match &from {
+                None => Params::zeros(setup.n(), setup.dim()),
+                Some(p) => {
+                    let th = read_theta(p, &setup)?;
+                    eprintln!(
+                        "optimum: from {}: J = {:.9}",
+                        p.display(),
+                        common::exact::objective(&setup, &th)
+                    );
+                    th
+                }
+            };
             let started = std::time::Instant::now();
             let mut next_line = 1u64;
             let found = common::baselines::ascend_to_stationary(
                 &setup,
+                start,
                 tol,
                 max_step,
                 max_evaluations,

@@ -2,7 +2,9 @@
 //! TD updates (SARSA for SAC's Q, TD(0) for DPG's V) and the actor weighting
 //! gamma^t (1/N) sum_{j in N^kappa_i} signal_j, checked against the episode's own trace.
 
-use common::baselines::{dpg, neighbourhood_key, sac, BaselineConfig, ExactAscent};
+use common::baselines::{
+    ascend_to_stationary, dpg, neighbourhood_key, sac, BaselineConfig, ExactAscent,
+};
 use common::graph::Graph;
 use dscp_tests::spec;
 use std::sync::Arc;
@@ -121,4 +123,33 @@ fn exact_ascent_increases_j() {
         (j0 - -2.594085).abs() < 1e-6 && g0 > 0.0 && last > j0 + 0.01,
         "J {j0} -> {last}"
     );
+}
+
+#[test]
+fn armijo_ascent_starts_where_it_is_told() {
+    // `dscp optimum --from`: the ascent continues from a given theta. From 20 plain steps
+    // of exact ascent it never goes below where it started, and from its own stopping point
+    // it takes no step at all (the gradient there is already below tol).
+    let s = spec("paper-path-planning").build().unwrap();
+    let mut r = ExactAscent::new(&s, 1.0);
+    for _ in 0..20 {
+        r.run_iteration();
+    }
+    let start = r.theta.clone();
+    let j_start = common::exact::objective(&s, &start);
+    let tol = 2e-2;
+    let found = ascend_to_stationary(&s, start, tol, 16.0, 10_000, |_, _, _, _| {});
+    assert!(
+        found.converged,
+        "grad norm {} after {} steps",
+        found.grad_norm, found.steps
+    );
+    assert!(
+        found.objective >= j_start,
+        "{j_start} -> {}",
+        found.objective
+    );
+    let again = ascend_to_stationary(&s, found.theta.clone(), tol, 16.0, 10_000, |_, _, _, _| {});
+    assert_eq!((again.steps, again.evaluations), (0, 1));
+    assert_eq!(again.objective, found.objective);
 }

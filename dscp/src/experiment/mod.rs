@@ -425,7 +425,14 @@ fn optimum(spec: &ScenarioSpec, evaluations: u64) -> Result<Optimum, String> {
     );
     // Steps capped at 64: without a cap the line search saturates the softmax on a plateau
     // (docs/REPRODUCTION.md, "The optimum of the policy class").
-    let found = ascend_to_stationary(&setup, 1e-4, 64.0, evaluations, |_, _, _, _| {});
+    let found = ascend_to_stationary(
+        &setup,
+        common::params::Params::zeros(setup.n(), setup.dim()),
+        1e-4,
+        64.0,
+        evaluations,
+        |_, _, _, _| {},
+    );
     Ok(Optimum {
         j0,
         j_star: found.objective,
