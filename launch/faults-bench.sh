@@ -6,11 +6,14 @@
 #
 #   launch/faults-bench.sh [--iterations I (500)] [--p P (0.01)] [--resend-after S (1)] [--resend-min S]
 #                          [--only drop|duplicate|delay (one kind of fault)]
-#                          [--scenario FILE] [--port PORT] [--out DIR]
+#                          [--scenario FILE] [--port PORT] [--out DIR] [--hosts H]
+#
+# --hosts H: the agents run in H agent hosts (placed by `dscp hosts`, as local.sh --hosts H),
+# so the faults hit the host batches and the edges between hosts.
 set -uo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
-it=500; p=0.01; resend_after=1; resend_min=(); only=""; scenario=scenarios/paper-path-planning.json; port=7497
+it=500; p=0.01; resend_after=1; resend_min=(); only=""; scenario=scenarios/paper-path-planning.json; port=7497; hosts=0
 out=results/faults-bench
 while [ $# -gt 0 ]; do
   case "$1" in
@@ -22,7 +25,8 @@ while [ $# -gt 0 ]; do
     --scenario) scenario="$2"; shift 2 ;;
     --port) port="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
-    -h|--help) sed -n '2,9p' "$0"; exit 0 ;;
+    --hosts) hosts="$2"; shift 2 ;;
+    -h|--help) sed -n '2,12p' "$0"; exit 0 ;;
     *) echo "faults-bench.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
 done
@@ -42,11 +46,20 @@ deploy() {
   "$bin/env-server" "${common[@]}" --fault-seed 1 --listen "tcp/127.0.0.1:$port" --out "$dir" --monitor-every 0 \
     > "$dir/logs/env-server.log" 2>&1 &
   pids+=($!)
-  for ((k = 0; k < n; k++)); do
-    "$bin/agent" --id "$k" "${common[@]}" --fault-seed $((k + 2)) --connect "tcp/127.0.0.1:$port" \
-      --state "$dir/state/agent-$k.json" > "$dir/logs/agent-$k.log" 2>&1 &
-    pids+=($!)
-  done
+  if [ "$hosts" -gt 0 ]; then
+    k=0
+    while read -r name ids; do
+      "$bin/agent" --ids "$ids" --host-name "$name" "${common[@]}" --fault-seed $((k + 2)) \
+        --connect "tcp/127.0.0.1:$port" --state "$dir/state" > "$dir/logs/host-$name.log" 2>&1 &
+      pids+=($!); k=$((k + 1))
+    done < <("$bin/dscp" hosts "$scenario" --hosts "$hosts" 2>/dev/null)
+  else
+    for ((k = 0; k < n; k++)); do
+      "$bin/agent" --id "$k" "${common[@]}" --fault-seed $((k + 2)) --connect "tcp/127.0.0.1:$port" \
+        --state "$dir/state/agent-$k.json" > "$dir/logs/agent-$k.log" 2>&1 &
+      pids+=($!)
+    done
+  fi
   for k in "${pids[@]}"; do wait "$k" || status=1; done
   [ "$status" = 0 ] || { echo "faults-bench.sh: run $name failed (see $dir/logs)" >&2; return 1; }
   python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:3]); sys.exit(a!=b)' \

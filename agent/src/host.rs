@@ -14,8 +14,8 @@
 use crate::{Agent, CTL, EDGE, ENV_ALIVE, OBS, RESEND};
 use common::agent::{AgentInput, AgentOutput};
 use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch, Resend};
-use common::wire::{Observation, Wanted};
-use net::codec::{decode, decode_gen, host_name};
+use common::wire::{Observation, Peer, Want, Wanted};
+use net::codec::{agent_name, decode, decode_gen, host_name};
 use net::retransmit::{ResendTimers, WaitSampler};
 use net::session::{Inbox, Incoming, Publishers};
 use std::cell::RefCell;
@@ -46,6 +46,11 @@ pub(crate) enum Delivery {
         obs: Observation,
         copy: bool,
         gen: u32,
+    },
+    /// A resend request, decoded once by the host (`to`: who asks).
+    Resend {
+        to: Peer,
+        ask: Resend,
     },
 }
 
@@ -458,30 +463,78 @@ impl Host {
                 }
             }
             RESEND => {
-                let from = match self.keys.chunks(&m.key).as_deref() {
-                    Some(["resend", "env"]) => None,
-                    Some(["resend", l]) => l.parse::<usize>().ok(),
+                let to = match self.keys.chunks(&m.key).as_deref() {
+                    Some(["resend", "env"]) => Peer::Env,
+                    Some(["resend", l]) => match l.parse::<usize>() {
+                        Ok(l) => Peer::Agent(l),
+                        // The agent's own checks name what is wrong with it.
+                        Err(_) => return vec![(0, Delivery::Wire(m))],
+                    },
                     _ => return vec![(0, Delivery::Wire(m))],
                 };
-                let to: Vec<usize> = match from {
-                    // The env's targeted request concerns the agents it names only (in a
-                    // host, decoded once here instead of by each agent).
-                    None if self.hosted => {
-                        match decode::<Resend>(&m.key, &m.payload, &self.run, "env") {
-                            Ok(Resend { want: Some(w), .. }) => {
-                                let links = self.links.borrow();
-                                w.from
-                                    .iter()
-                                    .filter_map(|i| links.local.get(i).copied())
-                                    .collect()
-                            }
-                            _ => (0..self.slots.len()).collect(),
-                        }
-                    }
-                    None => (0..self.slots.len()).collect(),
-                    Some(l) => self.hearers.get(&l).cloned().unwrap_or_default(),
+                // Decoded once here, not by each agent it concerns: the env's targeted
+                // request at N = 10,000 names thousands of agents, and a host of 2,500
+                // decoding it 2,500 times spent most of its time in it.
+                let sender = match to {
+                    Peer::Env => "env".to_string(),
+                    Peer::Agent(l) => agent_name(l),
                 };
-                fan_out(m, &to)
+                let ask = match decode::<Resend>(&m.key, &m.payload, &self.run, &sender) {
+                    Ok(a) => a,
+                    Err(e) => {
+                        self.slots[0].agent.reject(&e);
+                        return Vec::new();
+                    }
+                };
+                match (to, &ask.want) {
+                    // The env's targeted request concerns the agents it names only; each is
+                    // told of itself alone (what it answers depends on nothing else).
+                    (Peer::Env, Some(w)) => {
+                        let links = self.links.borrow();
+                        w.from
+                            .iter()
+                            .filter_map(|i| links.local.get(i).map(|&k| (*i, k)))
+                            .map(|(i, k)| {
+                                let want = Want {
+                                    iteration: w.iteration,
+                                    what: w.what,
+                                    from: vec![i],
+                                };
+                                let ask = Resend {
+                                    since: ask.since,
+                                    want: Some(want),
+                                };
+                                (k, Delivery::Resend { to, ask })
+                            })
+                            .collect()
+                    }
+                    (Peer::Env, None) => (0..self.slots.len())
+                        .map(|k| {
+                            (
+                                k,
+                                Delivery::Resend {
+                                    to,
+                                    ask: ask.clone(),
+                                },
+                            )
+                        })
+                        .collect(),
+                    (Peer::Agent(l), _) => self
+                        .hearers
+                        .get(&l)
+                        .map_or(&[][..], |v| v.as_slice())
+                        .iter()
+                        .map(|&k| {
+                            (
+                                k,
+                                Delivery::Resend {
+                                    to,
+                                    ask: ask.clone(),
+                                },
+                            )
+                        })
+                        .collect(),
+                }
             }
             // ctl/*, the env's liveliness: every agent.
             CTL | ENV_ALIVE => fan_out(m, &(0..self.slots.len()).collect::<Vec<_>>()),
@@ -501,6 +554,7 @@ impl Host {
             Delivery::Wire(m) => Label::Key(m.key.clone()),
             Delivery::Edge { msg, .. } => Label::Edge(msg.from, msg.to, msg.body.kind()),
             Delivery::Obs { obs, .. } => Label::Obs(s.agent.id, obs.step),
+            Delivery::Resend { to, .. } => Label::Resend(*to),
         };
         let input = s
             .agent
@@ -756,6 +810,7 @@ enum Label {
     Key(String),
     Edge(usize, usize, &'static str),
     Obs(usize, u64),
+    Resend(Peer),
 }
 
 impl Label {
@@ -767,6 +822,8 @@ impl Label {
                 "{} (observation of step {step} in a host batch)",
                 keys.obs(*i)
             ),
+            Label::Resend(Peer::Env) => keys.resend_env(),
+            Label::Resend(Peer::Agent(l)) => keys.resend(*l),
         }
     }
 }

@@ -424,6 +424,7 @@ impl Agent {
                     Admit::No => None,
                 });
             }
+            Delivery::Resend { to, ask } => return self.resend_input(to, ask).await,
             Delivery::Obs { obs, copy, gen } => {
                 self.copy = copy;
                 let t = obs.iteration;
@@ -479,29 +480,7 @@ impl Agent {
                     Ok(a) => a,
                     Err(e) => return Ok(self.reject(&e)),
                 };
-                match ask.want {
-                    Some(want) => {
-                        // The env waits for our action of a step whose observation we still
-                        // wait for: the observation was lost on its way here. Ask for it now
-                        // (the env's timeout for actions is short) instead of at our own.
-                        let lost_obs = self.core.wanted().filter(|w| {
-                            to == Peer::Env
-                                && want.from.contains(&self.id)
-                                && w.iteration == want.iteration
-                                && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b }) if a == b)
-                        });
-                        if lost_obs.is_some() {
-                            self.request_resend(lost_obs).await?;
-                        }
-                        Ok(Some(AgentInput::Want { to, want }))
-                    }
-                    None => {
-                        if to == Peer::Env {
-                            self.resend_to_env(ask.since).await?;
-                        }
-                        Ok(Some(AgentInput::Resend { to, since: ask.since }))
-                    }
-                }
+                self.resend_input(to, ask).await
             }
             CTL => match self.control(&m) {
                 // Say what this agent itself waited for: after a stall, that names who held it up.
@@ -536,6 +515,38 @@ impl Agent {
                 }
             },
             _ => Ok(None),
+        }
+    }
+
+    /// A peer's resend request (decoded): a targeted one (`want`) for the core, after asking
+    /// the env for a lost observation it implies; one for everything since an iteration also
+    /// answered here with the telemetry and status the env may lack.
+    async fn resend_input(&mut self, to: Peer, ask: Resend) -> Result<Option<AgentInput>, String> {
+        match ask.want {
+            Some(want) => {
+                // The env waits for our action of a step whose observation we still
+                // wait for: the observation was lost on its way here. Ask for it now
+                // (the env's timeout for actions is short) instead of at our own.
+                let lost_obs = self.core.wanted().filter(|w| {
+                    to == Peer::Env
+                        && want.from.contains(&self.id)
+                        && w.iteration == want.iteration
+                        && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b }) if a == b)
+                });
+                if lost_obs.is_some() {
+                    self.request_resend(lost_obs).await?;
+                }
+                Ok(Some(AgentInput::Want { to, want }))
+            }
+            None => {
+                if to == Peer::Env {
+                    self.resend_to_env(ask.since).await?;
+                }
+                Ok(Some(AgentInput::Resend {
+                    to,
+                    since: ask.since,
+                }))
+            }
         }
     }
 
