@@ -18,7 +18,11 @@
 //! One estimator per kind of wait (`ResendTimers`): what is awaited (mix, relay round, change,
 //! an episode's first observation or action, a later one) decides what a normal silence is.
 //! The env's wait for the first actions of an episode spans the agents' whole update and push-
-//! sum; its wait for the actions of a later step, one lockstep step. Mixed into one estimate,
+//! sum; its wait for the actions of a later step, one lockstep step. An agent's wait for the
+//! observation of step 1 spans the same boundary seen from the other side (it comes once every
+//! agent of the run has acted at step 0, the slowest to finish its update included), so it
+//! has its own estimate too: pooled with the later steps' it made the hosts of a 10,000-agent
+//! run ask for their observations about five times per iteration. Mixed into one estimate,
 //! the long waits would set the timeout of the short ones. A kind not seen yet (a wait that
 //! only a loss causes, such as for an episode's first observation, which is normally there
 //! before it is needed) uses the estimate over all kinds.
@@ -53,7 +57,7 @@ impl Estimate {
 }
 
 /// The kinds of wait, each with its own estimate.
-const KINDS: usize = 8;
+const KINDS: usize = 9;
 const NAMES: [&str; KINDS] = [
     "other",
     "mix",
@@ -63,6 +67,7 @@ const NAMES: [&str; KINDS] = [
     "observation",
     "first actions",
     "actions",
+    "second observation",
 ];
 
 fn kind(want: Option<&Want>) -> usize {
@@ -72,6 +77,7 @@ fn kind(want: Option<&Want>) -> usize {
         Some(Wanted::Relay { .. }) => 2,
         Some(Wanted::Delta) => 3,
         Some(Wanted::Observation { step: 0 }) => 4,
+        Some(Wanted::Observation { step: 1 }) => 8,
         Some(Wanted::Observation { .. }) => 5,
         Some(Wanted::Action { step: 0 }) => 6,
         Some(Wanted::Action { .. }) => 7,
@@ -264,7 +270,7 @@ mod tests {
             t.progress(ms(40), false);
         }
         assert!(t.timeout() > ms(35));
-        t.waiting_for(Some(&want(Wanted::Observation { step: 1 })));
+        t.waiting_for(Some(&want(Wanted::Observation { step: 2 })));
         assert!(
             t.timeout() < ms(10),
             "the other kind keeps its own estimate"
@@ -273,6 +279,14 @@ mod tests {
             t.progress(Duration::from_micros(10), false);
         }
         assert_eq!(t.timeout(), ms(2), "the lower bound");
+        // Step 1's observation (it waits for every agent's update) is a kind of its own.
+        t.waiting_for(Some(&want(Wanted::Observation { step: 1 })));
+        for _ in 0..200 {
+            t.progress(ms(300), false);
+        }
+        assert!(t.timeout() > ms(250), "{:?}", t.timeout());
+        t.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
+        assert_eq!(t.timeout(), ms(2), "the later steps keep theirs");
         // Jittery gaps widen the timeout beyond their mean.
         let mut j = ResendTimers::new(ms(1), ms(1000));
         for k in 0..400 {

@@ -148,15 +148,22 @@ pub fn published_line() -> String {
     )
 }
 
-/// Declared publishers, one per key, created on first use: a declared publisher keeps its
+/// Declared publishers, one per key used more than once: a declared publisher keeps its
 /// route, so a put costs no key-expression matching. Reliable, blocking congestion control,
 /// no batching (latency first).
 #[derive(Default)]
 pub struct Publishers {
     by_key: std::collections::HashMap<String, zenoh::pubsub::Publisher<'static>>,
+    /// Keys published on once so far, without a publisher of their own.
+    once: std::collections::HashSet<String>,
 }
 
 impl Publishers {
+    /// Publishes on `key`: the first time with the session's own put, from the second on
+    /// through a publisher declared for it. A key used once (an agent's final status, a
+    /// resend request) then declares nothing: at the end of a 10,000-agent run in 4 hosts
+    /// each agent declaring a publisher for its status kept the router busy for about 10 s
+    /// with the interests of the declarations (Zenoh warned of their missing `DeclareFinal`).
     pub async fn put(
         &mut self,
         session: &Session,
@@ -164,7 +171,18 @@ impl Publishers {
         payload: Vec<u8>,
     ) -> Result<(), String> {
         let _busy = crate::watchdog::busy(format!("publishing on {key}"));
+        PUBLISHED[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        PUBLISHED[1].fetch_add(payload.len() as u64, std::sync::atomic::Ordering::Relaxed);
         if !self.by_key.contains_key(key) {
+            if self.once.insert(key.to_string()) {
+                return session
+                    .put(key, payload)
+                    .congestion_control(zenoh::qos::CongestionControl::Block)
+                    .express(true)
+                    .await
+                    .map_err(|e| format!("cannot publish on {key}: {e}"));
+            }
+            self.once.remove(key);
             let p = session
                 .declare_publisher(key.to_string())
                 .congestion_control(zenoh::qos::CongestionControl::Block)
@@ -173,8 +191,6 @@ impl Publishers {
                 .map_err(|e| format!("cannot declare a publisher on {key}: {e}"))?;
             self.by_key.insert(key.to_string(), p);
         }
-        PUBLISHED[0].fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-        PUBLISHED[1].fetch_add(payload.len() as u64, std::sync::atomic::Ordering::Relaxed);
         self.by_key[key]
             .put(payload)
             .await
