@@ -54,15 +54,10 @@ if [ "${1:-}" = "--hosts" ]; then
   case "$graph" in ring|rgg) ;; *) echo "bench.sh --hosts: unknown graph $graph (ring, rgg)" >&2; exit 2 ;; esac
   for n in ${ns//,/ }; do
     scenario="$out/$graph-$n.json"
-    # (The rgg radius is dscp scale's: N pi r^2 = 4.4.)
-    python3 -c '
-import json, math, sys
-graph, n, path = sys.argv[1], int(sys.argv[2]), sys.argv[3]
-s = json.load(open("scenarios/ring-1000.json"))
-s["name"] = f"{graph}-{n}"
-s["graph"] = {"kind": "ring", "n": n} if graph == "ring" else \
-    {"kind": "random_geometric", "n": n, "radius": math.sqrt(4.4 / (math.pi * n)), "seed": 1, "bridge": True}
-json.dump(s, open(path, "w"), indent=2)' "$graph" "$n" "$scenario"
+    # The case's own scenario (dscp scale's graph: the ring, or the random geometric graph of
+    # mean degree about 4), so that the deployment and the in-process rate run the same graph.
+    "$bin/dscp" scale --case "$graph-local-$n" --scenario scenarios/ring-1000.json --write-scenario "$scenario" \
+      || { echo "bench: cannot write the scenario of $graph-$n" >&2; exit 1; }
     iters="${k:-$(( n >= 10000 ? 30 : 200 ))}"
     "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/$graph-$n-inprocess" > /dev/null 2>&1
     # The in-process rate of the same work: dscp scale's clean measure (iterations until 3 s

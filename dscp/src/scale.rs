@@ -42,6 +42,10 @@ pub struct ScaleArgs {
     /// Runs of each case; the run of median time is printed, with the range.
     #[arg(long, default_value_t = 1)]
     repeats: usize,
+    /// With --case: write the case's scenario (JSON) to this file instead of running it, so
+    /// that a deployment runs exactly the graph the case measures (launch/bench.sh --hosts).
+    #[arg(long, requires = "case")]
+    write_scenario: Option<PathBuf>,
 }
 
 /// A case name: `<graph>-<variant>-<N>`, e.g. `ring-local-10000`.
@@ -69,10 +73,20 @@ fn case_spec(a: &ScaleArgs, name: &str) -> Result<ScenarioSpec, String> {
         other => return Err(format!("case `{name}`: unknown variant `{other}`")),
     };
     spec.name = name.into();
+    spec.description = format!(
+        "dscp scale case {name}: the environment and parameters of {}, with this graph and push-sum",
+        a.scenario.display()
+    );
     Ok(spec)
 }
 
 pub fn scale(a: &ScaleArgs) -> Result<(), String> {
+    if let (Some(case), Some(path)) = (&a.case, &a.write_scenario) {
+        let spec = case_spec(a, case)?;
+        let json = serde_json::to_string_pretty(&spec).map_err(|e| e.to_string())?;
+        return std::fs::write(path, json + "\n")
+            .map_err(|e| format!("cannot write {}: {e}", path.display()));
+    }
     if let Some(case) = &a.case {
         return run_case(a, case);
     }
