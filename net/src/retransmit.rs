@@ -21,8 +21,9 @@
 //! sum; its wait for the actions of a later step, one lockstep step. An agent's wait for the
 //! observation of step 1 spans the same boundary seen from the other side (it comes once every
 //! agent of the run has acted at step 0, the slowest to finish its update included), so it
-//! has its own estimate too: pooled with the later steps' it made the hosts of a 10,000-agent
-//! run ask for their observations about five times per iteration. Mixed into one estimate,
+//! has its own estimate too. (It was split off while the observation requests of the hosts of
+//! a 10,000-agent run were blamed on it; those came from the end of the run instead, see
+//! `session::Publishers`, and on its own the split changed no measured rate.) Mixed into one estimate,
 //! the long waits would set the timeout of the short ones. A kind not seen yet (a wait that
 //! only a loss causes, such as for an episode's first observation, which is normally there
 //! before it is needed) uses the estimate over all kinds.
