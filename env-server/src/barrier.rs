@@ -30,6 +30,21 @@ impl Server {
             }
             self.membership(&m, 0, false).await?;
         }
+        // A host declares its token before its agents' own, but the tokens already there when
+        // this process began to watch came in any order (Zenoh's history), so the last agent
+        // may have counted before its host was known, and the first observations would go
+        // per agent. Every host token precedes its agents' on one link: all are known now.
+        let hosts = self.keys.alive_hosts_all();
+        let wait = join.min(Duration::from_secs(5));
+        for key in net::session::live_tokens(&self.out.session, &hosts, wait).await? {
+            let m = Incoming {
+                key,
+                payload: Vec::new(),
+                kind: SampleKind::Put,
+                source: ALIVE,
+            };
+            self.membership(&m, 0, false).await?;
+        }
         Ok(())
     }
 
@@ -111,6 +126,9 @@ impl Server {
                 }
                 if let Some(&i) = ids.iter().find(|&&i| i >= self.universe) {
                     return self.abort(format!("agent host `{name}` claims agent {i}, but the run has {} ids (0..={}); new agents join as processes of their own", self.universe, self.universe - 1)).await;
+                }
+                if self.hosts.get(&name).is_some_and(|(o, _)| *o == nonce) {
+                    return Ok(()); // known already (the query after the barrier)
                 }
                 if let Some((other, _)) = self.hosts.get(&name).filter(|(o, _)| *o != nonce) {
                     return self

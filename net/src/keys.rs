@@ -123,6 +123,9 @@ impl Keys {
         let ids = common::placement::format_ids(ids);
         format!("{}/alive/host/{h}/{hash}/{nonce}/{ids}", self.base)
     }
+    pub fn alive_hosts_all(&self) -> String {
+        format!("{}/alive/host/**", self.base)
+    }
     pub fn alive_all(&self) -> String {
         format!("{}/alive/**", self.base)
     }

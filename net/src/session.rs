@@ -46,6 +46,28 @@ pub async fn declare_token(
         .map_err(|e| format!("cannot declare the liveliness token: {e}"))
 }
 
+/// The keys of the liveliness tokens matching `key` now (a liveliness query; what has not
+/// answered within `timeout` is left out).
+pub async fn live_tokens(
+    session: &Session,
+    key: &str,
+    timeout: std::time::Duration,
+) -> Result<Vec<String>, String> {
+    let replies = session
+        .liveliness()
+        .get(key.to_string())
+        .timeout(timeout)
+        .await
+        .map_err(|e| format!("cannot query the liveliness tokens on {key}: {e}"))?;
+    let mut keys = Vec::new();
+    while let Ok(reply) = replies.recv_async().await {
+        if let Ok(sample) = reply.result() {
+            keys.push(sample.key_expr().as_str().to_string());
+        }
+    }
+    Ok(keys)
+}
+
 /// Subscriptions that all deliver into one inbox. Keep it alive: dropping it undeclares them.
 pub struct Inbox {
     tx: UnboundedSender<Incoming>,

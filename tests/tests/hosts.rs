@@ -285,7 +285,9 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
 /// `dscp-watch`. An edge between two agents of one host never goes on the wire; every edge
 /// between hosts does (each direction, each kind: mix, relay, delta), so Zenoh tools see all
 /// cross-host traffic; the env-server and the hosts exchange only batches (no per-agent
-/// `env/obs/<i>` or `env/act/<i>`), each naming exactly the agents of its host.
+/// `env/obs/<i>` or `env/act/<i>`), each naming exactly the agents of its host. The hosts
+/// start first and wait for the env-server: their tokens then reach it in any order (Zenoh's
+/// history of tokens already there), and it must still know every host before the first step.
 #[test]
 fn only_the_edges_between_hosts_cross_the_wire() {
     let _one = serial();
@@ -296,9 +298,8 @@ fn only_the_edges_between_hosts_cross_the_wire() {
     let common = common_args(&scenario_path(name), run, &overrides);
     let record = dir.join("traffic.jsonl");
     let extra = ["--monitor-every", "0", "--expect-watchers", "1"];
-    let mut procs = vec![env_server(&dir, &common, port, &extra)];
+    let mut procs = Vec::new();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    procs.push(dscp_tests::deploy::watcher(&dir, run, &endpoint, &record));
     let graph = spec(name).build_graph().unwrap();
     let parts = bfs_parts(&graph, 4).unwrap();
     let mut host_of = vec![String::new(); graph.n()];
@@ -308,6 +309,14 @@ fn only_the_edges_between_hosts_cross_the_wire() {
         }
         procs.push(host_at(&dir, &common, &endpoint, &format_ids(part), &[]));
     }
+    for p in &procs {
+        assert!(
+            p.wait_log("Unable to connect", Duration::from_secs(60)),
+            "a host never tried to reach the env-server"
+        );
+    }
+    procs.push(env_server(&dir, &common, port, &extra));
+    procs.push(dscp_tests::deploy::watcher(&dir, run, &endpoint, &record));
     expect_success(&mut procs, Duration::from_secs(120));
     let mut crossed = std::collections::BTreeSet::new();
     let mut batches = 0;
