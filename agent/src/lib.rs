@@ -25,6 +25,7 @@ use net::keys::Member;
 use net::session::{Incoming, Outbox};
 use net::{Keys, RunArgs};
 use serde::{Deserialize, Serialize};
+use std::borrow::Cow;
 use std::cell::RefCell;
 use std::collections::VecDeque;
 use std::path::PathBuf;
@@ -106,22 +107,28 @@ mod join;
 /// The checkpoint file of an agent process.
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-pub(crate) struct AgentState {
-    run: String,
-    core: AgentCheckpoint,
+/// (Borrowed from the agent when written, so a checkpoint of each iteration copies nothing
+/// before it is encoded; owned when read.)
+pub(crate) struct AgentState<'a> {
+    run: Cow<'a, str>,
+    core: Cow<'a, AgentCheckpoint>,
     /// The env-server's start signal (iterations, telemetry), so a restart needs no new one.
-    go: Control,
+    go: Cow<'a, Control>,
     /// The telemetry reports of the last iterations (the env may ask for them again).
-    monitors: Vec<Monitor>,
+    monitors: Cow<'a, [Monitor]>,
     rejected: u64,
     duplicates: u64,
     /// The membership decisions of the run this agent knows (`--evict-after`).
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
-    decisions: Vec<Decision>,
+    #[serde(default, skip_serializing_if = "no_decisions")]
+    decisions: Cow<'a, [Decision]>,
     /// While decisions are possible: the core at the boundary before `core`'s (a decision
     /// may redo the iteration `core` completed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
-    previous: Option<AgentCheckpoint>,
+    previous: Option<Cow<'a, AgentCheckpoint>>,
+}
+
+fn no_decisions(d: &Cow<[Decision]>) -> bool {
+    d.is_empty()
 }
 
 /// The whole `agent` program: parses the command line and runs one agent process, with
@@ -607,30 +614,27 @@ impl Agent {
     }
 
     fn save_state(&mut self) -> Result<(), String> {
-        let go = self.go.clone().expect("running");
         let core = self.core.checkpoint();
         // The last boundary (a leave decided there restarts the iteration begun since), and
         // while decisions are possible the one before (an eviction may redo the iteration
         // just completed).
+        let go = self.go.as_ref().expect("running");
         self.saved.retain(|c| c.completed < core.completed);
-        self.saved.push(core.clone());
+        self.saved.push(core);
         let keep = if go.decisions_possible { 2 } else { 1 };
         while self.saved.len() > keep {
             self.saved.remove(0);
         }
-        let previous = match self.saved.len() {
-            2 => Some(self.saved[0].clone()),
-            _ => None,
-        };
+        let n = self.saved.len();
         let st = AgentState {
-            run: self.run.clone(),
-            core,
-            go,
-            monitors: self.monitors.clone(),
+            run: Cow::Borrowed(&self.run),
+            core: Cow::Borrowed(&self.saved[n - 1]),
+            go: Cow::Borrowed(go),
+            monitors: Cow::Borrowed(&self.monitors),
             rejected: self.rejected,
             duplicates: self.duplicates,
-            decisions: self.decisions.clone(),
-            previous,
+            decisions: Cow::Borrowed(&self.decisions),
+            previous: (n == 2).then(|| Cow::Borrowed(&self.saved[0])),
         };
         if self.links.borrow().batch.is_some() {
             // In a host: written with the others' in one file before anything leaves.
@@ -670,7 +674,7 @@ pub(crate) mod tests {
     use super::*;
 
     /// A real agent's checkpoint (a fresh core of the paper scenario, its `completed` set).
-    pub(crate) fn agent_state(id: usize, completed: u64) -> AgentState {
+    pub(crate) fn agent_state(id: usize, completed: u64) -> AgentState<'static> {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../scenarios/paper-path-planning.json"
@@ -684,8 +688,8 @@ pub(crate) mod tests {
             .for_each(|x| *x = completed as f64 + 0.25);
         AgentState {
             run: "test".into(),
-            core,
-            go: Control {
+            core: Cow::Owned(core),
+            go: Cow::Owned(Control {
                 kind: ControlKind::Go,
                 scenario_hash: setup.hash.clone(),
                 start: 1,
@@ -696,11 +700,11 @@ pub(crate) mod tests {
                 decisions: Vec::new(),
                 released: Vec::new(),
                 refused: Default::default(),
-            },
-            monitors: Vec::new(),
+            }),
+            monitors: Cow::Owned(Vec::new()),
             rejected: 0,
             duplicates: 0,
-            decisions: Vec::new(),
+            decisions: Cow::Owned(Vec::new()),
             previous: None,
         }
     }

@@ -21,6 +21,7 @@ pub mod env_core;
 pub mod estimates;
 pub mod estimator;
 pub mod exact;
+pub mod f64_bytes;
 pub mod graph;
 pub mod membership;
 pub mod metrics;

@@ -8,6 +8,7 @@ use serde::{Deserialize, Serialize};
 pub struct Params {
     n: usize,
     d: usize,
+    #[serde(with = "crate::f64_bytes")]
     data: Vec<f64>,
 }
 

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 #[serde(deny_unknown_fields)]
 pub(crate) struct HostState {
     pub host: String,
-    pub agents: Vec<AgentState>,
+    pub agents: Vec<AgentState<'static>>,
 }
 
 /// The file is rewritten whole once the updates appended to it exceed this many times the

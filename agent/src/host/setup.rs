@@ -11,6 +11,7 @@ use common::rng::Who;
 use common::scenario::EnvFactory;
 use net::codec::agent_name;
 use net::session::{Inbox, Outbox, Publishers};
+use std::borrow::Cow;
 use std::cell::RefCell;
 use std::collections::{HashMap, HashSet, VecDeque};
 use std::path::PathBuf;
@@ -141,7 +142,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     };
     let mut resumed = Vec::with_capacity(ids.len());
     for (&id, (state_path, st, from)) in ids.iter().zip(states) {
-        let decisions = st.as_ref().map_or(Vec::new(), |s| s.decisions.clone());
+        let decisions = st.as_ref().map_or(Vec::new(), |s| s.decisions.to_vec());
         let epochs = crate::decisions::epochs_after(&base, &decisions)?;
         let setup = epochs.at(0).clone();
         let mut neighbours = match joining {
@@ -280,12 +281,18 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     // As it is on disk, until it completes an iteration here.
                     agent.encoded = net::state::to_msgpack(&st).ok();
                 }
-                agent.saved = st.previous.into_iter().chain([st.core.clone()]).collect();
-                agent.core = AgentCore::restore(e, st.core)
+                let core = st.core.into_owned();
+                agent.saved = st
+                    .previous
+                    .map(Cow::into_owned)
+                    .into_iter()
+                    .chain([core.clone()])
+                    .collect();
+                agent.core = AgentCore::restore(e, core)
                     .map_err(|e| format!("checkpoint {}: {e}", from.display()))?;
                 agent.out.gen = agent.decisions.len() as u32;
-                agent.go = Some(st.go);
-                agent.monitors = st.monitors;
+                agent.go = Some(st.go.into_owned());
+                agent.monitors = st.monitors.into_owned();
                 agent.rejected = st.rejected;
                 agent.duplicates = st.duplicates;
                 agent.request_resend(None).await?;

@@ -121,6 +121,7 @@ pub struct AgentCheckpoint {
     pub scenario_hash: String,
     /// The last completed iteration (0 before the first).
     pub completed: u64,
+    #[serde(with = "crate::f64_bytes")]
     pub theta: Vec<f64>,
     /// breve-theta^i: one row per agent it estimates, in ascending id order (all N with the
     /// paper's push-sum, N^R_i with the localized one).
@@ -155,6 +156,7 @@ pub struct SentCheckpoint {
     /// a_{i,0}, a_{i,1}, ...: the actions sent to the env, by step.
     pub actions: Vec<usize>,
     /// theta_{i,t+1} - theta_{i,t}: the change sent to the neighbours.
+    #[serde(with = "crate::f64_bytes")]
     pub delta: Vec<f64>,
 }
 
