@@ -127,6 +127,7 @@ pub(crate) struct AgentState<'a> {
     previous: Option<Cow<'a, AgentCheckpoint>>,
 }
 
+#[allow(clippy::ptr_arg)] // (serde hands it the field)
 fn no_decisions(d: &Cow<[Decision]>) -> bool {
     d.is_empty()
 }
