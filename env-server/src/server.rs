@@ -162,20 +162,16 @@ impl Server {
         Ok(())
     }
 
-    /// The agent host h of a key `<a>/<b>/host/<h>` (`<a>/host/<h>` when b is empty) and the
-    /// ids its token declared; None (refused, counted and logged) for a host not in the run.
-    fn host_of_key(
-        &mut self,
-        m: &Incoming,
-        [a, b]: [&str; 2],
-    ) -> Option<(String, BTreeSet<usize>)> {
+    /// The agent host h of a key `<a>/<b>/host/<h>` (`<a>/host/<h>` when b is empty), whose
+    /// token declared the ids `self.hosts[h].1`; None (refused, counted and logged) for a
+    /// host not in the run.
+    fn host_of_key(&mut self, m: &Incoming, [a, b]: [&str; 2]) -> Option<String> {
         let h = match self.keys.chunks(&m.key).as_deref() {
             Some([x, y, "host", h]) if *x == a && *y == b => Some(h.to_string()),
             Some([x, "host", h]) if *x == a && b.is_empty() => Some(h.to_string()),
             _ => None,
         };
-        let found = h.as_ref().and_then(|h| self.hosts.get(h));
-        let Some((_, ids)) = found else {
+        if h.as_ref().is_none_or(|h| !self.hosts.contains_key(h)) {
             let why = format!(
                 "key {}: no agent host `{}` in this run (no liveliness token of it)",
                 m.key,
@@ -183,15 +179,15 @@ impl Server {
             );
             self.note_drop(DropKind::Invalid, &why);
             return None;
-        };
-        Some((h.expect("found"), ids.clone()))
+        }
+        h
     }
 
     /// Decodes an `ActBatch` on `env/act/host/<h>`: from a host present, sent by it, and
     /// naming only ids that host declared; otherwise the whole batch is rejected (counted and
     /// logged with the reason) and nothing of it is used.
     pub(crate) fn decode_batch(&mut self, m: &Incoming) -> Vec<(usize, Action)> {
-        let Some((h, ids)) = self.host_of_key(m, ["env", "act"]) else {
+        let Some(h) = self.host_of_key(m, ["env", "act"]) else {
             return Vec::new();
         };
         let batch = match decode_gen::<ActBatch>(&m.key, &m.payload, &self.run, &host_name(&h)) {
@@ -204,6 +200,7 @@ impl Server {
                 return Vec::new();
             }
         };
+        let ids = &self.hosts[&h].1;
         if let Some(a) = batch.acts.iter().find(|a| !ids.contains(&a.id)) {
             let why = format!(
                 "key {}: host `{h}` sent an action of agent {}, which it does not run (its token declares {}): the batch is refused",
@@ -231,8 +228,8 @@ impl Server {
         &mut self,
         m: &Incoming,
     ) -> Option<(String, Vec<usize>, Resend)> {
-        let (h, ids) = self.host_of_key(m, ["resend", ""])?;
-        let ids: Vec<usize> = ids.into_iter().collect();
+        let h = self.host_of_key(m, ["resend", ""])?;
+        let ids: Vec<usize> = self.hosts[&h].1.iter().copied().collect();
         match decode_gen::<Resend>(&m.key, &m.payload, &self.run, &host_name(&h)) {
             Ok((ask, copy, gen)) => {
                 self.copy = copy;
