@@ -127,15 +127,16 @@ impl Server {
                 if let Some(&i) = ids.iter().find(|&&i| i >= self.universe) {
                     return self.abort(format!("agent host `{name}` claims agent {i}, but the run has {} ids (0..={}); new agents join as processes of their own", self.universe, self.universe - 1)).await;
                 }
-                if self.hosts.get(&name).is_some_and(|(o, _)| *o == nonce) {
-                    return Ok(()); // known already (the query after the barrier)
-                }
-                if let Some((other, _)) = self.hosts.get(&name).filter(|(o, _)| *o != nonce) {
-                    return self
-                        .abort(format!(
+                match self.hosts.get(&name) {
+                    // Known already (the query after the barrier).
+                    Some((o, _)) if *o == nonce => return Ok(()),
+                    Some((other, _)) => {
+                        let e = format!(
                             "two processes claim agent host `{name}` (nonces {other} and {nonce})"
-                        ))
-                        .await;
+                        );
+                        return self.abort(e).await;
+                    }
+                    None => {}
                 }
                 if let Some(i) = ids
                     .iter()

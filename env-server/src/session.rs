@@ -83,11 +83,8 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         .watch_liveliness(&session, &keys.alive_all(), ALIVE)
         .await?;
     let nonce = net::process_nonce();
-    let _token = session
-        .liveliness()
-        .declare_token(keys.alive_env(&setup.hash, &nonce))
-        .await
-        .map_err(|e| format!("cannot declare the liveliness token: {e}"))?;
+    let _token =
+        net::session::declare_token(&session, &keys.alive_env(&setup.hash, &nonce)).await?;
     if !(args.model_timeout.is_finite() && args.model_timeout > 0.0) {
         return Err(format!(
             "--model-timeout must be a positive number of seconds, got {}",

@@ -71,12 +71,13 @@ impl Host {
                         return Vec::new();
                     }
                 };
-                match (to, &ask.want) {
+                let slots: Vec<usize> = match (to, &ask.want) {
                     // The env's targeted request concerns the agents it names only; each is
                     // told of itself alone (what it answers depends on nothing else).
                     (Peer::Env, Some(w)) => {
                         let links = self.links.borrow();
-                        w.from
+                        return w
+                            .from
                             .iter()
                             .filter_map(|i| links.local.get(i).map(|&k| (*i, k)))
                             .map(|(i, k)| {
@@ -91,35 +92,21 @@ impl Host {
                                 };
                                 (k, Delivery::Resend { to, ask })
                             })
-                            .collect()
+                            .collect();
                     }
-                    (Peer::Env, None) => (0..self.slots.len())
-                        .map(|k| {
-                            (
-                                k,
-                                Delivery::Resend {
-                                    to,
-                                    ask: ask.clone(),
-                                },
-                            )
-                        })
-                        .collect(),
-                    (Peer::Agent(l), _) => self
-                        .hearers
-                        .get(&l)
-                        .map_or(&[][..], |v| v.as_slice())
-                        .iter()
-                        .map(|&k| {
-                            (
-                                k,
-                                Delivery::Resend {
-                                    to,
-                                    ask: ask.clone(),
-                                },
-                            )
-                        })
-                        .collect(),
-                }
+                    (Peer::Env, None) => (0..self.slots.len()).collect(),
+                    (Peer::Agent(l), _) => self.hearers.get(&l).cloned().unwrap_or_default(),
+                };
+                let each = |k| {
+                    (
+                        k,
+                        Delivery::Resend {
+                            to,
+                            ask: ask.clone(),
+                        },
+                    )
+                };
+                slots.into_iter().map(each).collect()
             }
             // ctl/*, the env's liveliness: every agent.
             CTL | ENV_ALIVE => fan_out(m, &(0..self.slots.len()).collect::<Vec<_>>()),
