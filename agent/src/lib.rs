@@ -615,17 +615,18 @@ impl Agent {
     }
 
     fn save_state(&mut self) -> Result<(), String> {
-        let core = self.core.checkpoint();
         // The last boundary (a leave decided there restarts the iteration begun since), and
         // while decisions are possible the one before (an eviction may redo the iteration
-        // just completed).
+        // just completed). The oldest one kept lends its buffers to the new one.
         let go = self.go.as_ref().expect("running");
-        self.saved.retain(|c| c.completed < core.completed);
-        self.saved.push(core);
+        let completed = self.core.completed();
+        self.saved.retain(|c| c.completed < completed);
         let keep = if go.decisions_possible { 2 } else { 1 };
-        while self.saved.len() > keep {
+        let old = (self.saved.len() >= keep).then(|| self.saved.remove(0));
+        while self.saved.len() >= keep {
             self.saved.remove(0);
         }
+        self.saved.push(self.core.checkpoint_reusing(old));
         let n = self.saved.len();
         let st = AgentState {
             run: Cow::Borrowed(&self.run),
@@ -639,8 +640,9 @@ impl Agent {
         };
         if self.links.borrow().batch.is_some() {
             // In a host: written with the others' in one file before anything leaves.
-            let last = self.encoded.as_ref().map_or(0, Vec::len);
-            let bytes = net::state::to_msgpack_sized(&st, last + last / 8)
+            // (In the last encoding's buffer: its size is about this one's.)
+            let mut bytes = self.encoded.take().unwrap_or_default();
+            net::state::to_msgpack_into(&mut bytes, &st)
                 .map_err(|e| format!("cannot encode the checkpoint of {}: {e}", self.me))?;
             self.encoded = Some(bytes);
             self.unsaved = true;

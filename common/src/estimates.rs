@@ -56,6 +56,21 @@ pub enum Weights {
     PerBall(Vec<f64>),
 }
 
+impl Weights {
+    /// Becomes the durable form of p (one per ball when `local`, else the one number p[0]),
+    /// reusing its buffer.
+    fn assign(&mut self, local: bool, p: &[f64]) {
+        match (local, &mut *self) {
+            (true, Weights::PerBall(v)) => {
+                v.clear();
+                v.extend_from_slice(p);
+            }
+            (true, _) => *self = Weights::PerBall(p.to_vec()),
+            (false, _) => *self = Weights::One(p[0]),
+        }
+    }
+}
+
 /// What an agent sent in the mixing stage of one iteration: its p and breve-theta^i then.
 #[derive(Clone, Debug)]
 pub struct SentMix {
@@ -208,12 +223,16 @@ impl ParamEstimates {
 
     /// The durable state: breve-theta^i (held rows) and p.
     pub fn durable(&self) -> (Params, Weights) {
-        let p = if self.local {
-            Weights::PerBall(self.p.clone())
-        } else {
-            Weights::One(self.p[0])
-        };
-        (self.breve.table().clone(), p)
+        let mut durable = (Params::zeros(0, 0), Weights::One(0.0));
+        self.durable_into(&mut durable);
+        durable
+    }
+
+    /// `durable` written into `to`, reusing its buffers (an agent host checkpoints every agent
+    /// each iteration).
+    pub fn durable_into(&self, to: &mut (Params, Weights)) {
+        to.0.assign(self.breve.table());
+        to.1.assign(self.local, &self.p);
     }
 
     /// The weights of a durable (breve, p) pair, checked against the rows this agent holds;
@@ -254,17 +273,11 @@ impl ParamEstimates {
         Ok(p)
     }
 
-    /// The durable form of a `snapshot` (for the checkpoint of the iteration that sent it).
-    pub fn durable_sent(&self, m: &SentMix) -> (Params, Weights) {
-        let rows = self.breve.ids().len();
-        let mut breve = Params::zeros(rows, self.d);
-        breve.as_mut_slice().copy_from_slice(&m.breve);
-        let p = if self.local {
-            Weights::PerBall(m.p.to_vec())
-        } else {
-            Weights::One(m.p[0])
-        };
-        (breve, p)
+    /// The durable form of a `snapshot` (for the checkpoint of the iteration that sent it),
+    /// written into `to` as `durable_into` does.
+    pub fn durable_sent_into(&self, m: &SentMix, to: &mut (Params, Weights)) {
+        to.0.assign_rows(self.breve.ids().len(), self.d, &m.breve);
+        to.1.assign(self.local, &m.p);
     }
 
     /// A `snapshot` from its durable form, checked like the state (`field` names it).

@@ -66,15 +66,39 @@ impl Optimizer {
 
 /// Agent i's optimizer moments (empty with `sgd` and before the first update): `m` the first
 /// (Adam), `v` the second (Adam, RMSprop), `updates` how many were made.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct OptimizerState {
     #[serde(default)]
     pub updates: u64,
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[serde(
+        default,
+        skip_serializing_if = "Vec::is_empty",
+        with = "crate::f64_bytes"
+    )]
     pub m: Vec<f64>,
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[serde(
+        default,
+        skip_serializing_if = "Vec::is_empty",
+        with = "crate::f64_bytes"
+    )]
     pub v: Vec<f64>,
+}
+
+/// (`clone_from` reuses the arrays: an agent host checkpoints every agent each iteration.)
+impl Clone for OptimizerState {
+    fn clone(&self) -> Self {
+        let mut c = OptimizerState::default();
+        c.clone_from(self);
+        c
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        let OptimizerState { updates, m, v } = self;
+        *updates = source.updates;
+        m.clone_from(&source.m);
+        v.clone_from(&source.v);
+    }
 }
 
 impl OptimizerState {

@@ -45,6 +45,19 @@ impl Params {
         }
     }
 
+    /// Becomes a copy of `other`, reusing its buffer.
+    pub fn assign(&mut self, other: &Params) {
+        self.assign_rows(other.n, other.d, &other.data);
+    }
+
+    /// Becomes the n x d table of `data` (row-major), reusing its buffer.
+    pub fn assign_rows(&mut self, n: usize, d: usize, data: &[f64]) {
+        assert_eq!(data.len(), n * d, "{n} x {d} values");
+        (self.n, self.d) = (n, d);
+        self.data.clear();
+        self.data.extend_from_slice(data);
+    }
+
     pub fn n(&self) -> usize {
         self.n
     }

@@ -69,15 +69,39 @@ impl QBaseline {
 ///
 /// `counts` says how many samples each mean has seen, entry by entry; its last entry counts
 /// `constant`'s.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct BaselineState {
     /// c_i (with `StateValues` and `ActionValues`) or b_i (with `RunningMean`).
     pub constant: f64,
-    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    #[serde(
+        default,
+        skip_serializing_if = "Vec::is_empty",
+        with = "crate::f64_bytes"
+    )]
     pub values: Vec<f64>,
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub counts: Vec<u64>,
+}
+
+/// (`clone_from` reuses the arrays: an agent host checkpoints every agent each iteration.)
+impl Clone for BaselineState {
+    fn clone(&self) -> Self {
+        let mut c = BaselineState::default();
+        c.clone_from(self);
+        c
+    }
+
+    fn clone_from(&mut self, source: &Self) {
+        let BaselineState {
+            constant,
+            values,
+            counts,
+        } = self;
+        *constant = source.constant;
+        values.clone_from(&source.values);
+        counts.clone_from(&source.counts);
+    }
 }
 
 /// What agent i's baseline is shaped by: |N^{kappa_p}_i|, |S|, |A|, gamma and N.

@@ -194,6 +194,7 @@ pub struct Report {
     pub snapshot: Option<(usize, usize)>,
     /// r_{origin,T1..=T1+T2}; relayed within kappa_p + kappa_r hops. With the every-step
     /// estimator (beyond the paper) r_{origin,0..=T1+T2}.
+    #[serde(with = "crate::f64_bytes")]
     pub rewards: Arc<[f64]>,
     /// Every-step estimator only (beyond the paper): (s_{origin,tau}, a_{origin,tau}) for
     /// tau = 0..T1, beside `snapshot` (so present within kappa_p hops); absent otherwise.

@@ -123,15 +123,16 @@ pub fn load<T: DeserializeOwned>(path: &Path) -> Result<Option<T>, String> {
 /// one file, written at every iteration; JSON's decimal text of every float was most of a
 /// host's work). Structs are maps with their field names, as in JSON.
 pub fn to_msgpack<T: Serialize>(value: &T) -> Result<Vec<u8>, String> {
-    to_msgpack_sized(value, 0)
+    let mut bytes = Vec::new();
+    to_msgpack_into(&mut bytes, value)?;
+    Ok(bytes)
 }
 
-/// `to_msgpack` into a buffer of `capacity` bytes to begin with (the size of the last
-/// encoding of the same state: no growing and copying on the way).
-pub fn to_msgpack_sized<T: Serialize>(value: &T, capacity: usize) -> Result<Vec<u8>, String> {
-    let mut bytes = Vec::with_capacity(capacity);
-    rmp_serde::encode::write_named(&mut bytes, value).map_err(|e| e.to_string())?;
-    Ok(bytes)
+/// `to_msgpack` into `bytes` (cleared first): a buffer that held the last encoding of the
+/// same state needs no growing and copying on the way.
+pub fn to_msgpack_into<T: Serialize>(bytes: &mut Vec<u8>, value: &T) -> Result<(), String> {
+    bytes.clear();
+    rmp_serde::encode::write_named(bytes, value).map_err(|e| e.to_string())
 }
 
 /// Appends `bytes` to the checkpoint at `path` in one write (with `sync`, on disk before it

@@ -626,3 +626,40 @@ fn a_learnt_baseline_survives_crashes_and_its_checkpoint_is_checked() {
     let e = AgentCore::restore(s, broken).err().expect("refused");
     assert!(e.contains("`core.q_baseline`"), "{e}");
 }
+
+/// A host makes each agent's checkpoint in the buffers of the one it no longer keeps
+/// (`checkpoint_reusing`): the result must equal a fresh checkpoint, whatever shape the old
+/// one had (before the first iteration, another agent's balls, a learnt baseline and Adam's
+/// moments, the localized push-sum's weights per ball).
+#[test]
+fn a_checkpoint_made_in_an_old_ones_buffers_equals_a_fresh_one() {
+    let mut sp = spec("ring-20");
+    sp.kappa_p = 1;
+    sp.seed = 31;
+    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
+    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
+    sp.optimizer = common::optimizer::Optimizer::Adam {
+        beta1: 0.9,
+        beta2: 0.999,
+        epsilon: 1e-8,
+    };
+    let s = Arc::new(sp.build().unwrap());
+    let mut sim = InProcess::new(s.clone());
+    let mut olds: Vec<AgentCheckpoint> = sim.agents().iter().map(|a| a.checkpoint()).collect();
+    for t in 1..=3 {
+        sim.run_iteration().unwrap();
+        let n = sim.agents().len();
+        for (i, a) in sim.agents().iter().enumerate() {
+            let fresh = a.checkpoint();
+            assert_eq!(fresh.completed, t);
+            for old in [&olds[i], &olds[(i + 7) % n]] {
+                assert_eq!(a.checkpoint_reusing(Some(old.clone())), fresh, "agent {i}");
+            }
+        }
+        olds = sim.agents().iter().map(|a| a.checkpoint()).collect();
+    }
+    assert!(olds
+        .iter()
+        .all(|c| c.sent.is_some() && !c.optimizer.is_empty()));
+}

@@ -60,30 +60,55 @@ impl AgentCore {
     }
 
     pub fn checkpoint(&self) -> AgentCheckpoint {
-        let (breve, p) = self.push_sum.durable();
+        self.checkpoint_reusing(None)
+    }
+
+    /// `checkpoint`, made in the buffers of an older checkpoint of this agent that is no
+    /// longer kept (an agent host checkpoints every agent each iteration: this spares the
+    /// allocation and the freeing of every array).
+    pub fn checkpoint_reusing(&self, old: Option<AgentCheckpoint>) -> AgentCheckpoint {
+        let empty = || (Params::zeros(0, 0), Weights::One(0.0));
+        let (mut theta, mut durable, sent, mut q_baseline, mut optimizer) = match old {
+            Some(c) => (c.theta, (c.breve, c.p), c.sent, c.q_baseline, c.optimizer),
+            None => (
+                Vec::new(),
+                empty(),
+                None,
+                Default::default(),
+                Default::default(),
+            ),
+        };
+        theta.clone_from(&self.theta);
+        self.push_sum.durable_into(&mut durable);
+        q_baseline.clone_from(self.baseline.durable());
+        optimizer.clone_from(&self.optimizer);
+        let (breve, p) = durable;
         AgentCheckpoint {
             id: self.id,
             scenario_hash: self.setup.hash.clone(),
             completed: self.completed,
-            theta: self.theta.clone(),
+            theta,
             breve,
             p,
-            q_baseline: self.baseline.durable().clone(),
-            optimizer: self.optimizer.clone(),
+            q_baseline,
+            optimizer,
             sent: self.last_sent.as_ref().map(|s| {
-                let (breve, p) = self
-                    .push_sum
-                    .durable_sent(s.mix.as_ref().expect("an iteration's mix is kept"));
+                let (mut durable, mut actions, mut delta) = match sent {
+                    Some(o) => ((o.breve, o.p), o.actions, o.delta),
+                    None => (empty(), Vec::new(), Vec::new()),
+                };
+                let mix = s.mix.as_ref().expect("an iteration's mix is kept");
+                self.push_sum.durable_sent_into(mix, &mut durable);
+                actions.clone_from(&s.actions);
+                delta.clear();
+                delta.extend_from_slice(s.delta.as_ref().expect("a completed iteration's change"));
+                let (breve, p) = durable;
                 SentCheckpoint {
                     p,
                     breve,
                     relays: s.relays.clone(),
-                    actions: s.actions.clone(),
-                    delta: s
-                        .delta
-                        .as_ref()
-                        .expect("a completed iteration's change")
-                        .to_vec(),
+                    actions,
+                    delta,
                 }
             }),
         }
