@@ -75,22 +75,44 @@ impl RecoveryArgs {
 pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), String> {
     let text =
         serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
-    write_file(path, &text, sync)
+    write_file(path, &[&text], sync)
         .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
 }
 
 /// Writes an encoded checkpoint to `path` atomically; with `sync`, on disk before the rename.
 pub fn save_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
-    write_file(path, bytes, sync)
+    save_parts(path, &[bytes], sync)
+}
+
+/// `save_bytes` of the parts one after the other, written as they lie (an agent host's
+/// checkpoint: a head and every agent's encoded state, not copied into one buffer first).
+pub fn save_parts(path: &Path, parts: &[&[u8]], sync: bool) -> Result<(), String> {
+    write_file(path, parts, sync)
         .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
 }
 
 /// Writes `bytes` to `path` atomically (a reader sees the old file or the new one).
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), String> {
-    write_file(path, bytes, false).map_err(|e| format!("cannot write {}: {e}", path.display()))
+    write_file(path, &[bytes], false).map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
-fn write_file(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
+/// Writes every part, in order, with as few system calls as the kernel allows.
+fn write_all_parts(f: &mut std::fs::File, parts: &[&[u8]]) -> std::io::Result<()> {
+    let mut slices: Vec<std::io::IoSlice> =
+        parts.iter().map(|p| std::io::IoSlice::new(p)).collect();
+    let mut rest = &mut slices[..];
+    while !rest.is_empty() {
+        match f.write_vectored(rest) {
+            Ok(0) => return Err(std::io::ErrorKind::WriteZero.into()),
+            Ok(n) => std::io::IoSlice::advance_slices(&mut rest, n),
+            Err(e) if e.kind() == std::io::ErrorKind::Interrupted => {}
+            Err(e) => return Err(e),
+        }
+    }
+    Ok(())
+}
+
+fn write_file(path: &Path, parts: &[&[u8]], sync: bool) -> std::io::Result<()> {
     let dir = path
         .parent()
         .filter(|d| !d.as_os_str().is_empty())
@@ -100,7 +122,7 @@ fn write_file(path: &Path, bytes: &[u8], sync: bool) -> std::io::Result<()> {
     tmp.push(".tmp");
     let tmp = std::path::PathBuf::from(tmp);
     let mut f = std::fs::File::create(&tmp)?;
-    f.write_all(bytes)?;
+    write_all_parts(&mut f, parts)?;
     if sync {
         f.sync_all()?;
     }
@@ -139,9 +161,14 @@ pub fn to_msgpack_into<T: Serialize>(bytes: &mut Vec<u8>, value: &T) -> Result<(
 /// returns). A process killed during the write leaves a prefix of them at the end of the
 /// file, which `load_msgpack_stream` recognises as a cut-short tail.
 pub fn append_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
+    append_parts(path, &[bytes], sync)
+}
+
+/// `append_bytes` of the parts one after the other (each agent's update, as it lies).
+pub fn append_parts(path: &Path, parts: &[&[u8]], sync: bool) -> Result<(), String> {
     let append = || -> std::io::Result<()> {
         let mut f = std::fs::OpenOptions::new().append(true).open(path)?;
-        f.write_all(bytes)?;
+        write_all_parts(&mut f, parts)?;
         if sync {
             f.sync_data()?;
         }
@@ -236,5 +263,28 @@ pub fn remove(path: &Path) -> Result<(), String> {
             path.display()
         )),
         _ => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// More parts than one system call takes (IOV_MAX is 1,024 on Linux), of uneven sizes:
+    /// the file holds all of them in order, written whole and appended.
+    #[test]
+    fn parts_beyond_one_system_call_are_written_whole_and_in_order() {
+        let dir = std::env::temp_dir().join(format!("dscp-parts-{}", std::process::id()));
+        let path = dir.join("parts.bin");
+        let parts: Vec<Vec<u8>> = (0..3000u32)
+            .map(|k| vec![(k % 251) as u8; (k % 7) as usize])
+            .collect();
+        let refs: Vec<&[u8]> = parts.iter().map(|p| &p[..]).collect();
+        super::save_parts(&path, &refs, false).unwrap();
+        super::append_parts(&path, &refs, false).unwrap();
+        let want: Vec<u8> = parts.concat();
+        assert_eq!(
+            std::fs::read(&path).unwrap(),
+            [&want[..], &want[..]].concat()
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

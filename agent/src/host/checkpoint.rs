@@ -40,8 +40,6 @@ pub(crate) struct HostFile {
     pub writes: u64,
     pub appends: u64,
     pub bytes: u64,
-    /// The updates of one write, gathered for one append.
-    buf: Vec<u8>,
 }
 
 impl HostFile {
@@ -53,7 +51,6 @@ impl HostFile {
             writes: 0,
             appends: 0,
             bytes: 0,
-            buf: Vec::new(),
         }
     }
 }
@@ -94,12 +91,12 @@ pub(crate) fn show_checkpoint(file: &Path) -> Result<String, String> {
     json.map_err(|e| e.to_string())
 }
 
-/// The bytes of a `HostState` from its agents' checkpoints encoded one by one
-/// (`Agent::encoded`, made when each completes an iteration): a map of `host` and `agents`.
-fn host_file_bytes(host: &str, agents: &[&[u8]]) -> Result<Vec<u8>, String> {
-    let len = u32::try_from(agents.len()).map_err(|_| "too many agents".to_string())?;
-    let mut bytes =
-        Vec::with_capacity(64 + host.len() + agents.iter().map(|a| a.len()).sum::<usize>());
+/// The first bytes of a `HostState` of `agents` agents, whose checkpoints, encoded one by one
+/// (`Agent::encoded`, made when each completes an iteration), follow: a map of `host` and
+/// `agents`.
+fn host_file_head(host: &str, agents: usize) -> Result<Vec<u8>, String> {
+    let len = u32::try_from(agents).map_err(|_| "too many agents".to_string())?;
+    let mut bytes = Vec::with_capacity(64 + host.len());
     bytes.push(0x82); // a map of 2 entries
     for part in [
         net::state::to_msgpack(&"host")?,
@@ -110,9 +107,6 @@ fn host_file_bytes(host: &str, agents: &[&[u8]]) -> Result<Vec<u8>, String> {
     }
     bytes.push(0xdd); // an array, its length in 4 bytes (big-endian)
     bytes.extend_from_slice(&len.to_be_bytes());
-    for a in agents {
-        bytes.extend_from_slice(a);
-    }
     Ok(bytes)
 }
 
@@ -137,19 +131,21 @@ impl Host {
         let update: u64 = changed().map(|a| a.len() as u64).sum();
         let wrote = match file.written {
             Some((whole, appended)) if appended + update <= COMPACT_AFTER * size.max(whole) => {
-                file.buf.clear();
-                changed().for_each(|a| file.buf.extend_from_slice(a));
-                net::state::append_bytes(&file.path, &file.buf, file.sync)?;
+                let parts: Vec<&[u8]> = changed().collect();
+                net::state::append_parts(&file.path, &parts, file.sync)?;
                 file.written = Some((whole, appended + update));
                 file.appends += 1;
                 update
             }
             _ => {
                 let host = self.links.borrow().batch.clone().unwrap_or_default();
-                let bytes = host_file_bytes(&host, &encoded().collect::<Vec<_>>())?;
-                net::state::save_bytes(&file.path, &bytes, file.sync)?;
-                file.written = Some((bytes.len() as u64, 0));
-                bytes.len() as u64
+                let agents: Vec<&[u8]> = encoded().collect();
+                let head = host_file_head(&host, agents.len())?;
+                let parts: Vec<&[u8]> = std::iter::once(&head[..]).chain(agents).collect();
+                net::state::save_parts(&file.path, &parts, file.sync)?;
+                let bytes = head.len() as u64 + size;
+                file.written = Some((bytes, 0));
+                bytes
             }
         };
         file.writes += 1;
@@ -176,7 +172,8 @@ mod tests {
         let state = |id: usize, completed: u64| crate::tests::agent_state(id, completed);
         let encode = |st: &AgentState| net::state::to_msgpack(st).unwrap();
         let (a0, b0) = (encode(&state(3, 0)), encode(&state(7, 0)));
-        net::state::save_bytes(&path, &host_file_bytes("h0", &[&a0, &b0]).unwrap(), false).unwrap();
+        let head = host_file_head("h0", 2).unwrap();
+        net::state::save_parts(&path, &[&head, &a0, &b0], false).unwrap();
         let b1 = encode(&state(7, 1));
         net::state::append_bytes(&path, &b1, false).unwrap();
         let before = std::fs::read(&path).unwrap();
