@@ -622,9 +622,9 @@ impl Agent {
         let completed = self.core.completed();
         self.saved.retain(|c| c.completed < completed);
         let keep = if go.decisions_possible { 2 } else { 1 };
-        let old = (self.saved.len() >= keep).then(|| self.saved.remove(0));
+        let mut old = None;
         while self.saved.len() >= keep {
-            self.saved.remove(0);
+            old = Some(self.saved.remove(0));
         }
         self.saved.push(self.core.checkpoint_reusing(old));
         let n = self.saved.len();

@@ -75,17 +75,12 @@ impl RecoveryArgs {
 pub fn save<T: Serialize>(path: &Path, value: &T, sync: bool) -> Result<(), String> {
     let text =
         serde_json::to_vec(value).map_err(|e| format!("cannot encode {}: {e}", path.display()))?;
-    write_file(path, &[&text], sync)
-        .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
+    save_parts(path, &[&text], sync)
 }
 
-/// Writes an encoded checkpoint to `path` atomically; with `sync`, on disk before the rename.
-pub fn save_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
-    save_parts(path, &[bytes], sync)
-}
-
-/// `save_bytes` of the parts one after the other, written as they lie (an agent host's
-/// checkpoint: a head and every agent's encoded state, not copied into one buffer first).
+/// Writes an encoded checkpoint to `path` atomically, its parts one after the other as they
+/// lie (an agent host's: a head and every agent's encoded state, not copied into one buffer
+/// first); with `sync`, on disk before the rename.
 pub fn save_parts(path: &Path, parts: &[&[u8]], sync: bool) -> Result<(), String> {
     write_file(path, parts, sync)
         .map_err(|e| format!("cannot write the checkpoint {}: {e}", path.display()))
@@ -157,14 +152,10 @@ pub fn to_msgpack_into<T: Serialize>(bytes: &mut Vec<u8>, value: &T) -> Result<(
     rmp_serde::encode::write_named(bytes, value).map_err(|e| e.to_string())
 }
 
-/// Appends `bytes` to the checkpoint at `path` in one write (with `sync`, on disk before it
-/// returns). A process killed during the write leaves a prefix of them at the end of the
-/// file, which `load_msgpack_stream` recognises as a cut-short tail.
-pub fn append_bytes(path: &Path, bytes: &[u8], sync: bool) -> Result<(), String> {
-    append_parts(path, &[bytes], sync)
-}
-
-/// `append_bytes` of the parts one after the other (each agent's update, as it lies).
+/// Appends the parts, one after the other as they lie (each agent's update), to the checkpoint
+/// at `path` (with `sync`, on disk before it returns). A process killed during the write
+/// leaves a prefix of them at the end of the file, which `load_msgpack_stream` recognises as a
+/// cut-short tail.
 pub fn append_parts(path: &Path, parts: &[&[u8]], sync: bool) -> Result<(), String> {
     let append = || -> std::io::Result<()> {
         let mut f = std::fs::OpenOptions::new().append(true).open(path)?;
@@ -178,7 +169,7 @@ pub fn append_parts(path: &Path, parts: &[&[u8]], sync: bool) -> Result<(), Stri
 }
 
 /// A checkpoint written as a stream of MessagePack values: a `H` (written atomically), then
-/// the `U`s appended since (`append_bytes`), in order.
+/// the `U`s appended since (`append_parts`), in order.
 pub struct Stream<H, U> {
     pub head: H,
     pub updates: Vec<U>,

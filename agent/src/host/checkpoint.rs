@@ -139,9 +139,8 @@ impl Host {
             }
             _ => {
                 let host = self.links.borrow().batch.clone().unwrap_or_default();
-                let agents: Vec<&[u8]> = encoded().collect();
-                let head = host_file_head(&host, agents.len())?;
-                let parts: Vec<&[u8]> = std::iter::once(&head[..]).chain(agents).collect();
+                let head = host_file_head(&host, encoded().count())?;
+                let parts: Vec<&[u8]> = std::iter::once(&head[..]).chain(encoded()).collect();
                 net::state::save_parts(&file.path, &parts, file.sync)?;
                 let bytes = head.len() as u64 + size;
                 file.written = Some((bytes, 0));
@@ -175,7 +174,7 @@ mod tests {
         let head = host_file_head("h0", 2).unwrap();
         net::state::save_parts(&path, &[&head, &a0, &b0], false).unwrap();
         let b1 = encode(&state(7, 1));
-        net::state::append_bytes(&path, &b1, false).unwrap();
+        net::state::append_parts(&path, &[&b1], false).unwrap();
         let before = std::fs::read(&path).unwrap();
         let completed = |h: &HostState| {
             h.agents
