@@ -85,10 +85,28 @@ pub(crate) fn show_checkpoint(file: &Path) -> Result<String, String> {
         let h = load_host_file(file)?.ok_or_else(missing)?;
         serde_json::to_string_pretty(&h)
     } else {
-        let a = net::state::load::<AgentState>(file)?.ok_or_else(missing)?;
+        let a = net::state::load::<AgentState>(file)
+            .map_err(|e| not_an_agents(file).unwrap_or(e))?
+            .ok_or_else(missing)?;
         serde_json::to_string_pretty(&a)
     };
     json.map_err(|e| e.to_string())
+}
+
+/// Why `file`, which does not read as an agent's checkpoint, is another process's: the
+/// env-server's (`<state>/env-server.json`, JSON already) has a `scenario_hash` and an `env`
+/// at its top, an agent's a `core`. None when it is neither (the parse error says more).
+fn not_an_agents(file: &Path) -> Option<String> {
+    let text = std::fs::read_to_string(file).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    let top = v.as_object()?;
+    (!top.contains_key("core") && top.contains_key("env") && top.contains_key("scenario_hash"))
+        .then(|| {
+            format!(
+                "{} is the env-server's checkpoint, not an agent's: it is JSON already, read it as it is",
+                file.display()
+            )
+        })
 }
 
 /// The first bytes of a `HostState` of `agents` agents, whose checkpoints, encoded one by one
@@ -204,6 +222,33 @@ mod tests {
         let e = load_host_file(&path).err().unwrap();
         assert!(
             e.contains("update 2") && e.contains("host-h0.msgpack"),
+            "{e}"
+        );
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// `--show-checkpoint` of the env-server's file says whose it is instead of a parse error
+    /// about a field of an agent's checkpoint.
+    #[test]
+    fn show_checkpoint_names_the_env_servers_file() {
+        let dir = std::env::temp_dir().join(format!("dscp-show-ckpt-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("env-server.json");
+        std::fs::write(
+            &path,
+            r#"{"run":"r","scenario_hash":"ab","env":{},"steps":0}"#,
+        )
+        .unwrap();
+        let e = show_checkpoint(&path).err().unwrap();
+        assert!(
+            e.contains("env-server's checkpoint") && e.contains("env-server.json"),
+            "{e}"
+        );
+        // Anything else keeps the parse error that names the field.
+        std::fs::write(&path, r#"{"run":"r","core":{}}"#).unwrap();
+        let e = show_checkpoint(&path).err().unwrap();
+        assert!(
+            !e.contains("env-server's checkpoint") && e.contains("field"),
             "{e}"
         );
         std::fs::remove_dir_all(&dir).unwrap();
