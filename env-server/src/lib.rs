@@ -15,7 +15,8 @@
 //! come back within `--patience` seconds; lost messages are asked for again (`resend/env`)
 //! after `--resend-after` seconds without progress.
 //!
-//! Files: `session.rs` (the session loop), `barrier.rs` (the join barrier and liveliness),
+//! Files: `session.rs` (the session loop; its start, episode boundaries and inputs in
+//! `session/`), `barrier.rs` (the join barrier and liveliness),
 //! `server.rs` (what the session holds and how it talks), `decide.rs` (membership decisions:
 //! eviction, the boundary to redo from), `state.rs` (the checkpoint),
 //! `monitor.rs` (telemetry and metrics.csv).

@@ -120,8 +120,9 @@ impl Server {
         self.out.send(&key, &Resend { since, want }).await
     }
 
-    /// Tells every agent why the run ends, then fails with the same reason.
-    pub(crate) async fn abort(&mut self, reason: String) -> Result<(), String> {
+    /// Tells every agent why the run ends, then fails with the same reason (whatever the
+    /// caller would have returned).
+    pub(crate) async fn abort<T>(&mut self, reason: String) -> Result<T, String> {
         let c = Control {
             kind: ControlKind::Abort,
             scenario_hash: self.setup.hash.clone(),
