@@ -154,7 +154,13 @@ impl Session {
             }
             match o {
                 EnvOutput::Observe { to, obs } => match self.server.host_of.get(&to) {
-                    Some(h) => batches.entry(h.clone()).or_default().push((to, obs)),
+                    // (The host's name is cloned once per batch, not per observation.)
+                    Some(h) => match batches.get_mut(h) {
+                        Some(b) => b.push((to, obs)),
+                        None => {
+                            batches.insert(h.clone(), vec![(to, obs)]);
+                        }
+                    },
                     None => {
                         let key = self.server.keys.obs(to);
                         self.server.out.send_copy(&key, &obs, answered).await?
