@@ -16,6 +16,7 @@
 # Agent hosts (`agent --ids`, launch/local.sh --hosts H):
 #
 #   launch/bench.sh --hosts [--ns 100,1000] [--hs 1,2,4] [--graphs ring,rgg] [--iterations K]
+#                           [--repeats R]
 #
 # For each graph (ring; rgg: a random geometric graph of mean degree about 4 in the unit
 # square, seed 1, bridged, the one of `dscp scale`), each N (the paper map, localized
@@ -27,22 +28,28 @@
 # prints iterations/s, the ratio to the in-process rate, the peak RSS per host and in all,
 # the host checkpoint bytes per iteration, the payloads published per iteration by the
 # env-server and all hosts (MB and messages, before Zenoh's framing: what crosses the wire;
-# edges inside a host stay in memory), and checks the final theta bit for bit.
+# edges inside a host stay in memory), and checks the final theta bit for bit. With --repeats R
+# each deployment runs R times, each repeat after the first with the in-process rate measured
+# again just before it (this machine's speed drifts by up to 2x over hours, so a ratio is only
+# meaningful against a rate of the same minutes), then a line with the median, the least and
+# the most of the R rates and ratios.
 set -euo pipefail
 root="$(cd "$(dirname "$0")/.." && pwd)"
 cd "$root"
 if [ "${1:-}" = "--hosts" ]; then
   shift
-  ns="100,1000"; hs="1,2,4"; graphs="ring"; k=""
+  ns="100,1000"; hs="1,2,4"; graphs="ring"; k=""; repeat=1
   while [ $# -gt 0 ]; do
     case "$1" in
       --ns) ns="$2"; shift 2 ;;
       --hs) hs="$2"; shift 2 ;;
       --graphs) graphs="$2"; shift 2 ;;
       --iterations) k="$2"; shift 2 ;;
+      --repeats) repeat="$2"; shift 2 ;;
       *) echo "bench.sh --hosts: unknown argument $1" >&2; exit 2 ;;
     esac
   done
+  case "$repeat" in ''|*[!0-9]*|0) echo "bench.sh --hosts: --repeats wants a positive whole number, not '$repeat'" >&2; exit 2 ;; esac
   # (The workspace selection: a narrower one unifies features differently and rebuilds zenoh.)
   cargo build --release --workspace --all-targets >/dev/null
   bin="${CARGO_TARGET_DIR:-$root/target}/release"
@@ -62,18 +69,25 @@ if [ "${1:-}" = "--hosts" ]; then
     "$bin/dscp" run "$scenario" --iterations "$iters" --estimates local_push_sum --eval-every 1000000 --out "$out/$graph-$n-inprocess" > /dev/null 2>&1
     # The in-process rate of the same work: dscp scale's clean measure (iterations until 3 s
     # have passed; dscp run's wall time also holds its exact evaluations).
-    local_rate=$("$bin/dscp" scale --case "$graph-local-$n" --scenario "$scenario" --seconds 3 | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["iterations_per_s"])')
+    in_process_rate() {
+      "$bin/dscp" scale --case "$graph-local-$n" --scenario "$scenario" --seconds 3 | python3 -c 'import json,sys; print(json.loads(sys.stdin.read())["iterations_per_s"])'
+    }
+    local_rate=$(in_process_rate)
     for h in ${hs//,/ }; do
       name="$graph-$n-h$h"
-      RUST_LOG=info launch/local.sh --scenario "$scenario" --hosts "$h" --iterations "$iters" --estimates local_push_sum --monitor-every 0 \
-        --run "bench-$name" --out "$out/$name" --port 7453 > "$out/$name.log" 2>&1 \
-        || { echo "bench: the run of $name failed, see $out/$name.log" >&2; exit 1; }
-      python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); sys.exit(a!=b)' \
-        "$out/$name/final_theta.json" "$out/$graph-$n-inprocess/final_theta.json" \
-        || { echo "bench: $name: the final theta differs from the in-process one" >&2; exit 1; }
-      python3 - "$name" "$n" "$h" "$out/$name" "$local_rate" <<'EOF'
+      rates="$out/$name.rates"
+      : > "$rates"
+      for r in $(seq 1 "$repeat"); do
+        [ "$r" = 1 ] || local_rate=$(in_process_rate)
+        RUST_LOG=info launch/local.sh --scenario "$scenario" --hosts "$h" --iterations "$iters" --estimates local_push_sum --monitor-every 0 \
+          --run "bench-$name" --out "$out/$name" --port 7453 > "$out/$name.log" 2>&1 \
+          || { echo "bench: the run of $name failed, see $out/$name.log" >&2; exit 1; }
+        python3 -c 'import json,sys; a,b=(json.load(open(p))["theta"] for p in sys.argv[1:]); sys.exit(a!=b)' \
+          "$out/$name/final_theta.json" "$out/$graph-$n-inprocess/final_theta.json" \
+          || { echo "bench: $name: the final theta differs from the in-process one" >&2; exit 1; }
+        python3 - "$name" "$n" "$h" "$out/$name" "$local_rate" "$rates" <<'EOF'
 import glob, json, re, sys
-name, n, h, run, local = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5])
+name, n, h, run, local, rates = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4], float(sys.argv[5]), sys.argv[6]
 s = json.load(open(f"{run}/summary.json"))
 rss = s["agent_peak_rss_mib"]
 mb = 0.0
@@ -86,9 +100,23 @@ for log in glob.glob(f"{run}/logs/*.log"):
     if m:
         wire[0] += int(m.group(1)); wire[1] += float(m.group(2))
 it = s["iterations"]
-print(f"{name:<16} {n:>6} {h:>3} {it:>6} {s['iterations_per_s']:>8.2f} {local:>11.1f} {s['iterations_per_s'] / local:>7.3f} "
+rate = s["iterations_per_s"]
+print(f"{name:<16} {n:>6} {h:>3} {it:>6} {rate:>8.2f} {local:>11.1f} {rate / local:>7.3f} "
       f"{rss['mean']:>7.1f}/{rss['max']:.1f} {rss['mean'] * h:>14.0f} {mb / it:>10.1f} {wire[1] / it:>10.2f} {wire[0] / it:>9.0f}")
+with open(rates, "a") as f:
+    f.write(f"{rate} {rate / local}\n")
 EOF
+      done
+      if [ "$repeat" -gt 1 ]; then
+        python3 - "$name" "$rates" <<'EOF'
+import statistics, sys
+name, rates = sys.argv[1], sys.argv[2]
+rows = [tuple(map(float, line.split())) for line in open(rates) if line.strip()]
+its, ratios = [r[0] for r in rows], [r[1] for r in rows]
+print(f"{name:<16} {len(rows)} runs: it/s median {statistics.median(its):.2f} (least {min(its):.2f}, most {max(its):.2f}); "
+      f"ratio median {statistics.median(ratios):.3f} (least {min(ratios):.3f}, most {max(ratios):.3f})")
+EOF
+      fi
     done
   done
   done
