@@ -492,11 +492,14 @@ fn failing_run(tag: &str, misbehave: Option<&str>, model: bool, want: &str, limi
     let common = common_args(&scenario, tag, &["--iterations", "30"]);
     let port = free_port();
     let started = Instant::now();
+    // The hello waits --join-timeout: 4 s when no model comes, 15 s for a Python model
+    // starting beside 10 agents on 2 cores (it once took longer than 4 s to answer).
+    let join = if model { "15" } else { "4" };
     let mut env = env_server(
         &dir,
         &common,
         port,
-        &["--model-timeout", "2", "--join-timeout", "4"],
+        &["--model-timeout", "2", "--join-timeout", join],
     );
     let _model = model.then(|| python_model(&dir, &tables, tag, port, misbehave));
     let mut agents: Vec<Proc> = (0..10)
