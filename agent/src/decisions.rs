@@ -156,6 +156,20 @@ impl Agent {
         // is current; it goes on and switches at b like at any boundary.
         let begun = self.core.completed() + u64::from(!self.core.is_idle());
         if begun < b {
+            // What the core holds for iteration b was admitted under the old generation: a
+            // neighbour that had begun b before it learnt the decision redoes b (below), so
+            // that copy is stale.
+            for i in self.core.drop_held_from(b) {
+                let what = match &i {
+                    AgentInput::Observation(o) => format!("the observation of step {}", o.step),
+                    AgentInput::Neighbour(m) => format!("{} from {}", m.body.kind(), m.from),
+                    _ => String::new(),
+                };
+                self.note_drop(
+                    DropKind::Stale,
+                    &format!("{what}: iteration {b} held from generation {known}, before the decision that redoes it"),
+                );
+            }
             tracing::info!(
                 "{}: membership decision {}: {}; from iteration {b}",
                 self.me,

@@ -66,7 +66,22 @@ impl Server {
                 }
                 self.left_at.insert(id, Instant::now());
                 if iteration > 0 && !ending {
-                    tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
+                    // The last decision naming it (a former leaver may have joined again).
+                    let last = self
+                        .decisions
+                        .iter()
+                        .rev()
+                        .find(|d| d.leave.contains(&id) || d.join.iter().any(|j| j.id == id));
+                    if let Some(d) = last.filter(|d| d.leave.contains(&id)) {
+                        // Not a member any more: nothing waits for it.
+                        tracing::info!(
+                            "env-server: agent {id} exited at iteration {iteration} (removed from iteration {}: {})",
+                            d.at,
+                            d.cause
+                        );
+                    } else {
+                        tracing::warn!("env-server: agent {id} left at iteration {iteration}; waiting for it to come back");
+                    }
                 }
             }
             (SampleKind::Put, Ok(Member::Agent { id, hash, nonce })) => {

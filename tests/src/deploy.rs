@@ -359,6 +359,32 @@ pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
         .collect()
 }
 
+/// The paper scenario for `iterations` written into a fresh folder for run `run`, and its
+/// env-server (with `env_extra`): the folder, the scenario file, the port, the processes'
+/// common arguments, the scenario, the env-server.
+fn paper_env(
+    run: &str,
+    iterations: u64,
+    env_extra: &[&str],
+) -> (
+    PathBuf,
+    PathBuf,
+    u16,
+    Vec<String>,
+    common::scenario::ScenarioSpec,
+    Proc,
+) {
+    let mut sp = crate::spec("paper-path-planning");
+    sp.iterations = iterations;
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).expect("scenario file");
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let env = env_server(&dir, &common, port, env_extra);
+    (dir, file, port, common, sp, env)
+}
+
 /// A deployment of the paper scenario for `iterations` as run `run`: its folder, the scenario
 /// file written there, the port, the processes' common arguments, and the env-server (with
 /// `env_extra`) followed by agents 0..10 (agent i with `agent_extra(i)`).
@@ -368,20 +394,58 @@ pub fn paper_deployment(
     env_extra: &[&str],
     agent_extra: impl Fn(usize) -> Vec<String>,
 ) -> (PathBuf, PathBuf, u16, Vec<String>, Vec<Proc>) {
-    let mut sp = crate::spec("paper-path-planning");
-    sp.iterations = iterations;
-    let dir = temp_dir(run);
-    let file = dir.join("scenario.json");
-    std::fs::write(&file, sp.to_json_pretty()).expect("scenario file");
-    let port = free_port();
-    let common = common_args(&file, run, &[]);
-    let mut procs = vec![env_server(&dir, &common, port, env_extra)];
+    let (dir, file, port, common, _, env) = paper_env(run, iterations, env_extra);
+    let mut procs = vec![env];
     for i in 0..10 {
         let extra = agent_extra(i);
         let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
         procs.push(agent(&dir, &common, port, i, &extra));
     }
     (dir, file, port, common, procs)
+}
+
+/// The paper scenario for `iterations` deployed as run `run` in `hosts` agent hosts (the
+/// `dscp hosts` placement): its folder, the scenario file, the processes' common arguments,
+/// and the env-server (with `env_extra`) followed by one host per part (part h with
+/// `host_extra(h)`), each named `agent host <ids>`.
+pub fn paper_hosts_deployment(
+    run: &str,
+    iterations: u64,
+    hosts: usize,
+    env_extra: &[&str],
+    host_extra: impl Fn(usize) -> Vec<String>,
+) -> (PathBuf, PathBuf, Vec<String>, Vec<Proc>) {
+    let (dir, file, port, common, sp, env) = paper_env(run, iterations, env_extra);
+    let mut procs = vec![env];
+    let graph = sp.build_graph().expect("graph");
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let parts = common::placement::bfs_parts(&graph, hosts).expect("placement");
+    for (h, part) in parts.iter().enumerate() {
+        let extra = host_extra(h);
+        let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
+        let ids = common::placement::format_ids(part);
+        procs.push(host_at(&dir, &common, &endpoint, &ids, &extra));
+    }
+    (dir, file, common, procs)
+}
+
+/// After an eviction: every metrics.csv row the deployment wrote equals the replay's, at
+/// most one replayed row is missing (a monitor point whose report the evicted agent never
+/// sent), and the last row is of iteration `last`. Returns how many rows were compared.
+pub fn assert_metrics_match_replay_but_one(results: &Path, replay: &Path, last: u64) -> usize {
+    let (dm, lm) = (metrics_rows(results), metrics_rows(replay));
+    for (t, row) in &dm {
+        let other = lm.iter().find(|(u, _)| u == t).map(|(_, r)| r);
+        assert_eq!(Some(row), other, "metrics.csv row of iteration {t}");
+    }
+    assert!(
+        dm.len() + 1 >= lm.len(),
+        "{} rows deployed, {} replayed",
+        dm.len(),
+        lm.len()
+    );
+    assert_eq!(dm.last().map(|r| r.0), Some(last), "the last metrics row");
+    dm.len()
 }
 
 /// A tokio runtime for a test's own Zenoh client (one worker, like the processes').

@@ -7,8 +7,8 @@
 
 use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, metrics_rows as metrics, paper_deployment, replay_membership as replay, serial, tail,
-    theta_rows,
+    agent, assert_metrics_match_replay_but_one, metrics_rows as metrics, paper_deployment,
+    replay_membership as replay, serial, tail, theta_rows,
 };
 use std::time::Duration;
 
@@ -79,22 +79,8 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     }
     // Every row the deployment wrote equals the replay's; at most one row is left out (a
     // monitor point whose report agent 4 never sent).
-    let (dm, lm) = (metrics(&results), metrics(&replay));
-    for (t, row) in &dm {
-        let other = lm.iter().find(|(u, _)| u == t).map(|(_, r)| r);
-        assert_eq!(Some(row), other, "metrics.csv row of iteration {t}");
-    }
-    assert!(
-        dm.len() + 1 >= lm.len(),
-        "{} rows deployed, {} replayed",
-        dm.len(),
-        lm.len()
-    );
-    assert_eq!(dm.last().map(|r| r.0), Some(300));
-    println!(
-        "survivors' final theta and {} metrics rows bit-identical to the replay",
-        dm.len()
-    );
+    let rows = assert_metrics_match_replay_but_one(&results, &replay, 300);
+    println!("survivors' final theta and {rows} metrics rows bit-identical to the replay");
 }
 
 /// A graceful leave (`agent --leave-at T`, as on SIGTERM): the agent asks the env-server,

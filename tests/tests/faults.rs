@@ -663,3 +663,45 @@ fn a_checkpoint_made_in_an_old_ones_buffers_equals_a_fresh_one() {
         .iter()
         .all(|c| c.sent.is_some() && !c.optimizer.is_empty()));
 }
+
+/// A membership decision taking effect at iteration b makes what the core holds for b stale
+/// (sent under the generation before it); `drop_held_from(b)` hands those inputs back (the
+/// agent shell counts them as stale) and only those.
+#[test]
+fn inputs_held_for_an_iteration_a_decision_redoes_are_handed_back() {
+    let s = setup_with("paper-path-planning", 2, 14);
+    let l = s.graph.neighbours(0)[0];
+    // The mix agent l sends at the start of an iteration, dated iteration 2.
+    let mut sender = AgentCore::new(s.clone(), l);
+    let mut sent = Vec::new();
+    sender.handle(AgentInput::Start(1), &mut sent).unwrap();
+    let mix = sent
+        .iter()
+        .find_map(|o| match o {
+            AgentOutput::Send(m) if m.to == 0 => Some(m.clone()),
+            _ => None,
+        })
+        .expect("l's mix to agent 0");
+    let early = common::wire::NeighbourMsg {
+        iteration: 2,
+        ..mix
+    };
+    let mut agent = AgentCore::new(s.clone(), 0);
+    let mut out = Vec::new();
+    agent.handle(AgentInput::Start(1), &mut out).unwrap();
+    out.clear();
+    agent
+        .handle(AgentInput::Neighbour(early.clone()), &mut out)
+        .unwrap();
+    assert!(
+        out.is_empty(),
+        "an input of the next iteration is held: {out:?}"
+    );
+    assert!(agent.drop_held_from(3).is_empty(), "nothing held for 3");
+    let stale = agent.drop_held_from(2);
+    assert!(
+        matches!(&stale[..], [AgentInput::Neighbour(m)] if m.from == l && m.iteration == 2),
+        "{stale:?}"
+    );
+    assert!(agent.drop_held_from(2).is_empty(), "handed back once");
+}

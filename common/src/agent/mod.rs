@@ -324,6 +324,22 @@ impl AgentCore {
         self.work.is_none()
     }
 
+    /// Drops the inputs held for the next iteration if it is `b` or later, and returns them:
+    /// a membership decision that takes effect at `b` makes them stale (they were sent under
+    /// the generation before it, and their senders redo iteration `b` under the new one).
+    /// Without this they would be filed under the new epoch's layout when `b` starts.
+    pub fn drop_held_from(&mut self, b: u64) -> Vec<AgentInput> {
+        let (stale, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
+            .into_iter()
+            .partition(|i| match i {
+                AgentInput::Observation(o) => o.iteration >= b,
+                AgentInput::Neighbour(m) => m.iteration >= b,
+                AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => false,
+            });
+        self.future = keep;
+        stale
+    }
+
     /// Feeds one input; outputs are appended to `out`.
     pub fn handle(
         &mut self,
