@@ -405,16 +405,16 @@ pub fn paper_deployment(
 }
 
 /// The paper scenario for `iterations` deployed as run `run` in `hosts` agent hosts (the
-/// `dscp hosts` placement): its folder, the scenario file, the processes' common arguments,
-/// and the env-server (with `env_extra`) followed by one host per part (part h with
-/// `host_extra(h)`), each named `agent host <ids>`.
+/// `dscp hosts` placement): its folder, the scenario file, the env-server's endpoint, the
+/// processes' common arguments, and the env-server (with `env_extra`) followed by one host
+/// per part (part h with `host_extra(h)`), each named `agent host <ids>`.
 pub fn paper_hosts_deployment(
     run: &str,
     iterations: u64,
     hosts: usize,
     env_extra: &[&str],
     host_extra: impl Fn(usize) -> Vec<String>,
-) -> (PathBuf, PathBuf, Vec<String>, Vec<Proc>) {
+) -> (PathBuf, PathBuf, String, Vec<String>, Vec<Proc>) {
     let (dir, file, port, common, sp, env) = paper_env(run, iterations, env_extra);
     let mut procs = vec![env];
     let graph = sp.build_graph().expect("graph");
@@ -426,7 +426,7 @@ pub fn paper_hosts_deployment(
         let ids = common::placement::format_ids(part);
         procs.push(host_at(&dir, &common, &endpoint, &ids, &extra));
     }
-    (dir, file, common, procs)
+    (dir, file, endpoint, common, procs)
 }
 
 /// After an eviction: every metrics.csv row the deployment wrote equals the replay's, at

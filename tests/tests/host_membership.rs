@@ -2,15 +2,16 @@
 //! goes at one boundary. A host SIGKILLed and never restarted is evicted with all its agents
 //! (`env-server --evict-after S`), and a host asked to leave (`--leave-at T`, as on SIGTERM)
 //! leaves with all its agents and exits 0; either way the others complete the run, and
-//! `dscp run --membership` of the recorded log ends bit-identical to it. No input may be
+//! `dscp run --membership` of the recorded log ends bit-identical to it; the evicted host,
+//! started again, is refused with the reason. No input may be
 //! rejected on the way: a host's agents meet the decision at different points of their
 //! iteration, and what one of them sent under the old generation must be dropped as stale by
 //! its in-memory neighbours, not filed under the new epoch.
 
 use common::membership::Membership;
-use common::placement::parse_ids;
+use common::placement::{format_ids, parse_ids};
 use dscp_tests::deploy::{
-    assert_metrics_match_replay_but_one, expect_success, metrics_rows as metrics,
+    assert_metrics_match_replay_but_one, expect_success, host_at, metrics_rows as metrics,
     paper_hosts_deployment, replay_membership as replay, serial, tail, theta_rows,
 };
 use std::path::Path;
@@ -50,7 +51,7 @@ fn rejected(results: &Path) -> u64 {
 fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay() {
     let _one = serial();
     let env_extra = ["--monitor-every", "20", "--evict-after", "1.5"];
-    let (dir, file, _, mut procs) =
+    let (dir, file, endpoint, common, mut procs) =
         paper_hosts_deployment("hosts-evict", 300, 3, &env_extra, |_| vec![]);
     assert!(
         procs[0].wait_log("env-server: iteration", Duration::from_secs(120)),
@@ -59,8 +60,40 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
     );
     let victim = procs.pop().unwrap();
     let gone = ids_of(&victim.name);
-    drop(victim); // SIGKILL, never restarted
+    drop(victim); // SIGKILL
+    assert!(
+        procs[0].wait_log("decision 1:", Duration::from_secs(60)),
+        "the host was not evicted; env-server log:\n{}",
+        tail(&procs[0].log_text(), 3000)
+    );
+    // Started again after the eviction, the host resumes its checkpoint, learns the decision
+    // and is refused, saying why.
+    let mut back = host_at(&dir, &common, &endpoint, &format_ids(&gone), &[]);
+    let status = back.wait_for(Duration::from_secs(60));
+    let text = back.log_text();
+    assert!(
+        status.is_some_and(|s| !s.success())
+            && text.contains("a comeback under this id is refused"),
+        "the evicted host's comeback ended with {status:?}; log:\n{}",
+        tail(&text, 3000)
+    );
     expect_success(&mut procs, Duration::from_secs(300));
+    // What the comeback sent before it learnt the decision (resend requests) is refused as
+    // from a non-member; nothing else may be.
+    for p in &procs {
+        for line in p
+            .log_text()
+            .lines()
+            .filter(|l| l.contains("rejected input"))
+        {
+            assert!(
+                gone.iter()
+                    .any(|g| line.contains(&format!("from agent {g},"))),
+                "{}: {line}",
+                p.name
+            );
+        }
+    }
     let results = dir.join("results");
     let first = second_epoch(&results, &gone, "evicted");
     let replay = replay(&file, &results.join("membership.jsonl"), &dir);
@@ -72,7 +105,6 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
         );
     }
     assert_metrics_match_replay_but_one(&results, &replay, 300);
-    assert_eq!(rejected(&results), 0, "inputs rejected");
     println!(
         "host of {gone:?} evicted from iteration {first}; survivors bit-identical to the replay"
     );
@@ -119,7 +151,7 @@ fn a_host_that_asks_to_leave_leaves_with_all_its_agents_and_exits_0() {
             _ => vec![],
         };
         let run = format!("hosts-leave-{at}");
-        let (dir, file, _, mut procs) =
+        let (dir, file, _, _, mut procs) =
             paper_hosts_deployment(&run, 120, 3, &["--monitor-every", "20"], leave);
         let gone = ids_of(&procs[3].name);
         expect_success(&mut procs, Duration::from_secs(300));
