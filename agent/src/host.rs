@@ -459,11 +459,7 @@ impl Host {
             // peers that wait on each other must not keep each other waiting forever).
             let answer = matches!(input, AgentInput::Resend { .. } | AgentInput::Want { .. });
             s.answered = answer;
-            let iteration = match &input {
-                AgentInput::Observation(o) => Some(o.iteration),
-                AgentInput::Neighbour(m) => Some(m.iteration),
-                _ => None,
-            };
+            let iteration = input.iteration();
             let before = s.out.len();
             s.agent
                 .core

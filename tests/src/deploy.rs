@@ -448,6 +448,36 @@ pub fn assert_metrics_match_replay_but_one(results: &Path, replay: &Path, last: 
     dm.len()
 }
 
+/// Waits for `p` to fail (60 s at most) with `needle` in its log: a refused comeback or join.
+pub fn expect_refusal(p: &mut Proc, needle: &str) {
+    let status = p.wait_for(Duration::from_secs(60));
+    let text = p.log_text();
+    assert!(
+        status.is_some_and(|s| !s.success()) && text.contains(needle),
+        "{} ended with {status:?}, expected a refusal naming `{needle}`; log:\n{}",
+        p.name,
+        tail(&text, 3000)
+    );
+}
+
+/// The second epoch of a paper-scenario run's membership.jsonl (10 agents): asserts that the
+/// run has two epochs, that the second holds every agent but `gone` and that its cause
+/// contains `cause`; returns its first iteration.
+pub fn second_epoch(results: &Path, gone: &[usize], cause: &str) -> u64 {
+    let log = std::fs::read_to_string(results.join("membership.jsonl")).expect("membership.jsonl");
+    let m = common::membership::Membership::from_jsonl(&log, "membership.jsonl")
+        .expect("membership.jsonl");
+    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
+    let e = &m.epochs()[1];
+    assert!(
+        e.members.len() == 10 - gone.len()
+            && gone.iter().all(|&i| !e.is_member(i))
+            && e.cause.contains(cause),
+        "the second epoch should remove {gone:?} ({cause}); membership.jsonl:\n{log}"
+    );
+    e.first
+}
+
 /// A tokio runtime for a test's own Zenoh client (one worker, like the processes').
 pub fn client_runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread()

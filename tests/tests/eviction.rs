@@ -5,10 +5,9 @@
 //! deployed run: every survivor's final theta, and every metrics.csv value but wall time.
 //! The evicted agent, started again, is refused with a message naming the decision.
 
-use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, assert_metrics_match_replay_but_one, metrics_rows as metrics, paper_deployment,
-    replay_membership as replay, serial, tail, theta_rows,
+    agent, assert_metrics_match_replay_but_one, expect_refusal, metrics_rows as metrics,
+    paper_deployment, replay_membership as replay, second_epoch, serial, tail, theta_rows,
 };
 use std::time::Duration;
 
@@ -34,14 +33,7 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     );
     // Started again after its eviction, it is refused and says why.
     let mut back = agent(&dir, &common, port, 4, &[]);
-    let status = back.wait_for(Duration::from_secs(60));
-    let text = back.log_text();
-    assert!(
-        status.is_some_and(|s| !s.success())
-            && text.contains("a comeback under this id is refused"),
-        "the evicted agent's comeback ended with {status:?}; log:\n{}",
-        tail(&text, 3000)
-    );
+    expect_refusal(&mut back, "a comeback under this id is refused");
     for p in std::iter::once(&mut env).chain(
         agents
             .iter_mut()
@@ -60,13 +52,8 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     }
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
-    let log = std::fs::read_to_string(&log_path).unwrap();
-    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
-    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
-    let e = &m.epochs()[1];
-    assert!(!e.is_member(4) && e.members.len() == 9, "{log}");
-    assert!(e.cause.contains("evicted [4]"), "{log}");
-    println!("agent 4 evicted from iteration {}", e.first);
+    let first = second_epoch(&results, &[4], "evicted [4]");
+    println!("agent 4 evicted from iteration {first}");
 
     // The replay of the recorded log in one process.
     let replay = replay(&file, &log_path, &dir);
@@ -99,13 +86,10 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
-    let log = std::fs::read_to_string(&log_path).unwrap();
-    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
-    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
-    let e = &m.epochs()[1];
+    let first = second_epoch(&results, &[3], "left on request");
     assert!(
-        !e.is_member(3) && e.first > 50 && e.cause.contains("left on request"),
-        "{log}"
+        first > 50,
+        "agent 3 left from iteration {first}, asked after 50"
     );
     let replay = replay(&file, &log_path, &dir);
     assert!(
@@ -113,8 +97,5 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
         "the final theta (the leaver's included) differs from the replay's"
     );
     assert_eq!(metrics(&results), metrics(&replay), "metrics.csv");
-    println!(
-        "agent 3 left from iteration {}; bit-identical to the replay",
-        e.first
-    );
+    println!("agent 3 left from iteration {first}; bit-identical to the replay");
 }

@@ -8,11 +8,11 @@
 //! iteration, and what one of them sent under the old generation must be dropped as stale by
 //! its in-memory neighbours, not filed under the new epoch.
 
-use common::membership::Membership;
 use common::placement::{format_ids, parse_ids};
 use dscp_tests::deploy::{
-    assert_metrics_match_replay_but_one, expect_success, host_at, metrics_rows as metrics,
-    paper_hosts_deployment, replay_membership as replay, serial, tail, theta_rows,
+    assert_metrics_match_replay_but_one, expect_refusal, expect_success, host_at,
+    metrics_rows as metrics, paper_hosts_deployment, replay_membership as replay, second_epoch,
+    serial, tail, theta_rows,
 };
 use std::path::Path;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -22,22 +22,6 @@ use std::time::Duration;
 /// The ids of the host process `name` (`agent host <ids>`).
 fn ids_of(name: &str) -> Vec<usize> {
     parse_ids(name.trim_start_matches("agent host ")).unwrap()
-}
-
-/// The second epoch of the run's membership.jsonl: asserts that it holds every agent but
-/// `gone` and that its cause contains `cause`; returns its first iteration.
-fn second_epoch(results: &Path, gone: &[usize], cause: &str) -> u64 {
-    let log = std::fs::read_to_string(results.join("membership.jsonl")).unwrap();
-    let m = Membership::from_jsonl(&log, "membership.jsonl").unwrap();
-    assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
-    let e = &m.epochs()[1];
-    assert!(
-        e.members.len() == 10 - gone.len()
-            && gone.iter().all(|&i| !e.is_member(i))
-            && e.cause.contains(cause),
-        "the second epoch should remove {gone:?} ({cause}); membership.jsonl:\n{log}"
-    );
-    e.first
 }
 
 /// Inputs rejected by the agents and the env-server (summary.json).
@@ -69,14 +53,7 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
     // Started again after the eviction, the host resumes its checkpoint, learns the decision
     // and is refused, saying why.
     let mut back = host_at(&dir, &common, &endpoint, &format_ids(&gone), &[]);
-    let status = back.wait_for(Duration::from_secs(60));
-    let text = back.log_text();
-    assert!(
-        status.is_some_and(|s| !s.success())
-            && text.contains("a comeback under this id is refused"),
-        "the evicted host's comeback ended with {status:?}; log:\n{}",
-        tail(&text, 3000)
-    );
+    expect_refusal(&mut back, "a comeback under this id is refused");
     expect_success(&mut procs, Duration::from_secs(300));
     // What the comeback sent before it learnt the decision (resend requests) is refused as
     // from a non-member; nothing else may be.

@@ -10,20 +10,10 @@
 
 use common::membership::Membership;
 use dscp_tests::deploy::{
-    agent, metrics_rows, paper_deployment, replay_membership, serial, tail, theta_rows, Proc,
+    agent, expect_refusal, metrics_rows, paper_deployment, replay_membership, serial, tail,
+    theta_rows,
 };
 use std::time::Duration;
-
-fn expect_refusal(p: &mut Proc, needle: &str) {
-    let status = p.wait_for(Duration::from_secs(60));
-    let text = p.log_text();
-    assert!(
-        status.is_some_and(|s| !s.success()) && text.contains(needle),
-        "{} ended with {status:?}, expected a refusal naming `{needle}`; log:\n{}",
-        p.name,
-        tail(&text, 3000)
-    );
-}
 
 #[test]
 fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_log() {

@@ -78,6 +78,18 @@ pub enum AgentInput {
     },
 }
 
+impl AgentInput {
+    /// The iteration an observation or a neighbour's message belongs to (None for the
+    /// others, which are not of one iteration).
+    pub fn iteration(&self) -> Option<u64> {
+        match self {
+            AgentInput::Observation(o) => Some(o.iteration),
+            AgentInput::Neighbour(m) => Some(m.iteration),
+            AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => None,
+        }
+    }
+}
+
 /// Why an input was not used.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub enum DropKind {
@@ -331,11 +343,7 @@ impl AgentCore {
     pub fn drop_held_from(&mut self, b: u64) -> Vec<AgentInput> {
         let (stale, keep): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
-            .partition(|i| match i {
-                AgentInput::Observation(o) => o.iteration >= b,
-                AgentInput::Neighbour(m) => m.iteration >= b,
-                AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => false,
-            });
+            .partition(|i| i.iteration().is_some_and(|t| t >= b));
         self.future = keep;
         stale
     }
@@ -357,13 +365,9 @@ impl AgentCore {
                 Ok(())
             }
             other => {
-                let t = match &other {
-                    AgentInput::Observation(o) => o.iteration,
-                    AgentInput::Neighbour(m) => m.iteration,
-                    AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => {
-                        unreachable!()
-                    }
-                };
+                let t = other
+                    .iteration()
+                    .expect("an observation or a neighbour's message");
                 let current = self.work.as_ref().map(|w| w.t);
                 if t <= self.completed {
                     drop_input(
@@ -432,11 +436,7 @@ impl AgentCore {
         self.work = Some(work);
         let (now, later): (Vec<_>, Vec<_>) = std::mem::take(&mut self.future)
             .into_iter()
-            .partition(|i| match i {
-                AgentInput::Observation(o) => o.iteration == t,
-                AgentInput::Neighbour(m) => m.iteration == t,
-                AgentInput::Start(_) | AgentInput::Resend { .. } | AgentInput::Want { .. } => false,
-            });
+            .partition(|i| i.iteration() == Some(t));
         self.future = later;
         for input in now {
             self.accept(input, out);
