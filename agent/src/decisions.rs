@@ -2,27 +2,15 @@
 //! boundary to go on from or to redo from, the epochs rebuilt), messages of another
 //! generation held or dropped (`membership::is_current`), and a graceful leave asked for.
 
-use crate::host::{Admit, Delivery};
+use crate::delivery::{Admit, Delivery};
 use crate::Agent;
-use common::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
-use common::membership::{is_current, Decision, EpochSetups};
-use common::scenario::Setup;
-use common::wire::Status;
+use common::protocol::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
+use common::protocol::epochs::EpochSetups;
+use common::protocol::membership::{is_current, Decision};
+use common::protocol::scenario::Setup;
+use common::protocol::wire::Status;
 use net::session::Incoming;
 use std::sync::Arc;
-
-/// The agents `id` neighbours in some epoch (their resend requests concern it).
-pub(crate) fn neighbours_ever(epochs: &EpochSetups, id: usize) -> Vec<usize> {
-    let mut l: Vec<usize> = epochs
-        .all()
-        .iter()
-        .filter(|s| id < s.n())
-        .flat_map(|s| s.graph.neighbours(id).to_vec())
-        .collect();
-    l.sort_unstable();
-    l.dedup();
-    l
-}
 
 /// The epochs of the scenario with the run's `decisions` applied.
 pub(crate) fn epochs_after(

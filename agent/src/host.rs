@@ -12,9 +12,9 @@
 //! computes: a host ends bit-identical to one process per agent (tested).
 
 use crate::{Agent, CTL, EDGE, ENV_ALIVE, OBS, RESEND};
-use common::agent::{AgentInput, AgentOutput};
-use common::wire::{ActBatch, Control, ControlKind, HostedAction, NeighbourMsg, ObsBatch, Resend};
-use common::wire::{Observation, Peer, Want, Wanted};
+use common::protocol::agent::{AgentInput, AgentOutput};
+use common::protocol::wire::{ActBatch, Control, ControlKind, HostedAction, ObsBatch, Resend};
+use common::protocol::wire::{Peer, Want, Wanted};
 use net::codec::{agent_name, decode, decode_gen, host_name};
 use net::retransmit::{ResendTimers, WaitSampler};
 use net::session::{Inbox, Incoming, Publishers};
@@ -25,6 +25,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
+use crate::delivery::Delivery;
+
 mod checkpoint;
 mod route;
 mod setup;
@@ -33,34 +35,6 @@ pub(crate) use setup::run;
 
 /// The observations of a host, one batch per burst.
 pub(crate) const OBS_HOST: usize = 5;
-
-/// What reaches one agent: a sample off Zenoh, or a message from the same process (in
-/// memory, with the envelope fields a sample would carry).
-pub(crate) enum Delivery {
-    Wire(Incoming),
-    Edge {
-        msg: NeighbourMsg,
-        copy: bool,
-        gen: u32,
-    },
-    Obs {
-        obs: Observation,
-        copy: bool,
-        gen: u32,
-    },
-    /// A resend request, decoded once by the host (`to`: who asks).
-    Resend {
-        to: Peer,
-        ask: Resend,
-    },
-}
-
-/// An input's standing at the receiver's generation (`Agent::admit`).
-pub(crate) enum Admit {
-    Yes,
-    Later,
-    No,
-}
 
 /// An in-memory delivery waiting: to one agent, or a resend request to route like a sample.
 pub(crate) enum Local {
@@ -191,7 +165,7 @@ impl Host {
     /// come over Zenoh from those in other processes.
     async fn track_neighbours(&mut self, k: usize) -> Result<(), String> {
         let id = self.slots[k].agent.id;
-        let mut ever = crate::decisions::neighbours_ever(&self.slots[k].agent.epochs, id);
+        let mut ever = self.slots[k].agent.epochs.neighbours_ever(id);
         ever.extend(self.slots[k].neighbours.iter().copied());
         ever.sort_unstable();
         ever.dedup();
@@ -703,7 +677,7 @@ impl Label {
 }
 
 /// The step of an observation asked for (0 for anything else).
-fn step_of(w: &common::wire::Want) -> u64 {
+fn step_of(w: &common::protocol::wire::Want) -> u64 {
     match w.what {
         Wanted::Observation { step } => step,
         _ => 0,

@@ -7,8 +7,8 @@
 //! (`AgentCore::join`), like an agent whose join the scenario scripts.
 
 use crate::{CTL, ENV_ALIVE};
-use common::membership::Decision;
-use common::wire::{Control, ControlKind, Status};
+use common::protocol::membership::Decision;
+use common::protocol::wire::{Control, ControlKind, Status};
 use net::codec::decode;
 use net::session::{Inbox, Incoming, Outbox};
 use net::Keys;

@@ -1,4 +1,4 @@
-//! `agent --id i`: one DSCP agent as a process. It drives `common::agent::AgentCore` (the
+//! `agent --id i`: one DSCP agent as a process. It drives `common::protocol::agent::AgentCore` (the
 //! same core as the in-process runner) over Zenoh: its state and reward come from the
 //! env-server on `env/obs/<i>`, its actions go to `env/act/<i>`, and everything between
 //! agents travels on the directed edge keys `edge/<from>/<to>/<kind>` of graph neighbours.
@@ -11,15 +11,17 @@
 //! seconds (lost messages), and gives up after `--patience` seconds without progress.
 
 use clap::Parser;
-use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
-use common::membership::{Decision, EpochSetups};
-use common::scenario::EnvFactory;
-use common::scenario::Setup;
-use common::wire::{
+use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
+use common::protocol::epochs::EpochSetups;
+use common::protocol::membership::Decision;
+use common::protocol::scenario::EnvFactory;
+use common::protocol::scenario::Setup;
+use common::protocol::wire::{
     Control, ControlKind, HostedAction, Monitor, NeighbourMsg, Observation, Peer, Resend, Status,
     Want, Wanted,
 };
-use host::{Admit, Delivery, Links, Local};
+use delivery::{Admit, Delivery};
+use host::{Links, Local};
 use net::codec::{agent_name, decode, decode_gen};
 use net::keys::Member;
 use net::session::{Incoming, Outbox};
@@ -101,6 +103,7 @@ pub(crate) const ENV_ALIVE: usize = 3;
 const RESEND: usize = 4;
 
 mod decisions;
+mod delivery;
 mod host;
 mod join;
 
@@ -134,7 +137,7 @@ fn no_decisions(d: &Cow<[Decision]>) -> bool {
 
 /// The whole `agent` program: parses the command line and runs one agent process, with
 /// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes
-/// `common::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
+/// `common::protocol::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
 /// (examples/traffic).
 pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();
@@ -367,7 +370,7 @@ impl Agent {
             theta: self.core.theta().to_vec(),
             dropped: self.rejected,
             duplicates: self.duplicates,
-            peak_rss_mib: common::metrics::peak_rss_mib(),
+            peak_rss_mib: common::run::metrics::peak_rss_mib(),
             leaving: false,
             join: None,
         }
@@ -682,7 +685,8 @@ pub(crate) mod tests {
             env!("CARGO_MANIFEST_DIR"),
             "/../scenarios/paper-path-planning.json"
         );
-        let spec = common::scenario::ScenarioSpec::from_file(std::path::Path::new(path)).unwrap();
+        let spec = common::protocol::scenario::ScenarioSpec::from_file(std::path::Path::new(path))
+            .unwrap();
         let setup = Arc::new(spec.build().unwrap());
         let mut core = AgentCore::new(setup.clone(), id).checkpoint();
         core.completed = completed;

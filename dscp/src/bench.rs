@@ -2,9 +2,9 @@
 //! child process of its own, so that its peak RSS (VmHWM) is its own.
 
 use clap::Args;
-use common::exact::Exact;
-use common::scenario::ScenarioSpec;
-use common::sim::InProcess;
+use common::learn::exact::Exact;
+use common::protocol::scenario::ScenarioSpec;
+use common::run::sim::InProcess;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -94,8 +94,8 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
     for scenario in ["paper-path-planning", "power-control"] {
         let spec = load(a, scenario)?;
         let setup = spec.build().map_err(|e| e.to_string())?;
-        let ex = Exact::new(&setup);
-        let theta = common::params::Params::zeros(setup.n(), setup.dim());
+        let ex = Exact::new(setup.problem());
+        let theta = common::model::params::Params::zeros(setup.n(), setup.dim());
         let reps = 20;
         let t0 = Instant::now();
         for _ in 0..reps {
@@ -143,7 +143,7 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
     let mut spec = load(a, c.scenario)?;
     spec.iterations = (c.iterations)(a.iterations);
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
-    let exact = c.eval_every.map(|_| Exact::new(&setup));
+    let exact = c.eval_every.map(|_| Exact::new(setup.problem()));
     let mut sim = InProcess::new(setup.clone());
     let t0 = Instant::now();
     for t in 1..=spec.iterations {
@@ -160,7 +160,7 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
         "iterations": spec.iterations,
         "wall_s": wall,
         "iterations_per_s": spec.iterations as f64 / wall,
-        "peak_rss_mib": common::metrics::peak_rss_mib(),
+        "peak_rss_mib": common::run::metrics::peak_rss_mib(),
     });
     println!("{v}");
     Ok(())

@@ -9,7 +9,7 @@ mod scale;
 mod variance;
 
 use clap::{Args, Parser, Subcommand};
-use common::params::Params;
+use common::model::params::Params;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -114,7 +114,7 @@ struct RunArgs {
     membership: Option<PathBuf>,
 }
 
-use common::cli::{load_spec, Overrides};
+use common::run::cli::{load_spec, Overrides};
 
 fn main() -> ExitCode {
     tracing_subscriber::fmt()
@@ -159,7 +159,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 None => Params::zeros(setup.n(), setup.dim()),
                 Some(p) => read_theta(&p, &setup)?,
             };
-            let ex = common::exact::Exact::new(&setup);
+            let ex = common::learn::exact::Exact::new(setup.problem());
             let ev = ex.evaluate(&th, true);
             println!(
                 "{}: J(theta) = {:.9}, ||grad J(theta)|| = {:.6e} (N = {}, d = {}, horizon H = {})",
@@ -188,7 +188,10 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             let setup = spec
                 .build()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
-            let j0 = common::exact::objective(&setup, &Params::zeros(setup.n(), setup.dim()));
+            let j0 = common::learn::exact::objective(
+                setup.problem(),
+                &Params::zeros(setup.n(), setup.dim()),
+            );
             let start = match &from {
                 None => Params::zeros(setup.n(), setup.dim()),
                 Some(p) => {
@@ -196,14 +199,14 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                     eprintln!(
                         "optimum: from {}: J = {:.9}",
                         p.display(),
-                        common::exact::objective(&setup, &th)
+                        common::learn::exact::objective(setup.problem(), &th)
                     );
                     th
                 }
             };
             let started = std::time::Instant::now();
             let mut next_line = 1u64;
-            let found = common::baselines::ascend_to_stationary(
+            let found = common::run::baselines::ascend_to_stationary(
                 &setup,
                 start,
                 tol,
@@ -250,14 +253,14 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             let graph = spec
                 .build_graph()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
-            let parts = common::placement::bfs_parts(&graph, hosts)?;
+            let parts = common::model::placement::bfs_parts(&graph, hosts)?;
             for p in &parts {
-                println!("h{} {}", p[0], common::placement::format_ids(p));
+                println!("h{} {}", p[0], common::model::placement::format_ids(p));
             }
             eprintln!(
                 "dscp hosts: {} agents on {hosts} hosts, {} of {} edges between hosts",
                 graph.n(),
-                common::placement::cut_edges(&graph, &parts),
+                common::model::placement::cut_edges(&graph, &parts),
                 graph.edges().len()
             );
             Ok(())
@@ -265,9 +268,9 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Tabular { scenario, out } => {
             let mut spec = load_spec(&scenario, &Overrides::default())?;
             let setup = spec.build().map_err(|e| e.to_string())?;
-            let tables = common::env::tabular::to_spec(setup.env.as_ref())
+            let tables = common::model::env::tabular::to_spec(setup.env.as_ref())
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;
-            spec.environment = common::scenario::EnvSpec::Tabular(tables);
+            spec.environment = common::protocol::scenario::EnvSpec::Tabular(tables);
             spec.name = format!("{}-tabular", spec.name);
             spec.description = format!(
                 "{} Written as tabular tables by `dscp tabular {}`.",
@@ -296,7 +299,10 @@ fn dispatch(cli: Cli) -> Result<(), String> {
 }
 
 /// Reads the `theta` rows of a final_theta.json, checked against the scenario.
-fn read_theta(path: &std::path::Path, setup: &common::scenario::Setup) -> Result<Params, String> {
+fn read_theta(
+    path: &std::path::Path,
+    setup: &common::protocol::scenario::Setup,
+) -> Result<Params, String> {
     let text = std::fs::read_to_string(path)
         .map_err(|e| format!("cannot read {}: {e}", path.display()))?;
     let v: serde_json::Value =

@@ -8,11 +8,11 @@
 //! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
 
 use crate::plot::{line_chart, Chart, Series};
-use common::agent::AgentCheckpoint;
-use common::exact::Exact;
-use common::params::Params;
-use common::scenario::{ScenarioSpec, Setup};
-use common::sim::{InProcess, Transport};
+use common::learn::exact::Exact;
+use common::model::params::Params;
+use common::protocol::agent::AgentCheckpoint;
+use common::protocol::scenario::{ScenarioSpec, Setup};
+use common::run::sim::{InProcess, Transport};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::{Deserialize, Serialize};
 use std::io::Write;
@@ -20,8 +20,9 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::time::Instant;
 
-use common::membership::{EpochSetups, Membership};
-use common::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
+use common::protocol::epochs::EpochSetups;
+use common::protocol::membership::Membership;
+use common::run::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct RunOptions {
@@ -89,7 +90,11 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let epochs = EpochSetups::new(setup.clone(), &membership)
         .map_err(|e| format!("{}: {e}", dir.display()))?;
     // Exact J and its gradient are per epoch, over the members of the epoch in force.
-    let exact: Vec<Exact> = epochs.all().iter().map(|s| Exact::new(s)).collect();
+    let exact: Vec<Exact> = epochs
+        .all()
+        .iter()
+        .map(|s| Exact::new(s.problem()))
+        .collect();
     write_json(
         &dir.join("config.json"),
         &config_record(&setup, opts, exact[0].horizon()),
@@ -148,7 +153,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         ));
     }
     // Evaluation points are checkpoints, and each row empties the window: it needs no saving.
-    let mut returns = common::metrics::ReturnWindow::default();
+    let mut returns = common::run::metrics::ReturnWindow::default();
     let metrics_path = dir.join("metrics.csv");
     let mut csv = std::io::BufWriter::new(
         std::fs::File::create(&metrics_path)
@@ -170,7 +175,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
             returns.push(t, g);
         }
         if let Some(theta_t) = theta_t {
-            let mc = returns.take(common::metrics::previous_point(t, every), t);
+            let mc = returns.take(common::run::metrics::previous_point(t, every), t);
             let row = evaluate(&sim, t, &sim.thetas(), sim.estimation_error(&theta_t), mc);
             write_row(&mut csv, &row)?;
             csv.flush().map_err(|e| e.to_string())?;
@@ -231,8 +236,8 @@ struct RunCheckpoint {
     scenario_hash: String,
     completed: u64,
     wall_time_s: f64,
-    /// metrics.csv rows so far (`common::metrics::METRICS_HEADER`).
-    #[serde(with = "common::metrics::rows_serde")]
+    /// metrics.csv rows so far (`common::run::metrics::METRICS_HEADER`).
+    #[serde(with = "common::run::metrics::rows_serde")]
     rows: Vec<Row>,
     agents: Vec<AgentCheckpoint>,
 }
@@ -349,7 +354,7 @@ fn config_record(s: &Setup, opts: &RunOptions, horizon: usize) -> serde_json::Va
             "mean_T2": s.gamma().sqrt() / (1.0 - s.gamma().sqrt()),
             "graph_edges": s.graph.edges(),
         },
-        "schema_version": common::wire::SCHEMA_VERSION,
+        "schema_version": common::protocol::wire::SCHEMA_VERSION,
         "dscp_version": env!("CARGO_PKG_VERSION"),
     })
 }
@@ -390,7 +395,7 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Row>, String> {
                     k + 2
                 ));
             }
-            let mut row = [f64::NAN; common::metrics::ROW_LEN];
+            let mut row = [f64::NAN; common::run::metrics::ROW_LEN];
             for (x, v) in row.iter_mut().zip(v) {
                 *x = v;
             }

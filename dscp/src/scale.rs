@@ -14,10 +14,10 @@
 //! with the range of the K times (on a shared machine single runs vary by 10-20%).
 
 use clap::Args;
-use common::estimates::EstimatesSpec;
-use common::scenario::{GraphSpec, ScenarioSpec};
-use common::sim::InProcess;
-use common::wire::NeighbourMsg;
+use common::protocol::estimates::EstimatesSpec;
+use common::protocol::scenario::{GraphSpec, ScenarioSpec};
+use common::protocol::wire::NeighbourMsg;
+use common::run::sim::InProcess;
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
@@ -174,7 +174,7 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
     let mut sim = InProcess::new(setup.clone());
     let setup_s = t0.elapsed().as_secs_f64();
-    let setup_rss = common::metrics::peak_rss_mib();
+    let setup_rss = common::run::metrics::peak_rss_mib();
     let n = setup.n();
     let t0 = Instant::now();
     let (allocs0, bytes0) = crate::alloc_count::totals();
@@ -222,7 +222,7 @@ fn run_case(a: &ScaleArgs, name: &str) -> Result<(), String> {
         "messages_per_agent_iteration": messages / agent_iterations,
         "allocations_per_agent_iteration": (allocs1 - allocs0) as f64 / agent_iterations,
         "allocated_bytes_per_agent_iteration": (bytes1 - bytes0) as f64 / agent_iterations,
-        "peak_rss_mib": common::metrics::peak_rss_mib(),
+        "peak_rss_mib": common::run::metrics::peak_rss_mib(),
         "setup_rss_mib": setup_rss,
         "state_bytes_per_agent": state as f64 / n as f64,
         "bytes_per_mix_message": bytes as f64 / count as f64,

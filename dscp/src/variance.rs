@@ -5,11 +5,11 @@
 //! warm-up whose samples are not counted.
 
 use clap::Args;
-use common::estimator::{EstimatorLaw, Sampler};
-use common::params::Params;
-use common::q_baseline::{Baseline, QBaseline};
-use common::rng::{stream, Who};
-use common::scenario::Setup;
+use common::learn::estimator::{EstimatorLaw, Sampler};
+use common::learn::q_baseline::{Baseline, QBaseline};
+use common::model::params::Params;
+use common::model::rng::{stream, Who};
+use common::protocol::scenario::Setup;
 use std::path::PathBuf;
 
 #[derive(Args)]
@@ -54,7 +54,7 @@ impl Estimator {
         };
         Ok(Estimator {
             every_step,
-            baseline: common::cli::parse_q_baseline(b)?,
+            baseline: common::run::cli::parse_q_baseline(b)?,
         })
     }
 }
@@ -83,7 +83,7 @@ pub fn spread(
         .map(|i| Baseline::new(estimator.baseline, setup.baseline_shape(i)))
         .collect();
     let law = EstimatorLaw::paper(setup.gamma());
-    let sampler = Sampler::of(setup);
+    let sampler = Sampler::of(setup.problem());
     let mut rng = stream(seed, Who::Env, 1);
     let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
     for k in 0..warm_up + samples {
@@ -151,7 +151,7 @@ pub fn theta_from(arg: &str, setup: &Setup) -> Result<Params, String> {
 }
 
 pub fn variance(a: &VarianceArgs) -> Result<(), String> {
-    let spec = common::cli::load_spec(&a.scenario, &Default::default())?;
+    let spec = common::run::cli::load_spec(&a.scenario, &Default::default())?;
     let setup = spec
         .build()
         .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?;
@@ -164,7 +164,7 @@ pub fn variance(a: &VarianceArgs) -> Result<(), String> {
         return Err("--samples: must be at least 2".into());
     }
     let theta = theta_from(&a.theta, &setup)?;
-    let ev = common::exact::Exact::new(&setup).evaluate(&theta, true);
+    let ev = common::learn::exact::Exact::new(setup.problem()).evaluate(&theta, true);
     let grad = ev.gradient.expect("asked for");
     let g2 = grad.as_slice().iter().map(|g| g * g).sum::<f64>() / setup.n() as f64;
     println!(

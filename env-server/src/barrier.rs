@@ -179,7 +179,7 @@ impl Server {
                 for &i in &ids {
                     self.host_of.insert(i, name.clone());
                 }
-                tracing::info!("env-server: agent host `{name}` runs {} agents ({}); their observations go in one batch per step", ids.len(), common::placement::format_ids(&ids));
+                tracing::info!("env-server: agent host `{name}` runs {} agents ({}); their observations go in one batch per step", ids.len(), common::model::placement::format_ids(&ids));
                 self.hosts.insert(name, (nonce, ids.into_iter().collect()));
             }
             (SampleKind::Delete, Ok(Member::Host { name, nonce, .. }))

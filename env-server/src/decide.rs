@@ -14,8 +14,8 @@
 //! before a decision, for an iteration the decision redoes, is dropped (`is_current`).
 
 use crate::*;
-use common::membership::Join;
-use common::wire::Wanted;
+use common::protocol::membership::Join;
+use common::protocol::wire::Wanted;
 
 pub(crate) struct Decider {
     pub(crate) after: Duration,

@@ -1,5 +1,5 @@
 //! `env-server`: owns the transition model and the rewards, runs the episodes of Algorithm 1
-//! in lockstep with all agents (driving `common::env_core::EnvCore`), and sends each agent only
+//! in lockstep with all agents (driving `common::protocol::env_core::EnvCore`), and sends each agent only
 //! its own state and reward. By default it holds the Zenoh router (tcp/127.0.0.1:7447), so a
 //! local run needs nothing else; `--listen/--connect/--config` join any other deployment.
 //!
@@ -33,13 +33,14 @@ use session::run;
 use state::EnvState;
 
 use clap::Parser;
-use common::agent::DropKind;
-use common::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
-use common::membership::{is_current, Decision, EpochSetups};
-use common::rng::Who;
-use common::scenario::{EnvFactory, EnvSpec, Setup};
-use common::served::ModelHello;
-use common::wire::{
+use common::model::rng::Who;
+use common::protocol::agent::DropKind;
+use common::protocol::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
+use common::protocol::epochs::EpochSetups;
+use common::protocol::membership::{is_current, Decision};
+use common::protocol::scenario::{EnvFactory, EnvSpec, Setup};
+use common::protocol::served::ModelHello;
+use common::protocol::wire::{
     ActBatch, Action, Control, ControlKind, Monitor, ObsBatch, Observation, Resend, Status, Want,
 };
 use net::codec::{agent_name, decode_gen, host_name};
@@ -99,7 +100,7 @@ const RESEND_HOST: usize = 6;
 
 /// The whole `env-server` program: parses the command line and runs the env-server, with
 /// `custom` building the environment of a `"kind": "custom"` scenario. The stock binary passes
-/// `common::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
+/// `common::protocol::scenario::no_custom_env`; a crate with its own `FactoredEnv` passes its factory
 /// (examples/traffic).
 pub fn main_with(custom: EnvFactory) -> ExitCode {
     net::init_logging();

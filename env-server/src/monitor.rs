@@ -3,12 +3,12 @@
 //! same run folder as the in-process runner (metrics.csv, final_theta.json, summary.json,
 //! config.json); `dscp plot <folder>` draws the curves.
 
-use common::exact::Exact;
-use common::membership::EpochSetups;
-use common::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
-use common::params::{HeldRows, Params};
-use common::scenario::Setup;
-use common::wire::{self, Status};
+use common::learn::exact::Exact;
+use common::model::params::{HeldRows, Params};
+use common::protocol::epochs::EpochSetups;
+use common::protocol::scenario::Setup;
+use common::protocol::wire::{self, Status};
+use common::run::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -40,7 +40,7 @@ pub struct Monitor<'a> {
 #[serde(deny_unknown_fields)]
 pub struct MonitorState {
     pub pending: BTreeMap<u64, BTreeMap<usize, wire::Monitor>>,
-    #[serde(with = "common::metrics::rows_serde")]
+    #[serde(with = "common::run::metrics::rows_serde")]
     pub rows: Vec<Row>,
     /// The episode returns not yet in a row (Monte Carlo J).
     #[serde(default)]
@@ -100,7 +100,7 @@ impl<'a> Monitor<'a> {
             let exact: Vec<Option<Exact>> = epochs
                 .all()
                 .iter()
-                .map(|s| (every > 0 && s.env.served().is_none()).then(|| Exact::new(s)))
+                .map(|s| (every > 0 && s.env.served().is_none()).then(|| Exact::new(s.problem())))
                 .collect();
             match restored {
                 // After a restart: the rows so far are written again, the partial reports kept.
@@ -157,7 +157,7 @@ impl<'a> Monitor<'a> {
         self.exact = epochs
             .all()
             .iter()
-            .map(|s| (self.every > 0 && s.env.served().is_none()).then(|| Exact::new(s)))
+            .map(|s| (self.every > 0 && s.env.served().is_none()).then(|| Exact::new(s.problem())))
             .collect();
         let dropped: Vec<u64> = self
             .rows
@@ -227,7 +227,7 @@ impl<'a> Monitor<'a> {
         }
         let (j_mc, se) = self
             .returns
-            .take(common::metrics::previous_point(t, MC_EVERY), t);
+            .take(common::run::metrics::previous_point(t, MC_EVERY), t);
         let epoch = self.epochs.at(t);
         let nan = f64::NAN;
         let row = [
@@ -345,7 +345,7 @@ impl<'a> Monitor<'a> {
             };
             let err = estimation_error(setup, estimates.iter().map(|(i, e)| (*i, e)), &before);
             // A row's reports come after its episode, so its iterations are all in.
-            let prev = common::metrics::previous_point(t, self.every);
+            let prev = common::run::metrics::previous_point(t, self.every);
             let (j_mc, se) = self.returns.take(prev, t);
             let row = [
                 t as f64,
@@ -472,7 +472,7 @@ impl<'a> Monitor<'a> {
                 "max": statuses.values().filter_map(|st| st.peak_rss_mib).fold(f64::NAN, f64::max),
                 "mean": statuses.values().filter_map(|st| st.peak_rss_mib).sum::<f64>() / statuses.len().max(1) as f64,
             },
-            "env_server_peak_rss_mib": common::metrics::peak_rss_mib(),
+            "env_server_peak_rss_mib": common::run::metrics::peak_rss_mib(),
             "final_members": self.epochs.at(self.total).n_members(),
             "run_dir": self.dir.display().to_string(),
         });
@@ -487,7 +487,7 @@ impl<'a> Monitor<'a> {
                 (true, Some(r)) if !r[6].is_nan() => format!(
                     "not evaluated exactly ({}); Monte Carlo J of iterations {}..{} = {:.4} +- {:.4}",
                     if self.every == 0 { "--monitor-every 0" } else { "a served model" },
-                    common::metrics::previous_point(r[0] as u64, if self.every == 0 { MC_EVERY } else { self.every }) + 1,
+                    common::run::metrics::previous_point(r[0] as u64, if self.every == 0 { MC_EVERY } else { self.every }) + 1,
                     r[0] as u64,
                     r[6],
                     r[7]

@@ -207,7 +207,7 @@ impl Server {
                 "key {}: host `{h}` sent an action of agent {}, which it does not run (its token declares {}): the batch is refused",
                 m.key,
                 a.id,
-                common::placement::format_ids(&ids.iter().copied().collect::<Vec<_>>())
+                common::model::placement::format_ids(&ids.iter().copied().collect::<Vec<_>>())
             );
             self.note_drop(DropKind::Invalid, &why);
             return Vec::new();

@@ -6,7 +6,7 @@
 //! Everything else is denied by default. A read-only `watch` user may see the whole run.
 
 use crate::Keys;
-use common::graph::Graph;
+use common::model::graph::Graph;
 use serde_json::{json, Value};
 
 /// One process's identity.

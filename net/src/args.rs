@@ -1,8 +1,8 @@
 //! Network flags shared by every process, in the style of zenoh's examples.
 
 use clap::{Args, ValueEnum};
-use common::cli::{load_spec, Overrides};
-use common::scenario::Setup;
+use common::protocol::scenario::Setup;
+use common::run::cli::{load_spec, Overrides};
 use std::path::PathBuf;
 use zenoh::Config;
 
@@ -143,11 +143,14 @@ pub struct RunArgs {
 impl RunArgs {
     /// The validated scenario; errors name the file and the field.
     pub fn setup(&self) -> Result<Setup, String> {
-        self.setup_with(common::scenario::no_custom_env)
+        self.setup_with(common::protocol::scenario::no_custom_env)
     }
 
     /// `setup`, with `custom` building the environments of `"kind": "custom"`.
-    pub fn setup_with(&self, custom: common::scenario::EnvFactory) -> Result<Setup, String> {
+    pub fn setup_with(
+        &self,
+        custom: common::protocol::scenario::EnvFactory,
+    ) -> Result<Setup, String> {
         let spec = load_spec(&self.scenario, &self.overrides)?;
         spec.build_with(custom)
             .map_err(|e| format!("scenario {}: {e}", self.scenario.display()))

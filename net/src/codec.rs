@@ -1,7 +1,7 @@
 //! JSON payloads in an `Envelope` (schema version, run, sender). Decoding errors name the key
 //! and the problem; the caller counts, logs and drops the message.
 
-use common::wire::{Envelope, SCHEMA_VERSION};
+use common::protocol::wire::{Envelope, SCHEMA_VERSION};
 use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 

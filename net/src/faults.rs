@@ -9,7 +9,7 @@
 //! of an iteration that died unfinished (counts kept in the checkpoint would lose those).
 
 use clap::Args;
-use common::rng::{self, Stream, Who};
+use common::model::rng::{self, Stream, Who};
 use rand::Rng;
 use std::io::Write;
 use std::path::{Path, PathBuf};

@@ -120,7 +120,7 @@ impl Keys {
     }
     /// An agent host's token: its name, and the ids it runs (`placement::format_ids`).
     pub fn alive_host(&self, h: &str, hash: &str, nonce: &str, ids: &[usize]) -> String {
-        let ids = common::placement::format_ids(ids);
+        let ids = common::model::placement::format_ids(ids);
         format!("{}/alive/host/{h}/{hash}/{nonce}/{ids}", self.base)
     }
     pub fn alive_hosts_all(&self) -> String {
@@ -188,7 +188,7 @@ impl Keys {
                 name: name.to_string(),
                 hash: hash.to_string(),
                 nonce: nonce.to_string(),
-                ids: common::placement::parse_ids(ids)
+                ids: common::model::placement::parse_ids(ids)
                     .map_err(|e| format!("liveliness token `{key}`: {e}"))?,
             }),
             _ => Err(format!(

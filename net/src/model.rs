@@ -1,8 +1,8 @@
-//! The env-server's client of a served transition model (`common::served`): each question is
+//! The env-server's client of a served transition model (`common::protocol::served`): each question is
 //! a Zenoh query on `<prefix>/<run>/model/<kind>`, asked once a model serves the key, and
 //! failed with an error naming the key and the question once `--model-timeout` is spent.
 
-use common::served::{ModelHello, ModelInfo, ModelQuery, ModelReply};
+use common::protocol::served::{ModelHello, ModelInfo, ModelQuery, ModelReply};
 use serde::de::DeserializeOwned;
 use std::time::{Duration, Instant};
 use zenoh::Session;

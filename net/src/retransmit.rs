@@ -28,7 +28,7 @@
 //! only a loss causes, such as for an episode's first observation, which is normally there
 //! before it is needed) uses the estimate over all kinds.
 
-use common::wire::{Want, Wanted};
+use common::protocol::wire::{Want, Wanted};
 use std::time::Duration;
 
 /// SRTT and RTTVAR of one kind of wait, in seconds.

@@ -348,7 +348,8 @@ pub fn final_theta_bits(results: &Path) -> Vec<u64> {
 pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
     let mut sp = crate::spec(name);
     sp.iterations = iterations;
-    let mut sim = common::sim::InProcess::new(std::sync::Arc::new(sp.build().expect("scenario")));
+    let mut sim =
+        common::run::sim::InProcess::new(std::sync::Arc::new(sp.build().expect("scenario")));
     for _ in 0..iterations {
         sim.run_iteration().expect("in-process run");
     }
@@ -371,7 +372,7 @@ fn paper_env(
     PathBuf,
     u16,
     Vec<String>,
-    common::scenario::ScenarioSpec,
+    common::protocol::scenario::ScenarioSpec,
     Proc,
 ) {
     let mut sp = crate::spec("paper-path-planning");
@@ -419,11 +420,11 @@ pub fn paper_hosts_deployment(
     let mut procs = vec![env];
     let graph = sp.build_graph().expect("graph");
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let parts = common::placement::bfs_parts(&graph, hosts).expect("placement");
+    let parts = common::model::placement::bfs_parts(&graph, hosts).expect("placement");
     for (h, part) in parts.iter().enumerate() {
         let extra = host_extra(h);
         let extra: Vec<&str> = extra.iter().map(String::as_str).collect();
-        let ids = common::placement::format_ids(part);
+        let ids = common::model::placement::format_ids(part);
         procs.push(host_at(&dir, &common, &endpoint, &ids, &extra));
     }
     (dir, file, endpoint, common, procs)
@@ -465,7 +466,7 @@ pub fn expect_refusal(p: &mut Proc, needle: &str) {
 /// contains `cause`; returns its first iteration.
 pub fn second_epoch(results: &Path, gone: &[usize], cause: &str) -> u64 {
     let log = std::fs::read_to_string(results.join("membership.jsonl")).expect("membership.jsonl");
-    let m = common::membership::Membership::from_jsonl(&log, "membership.jsonl")
+    let m = common::protocol::membership::Membership::from_jsonl(&log, "membership.jsonl")
         .expect("membership.jsonl");
     assert_eq!(m.epochs().len(), 2, "membership.jsonl:\n{log}");
     let e = &m.epochs()[1];

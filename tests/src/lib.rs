@@ -3,7 +3,7 @@
 
 pub mod deploy;
 
-use common::scenario::{ScenarioSpec, Setup};
+use common::protocol::scenario::{ScenarioSpec, Setup};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -24,9 +24,9 @@ pub fn as_tables(name: &str) -> ScenarioSpec {
     let base = spec(name);
     let setup = base.build().unwrap_or_else(|e| panic!("{e}"));
     let tables =
-        common::env::tabular::to_spec(setup.env.as_ref()).unwrap_or_else(|e| panic!("{e}"));
+        common::model::env::tabular::to_spec(setup.env.as_ref()).unwrap_or_else(|e| panic!("{e}"));
     let mut tab = base.clone();
-    tab.environment = common::scenario::EnvSpec::Tabular(tables);
+    tab.environment = common::protocol::scenario::EnvSpec::Tabular(tables);
     tab
 }
 
@@ -311,8 +311,8 @@ pub fn mean_test(m: &Moments, exact: &[f64], alpha: f64) -> MeanTest {
 /// The paper scenario's membership changes used by the tests, at iterations `at`: agent 4
 /// leaves, a new agent 10 joins between 3 and 5, the edge (0, 7) is added, and agent 4 comes
 /// back (as a join, from theta = 0) next to 9.
-pub fn paper_churn(at: [u64; 4]) -> Vec<common::membership::Change> {
-    use common::membership::{Change, EdgeChange, Join};
+pub fn paper_churn(at: [u64; 4]) -> Vec<common::protocol::membership::Change> {
+    use common::protocol::membership::{Change, EdgeChange, Join};
     vec![
         Change {
             at: at[0],

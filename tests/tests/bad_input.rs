@@ -4,7 +4,7 @@
 //! match its key, a key of no agent. Each must be rejected, counted and logged with its key
 //! and reason; every process keeps running and the result is bit-identical to the clean run.
 
-use common::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
+use common::protocol::wire::{Action, Mix, NeighbourBody, NeighbourMsg, Observation};
 use dscp_tests::deploy::{
     agent, client_config, client_runtime, common_args, env_server, expect_success,
     final_theta_bits, free_port, in_process_bits, serial, temp_dir,

@@ -2,14 +2,14 @@
 //! TD updates (SARSA for SAC's Q, TD(0) for DPG's V) and the actor weighting
 //! gamma^t (1/N) sum_{j in N^kappa_i} signal_j, checked against the episode's own trace.
 
-use common::baselines::{
+use common::model::graph::Graph;
+use common::run::baselines::{
     ascend_to_stationary, dpg, neighbourhood_key, sac, BaselineConfig, ExactAscent,
 };
-use common::graph::Graph;
 use dscp_tests::spec;
 use std::sync::Arc;
 
-fn baseline_setup() -> Arc<common::scenario::Setup> {
+fn baseline_setup() -> Arc<common::protocol::scenario::Setup> {
     let mut sp = spec("paper-path-planning");
     sp.kappa_p = 0;
     Arc::new(sp.build().unwrap())
@@ -136,7 +136,7 @@ fn armijo_ascent_starts_where_it_is_told() {
         r.run_iteration();
     }
     let start = r.theta.clone();
-    let j_start = common::exact::objective(&s, &start);
+    let j_start = common::learn::exact::objective(s.problem(), &start);
     let tol = 2e-2;
     let found = ascend_to_stationary(&s, start, tol, 16.0, 10_000, |_, _, _, _| {});
     assert!(

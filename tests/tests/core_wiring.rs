@@ -4,8 +4,8 @@
 //! N^{kappa_p+kappa_r}_i over T1..=T1+T2, snapshot of N^{kappa_p}_i at T1, the agent's
 //! estimates theta-hat^i). Bit-identical, for kappa_p = 0, 1, 2.
 
-use common::estimator::{coupled_gradient, g_hat, q_hat};
-use common::sim::InProcess;
+use common::learn::estimator::{coupled_gradient, g_hat, q_hat};
+use common::run::sim::InProcess;
 use dscp_tests::spec;
 use std::sync::Arc;
 
@@ -24,8 +24,8 @@ fn core_update_is_eq_18_on_the_env_trace() {
             let trace = sim.env().trace().unwrap().to_vec();
             // The horizons: T1 + T2 + 1 steps; find T1 from the agents' own stream-free record:
             // the env core draws them first from its stream, so redraw them here.
-            let mut rng = common::rng::stream(s.spec.seed, common::rng::Who::Env, t);
-            let h = common::estimator::Horizons::draw(&mut rng, s.gamma());
+            let mut rng = common::model::rng::stream(s.spec.seed, common::model::rng::Who::Env, t);
+            let h = common::learn::estimator::Horizons::draw(&mut rng, s.gamma());
             assert_eq!(trace.len() as u64, h.steps());
             let eta = s.spec.step_size.at(t);
             for (i, agent) in sim.agents().iter().enumerate() {

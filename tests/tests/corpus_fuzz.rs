@@ -7,10 +7,10 @@
 //! `cargo test -p dscp-tests --test corpus_fuzz -- --ignored regenerate_wire_corpus` rewrites
 //! `tests/corpus/wire/` from a real tiny-line iteration through the real encoder.
 
-use common::agent::{AgentCore, AgentInput, AgentOutput};
-use common::env_core::{EnvCore, EnvInput, EnvOutput};
-use common::scenario::ScenarioSpec;
-use common::wire::{Action, Control, Monitor, NeighbourMsg, Observation, Resend, Status};
+use common::protocol::agent::{AgentCore, AgentInput, AgentOutput};
+use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
+use common::protocol::scenario::ScenarioSpec;
+use common::protocol::wire::{Action, Control, Monitor, NeighbourMsg, Observation, Resend, Status};
 use dscp_tests::setup;
 use net::codec::{decode, encode};
 use proptest::prelude::*;
@@ -204,19 +204,19 @@ proptest! {
         if let Ok(spec) = ScenarioSpec::from_json(&text) {
             // Keep what gets built small (a mutated size can ask for millions of agents).
             let small = match &spec.graph {
-                common::scenario::GraphSpec::Edges { n, .. }
-                | common::scenario::GraphSpec::Ring { n }
-                | common::scenario::GraphSpec::Line { n } => *n <= 64,
-                common::scenario::GraphSpec::Grid { rows, cols } => rows.saturating_mul(*cols) <= 64,
-                common::scenario::GraphSpec::Prism { k } => *k <= 32,
-                common::scenario::GraphSpec::RandomGeometric { n, .. } => *n <= 64,
+                common::protocol::scenario::GraphSpec::Edges { n, .. }
+                | common::protocol::scenario::GraphSpec::Ring { n }
+                | common::protocol::scenario::GraphSpec::Line { n } => *n <= 64,
+                common::protocol::scenario::GraphSpec::Grid { rows, cols } => rows.saturating_mul(*cols) <= 64,
+                common::protocol::scenario::GraphSpec::Prism { k } => *k <= 32,
+                common::protocol::scenario::GraphSpec::RandomGeometric { n, .. } => *n <= 64,
             };
             let env_small = match &spec.environment {
-                common::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
-                common::scenario::EnvSpec::PathPlanning(_) => true,
-                common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
-                common::scenario::EnvSpec::Custom(_) => true,
-                    common::scenario::EnvSpec::Served(_) => true,
+                common::protocol::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
+                common::protocol::scenario::EnvSpec::PathPlanning(_) => true,
+                common::protocol::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
+                common::protocol::scenario::EnvSpec::Custom(_) => true,
+                    common::protocol::scenario::EnvSpec::Served(_) => true,
             };
             if small && env_small && spec.kappa_p <= 4 {
                 let _ = spec.build();
@@ -338,7 +338,7 @@ fn regenerate_wire_corpus() {
             "corpus",
             "env",
             &Control {
-                kind: common::wire::ControlKind::Go,
+                kind: common::protocol::wire::ControlKind::Go,
                 scenario_hash: s.hash.clone(),
                 start: 1,
                 iterations: 10,

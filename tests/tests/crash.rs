@@ -3,7 +3,7 @@
 //! arguments; seeded faults lose, duplicate and delay messages on the wire. The final theta
 //! must be bit-identical to the uninterrupted in-process run.
 
-use common::rng::{self, Who};
+use common::model::rng::{self, Who};
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits,
     serial, temp_dir, Proc,

@@ -3,8 +3,8 @@
 //! in-process runner), keep to the paper's locality (audited from a recorder on
 //! `dscp/<run>/**`), and end every failure in a clear error within its timeout.
 
-use common::graph::Graph;
-use common::sim::InProcess;
+use common::model::graph::Graph;
+use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
     temp_dir, Proc,
@@ -111,7 +111,7 @@ fn local_push_sum_deployment_is_bit_identical_and_local() {
     let results = audit("ring-50", "audit-local", &overrides);
     let mut sp = spec("ring-50");
     sp.iterations = 30;
-    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    sp.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
     let mut sim = InProcess::new(Arc::new(sp.build().unwrap()));
     sim.run_to(30).unwrap();
     let local = theta_bits(&sim);
@@ -145,12 +145,12 @@ fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
 /// `audit` of the scenario `sp` (written in `file`): each message is checked against the
 /// graph of the membership epoch of its iteration.
 fn audit_spec(
-    mut sp: common::scenario::ScenarioSpec,
+    mut sp: common::protocol::scenario::ScenarioSpec,
     file: &std::path::Path,
     run: &str,
     overrides: &[&str],
 ) -> std::path::PathBuf {
-    common::cli::Overrides {
+    common::run::cli::Overrides {
         estimates: overrides
             .windows(2)
             .find(|w| w[0] == "--estimates")
@@ -479,10 +479,10 @@ fn the_best_variant_deployment_is_bit_identical_to_in_process() {
     ];
     let results = deploy("paper-path-planning", "ident-es-adam", &flags);
     let mut sp = spec("paper-path-planning");
-    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
-    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
-    sp.optimizer = common::optimizer::Optimizer::adam();
-    sp.step_size = common::schedule::StepSize::Harmonic {
+    sp.gradient_estimator = common::learn::estimator::GradientEstimator::EveryStep;
+    sp.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
+    sp.optimizer = common::learn::optimizer::Optimizer::adam();
+    sp.step_size = common::learn::schedule::StepSize::Harmonic {
         a: 300.0,
         b: 10000.0,
     };

@@ -3,9 +3,9 @@
 //! uninterrupted run; moving every message through JSON changes no bit; a different seed
 //! gives a different run.
 
-use common::agent::AgentCheckpoint;
-use common::scenario::Setup;
-use common::sim::{InProcess, Transport};
+use common::protocol::agent::AgentCheckpoint;
+use common::protocol::scenario::Setup;
+use common::run::sim::{InProcess, Transport};
 use dscp_tests::spec;
 use std::sync::Arc;
 
@@ -119,10 +119,10 @@ fn delivery_order_changes_no_bit() {
 fn every_step_adam_is_deterministic_and_resumable() {
     let mut sp = spec("paper-path-planning");
     sp.seed = 5;
-    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
-    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
-    sp.optimizer = common::optimizer::Optimizer::adam();
-    sp.step_size = common::schedule::StepSize::Constant { value: 0.01 };
+    sp.gradient_estimator = common::learn::estimator::GradientEstimator::EveryStep;
+    sp.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
+    sp.optimizer = common::learn::optimizer::Optimizer::adam();
+    sp.step_size = common::learn::schedule::StepSize::Constant { value: 0.01 };
     let s = Arc::new(sp.build().unwrap());
     let full = run(&s, 200, Transport::Direct);
     let first = run(&s, 77, Transport::Direct);

@@ -2,9 +2,9 @@
 //! collisions on the same edge at the same step among 1-hop neighbours, the free
 //! destination and its literal variant) and wireless power control (Remark 1).
 
-use common::env::power_control::{PowerControl, PowerControlParams};
-use common::env::FactoredEnv;
-use common::graph::Graph;
+use common::model::env::power_control::{PowerControl, PowerControlParams};
+use common::model::env::FactoredEnv;
+use common::model::graph::Graph;
 use dscp_tests::{setup, spec};
 
 // Paper map indices: b1..b5 = 0..4, c1..c4 = 5..8, d1..d3 = 9..11, e = 12.
@@ -54,7 +54,7 @@ fn rewards(env: &dyn FactoredEnv, states: &[usize], actions: &[usize]) -> Vec<f6
     let mut local = Vec::new();
     (0..env.n_agents())
         .map(|i| {
-            common::env::gather_local(env, i, states, actions, &mut local);
+            common::model::env::gather_local(env, i, states, actions, &mut local);
             env.reward(i, &local)
         })
         .collect()
@@ -125,7 +125,7 @@ fn path_planning_rewards_case_by_case() {
 #[test]
 fn literal_variant_charges_at_the_destination() {
     let mut sp = spec("paper-path-planning");
-    if let common::scenario::EnvSpec::PathPlanning(p) = &mut sp.environment {
+    if let common::protocol::scenario::EnvSpec::PathPlanning(p) = &mut sp.environment {
         p.arrival_is_free = false;
     }
     let s = sp.build().unwrap();

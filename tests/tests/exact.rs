@@ -2,11 +2,11 @@
 //! central finite differences, and J against independent Monte Carlo rollouts of the
 //! simulator (which uses the environment's reward directly, not the evaluator's algebra).
 
-use common::estimator::{env_step, initial_states};
-use common::exact::Exact;
-use common::params::Params;
-use common::rng::{categorical, stream, Who};
-use common::scenario::Setup;
+use common::learn::estimator::{env_step, initial_states};
+use common::learn::exact::Exact;
+use common::model::params::Params;
+use common::model::rng::{categorical, stream, Who};
+use common::protocol::scenario::Setup;
 use dscp_tests::{setup, spec};
 
 fn random_theta(s: &Setup, scale: f64, seed: u64) -> Params {
@@ -16,14 +16,14 @@ fn random_theta(s: &Setup, scale: f64, seed: u64) -> Params {
 #[test]
 fn j_at_zero_matches_the_reference() {
     let s = setup("paper-path-planning");
-    let j = Exact::new(&s).objective(&Params::zeros(s.n(), s.dim()));
+    let j = Exact::new(s.problem()).objective(&Params::zeros(s.n(), s.dim()));
     assert!((j - -2.594085).abs() < 5e-7, "J(0) = {j}");
     // Uniform policies: kappa_p does not matter.
     for kappa_p in [0, 1] {
         let mut sp = spec("paper-path-planning");
         sp.kappa_p = kappa_p;
         let s = sp.build().unwrap();
-        let j2 = Exact::new(&s).objective(&Params::zeros(s.n(), s.dim()));
+        let j2 = Exact::new(s.problem()).objective(&Params::zeros(s.n(), s.dim()));
         assert!((j2 - j).abs() < 1e-12, "kappa_p = {kappa_p}: {j2}");
     }
 }
@@ -37,7 +37,7 @@ fn rushing_upper_edges_matches_the_reference() {
             theta.row_mut(i)[st * 3 + 1] = 12.0;
         }
     }
-    let j = Exact::new(&s).objective(&theta);
+    let j = Exact::new(s.problem()).objective(&theta);
     assert!((j - -1.541).abs() < 5e-4, "J(rush) = {j}");
     assert!(
         j < -0.5 * (1.0 + 0.9 + 0.81),
@@ -50,7 +50,7 @@ fn check_gradient(name: &str, kappa_p: u32, coords: usize) {
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     let theta = random_theta(&s, 1.0, 5 + kappa_p as u64);
-    let ex = Exact::new(&s);
+    let ex = Exact::new(s.problem());
     let grad = ex.evaluate(&theta, true).gradient.unwrap();
     let k_total = s.n() * s.dim();
     let step = (k_total / coords).max(1);
@@ -133,7 +133,7 @@ fn exact_j_agrees_with_monte_carlo() {
     ] {
         let s = setup(name);
         let theta = random_theta(&s, scale, 3);
-        let exact = Exact::new(&s).objective(&theta);
+        let exact = Exact::new(s.problem()).objective(&theta);
         let (mean, se) = monte_carlo(&s, &theta, 20_000, 17);
         let z = (mean - exact) / se;
         println!("{name}: exact J = {exact:.6}, Monte Carlo {mean:.6} +- {se:.6} (z = {z:.2})");

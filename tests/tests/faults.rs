@@ -5,12 +5,12 @@
 //! `run_to` lets each process begin its next iteration as soon as it completes one, as the
 //! deployed processes do, so that crashes hit neighbours that are an iteration apart.
 
-use common::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
-use common::env_core::{EnvCore, EnvInput};
-use common::rng::{self, Who};
-use common::scenario::Setup;
-use common::sim::{Crash, Faults, InProcess};
-use common::wire::Peer;
+use common::model::rng::{self, Who};
+use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
+use common::protocol::env_core::{EnvCore, EnvInput};
+use common::protocol::scenario::Setup;
+use common::protocol::wire::Peer;
+use common::run::sim::{Crash, Faults, InProcess};
 use dscp_tests::spec;
 use rand::Rng;
 use std::sync::Arc;
@@ -273,7 +273,7 @@ fn local_push_sum_processes_killed_together_resume_bit_identically() {
     let mut sp = spec("ring-20");
     sp.kappa_p = 1;
     sp.seed = 22;
-    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    sp.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
     let s = Arc::new(sp.build().unwrap());
     let failed = correlated_cases(&s, 60);
     assert!(failed.is_empty(), "{failed:#?}");
@@ -425,7 +425,7 @@ fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
     let mut sp = spec("ring-20");
     sp.kappa_p = 1;
     sp.seed = 13;
-    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    sp.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
     let s = Arc::new(sp.build().unwrap());
     let reference = clean(&s, 30);
     let messages = reference.stats().messages;
@@ -509,12 +509,12 @@ fn a_checkpoint_keeps_what_its_iteration_sent() {
         }),
         ("core.sent.breve", {
             let mut c = c.clone();
-            c.sent.as_mut().unwrap().breve = common::params::Params::zeros(2, s.dim());
+            c.sent.as_mut().unwrap().breve = common::model::params::Params::zeros(2, s.dim());
             c
         }),
         ("core.sent.p", {
             let mut c = c.clone();
-            c.sent.as_mut().unwrap().p = common::estimates::Weights::One(-1.0);
+            c.sent.as_mut().unwrap().p = common::protocol::estimates::Weights::One(-1.0);
             c
         }),
         ("core.sent", {
@@ -537,8 +537,8 @@ fn a_checkpoint_keeps_what_its_iteration_sent() {
 /// just the observation asked for (the env is never ahead of an agent's action).
 #[test]
 fn one_targeted_request_brings_the_rest_of_a_completed_episode() {
-    use common::env_core::EnvOutput;
-    use common::wire::{Action, Want, Wanted};
+    use common::protocol::env_core::EnvOutput;
+    use common::protocol::wire::{Action, Want, Wanted};
     let s = setup_with("paper-path-planning", 2, 5);
     let n = s.n();
     let mut env = EnvCore::new(s.clone());
@@ -603,7 +603,7 @@ fn one_targeted_request_brings_the_rest_of_a_completed_episode() {
 fn a_learnt_baseline_survives_crashes_and_its_checkpoint_is_checked() {
     let mut sp = spec("paper-path-planning");
     sp.seed = 24;
-    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
+    sp.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
     let s = Arc::new(sp.build().unwrap());
     let failed = correlated_cases(&s, 30);
     assert!(failed.is_empty(), "{failed:#?}");
@@ -636,10 +636,10 @@ fn a_checkpoint_made_in_an_old_ones_buffers_equals_a_fresh_one() {
     let mut sp = spec("ring-20");
     sp.kappa_p = 1;
     sp.seed = 31;
-    sp.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
-    sp.q_baseline = common::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
-    sp.gradient_estimator = common::estimator::GradientEstimator::EveryStep;
-    sp.optimizer = common::optimizer::Optimizer::Adam {
+    sp.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    sp.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.01 };
+    sp.gradient_estimator = common::learn::estimator::GradientEstimator::EveryStep;
+    sp.optimizer = common::learn::optimizer::Optimizer::Adam {
         beta1: 0.9,
         beta2: 0.999,
         epsilon: 1e-8,
@@ -682,7 +682,7 @@ fn inputs_held_for_an_iteration_a_decision_redoes_are_handed_back() {
             _ => None,
         })
         .expect("l's mix to agent 0");
-    let early = common::wire::NeighbourMsg {
+    let early = common::protocol::wire::NeighbourMsg {
         iteration: 2,
         ..mix
     };

@@ -1,11 +1,13 @@
 //! Seeded mutation fuzzing (no new dependencies): the scenario parser and the agent and
 //! environment cores must turn any input into an error or a counted drop, never a panic.
 
-use common::agent::{AgentCore, AgentInput, AgentOutput};
-use common::env_core::{EnvCore, EnvInput};
-use common::rng::{stream, Who};
-use common::scenario::ScenarioSpec;
-use common::wire::{Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report};
+use common::model::rng::{stream, Who};
+use common::protocol::agent::{AgentCore, AgentInput, AgentOutput};
+use common::protocol::env_core::{EnvCore, EnvInput};
+use common::protocol::scenario::ScenarioSpec;
+use common::protocol::wire::{
+    Action, Delta, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report,
+};
 use dscp_tests::{scenario_path, setup};
 use rand::Rng;
 use std::sync::Arc;
@@ -47,19 +49,21 @@ fn mutated_scenarios_never_panic() {
                 // Building may fail, but must not panic (huge graphs are refused by size
                 // only if they are invalid; keep the fuzzed sizes small).
                 let small = match &spec.graph {
-                    common::scenario::GraphSpec::Edges { n, .. }
-                    | common::scenario::GraphSpec::Ring { n }
-                    | common::scenario::GraphSpec::Line { n } => *n <= 64,
-                    common::scenario::GraphSpec::Grid { rows, cols } => rows * cols <= 64,
-                    common::scenario::GraphSpec::Prism { k } => *k <= 32,
-                    common::scenario::GraphSpec::RandomGeometric { n, .. } => *n <= 64,
+                    common::protocol::scenario::GraphSpec::Edges { n, .. }
+                    | common::protocol::scenario::GraphSpec::Ring { n }
+                    | common::protocol::scenario::GraphSpec::Line { n } => *n <= 64,
+                    common::protocol::scenario::GraphSpec::Grid { rows, cols } => rows * cols <= 64,
+                    common::protocol::scenario::GraphSpec::Prism { k } => *k <= 32,
+                    common::protocol::scenario::GraphSpec::RandomGeometric { n, .. } => *n <= 64,
                 };
                 let env_small = match &spec.environment {
-                    common::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
-                    common::scenario::EnvSpec::PathPlanning(_) => true,
-                    common::scenario::EnvSpec::Tabular(t) => t.n_states * t.n_actions <= 64,
-                    common::scenario::EnvSpec::Custom(_) => true,
-                    common::scenario::EnvSpec::Served(_) => true,
+                    common::protocol::scenario::EnvSpec::PowerControl(p) => p.p_max <= 16,
+                    common::protocol::scenario::EnvSpec::PathPlanning(_) => true,
+                    common::protocol::scenario::EnvSpec::Tabular(t) => {
+                        t.n_states * t.n_actions <= 64
+                    }
+                    common::protocol::scenario::EnvSpec::Custom(_) => true,
+                    common::protocol::scenario::EnvSpec::Served(_) => true,
                 };
                 if small && env_small {
                     accepted += spec.build().is_ok() as usize;
@@ -75,7 +79,7 @@ fn mutated_scenarios_never_panic() {
 
 /// A random message for agent `to`, near iteration `t`, often plausible, sometimes not.
 fn random_input(
-    rng: &mut common::rng::Stream,
+    rng: &mut common::model::rng::Stream,
     n: usize,
     d: usize,
     to: usize,
@@ -83,14 +87,14 @@ fn random_input(
 ) -> AgentInput {
     let iteration = t + rng.random_range(0..3) - 1;
     let from = rng.random_range(0..n + 2);
-    let len = |rng: &mut common::rng::Stream, ok: usize| {
+    let len = |rng: &mut common::model::rng::Stream, ok: usize| {
         if rng.random_bool(0.8) {
             ok
         } else {
             rng.random_range(0..ok + 3)
         }
     };
-    let val = |rng: &mut common::rng::Stream| {
+    let val = |rng: &mut common::model::rng::Stream| {
         if rng.random_bool(0.05) {
             f64::NAN
         } else if rng.random_bool(0.05) {

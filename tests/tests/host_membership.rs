@@ -8,7 +8,7 @@
 //! iteration, and what one of them sent under the old generation must be dropped as stale by
 //! its in-memory neighbours, not filed under the new epoch.
 
-use common::placement::{format_ids, parse_ids};
+use common::model::placement::{format_ids, parse_ids};
 use dscp_tests::deploy::{
     assert_metrics_match_replay_but_one, expect_refusal, expect_success, host_at,
     metrics_rows as metrics, paper_hosts_deployment, replay_membership as replay, second_epoch,

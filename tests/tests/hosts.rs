@@ -4,8 +4,8 @@
 //! processes of one agent, a host killed with SIGKILL and restarted; a batch naming an agent
 //! its sender does not run is refused by the env-server and by a host.
 
-use common::placement::{bfs_parts, format_ids, parse_ids};
-use common::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation, Resend};
+use common::model::placement::{bfs_parts, format_ids, parse_ids};
+use common::protocol::wire::{ActBatch, Action, HostedAction, ObsBatch, Observation, Resend};
 use dscp_tests::deploy::{
     agent_at, bin_dir, client_config, client_runtime, common_args, dscp_run_bits, env_server,
     expect_success, final_theta_bits, free_port, host_at, serial, tail, temp_dir, Proc,

@@ -8,7 +8,7 @@
 //! is the same run). Bad requests (an id already a member, a neighbour that is not a member)
 //! are refused with the reason, and the run goes on.
 
-use common::membership::Membership;
+use common::protocol::membership::Membership;
 use dscp_tests::deploy::{
     agent, expect_refusal, metrics_rows, paper_deployment, replay_membership, serial, tail,
     theta_rows,

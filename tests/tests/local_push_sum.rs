@@ -4,10 +4,10 @@
 //! the global one's J within the seed spread, with smaller estimation errors on the pairs
 //! agents use. Also: the scenario field is validated, naming it.
 
-use common::estimates::EstimatesSpec;
-use common::exact::Exact;
-use common::scenario::ScenarioSpec;
-use common::sim::InProcess;
+use common::learn::exact::Exact;
+use common::protocol::estimates::EstimatesSpec;
+use common::protocol::scenario::ScenarioSpec;
+use common::run::sim::InProcess;
 use dscp_tests::spec;
 use std::sync::Arc;
 
@@ -27,7 +27,9 @@ fn run(mut sp: ScenarioSpec, seed: u64, iterations: u64) -> Outcome {
     let before = sim.thetas();
     sim.run_iteration().unwrap();
     let err = sim.estimation_error(&before);
-    let j = Exact::new(&s).evaluate(&sim.thetas(), false).objective;
+    let j = Exact::new(s.problem())
+        .evaluate(&sim.thetas(), false)
+        .objective;
     Outcome {
         j,
         held: err.held,

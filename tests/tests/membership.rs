@@ -7,11 +7,11 @@
 //! refused naming the change, and the estimation error after each change and its recovery
 //! are reported.
 
-use common::estimates::{ball, EstimatesSpec};
-use common::exact::Exact;
-use common::membership::{Change, EdgeChange, Join, Membership};
-use common::scenario::ScenarioSpec;
-use common::sim::InProcess;
+use common::learn::exact::Exact;
+use common::protocol::estimates::{ball, EstimatesSpec};
+use common::protocol::membership::{Change, EdgeChange, Join, Membership};
+use common::protocol::scenario::ScenarioSpec;
+use common::run::sim::InProcess;
 use dscp_tests::spec;
 use std::sync::Arc;
 
@@ -119,7 +119,7 @@ fn paper_scenario_global_push_sum_keeps_every_ball_invariant() {
     sp.membership = dscp_tests::paper_churn([100, 250, 400, 500]);
     let sim = run_checking(&sp, 600);
     assert_eq!(sim.setup().n_members(), 11);
-    let j = Exact::new(sim.setup())
+    let j = Exact::new(sim.setup().problem())
         .evaluate(&sim.thetas(), false)
         .objective;
     assert!(j.is_finite());
@@ -157,7 +157,7 @@ fn power_control_runs_across_membership_changes() {
     ];
     let sim = run_checking(&sp, 300);
     assert_eq!(sim.setup().n_members(), 16);
-    let ev = Exact::new(sim.setup()).evaluate(&sim.thetas(), true);
+    let ev = Exact::new(sim.setup().problem()).evaluate(&sim.thetas(), true);
     assert!(ev.objective.is_finite() && ev.gradient.unwrap().norm().is_finite());
 }
 
@@ -245,16 +245,16 @@ fn a_checkpoint_from_before_a_join_restores_under_the_epochs_after_it() {
     });
     let with_join = Arc::new(joined.build().unwrap());
     let m = joined.membership().unwrap();
-    let epochs = common::membership::EpochSetups::new(with_join.clone(), &m).unwrap();
+    let epochs = common::protocol::epochs::EpochSetups::new(with_join.clone(), &m).unwrap();
     let mut replay = InProcess::with_membership(&with_join, &m).unwrap();
     replay.run_to(26).unwrap();
-    let strip = |mut c: common::agent::AgentCheckpoint| {
+    let strip = |mut c: common::protocol::agent::AgentCheckpoint| {
         c.scenario_hash.clear();
         c
     };
     for (c, r) in before.checkpoints().into_iter().zip(replay.checkpoints()) {
         let id = c.id;
-        let core = common::agent::AgentCore::restore(epochs.at(26).clone(), c)
+        let core = common::protocol::agent::AgentCore::restore(epochs.at(26).clone(), c)
             .unwrap_or_else(|e| panic!("agent {id}: {e}"));
         assert_eq!(
             strip(core.checkpoint()),
@@ -272,7 +272,7 @@ fn a_checkpoint_from_before_a_join_restores_under_the_epochs_after_it() {
 #[test]
 fn theta_at_the_start_of_a_join_iteration_holds_the_joiners_initial_theta() {
     let mut sp = spec("paper-path-planning");
-    sp.step_size = common::schedule::StepSize::Constant { value: 1e-300 };
+    sp.step_size = common::learn::schedule::StepSize::Constant { value: 1e-300 };
     let d = sp.build().unwrap().dim();
     let theta: Vec<f64> = (0..d).map(|k| 0.01 * (k % 7) as f64 - 0.02).collect();
     sp.membership.push(Change {
@@ -291,7 +291,7 @@ fn theta_at_the_start_of_a_join_iteration_holds_the_joiners_initial_theta() {
     sim.run_iteration().unwrap();
     let after = sim.thetas();
     assert_eq!(at_next.row(10), &theta[..]);
-    let gap = |a: &common::params::Params| {
+    let gap = |a: &common::model::params::Params| {
         a.as_slice()
             .iter()
             .zip(after.as_slice())

@@ -4,9 +4,9 @@
 //! must end bit-identical to the in-process run of the same schedule, with every metrics.csv
 //! value (but wall time) equal, the epoch and members columns included.
 
-use common::membership::{Change, EdgeChange, Join};
-use common::scenario::{GraphSpec, ScenarioSpec};
-use common::sim::InProcess;
+use common::protocol::membership::{Change, EdgeChange, Join};
+use common::protocol::scenario::{GraphSpec, ScenarioSpec};
+use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
 };
@@ -86,7 +86,7 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     let mut ring = spec("ring-20");
     ring.name = "ring-30-churn".into();
     ring.graph = GraphSpec::Ring { n: 30 };
-    ring.estimates = common::estimates::EstimatesSpec::LocalPushSum { radius: None };
+    ring.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
     ring.iterations = 100;
     ring.membership = vec![
         Change {

@@ -2,12 +2,12 @@
 //! every iteration, and the decay of the estimation error under eta_t = a/(b+t) that
 //! Theorem 2 predicts (O(log t / t)), against a constant step where it does not decay.
 
-use common::estimates::EstimatesSpec;
-use common::graph::Graph;
-use common::params::Params;
-use common::scenario::{GraphSpec, ScenarioSpec};
-use common::schedule::StepSize;
-use common::sim::InProcess;
+use common::learn::schedule::StepSize;
+use common::model::graph::Graph;
+use common::model::params::Params;
+use common::protocol::estimates::EstimatesSpec;
+use common::protocol::scenario::{GraphSpec, ScenarioSpec};
+use common::run::sim::InProcess;
 use dscp_tests::spec;
 use std::sync::Arc;
 

@@ -1,4 +1,4 @@
-//! A transition model served over Zenoh (`"kind": "served"`, `common::served`, README "Bring
+//! A transition model served over Zenoh (`"kind": "served"`, `common::protocol::served`, README "Bring
 //! your own problem"): the env-server asks the model each step and keeps every random draw,
 //! so a model that spends the offered uniforms as the built-in ones do is bit-identical to
 //! them: in process (the model answered by `served::reference_answer`, with correlated
@@ -7,14 +7,15 @@
 //! its timeout. The Monte Carlo J of the episodes (metrics.csv `J_mc`) is checked against the
 //! exact J.
 
-use common::env_core::{EnvCore, EnvInput, EnvOutput};
-use common::exact::Exact;
-use common::params::Params;
-use common::rng::{self, Who};
-use common::scenario::{no_custom_env, EnvSpec, ScenarioSpec};
-use common::served::{check_reply, reference_answer, ModelQuery, ServedEnvSpec};
-use common::sim::{Crash, InProcess};
-use common::wire::{Action, Peer};
+use common::learn::exact::Exact;
+use common::model::env::served::ServedEnvSpec;
+use common::model::params::Params;
+use common::model::rng::{self, Who};
+use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
+use common::protocol::scenario::{no_custom_env, EnvSpec, ScenarioSpec};
+use common::protocol::served::{check_reply, reference_answer, ModelQuery};
+use common::protocol::wire::{Action, Peer};
+use common::run::sim::{Crash, InProcess};
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
     temp_dir, Proc,
@@ -158,7 +159,7 @@ fn wrongly_shaped_answers_are_refused_naming_the_field_and_the_agent() {
     };
     let good = reference_answer(builtin.env.as_ref(), &q);
     check_reply(m, &q, &good).unwrap();
-    let cases: Vec<(&str, Box<dyn Fn(&mut common::served::ModelReply)>)> = vec![
+    let cases: Vec<(&str, Box<dyn Fn(&mut common::protocol::served::ModelReply)>)> = vec![
         (
             "field `rewards` has 9 values, expected 10",
             Box::new(|r| {
@@ -215,8 +216,8 @@ fn the_monte_carlo_j_of_the_episodes_is_unbiased() {
     for name in ["paper-path-planning", "sensor-scheduling"] {
         let setup = Arc::new(spec(name).build().unwrap());
         let (n, na) = (setup.n(), setup.env.n_actions());
-        let exact = Exact::new(&setup).objective(&Params::zeros(n, setup.dim()));
-        let mut window = common::metrics::ReturnWindow::default();
+        let exact = Exact::new(setup.problem()).objective(&Params::zeros(n, setup.dim()));
+        let mut window = common::run::metrics::ReturnWindow::default();
         let mut env = EnvCore::new(setup.clone());
         let episodes = 20_000u64;
         let mut out = Vec::new();
@@ -393,7 +394,7 @@ fn paper_files(dir: &Path) -> (PathBuf, PathBuf) {
 /// the built-in model's in process under the same schedule.
 #[test]
 fn the_python_model_follows_membership_changes_bit_identically() {
-    use common::membership::{Change, EdgeChange, Join};
+    use common::protocol::membership::{Change, EdgeChange, Join};
     let _one = serial();
     let dir = temp_dir("served-churn");
     let (tables, _) = paper_files(&dir);

@@ -3,11 +3,11 @@
 //! gradient, and the same seed gives bit-identical runs, in process and deployed; and every
 //! malformed table is refused with an error naming the field and the agent.
 
-use common::env::tabular::to_spec;
-use common::exact::Exact;
-use common::params::Params;
-use common::scenario::ScenarioSpec;
-use common::sim::InProcess;
+use common::learn::exact::Exact;
+use common::model::env::tabular::to_spec;
+use common::model::params::Params;
+use common::protocol::scenario::ScenarioSpec;
+use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
 };
@@ -45,8 +45,8 @@ fn the_paper_scenario_as_tables_has_the_same_exact_j_and_gradient() {
         sim.run_iteration().unwrap();
     }
     for theta in [Params::zeros(paper.n(), paper.dim()), sim.thetas()] {
-        let a = Exact::new(&paper).evaluate(&theta, true);
-        let b = Exact::new(&tab).evaluate(&theta, true);
+        let a = Exact::new(paper.problem()).evaluate(&theta, true);
+        let b = Exact::new(tab.problem()).evaluate(&theta, true);
         assert_eq!(
             a.objective.to_bits(),
             b.objective.to_bits(),
@@ -104,7 +104,7 @@ fn error_of(edit: impl FnOnce(&mut Value)) -> String {
     let file = dir.join("bad.json");
     std::fs::write(&file, &text).unwrap();
     // The way every binary loads a scenario (net::args::CommonArgs::setup, dscp run).
-    let spec = match common::cli::load_spec(&file, &Default::default()) {
+    let spec = match common::run::cli::load_spec(&file, &Default::default()) {
         Ok(spec) => spec,
         Err(e) => {
             println!("{e}");
@@ -239,14 +239,16 @@ fn the_shipped_tabular_example_loads_and_learns() {
     let sp = spec("sensor-scheduling");
     let setup = Arc::new(sp.build().unwrap());
     assert_eq!(setup.env.name(), "tabular");
-    let j0 = Exact::new(&setup)
+    let j0 = Exact::new(setup.problem())
         .evaluate(&Params::zeros(setup.n(), setup.dim()), false)
         .objective;
     let mut sim = InProcess::new(setup.clone());
     for _ in 0..2000 {
         sim.run_iteration().unwrap();
     }
-    let j = Exact::new(&setup).evaluate(&sim.thetas(), false).objective;
+    let j = Exact::new(setup.problem())
+        .evaluate(&sim.thetas(), false)
+        .objective;
     println!("sensor-scheduling: J {j0} -> {j} after 2000 iterations");
     assert!(j > j0 + 0.1, "J did not improve: {j0} -> {j}");
 }

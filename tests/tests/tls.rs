@@ -400,8 +400,8 @@ fn tls_leaves_no_key_expression_or_field_name_on_the_wire() {
 /// control: refused there for naming agent 99, which h0 does not run).
 #[test]
 fn agent_hosts_run_over_mutual_tls_with_an_identity_per_host() {
-    use common::placement::{bfs_parts, format_ids};
-    use common::wire::{ActBatch, Action, HostedAction};
+    use common::model::placement::{bfs_parts, format_ids};
+    use common::protocol::wire::{ActBatch, Action, HostedAction};
     let _one = serial();
     let run = "tls-hosts";
     let dir = temp_dir(run);

@@ -7,11 +7,12 @@
 //! Scenario: tiny-line (3 agents on a line, map s -> {u, l} -> e, gamma = 0.6), where the
 //! per-sample noise is small enough for the wrong estimators to be told apart.
 
-use common::estimator::{EstimatorLaw, SampleBaseline, Sampler};
-use common::exact::Exact;
-use common::params::Params;
-use common::q_baseline::{Baseline, QBaseline, Subtract};
-use common::rng::{stream, Who};
+use common::learn::estimator::Subtract;
+use common::learn::estimator::{EstimatorLaw, SampleBaseline, Sampler};
+use common::learn::exact::Exact;
+use common::learn::q_baseline::{Baseline, QBaseline};
+use common::model::params::Params;
+use common::model::rng::{stream, Who};
 use dscp_tests::{mean_test, spec, MeanTest, Moments};
 
 const SAMPLES: u64 = 200_000;
@@ -61,15 +62,18 @@ fn mean_test_of(
     seed: u64,
     samples: u64,
     coords: Option<std::ops::Range<usize>>,
-    mut draw: impl FnMut(&Sampler, &Params, &mut common::rng::Stream) -> Vec<f64>,
+    mut draw: impl FnMut(&Sampler, &Params, &mut common::model::rng::Stream) -> Vec<f64>,
 ) -> MeanTest {
     let mut sp = spec(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     let theta = random_theta(s.n(), s.dim(), seed);
-    let exact = Exact::new(&s).evaluate(&theta, true).gradient.unwrap();
+    let exact = Exact::new(s.problem())
+        .evaluate(&theta, true)
+        .gradient
+        .unwrap();
     let coords = coords.unwrap_or(0..s.n() * s.dim());
-    let sampler = Sampler::of(&s);
+    let sampler = Sampler::of(s.problem());
     let mut m = Moments::new(coords.len());
     let mut rng = stream(seed, Who::Env, 1);
     for _ in 0..samples {

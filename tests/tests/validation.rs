@@ -1,6 +1,6 @@
 //! Every validation error of a scenario names its field (and the file, when read from one).
 
-use common::scenario::ScenarioSpec;
+use common::protocol::scenario::ScenarioSpec;
 use dscp_tests::scenario_path;
 use serde_json::{json, Value};
 

@@ -3,12 +3,12 @@
 //! resumed or fresh start; then the event loop of `host.rs` runs to the end.
 
 use super::{load_host_file, Host, HostFile, Links, Quiet, Slot};
-use crate::host::Delivery;
+use crate::delivery::Delivery;
 use crate::{check_state, Agent, AgentState, Args};
-use common::agent::AgentCore;
-use common::placement::{format_ids, parse_ids};
-use common::rng::Who;
-use common::scenario::EnvFactory;
+use common::model::placement::{format_ids, parse_ids};
+use common::model::rng::Who;
+use common::protocol::agent::AgentCore;
+use common::protocol::scenario::EnvFactory;
 use net::codec::agent_name;
 use net::session::{Inbox, Outbox, Publishers};
 use std::borrow::Cow;
@@ -147,7 +147,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         let setup = epochs.at(0).clone();
         let mut neighbours = match joining {
             true => args.neighbours.clone(),
-            false => crate::decisions::neighbours_ever(&epochs, id),
+            false => epochs.neighbours_ever(id),
         };
         neighbours.sort_unstable();
         neighbours.dedup();

@@ -11,15 +11,15 @@ mod report;
 use figures::plots;
 use report::{claims, family_report, main_table, sweep_report, transfer_report};
 
-use common::baselines::{ascend_to_stationary, dpg, sac, BaselineConfig, ExactAscent};
-use common::env_core::episode_stream;
-use common::estimator::GradientEstimator;
-use common::exact::Exact;
-use common::optimizer::Optimizer;
-use common::q_baseline::QBaseline;
-use common::scenario::{EnvSpec, ScenarioSpec, Setup};
-use common::schedule::StepSize;
-use common::sim::InProcess;
+use common::learn::estimator::GradientEstimator;
+use common::learn::exact::Exact;
+use common::learn::optimizer::Optimizer;
+use common::learn::q_baseline::QBaseline;
+use common::learn::schedule::StepSize;
+use common::protocol::env_core::episode_stream;
+use common::protocol::scenario::{EnvSpec, ScenarioSpec, Setup};
+use common::run::baselines::{ascend_to_stationary, dpg, sac, BaselineConfig, ExactAscent};
+use common::run::sim::InProcess;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -286,7 +286,7 @@ type Results = BTreeMap<(String, String, String, u64), Rows>;
 type Part = BTreeMap<(String, String), Summary>;
 
 /// The exact J(theta) and ||grad J(theta)|| of an evaluation row.
-fn j_and_grad_norm(exact: &Exact, theta: &common::params::Params) -> (f64, f64) {
+fn j_and_grad_norm(exact: &Exact, theta: &common::model::params::Params) -> (f64, f64) {
     let ev = exact.evaluate(theta, true);
     (ev.objective, ev.gradient.expect("asked for").norm())
 }
@@ -307,9 +307,9 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
             spec.optimizer = variant.optimizer;
             spec.step_size = *step;
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
-            let exact = Exact::new(&setup);
+            let exact = Exact::new(setup.problem());
             let mut sim = InProcess::new(setup.clone());
-            let eval = |theta: &common::params::Params| j_and_grad_norm(&exact, theta);
+            let eval = |theta: &common::model::params::Params| j_and_grad_norm(&exact, theta);
             let (j, g) = eval(&sim.thetas());
             rows.push([0.0, j, g, 0.0, 0.0]);
             let mut env_steps = 0u64;
@@ -329,7 +329,7 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
         Method::Sac { actor, critic } | Method::Dpg { actor, critic } => {
             spec.kappa_p = 0; // independent local policies
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
-            let exact = Exact::new(&setup);
+            let exact = Exact::new(setup.problem());
             let mut cfg = BaselineConfig::default_for(&setup);
             cfg.actor_rate = *actor;
             cfg.critic_rate = *critic;
@@ -339,7 +339,7 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
             } else {
                 dpg(setup.clone(), cfg)
             };
-            let eval = |theta: &common::params::Params| j_and_grad_norm(&exact, theta);
+            let eval = |theta: &common::model::params::Params| j_and_grad_norm(&exact, theta);
             let (j, g) = eval(m.thetas());
             rows.push([0.0, j, g, f64::NAN, 0.0]);
             for t in 1..=total {
@@ -419,15 +419,15 @@ struct Optimum {
 
 fn optimum(spec: &ScenarioSpec, evaluations: u64) -> Result<Optimum, String> {
     let setup: Setup = spec.build().map_err(|e| e.to_string())?;
-    let j0 = common::exact::objective(
-        &setup,
-        &common::params::Params::zeros(setup.n(), setup.dim()),
+    let j0 = common::learn::exact::objective(
+        setup.problem(),
+        &common::model::params::Params::zeros(setup.n(), setup.dim()),
     );
     // Steps capped at 64: without a cap the line search saturates the softmax on a plateau
     // (docs/REPRODUCTION.md, "The optimum of the policy class").
     let found = ascend_to_stationary(
         &setup,
-        common::params::Params::zeros(setup.n(), setup.dim()),
+        common::model::params::Params::zeros(setup.n(), setup.dim()),
         1e-4,
         64.0,
         evaluations,
@@ -837,7 +837,10 @@ fn exact_curve(base: &ScenarioSpec, steps: u64, every: u64) -> Result<Vec<(f64, 
             curve.push((k as f64, j));
         }
     }
-    curve.push((steps as f64, Exact::new(&setup).objective(&r.theta)));
+    curve.push((
+        steps as f64,
+        Exact::new(setup.problem()).objective(&r.theta),
+    ));
     Ok(curve)
 }
 

@@ -1,6 +1,6 @@
 //! Traffic signals on a road network: an environment that lives outside dscp's crates, run
 //! by dscp's own agent and env-server programs (`agent::main_with`, `env_server::main_with`)
-//! and by its in-process runner (`common::sim::InProcess`), through one factory.
+//! and by its in-process runner (`common::run::sim::InProcess`), through one factory.
 //!
 //! Intersection i holds q_i in 0..=4 cars queued on its main road. Its action is the phase:
 //! 0 = green for the main road (a car leaves with probability `service`), 1 = green for the
@@ -11,9 +11,9 @@
 //!         + green_wave * (share of neighbours on i's phase)
 //!         - gridlock * [q_i = 4 and some neighbour's q_j = 4]   (spillback blocks the junction)
 
-use common::env::{FactoredEnv, LocalPair, RewardForm};
-use common::graph::Graph;
-use common::scenario::CustomEnvSpec;
+use common::model::env::{FactoredEnv, LocalPair, RewardForm};
+use common::model::graph::Graph;
+use common::protocol::scenario::CustomEnvSpec;
 use serde::Deserialize;
 
 const LEVELS: usize = 5;

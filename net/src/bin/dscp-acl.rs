@@ -26,7 +26,7 @@ struct Args {
     #[arg(long, default_value = "scenarios/paper-path-planning.json")]
     scenario: PathBuf,
     #[command(flatten)]
-    overrides: common::cli::Overrides,
+    overrides: common::run::cli::Overrides,
     #[arg(long, default_value = "paper")]
     run: String,
     #[arg(long, default_value = "dscp")]
@@ -77,7 +77,7 @@ fn secret() -> Result<String, String> {
 }
 
 fn run(args: &Args) -> Result<(), String> {
-    let spec = common::cli::load_spec(&args.scenario, &args.overrides)?;
+    let spec = common::run::cli::load_spec(&args.scenario, &args.overrides)?;
     let setup = spec
         .build()
         .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))?;
@@ -103,7 +103,7 @@ fn run(args: &Args) -> Result<(), String> {
     let peers = net::acl::peers(&graphs, args.spares);
     let hosts: Vec<(String, Vec<usize>)> = match args.hosts {
         0 => Vec::new(),
-        h => common::placement::bfs_parts(&setup.graph, h)
+        h => common::model::placement::bfs_parts(&setup.graph, h)
             .map_err(|e| format!("--hosts {h}: {e}"))?
             .into_iter()
             .map(|p| (format!("h{}", p[0]), p))

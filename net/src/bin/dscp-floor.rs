@@ -10,7 +10,7 @@
 //! `--role env` (holds the router by default) prints one JSON line of results.
 
 use clap::{Parser, ValueEnum};
-use common::wire::{
+use common::protocol::wire::{
     Action, Delta, LocalMix, Mix, NeighbourBody, NeighbourMsg, Observation, Relay, Report,
 };
 use net::session::{Inbox, Publishers};
@@ -68,7 +68,7 @@ struct Payloads {
     delta: Vec<u8>,
 }
 
-fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloads {
+fn payloads(run: &str, setup: &common::protocol::scenario::Setup, radius: usize) -> Payloads {
     let (n, d) = (setup.n(), setup.dim());
     let val = |k: usize| -0.123_456_789_012_345_6 * ((k % 97) as f64 + 1.0) / 7.0;
     let vec = |len: usize| -> Arc<[f64]> { (0..len).map(val).collect::<Vec<_>>().into() };
@@ -113,7 +113,7 @@ fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloa
         // The mix of the scenario's push-sum: N d values (the paper's), or the entries of
         // agent 0's first edge (localized).
         mix: enc(&msg(
-            match common::estimates::ParamEstimates::new(
+            match common::protocol::estimates::ParamEstimates::new(
                 &setup.graph,
                 setup.spec.estimates,
                 setup.spec.kappa_p,
@@ -124,7 +124,7 @@ fn payloads(run: &str, setup: &common::scenario::Setup, radius: usize) -> Payloa
             {
                 NeighbourBody::LocalMix(m) => NeighbourBody::LocalMix(Box::new(LocalMix {
                     p: vec(m.ids.len()),
-                    breve: common::wire::Rows::all(vec(m.ids.len() * d)),
+                    breve: common::protocol::wire::Rows::all(vec(m.ids.len() * d)),
                     ids: m.ids.clone(),
                 })),
                 _ => NeighbourBody::Mix(Mix {

@@ -1,19 +1,19 @@
-//! The traffic scenario in one process (`common::sim::InProcess`, the same cores as the
+//! The traffic scenario in one process (`common::run::sim::InProcess`, the same cores as the
 //! deployment): `traffic-run SCENARIO OUT_DIR` runs the scenario's iterations and writes
 //! OUT_DIR/final_theta.json, and prints exact J before and after.
-use common::exact::Exact;
-use common::params::Params;
-use common::sim::InProcess;
+use common::learn::exact::Exact;
+use common::model::params::Params;
+use common::run::sim::InProcess;
 use std::process::ExitCode;
 use std::sync::Arc;
 
 fn run(scenario: &str, out: &str) -> Result<(), String> {
-    let spec = common::cli::load_spec(scenario.as_ref(), &Default::default())?;
+    let spec = common::run::cli::load_spec(scenario.as_ref(), &Default::default())?;
     let setup = Arc::new(
         spec.build_with(dscp_example_traffic::factory)
             .map_err(|e| format!("scenario {scenario}: {e}"))?,
     );
-    let j0 = Exact::new(&setup)
+    let j0 = Exact::new(setup.problem())
         .evaluate(&Params::zeros(setup.n(), setup.dim()), false)
         .objective;
     let mut sim = InProcess::new(setup.clone());
@@ -21,7 +21,9 @@ fn run(scenario: &str, out: &str) -> Result<(), String> {
         sim.run_iteration()?;
     }
     let theta = sim.thetas();
-    let j = Exact::new(&setup).evaluate(&theta, false).objective;
+    let j = Exact::new(setup.problem())
+        .evaluate(&theta, false)
+        .objective;
     let rows: Vec<Vec<f64>> = theta
         .as_slice()
         .chunks(setup.dim())
