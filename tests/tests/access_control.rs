@@ -185,3 +185,167 @@ fn generated_acl_refuses_rogue_sessions_and_forged_keys() {
             .unwrap();
     assert_eq!(summary["dropped"], 0, "a forged message reached a process");
 }
+
+/// `dscp-acl` refuses to write its secrets where git would track them, and accepts the same
+/// folder once `.gitignore` covers it.
+#[test]
+fn dscp_acl_refuses_a_folder_that_git_would_track() {
+    let dir = temp_dir("acl-git");
+    let repo = dir.join("repo");
+    std::fs::create_dir_all(&repo).unwrap();
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .arg("-C")
+            .arg(&repo)
+            .args(args)
+            .output()
+            .expect("git runs")
+    };
+    if !git(&["init", "-q"]).status.success() {
+        eprintln!("git init failed: nothing to check");
+        return;
+    }
+    let acl = |out: &Path| {
+        std::process::Command::new(bin_dir().join("dscp-acl"))
+            .args([
+                "--scenario",
+                &scenario_path("paper-path-planning").display().to_string(),
+                "--out",
+                &out.display().to_string(),
+            ])
+            .output()
+            .unwrap()
+    };
+    let tracked = repo.join("creds");
+    let out = acl(&tracked);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "dscp-acl wrote secrets into a tracked folder"
+    );
+    assert!(
+        err.contains("not ignored") && err.contains("creds"),
+        "{err}"
+    );
+    assert!(
+        !tracked.join("passwords.txt").exists(),
+        "refused, yet wrote passwords.txt"
+    );
+    std::fs::write(repo.join(".gitignore"), "/creds\n").unwrap();
+    let out = acl(&tracked);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(tracked.join("passwords.txt").exists());
+    // Outside any work tree: written.
+    let out = acl(&dir.join("outside"));
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+/// A line that holds what dscp-acl writes as secrets: a private key's armour, or
+/// `"password": "<16 or more hex digits>"`.
+fn holds_a_secret(line: &str) -> bool {
+    let l = line.trim();
+    let private_key = l.starts_with("-----BEGIN") && l.contains("PRIVATE KEY-----");
+    let password = l.split_once("\"password\"").is_some_and(|(_, rest)| {
+        let v = rest
+            .trim_start_matches([' ', ':'])
+            .trim_matches([' ', ',', '"']);
+        v.len() >= 16 && v.chars().all(|c| c.is_ascii_hexdigit())
+    });
+    private_key || password
+}
+
+/// Files that are secrets by their name alone.
+fn secret_by_name(name: &str) -> bool {
+    name.ends_with("passwords.txt") || name.ends_with("-key.pem")
+}
+
+/// No file that git tracks in this repository holds a password or a private key; the
+/// detector itself flags every file of credentials that `dscp-acl --tls` writes.
+#[test]
+fn no_tracked_file_holds_a_secret() {
+    let dir = temp_dir("acl-secrets");
+    let out = std::process::Command::new(bin_dir().join("dscp-acl"))
+        .args([
+            "--scenario",
+            &scenario_path("paper-path-planning").display().to_string(),
+            "--tls",
+            "--listen",
+            "tls/127.0.0.1:7447",
+            "--connect",
+            "tls/127.0.0.1:7447",
+            "--out",
+            &dir.join("acl").display().to_string(),
+        ])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let mut written = vec![dir.join("acl")];
+    let mut files = Vec::new();
+    while let Some(d) = written.pop() {
+        for e in std::fs::read_dir(&d).unwrap() {
+            let p = e.unwrap().path();
+            if p.is_dir() {
+                written.push(p);
+            } else {
+                files.push(p);
+            }
+        }
+    }
+    for p in &files {
+        let name = p.display().to_string();
+        let text = std::fs::read_to_string(p).unwrap();
+        // Certificates are public; everything else dscp-acl writes holds a secret.
+        if name.ends_with(".pem") && !name.ends_with("-key.pem") {
+            continue;
+        }
+        assert!(
+            secret_by_name(&name) || text.lines().any(holds_a_secret),
+            "the detector misses the secret in {name}"
+        );
+    }
+
+    let root = Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let out = std::process::Command::new("git")
+        .arg("-C")
+        .arg(&root)
+        .args(["ls-files", "-z"])
+        .output();
+    let Some(out) = out.ok().filter(|o| o.status.success()) else {
+        eprintln!("not a git work tree (or no git): nothing to check");
+        return;
+    };
+    let mut found = Vec::new();
+    for name in out.stdout.split(|&b| b == 0).filter(|n| !n.is_empty()) {
+        let name = String::from_utf8_lossy(name).to_string();
+        if secret_by_name(&name) {
+            found.push(format!("{name}: a secret by its name"));
+            continue;
+        }
+        let Ok(text) = std::fs::read_to_string(root.join(&name)) else {
+            continue; // binary or gone
+        };
+        for (k, line) in text.lines().enumerate() {
+            if holds_a_secret(line) {
+                let shown: String = line.trim().chars().take(60).collect();
+                found.push(format!("{name}:{}: {shown}", k + 1));
+            }
+        }
+    }
+    assert!(
+        found.is_empty(),
+        "secrets in tracked files:\n{}",
+        found.join("\n")
+    );
+}

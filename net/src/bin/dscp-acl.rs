@@ -3,10 +3,13 @@
 //! dictionary and ACL rules, deny by default), `agent-<i>.json5` and `watch.json5` (clients
 //! with their own credentials), and `passwords.txt` (the router's dictionary; mode 0600).
 //!
-//!   dscp-acl --scenario scenarios/paper-path-planning.json --run paper --out acl \
+//!   dscp-acl --scenario scenarios/paper-path-planning.json --run paper --out results/acl \
 //!            --listen tcp/0.0.0.0:7447 --connect tcp/10.0.0.1:7447
-//!   env-server --run paper --config acl/env-server.json5
-//!   agent --id 3 --run paper --config acl/agent-3.json5
+//!   env-server --run paper --config results/acl/env-server.json5
+//!   agent --id 3 --run paper --config results/acl/agent-3.json5
+//!
+//! The files are secrets: it refuses to write them inside a git work tree where git would
+//! track them (a folder that `.gitignore` does not cover), so that nobody commits them.
 //!
 //! With `--tls` (and `tls/` endpoints) it also writes `tls/`: a certificate authority made for
 //! this deployment (`ca.pem`, its key `ca-key.pem`) and a certificate and key per process, and
@@ -37,8 +40,9 @@ struct Args {
     /// Where the clients connect.
     #[arg(long, default_value = "tcp/127.0.0.1:7447")]
     connect: String,
-    /// The folder to write (created; existing files are replaced).
-    #[arg(long, default_value = "acl")]
+    /// The folder to write (created; existing files are replaced). Refused inside a git work
+    /// tree unless git ignores it (`results/` is ignored in this repository).
+    #[arg(long, default_value = "results/acl")]
     out: PathBuf,
     /// Also TLS with mutual authentication: a certificate authority and a certificate per
     /// process in <out>/tls/ (use tls/HOST:PORT endpoints).
@@ -67,6 +71,36 @@ fn main() -> ExitCode {
     }
 }
 
+/// Refuses a folder inside a git work tree that git would track: the passwords and keys
+/// would be one `git add .` away from being published. Outside git, or where git is not
+/// installed, nothing to check.
+fn refuse_tracked(out: &std::path::Path) -> Result<(), String> {
+    let git = |args: &[&str]| {
+        std::process::Command::new("git")
+            .arg("-C")
+            .arg(out)
+            .args(args)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null())
+            .status()
+    };
+    match git(&["rev-parse", "--is-inside-work-tree"]) {
+        Ok(s) if s.success() => {}
+        _ => return Ok(()),
+    }
+    // check-ignore exits 0 when the path is ignored; a probe file stands for what we write.
+    match git(&["check-ignore", "-q", "--no-index", "passwords.txt"]) {
+        Ok(s) if s.success() => Ok(()),
+        _ => Err(format!(
+            "{} is inside a git work tree and not ignored: the passwords and keys written \
+             there would be committed with the next `git add`. Write them outside the \
+             repository, or into an ignored folder (the default, results/acl, is ignored \
+             here), or add the folder to .gitignore first",
+            out.display()
+        )),
+    }
+}
+
 /// 128 bits from the OS, as hex.
 fn secret() -> Result<String, String> {
     let mut b = [0u8; 16];
@@ -85,6 +119,7 @@ fn run(args: &Args) -> Result<(), String> {
     std::fs::create_dir_all(&args.out)
         .map_err(|e| format!("cannot create {}: {e}", args.out.display()))?;
     let out = args.out.canonicalize().map_err(|e| e.to_string())?;
+    refuse_tracked(&out)?;
     let dict_path = out.join("passwords.txt");
     let mut err = None;
     // The graph of every epoch of the schedule (the edges an agent may ever use).
