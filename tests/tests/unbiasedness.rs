@@ -175,7 +175,7 @@ fn a_q_baseline_keeps_the_estimator_unbiased_and_cuts_its_variance() {
     );
 }
 
-/// The learnt baselines (beyond the paper; common/src/q_baseline.rs) keep the mean (they read
+/// The learnt baselines (beyond the paper; common/src/learn/q_baseline.rs) keep the mean (they read
 /// the states at T1 and T2, and term j's the actions other than a_j) and cut the spread, for
 /// every kappa_p.
 #[test]

@@ -46,7 +46,7 @@ pub struct ScenarioSpec {
     #[serde(default, skip_serializing_if = "is_paper_gradient")]
     pub gradient_estimator: GradientEstimator,
     /// The local update of theta_i (beyond the paper): absent = eq. (19), or
-    /// `{"kind": "adam", ...}` / `{"kind": "rms_prop", ...}` (common/src/optimizer.rs).
+    /// `{"kind": "adam", ...}` / `{"kind": "rms_prop", ...}` (common/src/learn/optimizer.rs).
     #[serde(default, skip_serializing_if = "is_sgd")]
     pub optimizer: Optimizer,
     /// Number of policy iterations T.

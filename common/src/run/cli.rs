@@ -31,7 +31,7 @@ pub struct Overrides {
     pub estimates: Option<String>,
     /// Variance reduction of eq. (18) (beyond the paper): `none`, `running_mean:RATE`,
     /// `state_values:RATE`, `action_values:RATE` or `reward_profiles:RATE`
-    /// (common/src/q_baseline.rs).
+    /// (common/src/learn/q_baseline.rs).
     #[arg(long)]
     pub q_baseline: Option<String>,
     /// How the gradient uses the episode: `paper` (eq. 18, one sample at T1) or `every_step`
@@ -39,7 +39,7 @@ pub struct Overrides {
     #[arg(long)]
     pub gradient_estimator: Option<String>,
     /// The local update of theta_i: `sgd` (eq. 19), `adam` (beta1 0.9, beta2 0.999, epsilon
-    /// 1e-8), `adam:B1:B2:EPS`, `rms_prop:BETA:EPS` (beyond the paper; common/src/optimizer.rs).
+    /// 1e-8), `adam:B1:B2:EPS`, `rms_prop:BETA:EPS` (beyond the paper; common/src/learn/optimizer.rs).
     #[arg(long)]
     pub optimizer: Option<String>,
 }

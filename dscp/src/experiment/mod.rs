@@ -98,7 +98,7 @@ const ADAM: Optimizer = Optimizer::Adam {
 
 /// The paper's DSCP.
 const PAPER: Variant = variant(PAPER_ESTIMATOR, QBaseline::None, Optimizer::Sgd);
-/// The variance-reduced DSCP of this repository: reward-profile baselines (common/src/q_baseline.rs).
+/// The variance-reduced DSCP of this repository: reward-profile baselines (common/src/learn/q_baseline.rs).
 const VR: Variant = variant(
     PAPER_ESTIMATOR,
     QBaseline::RewardProfiles { rate: 0.003 },
