@@ -6,7 +6,7 @@
 //! same scenario and seed, end with bit-identical parameters.
 //!
 //! Four layers, each a folder that imports only from the folders below it (checked by
-//! tests/tests/layers.rs):
+//! tests/tests/it/layers.rs):
 //! - [`model`]: the problem: graph, factored environments, the coupled softmax policy,
 //!   parameter tables, keyed random streams;
 //! - [`learn`]: estimating and stepping: the gradient estimators (eq. 16-18), the baselines

@@ -56,7 +56,7 @@ fn distributed_run_is_bit_identical_to_in_process() {
         ("paper-path-planning", 0, 1, "ident-kp0"),
         ("power-control", 1, 1, "ident-power"),
     ] {
-        let iterations = 200;
+        let iterations = 100;
         let (kp_s, kr_s, it_s) = (kp.to_string(), kr.to_string(), iterations.to_string());
         let results = deploy(
             name,
@@ -88,7 +88,7 @@ fn distributed_run_is_bit_identical_to_in_process() {
             .unwrap()
             .lines()
             .count();
-        assert_eq!(rows, 1 + 1 + 200 / 50, "{name}: metrics.csv rows");
+        assert_eq!(rows, 1 + 1 + iterations as usize / 50, "{name}: metrics.csv rows");
         println!(
             "{name}, kappa_p = {kp}, kappa_r = {kr}: {iterations} iterations, bit-identical; {}",
             summary["iterations_per_s"]

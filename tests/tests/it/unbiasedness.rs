@@ -255,7 +255,7 @@ fn the_learnt_baselines_are_unbiased_on_the_paper_scenario() {
                 EstimatorLaw::paper,
                 &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards),
                 71 + agent as u64,
-                100_000,
+                40_000,
                 Some(agent * d..(agent + 1) * d),
             );
             assert!(

@@ -1,0 +1,33 @@
+//! Every integration and statistical test of the workspace, in one test binary: one link
+//! instead of 28 (the modules that open Zenoh sessions instantiate its generics once), and
+//! one process whose two test threads keep both cores busy, an in-process test beside the
+//! deployment of the moment (deployments take `dscp_tests::deploy::serial()`, one at a time).
+
+mod access_control;
+mod bad_input;
+mod baselines;
+mod core_wiring;
+mod corpus_fuzz;
+mod crash;
+mod deployment;
+mod determinism;
+mod env_rules;
+mod eviction;
+mod exact;
+mod faults;
+mod fuzz;
+mod host_membership;
+mod hosts;
+mod join;
+mod launcher;
+mod layers;
+mod local_push_sum;
+mod membership;
+mod membership_deployment;
+mod multihost;
+mod pushsum;
+mod served;
+mod tabular;
+mod tls;
+mod unbiasedness;
+mod validation;
