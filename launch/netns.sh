@@ -50,7 +50,7 @@ acl_args=() # what dscp-acl needs of the processes' flags: the scenario, the run
 for ((k = 0; k < ${#extra[@]}; k++)); do
   [ "${extra[$k]}" = --scenario ] && scenario="${extra[$((k + 1))]}"
   case "${extra[$k]}" in
-    --scenario|--run|--prefix|--iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline)
+    --scenario|--run|--prefix|--iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline|--gradient-estimator|--optimizer|--features)
       acl_args+=("${extra[$k]}" "${extra[$((k + 1))]}") ;;
   esac
 done

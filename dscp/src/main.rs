@@ -37,6 +37,9 @@ enum Command {
         /// A final_theta.json of a run; theta = 0 when absent.
         #[arg(long)]
         theta: Option<PathBuf>,
+        /// The scenario overrides of the run (`--features`, `--kappa-p`, ...).
+        #[command(flatten)]
+        overrides: Overrides,
     },
     /// Print throughput and memory figures of the in-process runner.
     Bench(bench::BenchArgs),
@@ -68,6 +71,9 @@ enum Command {
         /// run that stopped short at a local optimum from one on a slow plateau.
         #[arg(long)]
         from: Option<PathBuf>,
+        /// Scenario overrides (`--features` for J* of a feature class, `--kappa-p`, ...).
+        #[command(flatten)]
+        overrides: Overrides,
     },
     /// Print the number of agents N of a scenario (its graph only; any environment kind).
     Agents { scenario: PathBuf },
@@ -152,8 +158,12 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             );
             Ok(())
         }
-        Command::Eval { scenario, theta } => {
-            let spec = load_spec(&scenario, &Overrides::default())?;
+        Command::Eval {
+            scenario,
+            theta,
+            overrides,
+        } => {
+            let spec = load_spec(&scenario, &overrides)?;
             let setup = spec.build().map_err(|e| e.to_string())?;
             let th = match theta {
                 None => Params::zeros(setup.n(), setup.dim()),
@@ -162,7 +172,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             let ex = common::learn::exact::Exact::new(setup.problem());
             let ev = ex.evaluate(&th, true);
             println!(
-                "{}: J(theta) = {:.9}, ||grad J(theta)|| = {:.6e} (N = {}, d = {}, horizon H = {})",
+                "{}: J(theta) = {:.12}, ||grad J(theta)|| = {:.6e} (N = {}, d = {}, horizon H = {})",
                 setup.spec.name,
                 ev.objective,
                 ev.gradient.expect("asked for").norm(),
@@ -183,8 +193,9 @@ fn dispatch(cli: Cli) -> Result<(), String> {
             max_evaluations,
             out,
             from,
+            overrides,
         } => {
-            let spec = load_spec(&scenario, &Overrides::default())?;
+            let spec = load_spec(&scenario, &overrides)?;
             let setup = spec
                 .build()
                 .map_err(|e| format!("scenario {}: {e}", scenario.display()))?;

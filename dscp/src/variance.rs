@@ -204,5 +204,6 @@ fn baseline_label(e: QBaseline) -> String {
         QBaseline::StateValues { rate } => format!("state_values:{rate}"),
         QBaseline::ActionValues { rate } => format!("action_values:{rate}"),
         QBaseline::RewardProfiles { rate } => format!("reward_profiles:{rate}"),
+        QBaseline::LinearValues { rate } => format!("linear_values:{rate}"),
     }
 }

@@ -248,15 +248,14 @@ impl<'a> Exact<'a> {
                     v_next = v;
                 }
             }
-            // Chain rule through the linear logits: dJ/dtheta_k = sum_j c_{jk} dJ/dz_j.
-            let mut out = Params::zeros(n, sa);
+            // Chain rule through the linear logits: dJ/dtheta_k = sum_j c_{jk} dJ/dz_j, with
+            // dJ/dz_j pulled back through phi_j (the identity for a table).
+            let mut out = Params::zeros(n, s.policy.dim());
             for k in 0..n {
                 for j in s.graph.k_hop(k, s.kappa_p) {
                     let c = s.policy.coupling(j, k);
                     if c != 0.0 {
-                        for (o, d) in out.row_mut(k).iter_mut().zip(dz.row(j)) {
-                            *o += c * d;
-                        }
+                        s.policy.add_pull_back(j, dz.row(j), c, out.row_mut(k));
                     }
                 }
             }

@@ -7,6 +7,7 @@
 //! depends mostly on where the agents are at T1 and on T2 (docs/VARIANCE_REDUCTION.md).
 
 use crate::learn::estimator::{q_hat, Subtract};
+use crate::model::features::FeatureMap;
 use serde::{Deserialize, Serialize};
 
 /// The scenario field `q_baseline`.
@@ -37,6 +38,13 @@ pub enum QBaseline {
     /// depend on its own state at T1 only. T2 is drawn independently of everything else, so
     /// b_i may read it (every agent knows it: its reward rows have T2 + 1 entries).
     RewardProfiles { rate: f64 },
+    /// Beyond the tables: b_i(s_{T1}) = c_i + sum_{j in N^{kappa_p}_i} w^i_j . phi_j(s_{j,T1}),
+    /// `StateValues` with each V^i_j linear in the features (`model::features`): w^i_j is
+    /// fitted to agent j's share of Q-hat_i on the earlier iterations by normalised least
+    /// mean squares, w += rate (share - w . phi) phi / |phi|^2 (for the one-hot map, V(s)
+    /// moves at `rate` towards each share, as `StateValues` does after its first 1/rate
+    /// samples). It reads states only, so the estimator stays unbiased.
+    LinearValues { rate: f64 },
 }
 
 impl QBaseline {
@@ -46,8 +54,20 @@ impl QBaseline {
             QBaseline::RunningMean { rate }
             | QBaseline::StateValues { rate }
             | QBaseline::ActionValues { rate }
-            | QBaseline::RewardProfiles { rate } => Some(rate),
+            | QBaseline::RewardProfiles { rate }
+            | QBaseline::LinearValues { rate } => Some(rate),
         }
+    }
+
+    /// Does it key means by the state index (a table over S), so that it needs enumerable
+    /// states?
+    pub fn keys_states(&self) -> bool {
+        matches!(
+            self,
+            QBaseline::StateValues { .. }
+                | QBaseline::ActionValues { .. }
+                | QBaseline::RewardProfiles { .. }
+        )
     }
 }
 
@@ -57,7 +77,8 @@ impl QBaseline {
 /// - `ActionValues`: the same, then Q^i_{j_k}(s, a) at `n_v + (k * n_states + s) * n_actions
 ///   + a` (n_v = |N^{kappa_p}_i| n_states);
 /// - `RewardProfiles`: rho^i_{j_k}(s, tau) at `(k * n_states + s) * H + tau`, then
-///   rho^i_rest(tau) at `n_p + tau` (n_p = |N^{kappa_p}_i| n_states H).
+///   rho^i_rest(tau) at `n_p + tau` (n_p = |N^{kappa_p}_i| n_states H);
+/// - `LinearValues`: w^i_{j_k}[f] at `k * F + f` (counts: c_i's alone).
 ///
 /// `counts` says how many samples each mean has seen, entry by entry; its last entry counts
 /// `constant`'s.
@@ -96,14 +117,16 @@ impl Clone for BaselineState {
     }
 }
 
-/// What agent i's baseline is shaped by: |N^{kappa_p}_i|, |S|, |A|, gamma and N.
-#[derive(Clone, Copy, Debug)]
+/// What agent i's baseline is shaped by: |N^{kappa_p}_i|, |S|, |A|, gamma, N and the
+/// feature map of the policies.
+#[derive(Clone, Debug)]
 pub struct Shape {
     pub policy_scope: usize,
     pub n_states: usize,
     pub n_actions: usize,
     pub gamma: f64,
     pub n_agents: usize,
+    pub features: FeatureMap,
 }
 
 impl Shape {
@@ -119,6 +142,9 @@ impl Shape {
             QBaseline::StateValues { .. } => cells,
             QBaseline::ActionValues { .. } => cells * (1 + self.n_actions),
             QBaseline::RewardProfiles { .. } => (cells + 1) * self.profile_horizon(),
+            QBaseline::LinearValues { .. } => {
+                return (self.policy_scope * self.features.n_features(), 1)
+            }
         };
         (v, v + 1)
     }
@@ -139,8 +165,8 @@ impl Baseline {
         let (nv, nc) = shape.sizes(kind);
         Baseline {
             kind,
-            shape,
             horizon: shape.profile_horizon(),
+            shape,
             state: BaselineState {
                 constant: 0.0,
                 values: vec![0.0; nv],
@@ -170,8 +196,8 @@ impl Baseline {
         }
         Ok(Baseline {
             kind,
-            shape,
             horizon: shape.profile_horizon(),
+            shape,
             state,
         })
     }
@@ -211,6 +237,14 @@ impl Baseline {
                         .collect(),
                 )
             }
+            QBaseline::LinearValues { .. } => Subtract::Same(
+                snapshot
+                    .iter()
+                    .enumerate()
+                    .fold(st.constant, |b, (k, &(j, s, _))| {
+                        b + self.linear_value(k, j, s)
+                    }),
+            ),
             QBaseline::RewardProfiles { .. } => {
                 let discount = self.shape.gamma.sqrt();
                 let (h, rest) = (self.horizon, snapshot.len() * ns * self.horizon);
@@ -226,6 +260,34 @@ impl Baseline {
                 }
                 Subtract::Same(b / self.shape.n_agents as f64)
             }
+        }
+    }
+
+    /// w^i_{j_k} . phi_j(s).
+    fn linear_value(&self, k: usize, j: usize, s: usize) -> f64 {
+        let f = self.shape.features.n_features();
+        let w = &self.state.values[k * f..(k + 1) * f];
+        match self.shape.features.row(j, s) {
+            Some(phi) => w.iter().zip(phi).map(|(w, x)| w * x).sum(),
+            None => w[s],
+        }
+    }
+
+    /// Normalised LMS: w^i_{j_k} += rate (y - w . phi) phi / |phi|^2.
+    fn learn_linear(&mut self, k: usize, j: usize, s: usize, y: f64, rate: f64) {
+        let f = self.shape.features.n_features();
+        let e = y - self.linear_value(k, j, s);
+        let w = &mut self.state.values[k * f..(k + 1) * f];
+        match self.shape.features.row(j, s) {
+            Some(phi) => {
+                let norm: f64 = phi.iter().map(|x| x * x).sum();
+                if norm > 0.0 {
+                    for (w, x) in w.iter_mut().zip(phi) {
+                        *w += rate * e * x / norm;
+                    }
+                }
+            }
+            None => w[s] += rate * e,
         }
     }
 
@@ -292,8 +354,10 @@ impl Baseline {
             }
             QBaseline::StateValues { rate }
             | QBaseline::ActionValues { rate }
-            | QBaseline::RewardProfiles { rate } => rate,
+            | QBaseline::RewardProfiles { rate }
+            | QBaseline::LinearValues { rate } => rate,
         };
+        let linear = matches!(self.kind, QBaseline::LinearValues { .. });
         let (ns, h) = (self.shape.n_states, self.horizon);
         let profiles = matches!(self.kind, QBaseline::RewardProfiles { .. });
         let discount = self.shape.gamma.sqrt();
@@ -313,6 +377,10 @@ impl Baseline {
                     for (acc, &x) in rest_rewards.iter_mut().zip(r.iter()) {
                         *acc += x;
                     }
+                }
+                (Some((_, s, _)), false) if linear => {
+                    let share = q_hat(&[r], discount, self.shape.n_agents);
+                    self.learn_linear(k, j, s, share, rate);
                 }
                 (Some((_, s, a)), false) => {
                     let share = q_hat(&[r], discount, self.shape.n_agents);

@@ -5,6 +5,7 @@
 
 pub mod env;
 pub mod f64_bytes;
+pub mod features;
 pub mod graph;
 pub mod params;
 pub mod placement;

@@ -6,11 +6,21 @@
 //! The logits are linear in the parameters, so every gradient factors through
 //! c_{jk} = d z_j / d theta_k:
 //! grad_{theta_k} log pi_j(a | s) = c_{jk} (e_a - pi_j(. | s)) on row s, zero elsewhere.
+//!
+//! Beyond the paper's tables (`features`): with a feature map phi_j(s) in R^F,
+//! z_j(s, a) = phi_j(s)^T (w_self theta_j[:, a] + (1 - w_self) / |M_j| sum_{m in M_j} theta_m[:, a]),
+//! theta_j in R^{F x |A|} laid out [f * |A| + a], and
+//! grad_{theta_k} log pi_j(a | s) = c_{jk} phi_j(s) (e_a - pi_j(. | s))^T.
+//! The one-hot map is the table (computed by indexing, bit for bit as before). A mask of
+//! valid actions per agent (`with_valid_actions`) gives the invalid ones the logit -inf:
+//! probability 0, and a zero gradient column, so the softmax runs over the valid ones only.
 
+use crate::model::features::FeatureMap;
 use crate::model::graph::Graph;
 #[cfg(test)]
 use crate::model::params::Params;
 use crate::model::params::Rows;
+use std::sync::Arc;
 
 #[derive(Clone, Debug)]
 pub struct CoupledSoftmax {
@@ -19,6 +29,9 @@ pub struct CoupledSoftmax {
     w_self: f64,
     /// others[j] = M_j, sorted.
     others: Vec<Vec<usize>>,
+    features: FeatureMap,
+    /// valid[j][a]: may agent j take action a (None: every action of every agent).
+    valid: Option<Arc<[Vec<bool>]>>,
 }
 
 impl CoupledSoftmax {
@@ -43,7 +56,58 @@ impl CoupledSoftmax {
             n_actions,
             w_self,
             others,
+            features: FeatureMap::one_hot(n_states),
+            valid: None,
         }
+    }
+
+    /// The same coupling over the feature map `features` (of the same |S|).
+    pub fn with_features(mut self, features: FeatureMap) -> CoupledSoftmax {
+        assert_eq!(
+            features.n_states(),
+            self.n_states,
+            "a map of the policy's states"
+        );
+        self.features = features;
+        self
+    }
+
+    /// Only the actions `valid[j]` marks are open to agent j (one mask of |A| per agent,
+    /// each with at least one valid action).
+    pub fn with_valid_actions(mut self, valid: Vec<Vec<bool>>) -> CoupledSoftmax {
+        assert_eq!(valid.len(), self.others.len(), "a mask per agent");
+        assert!(
+            valid
+                .iter()
+                .all(|m| m.len() == self.n_actions && m.iter().any(|&v| v)),
+            "|A| entries per mask, one valid at least"
+        );
+        self.valid = Some(Arc::from(valid));
+        self
+    }
+
+    /// Independent policies (kappa_p = 0, w_self = 1) over the same features and masks: the
+    /// class the actor-critic baselines learn in.
+    pub fn independent(&self, graph: &Graph) -> CoupledSoftmax {
+        CoupledSoftmax {
+            features: self.features.clone(),
+            valid: self.valid.clone(),
+            ..CoupledSoftmax::new(graph, 0, 1.0, self.n_states, self.n_actions)
+        }
+    }
+
+    pub fn features(&self) -> &FeatureMap {
+        &self.features
+    }
+
+    /// May agent j take action a?
+    pub fn is_valid(&self, j: usize, a: usize) -> bool {
+        a < self.n_actions && self.valid.as_ref().is_none_or(|v| v[j][a])
+    }
+
+    /// Agent j's mask of valid actions, if it has one.
+    pub fn valid_actions(&self, j: usize) -> Option<&[bool]> {
+        self.valid.as_ref().map(|v| &v[j][..])
     }
 
     pub fn n_states(&self) -> usize {
@@ -54,8 +118,18 @@ impl CoupledSoftmax {
         self.n_actions
     }
 
-    /// d = |S| |A|, the length of theta_j.
+    /// F: |S| for a table (the one-hot map).
+    pub fn n_features(&self) -> usize {
+        self.features.n_features()
+    }
+
+    /// d = F |A|, the length of theta_j (|S| |A| for a table).
     pub fn dim(&self) -> usize {
+        self.n_features() * self.n_actions
+    }
+
+    /// |S| |A|: the length of a table of pi_j(a | s) (`table`).
+    pub fn table_len(&self) -> usize {
         self.n_states * self.n_actions
     }
 
@@ -81,23 +155,70 @@ impl CoupledSoftmax {
 
     /// pi_j(. | s) under the parameter table `theta` (row m = theta_m), written to `out`.
     pub fn probs<R: Rows + ?Sized>(&self, j: usize, s: usize, theta: &R, out: &mut [f64]) {
-        let range = s * self.n_actions..(s + 1) * self.n_actions;
-        self.logits_into(j, theta, range, out);
+        match self.features.row(j, s) {
+            None => {
+                let range = s * self.n_actions..(s + 1) * self.n_actions;
+                self.logits_into(j, theta, range, out);
+            }
+            Some(phi) => self.feature_logits(j, theta, phi, out),
+        }
+        self.mask(j, out);
         softmax_in_place(out);
     }
 
     /// The whole table pi_j(a | s), laid out [s * |A| + a].
     pub fn table<R: Rows + ?Sized>(&self, j: usize, theta: &R) -> Vec<f64> {
-        let mut out = vec![0.0; self.dim()];
+        let mut out = vec![0.0; self.table_len()];
         self.table_into(j, theta, &mut out);
         out
     }
 
-    /// `table` into a buffer of length d (no allocation).
+    /// `table` into a buffer of length |S| |A| (no allocation for a table policy).
     pub fn table_into<R: Rows + ?Sized>(&self, j: usize, theta: &R, out: &mut [f64]) {
-        self.logits_into(j, theta, 0..self.dim(), out);
+        if self.features.is_one_hot() {
+            self.logits_into(j, theta, 0..self.dim(), out);
+        } else {
+            for (s, z) in out.chunks_mut(self.n_actions).enumerate() {
+                let phi = self.features.row(j, s).expect("a matrix map");
+                self.feature_logits(j, theta, phi, z);
+            }
+        }
         for row in out.chunks_mut(self.n_actions) {
+            self.mask(j, row);
             softmax_in_place(row);
+        }
+    }
+
+    /// Invalid actions of agent j get the logit -inf (probability 0).
+    fn mask(&self, j: usize, logits: &mut [f64]) {
+        if let Some(v) = &self.valid {
+            for (z, &ok) in logits.iter_mut().zip(&v[j]) {
+                if !ok {
+                    *z = f64::NEG_INFINITY;
+                }
+            }
+        }
+    }
+
+    /// The chain rule through the logits: `out` (d = F |A|) += sum_s phi_j(s) dz[s, .], for
+    /// dz = dJ/dz_j laid out [s * |A| + a] (the table's layout): dJ/d(mixed theta of j).
+    pub fn add_pull_back(&self, j: usize, dz: &[f64], scale: f64, out: &mut [f64]) {
+        let na = self.n_actions;
+        if self.features.is_one_hot() {
+            for (o, d) in out.iter_mut().zip(dz) {
+                *o += scale * d;
+            }
+            return;
+        }
+        for (s, dzs) in dz.chunks(na).enumerate() {
+            let phi = self.features.row(j, s).expect("a matrix map");
+            for (f, &x) in phi.iter().enumerate() {
+                if x != 0.0 {
+                    for (o, d) in out[f * na..(f + 1) * na].iter_mut().zip(dzs) {
+                        *o += scale * x * d;
+                    }
+                }
+            }
         }
     }
 
@@ -127,6 +248,33 @@ impl CoupledSoftmax {
         }
     }
 
+    /// z_j(s, .) = phi^T (w_self theta_j + c sum_m theta_m) for phi = phi_j(s): the one
+    /// definition of the logits over features (zero features skipped: they add nothing).
+    fn feature_logits<R: Rows + ?Sized>(&self, j: usize, theta: &R, phi: &[f64], z: &mut [f64]) {
+        let na = self.n_actions;
+        let others = &self.others[j];
+        let c_other = if others.is_empty() {
+            0.0
+        } else {
+            (1.0 - self.w_self) / others.len() as f64
+        };
+        let w_own = if others.is_empty() { 1.0 } else { self.w_self };
+        z.fill(0.0);
+        let mut add = |row: &[f64], weight: f64| {
+            for (f, &x) in phi.iter().enumerate() {
+                if x != 0.0 {
+                    for (acc, t) in z.iter_mut().zip(&row[f * na..(f + 1) * na]) {
+                        *acc += weight * x * t;
+                    }
+                }
+            }
+        };
+        add(theta.row(j), w_own);
+        for &m in others {
+            add(theta.row(m), c_other);
+        }
+    }
+
     /// grad += scale * grad_{theta_k} log pi_j(a | s), given probs_s = pi_j(. | s).
     #[allow(clippy::too_many_arguments)] // the formula's own arguments, on the hot path
     pub fn add_grad_log_pi(
@@ -143,10 +291,24 @@ impl CoupledSoftmax {
         if c == 0.0 {
             return;
         }
-        let row = &mut grad[s * self.n_actions..(s + 1) * self.n_actions];
-        for (b, g) in row.iter_mut().enumerate() {
-            let indicator = if b == a { 1.0 } else { 0.0 };
-            *g += c * (indicator - probs_s[b]);
+        let na = self.n_actions;
+        let Some(phi) = self.features.row(j, s) else {
+            let row = &mut grad[s * na..(s + 1) * na];
+            for (b, g) in row.iter_mut().enumerate() {
+                let indicator = if b == a { 1.0 } else { 0.0 };
+                *g += c * (indicator - probs_s[b]);
+            }
+            return;
+        };
+        for (f, &x) in phi.iter().enumerate() {
+            if x == 0.0 {
+                continue;
+            }
+            let row = &mut grad[f * na..(f + 1) * na];
+            for (b, g) in row.iter_mut().enumerate() {
+                let indicator = if b == a { 1.0 } else { 0.0 };
+                *g += c * x * (indicator - probs_s[b]);
+            }
         }
     }
 }
@@ -205,6 +367,81 @@ mod tests {
         // Agent 3 is 2 hops from 1: coupled; kappa_p = 2 reaches it.
         assert!(pol.coupling(1, 3) > 0.0);
         assert_eq!(pol.coupling(0, 3), 0.0);
+    }
+
+    /// grad log pi over features and with a mask, against central finite differences, for
+    /// every agent k of the coupling; an identity feature matrix gives the table's policy.
+    #[test]
+    #[allow(clippy::needless_range_loop)]
+    fn feature_grad_log_pi_matches_finite_differences() {
+        let g = Graph::line(4).unwrap();
+        let (ns, f, na) = (3, 2, 3);
+        let phi = |s: usize| vec![1.0, 0.5 * s as f64 - 0.3];
+        let features = FeatureMap::shared(4, ns, f, phi);
+        let mut mask = vec![vec![true; na]; 4];
+        mask[1][0] = false;
+        let pol = CoupledSoftmax::new(&g, 2, 0.7, ns, na)
+            .with_features(features)
+            .with_valid_actions(mask);
+        assert_eq!((pol.dim(), pol.table_len()), (f * na, ns * na));
+        let mut theta = Params::zeros(4, f * na);
+        for (k, v) in theta.as_mut_slice().iter_mut().enumerate() {
+            *v = ((k * 37 % 11) as f64 - 5.0) / 4.0;
+        }
+        for (j, s, a) in [(1, 2, 2), (0, 1, 0), (3, 0, 1)] {
+            let logp = |th: &Params| {
+                let mut p = [0.0; 3];
+                pol.probs(j, s, th, &mut p);
+                p[a].ln()
+            };
+            let mut probs = [0.0; 3];
+            pol.probs(j, s, &theta, &mut probs);
+            if j == 1 {
+                assert_eq!(probs[0], 0.0, "a masked action has probability 0");
+            }
+            let table = pol.table(j, &theta);
+            assert_eq!(
+                &table[s * na..(s + 1) * na],
+                &probs[..],
+                "table and probs agree"
+            );
+            for k in 0..4 {
+                let mut grad = vec![0.0; f * na];
+                pol.add_grad_log_pi(j, k, s, a, &probs, 1.0, &mut grad);
+                for x in 0..f * na {
+                    let h = 1e-6;
+                    let mut tp = theta.clone();
+                    tp.row_mut(k)[x] += h;
+                    let mut tm = theta.clone();
+                    tm.row_mut(k)[x] -= h;
+                    let fd = (logp(&tp) - logp(&tm)) / (2.0 * h);
+                    assert!(
+                        (fd - grad[x]).abs() < 1e-8,
+                        "j={j} k={k} x={x}: fd {fd} vs {}",
+                        grad[x]
+                    );
+                }
+            }
+        }
+        // The identity matrix is the one-hot map: the same policy as the table.
+        let eye: Vec<Vec<f64>> = (0..ns)
+            .map(|s| (0..ns).map(|t| (s == t) as u8 as f64).collect())
+            .collect();
+        let tab = CoupledSoftmax::new(&g, 1, 0.6, ns, na);
+        let lin = tab
+            .clone()
+            .with_features(FeatureMap::from_matrices(4, ns, &[eye]).unwrap());
+        let theta = Params::uniform(
+            4,
+            ns * na,
+            1.0,
+            &mut crate::model::rng::stream(1, crate::model::rng::Who::Graph, 0),
+        );
+        for j in 0..4 {
+            for (x, y) in tab.table(j, &theta).iter().zip(lin.table(j, &theta)) {
+                assert!((x - y).abs() < 1e-15, "{x} vs {y}");
+            }
+        }
     }
 
     #[test]

@@ -540,6 +540,15 @@ impl EnvCore {
                 reason: format!("action {} of agent {from} outside 0..{n_actions}", a.action),
             });
         }
+        if !self.setup.policy.is_valid(from, a.action) {
+            return out.push(EnvOutput::Dropped {
+                kind: DropKind::Invalid,
+                reason: format!(
+                    "action {} of agent {from} is not one of its valid actions",
+                    a.action
+                ),
+            });
+        }
         // Actions of later steps wait; while s_0 is being asked for, so do those of step 0.
         let filing = match &ep.asked {
             Some(q) if q.is_reset() => ep.step,

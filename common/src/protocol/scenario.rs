@@ -10,6 +10,7 @@ use crate::model::env::path_planning::{LocationMap, PathPlanning, PathPlanningPa
 use crate::model::env::power_control::{PowerControl, PowerControlParams};
 use crate::model::env::tabular::{Tabular, TabularSpec};
 use crate::model::env::FactoredEnv;
+use crate::model::features::{FeatureMap, FeatureSpec};
 use crate::model::graph::Graph;
 use crate::model::policy::CoupledSoftmax;
 use crate::protocol::estimates::EstimatesSpec;
@@ -33,6 +34,10 @@ pub struct ScenarioSpec {
     pub kappa_r: u32,
     /// w_self in (0, 1]: weight of the agent's own parameters in its logits.
     pub policy_self_weight: f64,
+    /// The feature map phi(s) the policies read the states through (beyond the paper):
+    /// absent or `"one_hot"` = the paper's tables (`model::features`).
+    #[serde(default, skip_serializing_if = "FeatureSpec::is_one_hot")]
+    pub features: FeatureSpec,
     pub step_size: StepSize,
     /// How agents estimate the others' parameters: the paper's push-sum (absent, or
     /// `{"kind": "push_sum"}`) or the localized one (`{"kind": "local_push_sum", "radius": R}`).
@@ -304,6 +309,7 @@ impl Setup {
             n_actions: self.policy.n_actions(),
             gamma: self.gamma(),
             n_agents: self.n_members(),
+            features: self.policy.features().clone(),
         }
     }
     /// The agents whose parameters agent i estimates, ascending: all N with the paper's
@@ -555,13 +561,25 @@ impl ScenarioSpec {
                 env
             }
         };
-        let policy = CoupledSoftmax::new(
+        let features = feature_map(&s.features, &*env, n, scenario_n)?;
+        let mut policy = CoupledSoftmax::new(
             &graph,
             s.kappa_p,
             s.policy_self_weight,
             env.n_states(),
             env.n_actions(),
-        );
+        )
+        .with_features(features);
+        if (0..n).any(|i| env.valid_actions(i).is_some()) {
+            let all = vec![true; env.n_actions()];
+            let masks = (0..n)
+                .map(|i| {
+                    env.valid_actions(i)
+                        .map_or_else(|| all.clone(), <[bool]>::to_vec)
+                })
+                .collect();
+            policy = policy.with_valid_actions(masks);
+        }
         let hash = fnv1a(&serde_json::to_string(s).expect("a spec serialises"));
         Ok(Setup {
             spec: s.clone(),
@@ -574,6 +592,64 @@ impl ScenarioSpec {
             start_theta: Default::default(),
             custom,
         })
+    }
+}
+
+/// The feature map of `spec` over `env`'s states, for the `n` ids of the graph (the
+/// scenario's `scenario_n`, or the universe under membership changes).
+fn feature_map(
+    spec: &FeatureSpec,
+    env: &dyn FactoredEnv,
+    n: usize,
+    scenario_n: usize,
+) -> Result<FeatureMap, ScenarioError> {
+    let ns = env.n_states();
+    let names = || {
+        let mut known = vec!["`one_hot` (tables)".to_string()];
+        known.extend(
+            env.feature_names()
+                .into_iter()
+                .map(|(n, what)| format!("`{n}` ({what})")),
+        );
+        known.join(", ")
+    };
+    let table = |m: &[Vec<Vec<f64>>], field: &str| {
+        FeatureMap::from_matrices(n, ns, m).map_err(|e| err(field, e.0))
+    };
+    match spec {
+        FeatureSpec::OneHot => Ok(FeatureMap::one_hot(ns)),
+        FeatureSpec::Named(name) => env.named_features(name).ok_or_else(|| {
+            err(
+                "features",
+                format!(
+                    "no feature map `{name}` for {}; known: {}, or a matrix \
+                     ({{\"matrix\": [[...]]}}, one row per state)",
+                    env.name(),
+                    names()
+                ),
+            )
+        }),
+        FeatureSpec::Matrix(m) => table(std::slice::from_ref(m), "features.matrix"),
+        FeatureSpec::Matrices(ms) => {
+            if ms.len() != scenario_n {
+                return Err(err(
+                    "features.matrices",
+                    format!(
+                        "{} matrices, the scenario has {scenario_n} agents (one each; or give \
+                         one `matrix` for all)",
+                        ms.len()
+                    ),
+                ));
+            }
+            if n != scenario_n {
+                return Err(err(
+                    "features.matrices",
+                    "one matrix per agent cannot follow membership changes (a new id has \
+                     none); give one `matrix` for all",
+                ));
+            }
+            table(ms, "features.matrices")
+        }
     }
 }
 

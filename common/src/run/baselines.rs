@@ -119,8 +119,7 @@ pub fn dpg(setup: Arc<Setup>, cfg: BaselineConfig) -> LocalActorCritic {
 impl LocalActorCritic {
     fn new(setup: Arc<Setup>, cfg: BaselineConfig, critic: Critic) -> LocalActorCritic {
         let n = setup.n();
-        let env = &*setup.env;
-        let policy = CoupledSoftmax::new(&setup.graph, 0, 1.0, env.n_states(), env.n_actions());
+        let policy = setup.policy.independent(&setup.graph);
         let scopes = (0..n).map(|i| setup.graph.k_hop(i, cfg.kappa)).collect();
         LocalActorCritic {
             theta: Params::zeros(n, policy.dim()),

@@ -30,8 +30,8 @@ pub struct Overrides {
     #[arg(long)]
     pub estimates: Option<String>,
     /// Variance reduction of eq. (18) (beyond the paper): `none`, `running_mean:RATE`,
-    /// `state_values:RATE`, `action_values:RATE` or `reward_profiles:RATE`
-    /// (common/src/learn/q_baseline.rs).
+    /// `state_values:RATE`, `action_values:RATE`, `reward_profiles:RATE` or
+    /// `linear_values:RATE` (common/src/learn/q_baseline.rs).
     #[arg(long)]
     pub q_baseline: Option<String>,
     /// How the gradient uses the episode: `paper` (eq. 18, one sample at T1) or `every_step`
@@ -42,6 +42,11 @@ pub struct Overrides {
     /// 1e-8), `adam:B1:B2:EPS`, `rms_prop:BETA:EPS` (beyond the paper; common/src/learn/optimizer.rs).
     #[arg(long)]
     pub optimizer: Option<String>,
+    /// The feature map of the policies: `one_hot` (the paper's tables) or a map the
+    /// environment names (path planning: `distance`; power control: `linear`); matrices
+    /// are given in the scenario file (`"features": {"matrix": ...}`).
+    #[arg(long)]
+    pub features: Option<String>,
 }
 
 impl Overrides {
@@ -72,6 +77,9 @@ impl Overrides {
         }
         if let Some(s) = &self.optimizer {
             spec.optimizer = parse_optimizer(s)?;
+        }
+        if let Some(s) = &self.features {
+            spec.features = crate::model::features::FeatureSpec::named(s);
         }
         Ok(())
     }
@@ -122,8 +130,9 @@ pub fn parse_q_baseline(s: &str) -> Result<QBaseline, String> {
         ["state_values", r] => Ok(QBaseline::StateValues { rate: rate(r)? }),
         ["action_values", r] => Ok(QBaseline::ActionValues { rate: rate(r)? }),
         ["reward_profiles", r] => Ok(QBaseline::RewardProfiles { rate: rate(r)? }),
+        ["linear_values", r] => Ok(QBaseline::LinearValues { rate: rate(r)? }),
         _ => Err(format!(
-            "--q-baseline `{s}`: expected none, running_mean:RATE, state_values:RATE, action_values:RATE or reward_profiles:RATE"
+            "--q-baseline `{s}`: expected none, running_mean:RATE, state_values:RATE, action_values:RATE, reward_profiles:RATE or linear_values:RATE"
         )),
     }
 }

@@ -9,7 +9,7 @@ mod figures;
 mod report;
 
 use figures::plots;
-use report::{claims, family_report, main_table, sweep_report, transfer_report};
+use report::{claims, family_report, features_report, main_table, sweep_report, transfer_report};
 
 use common::learn::estimator::GradientEstimator;
 use common::learn::exact::Exact;
@@ -30,7 +30,8 @@ pub struct ExperimentArgs {
     /// comparison (Fig. 2, 3a, 3b), ablation (Fig. 4), both, sweep (step sizes), family
     /// (claims 4 and 5 across scenarios), transfer (the comparison on the `--transfer`
     /// scenarios, not swept on) or all (sweep, then the rest at its winners).
-    #[arg(value_parser = ["comparison", "ablation", "both", "sweep", "family", "transfer", "all"])]
+    /// features (the one-hot class against a coarse feature class, `--feature-map`).
+    #[arg(value_parser = ["comparison", "ablation", "both", "sweep", "family", "transfer", "features", "all"])]
     name: String,
     #[arg(long, default_value = "scenarios/paper-path-planning.json")]
     scenario: PathBuf,
@@ -65,6 +66,10 @@ pub struct ExperimentArgs {
     /// Seeds per method on each `transfer` scenario.
     #[arg(long, default_value_t = 3)]
     transfer_seeds: u64,
+    /// The coarse feature class of `features`, against `one_hot` (default: the first map
+    /// the scenario's environment names: `distance` for path planning).
+    #[arg(long)]
+    feature_map: Option<String>,
 }
 
 /// A DSCP variant: how the gradient uses the episode, the baseline subtracted from Q-hat and
@@ -110,6 +115,8 @@ const ES_VR: Variant = variant(
     QBaseline::RewardProfiles { rate: 0.003 },
     Optimizer::Sgd,
 );
+/// ES_VR under Adam: the README's recommended DSCP.
+const ES_VR_ADAM: Variant = variant(EVERY_STEP, QBaseline::RewardProfiles { rate: 0.003 }, ADAM);
 
 /// Every DSCP variant: the paper's estimator, each baseline of `q_baseline`, and the
 /// every-step estimator alone, with reward profiles, and with reward profiles under Adam.
@@ -133,7 +140,7 @@ const VARIANTS: [Variant; 8] = [
     VR,
     variant(EVERY_STEP, QBaseline::None, Optimizer::Sgd),
     ES_VR,
-    variant(EVERY_STEP, QBaseline::RewardProfiles { rate: 0.003 }, ADAM),
+    ES_VR_ADAM,
 ];
 
 /// The label of a DSCP variant: DSCP, then -ES for the every-step estimator, the baseline's
@@ -149,6 +156,7 @@ fn prefix(v: Variant) -> String {
         QBaseline::StateValues { .. } => "-SV",
         QBaseline::ActionValues { .. } => "-AV",
         QBaseline::RewardProfiles { .. } => "-VR",
+        QBaseline::LinearValues { .. } => "-LV",
     });
     s.push_str(match v.optimizer {
         Optimizer::Sgd => "",
@@ -546,7 +554,13 @@ fn sweep_methods() -> Vec<Method> {
             (_, QBaseline::RunningMean { .. }, _) => {
                 vec![h(50.0, 5000.0), h(100.0, 10000.0), c(0.005), c(0.01)]
             }
-            (_, QBaseline::StateValues { .. } | QBaseline::ActionValues { .. }, _) => {
+            (
+                _,
+                QBaseline::StateValues { .. }
+                | QBaseline::ActionValues { .. }
+                | QBaseline::LinearValues { .. },
+                _,
+            ) => {
                 vec![c(0.03), c(0.05), c(0.07), h(1000.0, 20000.0)]
             }
             (_, QBaseline::RewardProfiles { .. }, _) => {
@@ -568,6 +582,44 @@ fn sweep_methods() -> Vec<Method> {
         }
     }
     m
+}
+
+/// DPG at its setting in `s`.
+fn dpg_of(s: &Settings) -> Method {
+    Method::Dpg {
+        actor: s.dpg.0,
+        critic: s.dpg.1,
+    }
+}
+
+/// The policy classes of `features`: the scenario with `one_hot`, and with `map` (or the
+/// first map its environment names), each a part of the report named `features <map>`.
+fn feature_classes(
+    base: &ScenarioSpec,
+    map: Option<&str>,
+) -> Result<Vec<(String, ScenarioSpec)>, String> {
+    let map = match map {
+        Some(m) => m.to_string(),
+        None => {
+            let setup = base.build().map_err(|e| e.to_string())?;
+            let names = setup.env.feature_names();
+            names.first().map(|n| n.0.to_string()).ok_or_else(|| {
+                format!(
+                    "experiment features: {} names no feature map; give --feature-map",
+                    setup.env.name()
+                )
+            })?
+        }
+    };
+    let mut out = Vec::new();
+    for name in ["one_hot", map.as_str()] {
+        let mut spec = base.clone();
+        spec.features = common::model::features::FeatureSpec::named(name);
+        spec.build()
+            .map_err(|e| format!("experiment features, class {name}: {e}"))?;
+        out.push((format!("features {name}"), spec));
+    }
+    Ok(out)
 }
 
 /// The methods of the comparison: every DSCP variant (kappa_p = 2), SAC and DPG, at `s`.
@@ -658,6 +710,7 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
     let ablation = matches!(n, "ablation" | "both" | "all");
     let family = matches!(n, "family" | "all");
     let transfer = matches!(n, "transfer" | "all");
+    let features = matches!(n, "features" | "all");
     let workers = a
         .jobs
         .unwrap_or_else(|| std::thread::available_parallelism().map_or(2, |n| n.get()));
@@ -809,6 +862,29 @@ pub fn experiment(a: &ExperimentArgs) -> Result<(), String> {
             rows.push((spec.name.clone(), o, p));
         }
         transfer_report(&mut report, &rows, a.transfer_seeds);
+        all.extend(results);
+    }
+    if features {
+        let classes = feature_classes(&base, a.feature_map.as_deref())?;
+        let methods = [
+            Method::paper(2, &settings),
+            Method::dscp(2, ES_VR_ADAM, &settings),
+            dpg_of(&settings),
+        ];
+        let mut jobs = Vec::new();
+        for (name, spec) in &classes {
+            jobs.extend(jobs_for(name, spec, &methods, a.seeds, a.only.as_deref()));
+        }
+        let results = run_all(jobs, a.eval_every, workers)?;
+        let mut rows = Vec::new();
+        for (name, spec) in &classes {
+            let mut class = spec.clone();
+            class.kappa_p = 2;
+            let o = optimum(&class, a.optimum_evaluations)?;
+            let d = class.build().map_err(|e| e.to_string())?.dim();
+            rows.push((name.clone(), d, o, part(&results, name, o)));
+        }
+        features_report(&mut report, &rows, opt, a.seeds);
         all.extend(results);
     }
     write_data(&out, &all)?;

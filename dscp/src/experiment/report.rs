@@ -252,6 +252,108 @@ pub(super) fn transfer_report(s: &mut String, rows: &[(String, Optimum, Part)], 
     }
 }
 
+/// The one-hot class against a coarse feature class (`features`): J* of each class, and what
+/// the recommended DSCP and DPG reach in each, at the same iterations and at the same
+/// environment steps. `one_hot` is the optimum of the tables (kappa_p = 2), against which
+/// both classes' fractions are also given.
+pub(super) fn features_report(
+    s: &mut String,
+    rows: &[(String, usize, Optimum, Part)],
+    one_hot: Optimum,
+    seeds: u64,
+) {
+    let _ = writeln!(
+        s,
+        "## Policies over features: the table against a coarse class\n\n\
+         The same scenario with the policies reading the states through a feature map \
+         (`\"features\"`; README \"Policies over features\"). J* is each class's optimum \
+         (kappa_p = 2, exact ascent from theta = 0); \"of own J*\" is (J - J(0)) / (J*_class - J(0)), \
+         \"of the table's J*\" is (J - J(0)) / (J*_one_hot - J(0)). {seeds} seeds; the paper's \
+         DSCP, the recommended DSCP (every step, reward profiles, Adam) and DPG at their \
+         settings above. \"95%\": the seeds that reached 95% of their own class's J* - J(0), and \
+         the environment steps they took (mean). \"J at E steps\" reads each run at the last \
+         evaluation within E environment steps, E the fewest any run of the section used in \
+         all, so that the methods are compared at the same environment steps.\n"
+    );
+    let budget = rows
+        .iter()
+        .flat_map(|(_, _, _, p)| p.values())
+        .flat_map(|v| v.runs.iter().map(|r| r[r.len() - 1][4]))
+        .fold(f64::INFINITY, f64::min);
+    let _ = writeln!(
+        s,
+        "| class | d = F x |A| | J* | of the table's J* | method | final J (mean +- sd) | of own J* | of the table's J* | 95% (env steps) | J at E = {budget:.0} steps |\n|---|---|---|---|---|---|---|---|---|---|"
+    );
+    let of = |j: f64, o: &Optimum| 100.0 * (j - o.j0) / (o.j_star - o.j0);
+    for (name, d, o, p) in rows {
+        for ((f, _), v) in p {
+            let at_budget: Vec<f64> = v
+                .runs
+                .iter()
+                .map(|r| {
+                    r.iter()
+                        .take_while(|x| x[4] <= budget)
+                        .last()
+                        .map_or(f64::NAN, |x| x[1])
+                })
+                .collect();
+            let (jb, jb_sd) = mean_sd(&at_budget);
+            let _ = writeln!(
+                s,
+                "| {} | {d} | {:.5} | {:.1}% | {f} | {:.4} +- {:.4} | {:.1}% | {:.1}% | {}/{}{} | {jb:.4} +- {jb_sd:.4} |",
+                name.trim_start_matches("features "),
+                o.j_star,
+                of(o.j_star, &one_hot),
+                v.final_j.0,
+                v.final_j.1,
+                of(v.final_j.0, o),
+                of(v.final_j.0, &one_hot),
+                v.reached,
+                v.runs.len(),
+                if v.reached > 0 {
+                    format!(" ({:.0})", v.steps95_star)
+                } else {
+                    String::new()
+                },
+            );
+        }
+    }
+    let (table, coarse) = match rows {
+        [t, c, ..] => (t, c),
+        _ => return,
+    };
+    let gap = table.2.j_star - coarse.2.j_star;
+    let _ = writeln!(
+        s,
+        "\nThe coarse class `{}` has d = {} against the table's {}; its optimum is {} the table's by {:.4} \
+         ({:.1}% of J* - J(0)): {}.",
+        coarse.0.trim_start_matches("features "),
+        coarse.1,
+        table.1,
+        if gap > 0.0 { "below" } else { "at or above" },
+        gap.abs(),
+        100.0 * gap.abs() / (one_hot.j_star - one_hot.j0),
+        if gap > 1e-6 {
+            "what the features cannot tell apart costs that much at best"
+        } else {
+            "the features lose nothing the optimum needs"
+        }
+    );
+    for (f, _) in table.3.keys() {
+        let get = |p: &Part| p.iter().find(|(k, _)| &k.0 == f).map(|(_, v)| v.final_j.0);
+        if let (Some(a), Some(b)) = (get(&table.3), get(&coarse.3)) {
+            let _ = writeln!(
+                s,
+                "- {f}: final J {a:.4} with the table, {b:.4} with `{}`: the coarse class {} by {:.4}.",
+                coarse.0.trim_start_matches("features "),
+                if b > a { "generalises ahead" } else { "ends behind" },
+                (b - a).abs()
+            );
+        }
+    }
+    let _ = writeln!(s);
+}
+
 /// Claims 4 and 5 across the family: per scenario and estimator, final J and iterations to
 /// 95% of the final improvement for kappa_p = 0, 1, 2, and a verdict: coupling helps where
 /// kappa_p = 1 or 2 ends above kappa_p = 0 by more than twice the standard error of the

@@ -88,7 +88,11 @@ fn distributed_run_is_bit_identical_to_in_process() {
             .unwrap()
             .lines()
             .count();
-        assert_eq!(rows, 1 + 1 + iterations as usize / 50, "{name}: metrics.csv rows");
+        assert_eq!(
+            rows,
+            1 + 1 + iterations as usize / 50,
+            "{name}: metrics.csv rows"
+        );
         println!(
             "{name}, kappa_p = {kp}, kappa_r = {kr}: {iterations} iterations, bit-identical; {}",
             summary["iterations_per_s"]

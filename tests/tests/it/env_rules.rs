@@ -180,3 +180,54 @@ fn power_control_follows_remark_1() {
     }
     assert!(env2.gain(0, 3).is_some_and(|x| (0.1..=0.3).contains(&x)));
 }
+
+/// Masks of valid actions (docs/FEATURES.md): the env core refuses an action outside an
+/// agent's mask, naming the agent and the action, and a masked run never takes one (every
+/// action of every step in the trace is valid).
+#[test]
+fn an_action_outside_the_mask_is_refused_and_never_taken() {
+    use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
+    use common::protocol::scenario::EnvSpec;
+    use common::protocol::wire::Action;
+    let mut sp = dscp_tests::as_tables("tiny-line");
+    let EnvSpec::Tabular(t) = &mut sp.environment else {
+        unreachable!()
+    };
+    if t.agents.is_empty() {
+        t.agents = vec![Default::default(); 3];
+    }
+    t.agents[1].valid_actions = Some(vec![0, 1]);
+    sp.iterations = 300;
+    let s = std::sync::Arc::new(sp.build().unwrap());
+    assert!(!s.policy.is_valid(1, 2) && s.policy.is_valid(1, 1) && s.policy.is_valid(0, 2));
+    let mut env = EnvCore::new(s.clone());
+    let mut out = Vec::new();
+    env.handle(EnvInput::Start(1), &mut out).unwrap();
+    out.clear();
+    let bad = Action {
+        iteration: 1,
+        step: 0,
+        action: 2,
+    };
+    env.handle(
+        EnvInput::Action {
+            from: 1,
+            action: bad,
+        },
+        &mut out,
+    )
+    .unwrap();
+    let refused = out.iter().any(|o| {
+        matches!(o, EnvOutput::Dropped { reason, .. }
+            if reason.contains("action 2 of agent 1") && reason.contains("valid actions"))
+    });
+    assert!(refused, "the masked action was not refused: {out:?}");
+    let mut sim = common::run::sim::InProcess::new(s);
+    sim.env_mut().set_tracing(true);
+    for _ in 0..300 {
+        sim.run_iteration().unwrap();
+        for step in sim.env().trace().unwrap() {
+            assert_ne!(step.actions[1], 2, "agent 1 took its masked action");
+        }
+    }
+}

@@ -11,15 +11,52 @@ use common::learn::estimator::Subtract;
 use common::learn::estimator::{EstimatorLaw, SampleBaseline, Sampler};
 use common::learn::exact::Exact;
 use common::learn::q_baseline::{Baseline, QBaseline};
+use common::model::features::FeatureSpec;
 use common::model::params::Params;
 use common::model::rng::{stream, Who};
-use dscp_tests::{mean_test, spec, MeanTest, Moments};
+use common::protocol::scenario::{EnvSpec, ScenarioSpec};
+use dscp_tests::{as_tables, mean_test, spec, MeanTest, Moments};
 
 const SAMPLES: u64 = 200_000;
 const ALPHA: f64 = 1e-4;
 /// Fewer for the every-step estimator: each sample costs about T1 + 1 times more, and its
 /// spread is smaller (the wrong estimators are still rejected many times over).
 const EVERY_STEP_SAMPLES: u64 = 50_000;
+
+/// A shipped scenario, or one of the policy classes over features: `NAME+MAP` (a map the
+/// environment names), `tiny-line+masked` (tiny-line as tables, agent 1 without action 2,
+/// over a dense random 4 x 3 feature matrix of each agent).
+fn spec_of(scenario: &str) -> ScenarioSpec {
+    match scenario.split_once('+') {
+        None => spec(scenario),
+        Some((name, "masked")) => {
+            let mut sp = as_tables(name);
+            let EnvSpec::Tabular(t) = &mut sp.environment else {
+                unreachable!()
+            };
+            if t.agents.is_empty() {
+                t.agents = vec![Default::default(); 3]; // the shared tables, agent by agent
+            }
+            t.agents[1].valid_actions = Some(vec![0, 1]);
+            let mut rng = stream(7, Who::Graph, 7);
+            let m = Params::uniform(t.n_states * 3, 3, 1.0, &mut rng);
+            let matrices = (0..3)
+                .map(|j| {
+                    (0..t.n_states)
+                        .map(|s| m.row(j * t.n_states + s).to_vec())
+                        .collect()
+                })
+                .collect();
+            sp.features = FeatureSpec::Matrices(matrices);
+            sp
+        }
+        Some((name, map)) => {
+            let mut sp = spec(name);
+            sp.features = FeatureSpec::named(map);
+            sp
+        }
+    }
+}
 
 fn random_theta(n: usize, d: usize, seed: u64) -> Params {
     Params::uniform(n, d, 1.5, &mut stream(seed, Who::Graph, 99))
@@ -64,7 +101,7 @@ fn mean_test_of(
     coords: Option<std::ops::Range<usize>>,
     mut draw: impl FnMut(&Sampler, &Params, &mut common::model::rng::Stream) -> Vec<f64>,
 ) -> MeanTest {
-    let mut sp = spec(scenario);
+    let mut sp = spec_of(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     let theta = random_theta(s.n(), s.dim(), seed);
@@ -92,7 +129,7 @@ fn mean_test_of(
 /// Agent-by-agent baselines of `kind`, learnt online from the samples by the agent core's
 /// own code (`Baseline::take`).
 fn learnt(scenario: &str, kappa_p: u32, kind: QBaseline) -> Vec<Baseline> {
-    let mut sp = spec(scenario);
+    let mut sp = spec_of(scenario);
     sp.kappa_p = kappa_p;
     let s = sp.build().unwrap();
     (0..s.n())
@@ -387,4 +424,89 @@ fn the_every_step_estimator_is_unbiased_on_the_paper_scenario() {
             "every step with reward profiles, agent {agent}: biased on the paper scenario: {t:?}"
         );
     }
+}
+
+/// Policies over features (beyond the paper's tables): the same tests on tiny-line with its
+/// `distance` map (F = 3 < |S| = 4) and on the masked variant (a dense feature matrix per
+/// agent, one agent without one action): eq. (18) alone and with the linear value baseline,
+/// the every-step sum alone and with it, unbiased for kappa_p = 0, 1, 2; the linear baseline
+/// cuts the spread of eq. (18).
+#[test]
+fn feature_policies_are_unbiased_for_kappa_p_0_1_2() {
+    let linear = QBaseline::LinearValues { rate: 0.01 };
+    for scenario in ["tiny-line+distance", "tiny-line+masked"] {
+        for kappa_p in 0..=2 {
+            let seed = 111 + kappa_p as u64;
+            let plain = check_with(
+                scenario,
+                kappa_p,
+                EstimatorLaw::paper,
+                &mut |_, _, _, _, _| Subtract::Same(0.0),
+                seed,
+                SAMPLES / 2,
+                None,
+            );
+            assert!(
+                !plain.rejects(),
+                "{scenario}, kappa_p = {kappa_p}: eq. (18) rejected: {plain:?}"
+            );
+            let mut b = learnt(scenario, kappa_p, linear);
+            let with_b = check_with(
+                scenario,
+                kappa_p,
+                EstimatorLaw::paper,
+                &mut |i, q, snap, scope, rewards| b[i].take(q, snap, scope, rewards),
+                seed,
+                SAMPLES / 2,
+                None,
+            );
+            assert!(
+                !with_b.rejects(),
+                "{scenario}, kappa_p = {kappa_p}: the linear baseline made eq. (18) biased: {with_b:?}"
+            );
+            assert!(
+                with_b.total_variance < 0.5 * plain.total_variance,
+                "{scenario}, kappa_p = {kappa_p}: the linear baseline did not halve the variance \
+                 ({} against {})",
+                with_b.total_variance,
+                plain.total_variance
+            );
+            for kind in [QBaseline::None, linear] {
+                let t = check_every_step(
+                    scenario,
+                    kappa_p,
+                    EstimatorLaw::paper,
+                    kind,
+                    seed,
+                    EVERY_STEP_SAMPLES,
+                    None,
+                );
+                assert!(
+                    !t.rejects(),
+                    "{scenario}, kappa_p = {kappa_p}: every step with {kind:?} rejected: {t:?}"
+                );
+            }
+        }
+    }
+}
+
+/// With features the test keeps its power: T1 drawn from 1 is rejected.
+#[test]
+fn feature_test_rejects_a_wrong_estimator() {
+    let t = check_with(
+        "tiny-line+distance",
+        1,
+        |g| EstimatorLaw {
+            q_discount: g.sqrt(),
+            t1_offset: 1,
+        },
+        &mut |_, _, _, _, _| Subtract::Same(0.0),
+        121,
+        SAMPLES,
+        None,
+    );
+    assert!(
+        t.rejects(),
+        "T1 on {{1, 2, ...}} over features was not detected: {t:?}"
+    );
 }

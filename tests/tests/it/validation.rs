@@ -235,3 +235,86 @@ fn file_errors_name_the_file() {
         "{e}"
     );
 }
+
+/// Feature maps (docs/FEATURES.md): an unknown name lists the maps there are; a matrix of the
+/// wrong shape, ragged rows, the wrong number of per-agent matrices and a bad mask of valid
+/// actions each name the field and what is wrong.
+#[test]
+fn bad_feature_maps_and_masks_name_the_field() {
+    error_of(
+        with(paper(), &["features"], json!("pixels")),
+        &["features", "pixels", "one_hot", "distance"],
+    );
+    error_of(
+        with(power(), &["features"], json!("distance")),
+        &["features", "distance", "linear"],
+    );
+    error_of(
+        with(paper(), &["features"], json!(3)),
+        &["features", "one_hot"],
+    );
+    error_of(
+        with(
+            paper(),
+            &["features"],
+            json!({"matrix": [[1.0, 0.0]], "matrices": []}),
+        ),
+        &["features", "exactly one"],
+    );
+    error_of(
+        with(
+            paper(),
+            &["features"],
+            json!({"matrix": [[1.0, 0.0], [0.0, 1.0]]}),
+        ),
+        &["features.matrix", "2 rows", "13"],
+    );
+    let mut ragged = vec![json!([1.0, 0.0]); 13];
+    ragged[4] = json!([1.0]);
+    error_of(
+        with(paper(), &["features"], json!({ "matrix": ragged })),
+        &[
+            "features.matrix",
+            "state 4 has 1 features",
+            "pad with zeros",
+        ],
+    );
+    let one = vec![json!([1.0, 0.0]); 13];
+    error_of(
+        with(
+            paper(),
+            &["features"],
+            json!({ "matrices": [one.clone(), one] }),
+        ),
+        &["features.matrices", "2 matrices", "10 agents"],
+    );
+    let mut tab = serde_json::to_value(dscp_tests::as_tables("tiny-line")).unwrap();
+    let agents = &mut tab["environment"]["agents"];
+    if agents.as_array().is_none_or(|a| a.is_empty()) {
+        *agents = json!([{}, {}, {}]);
+    }
+    error_of(
+        with(
+            tab.clone(),
+            &["environment", "agents", "1", "valid_actions"],
+            json!([0, 7]),
+        ),
+        &["environment.agents[1].valid_actions", "action 7", "0..3"],
+    );
+    error_of(
+        with(
+            tab.clone(),
+            &["environment", "agents", "1", "valid_actions"],
+            json!([]),
+        ),
+        &["environment.agents[1].valid_actions", "at least one"],
+    );
+    error_of(
+        with(
+            tab,
+            &["environment", "agents", "2", "valid_actions"],
+            json!([1, 1]),
+        ),
+        &["environment.agents[2].valid_actions", "twice"],
+    );
+}

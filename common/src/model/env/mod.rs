@@ -50,6 +50,20 @@ pub trait FactoredEnv: Send + Sync {
     }
     /// A bound R on |r_i| (Assumption 2), used to check inputs and size tests.
     fn reward_bound(&self) -> f64;
+    /// The feature maps this environment names for the scenario field `features`, besides
+    /// `one_hot` (which every environment has): `(name, what it measures)`.
+    fn feature_names(&self) -> Vec<(&'static str, &'static str)> {
+        Vec::new()
+    }
+    /// The map of one of `feature_names`; None for a name it does not know.
+    fn named_features(&self, _name: &str) -> Option<crate::model::features::FeatureMap> {
+        None
+    }
+    /// Agent i's valid actions (`mask[a]`), if not every action is open to it: the policy's
+    /// softmax runs over these only, and an action outside them is refused as input.
+    fn valid_actions(&self, _i: usize) -> Option<&[bool]> {
+        None
+    }
     /// A served environment (its model answers over Zenoh, `served`); None for models in
     /// this process.
     fn served(&self) -> Option<&served::ServedEnv> {

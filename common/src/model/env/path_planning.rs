@@ -8,6 +8,7 @@
 //! - i moves: -r_eps - w_c |{ j in N^kr_i, j != i : P_j = P_i }| / N (same edge, same step).
 
 use super::{pairwise_reward, FactoredEnv, LocalPair, RewardForm};
+use crate::model::features::FeatureMap;
 use crate::model::graph::Graph;
 
 /// Number of local actions: stay, first out-edge, second out-edge.
@@ -110,6 +111,42 @@ impl PathPlanning {
     fn moves(&self, (s, a): LocalPair) -> bool {
         self.p.map.next(s, a) != s
     }
+
+    /// The `distance` features (F = 3) of location s: (1, h(s) / h_max, [out-degree 2]),
+    /// h(s) the fewest moves from s to the destination (h_max the largest finite one; a
+    /// location that cannot reach it counts as h_max). Locations at the same distance with
+    /// the same number of choices look alike: what a robot learns at one it applies at all.
+    pub fn distance_features(&self) -> FeatureMap {
+        let map = &self.p.map;
+        let ns = map.out.len();
+        // Breadth-first from the destination over the reversed edges.
+        let mut h = vec![usize::MAX; ns];
+        h[map.destination] = 0;
+        let mut frontier = vec![map.destination];
+        while !frontier.is_empty() {
+            let mut next = Vec::new();
+            for &t in &frontier {
+                for s in 0..ns {
+                    if h[s] == usize::MAX && map.out[s].contains(&t) {
+                        h[s] = h[t] + 1;
+                        next.push(s);
+                    }
+                }
+            }
+            frontier = next;
+        }
+        let h_max = h
+            .iter()
+            .filter(|&&x| x != usize::MAX)
+            .max()
+            .copied()
+            .unwrap_or(0)
+            .max(1);
+        FeatureMap::shared(self.n, ns, 3, |s| {
+            let hs = h[s].min(h_max) as f64 / h_max as f64;
+            vec![1.0, hs, (map.out[s].len() == 2) as u8 as f64]
+        })
+    }
 }
 
 impl FactoredEnv for PathPlanning {
@@ -159,5 +196,14 @@ impl FactoredEnv for PathPlanning {
     }
     fn reward_bound(&self) -> f64 {
         self.p.r_eps + self.p.w_c
+    }
+    fn feature_names(&self) -> Vec<(&'static str, &'static str)> {
+        vec![(
+            "distance",
+            "(1, moves to the destination / the most, [two out-edges]): F = 3",
+        )]
+    }
+    fn named_features(&self, name: &str) -> Option<FeatureMap> {
+        (name == "distance").then(|| self.distance_features())
     }
 }

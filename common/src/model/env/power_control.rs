@@ -5,6 +5,7 @@
 //! r_i = ln(1 + p_i g_ii / (sum_{j in N^kr_i, j != i} p_j g_ij + sigma_i)) - u_i p_i.
 
 use super::{FactoredEnv, LocalPair, RewardForm};
+use crate::model::features::FeatureMap;
 use crate::model::graph::Graph;
 use crate::model::rng::{stream, Who};
 use rand::Rng;
@@ -137,5 +138,15 @@ impl FactoredEnv for PowerControl {
     fn reward_bound(&self) -> f64 {
         let pm = self.p.p_max as f64;
         (1.0 + pm * self.p.direct_gain / self.p.sigma).ln() + self.p.u * pm
+    }
+    fn feature_names(&self) -> Vec<(&'static str, &'static str)> {
+        vec![("linear", "(1, p / p_max): F = 2")]
+    }
+    /// `linear`: (1, p / p_max), a logit per action that is affine in the power level (one
+    /// preference at low power, another at high, in between interpolated).
+    fn named_features(&self, name: &str) -> Option<FeatureMap> {
+        let pm = self.p.p_max as f64;
+        (name == "linear")
+            .then(|| FeatureMap::shared(self.n, self.p.p_max + 1, 2, |p| vec![1.0, p as f64 / pm]))
     }
 }

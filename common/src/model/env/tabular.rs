@@ -59,6 +59,11 @@ pub struct TabularSpec {
 pub struct TabularAgentSpec {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub initial: Option<Initial>,
+    /// The actions open to this agent (absent: all of 0..n_actions); the policy's softmax
+    /// runs over these only (agents with fewer actions than others, as signals with fewer
+    /// phases).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valid_actions: Option<Vec<usize>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub transition: Option<Transition>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
@@ -105,6 +110,8 @@ pub struct Tabular {
     /// Dense v tables, [z_i * S A + z_j] with z = s A + a.
     tables: Vec<Vec<f64>>,
     bound: f64,
+    /// valid[i][a], where some agent's actions are restricted.
+    valid: Option<Vec<Vec<bool>>>,
 }
 
 /// The non-zero entries of a checked distribution, in index order.
@@ -366,6 +373,33 @@ impl Tabular {
             pair_of[p.i][pos] = Some(tables.len() - 1);
         }
 
+        let mut valid: Option<Vec<Vec<bool>>> = None;
+        for (i, a) in spec.agents.iter().enumerate() {
+            let Some(list) = &a.valid_actions else {
+                continue;
+            };
+            let field = format!("agents[{i}].valid_actions");
+            if list.is_empty() {
+                return Err(fail(field, format!("agent {i}: needs at least one action")));
+            }
+            let mut mask = vec![false; na];
+            for &x in list {
+                if x >= na {
+                    return Err(fail(
+                        &field,
+                        format!("agent {i}: action {x} is outside 0..{na} (n_actions)"),
+                    ));
+                }
+                if std::mem::replace(&mut mask[x], true) {
+                    return Err(fail(
+                        &field,
+                        format!("agent {i}: action {x} is listed twice"),
+                    ));
+                }
+            }
+            valid.get_or_insert_with(|| vec![vec![true; na]; n])[i] = mask;
+        }
+
         let max_abs = |t: &[f64]| t.iter().fold(0.0f64, |m, x| m.max(x.abs()));
         let bound = (0..n)
             .map(|i| {
@@ -388,6 +422,7 @@ impl Tabular {
             pair_of,
             tables,
             bound,
+            valid,
         })
     }
 }
@@ -422,6 +457,9 @@ impl FactoredEnv for Tabular {
     }
     fn unary(&self, i: usize, (s, a): LocalPair) -> f64 {
         self.unary[i][s * self.n_actions + a]
+    }
+    fn valid_actions(&self, i: usize) -> Option<&[bool]> {
+        self.valid.as_ref().map(|v| &v[i][..])
     }
     fn pairwise(&self, i: usize, j: usize, (si, ai): LocalPair, (sj, aj): LocalPair) -> f64 {
         let k = self.scope[i]
@@ -477,6 +515,9 @@ pub fn to_spec(env: &dyn FactoredEnv) -> Result<TabularSpec, String> {
             initial: Some(rho),
             transition: Some(transition),
             unary: Some(unary),
+            valid_actions: env
+                .valid_actions(i)
+                .map(|m| (0..na).filter(|&a| m[a]).collect()),
         });
     }
     let mut pairs = Vec::new();

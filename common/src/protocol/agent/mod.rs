@@ -451,7 +451,7 @@ impl AgentCore {
         let d = self.setup.dim();
         let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
-        let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
+        let n_states = self.setup.env.n_states();
         let id = self.id;
         let w = self.work.as_mut().expect("accept runs inside an iteration");
         match input {
@@ -541,7 +541,7 @@ impl AgentCore {
                         let expected = &self.origins[pos][r as usize - 1];
                         let estimator = (kappa_p, self.setup.spec.gradient_estimator.every_step());
                         if let Err(e) =
-                            check_relay(&relay, from, expected, estimator, n_states, n_actions, h)
+                            check_relay(&relay, from, expected, estimator, &self.setup.policy, h)
                         {
                             return drop_input(
                                 out,

@@ -1,6 +1,7 @@
 //! Stage 3: the relay rounds that bring the snapshots of N^{kappa_p}_i and the rewards of N^{kappa_p+kappa_r}_i (Assumptions 3, 6).
 
 use super::*;
+use crate::model::policy::CoupledSoftmax;
 
 impl AgentCore {
     /// Sends relay round `round` carrying the given origins, and enters that round.
@@ -49,7 +50,6 @@ impl AgentCore {
     pub(super) fn try_relay(&mut self, r: u32, out: &mut Vec<AgentOutput>) -> bool {
         let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
-        let (n_states, n_actions) = (self.setup.env.n_states(), self.setup.env.n_actions());
         let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
         let h = w.horizons.expect("relay follows the rollout");
@@ -66,8 +66,7 @@ impl AgentCore {
                     from,
                     expected,
                     (kappa_p, every_step),
-                    n_states,
-                    n_actions,
+                    &self.setup.policy,
                     Some(h),
                 ) {
                     drop_input(
@@ -119,10 +118,10 @@ pub(super) fn check_relay(
     from: usize,
     expected: &[usize],
     (kappa_p, every_step): (u32, bool),
-    n_states: usize,
-    n_actions: usize,
+    policy: &CoupledSoftmax,
     h: Option<Horizons>,
 ) -> Result<(), String> {
+    let ok = |j: usize, (s, a): (usize, usize)| s < policy.n_states() && policy.is_valid(j, a);
     if !m
         .reports
         .iter()
@@ -137,7 +136,7 @@ pub(super) fn check_relay(
     }
     for rep in m.reports.iter() {
         match (rep.snapshot, m.round <= kappa_p) {
-            (Some((s, a)), true) if s < n_states && a < n_actions => {}
+            (Some(z), true) if ok(rep.origin, z) => {}
             (Some(_), true) => return Err(format!("snapshot of {} out of range", rep.origin)),
             (None, false) => {}
             (Some(_), false) => {
@@ -151,11 +150,7 @@ pub(super) fn check_relay(
         if !all_finite(&rep.rewards) {
             return Err(format!("non-finite reward of {}", rep.origin));
         }
-        if rep
-            .earlier
-            .iter()
-            .any(|&(s, a)| s >= n_states || a >= n_actions)
-        {
+        if rep.earlier.iter().any(|&z| !ok(rep.origin, z)) {
             return Err(format!("earlier snapshot of {} out of range", rep.origin));
         }
         if !every_step && !rep.earlier.is_empty() {

@@ -10,7 +10,7 @@ impl AgentCore {
         }
         self.push_sum.mix();
         let w = self.work.as_mut().expect("in an iteration");
-        w.own_table.resize(self.setup.dim(), 0.0);
+        w.own_table.resize(self.setup.policy.table_len(), 0.0);
         self.setup
             .policy
             .table_into(self.id, self.push_sum.estimates(), &mut w.own_table);
