@@ -330,40 +330,50 @@ pub fn softmax_in_place(x: &mut [f64]) {
 mod tests {
     use super::*;
 
-    #[test]
-    #[allow(clippy::needless_range_loop)]
-    fn grad_log_pi_matches_finite_differences() {
-        let g = Graph::line(4).unwrap();
-        let pol = CoupledSoftmax::new(&g, 2, 0.9, 2, 3);
-        let mut theta = Params::zeros(4, 6);
-        for (k, v) in theta.as_mut_slice().iter_mut().enumerate() {
-            *v = ((k * 37 % 11) as f64 - 5.0) / 4.0;
-        }
-        let (j, s, a) = (1, 1, 2);
+    /// grad_{theta_k} log pi_j(a | s) against central finite differences (1e-8), for every
+    /// agent k of the 4 and every coordinate.
+    fn assert_grad_matches_fd(
+        pol: &CoupledSoftmax,
+        theta: &Params,
+        (j, s, a): (usize, usize, usize),
+    ) {
+        let na = pol.n_actions();
         let logp = |th: &Params| {
-            let mut p = [0.0; 3];
+            let mut p = vec![0.0; na];
             pol.probs(j, s, th, &mut p);
             p[a].ln()
         };
-        let mut probs = [0.0; 3];
-        pol.probs(j, s, &theta, &mut probs);
-        for k in 0..4 {
-            let mut grad = vec![0.0; 6];
+        let mut probs = vec![0.0; na];
+        pol.probs(j, s, theta, &mut probs);
+        for k in 0..theta.n() {
+            let mut grad = vec![0.0; pol.dim()];
             pol.add_grad_log_pi(j, k, s, a, &probs, 1.0, &mut grad);
-            for x in 0..6 {
+            for (x, g) in grad.iter().enumerate() {
                 let h = 1e-6;
                 let mut tp = theta.clone();
                 tp.row_mut(k)[x] += h;
                 let mut tm = theta.clone();
                 tm.row_mut(k)[x] -= h;
                 let fd = (logp(&tp) - logp(&tm)) / (2.0 * h);
-                assert!(
-                    (fd - grad[x]).abs() < 1e-8,
-                    "k={k} x={x}: fd {fd} vs {}",
-                    grad[x]
-                );
+                assert!((fd - g).abs() < 1e-8, "j={j} k={k} x={x}: fd {fd} vs {g}");
             }
         }
+    }
+
+    /// A fixed theta with entries in [-1.25, 1.25].
+    fn spread_theta(n: usize, d: usize) -> Params {
+        let mut theta = Params::zeros(n, d);
+        for (k, v) in theta.as_mut_slice().iter_mut().enumerate() {
+            *v = ((k * 37 % 11) as f64 - 5.0) / 4.0;
+        }
+        theta
+    }
+
+    #[test]
+    fn grad_log_pi_matches_finite_differences() {
+        let g = Graph::line(4).unwrap();
+        let pol = CoupledSoftmax::new(&g, 2, 0.9, 2, 3);
+        assert_grad_matches_fd(&pol, &spread_theta(4, 6), (1, 1, 2));
         // Agent 3 is 2 hops from 1: coupled; kappa_p = 2 reaches it.
         assert!(pol.coupling(1, 3) > 0.0);
         assert_eq!(pol.coupling(0, 3), 0.0);
@@ -372,7 +382,6 @@ mod tests {
     /// grad log pi over features and with a mask, against central finite differences, for
     /// every agent k of the coupling; an identity feature matrix gives the table's policy.
     #[test]
-    #[allow(clippy::needless_range_loop)]
     fn feature_grad_log_pi_matches_finite_differences() {
         let g = Graph::line(4).unwrap();
         let (ns, f, na) = (3, 2, 3);
@@ -384,16 +393,8 @@ mod tests {
             .with_features(features)
             .with_valid_actions(mask);
         assert_eq!((pol.dim(), pol.table_len()), (f * na, ns * na));
-        let mut theta = Params::zeros(4, f * na);
-        for (k, v) in theta.as_mut_slice().iter_mut().enumerate() {
-            *v = ((k * 37 % 11) as f64 - 5.0) / 4.0;
-        }
+        let theta = spread_theta(4, f * na);
         for (j, s, a) in [(1, 2, 2), (0, 1, 0), (3, 0, 1)] {
-            let logp = |th: &Params| {
-                let mut p = [0.0; 3];
-                pol.probs(j, s, th, &mut p);
-                p[a].ln()
-            };
             let mut probs = [0.0; 3];
             pol.probs(j, s, &theta, &mut probs);
             if j == 1 {
@@ -405,23 +406,7 @@ mod tests {
                 &probs[..],
                 "table and probs agree"
             );
-            for k in 0..4 {
-                let mut grad = vec![0.0; f * na];
-                pol.add_grad_log_pi(j, k, s, a, &probs, 1.0, &mut grad);
-                for x in 0..f * na {
-                    let h = 1e-6;
-                    let mut tp = theta.clone();
-                    tp.row_mut(k)[x] += h;
-                    let mut tm = theta.clone();
-                    tm.row_mut(k)[x] -= h;
-                    let fd = (logp(&tp) - logp(&tm)) / (2.0 * h);
-                    assert!(
-                        (fd - grad[x]).abs() < 1e-8,
-                        "j={j} k={k} x={x}: fd {fd} vs {}",
-                        grad[x]
-                    );
-                }
-            }
+            assert_grad_matches_fd(&pol, &theta, (j, s, a));
         }
         // The identity matrix is the one-hot map: the same policy as the table.
         let eye: Vec<Vec<f64>> = (0..ns)
