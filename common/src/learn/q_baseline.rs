@@ -58,17 +58,6 @@ impl QBaseline {
             | QBaseline::LinearValues { rate } => Some(rate),
         }
     }
-
-    /// Does it key means by the state index (a table over S), so that it needs enumerable
-    /// states?
-    pub fn keys_states(&self) -> bool {
-        matches!(
-            self,
-            QBaseline::StateValues { .. }
-                | QBaseline::ActionValues { .. }
-                | QBaseline::RewardProfiles { .. }
-        )
-    }
 }
 
 /// The durable part of agent i's baseline (kept in its checkpoint), for agents j_k, the k-th

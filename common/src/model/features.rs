@@ -226,18 +226,6 @@ impl FeatureMap {
             } => Some(&rows[j][s * n_features..(s + 1) * n_features]),
         }
     }
-
-    /// phi_j(s) as a vector (e_s for the one-hot map): for evaluators and tests.
-    pub fn vector(&self, j: usize, s: usize) -> Vec<f64> {
-        match self.row(j, s) {
-            Some(r) => r.to_vec(),
-            None => {
-                let mut e = vec![0.0; self.n_features()];
-                e[s] = 1.0;
-                e
-            }
-        }
-    }
 }
 
 #[cfg(test)]
@@ -264,6 +252,6 @@ mod tests {
         let two = vec![m[0].clone(), m[0].clone()];
         let e = FeatureMap::from_matrices(4, 3, &two).unwrap_err().0;
         assert!(e.contains("2 matrices"), "{e}");
-        assert_eq!(FeatureMap::one_hot(3).vector(0, 1), vec![0.0, 1.0, 0.0]);
+        assert_eq!(FeatureMap::one_hot(3).row(0, 1), None, "never materialised");
     }
 }

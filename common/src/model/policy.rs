@@ -105,11 +105,6 @@ impl CoupledSoftmax {
         a < self.n_actions && self.valid.as_ref().is_none_or(|v| v[j][a])
     }
 
-    /// Agent j's mask of valid actions, if it has one.
-    pub fn valid_actions(&self, j: usize) -> Option<&[bool]> {
-        self.valid.as_ref().map(|v| &v[j][..])
-    }
-
     pub fn n_states(&self) -> usize {
         self.n_states
     }
