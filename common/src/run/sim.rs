@@ -473,16 +473,21 @@ impl InProcess {
                 continue;
             }
             let since = a.completed() + 1;
-            for &l in self.setup.graph.neighbours(i) {
-                let ask = AgentInput::Resend {
-                    to: Peer::Agent(i),
-                    since,
-                };
-                self.queue.push_back(Envelope::ToAgent(l, ask));
-            }
-            self.queue
-                .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+            self.ask_resend(i, since);
         }
+    }
+
+    /// Agent i asks its neighbours and the env for what they sent it of `since` and later.
+    fn ask_resend(&mut self, i: usize, since: u64) {
+        for &l in self.setup.graph.neighbours(i) {
+            let ask = AgentInput::Resend {
+                to: Peer::Agent(i),
+                since,
+            };
+            self.queue.push_back(Envelope::ToAgent(l, ask));
+        }
+        self.queue
+            .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
     }
 
     /// `who` dies and restarts from its last checkpoint, then asks its peers to resend.
@@ -503,15 +508,7 @@ impl InProcess {
                     self.queue
                         .push_back(Envelope::ToAgent(i, AgentInput::Start(since)));
                 }
-                for &l in self.setup.graph.neighbours(i) {
-                    let ask = AgentInput::Resend {
-                        to: Peer::Agent(i),
-                        since,
-                    };
-                    self.queue.push_back(Envelope::ToAgent(l, ask));
-                }
-                self.queue
-                    .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
+                self.ask_resend(i, since);
             }
             Peer::Env => {
                 self.env = EnvCore::restore(self.setup.clone(), &self.durable_env)?;
