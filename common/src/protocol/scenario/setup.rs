@@ -101,7 +101,7 @@ impl Setup {
     }
     /// The relay radius kappa_p + kappa_r: rewards come from N^{kappa_p + kappa_r}_i.
     pub fn reward_radius(&self) -> u32 {
-        self.spec.kappa_p + self.spec.kappa_r
+        self.problem().reward_radius()
     }
     /// This epoch's problem, as the estimators and the exact evaluator read it.
     pub fn problem(&self) -> crate::model::problem::Problem<'_> {
