@@ -5,6 +5,7 @@
 
 mod access_control;
 mod bad_input;
+mod boundary_resend;
 mod baselines;
 mod core_wiring;
 mod corpus_fuzz;

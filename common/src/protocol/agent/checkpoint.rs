@@ -44,6 +44,7 @@ impl AgentCore {
                     relays: sc.relays.clone(),
                     actions: sc.actions.clone(),
                     delta: Some(Arc::from(&sc.delta[..])),
+                    crossed: None,
                 })
             }
         };
@@ -97,8 +98,14 @@ impl AgentCore {
                     Some(o) => ((o.breve, o.p), o.actions, o.delta),
                     None => (empty(), Vec::new(), Vec::new()),
                 };
-                let mix = s.mix.as_ref().expect("an iteration's mix is kept");
-                self.push_sum.durable_sent_into(mix, &mut durable);
+                match &s.crossed {
+                    // Sent under the epoch before: in that epoch's rows, as it restores.
+                    Some(c) => durable.clone_from(&c.durable),
+                    None => {
+                        let mix = s.mix.as_ref().expect("an iteration's mix is kept");
+                        self.push_sum.durable_sent_into(mix, &mut durable);
+                    }
+                }
                 actions.clone_from(&s.actions);
                 delta.clear();
                 delta.extend_from_slice(s.delta.as_ref().expect("a completed iteration's change"));

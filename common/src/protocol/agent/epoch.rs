@@ -3,6 +3,7 @@
 //! and a new member joins with a fresh core.
 
 use super::*;
+use super::resend::Crossed;
 use crate::protocol::estimates::Reseeded;
 
 impl AgentCore {
@@ -51,7 +52,8 @@ impl AgentCore {
     /// Switches to the setup of the next epoch at the boundary before its first iteration
     /// (idle, iteration `first - 1` complete). theta_i is kept; the push-sum rows whose ball
     /// changed restart (`ParamEstimates::reseed`); a learnt baseline whose scopes changed
-    /// starts over. What the last iteration sent stays held for resends.
+    /// starts over. What the last iteration sent stays held for resends, in the form it was
+    /// sent in (`Crossed`).
     pub fn switch_epoch(&mut self, setup: Arc<Setup>) -> Result<Reseeded, String> {
         if self.work.is_some() || self.completed + 1 != setup.first {
             return Err(format!(
@@ -99,7 +101,12 @@ impl AgentCore {
         } else {
             Baseline::new(s.q_baseline, setup.baseline_shape(self.id))
         };
-        let last_sent = self.last_sent.take();
+        // What the last iteration sent is answered as it was sent: made now, under its own
+        // epoch's neighbours and balls.
+        let mut last_sent = self.last_sent.take();
+        if let Some(s) = last_sent.as_mut().filter(|s| s.crossed.is_none()) {
+            s.crossed = Some(Box::new(Crossed::of(s, &self.push_sum, &self.neighbours)));
+        }
         let future = std::mem::take(&mut self.future);
         let theta = std::mem::take(&mut self.theta);
         let mut core = AgentCore::assemble(

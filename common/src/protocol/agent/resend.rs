@@ -15,6 +15,35 @@ pub(super) struct Sent {
     pub(super) relays: Vec<Relay>,
     /// The change, once sent.
     pub(super) delta: Option<Arc<[f64]>>,
+    /// Set when the core has switched epochs since (`AgentCore::switch_epoch`): what the
+    /// push-sum messages and the neighbours of this iteration were under its own epoch.
+    pub(super) crossed: Option<Box<Crossed>>,
+}
+
+/// An iteration held across a boundary, as it was under its own epoch: a neighbour still in
+/// it (restarted, or a message lost) must get the messages it was sent then, while the core's
+/// neighbours and push-sum layout are those of the next epoch, whose balls may differ.
+pub(super) struct Crossed {
+    /// N_i in that epoch, sorted.
+    neighbours: Vec<usize>,
+    /// The push-sum message to the k-th of them.
+    mix: Vec<NeighbourBody>,
+    /// The `SentMix` in its durable form under that epoch's rows (for the checkpoint).
+    pub(super) durable: (Params, Weights),
+}
+
+impl Crossed {
+    /// `sent` as the epoch of `push_sum` and `neighbours` (the one it was sent under) made it.
+    pub(super) fn of(sent: &Sent, push_sum: &ParamEstimates, neighbours: &[usize]) -> Crossed {
+        let m = sent.mix.as_ref().expect("an iteration's mix is kept");
+        let mut durable = (Params::zeros(0, 0), Weights::One(0.0));
+        push_sum.durable_sent_into(m, &mut durable);
+        Crossed {
+            neighbours: neighbours.to_vec(),
+            mix: (0..neighbours.len()).map(|k| push_sum.message(m, k)).collect(),
+            durable,
+        }
+    }
 }
 
 impl Sent {
@@ -24,6 +53,14 @@ impl Sent {
         self.relays.clear();
         self.actions.clear();
         self.delta = None;
+        self.crossed = None;
+    }
+
+    /// Position of `l` among the neighbours this iteration was sent to (`now`: the current
+    /// epoch's, unless it crossed a boundary since).
+    fn position(&self, now: &[usize], l: usize) -> Option<usize> {
+        let of = self.crossed.as_ref().map_or(now, |c| &c.neighbours[..]);
+        of.binary_search(&l).ok()
     }
 
     /// What this iteration sent to neighbour `l`, the `k`-th: all of it, or the one kind
@@ -45,7 +82,10 @@ impl Sent {
             }))
         };
         if let Some(m) = self.mix.as_ref().filter(|_| wanted(Wanted::Mix)) {
-            send(push_sum.message(m, k));
+            send(match &self.crossed {
+                Some(c) => c.mix[k].clone(),
+                None => push_sum.message(m, k),
+            });
         }
         for r in &self.relays {
             if wanted(Wanted::Relay { round: r.round }) {
@@ -78,11 +118,13 @@ impl AgentCore {
         let held = self.held().filter(|s| s.t >= since);
         match to {
             Peer::Agent(l) => {
-                let Some(k) = self.neighbour_position(l, out) else {
+                if !self.was_neighbour(l, out) {
                     return;
-                };
+                }
                 for sent in held {
-                    sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), None, out);
+                    if let Some(k) = sent.position(&self.neighbours, l) {
+                        sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), None, out);
+                    }
                 }
             }
             Peer::Env => held.for_each(|sent| sent.resend_to_env(None, out)),
@@ -101,8 +143,14 @@ impl AgentCore {
         match (to, want.what) {
             (Peer::Env, Wanted::Action { step }) => sent.resend_to_env(Some(step), out),
             (Peer::Agent(l), what @ (Wanted::Mix | Wanted::Relay { .. } | Wanted::Delta)) => {
-                if let Some(k) = self.neighbour_position(l, out) {
-                    sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), Some(what), out);
+                match sent.position(&self.neighbours, l) {
+                    Some(k) => sent.resend_to_neighbour(
+                        &self.push_sum,
+                        (self.id, l, k),
+                        Some(what),
+                        out,
+                    ),
+                    None => drop_not_neighbour(self.id, l, out),
                 }
             }
             _ => {} // not a message this agent sends to `to`
@@ -116,19 +164,22 @@ impl AgentCore {
             .chain(self.work.as_ref().map(|w| &w.sent))
     }
 
-    /// Position of `l` among the neighbours; a request from a non-neighbour is dropped.
-    pub(super) fn neighbour_position(&self, l: usize, out: &mut Vec<AgentOutput>) -> Option<usize> {
-        let k = self.neighbours.binary_search(&l).ok();
-        if k.is_none() {
-            drop_input(
-                out,
-                DropKind::Invalid,
-                format!(
-                    "resend request from agent {l}, which is not a neighbour of {}",
-                    self.id
-                ),
-            );
+    /// True if `l` is a neighbour now or was one in an iteration still held (the one before
+    /// a boundary); a request from anyone else is dropped.
+    fn was_neighbour(&self, l: usize, out: &mut Vec<AgentOutput>) -> bool {
+        let now = self.neighbours.binary_search(&l).is_ok();
+        let before = self.held().any(|s| s.position(&self.neighbours, l).is_some());
+        if !(now || before) {
+            drop_not_neighbour(self.id, l, out);
         }
-        k
+        now || before
     }
+}
+
+fn drop_not_neighbour(id: usize, l: usize, out: &mut Vec<AgentOutput>) {
+    drop_input(
+        out,
+        DropKind::Invalid,
+        format!("resend request from agent {l}, which is not a neighbour of {id}"),
+    );
 }
