@@ -535,14 +535,17 @@ impl Agent {
     async fn resend_input(&mut self, to: Peer, ask: Resend) -> Result<Option<AgentInput>, String> {
         match ask.want {
             Some(want) => {
-                // The env waits for our action of a step whose observation we still
-                // wait for: the observation was lost on its way here. Ask for it now
-                // (the env's timeout for actions is short) instead of at our own.
+                // The env waits for our action of a step, so it has sent every agent the
+                // observations up to that step; if we still wait for one of them, it was
+                // lost on its way here. Ask for it now (the env's timeout for actions is
+                // short; ours for observations is a backstop) instead of at our own. (Of a
+                // later step or iteration: the observation that ends an episode is awaited
+                // by no action of it, but by the next iteration's first.)
                 let lost_obs = self.core.wanted().filter(|w| {
                     to == Peer::Env
                         && want.from.contains(&self.id)
-                        && w.iteration == want.iteration
-                        && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b }) if a == b)
+                        && matches!((w.what, want.what), (Wanted::Observation { step: a }, Wanted::Action { step: b })
+                            if (w.iteration, a) <= (want.iteration, b))
                 });
                 if lost_obs.is_some() {
                     self.request_resend(lost_obs).await?;

@@ -71,6 +71,21 @@ const NAMES: [&str; KINDS] = [
     "second observation",
 ];
 
+/// The waits for an observation (first, second, later).
+const OBSERVATION_KINDS: [usize; 3] = [4, 5, 8];
+
+/// An agent's wait for an observation asks at this many times its RTO
+/// (`ResendTimers::observations_backstopped`, an agent process of its own): it is a backstop.
+/// The env-server waits for every agent's action of each step with a timer of its own, and
+/// its targeted request to the agent whose action is missing makes that agent ask at once
+/// for an observation it still waits for (`agent`'s `resend_input`): that is what recovers a
+/// lost observation. The agents' own timers, with the env's, were the false asks of clean
+/// runs (an agent waits on the slowest agent of the run at every step; a process of 11 on 2
+/// cores that is not scheduled for a few ms looked lost to all of them). Not in an agent
+/// host, whose one request asks for the observations of all its agents at once: there the
+/// env's prompts would come to each agent and each would ask on its own.
+const OBSERVATION_BACKSTOP: f64 = 8.0;
+
 fn kind(want: Option<&Want>) -> usize {
     match want.map(|w| w.what) {
         None => 0,
@@ -96,6 +111,8 @@ pub struct ResendTimers {
     first_ask: Option<f64>,
     min: f64,
     max: f64,
+    /// The factor of the waits for an observation (1, or `OBSERVATION_BACKSTOP`).
+    observation_backstop: f64,
 }
 
 impl ResendTimers {
@@ -108,7 +125,15 @@ impl ResendTimers {
             first_ask: None,
             min: min.as_secs_f64(),
             max: max.as_secs_f64().max(min.as_secs_f64()),
+            observation_backstop: 1.0,
         }
+    }
+
+    /// The timer of an agent process of its own: it waits for an observation
+    /// `OBSERVATION_BACKSTOP` times its RTO before asking (the env's request recovers it).
+    pub fn observations_backstopped(mut self) -> ResendTimers {
+        self.observation_backstop = OBSERVATION_BACKSTOP;
+        self
     }
 
     /// The process now waits for `want` (None: for nothing it can name).
@@ -142,7 +167,12 @@ impl ResendTimers {
             .rto()
             .or(self.pooled.rto())
             .map_or(self.max, |r| r.clamp(self.min, self.max));
-        Duration::from_secs_f64((rto * f64::from(1u32 << self.backoff)).min(self.max))
+        let backstop = if OBSERVATION_KINDS.contains(&self.current) {
+            self.observation_backstop
+        } else {
+            1.0
+        };
+        Duration::from_secs_f64((backstop * rto * f64::from(1u32 << self.backoff)).min(self.max))
     }
 
     /// True once the wait has reached the upper bound: ask for everything held.
@@ -229,10 +259,10 @@ mod tests {
     #[test]
     fn rto_follows_the_gaps_of_each_kind_backs_off_and_stays_in_bounds() {
         let ms = Duration::from_millis;
-        let mut t = ResendTimers::new(ms(2), ms(1000));
+        let mut t = ResendTimers::new(ms(2), ms(1000)).observations_backstopped();
         assert_eq!(t.timeout(), ms(1000), "no gap seen yet: the upper bound");
         assert!(t.at_bound());
-        t.waiting_for(Some(&want(Wanted::Observation { step: 3 })));
+        t.waiting_for(Some(&want(Wanted::Relay { round: 1 })));
         for _ in 0..200 {
             t.progress(ms(4), false);
         }
@@ -271,7 +301,7 @@ mod tests {
             t.progress(ms(40), false);
         }
         assert!(t.timeout() > ms(35));
-        t.waiting_for(Some(&want(Wanted::Observation { step: 2 })));
+        t.waiting_for(Some(&want(Wanted::Relay { round: 2 })));
         assert!(
             t.timeout() < ms(10),
             "the other kind keeps its own estimate"
@@ -280,20 +310,34 @@ mod tests {
             t.progress(Duration::from_micros(10), false);
         }
         assert_eq!(t.timeout(), ms(2), "the lower bound");
-        // Step 1's observation (it waits for every agent's update) is a kind of its own.
+        // Step 1's observation (it waits for every agent's update) is a kind of its own, and
+        // an observation is waited for OBSERVATION_BACKSTOP times the RTO (the env's
+        // request for the missing action is what recovers a lost one).
         t.waiting_for(Some(&want(Wanted::Observation { step: 1 })));
         for _ in 0..200 {
-            t.progress(ms(300), false);
+            t.progress(ms(100), false);
         }
-        assert!(t.timeout() > ms(250), "{:?}", t.timeout());
+        let rto = 0.1 * OBSERVATION_BACKSTOP;
+        assert!((t.timeout().as_secs_f64() - rto).abs() < 1e-3, "{:?}", t.timeout());
         t.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
-        assert_eq!(t.timeout(), ms(2), "the later steps keep theirs");
+        for _ in 0..200 {
+            t.progress(Duration::from_micros(10), false);
+        }
+        assert_eq!(
+            t.timeout().as_secs_f64(),
+            0.002 * OBSERVATION_BACKSTOP,
+            "the later steps keep theirs: the lower bound, times the backstop"
+        );
+        t.waiting_for(Some(&want(Wanted::Relay { round: 2 })));
+        assert_eq!(t.timeout(), ms(2), "the backstop is the observations' only");
         // Jittery gaps widen the timeout beyond their mean.
         let mut j = ResendTimers::new(ms(1), ms(1000));
+        j.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
         for k in 0..400 {
             j.progress(ms(if k % 2 == 0 { 1 } else { 9 }), false);
         }
         assert!(j.timeout() > ms(15), "{:?}", j.timeout());
+        assert!(j.timeout() < ms(40), "no backstop unless asked for: {:?}", j.timeout());
     }
 
     /// In bursts, the inputs inside one wait are no samples; the input that changes the wait

@@ -200,7 +200,11 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             answered: false,
             progress: now,
             next_ask: now,
-            timer: args.recovery.timer(),
+            // A host asks once for all its agents' observations (retransmit.rs).
+            timer: match hosted {
+                true => args.recovery.timer(),
+                false => args.recovery.timer().observations_backstopped(),
+            },
             neighbours,
             closed: false,
             saved_done: None,
