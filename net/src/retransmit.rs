@@ -318,7 +318,11 @@ mod tests {
             t.progress(ms(100), false);
         }
         let rto = 0.1 * OBSERVATION_BACKSTOP;
-        assert!((t.timeout().as_secs_f64() - rto).abs() < 1e-3, "{:?}", t.timeout());
+        assert!(
+            (t.timeout().as_secs_f64() - rto).abs() < 1e-3,
+            "{:?}",
+            t.timeout()
+        );
         t.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
         for _ in 0..200 {
             t.progress(Duration::from_micros(10), false);
@@ -337,7 +341,11 @@ mod tests {
             j.progress(ms(if k % 2 == 0 { 1 } else { 9 }), false);
         }
         assert!(j.timeout() > ms(15), "{:?}", j.timeout());
-        assert!(j.timeout() < ms(40), "no backstop unless asked for: {:?}", j.timeout());
+        assert!(
+            j.timeout() < ms(40),
+            "no backstop unless asked for: {:?}",
+            j.timeout()
+        );
     }
 
     /// In bursts, the inputs inside one wait are no samples; the input that changes the wait

@@ -353,11 +353,7 @@ pub fn in_process_bits(name: &str, iterations: u64) -> Vec<u64> {
     for _ in 0..iterations {
         sim.run_iteration().expect("in-process run");
     }
-    sim.thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
+    crate::theta_bits(&sim)
 }
 
 /// The paper scenario for `iterations` written into a fresh folder for run `run`, and its

@@ -7,6 +7,16 @@ use common::protocol::scenario::{ScenarioSpec, Setup};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+/// The bits of a parameter table (bit-identity checks compare these).
+pub fn param_bits(p: &common::model::params::Params) -> Vec<u64> {
+    p.as_slice().iter().map(|x| x.to_bits()).collect()
+}
+
+/// The bits of an in-process run's current theta.
+pub fn theta_bits(sim: &common::run::sim::InProcess) -> Vec<u64> {
+    param_bits(&sim.thetas())
+}
+
 /// Path of a shipped scenario file.
 pub fn scenario_path(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

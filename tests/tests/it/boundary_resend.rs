@@ -29,7 +29,8 @@ const BOUNDARY: u64 = 11;
 /// What `core` sends in answer to `ask` (everything but the neighbours' messages is a bug).
 fn answer(core: &mut AgentCore, ask: AgentInput) -> Vec<AgentOutput> {
     let mut out = Vec::new();
-    core.handle(ask, &mut out).expect("a resend request is not a driver error");
+    core.handle(ask, &mut out)
+        .expect("a resend request is not a driver error");
     out
 }
 
@@ -116,10 +117,16 @@ fn a_resend_of_the_iteration_before_a_boundary_is_what_that_iteration_sent() {
             let mut switched = restore(old, &c);
             switched.switch_epoch(new.clone()).unwrap();
             let kept = switched.checkpoint();
-            assert_eq!(kept.sent, c.sent, "{est:?}: agent {i}'s checkpoint after the switch");
+            assert_eq!(
+                kept.sent, c.sent,
+                "{est:?}: agent {i}'s checkpoint after the switch"
+            );
         }
         // The case is one where the new layout differs: removed edges, rows that changed.
-        assert!(pairs == 38 && lost_edges == 4, "{est:?}: {pairs} pairs, {lost_edges} lost");
+        assert!(
+            pairs == 38 && lost_edges == 4,
+            "{est:?}: {pairs} pairs, {lost_edges} lost"
+        );
         if matches!(est, EstimatesSpec::LocalPushSum { .. }) {
             assert!(new_rows >= 4, "{est:?}: {new_rows} agents hold other rows");
         }

@@ -9,7 +9,7 @@ use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
     temp_dir, Proc,
 };
-use dscp_tests::{scenario_path, spec};
+use dscp_tests::{scenario_path, spec, theta_bits};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -37,15 +37,6 @@ fn in_process_bits(name: &str, kappa_p: u32, kappa_r: u32, iterations: u64) -> V
         sim.run_iteration().unwrap();
     }
     theta_bits(&sim)
-}
-
-/// The bits of an in-process run's final theta.
-fn theta_bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
 }
 
 #[test]

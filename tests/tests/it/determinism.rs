@@ -6,16 +6,8 @@
 use common::protocol::agent::AgentCheckpoint;
 use common::protocol::scenario::Setup;
 use common::run::sim::{InProcess, Transport};
-use dscp_tests::spec;
+use dscp_tests::{spec, theta_bits};
 use std::sync::Arc;
-
-fn bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
-}
 
 fn run(s: &Arc<Setup>, iterations: u64, transport: Transport) -> InProcess {
     let mut sim = InProcess::new(s.clone());
@@ -40,15 +32,15 @@ fn same_seed_same_bits() {
         let s = setup_with("paper-path-planning", kappa_p, 7);
         let a = run(&s, 300, Transport::Direct);
         let b = run(&s, 300, Transport::Direct);
-        assert_eq!(bits(&a), bits(&b), "kappa_p = {kappa_p}");
+        assert_eq!(theta_bits(&a), theta_bits(&b), "kappa_p = {kappa_p}");
         let other = run(
             &setup_with("paper-path-planning", kappa_p, 8),
             300,
             Transport::Direct,
         );
         assert_ne!(
-            bits(&a),
-            bits(&other),
+            theta_bits(&a),
+            theta_bits(&other),
             "kappa_p = {kappa_p}: the seed had no effect"
         );
     }
@@ -60,7 +52,7 @@ fn json_transport_changes_no_bit() {
         let s = setup_with(name, kappa_p, 3);
         let direct = run(&s, 150, Transport::Direct);
         let json = run(&s, 150, Transport::Json);
-        assert_eq!(bits(&direct), bits(&json), "{name}");
+        assert_eq!(theta_bits(&direct), theta_bits(&json), "{name}");
         assert!(json.stats().bytes > 0);
     }
 }
@@ -82,7 +74,11 @@ fn replay_from_checkpoints_is_bit_identical() {
         while resumed.completed() < 300 {
             resumed.run_iteration().unwrap();
         }
-        assert_eq!(bits(&resumed), bits(&full), "{name}: resumed run differs");
+        assert_eq!(
+            theta_bits(&resumed),
+            theta_bits(&full),
+            "{name}: resumed run differs"
+        );
         // The estimates and push-sum state agree too.
         for (a, b) in resumed.agents().iter().zip(full.agents()) {
             assert_eq!(a.push_sum().durable(), b.push_sum().durable());
@@ -103,8 +99,8 @@ fn delivery_order_changes_no_bit() {
             }
             assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
             assert_eq!(
-                bits(&sim),
-                bits(&fifo),
+                theta_bits(&sim),
+                theta_bits(&fifo),
                 "kappa_p = {kappa_p}, delivery order {order_seed}"
             );
         }
@@ -136,21 +132,33 @@ fn every_step_adam_is_deterministic_and_resumable() {
     while resumed.completed() < 200 {
         resumed.run_iteration().unwrap();
     }
-    assert_eq!(bits(&resumed), bits(&full), "resumed run differs");
+    assert_eq!(
+        theta_bits(&resumed),
+        theta_bits(&full),
+        "resumed run differs"
+    );
     let json = run(&s, 200, Transport::Json);
-    assert_eq!(bits(&json), bits(&full), "JSON transport changed a bit");
+    assert_eq!(
+        theta_bits(&json),
+        theta_bits(&full),
+        "JSON transport changed a bit"
+    );
     let mut sim = InProcess::new(s.clone());
     sim.set_reorder(Some(4));
     for _ in 0..200 {
         sim.run_iteration().unwrap();
     }
     assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
-    assert_eq!(bits(&sim), bits(&full), "delivery order changed a bit");
+    assert_eq!(
+        theta_bits(&sim),
+        theta_bits(&full),
+        "delivery order changed a bit"
+    );
     // And it is not the paper's run.
     let paper = run(
         &setup_with("paper-path-planning", 2, 5),
         200,
         Transport::Direct,
     );
-    assert_ne!(bits(&paper), bits(&full));
+    assert_ne!(theta_bits(&paper), theta_bits(&full));
 }

@@ -11,17 +11,9 @@ use common::protocol::env_core::{EnvCore, EnvInput};
 use common::protocol::scenario::Setup;
 use common::protocol::wire::Peer;
 use common::run::sim::{Crash, Faults, InProcess};
-use dscp_tests::spec;
+use dscp_tests::{spec, theta_bits};
 use rand::Rng;
 use std::sync::Arc;
-
-fn bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
-}
 
 fn setup_with(name: &str, kappa_p: u32, seed: u64) -> Arc<Setup> {
     let mut sp = spec(name);
@@ -71,8 +63,8 @@ fn duplicated_messages_change_no_bit() {
         "nothing was lost, nothing needed resending"
     );
     assert_eq!(
-        bits(&sim),
-        bits(&reference),
+        theta_bits(&sim),
+        theta_bits(&reference),
         "duplicates changed the result"
     );
     println!(
@@ -108,8 +100,8 @@ fn lost_delayed_and_duplicated_messages_are_recovered_bit_identically() {
         );
         assert!(st.recovery_rounds > 0);
         assert_eq!(
-            bits(&sim),
-            bits(&reference),
+            theta_bits(&sim),
+            theta_bits(&reference),
             "kappa_p = {kappa_p}: the faults changed the result"
         );
         println!(
@@ -137,7 +129,7 @@ fn heavy_loss_is_recovered_on_power_control() {
         sim.run_iteration().unwrap();
     }
     assert!(sim.stats().lost > 1000, "{:?}", sim.stats());
-    assert_eq!(bits(&sim), bits(&reference));
+    assert_eq!(theta_bits(&sim), theta_bits(&reference));
 }
 
 /// One crash of `who` at a random message of a 30-iteration run, with random delivery order.
@@ -191,7 +183,7 @@ fn crash_together(
             sim.stats().messages
         ));
     }
-    if bits(&sim) != reference {
+    if theta_bits(&sim) != reference {
         return Err(format!(
             "{who:?} crashed at message {at}: the result differs"
         ));
@@ -204,7 +196,7 @@ fn a_crashed_agent_or_env_restarts_from_its_checkpoint_bit_identically() {
     let s = setup_with("paper-path-planning", 2, 11);
     let reference = clean(&s, 30);
     let messages = reference.stats().messages;
-    let reference = bits(&reference);
+    let reference = theta_bits(&reference);
     let (mut tried, mut failed) = (0, Vec::new());
     for case in 0..300u64 {
         let who = if case % 3 == 0 {
@@ -230,7 +222,7 @@ fn a_crashed_agent_or_env_restarts_from_its_checkpoint_bit_identically() {
 fn correlated_cases(s: &Arc<Setup>, cases: u64) -> Vec<String> {
     let reference = clean(s, 30);
     let messages = reference.stats().messages;
-    let reference = bits(&reference);
+    let reference = theta_bits(&reference);
     let n = s.n();
     let mut failed = Vec::new();
     for case in 0..cases {
@@ -282,7 +274,7 @@ fn local_push_sum_processes_killed_together_resume_bit_identically() {
 #[test]
 fn several_crashes_in_one_run() {
     let s = setup_with("paper-path-planning", 1, 12);
-    let reference = bits(&clean(&s, 40));
+    let reference = theta_bits(&clean(&s, 40));
     let mut sim = InProcess::new(s.clone());
     sim.set_faults(Faults {
         drop: 0.03,
@@ -303,7 +295,7 @@ fn several_crashes_in_one_run() {
     sim.set_crashes(crashes);
     sim.run_to(40).unwrap();
     assert_eq!(sim.stats().restarts, 12, "{:?}", sim.stats());
-    assert_eq!(bits(&sim), reference);
+    assert_eq!(theta_bits(&sim), reference);
 }
 
 #[test]
@@ -393,7 +385,7 @@ fn resend_requests_from_strangers_are_dropped() {
 #[test]
 fn no_barrier_between_iterations_changes_no_bit() {
     let s = setup_with("paper-path-planning", 2, 11);
-    let reference = bits(&clean(&s, 30));
+    let reference = theta_bits(&clean(&s, 30));
     for (order, faults) in [
         (None, None),
         (Some(3), None),
@@ -413,7 +405,11 @@ fn no_barrier_between_iterations_changes_no_bit() {
             sim.set_faults(f);
         }
         sim.run_to(30).unwrap();
-        assert_eq!(bits(&sim), reference, "order {order:?}, faults {faults:?}");
+        assert_eq!(
+            theta_bits(&sim),
+            reference,
+            "order {order:?}, faults {faults:?}"
+        );
     }
 }
 
@@ -429,7 +425,7 @@ fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
     let s = Arc::new(sp.build().unwrap());
     let reference = clean(&s, 30);
     let messages = reference.stats().messages;
-    let reference = bits(&reference);
+    let reference = theta_bits(&reference);
     let mut sim = InProcess::new(s.clone());
     sim.set_faults(Faults {
         drop: 0.05,
@@ -440,7 +436,11 @@ fn local_push_sum_recovers_from_faults_and_crashes_bit_identically() {
     sim.set_reorder(Some(15));
     sim.run_to(30).unwrap();
     assert!(sim.stats().lost > 500, "{:?}", sim.stats());
-    assert_eq!(bits(&sim), reference, "message faults changed the result");
+    assert_eq!(
+        theta_bits(&sim),
+        reference,
+        "message faults changed the result"
+    );
     let mut failed = Vec::new();
     for case in 0..60u64 {
         let who = if case % 3 == 0 {

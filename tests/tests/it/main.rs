@@ -5,8 +5,8 @@
 
 mod access_control;
 mod bad_input;
-mod boundary_resend;
 mod baselines;
+mod boundary_resend;
 mod core_wiring;
 mod corpus_fuzz;
 mod crash;

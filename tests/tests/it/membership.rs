@@ -12,7 +12,7 @@ use common::protocol::estimates::{ball, EstimatesSpec};
 use common::protocol::membership::{Change, EdgeChange, Join, Membership};
 use common::protocol::scenario::ScenarioSpec;
 use common::run::sim::InProcess;
-use dscp_tests::spec;
+use dscp_tests::{spec, theta_bits};
 use std::sync::Arc;
 
 /// The largest violation of the ball invariant over every member j of the current epoch:
@@ -176,7 +176,7 @@ fn a_scripted_run_replays_bit_identically_from_its_recorded_log() {
     assert_eq!(log, scripted);
     let mut b = InProcess::with_membership(&setup, &log).unwrap();
     b.run_to(300).unwrap();
-    assert_eq!(bits(&a), bits(&b));
+    assert_eq!(theta_bits(&a), theta_bits(&b));
 }
 
 /// An id beyond the universe that joins later changes nothing before it joins: the universe
@@ -317,15 +317,7 @@ fn a_fixed_membership_is_todays_run_bit_for_bit() {
     a.run_to(200).unwrap();
     let mut b = InProcess::with_membership(&s, &Membership::fixed(&s.graph)).unwrap();
     b.run_to(200).unwrap();
-    assert_eq!(bits(&a), bits(&b));
-}
-
-fn bits(sim: &InProcess) -> Vec<u64> {
-    sim.thetas()
-        .as_slice()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
+    assert_eq!(theta_bits(&a), theta_bits(&b));
 }
 
 #[test]

@@ -20,7 +20,7 @@ use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
     temp_dir, Proc,
 };
-use dscp_tests::spec;
+use dscp_tests::{param_bits, spec};
 use rand::Rng;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -41,10 +41,6 @@ fn served(base: &ScenarioSpec) -> ScenarioSpec {
     sp
 }
 
-fn bits(p: &Params) -> Vec<u64> {
-    p.as_slice().iter().map(|x| x.to_bits()).collect()
-}
-
 /// The served twin of `base` run in process, its model answered by the built-in environment.
 fn served_sim(base: &ScenarioSpec) -> InProcess {
     let builtin = Arc::new(base.build().unwrap());
@@ -59,7 +55,7 @@ fn served_sim(base: &ScenarioSpec) -> InProcess {
 fn builtin_bits(base: &ScenarioSpec, iterations: u64) -> Vec<u64> {
     let mut sim = InProcess::new(Arc::new(base.build().unwrap()));
     sim.run_to(iterations).unwrap();
-    bits(&sim.thetas())
+    param_bits(&sim.thetas())
 }
 
 #[test]
@@ -71,7 +67,7 @@ fn a_served_model_is_bit_identical_to_the_built_in_one_in_process() {
         let mut sim = served_sim(&base);
         sim.run_to(iterations).unwrap();
         assert_eq!(
-            bits(&sim.thetas()),
+            param_bits(&sim.thetas()),
             builtin_bits(&base, iterations),
             "{name}: the served run differs from the built-in one"
         );
@@ -116,7 +112,7 @@ fn a_served_model_survives_correlated_crashes_bit_identically() {
             "case {case}: no crash"
         );
         assert_eq!(
-            bits(&sim.thetas()),
+            param_bits(&sim.thetas()),
             reference,
             "case {case}: {who:?} crashed at message {at}: the result differs"
         );
@@ -289,8 +285,8 @@ fn a_served_model_follows_membership_changes_told_in_each_query() {
     let mut local = InProcess::with_membership(&builtin, &m).unwrap();
     local.run_to(200).unwrap();
     assert_eq!(
-        bits(&sim.thetas()),
-        bits(&local.thetas()),
+        param_bits(&sim.thetas()),
+        param_bits(&local.thetas()),
         "the served run under changes differs from the built-in one"
     );
     let told: Vec<u64> = told.lock().unwrap().iter().copied().collect();
@@ -439,7 +435,7 @@ fn the_python_model_follows_membership_changes_bit_identically() {
     local.run_to(60).unwrap();
     assert_eq!(
         final_theta_bits(&dir.join("results")),
-        bits(&local.thetas()),
+        param_bits(&local.thetas()),
         "the Python-served run under changes differs from the built-in model's"
     );
     println!("the Python model across 3 membership changes: bit-identical to the built-in one");

@@ -11,17 +11,13 @@ use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
 };
-use dscp_tests::spec;
+use dscp_tests::{param_bits, spec};
 use serde_json::{json, Value};
 use std::sync::Arc;
 use std::time::Duration;
 
 fn paper_as_tables() -> ScenarioSpec {
     dscp_tests::as_tables("paper-path-planning")
-}
-
-fn bits(p: &Params) -> Vec<u64> {
-    p.as_slice().iter().map(|x| x.to_bits()).collect()
 }
 
 fn run_bits(sp: &ScenarioSpec, iterations: u64) -> Vec<u64> {
@@ -31,7 +27,7 @@ fn run_bits(sp: &ScenarioSpec, iterations: u64) -> Vec<u64> {
     for _ in 0..iterations {
         sim.run_iteration().unwrap();
     }
-    bits(&sim.thetas())
+    param_bits(&sim.thetas())
 }
 
 #[test]
@@ -55,8 +51,8 @@ fn the_paper_scenario_as_tables_has_the_same_exact_j_and_gradient() {
             b.objective
         );
         assert_eq!(
-            bits(&a.gradient.unwrap()),
-            bits(&b.gradient.unwrap()),
+            param_bits(&a.gradient.unwrap()),
+            param_bits(&b.gradient.unwrap()),
             "grad J differs"
         );
         println!("J = {} for both kinds", a.objective);

@@ -2,8 +2,8 @@
 //! of the next epoch (new neighbours, scopes, relay routes, coupled policy and push-sum balls),
 //! and a new member joins with a fresh core.
 
-use super::*;
 use super::resend::Crossed;
+use super::*;
 use crate::protocol::estimates::Reseeded;
 
 impl AgentCore {

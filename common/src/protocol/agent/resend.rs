@@ -40,7 +40,9 @@ impl Crossed {
         push_sum.durable_sent_into(m, &mut durable);
         Crossed {
             neighbours: neighbours.to_vec(),
-            mix: (0..neighbours.len()).map(|k| push_sum.message(m, k)).collect(),
+            mix: (0..neighbours.len())
+                .map(|k| push_sum.message(m, k))
+                .collect(),
             durable,
         }
     }
@@ -144,12 +146,9 @@ impl AgentCore {
             (Peer::Env, Wanted::Action { step }) => sent.resend_to_env(Some(step), out),
             (Peer::Agent(l), what @ (Wanted::Mix | Wanted::Relay { .. } | Wanted::Delta)) => {
                 match sent.position(&self.neighbours, l) {
-                    Some(k) => sent.resend_to_neighbour(
-                        &self.push_sum,
-                        (self.id, l, k),
-                        Some(what),
-                        out,
-                    ),
+                    Some(k) => {
+                        sent.resend_to_neighbour(&self.push_sum, (self.id, l, k), Some(what), out)
+                    }
                     None => drop_not_neighbour(self.id, l, out),
                 }
             }
@@ -168,7 +167,9 @@ impl AgentCore {
     /// a boundary); a request from anyone else is dropped.
     fn was_neighbour(&self, l: usize, out: &mut Vec<AgentOutput>) -> bool {
         let now = self.neighbours.binary_search(&l).is_ok();
-        let before = self.held().any(|s| s.position(&self.neighbours, l).is_some());
+        let before = self
+            .held()
+            .any(|s| s.position(&self.neighbours, l).is_some());
         if !(now || before) {
             drop_not_neighbour(self.id, l, out);
         }
