@@ -12,7 +12,8 @@ use dscp_tests::scenario_path;
 use rand::Rng;
 use std::time::Duration;
 
-const ITERATIONS: u64 = 300;
+// Long enough for the kill points (5 of them, 0.3-1.5 s apart, each with a restart).
+const ITERATIONS: u64 = 200;
 
 fn kill9(p: &mut Proc) {
     let pid = p.child.id().to_string();

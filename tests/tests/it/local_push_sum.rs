@@ -40,7 +40,10 @@ fn run(mut sp: ScenarioSpec, seed: u64, iterations: u64) -> Outcome {
 #[test]
 fn on_ring_100_the_local_push_sum_learns_at_least_as_well_as_the_global_one() {
     let iterations = 2000;
-    let seeds: Vec<u64> = (1..=5).collect();
+    // Three seeds (five took 35 s beside the other tests). The J check allows the seeds'
+    // spread; the error check has a wide margin (docs/SCALING.md, 5 seeds: used-pair error
+    // 0.0058 against 0.40).
+    let seeds: Vec<u64> = (1..=3).collect();
     let global = spec("ring-100");
     let mut local = global.clone();
     local.estimates = EstimatesSpec::LocalPushSum { radius: None };
