@@ -9,6 +9,8 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
+mod shape;
+
 #[derive(Args)]
 pub struct BenchArgs {
     /// Run one case in this process and print its figures as JSON (used by the parent).
@@ -27,7 +29,13 @@ struct Case {
     scenario: &'static str,
     iterations: fn(u64) -> u64,
     eval_every: Option<u64>,
+    /// The generated grid4x4-shaped problem on the scenario's settings (`shape`): Some(false)
+    /// as a table, Some(true) over a dense feature matrix of the same d.
+    shape: Option<bool>,
 }
+
+const SHAPE_TABLE: &str = "grid 4x4, |S| = 33, |A| = 8, table (d = 264)";
+const SHAPE_FEATURES: &str = "grid 4x4, F = 33 dense features, |A| = 8 (d = 264)";
 
 const CASES: &[Case] = &[
     Case {
@@ -35,24 +43,42 @@ const CASES: &[Case] = &[
         scenario: "paper-path-planning",
         iterations: |n| n,
         eval_every: None,
+        shape: None,
     },
     Case {
         name: "paper, kappa_p = 2, exact evaluation every 100",
         scenario: "paper-path-planning",
         iterations: |n| n,
         eval_every: Some(100),
+        shape: None,
     },
     Case {
         name: "ring N = 100, kappa_p = 2, no evaluation",
         scenario: "ring-100",
         iterations: |_| 500,
         eval_every: None,
+        shape: None,
     },
     Case {
         name: "ring N = 1000, kappa_p = 2, no evaluation",
         scenario: "ring-1000",
         iterations: |_| 10,
         eval_every: None,
+        shape: None,
+    },
+    Case {
+        name: SHAPE_TABLE,
+        scenario: "paper-path-planning",
+        iterations: |n| n / 4,
+        eval_every: None,
+        shape: Some(false),
+    },
+    Case {
+        name: SHAPE_FEATURES,
+        scenario: "paper-path-planning",
+        iterations: |n| n / 4,
+        eval_every: None,
+        shape: Some(true),
     },
 ];
 
@@ -66,9 +92,10 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
         std::thread::available_parallelism().map_or(0, |n| n.get())
     );
     println!(
-        "{:<50} {:>10} {:>10} {:>12} {:>14}",
-        "case", "iterations", "wall s", "iter/s", "peak RSS MiB"
+        "{:<52} {:>10} {:>10} {:>12} {:>14} {:>14}",
+        "case", "iterations", "wall s", "iter/s", "us/agent-it", "peak RSS MiB"
     );
+    let mut per_agent_iteration = std::collections::HashMap::new();
     for c in CASES {
         let iterations = a.iterations.to_string();
         let scenarios = a.scenarios.display().to_string();
@@ -82,15 +109,28 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
             &scenarios,
         ];
         let v = child_case(&exe, c.name, &args)?;
+        let f = |k: &str| v[k].as_f64().unwrap_or(f64::NAN);
         println!(
-            "{:<50} {:>10} {:>10.2} {:>12.0} {:>14.1}",
+            "{:<52} {:>10} {:>10.2} {:>12.0} {:>14.2} {:>14.1}",
             c.name,
-            v["iterations"],
-            v["wall_s"].as_f64().unwrap_or(f64::NAN),
-            v["iterations_per_s"].as_f64().unwrap_or(f64::NAN),
-            v["peak_rss_mib"].as_f64().unwrap_or(f64::NAN)
+            v["iterations"].as_u64().unwrap_or(0),
+            f("wall_s"),
+            f("iterations_per_s"),
+            f("us_per_agent_iteration"),
+            f("peak_rss_mib")
         );
+        per_agent_iteration.insert(c.name, f("us_per_agent_iteration"));
     }
+    let (table, feat) = (
+        per_agent_iteration[SHAPE_TABLE],
+        per_agent_iteration[SHAPE_FEATURES],
+    );
+    println!(
+        "features against the table of the same d: {feat:.2} against {table:.2} us per \
+         agent-iteration, ratio {:.2} (the same problem, push-sum and relay; only the policy \
+         differs)",
+        feat / table
+    );
     for scenario in ["paper-path-planning", "power-control"] {
         let spec = load(a, scenario)?;
         let setup = spec.build().map_err(|e| e.to_string())?;
@@ -141,6 +181,9 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
         .find(|c| c.name == name)
         .ok_or_else(|| format!("no bench case `{name}`"))?;
     let mut spec = load(a, c.scenario)?;
+    if let Some(features) = c.shape {
+        spec = shape::grid4x4_shape(&spec, features)?;
+    }
     spec.iterations = (c.iterations)(a.iterations);
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
     let exact = c.eval_every.map(|_| Exact::new(setup.problem()));
@@ -160,6 +203,7 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
         "iterations": spec.iterations,
         "wall_s": wall,
         "iterations_per_s": spec.iterations as f64 / wall,
+        "us_per_agent_iteration": wall / (spec.iterations * setup.n() as u64) as f64 * 1e6,
         "peak_rss_mib": common::run::metrics::peak_rss_mib(),
     });
     println!("{v}");

@@ -173,9 +173,19 @@ impl CoupledSoftmax {
         if self.features.is_one_hot() {
             self.logits_into(j, theta, 0..self.dim(), out);
         } else {
-            for (s, z) in out.chunks_mut(self.n_actions).enumerate() {
+            // The mixed parameters once (as a table's logits), then phi(s)^T of them per
+            // state: (1 + |M_j|) d + |S| F |A| operations instead of |S| (1 + |M_j|) F |A|.
+            let mut mixed = vec![0.0; self.dim()];
+            self.logits_into(j, theta, 0..self.dim(), &mut mixed);
+            let na = self.n_actions;
+            for (s, z) in out.chunks_mut(na).enumerate() {
                 let phi = self.features.row(j, s).expect("a matrix map");
-                self.feature_logits(j, theta, phi, z);
+                z.fill(0.0);
+                for (f, &x) in phi.iter().enumerate() {
+                    if x != 0.0 {
+                        add_scaled(z, x, &mixed[f * na..(f + 1) * na]);
+                    }
+                }
             }
         }
         for row in out.chunks_mut(self.n_actions) {
@@ -243,30 +253,49 @@ impl CoupledSoftmax {
         }
     }
 
-    /// z_j(s, .) = phi^T (w_self theta_j + c sum_m theta_m) for phi = phi_j(s): the one
-    /// definition of the logits over features (zero features skipped: they add nothing).
+    /// z_j(s, .) = phi^T (w_self theta_j + c sum_m theta_m) for phi = phi_j(s): the mixed
+    /// parameters of each non-zero feature's row, each coordinate computed as `logits_into`
+    /// computes it (so `probs` and `table_into` give the same bits), then `add_scaled`.
     fn feature_logits<R: Rows + ?Sized>(&self, j: usize, theta: &R, phi: &[f64], z: &mut [f64]) {
         let na = self.n_actions;
         let others = &self.others[j];
-        let c_other = if others.is_empty() {
-            0.0
-        } else {
-            (1.0 - self.w_self) / others.len() as f64
-        };
-        let w_own = if others.is_empty() { 1.0 } else { self.w_self };
-        z.fill(0.0);
-        let mut add = |row: &[f64], weight: f64| {
+        // The rows looked up once, not once per feature (a lookup is a search in a held
+        // table); on the stack for up to 32 coupled neighbours.
+        let mut stack: [&[f64]; 32] = [&[]; 32];
+        if others.is_empty() || others.len() > stack.len() || na > 16 {
+            let mut row = vec![0.0; na];
+            z.fill(0.0);
             for (f, &x) in phi.iter().enumerate() {
                 if x != 0.0 {
-                    for (acc, t) in z.iter_mut().zip(&row[f * na..(f + 1) * na]) {
-                        *acc += weight * x * t;
-                    }
+                    self.logits_into(j, theta, f * na..(f + 1) * na, &mut row);
+                    add_scaled(z, x, &row);
                 }
             }
-        };
-        add(theta.row(j), w_own);
-        for &m in others {
-            add(theta.row(m), c_other);
+            return;
+        }
+        for (slot, &m) in stack.iter_mut().zip(others) {
+            *slot = theta.row(m);
+        }
+        let rows = &stack[..others.len()];
+        let own = theta.row(j);
+        let c_other = (1.0 - self.w_self) / others.len() as f64;
+        let mut mixed = [0.0; 16];
+        let mixed = &mut mixed[..na];
+        z.fill(0.0);
+        for (f, &x) in phi.iter().enumerate() {
+            if x != 0.0 {
+                let range = f * na..(f + 1) * na;
+                mixed.fill(0.0);
+                for r in rows {
+                    for (acc, t) in mixed.iter_mut().zip(&r[range.clone()]) {
+                        *acc += t;
+                    }
+                }
+                for (m, o) in mixed.iter_mut().zip(&own[range]) {
+                    *m = self.w_self * o + c_other * *m;
+                }
+                add_scaled(z, x, mixed);
+            }
         }
     }
 
@@ -309,6 +338,13 @@ impl CoupledSoftmax {
 }
 
 /// Numerically stable softmax.
+/// z += x row: the one sum over features of the logits (in the order of f).
+fn add_scaled(z: &mut [f64], x: f64, row: &[f64]) {
+    for (acc, m) in z.iter_mut().zip(row) {
+        *acc += x * m;
+    }
+}
+
 pub fn softmax_in_place(x: &mut [f64]) {
     let max = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let mut sum = 0.0;
