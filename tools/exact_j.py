@@ -4,7 +4,7 @@ from the documented policy class: to check `dscp eval` and the feature maps from
 
     python3 tools/exact_j.py SCENARIO.json [--theta final_theta.json] [--features NAME]
 
-What it implements (README "Policies over features", common/src/model/features.rs):
+What it implements (docs/FEATURES.md, common/src/model/features.rs):
 - the policy: z_j(s, a) = phi_j(s)^T (w theta_j[:, a] + (1 - w) / |M_j| sum_{m in M_j} theta_m[:, a]),
   M_j = the agents within kappa_p hops of j but j (z_j = theta_j when M_j is empty),
   theta_j laid out [f * |A| + a], pi_j(. | s) = softmax(z_j(s, .));

@@ -1,6 +1,6 @@
 #!/usr/bin/env python3
 """Serve a DSCP transition model over Zenoh (eclipse-zenoh), for an env-server whose scenario
-says `"environment": {"kind": "served", ...}`. README: "Bring your own problem".
+says `"environment": {"kind": "served", ...}`. docs/PROBLEMS.md, "Bring your own problem".
 
 The env-server keeps the protocol (join barrier, lockstep, resends, checkpoints, results) and
 every random draw; the model answers three queries on `<prefix>/<run>/model/<kind>`:

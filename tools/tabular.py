@@ -1,7 +1,7 @@
 #!/usr/bin/env python3
 """Write a DSCP scenario whose environment is a tabular factored MDP, from NumPy arrays.
 
-The model (paper Section III-A; docs: README "Bring your own problem"): N agents on a graph,
+The model (paper Section III-A; docs/PROBLEMS.md, "Bring your own problem"): N agents on a graph,
 each with |S| local states and |A| local actions,
   rho_i[s]                         initial distribution,
   P_i[s, a, s']                    local transitions (they read agent i's own state and action),

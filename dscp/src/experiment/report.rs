@@ -266,7 +266,7 @@ pub(super) fn features_report(
         s,
         "## Policies over features: the table against a coarse class\n\n\
          The same scenario with the policies reading the states through a feature map \
-         (`\"features\"`; README \"Policies over features\"). J* is each class's optimum \
+         (`\"features\"`; docs/FEATURES.md). J* is each class's optimum \
          (kappa_p = 2, exact ascent from theta = 0); \"of own J*\" is (J - J(0)) / (J*_class - J(0)), \
          \"of the table's J*\" is (J - J(0)) / (J*_one_hot - J(0)). {seeds} seeds; the paper's \
          DSCP, the recommended DSCP (every step, reward profiles, Adam) and DPG at their \

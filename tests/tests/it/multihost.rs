@@ -93,7 +93,7 @@ fn deployment_across_network_namespaces_is_bit_identical() {
 }
 
 /// The same across hosts with mutual TLS (certificates naming host 0's address), user/password
-/// and ACL: the deployment of the README's "untrusted networks" section.
+/// and ACL: the deployment of docs/DEPLOYMENT.md, "Across untrusted networks".
 #[test]
 fn mutual_tls_across_network_namespaces_is_bit_identical() {
     if let Err(why) = namespaces_available() {
@@ -107,7 +107,7 @@ fn mutual_tls_across_network_namespaces_is_bit_identical() {
 
 /// Agent hosts across network hosts (`launch/netns.sh --hosts 4 --agent-hosts`): ring-100 in
 /// 4 `agent --ids` processes, one per namespace, the edges between them over the bridge;
-/// bit-identical to the in-process run. (N = 1,000 the same way is in the README's figures.)
+/// bit-identical to the in-process run. (N = 1,000 the same way is in docs/SCALING.md's figures.)
 #[test]
 fn agent_hosts_across_network_namespaces_are_bit_identical() {
     if let Err(why) = namespaces_available() {

@@ -1,4 +1,4 @@
-//! A transition model served over Zenoh (`"kind": "served"`, `common::protocol::served`, README "Bring
+//! A transition model served over Zenoh (`"kind": "served"`, `common::protocol::served`, docs/PROBLEMS.md "Bring
 //! your own problem"): the env-server asks the model each step and keeps every random draw,
 //! so a model that spends the offered uniforms as the built-in ones do is bit-identical to
 //! them: in process (the model answered by `served::reference_answer`, with correlated

@@ -21,7 +21,7 @@ impl ScenarioSpec {
             return Err(err(
                 "environment.kind",
                 "`served`: the transition model answers over Zenoh, so only the env-server and \
-                 the agents can run this scenario (launch/local.sh --model ..., README \
+                 the agents can run this scenario (launch/local.sh --model ..., docs/PROBLEMS.md, \
                  \"Bring your own problem\"); in-process commands need a built-in model",
             ));
         }

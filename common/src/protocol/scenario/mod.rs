@@ -108,7 +108,7 @@ pub enum EnvSpec {
     /// Any tabular factored MDP with pairwise rewards (`env::tabular`).
     Tabular(TabularSpec),
     /// An environment defined in the user's own crate: built by the `EnvFactory` its programs
-    /// pass to `build_with` (README "Bring your own problem", examples/traffic).
+    /// pass to `build_with` (docs/PROBLEMS.md, examples/traffic).
     Custom(CustomEnvSpec),
     /// A transition model served by another process over Zenoh (`served`; only the
     /// env-server and the agents run it).
@@ -138,7 +138,7 @@ pub fn no_custom_env(
     _kappa_r: u32,
 ) -> Result<Box<dyn FactoredEnv>, String> {
     Err(format!(
-        "kind `custom` (name `{}`) needs a program built with that environment (see README, \
+        "kind `custom` (name `{}`) needs a program built with that environment (see docs/PROBLEMS.md, \
          \"Bring your own problem\"); this one knows path_planning, power_control and tabular",
         spec.name
     ))
