@@ -78,7 +78,8 @@ pub enum EnvOutput {
         reason: String,
     },
     /// Ask the served model this (the shell answers with `EnvInput::Answer`).
-    Ask(ModelQuery),
+    /// Boxed: a query is 208 bytes, an observation 64, and every step pushes N outputs.
+    Ask(Box<ModelQuery>),
 }
 
 /// One lockstep step as the environment saw it (kept when tracing is on).
@@ -474,7 +475,7 @@ impl EnvCore {
         let mut sent = std::mem::take(&mut self.spare_sent);
         sent.clear(t, horizons, n);
         match &asked {
-            Some(q) => out.push(EnvOutput::Ask(q.clone())),
+            Some(q) => out.push(EnvOutput::Ask(Box::new(q.clone()))),
             None => sent.send_step(&states, None, &self.setup.members, out),
         }
         if let Some(trace) = &mut self.trace {
@@ -639,7 +640,7 @@ impl EnvCore {
                 epoch,
             };
             ep.asked = Some(q.clone());
-            return out.push(EnvOutput::Ask(q));
+            return out.push(EnvOutput::Ask(Box::new(q)));
         }
         env_step(
             env,

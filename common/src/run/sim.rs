@@ -118,6 +118,9 @@ pub type Model = Arc<
         + Sync,
 >;
 
+/// The number of agents from which `prefetch_upcoming` gives cache hints.
+const PREFETCH_FROM: usize = 1000;
+
 impl InProcess {
     pub fn new(setup: Arc<Setup>) -> InProcess {
         let agents = (0..setup.n())
@@ -673,7 +676,9 @@ impl InProcess {
     /// lines and the one after's own lines. Only in newest-first order, where the next
     /// messages are known; a hint that changes no value.
     fn prefetch_upcoming(&self) {
-        if self.reorder.is_some() || self.faults.is_some() {
+        // Below a thousand agents their states stay in cache and the hints only cost (4% of
+        // the paper scenario's run in perf).
+        if self.reorder.is_some() || self.faults.is_some() || self.agents.len() < PREFETCH_FROM {
             return;
         }
         let len = self.queue.len();

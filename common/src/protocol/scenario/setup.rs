@@ -35,6 +35,11 @@ impl Setup {
         self.members.len()
     }
     pub fn is_member(&self, i: usize) -> bool {
+        // Every id a member (the members are distinct ids of 0..U): no search (this is
+        // asked for every action the env-server files).
+        if self.members.len() == self.n() {
+            return i < self.n();
+        }
         self.members.binary_search(&i).is_ok()
     }
     /// This setup's epoch, unless it is the scenario's own graph with every id a member (a
