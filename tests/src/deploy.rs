@@ -494,3 +494,47 @@ pub fn client_config(endpoint: &str) -> zenoh::Config {
         .expect("endpoints");
     c
 }
+
+/// The flags of seeded faults on the wire (`--faults` in the launcher): 0.5% of messages
+/// lost, 1% copied, 1% delayed, a 0.1 s first resend timer, and the process's fault seed.
+pub fn fault_flags(seed: u64) -> Vec<String> {
+    let flags = [
+        "--fault-drop",
+        "0.005",
+        "--fault-duplicate",
+        "0.01",
+        "--fault-delay",
+        "0.01",
+        "--resend-after",
+        "0.1",
+        "--fault-seed",
+    ];
+    let mut v: Vec<String> = flags.iter().map(|s| s.to_string()).collect();
+    v.push(seed.to_string());
+    v
+}
+
+/// (lost, duplicated, delayed): the faults injected by every process whose log is in `dir`
+/// (each says `faults injected: N lost, N duplicated, N delayed` when it ends).
+pub fn injected_faults(dir: &Path) -> (u64, u64, u64) {
+    let logs: String = std::fs::read_dir(dir)
+        .map(|d| {
+            d.flatten()
+                .map(|e| std::fs::read_to_string(e.path()).unwrap_or_default())
+                .collect()
+        })
+        .unwrap_or_default();
+    let count = |what: &str| -> u64 {
+        logs.lines()
+            .filter_map(|l| l.split("faults injected: ").nth(1))
+            .map(|rest| {
+                rest.split([',', ';'])
+                    .find(|p| p.contains(what))
+                    .and_then(|p| p.split_whitespace().next())
+                    .and_then(|n| n.parse::<u64>().ok())
+                    .unwrap_or(0)
+            })
+            .sum()
+    };
+    (count("lost"), count("duplicated"), count("delayed"))
+}

@@ -5,8 +5,8 @@
 
 use common::model::rng::{self, Who};
 use dscp_tests::deploy::{
-    agent, common_args, env_server, expect_success, final_theta_bits, free_port, in_process_bits,
-    serial, temp_dir, Proc,
+    agent, common_args, env_server, expect_success, fault_flags, final_theta_bits, free_port,
+    in_process_bits, injected_faults, serial, temp_dir, Proc,
 };
 use dscp_tests::scenario_path;
 use rand::Rng;
@@ -131,23 +131,7 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
         run,
         &["--iterations", &it],
     );
-    let faults = |seed: u64| -> Vec<String> {
-        [
-            "--fault-drop",
-            "0.005",
-            "--fault-duplicate",
-            "0.01",
-            "--fault-delay",
-            "0.01",
-            "--resend-after",
-            "0.1",
-            "--fault-seed",
-        ]
-        .iter()
-        .map(|s| s.to_string())
-        .chain([seed.to_string()])
-        .collect()
-    };
+    let faults = fault_flags;
     let as_str = |v: &Vec<String>| {
         v.iter()
             .map(|s| s.as_str())
@@ -177,24 +161,7 @@ fn message_faults_on_the_wire_are_recovered_bit_identically() {
         serde_json::from_str(&std::fs::read_to_string(dir.join("results/summary.json")).unwrap())
             .unwrap();
     assert_eq!(summary["dropped"], 0, "nothing invalid was sent");
-    let logs: String = std::fs::read_dir(&dir)
-        .unwrap()
-        .flatten()
-        .map(|e| std::fs::read_to_string(e.path()).unwrap_or_default())
-        .collect();
-    let count = |what: &str| -> u64 {
-        logs.lines()
-            .filter_map(|l| l.split("faults injected: ").nth(1))
-            .map(|rest| {
-                rest.split([',', ';'])
-                    .find(|p| p.contains(what))
-                    .and_then(|p| p.split_whitespace().next())
-                    .and_then(|n| n.parse::<u64>().ok())
-                    .unwrap_or(0)
-            })
-            .sum()
-    };
-    let (lost, dup, delayed) = (count("lost"), count("duplicated"), count("delayed"));
+    let (lost, dup, delayed) = injected_faults(&dir);
     println!("{iterations} iterations over Zenoh: {lost} messages lost, {dup} duplicated, {delayed} delayed; final theta bit-identical; {} copies ignored", summary["duplicates"]);
     assert!(
         lost > 0 && dup > 0 && delayed > 0,

@@ -6,17 +6,40 @@
 //! The evicted agent, started again, is refused with a message naming the decision.
 
 use dscp_tests::deploy::{
-    agent, assert_metrics_match_replay_but_one, expect_refusal, metrics_rows as metrics,
-    paper_deployment, replay_membership as replay, second_epoch, serial, tail, theta_rows,
+    agent, assert_metrics_match_replay_but_one, expect_refusal, fault_flags, injected_faults,
+    metrics_rows as metrics, paper_deployment, replay_membership as replay, second_epoch, serial,
+    tail, theta_rows,
 };
 use std::time::Duration;
 
 #[test]
 fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {
+    evicted_run("evict-paper", false);
+}
+
+/// The same under the fault injection of every process (docs/MEMBERSHIP.md had it as "not
+/// yet"): messages lost, copied and delayed while agent 4 dies, is evicted, and the
+/// iteration in flight is redone without it; the result must still be the replay's.
+#[test]
+fn eviction_under_lost_copied_and_delayed_messages_matches_the_replay() {
+    evicted_run("evict-faults", true);
+}
+
+fn evicted_run(run: &str, with_faults: bool) {
     let _one = serial();
-    let env_extra = ["--monitor-every", "20", "--evict-after", "1.5"];
-    let (dir, file, port, common, mut agents) =
-        paper_deployment("evict-paper", 300, &env_extra, |_| vec![]);
+    let mut env_extra: Vec<String> = ["--monitor-every", "20", "--evict-after", "1.5"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    if with_faults {
+        env_extra.extend(fault_flags(1));
+    }
+    let env_extra: Vec<&str> = env_extra.iter().map(|s| s.as_str()).collect();
+    let agent_extra = |i: usize| match with_faults {
+        true => fault_flags(100 + i as u64),
+        false => vec![],
+    };
+    let (dir, file, port, common, mut agents) = paper_deployment(run, 300, &env_extra, agent_extra);
     let mut env = agents.remove(0);
     assert!(
         env.wait_log("env-server: iteration", Duration::from_secs(120)),
@@ -68,6 +91,14 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
     // monitor point whose report agent 4 never sent).
     let rows = assert_metrics_match_replay_but_one(&results, &replay, 300);
     println!("survivors' final theta and {rows} metrics rows bit-identical to the replay");
+    if with_faults {
+        let (lost, dup, delayed) = injected_faults(&dir);
+        println!("faults injected: {lost} lost, {dup} duplicated, {delayed} delayed");
+        assert!(
+            lost > 0 && dup > 0 && delayed > 0,
+            "no faults were injected: the check proves nothing"
+        );
+    }
 }
 
 /// A graceful leave (`agent --leave-at T`, as on SIGTERM): the agent asks the env-server,
