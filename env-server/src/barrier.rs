@@ -13,11 +13,17 @@ impl Server {
         let n = self.setup.n();
         let mut watchers = 0usize;
         let deadline = Instant::now() + join;
-        // (A process for an id beyond N would be an agent asking to join: it joins later.)
-        while self.members.keys().filter(|&&i| i < n).count() < n || watchers < expect_watchers {
+        // Every id of 0..N but those evicted (a restart after an eviction: they never come
+        // back). (A process for an id beyond N would be an agent asking to join: it joins
+        // later.)
+        let awaited: Vec<usize> = (0..n).filter(|i| !self.evicted.contains(i)).collect();
+        while awaited.iter().any(|i| !self.members.contains_key(i)) || watchers < expect_watchers {
             let Some(m) = inbox.next_before(deadline).await else {
-                let missing: Vec<usize> =
-                    (0..n).filter(|i| !self.members.contains_key(i)).collect();
+                let missing: Vec<usize> = awaited
+                    .iter()
+                    .copied()
+                    .filter(|i| !self.members.contains_key(i))
+                    .collect();
                 let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
                 return self.abort(e).await;
             };

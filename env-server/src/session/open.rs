@@ -134,8 +134,10 @@ impl Session {
             .iter()
             .flat_map(|d| d.leave.iter().copied())
             .collect();
+        // The ids the join barrier waits for: all but those evicted (on a restart after one).
+        let awaited = (0..n).filter(|i| !server.evicted.contains(i)).count();
         match &resumed {
-            Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {n} agents", server.run, st.env.completed, state_path.display()),
+            Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {awaited} agents", server.run, st.env.completed, state_path.display()),
             None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
         }
         if let Some(m) = model.as_mut() {
@@ -184,7 +186,7 @@ impl Session {
         server.control(&go).await?;
         // A restart after decisions: agents that missed one learn it now.
         server.announce().await?;
-        println!("env-server: all {n} agents joined; starting");
+        println!("env-server: all {awaited} agents joined; starting");
 
         let restarted = resumed.is_some();
         let mut previous: Option<EnvCheckpoint> = None;

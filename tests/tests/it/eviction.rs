@@ -6,15 +6,15 @@
 //! The evicted agent, started again, is refused with a message naming the decision.
 
 use dscp_tests::deploy::{
-    agent, assert_metrics_match_replay_but_one, expect_refusal, fault_flags, injected_faults,
-    metrics_rows as metrics, paper_deployment, replay_membership as replay, second_epoch, serial,
-    tail, theta_rows,
+    agent, assert_metrics_match_replay_but_one, env_server, expect_refusal, fault_flags,
+    injected_faults, metrics_rows as metrics, paper_deployment, replay_membership as replay,
+    second_epoch, serial, tail, theta_rows,
 };
 use std::time::Duration;
 
 #[test]
 fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log() {
-    evicted_run("evict-paper", false);
+    evicted_run("evict-paper", Also::Nothing);
 }
 
 /// The same under the fault injection of every process (docs/MEMBERSHIP.md had it as "not
@@ -22,10 +22,30 @@ fn an_agent_killed_for_good_is_evicted_and_the_run_matches_the_replay_of_its_log
 /// iteration in flight is redone without it; the result must still be the replay's.
 #[test]
 fn eviction_under_lost_copied_and_delayed_messages_matches_the_replay() {
-    evicted_run("evict-faults", true);
+    evicted_run("evict-faults", Also::Faults);
 }
 
-fn evicted_run(run: &str, with_faults: bool) {
+/// An env-server SIGKILLed and restarted after it decided an eviction (docs/MEMBERSHIP.md had
+/// the combination as untested): it resumes from its checkpoint, which holds the decision,
+/// and the run still ends as the replay of its log. (It failed before the fix: the restarted
+/// join barrier waited for every id, the evicted one too, until the survivors gave up.)
+#[test]
+fn an_env_server_restarted_after_an_eviction_resumes_it() {
+    evicted_run("evict-restart", Also::EnvRestart);
+}
+
+/// What happens besides the eviction.
+#[derive(Clone, Copy, PartialEq)]
+enum Also {
+    Nothing,
+    /// Seeded faults in every process.
+    Faults,
+    /// The env-server killed and restarted once the decision is made.
+    EnvRestart,
+}
+
+fn evicted_run(run: &str, also: Also) {
+    let with_faults = also == Also::Faults;
     let _one = serial();
     let mut env_extra: Vec<String> = ["--monitor-every", "20", "--evict-after", "1.5"]
         .iter()
@@ -57,6 +77,12 @@ fn evicted_run(run: &str, with_faults: bool) {
     // Started again after its eviction, it is refused and says why.
     let mut back = agent(&dir, &common, port, 4, &[]);
     expect_refusal(&mut back, "a comeback under this id is refused");
+    if also == Also::EnvRestart {
+        env.child.kill().unwrap();
+        let _ = env.child.wait();
+        env = env_server(&dir, &common, port, &env_extra);
+        println!("env-server killed after decision 1 and restarted");
+    }
     for p in std::iter::once(&mut env).chain(
         agents
             .iter_mut()
