@@ -81,8 +81,15 @@ done
 [ -f "$scenario" ] || { echo "local.sh: no scenario file $scenario" >&2; exit 2; }
 
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
-if [ ! -x "$bin/env-server" ] || [ ! -x "$bin/agent" ] || [ ! -x "$bin/dscp" ] || [ ! -x "$bin/dscp-acl" ] \
-   || [ -n "$(find common net agent env-server dscp Cargo.toml Cargo.lock -newer "$bin/agent" -type f 2>/dev/null | head -1)" ]; then
+# A program is stale when a source it is built from is newer (each against its own crates:
+# an edit of env-server/ does not relink the agent, so one check against the agent alone
+# rebuilt at every launch after such an edit).
+stale() {  # stale BINARY DIR...
+  local b="$bin/$1"; shift
+  [ ! -x "$b" ] || [ -n "$(find "$@" Cargo.toml Cargo.lock -newer "$b" -type f 2>/dev/null | head -1)" ]
+}
+if stale agent common net agent || stale env-server common net env-server \
+   || stale dscp common dscp || stale dscp-acl common net; then
   echo "local.sh: building (release)..."
   cargo build --release -p agent -p env-server -p dscp -p dscp-net
 fi
