@@ -10,13 +10,9 @@ impl Server {
         join: Duration,
         expect_watchers: usize,
     ) -> Result<(), String> {
-        let n = self.setup.n();
         let mut watchers = 0usize;
         let deadline = Instant::now() + join;
-        // Every id of 0..N but those evicted (a restart after an eviction: they never come
-        // back). (A process for an id beyond N would be an agent asking to join: it joins
-        // later.)
-        let awaited: Vec<usize> = (0..n).filter(|i| !self.evicted.contains(i)).collect();
+        let awaited = self.awaited();
         while awaited.iter().any(|i| !self.members.contains_key(i)) || watchers < expect_watchers {
             let Some(m) = inbox.next_before(deadline).await else {
                 let missing: Vec<usize> = awaited
@@ -52,6 +48,15 @@ impl Server {
             self.membership(&m, 0, false).await?;
         }
         Ok(())
+    }
+
+    /// The ids the join barrier waits for: every id of 0..N but those evicted (a restart
+    /// after an eviction: they never come back). (A process for an id beyond N would be an
+    /// agent asking to join: it joins later.)
+    pub(crate) fn awaited(&self) -> Vec<usize> {
+        (0..self.setup.n())
+            .filter(|i| !self.evicted.contains(i))
+            .collect()
     }
 
     /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;

@@ -337,7 +337,6 @@ impl CoupledSoftmax {
     }
 }
 
-/// Numerically stable softmax.
 /// z += x row: the one sum over features of the logits (in the order of f).
 fn add_scaled(z: &mut [f64], x: f64, row: &[f64]) {
     for (acc, m) in z.iter_mut().zip(row) {
@@ -345,6 +344,7 @@ fn add_scaled(z: &mut [f64], x: f64, row: &[f64]) {
     }
 }
 
+/// Numerically stable softmax.
 pub fn softmax_in_place(x: &mut [f64]) {
     let max = x.iter().copied().fold(f64::NEG_INFINITY, f64::max);
     let mut sum = 0.0;

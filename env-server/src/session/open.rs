@@ -134,8 +134,7 @@ impl Session {
             .iter()
             .flat_map(|d| d.leave.iter().copied())
             .collect();
-        // The ids the join barrier waits for: all but those evicted (on a restart after one).
-        let awaited = (0..n).filter(|i| !server.evicted.contains(i)).count();
+        let awaited = server.awaited().len();
         match &resumed {
             Some(st) => println!("env-server: resuming run `{}` after iteration {} from {}; waiting for {awaited} agents", server.run, st.env.completed, state_path.display()),
             None => println!("env-server: run `{}`, scenario {} (hash {}), N = {n}, {total} iterations; waiting for {n} agents", server.run, setup.spec.name, setup.hash),
