@@ -164,6 +164,13 @@ impl Baseline {
         }
     }
 
+    /// The rows phi_j(s) of this iteration, with a model that answers feature vectors (the
+    /// map of its shape is `FeatureMap::Observed`, which has none of its own).
+    pub fn set_episode_features(&mut self, rows: FeatureMap) {
+        debug_assert_eq!(rows.n_features(), self.shape.features.n_features());
+        self.shape.features = rows;
+    }
+
     /// A restored one; a state that does not fit the scenario is refused, naming the field
     /// `at`.
     pub fn restore(

@@ -104,6 +104,20 @@ pub enum FeatureMap {
         n_features: usize,
         rows: Arc<[Arc<[f64]>]>,
     },
+    /// The model answers phi_j(s_j) itself, a vector per agent and step (a served model over
+    /// non-enumerable states): nothing to look up. Each agent core builds the iteration's
+    /// rows from the vectors of its episode (`episode`), so the states of that iteration are
+    /// indices into them.
+    Observed { n_features: usize },
+    /// One iteration's rows of an observed map, as one agent core knows them: phi_j(s) =
+    /// `rows[k][s * F .. (s + 1) * F]` for j = `ids[k]` (sorted: the agents within kappa_p
+    /// hops, whose snapshots it holds), s indexing that agent's recorded visits.
+    Episode {
+        n_states: usize,
+        n_features: usize,
+        ids: Arc<[usize]>,
+        rows: Arc<[Arc<[f64]>]>,
+    },
 }
 
 /// A feature matrix that does not fit: what is wrong, for the scenario error.
@@ -202,28 +216,71 @@ impl FeatureMap {
         matches!(self, FeatureMap::OneHot { .. })
     }
 
+    /// Are the features vectors that the model answers (states not enumerable)?
+    pub fn is_observed(&self) -> bool {
+        matches!(self, FeatureMap::Observed { .. })
+    }
+
+    /// The rows of one iteration of an observed map: `blocks[k]` holds the vectors of agent
+    /// `ids[k]` (sorted) that this agent core recorded or was relayed (F numbers each), so
+    /// that state s of that agent is row s of its block.
+    pub fn episode(n_features: usize, ids: &[usize], blocks: Vec<Arc<[f64]>>) -> FeatureMap {
+        assert_eq!(ids.len(), blocks.len(), "a block per id");
+        let n_states = blocks
+            .iter()
+            .map(|b| b.len() / n_features.max(1))
+            .max()
+            .unwrap_or(0);
+        FeatureMap::Episode {
+            n_states,
+            n_features,
+            ids: ids.into(),
+            rows: blocks.into(),
+        }
+    }
+
     /// F.
     pub fn n_features(&self) -> usize {
         match self {
             FeatureMap::OneHot { n_states } => *n_states,
-            FeatureMap::Table { n_features, .. } => *n_features,
+            FeatureMap::Table { n_features, .. }
+            | FeatureMap::Observed { n_features }
+            | FeatureMap::Episode { n_features, .. } => *n_features,
         }
     }
 
-    /// |S|.
+    /// |S| (0 for an observed map: its states are not enumerable).
     pub fn n_states(&self) -> usize {
         match self {
-            FeatureMap::OneHot { n_states } | FeatureMap::Table { n_states, .. } => *n_states,
+            FeatureMap::OneHot { n_states }
+            | FeatureMap::Table { n_states, .. }
+            | FeatureMap::Episode { n_states, .. } => *n_states,
+            FeatureMap::Observed { .. } => 0,
         }
     }
 
     /// phi_j(s) of a matrix map (None for the one-hot map, which is never materialised).
+    /// An observed map has no rows of its own: the callers use the iteration's (`episode`).
     pub fn row(&self, j: usize, s: usize) -> Option<&[f64]> {
         match self {
             FeatureMap::OneHot { .. } => None,
+            FeatureMap::Observed { .. } => {
+                unreachable!("phi_j({s}) of agent {j} looked up in an observed map")
+            }
             FeatureMap::Table {
                 n_features, rows, ..
             } => Some(&rows[j][s * n_features..(s + 1) * n_features]),
+            FeatureMap::Episode {
+                n_features,
+                ids,
+                rows,
+                ..
+            } => {
+                let k = ids
+                    .binary_search(&j)
+                    .unwrap_or_else(|_| panic!("agent {j}'s vectors are not in this iteration's"));
+                Some(&rows[k][s * n_features..(s + 1) * n_features])
+            }
         }
     }
 }

@@ -27,8 +27,8 @@ pub struct CoupledSoftmax {
     n_states: usize,
     n_actions: usize,
     w_self: f64,
-    /// others[j] = M_j, sorted.
-    others: Vec<Vec<usize>>,
+    /// others[j] = M_j, sorted (shared: an observed map's iteration clones the policy).
+    others: Arc<[Vec<usize>]>,
     features: FeatureMap,
     /// valid[j][a]: may agent j take action a (None: every action of every agent).
     valid: Option<Arc<[Vec<bool>]>>,
@@ -50,7 +50,8 @@ impl CoupledSoftmax {
                     .filter(|&m| m != j)
                     .collect()
             })
-            .collect();
+            .collect::<Vec<Vec<usize>>>()
+            .into();
         CoupledSoftmax {
             n_states,
             n_actions,
@@ -70,6 +71,22 @@ impl CoupledSoftmax {
         );
         self.features = features;
         self
+    }
+
+    /// The same policy over the rows of one iteration of an observed map
+    /// (`FeatureMap::episode`): states are then indices into them.
+    pub fn with_episode(&self, rows: FeatureMap) -> CoupledSoftmax {
+        assert!(self.features.is_observed(), "an observed map's policy");
+        assert!(
+            matches!(rows, FeatureMap::Episode { .. }),
+            "an iteration's rows"
+        );
+        assert_eq!(rows.n_features(), self.features.n_features(), "F");
+        CoupledSoftmax {
+            n_states: rows.n_states(),
+            features: rows,
+            ..self.clone()
+        }
     }
 
     /// Only the actions `valid[j]` marks are open to agent j (one mask of |A| per agent,
@@ -176,22 +193,31 @@ impl CoupledSoftmax {
             // The mixed parameters once (as a table's logits), then phi(s)^T of them per
             // state: (1 + |M_j|) d + |S| F |A| operations instead of |S| (1 + |M_j|) F |A|.
             let mut mixed = vec![0.0; self.dim()];
-            self.logits_into(j, theta, 0..self.dim(), &mut mixed);
+            self.mixed_into(j, theta, &mut mixed);
             let na = self.n_actions;
             for (s, z) in out.chunks_mut(na).enumerate() {
                 let phi = self.features.row(j, s).expect("a matrix map");
-                z.fill(0.0);
-                for (f, &x) in phi.iter().enumerate() {
-                    if x != 0.0 {
-                        add_scaled(z, x, &mixed[f * na..(f + 1) * na]);
-                    }
-                }
+                phi_logits(&mixed, phi, z);
             }
         }
         for row in out.chunks_mut(self.n_actions) {
             self.mask(j, row);
             softmax_in_place(row);
         }
+    }
+
+    /// The mixed parameters w_self theta_j + (1 - w_self)/|M_j| sum_m theta_m (d numbers):
+    /// agent j's logits are phi^T of them.
+    pub fn mixed_into<R: Rows + ?Sized>(&self, j: usize, theta: &R, out: &mut [f64]) {
+        self.logits_into(j, theta, 0..self.dim(), out);
+    }
+
+    /// pi_j(. | phi) from the mixed parameters (`mixed_into`) and a feature vector phi: the
+    /// same arithmetic, so the same bits, as `table_into` over a map whose row is phi.
+    pub fn probs_of_vector(&self, j: usize, mixed: &[f64], phi: &[f64], out: &mut [f64]) {
+        phi_logits(mixed, phi, out);
+        self.mask(j, out);
+        softmax_in_place(out);
     }
 
     /// Invalid actions of agent j get the logit -inf (probability 0).
@@ -333,6 +359,17 @@ impl CoupledSoftmax {
                 let indicator = if b == a { 1.0 } else { 0.0 };
                 *g += c * x * (indicator - probs_s[b]);
             }
+        }
+    }
+}
+
+/// z = phi^T mixed, over the non-zero features in the order of f.
+fn phi_logits(mixed: &[f64], phi: &[f64], z: &mut [f64]) {
+    let na = z.len();
+    z.fill(0.0);
+    for (f, &x) in phi.iter().enumerate() {
+        if x != 0.0 {
+            add_scaled(z, x, &mixed[f * na..(f + 1) * na]);
         }
     }
 }

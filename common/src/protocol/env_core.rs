@@ -63,6 +63,10 @@ pub struct EnvCheckpoint {
 pub struct Answered {
     pub states: Vec<usize>,
     pub rewards: Vec<f64>,
+    /// A model that answers feature vectors: features[(k * N + i) * F + f] = phi_i(s_{i,k})_f
+    /// (its `states` are then 0).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub features: Vec<f64>,
 }
 
 #[derive(Clone, Debug, PartialEq)]
@@ -116,6 +120,8 @@ pub struct EnvCore {
     trace: Option<Vec<StepRecord>>,
     rewards: Vec<f64>,
     next: Vec<usize>,
+    /// phi_i(s_{i,tau+1}) answered by a model that answers feature vectors (else empty).
+    features: Vec<Vec<f64>>,
     actions: Vec<usize>,
     local: Vec<LocalPair>,
     /// The episode of iteration `completed`: its actions and what each agent was sent.
@@ -137,15 +143,21 @@ struct SentObs {
     states: Vec<usize>,
     /// rewards[(k - 1) * n + i] = r_{i,k-1}, for the steps k >= 1 sent so far.
     rewards: Vec<f64>,
+    /// F of a model that answers feature vectors (0 otherwise), and features[(k * n + i) * F
+    /// ..][..F] = phi_i(s_{i,k}).
+    f: usize,
+    features: Vec<f64>,
 }
 
 impl SentObs {
-    fn clear(&mut self, t: u64, horizons: Horizons, n: usize) {
+    fn clear(&mut self, t: u64, horizons: Horizons, n: usize, f: usize) {
         self.t = t;
         self.horizons = Some(horizons);
         self.n = n;
+        self.f = f;
         self.states.clear();
         self.rewards.clear();
+        self.features.clear();
     }
 
     /// The observation of step k for agent i (the one definition of what is sent).
@@ -154,20 +166,29 @@ impl SentObs {
         let reward = (k > 0).then(|| self.rewards[(k - 1) * self.n + i]);
         let mut o = obs(self.t, k as u64, self.states[k * self.n + i], reward, h);
         o.done = k as u64 == h.steps();
+        if self.f > 0 {
+            let at = (k * self.n + i) * self.f;
+            o.features = Arc::from(&self.features[at..at + self.f]);
+        }
         o
     }
 
-    /// Records step k's states (and rewards, for k >= 1) and sends every member its
-    /// observation (ids that are not members of the epoch get none).
+    /// Records step k's states (and rewards, for k >= 1; and the vectors phi_i(s_{i,k}) of a
+    /// model that answers them) and sends every member its observation (ids that are not
+    /// members of the epoch get none).
     fn send_step(
         &mut self,
         states: &[usize],
         rewards: Option<&[f64]>,
+        features: &[Vec<f64>],
         members: &[usize],
         out: &mut Vec<EnvOutput>,
     ) {
         let k = self.states.len() / self.n.max(1);
         self.states.extend_from_slice(states);
+        for phi in features {
+            self.features.extend_from_slice(phi);
+        }
         if let Some(r) = rewards {
             self.rewards.extend_from_slice(r);
         }
@@ -202,6 +223,7 @@ impl EnvCore {
             trace: None,
             rewards: vec![],
             next: vec![],
+            features: vec![],
             actions: vec![],
             local: vec![],
             last_taken: vec![],
@@ -288,6 +310,15 @@ impl EnvCore {
                 c.completed
             ));
         }
+        let f = served_features(&setup);
+        if answered.features.len() != (steps + 1) * n * f {
+            return Err(format!(
+                "field `answered.features`: {} values, expected {} ({} steps of {n} agents' vectors of F = {f})",
+                answered.features.len(),
+                (steps + 1) * n * f,
+                steps + 1
+            ));
+        }
         if answered.states.len() != (steps + 1) * n || answered.rewards.len() != steps * n {
             return Err(format!(
                 "field `answered`: {} states and {} rewards, expected {} and {} (iteration {}, {steps} steps of {n} agents)",
@@ -306,6 +337,8 @@ impl EnvCore {
             n,
             states: answered.states.clone(),
             rewards: answered.rewards.clone(),
+            f,
+            features: answered.features.clone(),
         };
         Ok(env)
     }
@@ -320,6 +353,7 @@ impl EnvCore {
             answered: served.then(|| Answered {
                 states: self.last_sent.states.clone(),
                 rewards: self.last_sent.rewards.clone(),
+                features: self.last_sent.features.clone(),
             }),
         }
     }
@@ -473,10 +507,10 @@ impl EnvCore {
         };
         // The buffers of the episode before the last are reused; the last stays answerable.
         let mut sent = std::mem::take(&mut self.spare_sent);
-        sent.clear(t, horizons, n);
+        sent.clear(t, horizons, n, served_features(&self.setup));
         match &asked {
             Some(q) => out.push(EnvOutput::Ask(Box::new(q.clone()))),
-            None => sent.send_step(&states, None, &self.setup.members, out),
+            None => sent.send_step(&states, None, &[], &self.setup.members, out),
         }
         if let Some(trace) = &mut self.trace {
             trace.clear();
@@ -633,7 +667,11 @@ impl EnvCore {
             let q = ModelQuery {
                 iteration: ep.t,
                 step: ep.step,
-                states: ep.states.clone(),
+                // A model that answers feature vectors holds its states.
+                states: match m.n_features() {
+                    None => ep.states.clone(),
+                    Some(_) => vec![],
+                },
                 actions: self.actions.clone(),
                 uniforms: peek_uniforms(&ep.rng, m.uniforms()),
                 universe: epoch.as_ref().map(|_| self.setup.n()),
@@ -677,13 +715,22 @@ impl EnvCore {
             ep.rng.random::<f64>();
         }
         if q.is_reset() {
-            ep.states = r.next;
+            // A model that answers feature vectors sends no states: they stay 0 here.
+            ep.states = match m.n_features() {
+                None => r.next,
+                Some(_) => vec![0; self.setup.n()],
+            };
+            let members = &self.setup.members;
             ep.sent
-                .send_step(&ep.states, None, &self.setup.members, out);
+                .send_step(&ep.states, None, &r.features, members, out);
             self.drain_early(out);
         } else {
             self.rewards = r.rewards;
-            self.next = r.next;
+            self.next = match m.n_features() {
+                None => r.next,
+                Some(_) => vec![0; self.setup.n()],
+            };
+            self.features = r.features;
             self.advance(out);
         }
         Ok(())
@@ -702,8 +749,13 @@ impl EnvCore {
         std::mem::swap(&mut ep.states, &mut self.next);
         ep.step += 1;
         let done = ep.step == ep.horizons.steps();
-        ep.sent
-            .send_step(&ep.states, Some(&self.rewards), &self.setup.members, out);
+        ep.sent.send_step(
+            &ep.states,
+            Some(&self.rewards),
+            &self.features,
+            &self.setup.members,
+            out,
+        );
         ep.taken.push(self.actions.clone());
         if self.setup.n_members() == ep.actions.len() {
             ep.actions.iter_mut().for_each(|a| *a = None);
@@ -765,6 +817,11 @@ impl EnvCore {
     }
 }
 
+/// F of a served model that answers feature vectors, else 0.
+fn served_features(setup: &Setup) -> usize {
+    setup.env.served().and_then(|m| m.n_features()).unwrap_or(0)
+}
+
 /// The next `k` uniforms of the stream, without consuming them (a served model says how many
 /// it used).
 fn peek_uniforms(rng: &Stream, k: usize) -> Vec<f64> {
@@ -781,6 +838,7 @@ fn obs(t: u64, step: u64, state: usize, reward: Option<f64>, h: Horizons) -> Obs
         t1: h.t1,
         t2: h.t2,
         done: false,
+        features: Arc::default(),
     }
 }
 

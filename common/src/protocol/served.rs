@@ -11,8 +11,12 @@
 //! Queries (JSON, on `<prefix>/<run>/model/<kind>`):
 //! - `model/info`: `ModelHello` (the graph and the scenario's params) -> `ModelInfo` (the
 //!   model's sizes, checked against the scenario);
-//! - `model/reset`: `ModelQuery` with no states -> `ModelReply` with `next` = s_0 ~ rho;
+//! - `model/reset`: `ModelQuery` with no actions -> `ModelReply` with `next` = s_0 ~ rho;
 //! - `model/step`: `ModelQuery` (s_tau, a_tau) -> `ModelReply` (r_tau, s_{tau+1}).
+//!
+//! A model over states that are not enumerable (`n_features` in the scenario) holds its
+//! states itself: its queries carry no `states`, and it answers `features` =
+//! phi_i(s_{i,tau+1}) (phi_i(s_{i,0}) for a reset), F numbers per agent, instead of `next`.
 
 use crate::learn::estimator;
 use crate::model::env::served::ServedEnv;
@@ -33,16 +37,48 @@ pub struct ModelHello {
     pub params: serde_json::Value,
 }
 
-/// The model's answer to `ModelHello`.
+/// The model's answer to `ModelHello`: `n_states`, or `n_features` for a model that answers
+/// feature vectors.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ModelInfo {
     pub n_agents: usize,
-    pub n_states: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_states: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_features: Option<usize>,
     pub n_actions: usize,
 }
 
+/// Checks the model's sizes against the scenario's (`n` ids); the error names them all.
+pub fn check_info(env: &ServedEnv, n: usize, info: &ModelInfo) -> Result<(), String> {
+    let want = ModelInfo {
+        n_agents: n,
+        n_states: env.n_features.is_none().then_some(env.n_states),
+        n_features: env.n_features,
+        n_actions: env.n_actions(),
+    };
+    if *info == want {
+        return Ok(());
+    }
+    let sizes = |m: &ModelInfo| {
+        let space = match (m.n_states, m.n_features) {
+            (Some(s), None) => format!("{s} states"),
+            (None, Some(f)) => format!("feature vectors of {f}"),
+            (Some(s), Some(f)) => format!("{s} states and feature vectors of {f}"),
+            (None, None) => "neither n_states nor n_features".into(),
+        };
+        format!("{} agents, {space} and {} actions", m.n_agents, m.n_actions)
+    };
+    Err(format!(
+        "the model has {}; the scenario {}",
+        sizes(info),
+        sizes(&want)
+    ))
+}
+
 /// One question to the model: the initial states of iteration t's episode (`states` and
-/// `actions` empty, on `model/reset`), or step tau's rewards and next states (`model/step`).
+/// `actions` empty, on `model/reset`), or step tau's rewards and next states (`model/step`;
+/// `states` empty for a model that answers feature vectors: it holds them).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ModelQuery {
@@ -66,7 +102,7 @@ pub struct ModelQuery {
 
 impl ModelQuery {
     pub fn is_reset(&self) -> bool {
-        self.states.is_empty()
+        self.actions.is_empty()
     }
     /// The key chunk it is asked on.
     pub fn kind(&self) -> &'static str {
@@ -93,8 +129,13 @@ pub struct ModelReply {
     /// r_{i,tau} (empty for a reset).
     #[serde(default)]
     pub rewards: Vec<f64>,
-    /// s_{i,tau+1} (s_{i,0} for a reset).
+    /// s_{i,tau+1} (s_{i,0} for a reset); absent from a model that answers feature vectors.
+    #[serde(default)]
     pub next: Vec<usize>,
+    /// phi_i(s_{i,tau+1}), F numbers per agent, from a model that answers feature vectors
+    /// (absent otherwise).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub features: Vec<Vec<f64>>,
     /// How many of the uniforms it used (a prefix).
     pub used: usize,
 }
@@ -110,12 +151,6 @@ pub fn check_reply(env: &ServedEnv, q: &ModelQuery, r: &ModelReply) -> Result<()
             r.rewards.len()
         ));
     }
-    if r.next.len() != n {
-        return Err(format!(
-            "the model's reply to {what}: field `next` has {} states, expected {n}",
-            r.next.len()
-        ));
-    }
     if r.used > q.uniforms.len() {
         return Err(format!(
             "the model's reply to {what}: field `used` is {}, but {} uniforms were offered",
@@ -123,11 +158,9 @@ pub fn check_reply(env: &ServedEnv, q: &ModelQuery, r: &ModelReply) -> Result<()
             q.uniforms.len()
         ));
     }
-    if let Some(i) = r.next.iter().position(|&s| s >= env.n_states) {
-        return Err(format!(
-            "the model's reply to {what}: field `next[{i}]`: agent {i}'s state {} is outside 0..{}",
-            r.next[i], env.n_states
-        ));
+    match env.n_features {
+        Some(f) => check_vectors(r, n, f, &what)?,
+        None => check_states(env, r, &what)?,
     }
     let bound = env.bound * (1.0 + 1e-9);
     if let Some(i) = r
@@ -140,6 +173,59 @@ pub fn check_reply(env: &ServedEnv, q: &ModelQuery, r: &ModelReply) -> Result<()
             r.rewards[i],
             b = env.bound
         ));
+    }
+    Ok(())
+}
+
+/// The reply of a model that answers states: N of them, each in 0..|S|, no vectors.
+fn check_states(env: &ServedEnv, r: &ModelReply, what: &str) -> Result<(), String> {
+    let n = env.n;
+    if !r.features.is_empty() {
+        return Err(format!(
+            "the model's reply to {what}: field `features`, but the scenario's model answers states (`n_states`; give `n_features` for vectors)"
+        ));
+    }
+    if r.next.len() != n {
+        return Err(format!(
+            "the model's reply to {what}: field `next` has {} states, expected {n}",
+            r.next.len()
+        ));
+    }
+    if let Some(i) = r.next.iter().position(|&s| s >= env.n_states) {
+        return Err(format!(
+            "the model's reply to {what}: field `next[{i}]`: agent {i}'s state {} is outside 0..{}",
+            r.next[i], env.n_states
+        ));
+    }
+    Ok(())
+}
+
+/// The reply of a model that answers feature vectors: no states, N vectors of F finite
+/// numbers.
+fn check_vectors(r: &ModelReply, n: usize, f: usize, what: &str) -> Result<(), String> {
+    if !r.next.is_empty() {
+        return Err(format!(
+            "the model's reply to {what}: field `next`, but the scenario's model answers feature vectors (`n_features`): give `features`"
+        ));
+    }
+    if r.features.len() != n {
+        return Err(format!(
+            "the model's reply to {what}: field `features` has {} vectors, expected {n}",
+            r.features.len()
+        ));
+    }
+    for (i, phi) in r.features.iter().enumerate() {
+        if phi.len() != f {
+            return Err(format!(
+                "the model's reply to {what}: field `features[{i}]`: agent {i}'s vector has {} values, expected F = {f} (n_features)",
+                phi.len()
+            ));
+        }
+        if let Some(x) = phi.iter().find(|x| !x.is_finite()) {
+            return Err(format!(
+                "the model's reply to {what}: field `features[{i}]`: agent {i}'s vector holds {x}"
+            ));
+        }
     }
     Ok(())
 }
@@ -164,6 +250,7 @@ pub fn reference_answer(env: &dyn FactoredEnv, q: &ModelQuery) -> ModelReply {
         return ModelReply {
             rewards: vec![],
             next,
+            features: vec![],
             used,
         };
     }
@@ -181,6 +268,7 @@ pub fn reference_answer(env: &dyn FactoredEnv, q: &ModelQuery) -> ModelReply {
     ModelReply {
         rewards,
         next,
+        features: vec![],
         used,
     }
 }

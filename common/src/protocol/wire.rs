@@ -28,6 +28,14 @@ pub struct Observation {
     pub t2: u64,
     /// True after step T1 + T2: the rollout is over and `reward` is r_{i,T1+T2}.
     pub done: bool,
+    /// phi_i(s_{i,step}) in R^F, from a served model that answers feature vectors (`state`
+    /// is then 0); empty otherwise.
+    #[serde(
+        default,
+        skip_serializing_if = "<[_]>::is_empty",
+        with = "crate::model::f64_bytes"
+    )]
+    pub features: Arc<[f64]>,
 }
 
 /// agent i -> env: a_{i,step}.
@@ -200,6 +208,15 @@ pub struct Report {
     /// tau = 0..T1, beside `snapshot` (so present within kappa_p hops); absent otherwise.
     #[serde(default, skip_serializing_if = "<[_]>::is_empty")]
     pub earlier: Arc<[(usize, usize)]>,
+    /// With a model that answers feature vectors: the origin's vectors phi(s) of the states
+    /// in `earlier` and `snapshot`, F numbers each, in that order; those states are then the
+    /// indices of their vectors here (0, 1, ...). Empty otherwise.
+    #[serde(
+        default,
+        skip_serializing_if = "<[_]>::is_empty",
+        with = "crate::model::f64_bytes"
+    )]
+    pub features: Arc<[f64]>,
 }
 
 /// One relay round: the reports of origins the sender learnt in the previous round.

@@ -158,13 +158,12 @@ impl Session {
                 Ok(info) => info,
                 Err(e) => return server.abort(e).await,
             };
-            let want = (n, setup.env.n_states(), setup.env.n_actions());
-            if (info.n_agents, info.n_states, info.n_actions) != want {
-                let e = format!(
-                    "the model on {key} has {} agents, {} states and {} actions; the scenario {}, {} and {}",
-                    info.n_agents, info.n_states, info.n_actions, want.0, want.1, want.2
-                );
-                return server.abort(e).await;
+            let served = setup
+                .env
+                .served()
+                .expect("a model is asked only when served");
+            if let Err(e) = check_info(served, n, &info) {
+                return server.abort(format!("{key}: {e}")).await;
             }
         }
         server

@@ -85,6 +85,7 @@ fn payloads(run: &str, setup: &common::protocol::scenario::Setup, radius: usize)
             snapshot: Some((3, 1)),
             rewards: vec(19),
             earlier: Arc::from([]),
+            features: Arc::from([]),
         })
         .collect();
     Payloads {
@@ -99,6 +100,7 @@ fn payloads(run: &str, setup: &common::protocol::scenario::Setup, radius: usize)
                 t1: 9,
                 t2: 18,
                 done: false,
+                features: Default::default(),
             },
         ),
         act: net::codec::encode(

@@ -37,6 +37,7 @@ fn cases(t: u64, stranger: usize, n_states: usize) -> Vec<Case> {
         t1: 1,
         t2: 1,
         done: false,
+        features: Default::default(),
     };
     vec![
         ("edge/0/1/mix".into(), b"{not json".to_vec(), "agent-1", "malformed payload"),

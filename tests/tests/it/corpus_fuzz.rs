@@ -226,7 +226,7 @@ proptest! {
 
     #[test]
     fn wire_values_roundtrip_bit_exactly(iteration in any::<u64>(), step in any::<u64>(), state in 0usize..1000, reward in any::<f64>().prop_filter("finite", |r| r.is_finite()), t1 in any::<u64>(), t2 in any::<u64>()) {
-        let o = Observation { iteration, step, state, reward: Some(reward), t1, t2, done: false };
+        let o = Observation { iteration, step, state, reward: Some(reward), t1, t2, done: false, features: Default::default() };
         let back: Observation = decode("k", &encode("r", "env", &o), "r", "env").unwrap();
         prop_assert_eq!(back.reward.unwrap().to_bits(), reward.to_bits());
         prop_assert_eq!(back, o);

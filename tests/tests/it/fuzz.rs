@@ -116,6 +116,7 @@ fn random_input(
             t1: rng.random_range(0..10),
             t2: rng.random_range(0..30),
             done: rng.random_bool(0.1),
+            features: Default::default(),
         }),
         k => {
             let body = match k {
@@ -142,6 +143,11 @@ fn random_input(
                                 .into(),
                             earlier: (0..rng.random_range(0..3))
                                 .map(|_| (rng.random_range(0..15), rng.random_range(0..4)))
+                                .collect::<Vec<_>>()
+                                .into(),
+                            // Vectors where the model answers states: refused.
+                            features: (0..rng.random_range(0..2) * 3)
+                                .map(|_| val(rng))
                                 .collect::<Vec<_>>()
                                 .into(),
                         })

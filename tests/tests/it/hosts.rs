@@ -212,6 +212,7 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
                     t1: 1,
                     t2: 1,
                     done: false,
+                    features: Default::default(),
                 },
             )],
         };

@@ -26,6 +26,7 @@ mod local_push_sum;
 mod membership;
 mod membership_deployment;
 mod multihost;
+mod observed;
 mod pushsum;
 mod served;
 mod tabular;

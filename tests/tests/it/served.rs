@@ -28,11 +28,12 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 /// `base` with its environment replaced by a served one of the same sizes.
-fn served(base: &ScenarioSpec) -> ScenarioSpec {
+pub fn served(base: &ScenarioSpec) -> ScenarioSpec {
     let setup = base.build().unwrap();
     let mut sp = base.clone();
     sp.environment = EnvSpec::Served(ServedEnvSpec {
-        n_states: setup.env.n_states(),
+        n_states: Some(setup.env.n_states()),
+        n_features: None,
         n_actions: setup.env.n_actions(),
         reward_bound: setup.env.reward_bound(),
         uniforms: None,

@@ -8,11 +8,16 @@ use serde::{Deserialize, Serialize};
 
 /// `{"kind": "served", "n_states": S, "n_actions": A, "reward_bound": R, "params": {...}}`:
 /// what the agents must know of the model (the sizes of their policy tables and the bound
-/// they check rewards against); `params` go to the model in `ModelHello`.
+/// they check rewards against); `params` go to the model in `ModelHello`. A model over
+/// states that are not enumerable gives `"n_features": F` instead of `n_states`: it answers
+/// a feature vector phi_j(s_j) in R^F per agent and step, and holds its state itself.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ServedEnvSpec {
-    pub n_states: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_states: Option<usize>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub n_features: Option<usize>,
     pub n_actions: usize,
     /// R of Assumption 2: every reward the model answers must satisfy |r_i| <= R.
     pub reward_bound: f64,
@@ -27,6 +32,8 @@ pub struct ServedEnvSpec {
 pub struct ServedEnv {
     pub(crate) n: usize,
     pub(crate) n_states: usize,
+    /// F of a model that answers feature vectors (None: it answers state indices).
+    pub(crate) n_features: Option<usize>,
     n_actions: usize,
     pub(crate) bound: f64,
     uniforms: usize,
@@ -35,8 +42,20 @@ pub struct ServedEnv {
 
 impl ServedEnv {
     pub fn new(spec: &ServedEnvSpec, graph: &Graph, kappa_r: u32) -> Result<ServedEnv, String> {
-        if spec.n_states == 0 || spec.n_actions == 0 {
-            return Err("n_states and n_actions must be at least 1".into());
+        let n_states = match (spec.n_states, spec.n_features) {
+            (Some(s), None) => s,
+            (None, Some(_)) => 0,
+            (Some(_), Some(_)) => {
+                return Err("give `n_states` (the model answers state indices) or `n_features` (it answers a feature vector per agent), not both"
+                    .into())
+            }
+            (None, None) => {
+                return Err("give `n_states` (the model answers state indices) or `n_features` (it answers a feature vector per agent)"
+                    .into())
+            }
+        };
+        if spec.n_actions == 0 || spec.n_features == Some(0) || spec.n_states == Some(0) {
+            return Err("n_states, n_features and n_actions must be at least 1".into());
         }
         if !(spec.reward_bound.is_finite() && spec.reward_bound > 0.0) {
             return Err(format!(
@@ -51,7 +70,8 @@ impl ServedEnv {
         }
         Ok(ServedEnv {
             n,
-            n_states: spec.n_states,
+            n_states,
+            n_features: spec.n_features,
             n_actions: spec.n_actions,
             bound: spec.reward_bound,
             uniforms,
@@ -62,6 +82,11 @@ impl ServedEnv {
     /// Uniform draws offered per query.
     pub fn uniforms(&self) -> usize {
         self.uniforms
+    }
+
+    /// F, when the model answers feature vectors instead of state indices.
+    pub fn n_features(&self) -> Option<usize> {
+        self.n_features
     }
 }
 

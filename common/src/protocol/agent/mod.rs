@@ -452,6 +452,8 @@ impl AgentCore {
         let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
         let n_states = self.setup.env.n_states();
+        let features = self.setup.policy.features();
+        let observed = features.is_observed().then(|| features.n_features());
         let id = self.id;
         let w = self.work.as_mut().expect("accept runs inside an iteration");
         match input {
@@ -478,7 +480,8 @@ impl AgentCore {
                         ),
                     );
                 }
-                if let Err(e) = check_observation(&o, n_states, self.setup.env.reward_bound()) {
+                let bound = self.setup.env.reward_bound();
+                if let Err(e) = check_observation(&o, n_states, observed, bound) {
                     return drop_input(
                         out,
                         DropKind::Invalid,
@@ -599,9 +602,29 @@ fn drop_input(out: &mut Vec<AgentOutput>, kind: DropKind, reason: String) {
     out.push(AgentOutput::Dropped { kind, reason });
 }
 
-fn check_observation(o: &Observation, n_states: usize, reward_bound: f64) -> Result<(), String> {
-    if o.state >= n_states {
-        return Err(format!("state {} outside 0..{n_states}", o.state));
+/// `observed`: F, with a model that answers feature vectors (then `state` is not read).
+fn check_observation(
+    o: &Observation,
+    n_states: usize,
+    observed: Option<usize>,
+    reward_bound: f64,
+) -> Result<(), String> {
+    match observed {
+        None if !o.features.is_empty() => {
+            return Err("a feature vector, but the model answers states".into())
+        }
+        None if o.state >= n_states => {
+            return Err(format!("state {} outside 0..{n_states}", o.state))
+        }
+        None => {}
+        Some(f) if o.features.len() != f => {
+            return Err(format!(
+                "a feature vector of {} values, expected F = {f}",
+                o.features.len()
+            ))
+        }
+        Some(_) if !all_finite(&o.features) => return Err("a non-finite feature value".into()),
+        Some(_) => {}
     }
     match (o.step, o.reward) {
         (0, Some(_)) => Err("a reward at step 0".into()),

@@ -31,6 +31,11 @@ impl AgentCore {
                     } else {
                         Arc::from([])
                     },
+                    features: if within {
+                        k.features.clone()
+                    } else {
+                        Arc::from([])
+                    },
                 }
             })
             .collect();
@@ -95,6 +100,7 @@ impl AgentCore {
                         snapshot: rep.snapshot,
                         rewards: rep.rewards.clone(),
                         earlier: rep.earlier.clone(),
+                        features: rep.features.clone(),
                     });
                 }
             }
@@ -112,7 +118,9 @@ impl AgentCore {
 /// A relay round r from neighbour `from` carries exactly the origins at r - 1 hops from it,
 /// with snapshots iff r <= kappa_p and T2 + 1 rewards each (checked once T2 is known). With
 /// the every-step estimator (`every_step`), T1 + T2 + 1 rewards, and T1 earlier snapshots
-/// beside each snapshot (checked once T1 is known).
+/// beside each snapshot (checked once T1 is known). With a model that answers feature vectors,
+/// the states are the indices of their vectors (earlier 0, 1, ..., then the snapshot), which
+/// travel beside them (`check_vectors`).
 pub(super) fn check_relay(
     m: &Relay,
     from: usize,
@@ -121,7 +129,13 @@ pub(super) fn check_relay(
     policy: &CoupledSoftmax,
     h: Option<Horizons>,
 ) -> Result<(), String> {
-    let ok = |j: usize, (s, a): (usize, usize)| s < policy.n_states() && policy.is_valid(j, a);
+    let observed = policy.features().is_observed();
+    let n_states = if observed {
+        usize::MAX
+    } else {
+        policy.n_states()
+    };
+    let ok = |j: usize, (s, a): (usize, usize)| s < n_states && policy.is_valid(j, a);
     if !m
         .reports
         .iter()
@@ -152,6 +166,16 @@ pub(super) fn check_relay(
         }
         if rep.earlier.iter().any(|&z| !ok(rep.origin, z)) {
             return Err(format!("earlier snapshot of {} out of range", rep.origin));
+        }
+        match observed {
+            true => check_vectors(rep, policy.features().n_features())?,
+            false if !rep.features.is_empty() => {
+                return Err(format!(
+                    "feature vectors of {}, but the model answers states",
+                    rep.origin
+                ))
+            }
+            false => {}
         }
         if !every_step && !rep.earlier.is_empty() {
             return Err(format!(
@@ -184,6 +208,30 @@ pub(super) fn check_relay(
                 ));
             }
         }
+    }
+    Ok(())
+}
+
+/// A report's states under a model that answers feature vectors: the indices of its vectors,
+/// in order (earlier 0, 1, ..., then the snapshot), F finite numbers each.
+fn check_vectors(rep: &Report, f: usize) -> Result<(), String> {
+    let states = rep.earlier.iter().chain(&rep.snapshot).map(|&(s, _)| s);
+    if let Some((k, s)) = states.enumerate().find(|&(k, s)| s != k) {
+        return Err(format!(
+            "visit {k} of {} names state {s}: with feature vectors it is the vector's index {k}",
+            rep.origin
+        ));
+    }
+    let visits = rep.earlier.len() + rep.snapshot.is_some() as usize;
+    if rep.features.len() != visits * f {
+        return Err(format!(
+            "{} feature values of {}, expected {visits} visits x F = {f}",
+            rep.features.len(),
+            rep.origin
+        ));
+    }
+    if !all_finite(&rep.features) {
+        return Err(format!("non-finite feature value of {}", rep.origin));
     }
     Ok(())
 }

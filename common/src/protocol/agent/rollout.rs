@@ -10,10 +10,15 @@ impl AgentCore {
         }
         self.push_sum.mix();
         let w = self.work.as_mut().expect("in an iteration");
-        w.own_table.resize(self.setup.policy.table_len(), 0.0);
-        self.setup
-            .policy
-            .table_into(self.id, self.push_sum.estimates(), &mut w.own_table);
+        let policy = &self.setup.policy;
+        if policy.features().is_observed() {
+            // No states to tabulate: each step's pi_i(. | phi) comes from the mixed parameters.
+            w.own_table.resize(policy.dim(), 0.0);
+            policy.mixed_into(self.id, self.push_sum.estimates(), &mut w.own_table);
+        } else {
+            w.own_table.resize(policy.table_len(), 0.0);
+            policy.table_into(self.id, self.push_sum.estimates(), &mut w.own_table);
+        }
         w.stage = Stage::Rollout;
         true
     }
@@ -65,12 +70,31 @@ impl AgentCore {
                 snapshot: w.snapshot,
                 rewards: Arc::from(w.rewards.as_slice()),
                 earlier: Arc::from(w.earlier.as_slice()),
+                features: Arc::from(w.own_features.as_slice()),
             });
             self.send_reports(1, vec![self.id], out);
             return true;
         }
-        let s = o.state;
-        let a = rng::categorical(&mut w.rng, &w.own_table[s * na..(s + 1) * na]);
+        let recorded = o.step == h.t1 || (every_step && o.step < h.t1);
+        let (s, a) = if o.features.is_empty() {
+            let s = o.state;
+            (
+                s,
+                rng::categorical(&mut w.rng, &w.own_table[s * na..(s + 1) * na]),
+            )
+        } else {
+            // A model that answers feature vectors: the state of a recorded visit is the index
+            // of its vector among those recorded.
+            let f = o.features.len();
+            let s = w.own_features.len() / f;
+            w.probs.resize(na, 0.0);
+            let policy = &self.setup.policy;
+            policy.probs_of_vector(self.id, &w.own_table, &o.features, &mut w.probs);
+            if recorded {
+                w.own_features.extend_from_slice(&o.features);
+            }
+            (s, rng::categorical(&mut w.rng, &w.probs))
+        };
         if o.step == h.t1 {
             w.snapshot = Some((s, a));
         } else if every_step && o.step < h.t1 {

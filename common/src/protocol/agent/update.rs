@@ -1,6 +1,7 @@
 //! Stages 4-5: the update (eq. 16-19) and the push-sum correction with the neighbours' changes (eq. 20).
 
 use super::*;
+use crate::model::features::FeatureMap;
 
 impl AgentCore {
     /// eq. (16)-(19): the local policy update, then the change goes to the neighbours.
@@ -14,6 +15,20 @@ impl AgentCore {
                 .as_ref()
                 .expect("the relay reached N^(kappa_p+kappa_r)_i")
         };
+        // With a model that answers feature vectors, the policy over this iteration's vectors
+        // of N^{kappa_p}_i (the snapshots' states index them); the baseline reads the same.
+        let episode_policy = s.policy.features().is_observed().then(|| {
+            let blocks = self
+                .policy_scope
+                .iter()
+                .map(|&j| known(j).features.clone())
+                .collect();
+            let f = s.policy.features().n_features();
+            let rows = FeatureMap::episode(f, &self.policy_scope, blocks);
+            self.baseline.set_episode_features(rows.clone());
+            s.policy.with_episode(rows)
+        });
+        let policy = episode_policy.as_ref().unwrap_or(&s.policy);
         let rewards: Vec<&[f64]> = self
             .reward_scope
             .iter()
@@ -42,7 +57,7 @@ impl AgentCore {
                 self.baseline
                     .take_every_step(&q, &snapshots, &self.reward_scope, &rewards, h.t2);
             every_step_gradient(
-                &s.policy,
+                policy,
                 self.id,
                 &snapshots,
                 self.push_sum.estimates(),
@@ -64,7 +79,7 @@ impl AgentCore {
                 .baseline
                 .take(q, &snapshot, &self.reward_scope, &rewards);
             baselined_gradient(
-                &s.policy,
+                policy,
                 self.id,
                 &snapshot,
                 self.push_sum.estimates(),

@@ -7,6 +7,9 @@ pub(super) struct Known {
     pub(super) rewards: Arc<[f64]>,
     /// Every-step estimator: (s_tau, a_tau) for tau < T1 (empty otherwise).
     pub(super) earlier: Arc<[(usize, usize)]>,
+    /// With a model that answers feature vectors: phi(s) of the states of `earlier` then
+    /// `snapshot`, F each (those states are their indices here); empty otherwise.
+    pub(super) features: Arc<[f64]>,
 }
 
 /// Work of the iteration in progress. Buffers are indexed by the sender's position in the
@@ -26,8 +29,14 @@ pub(super) struct Work {
     pub(super) earlier: Vec<(usize, usize)>,
     /// Observations not yet acted on, by step.
     pub(super) obs: ObsWindow,
+    /// pi_i(. | s, theta-hat^i) for every s; with a model that answers feature vectors, the
+    /// mixed parameters instead (d numbers: pi_i(. | phi) is a softmax of phi^T of them).
     pub(super) own_table: Vec<f64>,
     pub(super) rewards: Vec<f64>,
+    /// With a model that answers feature vectors: the vectors of the visits recorded so far
+    /// (`earlier`, then the snapshot), and a buffer for pi_i(. | phi).
+    pub(super) own_features: Vec<f64>,
+    pub(super) probs: Vec<f64>,
     pub(super) rng: Stream,
     /// What this iteration sent (its own change too, once sent).
     pub(super) sent: Sent,
@@ -101,6 +110,8 @@ impl Work {
             snapshot: None,
             earlier: Vec::new(),
             rewards: Vec::new(),
+            own_features: Vec::new(),
+            probs: Vec::new(),
             known: (0..scope).map(|_| None).collect(),
             relays: vec![vec![None; degree]; rounds as usize],
             relay_count: vec![0; rounds as usize],
@@ -121,6 +132,7 @@ impl Work {
         self.snapshot = None;
         self.earlier.clear();
         self.rewards.clear();
+        self.own_features.clear();
         self.known.iter_mut().for_each(|k| *k = None);
         self.relays.iter_mut().flatten().for_each(|r| *r = None);
         self.relay_count.fill(0);

@@ -200,7 +200,11 @@ impl ScenarioSpec {
                 env
             }
         };
-        let features = feature_map(&s.features, &*env, n, scenario_n)?;
+        let observed = env.served().and_then(|m| m.n_features());
+        let features = match observed {
+            None => feature_map(&s.features, &*env, n, scenario_n)?,
+            Some(f) => observed_map(s, f)?,
+        };
         let mut policy = CoupledSoftmax::new(
             &graph,
             s.kappa_p,
@@ -232,6 +236,34 @@ impl ScenarioSpec {
             custom,
         })
     }
+}
+
+/// The map of a served model that answers feature vectors (F = `n_features`): no map to
+/// choose, and no baseline that keys a mean by a state index.
+fn observed_map(s: &ScenarioSpec, n_features: usize) -> Result<FeatureMap, ScenarioError> {
+    if !s.features.is_one_hot() {
+        return Err(err(
+            "features",
+            "the served model answers feature vectors itself (`n_features`), so there is no \
+             map to choose: leave `features` out",
+        ));
+    }
+    if let QBaseline::StateValues { .. }
+    | QBaseline::ActionValues { .. }
+    | QBaseline::RewardProfiles { .. } = s.q_baseline
+    {
+        return Err(err(
+            "q_baseline",
+            format!(
+                "`{}` keeps a mean per state index, and a model that answers feature vectors \
+                 has none; use `linear_values` (b = w . phi(s)), `running_mean` or `none`",
+                serde_json::to_value(s.q_baseline).expect("serialises")["kind"]
+                    .as_str()
+                    .unwrap_or("?")
+            ),
+        ));
+    }
+    Ok(FeatureMap::Observed { n_features })
 }
 
 /// The feature map of `spec` over `env`'s states, for the `n` ids of the graph (the

@@ -10,6 +10,7 @@
 
 use super::{ActBatch, Action, HostedAction, ObsBatch, Observation};
 use serde::{Deserialize, Serialize, Serializer};
+use std::sync::Arc;
 
 #[derive(Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -29,6 +30,9 @@ struct ObsGroup {
     states: Vec<usize>,
     /// r_{i,step-1} of each (null at step 0).
     rewards: Vec<Option<f64>>,
+    /// phi_i(s_{i,step}) of each, from a model that answers feature vectors (else absent).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    features: Vec<Arc<[f64]>>,
 }
 
 #[derive(Serialize, Deserialize)]
@@ -67,12 +71,16 @@ impl From<&ObsBatch> for ObsColumns {
                     ids: Vec::new(),
                     states: Vec::new(),
                     rewards: Vec::new(),
+                    features: Vec::new(),
                 });
             }
             let g = groups.last_mut().expect("pushed");
             g.ids.push(*i);
             g.states.push(o.state);
             g.rewards.push(o.reward);
+            if !o.features.is_empty() {
+                g.features.push(o.features.clone());
+            }
         }
         ObsColumns { groups }
     }
@@ -89,6 +97,13 @@ impl TryFrom<ObsColumns> for ObsBatch {
                     "observation group {k}: {n} ids, {s} states and {r} rewards (one of each per agent)"
                 ));
             }
+            let f = g.features.len();
+            if f != 0 && f != n {
+                return Err(format!(
+                    "observation group {k}: {n} ids and {f} feature vectors (one per agent, or none)"
+                ));
+            }
+            let mut features = g.features.into_iter();
             for ((i, state), reward) in g.ids.into_iter().zip(g.states).zip(g.rewards) {
                 let (iteration, step, t1, t2, done) = (g.iteration, g.step, g.t1, g.t2, g.done);
                 obs.push((
@@ -101,6 +116,7 @@ impl TryFrom<ObsColumns> for ObsBatch {
                         t1,
                         t2,
                         done,
+                        features: features.next().unwrap_or_default(),
                     },
                 ));
             }
@@ -185,6 +201,7 @@ mod tests {
             t1: 3,
             t2: 1,
             done: false,
+            features: Arc::default(),
         }
     }
 

@@ -1,0 +1,322 @@
+//! A served model that answers feature vectors (`"n_features": F`, docs/FEATURES.md "Vectors
+//! from the model"): it holds its states and answers phi_i(s_{i,tau}) per agent and step; the
+//! agents act on pi_i(. | phi) and relay the vectors of their snapshots. Checked against
+//! mathematics, not against itself: a model that answers phi_j(s) = row s of a built-in
+//! feature matrix must give the bits of the built-in run over that matrix (the same policy
+//! class, the same draws), with the paper's estimator and with the every-step one and the
+//! linear baseline, in process and under correlated crashes. Wrongly shaped answers, vectors
+//! of the wrong length and state-keyed baselines are refused by name.
+
+use common::learn::estimator::GradientEstimator;
+use common::learn::q_baseline::QBaseline;
+use common::model::env::served::ServedEnvSpec;
+use common::model::features::FeatureSpec;
+use common::model::rng::{self, Who};
+use common::protocol::scenario::{no_custom_env, EnvSpec, ScenarioSpec, Setup};
+use common::protocol::served::{check_reply, reference_answer, ModelQuery, ModelReply};
+use common::protocol::wire::Peer;
+use common::run::sim::{Crash, InProcess};
+use dscp_tests::{param_bits, spec};
+use rand::Rng;
+use std::sync::{Arc, Mutex};
+
+/// `base` (with a feature map) served by a model that answers vectors of the same F.
+pub fn observed(base: &ScenarioSpec) -> ScenarioSpec {
+    let setup = base.build().unwrap();
+    let mut sp = base.clone();
+    sp.features = FeatureSpec::default();
+    sp.environment = EnvSpec::Served(ServedEnvSpec {
+        n_states: None,
+        n_features: Some(setup.policy.features().n_features()),
+        n_actions: setup.env.n_actions(),
+        reward_bound: setup.env.reward_bound(),
+        uniforms: None,
+        params: serde_json::Value::Null,
+    });
+    sp
+}
+
+/// The model of `builtin` with its states held here, answering phi_i(s_i) from the built-in
+/// map instead of s_i: what a simulator over non-enumerable states does (traffic).
+pub fn vector_answer(builtin: Arc<Setup>) -> impl Fn(&ModelQuery) -> ModelReply {
+    let states = Mutex::new(Vec::<usize>::new());
+    move |q: &ModelQuery| {
+        let mut held = states.lock().unwrap();
+        assert!(
+            q.is_reset() || q.states.is_empty(),
+            "the model holds its states"
+        );
+        let mut asked = q.clone();
+        if !q.is_reset() {
+            asked.states = held.clone();
+        }
+        let mut r = reference_answer(builtin.env.as_ref(), &asked);
+        let map = builtin.policy.features();
+        r.features = (r.next.iter().enumerate())
+            .map(|(j, &s)| map.row(j, s).expect("a matrix map").to_vec())
+            .collect();
+        *held = std::mem::take(&mut r.next);
+        r
+    }
+}
+
+fn observed_sim(base: &ScenarioSpec) -> InProcess {
+    let builtin = Arc::new(base.build().unwrap());
+    let setup = Arc::new(observed(base).build_with(no_custom_env).unwrap());
+    let mut sim = InProcess::new(setup);
+    sim.set_model(Arc::new(vector_answer(builtin)));
+    sim
+}
+
+fn builtin_bits(base: &ScenarioSpec, iterations: u64) -> Vec<u64> {
+    let mut sim = InProcess::new(Arc::new(base.build().unwrap()));
+    sim.run_to(iterations).unwrap();
+    param_bits(&sim.thetas())
+}
+
+fn with_features(name: &str, map: &str) -> ScenarioSpec {
+    let mut sp = spec(name);
+    sp.features = FeatureSpec::named(map);
+    sp
+}
+
+#[test]
+fn vectors_from_the_model_are_bit_identical_to_the_built_in_feature_map() {
+    let mut every_step = with_features("paper-path-planning", "distance");
+    every_step.gradient_estimator = GradientEstimator::EveryStep;
+    every_step.q_baseline = QBaseline::LinearValues { rate: 0.05 };
+    every_step.kappa_p = 2;
+    let cases = [
+        (
+            "paper-path-planning+distance",
+            with_features("paper-path-planning", "distance"),
+        ),
+        (
+            "power-control+linear",
+            with_features("power-control", "linear"),
+        ),
+        (
+            "paper-path-planning+distance, every step, linear baseline, kappa_p 2",
+            every_step,
+        ),
+    ];
+    for (name, base) in cases {
+        let iterations = 150;
+        let mut sim = observed_sim(&base);
+        sim.run_to(iterations).unwrap();
+        let want = builtin_bits(&base, iterations);
+        assert!(
+            want.iter().any(|&b| b != 0),
+            "{name}: the policy learnt nothing"
+        );
+        assert_eq!(
+            param_bits(&sim.thetas()),
+            want,
+            "{name}: the run on the model's vectors differs from the built-in map's"
+        );
+        println!("{name}: vectors and built-in map bit-identical after {iterations} iterations");
+    }
+}
+
+#[test]
+fn a_vector_model_survives_correlated_crashes_bit_identically() {
+    // The env restores the episode's vectors from its checkpoint (`answered.features`); the
+    // agents' relays carry them again on resend.
+    let base = with_features("paper-path-planning", "distance");
+    let reference = builtin_bits(&base, 12);
+    let mut clean = observed_sim(&base);
+    clean.run_to(12).unwrap();
+    let messages = clean.stats().messages;
+    let n = base.build().unwrap().n();
+    for case in 0..8u64 {
+        let mut r = rng::stream(case, Who::Graph, 5);
+        let at = r.random_range(1..messages);
+        let mut who = vec![Peer::Env];
+        if case % 2 == 0 {
+            who.extend((0..n).map(Peer::Agent));
+        } else {
+            who.push(Peer::Agent(r.random_range(0..n)));
+        }
+        let mut sim = observed_sim(&base);
+        sim.set_reorder(Some(case));
+        sim.set_crashes(
+            who.iter()
+                .map(|&who| Crash {
+                    after_messages: at,
+                    who,
+                })
+                .collect(),
+        );
+        sim.run_to(12)
+            .unwrap_or_else(|e| panic!("case {case}: {who:?} crashed at message {at}: {e}"));
+        assert_eq!(sim.stats().restarts, who.len() as u64, "case {case}");
+        assert_eq!(
+            param_bits(&sim.thetas()),
+            reference,
+            "case {case}: {who:?} crashed at message {at}: the result differs"
+        );
+    }
+}
+
+#[test]
+#[allow(clippy::type_complexity)]
+fn wrongly_shaped_vectors_are_refused_naming_the_field_and_the_agent() {
+    let base = with_features("paper-path-planning", "distance");
+    let builtin = Arc::new(base.build().unwrap());
+    let setup = observed(&base).build_with(no_custom_env).unwrap();
+    let m = setup.env.served().unwrap();
+    let model = vector_answer(builtin.clone());
+    let reset = ModelQuery {
+        iteration: 3,
+        step: 0,
+        states: vec![],
+        actions: vec![],
+        uniforms: vec![0.5; 10],
+        epoch: None,
+        universe: None,
+    };
+    check_reply(m, &reset, &model(&reset)).unwrap();
+    let q = ModelQuery {
+        step: 2,
+        actions: vec![1; 10],
+        ..reset
+    };
+    let good = model(&q);
+    check_reply(m, &q, &good).unwrap();
+    let cases: Vec<(&str, Box<dyn Fn(&mut ModelReply)>)> = vec![
+        (
+            "field `features` has 9 vectors, expected 10",
+            Box::new(|r| {
+                r.features.pop();
+            }),
+        ),
+        (
+            "field `features[4]`: agent 4's vector has 2 values, expected F = 3",
+            Box::new(|r| {
+                r.features[4].pop();
+            }),
+        ),
+        (
+            "field `features[6]`: agent 6's vector holds NaN",
+            Box::new(|r| r.features[6][1] = f64::NAN),
+        ),
+        (
+            "field `next`, but the scenario's model answers feature vectors",
+            Box::new(|r| r.next = vec![0; 10]),
+        ),
+        (
+            "field `rewards[7]`: agent 7's reward",
+            Box::new(|r| r.rewards[7] = 50.0),
+        ),
+    ];
+    for (want, edit) in cases {
+        let mut r = good.clone();
+        edit(&mut r);
+        let e = check_reply(m, &q, &r).expect_err("refused");
+        println!("{e}");
+        assert!(e.contains("iteration 3 step 2") && e.contains(want), "{e}");
+    }
+    // And the other way round: vectors from a model declared over states.
+    let served = crate::served::served(&spec("paper-path-planning"));
+    let setup = served.build_with(no_custom_env).unwrap();
+    let mut q = q.clone();
+    q.states = vec![0; 10];
+    let mut r = reference_answer(builtin.env.as_ref(), &q);
+    r.features = vec![vec![0.0; 3]; 10];
+    let e = check_reply(setup.env.served().unwrap(), &q, &r).expect_err("refused");
+    assert!(
+        e.contains("field `features`, but the scenario's model answers states"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_vector_model_refuses_what_needs_a_state_index() {
+    let base = with_features("paper-path-planning", "distance");
+    let mut sp = observed(&base);
+    sp.features = FeatureSpec::named("distance");
+    let e = sp
+        .build_with(no_custom_env)
+        .err()
+        .expect("refused")
+        .to_string();
+    println!("{e}");
+    assert!(
+        e.contains("features") && e.contains("leave `features` out"),
+        "{e}"
+    );
+    for (kind, baseline) in [
+        ("state_values", QBaseline::StateValues { rate: 0.1 }),
+        ("action_values", QBaseline::ActionValues { rate: 0.1 }),
+        ("reward_profiles", QBaseline::RewardProfiles { rate: 0.1 }),
+    ] {
+        let mut sp = observed(&base);
+        sp.q_baseline = baseline;
+        let e = sp
+            .build_with(no_custom_env)
+            .err()
+            .expect("refused")
+            .to_string();
+        println!("{e}");
+        assert!(e.contains("q_baseline") && e.contains(kind), "{e}");
+    }
+    let mut sp = observed(&base);
+    let EnvSpec::Served(m) = &mut sp.environment else {
+        unreachable!()
+    };
+    m.n_states = Some(13);
+    let e = sp
+        .build_with(no_custom_env)
+        .err()
+        .expect("refused")
+        .to_string();
+    assert!(e.contains("not both"), "{e}");
+}
+
+#[test]
+fn an_agent_drops_observations_whose_vector_does_not_fit() {
+    use common::protocol::agent::{AgentCore, AgentInput, AgentOutput, DropKind};
+    use common::protocol::wire::Observation;
+    let base = with_features("paper-path-planning", "distance");
+    let setup = Arc::new(observed(&base).build_with(no_custom_env).unwrap());
+    let mut core = AgentCore::new(setup, 3);
+    let mut out = Vec::new();
+    core.handle(AgentInput::Start(1), &mut out).unwrap();
+    let obs = |features: &[f64]| Observation {
+        iteration: 1,
+        step: 0,
+        state: 0,
+        reward: None,
+        t1: 0,
+        t2: 0,
+        done: false,
+        features: Arc::from(features),
+    };
+    for (features, want) in [
+        (&[][..], "a feature vector of 0 values, expected F = 3"),
+        (
+            &[1.0, 0.5][..],
+            "a feature vector of 2 values, expected F = 3",
+        ),
+        (&[1.0, f64::INFINITY, 0.0][..], "a non-finite feature value"),
+    ] {
+        out.clear();
+        core.handle(AgentInput::Observation(obs(features)), &mut out)
+            .unwrap();
+        let dropped = out.iter().any(|o| {
+            matches!(o, AgentOutput::Dropped { kind: DropKind::Invalid, reason } if reason.contains(want))
+        });
+        assert!(dropped, "{want}: {out:?}");
+    }
+    // A state-answering scenario drops a vector.
+    let setup = Arc::new(spec("paper-path-planning").build().unwrap());
+    let mut core = AgentCore::new(setup, 3);
+    core.handle(AgentInput::Start(1), &mut out).unwrap();
+    out.clear();
+    core.handle(AgentInput::Observation(obs(&[1.0, 0.0, 0.0])), &mut out)
+        .unwrap();
+    assert!(
+        out.iter().any(|o| matches!(o, AgentOutput::Dropped { reason, .. } if reason.contains("a feature vector, but the model answers states"))),
+        "{out:?}"
+    );
+}
