@@ -11,6 +11,12 @@ every random draw; the model answers three queries on `<prefix>/<run>/model/<kin
   step   {iteration, step, states: s_tau, actions: a_tau, uniforms}
          -> {rewards: r_tau, next: s_{tau+1}, used}
 
+A model over states that are not enumerable (the scenario gives `"n_features": F` instead of
+`n_states`) holds its states: it answers info with `n_features` instead of `n_states`, gets no
+`states` in step queries, and answers `features` (phi_i(s_i), F numbers per agent) instead of
+`next`. `tabular --vectors FILE` serves FILE so, answering the rows of FILE's feature matrix
+(`features`: {"matrix": ...} or {"matrices": ...}) for the states it holds.
+
 Under membership changes every reset and step also carries `epoch` ({first, members, edges})
 and `universe` (U, the number of ids): the reward scopes come from those edges, and states,
 actions and the answer cover ids 0..U (an id that is not a member is isolated).
@@ -74,7 +80,7 @@ def _nonzero(row):
 class TabularModel:
     """A `"kind": "tabular"` environment (env::tabular), answered the way the Rust one draws."""
 
-    def __init__(self, scenario_path):
+    def __init__(self, scenario_path, vectors=False):
         with open(scenario_path) as f:
             sc = json.load(f)
         env = sc["environment"]
@@ -82,6 +88,16 @@ class TabularModel:
             raise SystemExit(f"{scenario_path}: environment.kind is {env.get('kind')!r}, expected 'tabular'")
         self.env, self.path = env, scenario_path
         self.S, self.A = env["n_states"], env["n_actions"]
+        # --vectors: answer phi_i(s_i), rows of the scenario's feature matrices, and hold s.
+        self.phi, self.held = (feature_matrices(sc, scenario_path) if vectors else None), None
+
+    def _answer(self, reply):
+        if self.phi is None:
+            return reply
+        self.held = reply.pop("next")
+        phi = self.phi
+        reply["features"] = [phi[i if len(phi) > 1 else 0][s] for i, s in enumerate(self.held)]
+        return reply
 
     def _table(self, i, key):
         agents = self.env.get("agents") or []
@@ -92,6 +108,8 @@ class TabularModel:
         self.kr, self.hello = hello["kappa_r"], (hello["n_agents"], hello["edges"])
         self.key = None
         self._graph(None, *self.hello)
+        if self.phi is not None:
+            return {"n_agents": self.n, "n_features": len(self.phi[0][0]), "n_actions": self.A}
         return {"n_agents": self.n, "n_states": self.S, "n_actions": self.A}
 
     def _epoch(self, q):
@@ -132,11 +150,12 @@ class TabularModel:
     def reset(self, q):
         self._epoch(q)
         d = Draws(q["uniforms"])
-        return {"next": [d.outcome(self.initial[i]) for i in range(self.n)], "used": d.used}
+        return self._answer({"next": [d.outcome(self.initial[i]) for i in range(self.n)], "used": d.used})
 
     def step(self, q):
         self._epoch(q)
-        s, a, d = q["states"], q["actions"], Draws(q["uniforms"])
+        s = q["states"] if self.phi is None else self.held
+        a, d = q["actions"], Draws(q["uniforms"])
         rewards = []
         for i in range(self.n):
             r = self.unary[i][s[i]][a[i]]
@@ -147,7 +166,17 @@ class TabularModel:
                     r += v[s[i]][a[i]][s[j]][a[j]] if v is not None else 0.0
             rewards.append(r)
         nxt = [d.outcome(self.transition[i][s[i]][a[i]]) for i in range(self.n)]
-        return {"rewards": rewards, "next": nxt, "used": d.used}
+        return self._answer({"rewards": rewards, "next": nxt, "used": d.used})
+
+
+def feature_matrices(sc, path):
+    """The scenario's `features`: one |S| x F matrix per agent, or one shared ([matrix])."""
+    f = sc.get("features")
+    if isinstance(f, dict) and "matrix" in f:
+        return [f["matrix"]]
+    if isinstance(f, dict) and "matrices" in f:
+        return f["matrices"]
+    raise SystemExit(f"{path}: --vectors needs a field `features` with a `matrix` or `matrices`, got {f!r}")
 
 
 def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=None, quiet=False):
@@ -199,12 +228,13 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
             print(f"serve_model: {answered[0]} queries answered", flush=True)
 
 
-def served_scenario(tabular_path, out_path):
+def served_scenario(tabular_path, out_path, vectors=False):
     """The scenario that runs `tabular_path` as a served model: the same fields, with the
-    environment replaced by `{"kind": "served", ...}` (sizes and a reward bound from the tables)."""
+    environment replaced by `{"kind": "served", ...}` (sizes and a reward bound from the tables).
+    `vectors`: a model that answers the feature vectors (`n_features`, no `features` field)."""
     with open(tabular_path) as f:
         sc = json.load(f)
-    m = TabularModel(tabular_path)
+    m = TabularModel(tabular_path, vectors)
     env = m.env
     tables = [env.get("unary")] + [a.get("unary") for a in env.get("agents", [])]
     u = max(max(abs(x) for row in t for x in row) for t in tables if t is not None)
@@ -216,6 +246,9 @@ def served_scenario(tabular_path, out_path):
     bound = u + max(n - 1, 0) * v
     sc["environment"] = {"kind": "served", "n_states": m.S, "n_actions": m.A,
                          "reward_bound": float(bound) if bound > 0 else 1.0}
+    if vectors:
+        del sc["environment"]["n_states"], sc["features"]
+        sc["environment"]["n_features"] = len(m.phi[0][0])
     sc["description"] = f"The tables of scenario {sc['name']!r} as a served model (tools/serve_model.py tabular)"
     with open(out_path, "w") as f:
         json.dump(sc, f, indent=1)
@@ -232,13 +265,15 @@ def main():
     sub = ap.add_subparsers(dest="model", required=True)
     tab = sub.add_parser("tabular", help="serve a tabular scenario file")
     tab.add_argument("file")
+    tab.add_argument("--vectors", action="store_true", help="answer the rows of its feature matrix, not states")
     sc = sub.add_parser("scenario", help="write the served scenario of a tabular one, and exit")
     sc.add_argument("file")
     sc.add_argument("--out", required=True)
+    sc.add_argument("--vectors", action="store_true", help="for a model that answers feature vectors")
     args = ap.parse_args()
     if args.model == "scenario":
-        return served_scenario(args.file, args.out)
-    model = TabularModel(args.file)
+        return served_scenario(args.file, args.out, args.vectors)
+    model = TabularModel(args.file, args.vectors)
     if not args.connect and not args.config:
         # launch/local.sh --model passes the router's endpoint here.
         args.connect = [os.environ.get("DSCP_CONNECT", "tcp/127.0.0.1:7447")]

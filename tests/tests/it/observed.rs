@@ -5,7 +5,8 @@
 //! feature matrix must give the bits of the built-in run over that matrix (the same policy
 //! class, the same draws), with the paper's estimator and with the every-step one and the
 //! linear baseline, in process and under correlated crashes. Wrongly shaped answers, vectors
-//! of the wrong length and state-keyed baselines are refused by name.
+//! of the wrong length and state-keyed baselines are refused by name. Deployed, with the
+//! Python model tools/serve_model.py `tabular --vectors`, the run is bit-identical too.
 
 use common::learn::estimator::GradientEstimator;
 use common::learn::q_baseline::QBaseline;
@@ -319,4 +320,56 @@ fn an_agent_drops_observations_whose_vector_does_not_fit() {
         out.iter().any(|o| matches!(o, AgentOutput::Dropped { reason, .. } if reason.contains("a feature vector, but the model answers states"))),
         "{out:?}"
     );
+}
+
+/// The paper scenario as tables over the "distance" features written out as matrices: what
+/// tools/serve_model.py `tabular --vectors` reads.
+fn paper_tables_with_matrices() -> ScenarioSpec {
+    let named = with_features("paper-path-planning", "distance")
+        .build()
+        .unwrap();
+    let map = named.policy.features();
+    let mut tab = dscp_tests::as_tables("paper-path-planning");
+    tab.features = FeatureSpec::Matrices(
+        (0..named.n())
+            .map(|j| {
+                (0..map.n_states())
+                    .map(|s| map.row(j, s).unwrap().to_vec())
+                    .collect()
+            })
+            .collect(),
+    );
+    tab
+}
+
+#[test]
+fn vectors_from_a_python_model_are_bit_identical_deployed() {
+    use dscp_tests::deploy::{
+        agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
+        temp_dir,
+    };
+    let _one = serial();
+    let dir = temp_dir("observed");
+    let tab = paper_tables_with_matrices();
+    let tables = dir.join("paper-matrices.json");
+    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
+    let scenario = dir.join("paper-vectors.json");
+    std::fs::write(&scenario, observed(&tab).to_json_pretty()).unwrap();
+    let iterations = 40u64;
+    let it = iterations.to_string();
+    let common = common_args(&scenario, "observed", &["--iterations", &it]);
+    let port = free_port();
+    let mut procs = vec![env_server(&dir, &common, port, &[])];
+    let model = crate::served::python_model(&dir, &tables, "observed", port, None, &["--vectors"]);
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    expect_success(&mut procs, std::time::Duration::from_secs(120));
+    drop(model);
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        builtin_bits(&tab, iterations),
+        "the run on the Python model's vectors differs from the built-in matrices'"
+    );
+    println!("deployed: the Python model's vectors and the built-in matrices bit-identical after {iterations} iterations");
 }

@@ -347,7 +347,16 @@ fn python() -> PathBuf {
 }
 
 /// The Python model server for the tabular file `tables`, connecting to `port`.
-fn python_model(dir: &Path, tables: &Path, run: &str, port: u16, misbehave: Option<&str>) -> Proc {
+/// tools/serve_model.py serving the tables file `tables` (`tail`: more of its `tabular`
+/// arguments, e.g. `--vectors`).
+pub fn python_model(
+    dir: &Path,
+    tables: &Path,
+    run: &str,
+    port: u16,
+    misbehave: Option<&str>,
+    tail: &[&str],
+) -> Proc {
     let mut args = vec![
         repo().join("tools/serve_model.py").display().to_string(),
         "--connect".into(),
@@ -359,6 +368,7 @@ fn python_model(dir: &Path, tables: &Path, run: &str, port: u16, misbehave: Opti
         args.extend(["--misbehave".into(), m.into()]);
     }
     args.extend(["tabular".into(), tables.display().to_string()]);
+    args.extend(tail.iter().map(|a| a.to_string()));
     let log = dir.join("model.log");
     let file = std::fs::File::create(&log).unwrap();
     let child = Command::new(python())
@@ -426,7 +436,7 @@ fn the_python_model_follows_membership_changes_bit_identically() {
     let common = common_args(&scenario, "served-churn", &[]);
     let port = free_port();
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
-    let _model = python_model(&dir, &tables, "served-churn", port, None);
+    let _model = python_model(&dir, &tables, "served-churn", port, None, &[]);
     for i in 0..10 {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
@@ -452,7 +462,7 @@ fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model(
     let common = common_args(&scenario, "served", &["--iterations", &it]);
     let port = free_port();
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
-    let _model = python_model(&dir, &tables, "served", port, None);
+    let _model = python_model(&dir, &tables, "served", port, None, &[]);
     for i in 0..10 {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
@@ -499,7 +509,7 @@ fn failing_run(tag: &str, misbehave: Option<&str>, model: bool, want: &str, limi
         port,
         &["--model-timeout", "2", "--join-timeout", join],
     );
-    let _model = model.then(|| python_model(&dir, &tables, tag, port, misbehave));
+    let _model = model.then(|| python_model(&dir, &tables, tag, port, misbehave, &[]));
     let mut agents: Vec<Proc> = (0..10)
         .map(|i| agent(&dir, &common, port, i, &[]))
         .collect();
