@@ -373,3 +373,123 @@ fn vectors_from_a_python_model_are_bit_identical_deployed() {
     );
     println!("deployed: the Python model's vectors and the built-in matrices bit-identical after {iterations} iterations");
 }
+
+/// tools/pettingzoo_model.py with `args`, its output and success.
+fn pettingzoo_tool(args: &[&str]) -> (bool, String) {
+    let repo = crate::served::repo();
+    let out = std::process::Command::new(crate::served::python())
+        .arg(repo.join("tools/pettingzoo_model.py"))
+        .args(args)
+        .current_dir(&repo)
+        .output()
+        .expect("python3 runs");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
+}
+
+/// The example PettingZoo environment (examples/pettingzoo/queues.py) deployed through
+/// tools/pettingzoo_model.py: the run completes, learns something, and is a deterministic
+/// function of the seed (two runs, the same bits: what a restart from a checkpoint relies
+/// on).
+#[test]
+fn a_pettingzoo_environment_is_served_as_vectors_deterministically() {
+    use dscp_tests::deploy::{
+        agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
+        temp_dir, Proc,
+    };
+    let _one = serial();
+    let dir = temp_dir("pettingzoo");
+    let scenario = dir.join("queues.json");
+    let env = "examples/pettingzoo/queues.py:parallel_env";
+    let (ok, text) = pettingzoo_tool(&[
+        "scenario",
+        env,
+        "--reward-bound",
+        "1.1",
+        "--out",
+        scenario.to_str().unwrap(),
+    ]);
+    assert!(ok, "{text}");
+    assert!(
+        text.contains("4 agents on a line, F = 3, |A| = 2"),
+        "{text}"
+    );
+    let mut bits = Vec::new();
+    for attempt in 0..2 {
+        let run = format!("pettingzoo-{attempt}");
+        let out = dir.join(&run);
+        std::fs::create_dir_all(&out).unwrap();
+        let common = common_args(&scenario, &run, &["--iterations", "30"]);
+        let port = free_port();
+        let mut procs = vec![env_server(&out, &common, port, &[])];
+        let log = out.join("model.log");
+        let file = std::fs::File::create(&log).unwrap();
+        let repo = crate::served::repo();
+        let child = std::process::Command::new(crate::served::python())
+            .arg(repo.join("tools/pettingzoo_model.py"))
+            .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--run", &run])
+            .args(["serve", env])
+            .current_dir(&repo)
+            .stdout(file.try_clone().unwrap())
+            .stderr(file)
+            .spawn()
+            .expect("python3 runs");
+        let _model = Proc {
+            name: "model".into(),
+            child,
+            log,
+        };
+        for i in 0..4 {
+            procs.push(agent(&out, &common, port, i, &[]));
+        }
+        expect_success(&mut procs, std::time::Duration::from_secs(120));
+        bits.push(final_theta_bits(&out.join("results")));
+    }
+    assert!(bits[0].iter().any(|&b| b != 0), "theta moved");
+    assert_eq!(bits[0], bits[1], "two runs of one seed differ");
+}
+
+#[test]
+fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
+    let dir = dscp_tests::deploy::temp_dir("pettingzoo-bad");
+    let file = dir.join("dict_obs.py");
+    std::fs::write(
+        &file,
+        "from gymnasium import spaces\n\
+         from pettingzoo import ParallelEnv\n\
+         class E(ParallelEnv):\n    \
+             possible_agents = ['a', 'b']\n    \
+             def observation_space(self, agent):\n        \
+                 return spaces.Discrete(5) if agent == 'b' else spaces.Box(0, 1, (2,))\n    \
+             def action_space(self, agent):\n        \
+                 return spaces.Discrete(2)\n\
+         def make():\n    return E()\n",
+    )
+    .unwrap();
+    let factory = format!("{}:make", file.display());
+    let out = dir.join("s.json");
+    let args = [
+        "scenario",
+        &factory,
+        "--reward-bound",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let (ok, text) = pettingzoo_tool(&args);
+    println!("{text}");
+    assert!(
+        !ok && text.contains("agent 1 ('b'): observation space Discrete(5) is not a Box"),
+        "{text}"
+    );
+    let (ok, text) = pettingzoo_tool(&[
+        "scenario",
+        "examples/pettingzoo/queues.py:nothing",
+        "--reward-bound",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!ok && text.contains("has no function 'nothing'"), "{text}");
+}

@@ -299,19 +299,20 @@ fn a_served_model_follows_membership_changes_told_in_each_query() {
     println!("served under 4 membership changes: bit-identical to the built-in run");
 }
 
-fn repo() -> PathBuf {
+pub fn repo() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
 }
 
-/// A python3 that imports zenoh: the system's if it does, else a virtual environment in
-/// target/python with eclipse-zenoh 1.10.2 (the release of the Rust crates), made once, so
-/// that `cargo test` does its own set-up on a fresh machine.
-fn python() -> PathBuf {
+/// A python3 that imports zenoh and what tools/pettingzoo_model.py needs: the system's if it
+/// does, else a virtual environment in target/python with eclipse-zenoh 1.10.2 (the release of
+/// the Rust crates), NumPy, PettingZoo 1.24.3 and Gymnasium, made once, so that `cargo test`
+/// does its own set-up on a fresh machine.
+pub fn python() -> PathBuf {
     static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     PY.get_or_init(|| {
         let imports = |py: &Path| {
             Command::new(py)
-                .args(["-c", "import zenoh"])
+                .args(["-c", "import zenoh, numpy, pettingzoo, gymnasium"])
                 .stderr(Stdio::null())
                 .status()
                 .is_ok_and(|s| s.success())
@@ -338,9 +339,16 @@ fn python() -> PathBuf {
                 "install",
                 "--quiet",
                 "eclipse-zenoh==1.10.2",
+                "numpy",
+                "pettingzoo==1.24.3",
+                "gymnasium",
             ]));
         }
-        assert!(imports(&py), "{} cannot import zenoh", py.display());
+        assert!(
+            imports(&py),
+            "{} cannot import zenoh, numpy, pettingzoo and gymnasium",
+            py.display()
+        );
         py
     })
     .clone()
