@@ -10,8 +10,8 @@ ENV names a function that returns a `pettingzoo.ParallelEnv`: `path/to/file.py:m
 `package.module:make`, with keyword arguments from `--kwargs JSON`. The agents of DSCP are
 `env.possible_agents` in order (id i = the i-th); every observation space must be a
 gymnasium Box (flattened: F numbers, the same F for all) and every action space a Discrete of
-the same size. The graph is the scenario's (`--graph` writes a line, a ring or an edge list
-from a file): the environment does not know it, so the rewards and transitions must respect
+the same size. The graph is the scenario's (`--graph` writes a line, a ring or the edges of a
+JSON file, [["agent_0", "agent_1"], ...] by name or id): the environment does not know it, so the rewards and transitions must respect
 it (r_i a function of the states and actions of N^{kappa_r}_i, Assumption 1), which only you
 can check.
 
@@ -116,14 +116,25 @@ class ParallelModel:
         return {"rewards": rewards, "features": self.last, "used": 0}
 
 
-def graph_spec(kind, n):
+def graph_spec(kind, agents):
+    """`line`, `ring`, or a JSON file of edges [[u, v], ...], u and v agent names or ids."""
+    n = len(agents)
     if kind == "line":
         return {"kind": "edges", "n": n, "edges": [[i, i + 1] for i in range(n - 1)]}
     if kind == "ring":
         return {"kind": "edges", "n": n, "edges": [[i, (i + 1) % n] for i in range(n)] if n > 2 else [[0, 1]]}
     with open(kind) as f:
-        edges = json.load(f)
-    return {"kind": "edges", "n": n, "edges": edges}
+        pairs = json.load(f)
+    ids = {a: i for i, a in enumerate(agents)}
+
+    def id_of(x, k):
+        if isinstance(x, int) and 0 <= x < n:
+            return x
+        if x in ids:
+            return ids[x]
+        raise SystemExit(f"{kind}: edge {k}: {x!r} is neither an agent id 0..{n - 1} nor one of {agents}")
+
+    return {"kind": "edges", "n": n, "edges": [[id_of(u, k), id_of(v, k)] for k, (u, v) in enumerate(pairs)]}
 
 
 def write_scenario(args):
@@ -132,7 +143,7 @@ def write_scenario(args):
     sc = {
         "name": args.name or os.path.basename(args.env.rpartition(":")[0]).removesuffix(".py"),
         "description": f"The PettingZoo environment {args.env} ({n} agents, F = {m.F}, |A| = {m.A}) served by tools/pettingzoo_model.py",
-        "graph": graph_spec(args.graph, n),
+        "graph": graph_spec(args.graph, m.agents),
         "environment": {"kind": "served", "n_features": m.F, "n_actions": m.A, "reward_bound": args.reward_bound},
         "gamma": args.gamma,
         "kappa_p": 1,
@@ -163,7 +174,7 @@ def main():
     sc.add_argument("--kwargs", default="{}")
     sc.add_argument("--out", required=True)
     sc.add_argument("--reward-bound", type=float, required=True, help="R: every |r_i| <= R (the env-server checks)")
-    sc.add_argument("--graph", default="line", help="line, ring, or a JSON file of edges [[i, j], ...]")
+    sc.add_argument("--graph", default="line", help="line, ring, or a JSON file of edges [[u, v], ...] by agent name or id")
     sc.add_argument("--name")
     sc.add_argument("--gamma", type=float, default=0.9)
     sc.add_argument("--eta", type=float, default=0.02, help="a constant step size (0.02: measured on examples/pettingzoo/queues.py)")

@@ -388,66 +388,103 @@ fn pettingzoo_tool(args: &[&str]) -> (bool, String) {
     (out.status.success(), text)
 }
 
-/// The example PettingZoo environment (examples/pettingzoo/queues.py) deployed through
-/// tools/pettingzoo_model.py: the run completes, learns something, and is a deterministic
-/// function of the seed (two runs, the same bits: what a restart from a checkpoint relies
-/// on).
-#[test]
-fn a_pettingzoo_environment_is_served_as_vectors_deterministically() {
+/// `env` (with `kwargs`) served by tools/pettingzoo_model.py to the agents of `scenario`
+/// for 30 iterations under run name `run`: the final parameters' bits.
+fn deploy_pettingzoo(
+    dir: &std::path::Path,
+    scenario: &std::path::Path,
+    env: &str,
+    kwargs: &str,
+    run: &str,
+) -> Vec<u64> {
     use dscp_tests::deploy::{
-        agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
-        temp_dir, Proc,
+        agent, common_args, env_server, expect_success, final_theta_bits, free_port, Proc,
     };
-    let _one = serial();
-    let dir = temp_dir("pettingzoo");
-    let scenario = dir.join("queues.json");
-    let env = "examples/pettingzoo/queues.py:parallel_env";
-    let (ok, text) = pettingzoo_tool(&[
-        "scenario",
-        env,
-        "--reward-bound",
-        "1.1",
-        "--out",
-        scenario.to_str().unwrap(),
-    ]);
-    assert!(ok, "{text}");
-    assert!(
-        text.contains("4 agents on a line, F = 3, |A| = 2"),
-        "{text}"
-    );
-    let mut bits = Vec::new();
-    for attempt in 0..2 {
-        let run = format!("pettingzoo-{attempt}");
-        let out = dir.join(&run);
-        std::fs::create_dir_all(&out).unwrap();
-        let common = common_args(&scenario, &run, &["--iterations", "30"]);
-        let port = free_port();
-        let mut procs = vec![env_server(&out, &common, port, &[])];
-        let log = out.join("model.log");
-        let file = std::fs::File::create(&log).unwrap();
-        let repo = crate::served::repo();
-        let child = std::process::Command::new(crate::served::python())
-            .arg(repo.join("tools/pettingzoo_model.py"))
-            .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--run", &run])
-            .args(["serve", env])
-            .current_dir(&repo)
-            .stdout(file.try_clone().unwrap())
-            .stderr(file)
-            .spawn()
-            .expect("python3 runs");
-        let _model = Proc {
-            name: "model".into(),
-            child,
-            log,
-        };
-        for i in 0..4 {
-            procs.push(agent(&out, &common, port, i, &[]));
-        }
-        expect_success(&mut procs, std::time::Duration::from_secs(120));
-        bits.push(final_theta_bits(&out.join("results")));
+    let out = dir.join(run);
+    std::fs::create_dir_all(&out).unwrap();
+    let common = common_args(scenario, run, &["--iterations", "30"]);
+    let port = free_port();
+    let mut procs = vec![env_server(&out, &common, port, &[])];
+    let log = out.join("model.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let repo = crate::served::repo();
+    let child = std::process::Command::new(crate::served::python())
+        .arg(repo.join("tools/pettingzoo_model.py"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--run", run])
+        .args(["serve", env, "--kwargs", kwargs])
+        .current_dir(&repo)
+        .stdout(file.try_clone().unwrap())
+        .stderr(file)
+        .spawn()
+        .expect("python3 runs");
+    let _model = Proc {
+        name: "model".into(),
+        child,
+        log,
+    };
+    let spec = common::protocol::scenario::ScenarioSpec::from_file(scenario).unwrap();
+    let n = spec.build_with(no_custom_env).unwrap().n();
+    for i in 0..n {
+        procs.push(agent(&out, &common, port, i, &[]));
     }
-    assert!(bits[0].iter().any(|&b| b != 0), "theta moved");
-    assert_eq!(bits[0], bits[1], "two runs of one seed differ");
+    expect_success(&mut procs, std::time::Duration::from_secs(120));
+    final_theta_bits(&out.join("results"))
+}
+
+/// PettingZoo environments deployed through tools/pettingzoo_model.py: MPE's simple_spread
+/// (a well-kept package's; 3 agents, F = 18, 5 actions) and the example arterial
+/// (examples/pettingzoo/queues.py). The runs complete and move theta, and a run is a
+/// deterministic function of the seed (two runs, the same bits: what a restart from a
+/// checkpoint relies on).
+#[test]
+fn pettingzoo_environments_are_served_as_vectors_deterministically() {
+    let _one = dscp_tests::deploy::serial();
+    let dir = dscp_tests::deploy::temp_dir("pettingzoo");
+    let cases = [
+        (
+            "pettingzoo.mpe.simple_spread_v3:parallel_env",
+            r#"{"continuous_actions": false, "max_cycles": 100}"#,
+            "ring",
+            "100",
+            "3 agents on a ring, F = 18, |A| = 5",
+            2,
+        ),
+        (
+            "examples/pettingzoo/queues.py:parallel_env",
+            "{}",
+            "line",
+            "1.1",
+            "4 agents on a line, F = 3, |A| = 2",
+            1,
+        ),
+    ];
+    for (k, (env, kwargs, graph, bound, shape, runs)) in cases.into_iter().enumerate() {
+        let scenario = dir.join(format!("case-{k}.json"));
+        let (ok, text) = pettingzoo_tool(&[
+            "scenario",
+            env,
+            "--kwargs",
+            kwargs,
+            "--graph",
+            graph,
+            "--reward-bound",
+            bound,
+            "--out",
+            scenario.to_str().unwrap(),
+        ]);
+        assert!(ok && text.contains(shape), "{env}: {text}");
+        let bits: Vec<Vec<u64>> = (0..runs)
+            .map(|r| {
+                deploy_pettingzoo(&dir, &scenario, env, kwargs, &format!("pettingzoo-{k}-{r}"))
+            })
+            .collect();
+        assert!(bits[0].iter().any(|&b| b != 0), "{env}: theta moved");
+        assert!(
+            bits.windows(2).all(|w| w[0] == w[1]),
+            "{env}: two runs of one seed differ"
+        );
+        println!("{env}: {runs} deployed runs of 30 iterations, the same bits");
+    }
 }
 
 #[test]
@@ -492,4 +529,24 @@ fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
         out.to_str().unwrap(),
     ]);
     assert!(!ok && text.contains("has no function 'nothing'"), "{text}");
+    let edges = dir.join("edges.json");
+    std::fs::write(
+        &edges,
+        r#"[["signal_0", "signal_1"], ["signal_1", "signal_9"]]"#,
+    )
+    .unwrap();
+    let (ok, text) = pettingzoo_tool(&[
+        "scenario",
+        "examples/pettingzoo/queues.py:parallel_env",
+        "--graph",
+        edges.to_str().unwrap(),
+        "--reward-bound",
+        "1",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(
+        !ok && text.contains("edge 1: 'signal_9' is neither an agent id"),
+        "{text}"
+    );
 }

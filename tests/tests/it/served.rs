@@ -305,14 +305,15 @@ pub fn repo() -> PathBuf {
 
 /// A python3 that imports zenoh and what tools/pettingzoo_model.py needs: the system's if it
 /// does, else a virtual environment in target/python with eclipse-zenoh 1.10.2 (the release of
-/// the Rust crates), NumPy, PettingZoo 1.24.3 and Gymnasium, made once, so that `cargo test`
+/// the Rust crates), NumPy, PettingZoo 1.24.3 (with its MPE environments: pygame) and
+/// Gymnasium, made once, so that `cargo test`
 /// does its own set-up on a fresh machine.
 pub fn python() -> PathBuf {
     static PY: std::sync::OnceLock<PathBuf> = std::sync::OnceLock::new();
     PY.get_or_init(|| {
         let imports = |py: &Path| {
             Command::new(py)
-                .args(["-c", "import zenoh, numpy, pettingzoo, gymnasium"])
+                .args(["-c", "import zenoh, numpy, pettingzoo, gymnasium, pygame"])
                 .stderr(Stdio::null())
                 .status()
                 .is_ok_and(|s| s.success())
@@ -340,13 +341,13 @@ pub fn python() -> PathBuf {
                 "--quiet",
                 "eclipse-zenoh==1.10.2",
                 "numpy",
-                "pettingzoo==1.24.3",
+                "pettingzoo[mpe]==1.24.3",
                 "gymnasium",
             ]));
         }
         assert!(
             imports(&py),
-            "{} cannot import zenoh, numpy, pettingzoo and gymnasium",
+            "{} cannot import zenoh, numpy, pettingzoo, gymnasium and pygame",
             py.display()
         );
         py
