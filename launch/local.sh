@@ -29,7 +29,9 @@
 # --model "COMMAND" starts a served transition model (a scenario with "kind": "served") beside
 # them, e.g. --model "python3 tools/serve_model.py tabular FILE"; it finds the router and the
 # run in DSCP_CONNECT, DSCP_RUN and DSCP_PREFIX, logs to <out>/logs/model.log, and is stopped
-# when the run ends. A model that fails makes the env-server stop the run with its error.
+# when the run ends. A model that answers with an error makes the env-server stop the run with
+# it; a model process that dies is started again (3 times at most), and the env-server asks it
+# the episode in flight again from its reset.
 #
 # --hosts H runs the agents in H agent hosts instead of a process each (`agent --ids`, placed
 # by `dscp hosts`: regions of the graph, so most edges stay inside a host): one Zenoh session
@@ -201,7 +203,16 @@ log_of() {
 for ((k = 0; k <= np; k++)); do start_process "$k"; done
 if [ -n "$model_cmd" ]; then
   [ -z "$tls" ] || { echo "local.sh: --model with --tls is not supported yet (the model would need its own certificate and config)" >&2; stop_children; exit 2; }
-  DSCP_CONNECT="$endpoint" DSCP_RUN="$run" DSCP_PREFIX=dscp bash -c "exec $model_cmd" >> "$out/logs/model.log" 2>&1 &
+  # A model that dies is started again (3 times at most): the env-server asks the new one the
+  # questions of the episode in flight from its reset (a model may hold state).
+  DSCP_CONNECT="$endpoint" DSCP_RUN="$run" DSCP_PREFIX=dscp bash -c '
+    trap "kill \$child 2>/dev/null; exit 0" TERM
+    for attempt in 0 1 2 3; do
+      bash -c "exec $0" & child=$!
+      wait $child; code=$?
+      [ "$code" -ne 0 ] || exit 0
+      echo "local.sh: the model exited with status $code; starting it again"
+    done' "$model_cmd" >> "$out/logs/model.log" 2>&1 &
   model_pid=$!
   echo "local.sh: served model: $model_cmd (pid $model_pid, log $out/logs/model.log)"
 fi

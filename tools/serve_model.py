@@ -35,7 +35,8 @@ env-server stops the run and prints it).
 
 serves the tabular scenario FILE (`dscp tabular` writes any built-in pairwise scenario so;
 tools/tabular.py writes one from NumPy arrays). `--misbehave` makes it fail on purpose, for
-tests: `late:SECONDS` (answers steps that late), `short` (one reward missing), `error`.
+tests: `late:SECONDS` (answers steps that late), `short` (one reward missing), `error`,
+`crash:K` (the process dies at its K-th step question, unanswered).
 """
 
 import argparse
@@ -188,7 +189,7 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     key = f"{prefix}/{run}/model/*"
-    answered = [0]
+    answered, steps = [0], [0]
 
     def on_query(query):
         kind = str(query.key_expr).rsplit("/", 1)[-1]
@@ -200,6 +201,10 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
                 reply = model.reset(body)
             elif kind == "step":
                 reply = model.step(body)
+                steps[0] += 1
+                if misbehave and misbehave.startswith("crash:") and steps[0] == int(misbehave.split(":", 1)[1]):
+                    print(f"serve_model: crashing on purpose at step question {steps[0]} (--misbehave)", flush=True)
+                    os._exit(3)
                 if misbehave == "short":
                     reply["rewards"] = reply["rewards"][:-1]
                 elif misbehave == "error":
@@ -261,7 +266,7 @@ def main():
     ap.add_argument("--config", help="a Zenoh JSON5 config file (instead of the defaults)")
     ap.add_argument("--prefix", default=os.environ.get("DSCP_PREFIX", "dscp"))
     ap.add_argument("--run", default=os.environ.get("DSCP_RUN", "paper"))
-    ap.add_argument("--misbehave", help="late:SECONDS, short or error (tests)")
+    ap.add_argument("--misbehave", help="late:SECONDS, short, error or crash:K (tests)")
     sub = ap.add_subparsers(dest="model", required=True)
     tab = sub.add_parser("tabular", help="serve a tabular scenario file")
     tab.add_argument("file")

@@ -227,9 +227,10 @@ impl Session {
         }
         if let Some(m) = &self.model {
             println!(
-                "env-server: served model: {} questions answered, {:.0} us each on average",
+                "env-server: served model: {} questions answered, {:.0} us each on average; {} episodes asked again of a restarted model",
                 m.answered,
-                m.waited.as_secs_f64() * 1e6 / m.answered.max(1) as f64
+                m.waited.as_secs_f64() * 1e6 / m.answered.max(1) as f64,
+                m.replays
             );
         }
         if server.rejoins > 0 {

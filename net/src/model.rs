@@ -1,9 +1,19 @@
 //! The env-server's client of a served transition model (`common::protocol::served`): each question is
 //! a Zenoh query on `<prefix>/<run>/model/<kind>`, asked once a model serves the key, and
 //! failed with an error naming the key and the question once `--model-timeout` is spent.
+//!
+//! A model may hold state the queries do not carry (a simulator, a PettingZoo environment):
+//! when the model has gone away since it answered the episode's reset (a matching listener
+//! counts the times no queryable serves the key), the questions of the episode in flight are
+//! asked again from its reset of the model that serves now (one must appear within
+//! `--model-timeout`), and each answer must equal the one recorded (a model is a
+//! deterministic function of its queries); then the question goes on. So a model restarted
+//! mid-episode leaves the run bit-identical.
 
 use common::protocol::served::{ModelHello, ModelInfo, ModelQuery, ModelReply};
 use serde::de::DeserializeOwned;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 use zenoh::Session;
 
@@ -14,7 +24,39 @@ pub struct ModelClient {
     /// Questions answered, and the time spent waiting for them (for the cost per step).
     pub answered: u64,
     pub waited: Duration,
+    /// The questions of the episode in flight since its reset, with their answers: what a
+    /// restarted model is asked again.
+    episode: Vec<(ModelQuery, ModelReply)>,
+    /// The hello and the model's answer: a restarted model is greeted again first.
+    hello: Option<(Vec<u8>, ModelInfo)>,
+    /// Times the model went away (no queryable matched), and the count when it last answered
+    /// a question of this episode.
+    gone: Arc<AtomicU64>,
+    gone_seen: u64,
+    _listener: zenoh::matching::MatchingListener<()>,
+    /// Times the episode was replayed to a restarted model (at most `MAX_REPLAYS` per
+    /// question).
+    pub replays: u64,
 }
+
+/// How a question failed.
+enum Failure {
+    /// The model answered with an error, or an answer that is not valid: final.
+    Refused(String),
+    /// No answer: no model serves the key, it left, or it took too long.
+    Lost(String),
+}
+
+impl Failure {
+    fn text(self) -> String {
+        match self {
+            Failure::Refused(e) | Failure::Lost(e) => e,
+        }
+    }
+}
+
+/// Restarts of the model that one question may see.
+const MAX_REPLAYS: usize = 3;
 
 impl ModelClient {
     pub async fn new(
@@ -32,11 +74,29 @@ impl ModelClient {
                 .map_err(|e| format!("cannot declare a querier on {key}: {e}"))?;
             queriers.push((kind, q));
         }
+        let gone = Arc::new(AtomicU64::new(0));
+        let count = gone.clone();
+        let step = &queriers.last().expect("the step querier").1;
+        let listener = step
+            .matching_listener()
+            .callback(move |m: zenoh::matching::MatchingStatus| {
+                if !m.matching() {
+                    count.fetch_add(1, Ordering::SeqCst);
+                }
+            })
+            .await
+            .map_err(|e| format!("cannot watch who serves {}: {e}", keys.model("step")))?;
         Ok(ModelClient {
             queriers,
             timeout,
             answered: 0,
             waited: Duration::ZERO,
+            episode: Vec::new(),
+            hello: None,
+            gone,
+            gone_seen: 0,
+            _listener: listener,
+            replays: 0,
         })
     }
 
@@ -48,20 +108,113 @@ impl ModelClient {
         within: Duration,
     ) -> Result<ModelInfo, String> {
         let payload = serde_json::to_vec(hello).expect("serializable");
-        self.query("info", payload, within, "the hello (model/info)")
+        let info: ModelInfo = self
+            .query("info", payload.clone(), within, "the hello (model/info)")
+            .await
+            .map_err(Failure::text)?;
+        self.hello = Some((payload, info.clone()));
+        Ok(info)
+    }
+
+    /// One question of the episode, answered within `--model-timeout`; a restarted model is
+    /// first brought to where the episode is (module doc).
+    pub async fn ask(&mut self, q: &ModelQuery) -> Result<ModelReply, String> {
+        let started = Instant::now();
+        if q.is_reset() {
+            self.episode.clear();
+        }
+        let mut restarts = 0;
+        let reply = loop {
+            let seen = self.gone.load(Ordering::SeqCst);
+            if !q.is_reset() && seen != self.gone_seen {
+                // The model left since it answered this episode: the one serving now (it may
+                // hold another state, or none) is asked the episode again first.
+                restarts += 1;
+                if restarts > MAX_REPLAYS {
+                    return Err(format!(
+                        "the model went away {MAX_REPLAYS} times during {}",
+                        q.describe()
+                    ));
+                }
+                eprintln!(
+                    "env-server: the model went away during iteration {}; greeting the one serving now and asking it the {} questions of the episode again from the reset",
+                    q.iteration,
+                    self.episode.len()
+                );
+                match self.replay().await {
+                    Ok(()) => self.gone_seen = seen,
+                    Err(Failure::Lost(_)) => continue,
+                    Err(Failure::Refused(e)) => return Err(e),
+                }
+                continue;
+            }
+            match self.once(q).await {
+                // Answered by the model that answered the episode so far (or at its reset).
+                Ok(r) if self.gone.load(Ordering::SeqCst) == seen => {
+                    self.gone_seen = seen;
+                    break r;
+                }
+                Ok(_) => {
+                    restarts += 1;
+                    if restarts > MAX_REPLAYS {
+                        return Err(format!(
+                            "the model went away {MAX_REPLAYS} times during {}",
+                            q.describe()
+                        ));
+                    }
+                }
+                Err(Failure::Refused(e)) => return Err(e),
+                Err(Failure::Lost(e)) => {
+                    // Gone, or only late? The listener hears of a departure a moment later.
+                    tokio::time::sleep(Duration::from_millis(200)).await;
+                    if self.gone.load(Ordering::SeqCst) == seen || restarts >= MAX_REPLAYS {
+                        return Err(e);
+                    }
+                    if q.is_reset() {
+                        restarts += 1;
+                    }
+                }
+            }
+        };
+        self.episode.push((q.clone(), reply.clone()));
+        self.waited += started.elapsed();
+        self.answered += 1;
+        Ok(reply)
+    }
+
+    async fn once(&self, q: &ModelQuery) -> Result<ModelReply, Failure> {
+        let payload = serde_json::to_vec(q).expect("serializable");
+        self.query(q.kind(), payload, self.timeout, &q.describe())
             .await
     }
 
-    /// One question of the episode, answered within `--model-timeout`.
-    pub async fn ask(&mut self, q: &ModelQuery) -> Result<ModelReply, String> {
-        let payload = serde_json::to_vec(q).expect("serializable");
-        let started = Instant::now();
-        let r = self
-            .query(q.kind(), payload, self.timeout, &q.describe())
-            .await?;
-        self.waited += started.elapsed();
-        self.answered += 1;
-        Ok(r)
+    /// Asks the questions of the episode again, from its reset, of the model that serves now;
+    /// each answer must be the one recorded.
+    async fn replay(&mut self) -> Result<(), Failure> {
+        self.replays += 1;
+        if let Some((payload, recorded)) = &self.hello {
+            let what = "the hello (model/info) again";
+            let info: ModelInfo = self
+                .query("info", payload.clone(), self.timeout, what)
+                .await?;
+            if info != *recorded {
+                return Err(Failure::Refused(format!(
+                    "the restarted model answered the hello with {info:?}, the first one with {recorded:?}"
+                )));
+            }
+        }
+        for (k, (q, recorded)) in self.episode.iter().enumerate() {
+            let r = self.once(q).await?;
+            if r != *recorded {
+                return Err(Failure::Refused(format!(
+                    "the restarted model answered {} (question {k} of the replay) otherwise than before: {} against {}: it is not a deterministic function of its queries",
+                    q.describe(),
+                    serde_json::to_string(&r).unwrap_or_default(),
+                    serde_json::to_string(recorded).unwrap_or_default()
+                )));
+            }
+        }
+        Ok(())
     }
 
     /// Asks once a model serves the key (waiting up to `within` for one to appear); the
@@ -72,7 +225,7 @@ impl ModelClient {
         payload: Vec<u8>,
         within: Duration,
         what: &str,
-    ) -> Result<T, String> {
+    ) -> Result<T, Failure> {
         let querier = &self
             .queriers
             .iter()
@@ -85,13 +238,13 @@ impl ModelClient {
             let serving = querier
                 .matching_status()
                 .await
-                .map_err(|e| format!("cannot query {key}: {e}"))?
+                .map_err(|e| Failure::Lost(format!("cannot query {key}: {e}")))?
                 .matching();
             if serving {
                 break;
             }
             if Instant::now() >= deadline {
-                return Err(format!("no model serves {key}: nobody answered {what} within {within:?} (start the model server, e.g. tools/serve_model.py, with the --run and --prefix of this run)"));
+                return Err(Failure::Lost(format!("no model serves {key}: nobody answered {what} within {within:?} (start the model server, e.g. tools/serve_model.py, with the --run and --prefix of this run)")));
             }
             tokio::time::sleep(Duration::from_millis(20)).await;
         }
@@ -99,7 +252,7 @@ impl ModelClient {
             .get()
             .payload(payload)
             .await
-            .map_err(|e| format!("cannot query {key}: {e}"))?;
+            .map_err(|e| Failure::Lost(format!("cannot query {key}: {e}")))?;
         let late = format!(
             "the model serving {key} did not answer {what} within {:?} (--model-timeout)",
             self.timeout
@@ -107,24 +260,28 @@ impl ModelClient {
         // The first reply decides; a query that ends without one: the model took it and
         // never answered, or left.
         let Ok(reply) = replies.recv_async().await else {
-            return Err(late);
+            return Err(Failure::Lost(late));
         };
         match reply.result() {
             Ok(sample) => {
                 let bytes = sample.payload().to_bytes();
-                serde_json::from_slice(&bytes)
-                    .map_err(|e| format!("the model's reply to {what} on {key} is not valid: {e}"))
+                let r = serde_json::from_slice(&bytes).map_err(|e| {
+                    Failure::Refused(format!(
+                        "the model's reply to {what} on {key} is not valid: {e}"
+                    ))
+                })?;
+                Ok(r)
             }
             Err(e) => {
                 let text = e.payload().try_to_string().map(|s| s.into_owned());
                 let text = text.unwrap_or_else(|_| "(not text)".into());
                 // zenoh's own reply when the time is up.
                 if text.contains("Timeout") {
-                    return Err(late);
+                    return Err(Failure::Lost(late));
                 }
-                Err(format!(
+                Err(Failure::Refused(format!(
                     "the model on {key} answered {what} with an error: {text}"
-                ))
+                )))
             }
         }
     }

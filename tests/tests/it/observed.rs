@@ -550,3 +550,54 @@ fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
         "{text}"
     );
 }
+
+/// A stateful model that dies in the middle of an episode and is started again: the
+/// env-server asks the new one the episode's questions from its reset (each answer must be
+/// the one recorded), and the run ends with the bits of the built-in run.
+#[test]
+fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
+    use dscp_tests::deploy::{
+        agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
+        temp_dir,
+    };
+    let _one = serial();
+    let dir = temp_dir("observed-restart");
+    let tab = paper_tables_with_matrices();
+    let tables = dir.join("paper-matrices.json");
+    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
+    let scenario = dir.join("paper-vectors.json");
+    std::fs::write(&scenario, observed(&tab).to_json_pretty()).unwrap();
+    let iterations = 40u64;
+    let it = iterations.to_string();
+    let common = common_args(&scenario, "observed-restart", &["--iterations", &it]);
+    let port = free_port();
+    let mut procs = vec![env_server(&dir, &common, port, &[])];
+    let run = "observed-restart";
+    let vectors = ["--vectors"];
+    let mut first =
+        crate::served::python_model(&dir, &tables, run, port, Some("crash:150"), &vectors);
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    let status = first.wait_for(std::time::Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| !s.success()),
+        "the model did not crash: {status:?}"
+    );
+    let crashed = first.log_text();
+    assert!(crashed.contains("crashing on purpose"), "{crashed}");
+    let second_dir = dir.join("second");
+    std::fs::create_dir_all(&second_dir).unwrap();
+    let _second = crate::served::python_model(&second_dir, &tables, run, port, None, &vectors);
+    expect_success(&mut procs, std::time::Duration::from_secs(120));
+    let log = procs[0].log_text();
+    assert!(
+        log.contains("asking it the") && log.contains("1 episodes asked again"),
+        "{log}"
+    );
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        builtin_bits(&tab, iterations),
+        "the run with a restarted model differs from the built-in one"
+    );
+}
