@@ -33,6 +33,9 @@ import math
 import os
 import sys
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from serve_model import endpoints, network_args, serve  # noqa: E402 (beside this file)
+
 
 def load_factory(name):
     """`file.py:func` or `module:func` -> the function."""
@@ -161,10 +164,7 @@ def write_scenario(args):
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
-    ap.add_argument("--config", help="a Zenoh JSON5 config file (instead of the defaults)")
-    ap.add_argument("--prefix", default=os.environ.get("DSCP_PREFIX", "dscp"))
-    ap.add_argument("--run", default=os.environ.get("DSCP_RUN", "paper"))
+    network_args(ap)
     sub = ap.add_subparsers(dest="command", required=True)
     sv = sub.add_parser("serve", help="serve the environment")
     sv.add_argument("env", help="FILE.py:FUNCTION or MODULE:FUNCTION returning a ParallelEnv")
@@ -183,13 +183,7 @@ def main():
     if args.command == "scenario":
         return write_scenario(args)
     model = ParallelModel(load_factory(args.env), json.loads(args.kwargs))
-    # serve_model (beside this file) needs zenoh; writing a scenario does not.
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from serve_model import serve
-
-    if not args.connect and not args.config:
-        args.connect = [os.environ.get("DSCP_CONNECT", "tcp/127.0.0.1:7447")]
-    serve(model, args.connect, args.prefix, args.run, args.config)
+    serve(model, endpoints(args), args.prefix, args.run, args.config)
 
 
 if __name__ == "__main__":

@@ -46,8 +46,6 @@ import sys
 import threading
 import time
 
-import zenoh
-
 
 def inverse_cdf(u, dist):
     """The outcome of uniform u over [(outcome, probability), ...] in order: rng::inverse_cdf."""
@@ -182,6 +180,7 @@ def feature_matrices(sc, path):
 
 def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=None, quiet=False):
     """Answers the env-server's model queries for `model` until interrupted."""
+    import zenoh  # here: the rest of this module (network_args, Draws) works without it
     conf = zenoh.Config.from_file(config) if config else zenoh.Config()
     if not config:
         conf.insert_json5("mode", json.dumps("client"))
@@ -260,12 +259,24 @@ def served_scenario(tabular_path, out_path, vectors=False):
         f.write("\n")
 
 
-def main():
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def network_args(ap):
+    """The network flags of a model server (the env-server's and the agents' are the same)."""
     ap.add_argument("--connect", action="append", default=[], help="Zenoh endpoint, e.g. tcp/127.0.0.1:7447")
     ap.add_argument("--config", help="a Zenoh JSON5 config file (instead of the defaults)")
     ap.add_argument("--prefix", default=os.environ.get("DSCP_PREFIX", "dscp"))
     ap.add_argument("--run", default=os.environ.get("DSCP_RUN", "paper"))
+
+
+def endpoints(args):
+    """--connect, or (neither it nor --config given) the router launch/local.sh names."""
+    if not args.connect and not args.config:
+        return [os.environ.get("DSCP_CONNECT", "tcp/127.0.0.1:7447")]
+    return args.connect
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    network_args(ap)
     ap.add_argument("--misbehave", help="late:SECONDS, short, error or crash:K (tests)")
     sub = ap.add_subparsers(dest="model", required=True)
     tab = sub.add_parser("tabular", help="serve a tabular scenario file")
@@ -279,10 +290,7 @@ def main():
     if args.model == "scenario":
         return served_scenario(args.file, args.out, args.vectors)
     model = TabularModel(args.file, args.vectors)
-    if not args.connect and not args.config:
-        # launch/local.sh --model passes the router's endpoint here.
-        args.connect = [os.environ.get("DSCP_CONNECT", "tcp/127.0.0.1:7447")]
-    serve(model, args.connect, args.prefix, args.run, args.config, args.misbehave)
+    serve(model, endpoints(args), args.prefix, args.run, args.config, args.misbehave)
 
 
 if __name__ == "__main__":

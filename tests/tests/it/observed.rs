@@ -12,13 +12,10 @@ use common::learn::estimator::GradientEstimator;
 use common::learn::q_baseline::QBaseline;
 use common::model::env::served::ServedEnvSpec;
 use common::model::features::FeatureSpec;
-use common::model::rng::{self, Who};
 use common::protocol::scenario::{no_custom_env, EnvSpec, ScenarioSpec, Setup};
 use common::protocol::served::{check_reply, reference_answer, ModelQuery, ModelReply};
-use common::protocol::wire::Peer;
-use common::run::sim::{Crash, InProcess};
+use common::run::sim::InProcess;
 use dscp_tests::{param_bits, spec};
-use rand::Rng;
 use std::sync::{Arc, Mutex};
 
 /// `base` (with a feature map) served by a model that answers vectors of the same F.
@@ -124,39 +121,9 @@ fn a_vector_model_survives_correlated_crashes_bit_identically() {
     // The env restores the episode's vectors from its checkpoint (`answered.features`); the
     // agents' relays carry them again on resend.
     let base = with_features("paper-path-planning", "distance");
-    let reference = builtin_bits(&base, 12);
-    let mut clean = observed_sim(&base);
-    clean.run_to(12).unwrap();
-    let messages = clean.stats().messages;
     let n = base.build().unwrap().n();
-    for case in 0..8u64 {
-        let mut r = rng::stream(case, Who::Graph, 5);
-        let at = r.random_range(1..messages);
-        let mut who = vec![Peer::Env];
-        if case % 2 == 0 {
-            who.extend((0..n).map(Peer::Agent));
-        } else {
-            who.push(Peer::Agent(r.random_range(0..n)));
-        }
-        let mut sim = observed_sim(&base);
-        sim.set_reorder(Some(case));
-        sim.set_crashes(
-            who.iter()
-                .map(|&who| Crash {
-                    after_messages: at,
-                    who,
-                })
-                .collect(),
-        );
-        sim.run_to(12)
-            .unwrap_or_else(|e| panic!("case {case}: {who:?} crashed at message {at}: {e}"));
-        assert_eq!(sim.stats().restarts, who.len() as u64, "case {case}");
-        assert_eq!(
-            param_bits(&sim.thetas()),
-            reference,
-            "case {case}: {who:?} crashed at message {at}: the result differs"
-        );
-    }
+    let reference = builtin_bits(&base, 12);
+    crate::served::crash_cases(&|| observed_sim(&base), &reference, 12, n, 8, 5);
 }
 
 #[test]
@@ -342,6 +309,17 @@ fn paper_tables_with_matrices() -> ScenarioSpec {
     tab
 }
 
+/// The tables with matrices (what the Python model reads) and the scenario of a model that
+/// answers their rows, written into `dir`.
+fn vector_files(dir: &std::path::Path) -> (ScenarioSpec, std::path::PathBuf, std::path::PathBuf) {
+    let tab = paper_tables_with_matrices();
+    let tables = dir.join("paper-matrices.json");
+    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
+    let scenario = dir.join("paper-vectors.json");
+    std::fs::write(&scenario, observed(&tab).to_json_pretty()).unwrap();
+    (tab, tables, scenario)
+}
+
 #[test]
 fn vectors_from_a_python_model_are_bit_identical_deployed() {
     use dscp_tests::deploy::{
@@ -350,11 +328,7 @@ fn vectors_from_a_python_model_are_bit_identical_deployed() {
     };
     let _one = serial();
     let dir = temp_dir("observed");
-    let tab = paper_tables_with_matrices();
-    let tables = dir.join("paper-matrices.json");
-    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
-    let scenario = dir.join("paper-vectors.json");
-    std::fs::write(&scenario, observed(&tab).to_json_pretty()).unwrap();
+    let (tab, tables, scenario) = vector_files(&dir);
     let iterations = 40u64;
     let it = iterations.to_string();
     let common = common_args(&scenario, "observed", &["--iterations", &it]);
@@ -562,11 +536,7 @@ fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
     };
     let _one = serial();
     let dir = temp_dir("observed-restart");
-    let tab = paper_tables_with_matrices();
-    let tables = dir.join("paper-matrices.json");
-    std::fs::write(&tables, tab.to_json_pretty()).unwrap();
-    let scenario = dir.join("paper-vectors.json");
-    std::fs::write(&scenario, observed(&tab).to_json_pretty()).unwrap();
+    let (tab, tables, scenario) = vector_files(&dir);
     let iterations = 40u64;
     let it = iterations.to_string();
     let common = common_args(&scenario, "observed-restart", &["--iterations", &it]);

@@ -81,13 +81,33 @@ fn a_served_model_survives_correlated_crashes_bit_identically() {
     // The env-server restores a served episode from the answers in its checkpoint, not by
     // asking the model again: crash it with groups of agents at random messages.
     let base = spec("sensor-scheduling");
-    let reference = builtin_bits(&base, 20);
-    let mut clean = served_sim(&base);
-    clean.run_to(20).unwrap();
-    let messages = clean.stats().messages;
     let n = base.build().unwrap().n();
-    for case in 0..24u64 {
-        let mut r = rng::stream(case, Who::Graph, 3);
+    crash_cases(
+        &|| served_sim(&base),
+        &builtin_bits(&base, 20),
+        20,
+        n,
+        24,
+        3,
+    );
+}
+
+/// `cases` runs of `make()` to `iterations`, each with the env and a group of agents (all of
+/// them, or one) crashed together at a random message and delivery reordered: each must end
+/// with the bits `reference` (stream `tag` picks the crash points).
+pub fn crash_cases(
+    make: &dyn Fn() -> InProcess,
+    reference: &[u64],
+    iterations: u64,
+    n: usize,
+    cases: u64,
+    tag: u64,
+) {
+    let mut clean = make();
+    clean.run_to(iterations).unwrap();
+    let messages = clean.stats().messages;
+    for case in 0..cases {
+        let mut r = rng::stream(case, Who::Graph, tag);
         let at = r.random_range(1..messages);
         let mut who = vec![Peer::Env];
         if case % 2 == 0 {
@@ -95,7 +115,7 @@ fn a_served_model_survives_correlated_crashes_bit_identically() {
         } else {
             who.push(Peer::Agent(r.random_range(0..n)));
         }
-        let mut sim = served_sim(&base);
+        let mut sim = make();
         sim.set_reorder(Some(case));
         sim.set_crashes(
             who.iter()
@@ -105,7 +125,7 @@ fn a_served_model_survives_correlated_crashes_bit_identically() {
                 })
                 .collect(),
         );
-        sim.run_to(20)
+        sim.run_to(iterations)
             .unwrap_or_else(|e| panic!("case {case}: {who:?} crashed at message {at}: {e}"));
         assert_eq!(
             sim.stats().restarts,
