@@ -101,7 +101,7 @@ class ParallelModel:
         seed = int(q["uniforms"][0] * 2**31)
         obs, _ = self.env.reset(seed=seed)
         self.last = [self._phi(i, obs[a]) for i, a in enumerate(self.agents)]
-        return {"features": self.last, "used": 1}
+        return {"features": list(self.last), "used": 1}
 
     def step(self, q):
         self._refuse_epochs(q)
@@ -116,7 +116,8 @@ class ParallelModel:
                 if a in obs:
                     self.last[i] = self._phi(i, obs[a])
         # Agents that are done stay absorbed: reward 0, their last observation.
-        return {"rewards": rewards, "features": self.last, "used": 0}
+        # A copy: the next step replaces entries of self.last.
+        return {"rewards": rewards, "features": list(self.last), "used": 0}
 
 
 def graph_spec(kind, agents):

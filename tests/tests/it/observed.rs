@@ -464,36 +464,54 @@ fn pettingzoo_environments_are_served_as_vectors_deterministically() {
 #[test]
 fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
     let dir = dscp_tests::deploy::temp_dir("pettingzoo-bad");
-    let file = dir.join("dict_obs.py");
+    let file = dir.join("bad_spaces.py");
+    // Agent b's observation space and everyone's action space as the kwargs say.
     std::fs::write(
         &file,
         "from gymnasium import spaces\n\
          from pettingzoo import ParallelEnv\n\
          class E(ParallelEnv):\n    \
              possible_agents = ['a', 'b']\n    \
+             def __init__(self, obs_b, act):\n        \
+                 self.b = {'discrete': spaces.Discrete(5), 'wide': spaces.Box(0, 1, (3,))}[obs_b]\n        \
+                 self.act = {'discrete': spaces.Discrete(2), 'box': spaces.Box(-1, 1, (2,))}[act]\n    \
              def observation_space(self, agent):\n        \
-                 return spaces.Discrete(5) if agent == 'b' else spaces.Box(0, 1, (2,))\n    \
+                 return self.b if agent == 'b' else spaces.Box(0, 1, (2,))\n    \
              def action_space(self, agent):\n        \
-                 return spaces.Discrete(2)\n\
-         def make():\n    return E()\n",
+                 return self.act\n\
+         def make(**kw):\n    return E(**kw)\n",
     )
     .unwrap();
     let factory = format!("{}:make", file.display());
     let out = dir.join("s.json");
-    let args = [
-        "scenario",
-        &factory,
-        "--reward-bound",
-        "1",
-        "--out",
-        out.to_str().unwrap(),
-    ];
-    let (ok, text) = pettingzoo_tool(&args);
-    println!("{text}");
-    assert!(
-        !ok && text.contains("agent 1 ('b'): observation space Discrete(5) is not a Box"),
-        "{text}"
-    );
+    for (kwargs, want) in [
+        (
+            r#"{"obs_b": "discrete", "act": "discrete"}"#,
+            "agent 1 ('b'): observation space Discrete(5) is not a Box",
+        ),
+        (
+            r#"{"obs_b": "wide", "act": "discrete"}"#,
+            "observations flatten to [2, 3] numbers",
+        ),
+        (
+            r#"{"obs_b": "wide", "act": "box"}"#,
+            "agent 0 ('a'): action space Box(-1.0, 1.0, (2,), float32) is not a Discrete(n) from 0",
+        ),
+    ] {
+        let args = [
+            "scenario",
+            &factory,
+            "--kwargs",
+            kwargs,
+            "--reward-bound",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        let (ok, text) = pettingzoo_tool(&args);
+        println!("{text}");
+        assert!(!ok && text.contains(want), "{kwargs}: {text}");
+    }
     let (ok, text) = pettingzoo_tool(&[
         "scenario",
         "examples/pettingzoo/queues.py:nothing",
@@ -570,4 +588,50 @@ fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
         builtin_bits(&tab, iterations),
         "the run with a restarted model differs from the built-in one"
     );
+}
+
+/// An environment that ends before the DSCP episode does (its agents truncated after
+/// `max_cycles` steps): from then on every agent answers reward 0 and its last observation
+/// (an absorbing state), as tools/pettingzoo_model.py documents.
+#[test]
+fn agents_done_before_the_dscp_episode_ends_stay_absorbed() {
+    let repo = crate::served::repo();
+    let script = "import json, sys\n\
+        sys.path.insert(0, 'tools')\n\
+        import pettingzoo_model as pm\n\
+        m = pm.ParallelModel(pm.load_factory('examples/pettingzoo/queues.py:parallel_env'), {'max_cycles': 2})\n\
+        m.info({'n_agents': 4})\n\
+        first = m.reset({'uniforms': [0.25]})\n\
+        steps = [m.step({'actions': [1, 0, 1, 0], 'uniforms': []}) for _ in range(5)]\n\
+        print(json.dumps({'reset': first, 'steps': steps}))\n";
+    let out = std::process::Command::new(crate::served::python())
+        .args(["-c", script])
+        .current_dir(&repo)
+        .output()
+        .expect("python3 runs");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        v["reset"]["used"], 1,
+        "the reset spends one uniform (its seed)"
+    );
+    let steps = v["steps"].as_array().unwrap();
+    let rewards =
+        |k: usize| -> Vec<f64> { serde_json::from_value(steps[k]["rewards"].clone()).unwrap() };
+    assert!(
+        rewards(0).iter().any(|&r| r != 0.0) && rewards(1).iter().any(|&r| r != 0.0),
+        "{v}"
+    );
+    for k in 2..5 {
+        assert!(rewards(k).iter().all(|&r| r == 0.0), "step {k}: {v}");
+        assert_eq!(
+            steps[k]["features"], steps[1]["features"],
+            "step {k}: the last observation"
+        );
+        assert_eq!(steps[k]["used"], 0);
+    }
 }
