@@ -6,7 +6,8 @@
 //! class, the same draws), with the paper's estimator and with the every-step one and the
 //! linear baseline, in process and under correlated crashes. Wrongly shaped answers, vectors
 //! of the wrong length and state-keyed baselines are refused by name. Deployed, with the
-//! Python model tools/serve_model.py `tabular --vectors`, the run is bit-identical too.
+//! Python model tools/serve_model.py `tabular --vectors` killed mid-episode and started
+//! again, the run is bit-identical too.
 
 use common::learn::estimator::GradientEstimator;
 use common::learn::q_baseline::QBaseline;
@@ -320,34 +321,6 @@ fn vector_files(dir: &std::path::Path) -> (ScenarioSpec, std::path::PathBuf, std
     (tab, tables, scenario)
 }
 
-#[test]
-fn vectors_from_a_python_model_are_bit_identical_deployed() {
-    use dscp_tests::deploy::{
-        agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
-        temp_dir,
-    };
-    let _one = serial();
-    let dir = temp_dir("observed");
-    let (tab, tables, scenario) = vector_files(&dir);
-    let iterations = 40u64;
-    let it = iterations.to_string();
-    let common = common_args(&scenario, "observed", &["--iterations", &it]);
-    let port = free_port();
-    let mut procs = vec![env_server(&dir, &common, port, &[])];
-    let model = crate::served::python_model(&dir, &tables, "observed", port, None, &["--vectors"]);
-    for i in 0..10 {
-        procs.push(agent(&dir, &common, port, i, &[]));
-    }
-    expect_success(&mut procs, std::time::Duration::from_secs(120));
-    drop(model);
-    assert_eq!(
-        final_theta_bits(&dir.join("results")),
-        builtin_bits(&tab, iterations),
-        "the run on the Python model's vectors differs from the built-in matrices'"
-    );
-    println!("deployed: the Python model's vectors and the built-in matrices bit-identical after {iterations} iterations");
-}
-
 /// tools/pettingzoo_model.py with `args`, its output and success.
 fn pettingzoo_tool(args: &[&str]) -> (bool, String) {
     let repo = crate::served::repo();
@@ -545,7 +518,9 @@ fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
 
 /// A stateful model that dies in the middle of an episode and is started again: the
 /// env-server asks the new one the episode's questions from its reset (each answer must be
-/// the one recorded), and the run ends with the bits of the built-in run.
+/// the one recorded), and the run ends with the bits of the built-in run. (Its first 150
+/// step questions are a plain deployment of the vector model: the vectors on the wire, in
+/// the relays and in the update.)
 #[test]
 fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
     use dscp_tests::deploy::{
