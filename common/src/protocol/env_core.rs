@@ -18,6 +18,9 @@ use rand::Rng;
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 
+mod sent_obs;
+use sent_obs::SentObs;
+
 #[derive(Clone, Debug, PartialEq)]
 pub enum EnvInput {
     Start(u64),
@@ -129,89 +132,6 @@ pub struct EnvCore {
     last_sent: SentObs,
     /// The buffers of the episode before, for reuse.
     spare_sent: SentObs,
-}
-
-/// The observations of one episode, kept to answer `Resend` as columns (the states of every
-/// step and the rewards of every step but the first, N values each) rather than as N x steps
-/// `Observation` values: a quarter of the memory, which matters with 10,000 agents.
-#[derive(Default)]
-struct SentObs {
-    t: u64,
-    horizons: Option<Horizons>,
-    n: usize,
-    /// states[k * n + i] = s_{i,k}, for the steps k sent so far.
-    states: Vec<usize>,
-    /// rewards[(k - 1) * n + i] = r_{i,k-1}, for the steps k >= 1 sent so far.
-    rewards: Vec<f64>,
-    /// F of a model that answers feature vectors (0 otherwise), and features[(k * n + i) * F
-    /// ..][..F] = phi_i(s_{i,k}).
-    f: usize,
-    features: Vec<f64>,
-}
-
-impl SentObs {
-    fn clear(&mut self, t: u64, horizons: Horizons, n: usize, f: usize) {
-        self.t = t;
-        self.horizons = Some(horizons);
-        self.n = n;
-        self.f = f;
-        self.states.clear();
-        self.rewards.clear();
-        self.features.clear();
-    }
-
-    /// The observation of step k for agent i (the one definition of what is sent).
-    fn get(&self, k: usize, i: usize) -> Observation {
-        let h = self.horizons.expect("an episode");
-        let reward = (k > 0).then(|| self.rewards[(k - 1) * self.n + i]);
-        let mut o = obs(self.t, k as u64, self.states[k * self.n + i], reward, h);
-        o.done = k as u64 == h.steps();
-        if self.f > 0 {
-            let at = (k * self.n + i) * self.f;
-            o.features = Arc::from(&self.features[at..at + self.f]);
-        }
-        o
-    }
-
-    /// Records step k's states (and rewards, for k >= 1; and the vectors phi_i(s_{i,k}) of a
-    /// model that answers them) and sends every member its observation (ids that are not
-    /// members of the epoch get none).
-    fn send_step(
-        &mut self,
-        states: &[usize],
-        rewards: Option<&[f64]>,
-        features: &[Vec<f64>],
-        members: &[usize],
-        out: &mut Vec<EnvOutput>,
-    ) {
-        let k = self.states.len() / self.n.max(1);
-        self.states.extend_from_slice(states);
-        for phi in features {
-            self.features.extend_from_slice(phi);
-        }
-        if let Some(r) = rewards {
-            self.rewards.extend_from_slice(r);
-        }
-        for &i in members {
-            out.push(EnvOutput::Observe {
-                to: i,
-                obs: self.get(k, i),
-            });
-        }
-    }
-
-    /// What was sent to agent `to` in this episode from step `from` on, in step order.
-    fn resend(&self, to: usize, from: u64, out: &mut Vec<EnvOutput>) {
-        if self.horizons.is_none() || to >= self.n {
-            return;
-        }
-        for k in from as usize..self.states.len() / self.n {
-            out.push(EnvOutput::Observe {
-                to,
-                obs: self.get(k, to),
-            });
-        }
-    }
 }
 
 impl EnvCore {
@@ -714,22 +634,20 @@ impl EnvCore {
         for _ in 0..r.used {
             ep.rng.random::<f64>();
         }
+        // A model that answers feature vectors sends no states: they stay 0 here.
+        let next = match m.n_features() {
+            None => r.next,
+            Some(_) => vec![0; self.setup.n()],
+        };
         if q.is_reset() {
-            // A model that answers feature vectors sends no states: they stay 0 here.
-            ep.states = match m.n_features() {
-                None => r.next,
-                Some(_) => vec![0; self.setup.n()],
-            };
+            ep.states = next;
             let members = &self.setup.members;
             ep.sent
                 .send_step(&ep.states, None, &r.features, members, out);
             self.drain_early(out);
         } else {
             self.rewards = r.rewards;
-            self.next = match m.n_features() {
-                None => r.next,
-                Some(_) => vec![0; self.setup.n()],
-            };
+            self.next = next;
             self.features = r.features;
             self.advance(out);
         }
@@ -827,19 +745,6 @@ fn served_features(setup: &Setup) -> usize {
 fn peek_uniforms(rng: &Stream, k: usize) -> Vec<f64> {
     let mut ahead = rng.clone();
     (0..k).map(|_| ahead.random::<f64>()).collect()
-}
-
-fn obs(t: u64, step: u64, state: usize, reward: Option<f64>, h: Horizons) -> Observation {
-    Observation {
-        iteration: t,
-        step,
-        state,
-        reward,
-        t1: h.t1,
-        t2: h.t2,
-        done: false,
-        features: Arc::default(),
-    }
 }
 
 /// The env stream of iteration t with its first draws, the horizons (T1, T2), taken: the
