@@ -58,6 +58,18 @@ impl Failure {
 /// Restarts of the model that one question may see.
 const MAX_REPLAYS: usize = 3;
 
+/// Counts one more departure of the model during question `q`; an error past `MAX_REPLAYS`.
+fn another_restart(restarts: &mut usize, q: &ModelQuery) -> Result<(), String> {
+    *restarts += 1;
+    if *restarts > MAX_REPLAYS {
+        return Err(format!(
+            "the model went away {MAX_REPLAYS} times during {}",
+            q.describe()
+        ));
+    }
+    Ok(())
+}
+
 impl ModelClient {
     pub async fn new(
         session: &Session,
@@ -129,13 +141,7 @@ impl ModelClient {
             if !q.is_reset() && seen != self.gone_seen {
                 // The model left since it answered this episode: the one serving now (it may
                 // hold another state, or none) is asked the episode again first.
-                restarts += 1;
-                if restarts > MAX_REPLAYS {
-                    return Err(format!(
-                        "the model went away {MAX_REPLAYS} times during {}",
-                        q.describe()
-                    ));
-                }
+                another_restart(&mut restarts, q)?;
                 eprintln!(
                     "env-server: the model went away during iteration {}; greeting the one serving now and asking it the {} questions of the episode again from the reset",
                     q.iteration,
@@ -154,15 +160,8 @@ impl ModelClient {
                     self.gone_seen = seen;
                     break r;
                 }
-                Ok(_) => {
-                    restarts += 1;
-                    if restarts > MAX_REPLAYS {
-                        return Err(format!(
-                            "the model went away {MAX_REPLAYS} times during {}",
-                            q.describe()
-                        ));
-                    }
-                }
+                // Answered, but the model went away meanwhile: ask again.
+                Ok(_) => another_restart(&mut restarts, q)?,
                 Err(Failure::Refused(e)) => return Err(e),
                 Err(Failure::Lost(e)) => {
                     // Gone, or only late? The listener hears of a departure a moment later.
