@@ -25,6 +25,7 @@ pub fn observed(base: &ScenarioSpec) -> ScenarioSpec {
     let mut sp = base.clone();
     sp.features = FeatureSpec::default();
     sp.environment = EnvSpec::Served(ServedEnvSpec {
+        valid_actions: None,
         n_states: None,
         n_features: Some(setup.policy.features().n_features()),
         n_actions: setup.env.n_actions(),

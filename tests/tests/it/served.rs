@@ -32,6 +32,7 @@ pub fn served(base: &ScenarioSpec) -> ScenarioSpec {
     let setup = base.build().unwrap();
     let mut sp = base.clone();
     sp.environment = EnvSpec::Served(ServedEnvSpec {
+        valid_actions: None,
         n_states: Some(setup.env.n_states()),
         n_features: None,
         n_actions: setup.env.n_actions(),

@@ -71,6 +71,26 @@ pub trait FactoredEnv: Send + Sync {
     }
 }
 
+/// The mask of agent i's valid actions from their list (`valid_actions` of a scenario): each
+/// in 0..n_actions, none twice, at least one. The one check of such a list.
+pub fn action_mask(list: &[usize], n_actions: usize, i: usize) -> Result<Vec<bool>, String> {
+    if list.is_empty() {
+        return Err(format!("agent {i}: needs at least one action"));
+    }
+    let mut mask = vec![false; n_actions];
+    for &x in list {
+        if x >= n_actions {
+            return Err(format!(
+                "agent {i}: action {x} is outside 0..{n_actions} (n_actions)"
+            ));
+        }
+        if std::mem::replace(&mut mask[x], true) {
+            return Err(format!("agent {i}: action {x} is listed twice"));
+        }
+    }
+    Ok(mask)
+}
+
 /// r_i for a pairwise environment, built from its unary and pairwise parts in scope order:
 /// the single definition that both the simulator and the exact evaluator read.
 pub fn pairwise_reward<E: FactoredEnv + ?Sized>(env: &E, i: usize, local: &[LocalPair]) -> f64 {

@@ -21,6 +21,9 @@ pub struct ServedEnvSpec {
     pub n_actions: usize,
     /// R of Assumption 2: every reward the model answers must satisfy |r_i| <= R.
     pub reward_bound: f64,
+    /// Per agent, its valid actions (a signal with fewer phases than n_actions); absent: all.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub valid_actions: Option<Vec<Vec<usize>>>,
     /// Uniform draws offered per query (default: N, one per agent).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub uniforms: Option<usize>,
@@ -38,6 +41,7 @@ pub struct ServedEnv {
     pub(crate) bound: f64,
     uniforms: usize,
     scope: Vec<Vec<usize>>,
+    valid: Option<Vec<Vec<bool>>>,
 }
 
 impl ServedEnv {
@@ -68,6 +72,23 @@ impl ServedEnv {
         if uniforms > 1 << 20 {
             return Err(format!("uniforms: {uniforms} per query is too many"));
         }
+        let valid = match &spec.valid_actions {
+            None => None,
+            Some(lists) if lists.len() != n => {
+                return Err(format!(
+                    "valid_actions: {} lists for {n} agents (one per agent)",
+                    lists.len()
+                ))
+            }
+            Some(lists) => Some(
+                lists
+                    .iter()
+                    .enumerate()
+                    .map(|(i, l)| super::action_mask(l, spec.n_actions, i))
+                    .collect::<Result<Vec<_>, _>>()
+                    .map_err(|m| format!("valid_actions: {m}"))?,
+            ),
+        };
         Ok(ServedEnv {
             n,
             n_states,
@@ -76,6 +97,7 @@ impl ServedEnv {
             bound: spec.reward_bound,
             uniforms,
             scope: (0..n).map(|i| graph.k_hop(i, kappa_r)).collect(),
+            valid,
         })
     }
 
@@ -125,5 +147,8 @@ impl FactoredEnv for ServedEnv {
     }
     fn served(&self) -> Option<&ServedEnv> {
         Some(self)
+    }
+    fn valid_actions(&self, i: usize) -> Option<&[bool]> {
+        self.valid.as_ref().map(|v| &v[i][..])
     }
 }

@@ -378,25 +378,8 @@ impl Tabular {
             let Some(list) = &a.valid_actions else {
                 continue;
             };
-            let field = format!("agents[{i}].valid_actions");
-            if list.is_empty() {
-                return Err(fail(field, format!("agent {i}: needs at least one action")));
-            }
-            let mut mask = vec![false; na];
-            for &x in list {
-                if x >= na {
-                    return Err(fail(
-                        &field,
-                        format!("agent {i}: action {x} is outside 0..{na} (n_actions)"),
-                    ));
-                }
-                if std::mem::replace(&mut mask[x], true) {
-                    return Err(fail(
-                        &field,
-                        format!("agent {i}: action {x} is listed twice"),
-                    ));
-                }
-            }
+            let mask = super::action_mask(list, na, i)
+                .map_err(|m| fail(format!("agents[{i}].valid_actions"), m))?;
             valid.get_or_insert_with(|| vec![vec![true; na]; n])[i] = mask;
         }
 

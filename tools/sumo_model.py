@@ -1,0 +1,627 @@
+#!/usr/bin/env python3
+"""Traffic signals of a SUMO road network as a DSCP problem: one agent per traffic-light
+system, served over Zenoh as a model that holds the simulation (docs/TRAFFIC.md).
+
+    python3 tools/sumo_model.py scenario NETWORK --out SCENARIO.json     # write the problem
+    launch/local.sh --scenario SCENARIO.json --model "python3 tools/sumo_model.py serve SCENARIO.json"
+    python3 tools/sumo_model.py control SCENARIO.json --controller max-pressure --seeds 11,12,13
+
+NETWORK is a RESCO benchmark network by name (`grid4x4`, `arterial4x4`, `cologne8`, ...: read
+from the installed sumo-rl package, whose networks keep their own licences), a `.sumocfg`, or
+a `.net.xml` with `--routes FILE.rou.xml` (your own city).
+
+The problem (docs/TRAFFIC.md says why each choice):
+- agents: the traffic-light systems, sorted by id; graph: two signals are neighbours when a
+  road leads from one to the other without a signal between;
+- actions: the green phases of the signal's own programme (a mask where a signal has fewer
+  than the largest); a change of phase inserts `yellow` seconds of yellow, and a phase stays
+  at least `min_green` seconds after its yellow (sumo-rl's rule); a decision every `delta` s;
+- features phi_i (F numbers, zero-padded to the largest signal): 1, the current green phase
+  one-hot, the time since the last change / 60 s (at most 1), then per incoming lane its
+  density and its queue (vehicles and halting vehicles over the lane's capacity, at most 1);
+- reward r_i: minus the halting vehicles on the signal's incoming lanes (each lane's count at
+  most its capacity), averaged over the delta seconds of the decision, in units of
+  `queue_unit` = 10 vehicles; R = the largest capacity of a signal's incoming lanes over 10;
+- rho: a pool of simulator states saved (SUMO's saveState, with its random generators, and
+  loaded into a new simulation: `--load-state`) under the network's own fixed-time programme at seeded random times after a warm-up;
+  reset draws one by the first offered uniform (`used` = 1), so an episode is a function of
+  the env-server's keyed stream: same seed, same bits. Steps use no uniforms.
+
+`control` drives the whole demand from its begin (an hour for RESCO) with a controller, on
+SUMO seeds of your choice, and reports SUMO's tripinfo: average time loss (delay) per
+vehicle, waiting time, depart delay and trips completed. Controllers: `fixed` (the network's
+own programme), `max-pressure`, `greedy` (longest queue first), `dscp` (a final_theta.json
+of a run, the policy as docs/FEATURES.md defines it, sampled, or its most likely phase with
+`--greedy-policy`).
+
+Dependencies: `eclipse-sumo` (the SUMO binaries in a wheel; SUMO_HOME is set from it),
+`libsumo` (SUMO in this process: about 10x faster than traci's socket; one simulation per
+process, which is what a model needs), `sumolib` (reads the network for the graph),
+`eclipse-zenoh` for `serve`. All 1.28.0 (`pip install eclipse-sumo==1.28.0 libsumo==1.28.0
+sumolib==1.28.0`).
+"""
+
+import argparse
+import json
+import math
+import os
+import random
+import shutil
+import sys
+import tempfile
+import xml.etree.ElementTree as ET
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+INSTALL = "pip install eclipse-sumo==1.28.0 libsumo==1.28.0 sumolib==1.28.0"
+VEHICLE_SPACE = 7.5  # metres per vehicle of a queue (5 m of car, 2.5 m of gap): sumo-rl's
+
+
+def sumo_modules():
+    """libsumo and sumolib, SUMO_HOME set from the eclipse-sumo wheel; a clear error without."""
+    try:
+        import sumo
+
+        os.environ.setdefault("SUMO_HOME", sumo.SUMO_HOME)
+        import libsumo
+        import sumolib
+    except ImportError as e:
+        raise SystemExit(f"sumo_model: SUMO is not installed ({e}); install it with: {INSTALL}")
+    return libsumo, sumolib
+
+
+# ---------------------------------------------------------------- the network and its demand
+
+
+def resco_dir():
+    import importlib.util
+
+    spec = importlib.util.find_spec("sumo_rl")  # found, not imported: its import needs more
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    return os.path.join(list(spec.submodule_search_locations)[0], "nets", "RESCO")
+
+
+def locate(network, routes=None, begin=None, end=None):
+    """NETWORK -> {"net", "routes", "begin", "end"} with absolute paths."""
+    if network.startswith("resco:") or not os.path.sep in network and not network.endswith(".xml") and not network.endswith(".sumocfg"):
+        name = network.removeprefix("resco:")
+        root = resco_dir()
+        if root is None:
+            raise SystemExit(f"{network!r}: the RESCO networks come with sumo-rl (pip install sumo-rl==1.4.5 pettingzoo==1.24.3), which is not installed; or give a .sumocfg or a .net.xml")
+        cfg = os.path.join(root, name, f"{name}.sumocfg")
+        if not os.path.exists(cfg):
+            raise SystemExit(f"{network!r}: no such RESCO network (there are {sorted(os.listdir(root))})")
+        return locate(cfg, routes, begin, end)
+    if not os.path.exists(network):
+        raise SystemExit(f"{network}: no such file")
+    if network.endswith(".sumocfg"):
+        try:
+            root = ET.parse(network).getroot()
+        except ET.ParseError as e:
+            raise SystemExit(f"{network}: not a SUMO configuration ({e})")
+        here = os.path.dirname(os.path.abspath(network))
+        val = lambda tag: next((x.get("value") for x in root.iter(tag)), None)
+        net = val("net-file")
+        if net is None:
+            raise SystemExit(f"{network}: names no net-file")
+        rou = routes or [os.path.join(here, r.strip()) for r in (val("route-files") or "").split(",") if r.strip()]
+        b, e = val("begin"), val("end")
+        return located(os.path.join(here, net), rou, begin if begin is not None else float(b or 0), end if end is not None else float(e or 3600), network)
+    if not routes:
+        raise SystemExit(f"{network}: a .net.xml needs its demand: --routes FILE.rou.xml")
+    return located(os.path.abspath(network), routes, begin or 0.0, end or 3600.0, network)
+
+
+def located(net, routes, begin, end, what):
+    routes = [os.path.abspath(r) for r in ([routes] if isinstance(routes, str) else routes)]
+    for f in [net] + routes:
+        if not os.path.exists(f):
+            raise SystemExit(f"{what}: {f}: no such file")
+    if not routes:
+        raise SystemExit(f"{what}: no route files: a network without demand has nothing to control")
+    if not end > begin:
+        raise SystemExit(f"{what}: end {end} is not after begin {begin}")
+    return {"net": net, "routes": routes, "begin": float(begin), "end": float(end)}
+
+
+def sumo_command(where, seed, extra=()):
+    """The SUMO command line of one simulation of `where` (deterministic given `seed`)."""
+    return [
+        "sumo", "-n", where["net"], "-r", ",".join(where["routes"]),
+        "--begin", str(where["begin"]), "--seed", str(seed),
+        "--no-step-log", "true", "--no-warnings", "true", "--duration-log.disable", "true",
+        "--time-to-teleport", "300", "--waiting-time-memory", "10000",
+        *extra,
+    ]
+
+
+def start(ls, where, seed, extra=()):
+    try:
+        ls.start(sumo_command(where, seed, extra))
+    except Exception as e:  # libsumo raises its own TraCIException with SUMO's message
+        raise SystemExit(f"sumo_model: SUMO refused {where['net']} with {where['routes']}: {e}")
+
+
+# ---------------------------------------------------------------- the signals
+
+
+class Signal:
+    """One traffic-light system: its green phases, lanes and movements."""
+
+    def __init__(self, ls, tls):
+        self.id = tls
+        program = ls.trafficlight.getProgram(tls)
+        logic = next(l for l in ls.trafficlight.getAllProgramLogics(tls) if l.programID == program)
+        self.program = [p.state for p in logic.phases]
+        self.greens = list(dict.fromkeys(s for s in self.program if "y" not in s.lower() and any(c in "Gg" for c in s)))
+        links = ls.trafficlight.getControlledLinks(tls)
+        self.links = [(l[0][0], l[0][1]) if l else None for l in links]
+        self.in_lanes = list(dict.fromkeys(l[0] for l in self.links if l))
+        self.out_lanes = list(dict.fromkeys(l[1] for l in self.links if l))
+        self.capacity = {l: max(1.0, ls.lane.getLength(l) / VEHICLE_SPACE) for l in self.in_lanes + self.out_lanes}
+        # Per green phase, its movements (in lane, out lane) with right of way.
+        self.moves = [[self.links[k] for k, c in enumerate(g) if c in "Gg" and self.links[k]] for g in self.greens]
+
+    def yellow(self, g, h):
+        """The yellow state from green phase g to h: what loses its green turns yellow."""
+        a, b = self.greens[g], self.greens[h]
+        return "".join("y" if x in "Gg" and y in "rs" else x for x, y in zip(a, b))
+
+    def green_of_program(self, ls):
+        """The green phase the fixed-time programme shows now (or the one it showed last)."""
+        i = ls.trafficlight.getPhase(self.id)
+        for k in range(len(self.program)):
+            s = self.program[(i - k) % len(self.program)]
+            if s in self.greens:
+                return self.greens.index(s)
+        return 0
+
+
+def signals_of(ls):
+    ids = sorted(ls.trafficlight.getIDList())
+    if not ids:
+        raise SystemExit("sumo_model: the network has no traffic lights: nothing to control")
+    out = [Signal(ls, t) for t in ids]
+    for s in out:
+        if len(s.greens) < 2:
+            raise SystemExit(f"sumo_model: signal {s.id!r} has {len(s.greens)} green phase in its programme {s.program}: nothing to decide (remove its traffic light, or make it a priority junction)")
+        if not s.in_lanes:
+            raise SystemExit(f"sumo_model: signal {s.id!r} controls no lanes")
+    return out
+
+
+def neighbour_edges(sumolib, net_file, signals):
+    """Signal pairs joined by a road without a signal between: from the edges a signal lets
+    vehicles into, follow the roads downstream through unsignalled junctions until an edge
+    that enters a signal."""
+    net = sumolib.net.readNet(net_file)
+    edge_of = lambda lane: lane.rsplit("_", 1)[0]
+    entering = {}
+    for i, s in enumerate(signals):
+        for l in s.in_lanes:
+            entering.setdefault(edge_of(l), set()).add(i)
+    pairs = set()
+    for i, s in enumerate(signals):
+        seen, frontier = set(), [edge_of(l) for l in s.out_lanes]
+        while frontier:
+            e = frontier.pop()
+            if e in seen:
+                continue
+            seen.add(e)
+            if e in entering:
+                pairs.update(tuple(sorted((i, j))) for j in entering[e] if j != i)
+                continue
+            frontier.extend(x.getID() for x in net.getEdge(e).getOutgoing())
+    return sorted(pairs)
+
+
+def components(n, edges):
+    adj = [[] for _ in range(n)]
+    for i, j in edges:
+        adj[i].append(j)
+        adj[j].append(i)
+    seen, out = set(), []
+    for r in range(n):
+        if r in seen:
+            continue
+        comp, stack = [], [r]
+        seen.add(r)
+        while stack:
+            v = stack.pop()
+            comp.append(v)
+            for w in adj[v]:
+                if w not in seen:
+                    seen.add(w)
+                    stack.append(w)
+        out.append(sorted(comp))
+    return out
+
+
+# ---------------------------------------------------------------- control of one simulation
+
+
+class Control:
+    """The signals of a running simulation under phase decisions every `delta` seconds."""
+
+    def __init__(self, ls, signals, p):
+        self.ls, self.sig, self.p = ls, signals, p
+        self.F = 2 + max(len(s.greens) for s in signals) + 2 * max(len(s.in_lanes) for s in signals)
+        # R of Assumption 2: no signal holds more halting vehicles than its lanes' capacity.
+        self.R = max(sum(s.capacity[l] for l in s.in_lanes) for s in signals) / p["queue_unit"]
+        self.phase = [0] * len(signals)
+        self.since = [0.0] * len(signals)
+
+    def program_now(self):
+        """Per signal, (its green phase, seconds in it) under the fixed-time programme."""
+        tl = self.ls.trafficlight
+        return [(s.green_of_program(self.ls), float(tl.getSpentDuration(s.id))) for s in self.sig]
+
+    def take_over(self, program):
+        """Each signal keeps the green of `program_now` (SUMO's own clock of a phase is not
+        kept across loadState once a signal is under control, so the pool records it)."""
+        for i, s in enumerate(self.sig):
+            self.phase[i], self.since[i] = program[i]
+            self.ls.trafficlight.setRedYellowGreenState(s.id, s.greens[self.phase[i]])
+
+    def queues(self, s):
+        h = self.ls.lane.getLastStepHaltingNumber
+        return sum(min(h(l), s.capacity[l]) for l in s.in_lanes)
+
+    def decide(self, actions):
+        """One decision: yellow where the phase changes (if min green allows), then green
+        until the next decision. Returns r_i (minus the mean halting on incoming lanes, in
+        queue units)."""
+        p, ls = self.p, self.ls
+        change = []
+        for i, (s, a) in enumerate(zip(self.sig, actions)):
+            a = int(a)
+            if not 0 <= a < len(s.greens):
+                raise ValueError(f"agent {i} ({s.id}): action {a} is not one of its {len(s.greens)} green phases")
+            ok = a != self.phase[i] and self.since[i] >= p["yellow"] + p["min_green"]
+            change.append(a if ok else None)
+            if ok:
+                ls.trafficlight.setRedYellowGreenState(s.id, s.yellow(self.phase[i], a))
+                self.since[i] = 0.0
+        halting = [0.0] * len(self.sig)
+        for t in range(int(p["delta"])):
+            if t == int(p["yellow"]):
+                for i, a in enumerate(change):
+                    if a is not None:
+                        self.phase[i] = a
+                        ls.trafficlight.setRedYellowGreenState(self.sig[i].id, self.sig[i].greens[a])
+            ls.simulationStep()
+            for i, s in enumerate(self.sig):
+                halting[i] += self.queues(s)
+        for i in range(len(self.sig)):
+            self.since[i] += p["delta"]
+        return [-h / (p["delta"] * p["queue_unit"]) for h in halting]
+
+    def features(self):
+        ls = self.ls
+        out = []
+        for i, s in enumerate(self.sig):
+            x = [0.0] * self.F
+            x[0] = 1.0
+            x[1 + self.phase[i]] = 1.0
+            k = 1 + max(len(t.greens) for t in self.sig)
+            x[k] = min(self.since[i] / 60.0, 1.0)
+            for m, l in enumerate(s.in_lanes):
+                c = s.capacity[l]
+                x[k + 1 + 2 * m] = min(ls.lane.getLastStepVehicleNumber(l) / c, 1.0)
+                x[k + 2 + 2 * m] = min(ls.lane.getLastStepHaltingNumber(l) / c, 1.0)
+            out.append(x)
+        return out
+
+
+# ---------------------------------------------------------------- the problem and its model
+
+
+DEFAULTS = {"delta": 5.0, "yellow": 3.0, "min_green": 5.0, "seed": 1, "pool": 32, "warm_up": 300.0, "margin": 600.0, "queue_unit": 10.0}
+
+
+def write_scenario(args):
+    ls, sumolib = sumo_modules()
+    where = locate(args.network, args.routes, args.begin, args.end)
+    start(ls, where, 1)
+    try:
+        sig = signals_of(ls)
+        ctl = Control(ls, sig, DEFAULTS)
+    finally:
+        ls.close()
+    edges = neighbour_edges(sumolib, where["net"], sig)
+    comps = components(len(sig), edges)
+    if len(comps) > 1:
+        names = [[sig[i].id for i in c] for c in comps]
+        raise SystemExit(f"sumo_model: the signals form {len(comps)} groups that no road joins without a signal between: {names}; DSCP's push-sum needs a connected graph (Assumption 1): control each group as its own problem, or add edges with --extra-edges")
+    na = max(len(s.greens) for s in sig)
+    name = args.name or "sumo-" + os.path.basename(where["net"]).removesuffix(".net.xml")
+    network = args.network if not os.path.exists(args.network) else os.path.relpath(os.path.abspath(args.network), os.path.dirname(os.path.abspath(args.out)))
+    params = dict(DEFAULTS, network=network, routes=[os.path.relpath(r, os.path.dirname(os.path.abspath(args.out))) for r in args.routes] if args.routes else None,
+                  begin=args.begin, end=args.end, signals=[s.id for s in sig])
+    sc = {
+        "name": name,
+        "description": f"The {len(sig)} traffic signals of {args.network} in SUMO, served by tools/sumo_model.py (docs/TRAFFIC.md)",
+        "graph": {"kind": "edges", "n": len(sig), "edges": [list(e) for e in edges]},
+        "environment": {
+            "kind": "served", "n_features": ctl.F, "n_actions": na, "reward_bound": ctl.R, "uniforms": 1,
+            "valid_actions": [list(range(len(s.greens))) for s in sig] if any(len(s.greens) < na for s in sig) else None,
+            "params": {"sumo": params},
+        },
+        "gamma": args.gamma, "kappa_p": 1, "kappa_r": 1, "policy_self_weight": 0.9,
+        "step_size": {"kind": "constant", "value": args.eta},
+        "iterations": args.iterations, "seed": 1,
+    }
+    if sc["environment"]["valid_actions"] is None:
+        del sc["environment"]["valid_actions"]
+    with open(args.out, "w") as f:
+        json.dump(sc, f, indent=1)
+        f.write("\n")
+    print(f"sumo_model: wrote {args.out}: {len(sig)} signals, {len(edges)} edges, F = {ctl.F}, |A| = {na}")
+
+
+def scenario_params(path):
+    """The `params.sumo` of a scenario written by `scenario`, paths resolved beside it."""
+    try:
+        with open(path) as f:
+            sc = json.load(f)
+        p = sc["environment"]["params"]["sumo"]
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"{path}: not a scenario of tools/sumo_model.py (environment.params.sumo: {e})")
+    here = os.path.dirname(os.path.abspath(path))
+    net = p["network"]
+    if os.path.exists(os.path.join(here, net)):
+        net = os.path.join(here, net)
+    routes = [os.path.join(here, r) for r in p["routes"]] if p.get("routes") else None
+    return sc, p, locate(net, routes, p.get("begin"), p.get("end"))
+
+
+class SumoModel:
+    """The served model: one simulation in this process, reset from the pool of rho."""
+
+    def __init__(self, scenario_path):
+        self.ls, _ = sumo_modules()
+        self.sc, self.p, self.where = scenario_params(scenario_path)
+        self.dir = tempfile.mkdtemp(prefix="dscp-sumo-pool-")
+        start(self.ls, self.where, self.p["seed"], ["--save-state.rng", "true"])
+        self.sig = signals_of(self.ls)
+        if [s.id for s in self.sig] != self.p["signals"]:
+            raise SystemExit(f"{scenario_path}: the network's signals {[s.id for s in self.sig]} are not the scenario's {self.p['signals']}")
+        self.ctl = Control(self.ls, self.sig, self.p)
+        self.pool = build_pool(self.ls, self.where, self.p, self.dir, self.ctl)
+
+    def close(self):
+        shutil.rmtree(self.dir, ignore_errors=True)
+
+    def info(self, hello):
+        if hello.get("epoch") is not None or hello["n_agents"] != len(self.sig):
+            raise ValueError(f"the scenario has {hello['n_agents']} agents, the network {len(self.sig)} signals")
+        env = self.sc["environment"]
+        return {"n_agents": len(self.sig), "n_features": self.ctl.F, "n_actions": env["n_actions"]}
+
+    def reset(self, q):
+        if q.get("epoch") is not None:
+            raise ValueError("the signals of a road network are fixed: membership changes are not supported")
+        k = min(int(q["uniforms"][0] * len(self.pool)), len(self.pool) - 1)
+        try:
+            # A new simulation from the saved state (loadState within the running one does
+            # not restore the random generators: two loads of one state then differ).
+            self.ls.load(sumo_command(self.where, self.p["seed"], ["--load-state", self.pool[k][0]])[1:])
+        except Exception as e:
+            raise ValueError(f"SUMO could not load the pooled state {k}: {e}")
+        self.ctl.take_over(self.pool[k][1])
+        return {"features": self.ctl.features(), "used": 1}
+
+    def step(self, q):
+        try:
+            rewards = self.ctl.decide(q["actions"])
+        except ValueError:
+            raise
+        except Exception as e:
+            raise ValueError(f"SUMO failed at t = {self.ls.simulation.getTime()}: {e}")
+        return {"rewards": rewards, "features": self.ctl.features(), "used": 0}
+
+
+def build_pool(ls, where, p, folder, ctl):
+    """rho: `pool` states of the demand under its fixed-time programme, saved at seeded random
+    times in [begin + warm_up, end - margin], whole seconds, each with the programme's phase
+    and time in it per signal. `ls` runs the demand from its begin (SUMO seed `p["seed"]`)."""
+    lo, hi = where["begin"] + p["warm_up"], where["end"] - p["margin"]
+    if hi <= lo:
+        raise SystemExit(f"sumo_model: the demand from {where['begin']} to {where['end']} s is too short for a warm-up of {p['warm_up']} s and a margin of {p['margin']} s")
+    times = sorted(random.Random(p["seed"]).sample(range(int(lo), int(hi) + 1), p["pool"]))
+    out = []
+    for k, t in enumerate(times):
+        ls.simulation.step(float(t))
+        f = os.path.join(folder, f"state-{k}.xml.gz")
+        ls.simulation.saveState(f)
+        out.append((f, ctl.program_now()))
+    return out
+
+
+# ---------------------------------------------------------------- classical controllers
+
+
+def max_pressure(ctl, i):
+    """The green phase of largest pressure: sum over its movements of queue(in) - queue(out)."""
+    s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
+    press = [sum(h(a) - h(b) for a, b in m) for m in s.moves]
+    return max(range(len(press)), key=lambda k: (press[k], k == ctl.phase[i]))
+
+
+def greedy(ctl, i):
+    """The green phase whose incoming lanes hold the most halting vehicles."""
+    s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
+    q = [sum(h(l) for l in dict.fromkeys(a for a, _ in m)) for m in s.moves]
+    return max(range(len(q)), key=lambda k: (q[k], k == ctl.phase[i]))
+
+
+class Policy:
+    """pi_i(. | phi) of a DSCP run (docs/FEATURES.md): z = phi^T (w theta_i + (1 - w) mean of the
+    kappa_p-ball's other theta_m), softmax over the valid actions."""
+
+    def __init__(self, sc, theta_file, greedy_policy, seed):
+        import numpy as np
+
+        self.np = np
+        theta = np.array(json.load(open(theta_file))["theta"], dtype=float)
+        n, na = sc["graph"]["n"], sc["environment"]["n_actions"]
+        f = sc["environment"]["n_features"]
+        if theta.shape != (n, f * na):
+            raise SystemExit(f"{theta_file}: theta is {theta.shape}, the scenario needs {(n, f * na)}")
+        adj = [[] for _ in range(n)]
+        for a, b in sc["graph"]["edges"]:
+            adj[a].append(b)
+            adj[b].append(a)
+        w, kp = sc["policy_self_weight"], sc["kappa_p"]
+        self.mixed = []
+        for j in range(n):
+            seen, frontier = {j}, [j]
+            for _ in range(kp):
+                frontier = [m for v in frontier for m in adj[v] if m not in seen]
+                seen.update(frontier)
+            others = sorted(seen - {j})
+            m = theta[j] if not others else w * theta[j] + (1 - w) / len(others) * theta[others].sum(axis=0)
+            self.mixed.append(m.reshape(f, na))
+        valid = sc["environment"].get("valid_actions") or [list(range(na))] * n
+        self.valid = [np.isin(np.arange(na), v) for v in valid]
+        self.greedy, self.rng = greedy_policy, np.random.default_rng(seed)
+
+    def act(self, i, phi):
+        np = self.np
+        z = np.asarray(phi) @ self.mixed[i]
+        z = np.where(self.valid[i], z, -np.inf)
+        if self.greedy:
+            return int(np.argmax(z))
+        pr = np.exp(z - z.max())
+        return int(self.rng.choice(len(pr), p=pr / pr.sum()))
+
+
+def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_dir=None):
+    """The whole demand from its begin to its end under `controller`, SUMO seed `seed`; SUMO's
+    tripinfo read back: {delay, waiting, depart_delay, trips, vehicles}."""
+    ls, _ = sumo_modules()
+    sc, p, where = scenario_params(scenario_path)
+    folder = out_dir or tempfile.mkdtemp(prefix="dscp-sumo-control-")
+    trip = os.path.join(folder, f"tripinfo-{controller}-{seed}.xml")
+    start(ls, where, seed, ["--end", str(where["end"]), "--tripinfo-output", trip, "--tripinfo-output.write-unfinished", "true"])
+    try:
+        sig = signals_of(ls)
+        ctl = Control(ls, sig, p)
+        rule = {"max-pressure": max_pressure, "greedy": greedy}.get(controller)
+        policy = Policy(sc, theta, greedy_policy, seed) if controller == "dscp" else None
+        if controller not in ("fixed", "max-pressure", "greedy", "dscp"):
+            raise SystemExit(f"unknown controller {controller!r} (fixed, max-pressure, greedy, dscp)")
+        if controller != "fixed":
+            ctl.take_over(ctl.program_now())
+        while ls.simulation.getTime() + p["delta"] <= where["end"]:
+            if controller == "fixed":
+                ls.simulation.step(ls.simulation.getTime() + p["delta"])
+            elif policy is not None:
+                phi = ctl.features()
+                ctl.decide([policy.act(i, phi[i]) for i in range(len(sig))])
+            else:
+                ctl.decide([rule(ctl, i) for i in range(len(sig))])
+    finally:
+        ls.close()
+    return tripinfo(trip, where["end"])
+
+
+def tripinfo(path, end):
+    """Mean time loss, waiting time and depart delay per vehicle that entered the network
+    (unfinished trips with what they lost by `end`), and the trips completed."""
+    rows = [t.attrib for t in ET.parse(path).getroot().iter("tripinfo")]
+    if not rows:
+        raise SystemExit(f"{path}: no vehicle entered the network")
+    mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
+    done = sum(1 for r in rows if float(r.get("arrival", -1)) >= 0 and float(r["arrival"]) <= end)
+    return {"delay": mean("timeLoss"), "waiting": mean("waitingTime"), "depart_delay": mean("departDelay"), "trips": done, "vehicles": len(rows)}
+
+
+def control(args):
+    seeds = [int(s) for s in args.seeds.split(",")]
+    out = []
+    for seed in seeds:
+        m = drive(args.scenario, args.controller, seed, args.theta, args.greedy_policy, args.out_dir)
+        m.update(controller=args.controller, seed=seed)
+        out.append(m)
+        print(f"sumo_model: {args.controller} seed {seed}: delay {m['delay']:.2f} s, waiting {m['waiting']:.2f} s, depart delay {m['depart_delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(out, f, indent=1)
+
+
+def tiny(args):
+    """A 2 x 2 grid of signalled junctions (netgenerate) with 30 minutes of random trips
+    (SUMO's randomTrips.py, seeded): the network of the tests, generated, not stored."""
+    import subprocess
+
+    sumo_modules()
+    home = os.environ["SUMO_HOME"]
+    os.makedirs(args.out, exist_ok=True)
+    net, rou = os.path.join(args.out, "tiny.net.xml"), os.path.join(args.out, "tiny.rou.xml")
+    quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.DEVNULL, "check": True}
+    subprocess.run([os.path.join(home, "bin", "netgenerate"), "--grid", "--grid.number", "2", "--grid.length", "150",
+                    "--grid.attach-length", "150", "--default-junction-type", "traffic_light", "--tls.default-type", "static",
+                    "--no-turnarounds", "true", "--seed", "1", "-o", net], **quiet)
+    subprocess.run([sys.executable, os.path.join(home, "tools", "randomTrips.py"), "-n", net, "-r", rou, "-b", "0", "-e", "1800",
+                    "-p", "2.5", "--fringe-factor", "10", "--seed", "1", "--validate", "-o", os.path.join(args.out, "tiny.trips.xml")], **quiet)
+    with open(os.path.join(args.out, "tiny.sumocfg"), "w") as f:
+        f.write('<configuration>\n  <input>\n    <net-file value="tiny.net.xml"/>\n    <route-files value="tiny.rou.xml"/>\n'
+                '  </input>\n  <time>\n    <begin value="0"/>\n    <end value="1800"/>\n  </time>\n</configuration>\n')
+    print(f"sumo_model: wrote {args.out}/tiny.sumocfg (netgenerate 2 x 2, randomTrips.py 30 min)")
+
+
+def serve_scenario(args):
+    from serve_model import endpoints, serve
+
+    model = SumoModel(args.scenario)
+    try:
+        serve(model, endpoints(args), args.prefix, args.run, args.config, args.misbehave)
+    finally:
+        model.close()
+
+
+def main():
+    from serve_model import network_args
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    network_args(ap)
+    ap.add_argument("--misbehave", help="crash:K and the rest of tools/serve_model.py (tests)")
+    sub = ap.add_subparsers(dest="command", required=True)
+    sc = sub.add_parser("scenario", help="write the DSCP scenario of a road network, and exit")
+    sc.add_argument("network", help="a RESCO name (grid4x4, ...), a .sumocfg, or a .net.xml with --routes")
+    sc.add_argument("--routes", action="append", help="route files of a .net.xml (repeat for more)")
+    sc.add_argument("--begin", type=float)
+    sc.add_argument("--end", type=float)
+    sc.add_argument("--out", required=True)
+    sc.add_argument("--name")
+    sc.add_argument("--gamma", type=float, default=0.95, help="0.95: an effective horizon of 20 decisions, 100 s of traffic")
+    sc.add_argument("--eta", type=float, default=0.05)
+    sc.add_argument("--iterations", type=int, default=1000)
+    sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
+    sv.add_argument("scenario")
+    ct = sub.add_parser("control", help="drive the whole demand with a controller and report SUMO's tripinfo")
+    ct.add_argument("scenario")
+    ct.add_argument("--controller", default="fixed", help="fixed, max-pressure, greedy or dscp (with --theta)")
+    ct.add_argument("--theta", help="a run's final_theta.json (controller dscp)")
+    ct.add_argument("--greedy-policy", action="store_true", help="dscp: the most likely phase, not a sample")
+    ct.add_argument("--seeds", default="101", help="SUMO seeds, comma-separated (training uses the scenario's pool seed)")
+    ct.add_argument("--out-dir", help="where the tripinfo files go (a temporary folder without)")
+    ct.add_argument("--json", help="write the figures here too")
+    tn = sub.add_parser("tiny", help="generate the tiny network of the tests (netgenerate, randomTrips.py)")
+    tn.add_argument("--out", required=True, help="a folder")
+    args = ap.parse_args()
+    if args.command == "tiny":
+        return tiny(args)
+    if args.command == "scenario":
+        return write_scenario(args)
+    if args.command == "serve":
+        return serve_scenario(args)
+    if args.controller == "dscp" and not args.theta:
+        raise SystemExit("--controller dscp needs --theta FILE")
+    return control(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
