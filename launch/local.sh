@@ -31,7 +31,8 @@
 # run in DSCP_CONNECT, DSCP_RUN and DSCP_PREFIX, logs to <out>/logs/model.log, and is stopped
 # when the run ends. A model that answers with an error makes the env-server stop the run with
 # it; a model process that dies is started again (3 times at most), and the env-server asks it
-# the episode in flight again from its reset.
+# the episode in flight again from its reset. A SUMO scenario (tools/sumo_model.py, with
+# environment.params.sumo) starts its model without --model: tools/sumo_model.py serve FILE.
 #
 # --hosts H runs the agents in H agent hosts instead of a process each (`agent --ids`, placed
 # by `dscp hosts`: regions of the graph, so most edges stay inside a host): one Zenoh session
@@ -102,6 +103,16 @@ for b in "$agent_bin" "$env_bin"; do
   [ -x "$b" ] || { echo "local.sh: no program $b (build it first)" >&2; exit 2; }
 done
 name=$(python3 -c 'import json,sys; print(json.load(open(sys.argv[1]))["name"])' "$scenario" 2>/dev/null || basename "$scenario" .json)
+# A SUMO scenario of tools/sumo_model.py (docs/TRAFFIC.md) brings its model: the simulation
+# served beside the run, with SUMO installed (pinned) into this python3 when it is missing.
+if [ -z "$model_cmd" ] && python3 -c 'import json,sys; sys.exit("sumo" not in json.load(open(sys.argv[1]))["environment"].get("params", {}))' "$scenario" 2>/dev/null; then
+  if ! python3 -c 'import sumo, libsumo, sumolib, zenoh' 2>/dev/null; then
+    echo "local.sh: installing SUMO and Zenoh for python3: python3 -m pip install eclipse-sumo==1.28.0 libsumo==1.28.0 sumolib==1.28.0 eclipse-zenoh==1.10.2"
+    python3 -m pip install --quiet eclipse-sumo==1.28.0 libsumo==1.28.0 sumolib==1.28.0 eclipse-zenoh==1.10.2 \
+      || { echo "local.sh: could not install SUMO; install it with the command above (docs/TRAFFIC.md)" >&2; exit 2; }
+  fi
+  model_cmd="python3 tools/sumo_model.py serve $scenario"
+fi
 n=$("$bin/dscp" agents "$scenario")
 [ -n "$n" ] || { echo "local.sh: cannot read the number of agents of $scenario" >&2; exit 2; }
 run="${run:-$name}"

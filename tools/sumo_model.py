@@ -333,7 +333,7 @@ def write_scenario(args):
     comps = components(len(sig), edges)
     if len(comps) > 1:
         names = [[sig[i].id for i in c] for c in comps]
-        raise SystemExit(f"sumo_model: the signals form {len(comps)} groups that no road joins without a signal between: {names}; DSCP's push-sum needs a connected graph (Assumption 1): control each group as its own problem, or add edges with --extra-edges")
+        raise SystemExit(f"sumo_model: the signals form {len(comps)} groups that no road joins without a signal between: {names}; DSCP's push-sum needs a connected graph (Assumption 1): control each group as its own problem (a scenario of its own)")
     na = max(len(s.greens) for s in sig)
     name = args.name or "sumo-" + os.path.basename(where["net"]).removesuffix(".net.xml")
     network = args.network if not os.path.exists(args.network) else os.path.relpath(os.path.abspath(args.network), os.path.dirname(os.path.abspath(args.out)))
@@ -551,6 +551,46 @@ def control(args):
             json.dump(out, f, indent=1)
 
 
+def report(args):
+    """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
+    +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
+    import statistics
+
+    seeds = [int(s) for s in args.seeds.split(",")]
+    policies = {}
+    for spec in args.policy or []:
+        try:
+            who, file = spec.split("=", 1)
+            name, label = who.split(":", 1)
+        except ValueError:
+            raise SystemExit(f"--policy {spec!r}: expected SCENARIO_NAME:LABEL=final_theta.json")
+        policies.setdefault(name, []).append((label, file))
+    rows, lines = [], ["| network | controller | delay (s) | waiting (s) | trips completed | vehicles |", "|---|---|---|---|---|---|"]
+    sd = lambda xs: statistics.stdev(xs) if len(xs) > 1 else 0.0
+    for path in args.scenarios:
+        sc, _, _ = scenario_params(path)
+        runs = [(c, c, None, False) for c in ("fixed", "max-pressure", "greedy")]
+        runs += [(label, "dscp", f, g) for label, f in policies.get(sc["name"], []) for g in (False, True)]
+        for label, controller, theta, g in runs:
+            ms = []
+            for seed in seeds:
+                m = drive(path, controller, seed, theta, g, args.out_dir)
+                m.update(network=sc["name"], controller=label + (" (most likely phase)" if g else ""), seed=seed)
+                ms.append(m)
+                print(f"sumo_model: {m['network']} {m['controller']} seed {seed}: delay {m['delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", file=sys.stderr, flush=True)
+            rows += ms
+            f = lambda k, d=2: f"{statistics.mean(m[k] for m in ms):.{d}f} +- {sd([m[k] for m in ms]):.{d}f}"
+            lines.append(f"| {sc['name']} | {ms[0]['controller']} | {f('delay')} | {f('waiting')} | {f('trips', 0)} | {f('vehicles', 0)} |")
+    text = "\n".join(lines) + f"\n\nSUMO seeds {args.seeds}; mean +- sample sd over the seeds; delay = SUMO's timeLoss per vehicle that entered (unfinished trips included with their loss so far).\n"
+    print(text)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump(rows, fh, indent=1)
+    if args.markdown:
+        with open(args.markdown, "w") as fh:
+            fh.write(text)
+
+
 def tiny(args):
     """A 2 x 2 grid of signalled junctions (netgenerate) with 30 minutes of random trips
     (SUMO's randomTrips.py, seeded): the network of the tests, generated, not stored."""
@@ -575,6 +615,10 @@ def tiny(args):
 def serve_scenario(args):
     from serve_model import endpoints, serve
 
+    import signal
+
+    # SIGTERM (the launcher or dscp run stopping the model) cleans up like an exit.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     model = SumoModel(args.scenario)
     try:
         serve(model, endpoints(args), args.prefix, args.run, args.config, args.misbehave)
@@ -609,6 +653,13 @@ def main():
     ct.add_argument("--seeds", default="101", help="SUMO seeds, comma-separated (training uses the scenario's pool seed)")
     ct.add_argument("--out-dir", help="where the tripinfo files go (a temporary folder without)")
     ct.add_argument("--json", help="write the figures here too")
+    rp = sub.add_parser("report", help="every controller on every scenario, same seeds: a markdown table")
+    rp.add_argument("scenarios", nargs="+")
+    rp.add_argument("--seeds", default="101,102,103")
+    rp.add_argument("--policy", action="append", help="SCENARIO_NAME:LABEL=final_theta.json: a DSCP run's policy, sampled and most likely phase (repeat)")
+    rp.add_argument("--out-dir", help="where the tripinfo files go")
+    rp.add_argument("--json", help="the raw rows")
+    rp.add_argument("--markdown", help="the table")
     tn = sub.add_parser("tiny", help="generate the tiny network of the tests (netgenerate, randomTrips.py)")
     tn.add_argument("--out", required=True, help="a folder")
     args = ap.parse_args()
@@ -618,6 +669,8 @@ def main():
         return write_scenario(args)
     if args.command == "serve":
         return serve_scenario(args)
+    if args.command == "report":
+        return report(args)
     if args.controller == "dscp" and not args.theta:
         raise SystemExit("--controller dscp needs --theta FILE")
     return control(args)

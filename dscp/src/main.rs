@@ -4,6 +4,7 @@ mod alloc_count;
 mod bench;
 mod experiment;
 mod plot;
+mod remote_model;
 mod run;
 mod scale;
 mod variance;
@@ -118,6 +119,20 @@ struct RunArgs {
     /// instead of the scenario's own `membership` schedule.
     #[arg(long)]
     membership: Option<PathBuf>,
+    /// A served scenario's model command (run by `sh -c` with DSCP_CONNECT, DSCP_RUN and
+    /// DSCP_PREFIX set; its output in <run folder>/model.log). Default: the scenario's own
+    /// (tools/sumo_model.py's scenarios), else none: start the model yourself.
+    #[arg(long)]
+    model: Option<String>,
+    /// Where this process listens for the served model (a Zenoh endpoint).
+    #[arg(long, default_value = "tcp/127.0.0.1:7447")]
+    model_listen: String,
+    /// Seconds one question to the model may take before it is asked again.
+    #[arg(long, default_value_t = 10.0)]
+    model_timeout: f64,
+    /// Seconds to wait for the model's first answer (it may build its state first).
+    #[arg(long, default_value_t = 300.0)]
+    model_hello_within: f64,
 }
 
 use common::run::cli::{load_spec, Overrides};
@@ -143,7 +158,20 @@ fn dispatch(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Run(a) => {
             let spec = load_spec(&a.scenario, &a.overrides)?;
+            let setup = spec
+                .build_with(common::protocol::scenario::no_custom_env)
+                .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?;
+            let model = setup.env.served().map(|_| remote_model::ModelOptions {
+                listen: a.model_listen.clone(),
+                command: a
+                    .model
+                    .clone()
+                    .or_else(|| remote_model::default_command(&setup, &a.scenario)),
+                timeout: a.model_timeout,
+                hello_within: a.model_hello_within,
+            });
             let opts = run::RunOptions {
+                model,
                 scenario: a.scenario,
                 out: a.out,
                 eval_every: a.eval_every,
@@ -152,9 +180,21 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 membership: a.membership,
             };
             let s = run::run(spec, &opts)?;
+            let j = if s.final_j.is_nan() {
+                // A served model: no exact J, the sampled returns of the last window.
+                format!(
+                    "J not evaluated exactly (a served model); J_mc = {:.4} +- {:.4}",
+                    s.final_j_mc.0, s.final_j_mc.1
+                )
+            } else {
+                format!(
+                    "J: {:.6} -> {:.6}; ||grad J|| = {:.4e}",
+                    s.initial_j, s.final_j, s.final_grad_norm
+                )
+            };
             println!(
-                "{}: {} iterations in {:.2} s ({:.0} it/s); J: {:.6} -> {:.6}; ||grad J|| = {:.4e}; estimation error = {:.3e}; results in {}",
-                s.scenario, s.iterations, s.wall_time_s, s.iterations_per_s, s.initial_j, s.final_j, s.final_grad_norm, s.final_estimation_error, s.run_dir
+                "{}: {} iterations in {:.2} s ({:.0} it/s); {j}; estimation error = {:.3e}; results in {}",
+                s.scenario, s.iterations, s.wall_time_s, s.iterations_per_s, s.final_estimation_error, s.run_dir
             );
             Ok(())
         }

@@ -8,6 +8,7 @@
 //! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
 
 use crate::plot::{line_chart, Chart, Series};
+use crate::remote_model::{ModelOptions, RemoteModel};
 use common::learn::exact::Exact;
 use common::model::params::Params;
 use common::protocol::agent::AgentCheckpoint;
@@ -34,6 +35,8 @@ pub struct RunOptions {
     pub resume: bool,
     /// A recorded membership.jsonl to replay instead of the scenario's schedule.
     pub membership: Option<PathBuf>,
+    /// How a served scenario's model is reached (none for the other kinds).
+    pub model: Option<ModelOptions>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -47,6 +50,9 @@ pub struct Summary {
     pub final_estimation_error: f64,
     /// Over the pairs j in N^{2 kappa_p}_i (metrics.rs).
     pub final_estimation_error_used: f64,
+    /// The mean sampled return of the last window (metrics.rs J_mc) and its standard error:
+    /// what a served model's run reports, having no exact J.
+    pub final_j_mc: (f64, f64),
     pub wall_time_s: f64,
     pub iterations_per_s: f64,
     pub messages: u64,
@@ -63,7 +69,8 @@ pub fn default_run_dir(spec: &ScenarioSpec) -> PathBuf {
 
 pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let setup = Arc::new(
-        spec.build()
+        // A served scenario too: its model is reached over Zenoh (remote_model.rs).
+        spec.build_with(common::protocol::scenario::no_custom_env)
             .map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?,
     );
     let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(&spec));
@@ -90,17 +97,24 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let epochs = EpochSetups::new(setup.clone(), &membership)
         .map_err(|e| format!("{}: {e}", dir.display()))?;
     // Exact J and its gradient are per epoch, over the members of the epoch in force.
-    let exact: Vec<Exact> = epochs
+    // A served model has no tables to evaluate: J and its gradient are NaN, J_mc is measured.
+    let exact: Vec<Option<Exact>> = epochs
         .all()
         .iter()
-        .map(|s| Exact::new(s.problem()))
+        .map(|s| s.env.served().is_none().then(|| Exact::new(s.problem())))
         .collect();
+    let horizon = exact[0].as_ref().map(|e| e.horizon());
     write_json(
         &dir.join("config.json"),
-        &config_record(&setup, opts, exact[0].horizon()),
+        &config_record(&setup, opts, horizon),
     )?;
     log_hyperparameters(&setup, opts, &dir);
 
+    // Held to the end of the run: dropping it stops the model it started.
+    let remote = match (setup.env.served(), &opts.model) {
+        (Some(_), Some(m)) => Some(RemoteModel::start(&setup, m, &dir)?),
+        _ => None,
+    };
     let (mut sim, mut rows, wall_offset) = if opts.resume {
         let cp = read_checkpoint(&dir, &setup)?;
         tracing::info!(
@@ -120,6 +134,9 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     if opts.json_transport {
         sim.set_transport(Transport::Json);
     }
+    if let Some(r) = &remote {
+        sim.set_model(r.model());
+    }
     let total = spec.iterations;
     let every = opts.eval_every.max(1);
     let started = Instant::now();
@@ -127,11 +144,16 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     let evaluate =
         |sim: &InProcess, t: u64, theta: &Params, err: EstimationError, mc: (f64, f64)| -> Row {
             let epoch = sim.setup();
-            let ev = exact[epochs.index_at(t)].evaluate(theta, true);
-            let gn = ev.gradient.expect("asked for").norm();
+            let (j, gn) = match &exact[epochs.index_at(t)] {
+                Some(ex) => {
+                    let ev = ex.evaluate(theta, true);
+                    (ev.objective, ev.gradient.expect("asked for").norm())
+                }
+                None => (f64::NAN, f64::NAN),
+            };
             [
                 t as f64,
-                ev.objective,
+                j,
                 gn,
                 err.held,
                 elapsed(),
@@ -206,6 +228,7 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         iterations: total,
         final_j: last[1],
         initial_j,
+        final_j_mc: (last[6], last[7]),
         final_grad_norm: last[2],
         final_estimation_error: last[3],
         final_estimation_error_used: last[5],
@@ -335,7 +358,7 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
     );
 }
 
-fn config_record(s: &Setup, opts: &RunOptions, horizon: usize) -> serde_json::Value {
+fn config_record(s: &Setup, opts: &RunOptions, horizon: Option<usize>) -> serde_json::Value {
     serde_json::json!({
         "scenario": s.spec,
         "scenario_file": opts.scenario,
@@ -345,6 +368,7 @@ fn config_record(s: &Setup, opts: &RunOptions, horizon: usize) -> serde_json::Va
             "eval_every": opts.eval_every,
             "transport": if opts.json_transport { "json" } else { "direct" },
             "exact_horizon_H": horizon,
+            "model": opts.model,
         },
         "derived": {
             "n_agents": s.n(),

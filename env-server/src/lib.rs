@@ -38,8 +38,8 @@ use common::protocol::agent::DropKind;
 use common::protocol::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
 use common::protocol::epochs::EpochSetups;
 use common::protocol::membership::{is_current, Decision};
-use common::protocol::scenario::{EnvFactory, EnvSpec, Setup};
-use common::protocol::served::{check_info, ModelHello};
+use common::protocol::scenario::{EnvFactory, Setup};
+use common::protocol::served::check_info;
 use common::protocol::wire::{
     ActBatch, Action, Control, ControlKind, Monitor, ObsBatch, Observation, Resend, Status, Want,
 };

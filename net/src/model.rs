@@ -10,6 +10,7 @@
 //! deterministic function of its queries); then the question goes on. So a model restarted
 //! mid-episode leaves the run bit-identical.
 
+use common::protocol::scenario::{EnvSpec, Setup};
 use common::protocol::served::{ModelHello, ModelInfo, ModelQuery, ModelReply};
 use serde::de::DeserializeOwned;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -18,6 +19,9 @@ use std::time::{Duration, Instant};
 use zenoh::Session;
 
 pub struct ModelClient {
+    /// First, so it is dropped before the querier it listens on (the other order logs "Unable
+    /// to find MatchingListener": the querier's undeclaration took it already).
+    _listener: zenoh::matching::MatchingListener<()>,
     /// One querier per kind (info, reset, step): it knows whether any model serves the key.
     queriers: Vec<(&'static str, zenoh::query::Querier<'static>)>,
     timeout: Duration,
@@ -33,10 +37,24 @@ pub struct ModelClient {
     /// a question of this episode.
     gone: Arc<AtomicU64>,
     gone_seen: u64,
-    _listener: zenoh::matching::MatchingListener<()>,
     /// Times the episode was replayed to a restarted model (at most `MAX_REPLAYS` per
     /// question).
     pub replays: u64,
+}
+
+/// The first question of run `run` (`model/info`): the problem as the model may want it.
+pub fn hello_of(setup: &Setup, run: &str) -> ModelHello {
+    ModelHello {
+        run: run.to_string(),
+        scenario: setup.spec.name.clone(),
+        n_agents: setup.n(),
+        edges: setup.graph.edges(),
+        kappa_r: setup.spec.kappa_r,
+        params: match &setup.spec.environment {
+            EnvSpec::Served(m) => m.params.clone(),
+            _ => serde_json::Value::Null,
+        },
+    }
 }
 
 /// How a question failed.

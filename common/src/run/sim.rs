@@ -111,9 +111,12 @@ pub struct InProcess {
     epochs: Vec<Arc<Setup>>,
 }
 
-/// A served model in process: the answer to each question.
+/// A served model as the in-process runner asks it: the answer to each question, or why
+/// there is none (a model over Zenoh that failed or did not answer in time).
 pub type Model = Arc<
-    dyn Fn(&crate::protocol::served::ModelQuery) -> crate::protocol::served::ModelReply
+    dyn Fn(
+            &crate::protocol::served::ModelQuery,
+        ) -> Result<crate::protocol::served::ModelReply, String>
         + Send
         + Sync,
 >;
@@ -586,7 +589,7 @@ impl InProcess {
                             let Some(model) = &self.model else {
                                 return Err(format!("the served environment asks for {}, but no model is set (InProcess::set_model; in-process commands need a built-in model)", q.describe()));
                             };
-                            let reply = model(&q);
+                            let reply = model(&q)?;
                             self.env.handle(EnvInput::Answer(reply), &mut out)?;
                         }
                         EnvOutput::Observe { to, obs } => self

@@ -141,17 +141,7 @@ impl Session {
         }
         if let Some(m) = model.as_mut() {
             // The model is checked first; if it is missing or wrong the agents are told (abort).
-            let hello = ModelHello {
-                run: server.run.clone(),
-                scenario: setup.spec.name.clone(),
-                n_agents: n,
-                edges: setup.graph.edges(),
-                kappa_r: setup.spec.kappa_r,
-                params: match &setup.spec.environment {
-                    EnvSpec::Served(m) => m.params.clone(),
-                    _ => serde_json::Value::Null,
-                },
-            };
+            let hello = net::model::hello_of(&setup, &server.run);
             let key = server.keys.model("info");
             println!("env-server: asking for the served model on {key}");
             let info = match m.hello(&hello, join).await {

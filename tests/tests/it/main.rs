@@ -29,6 +29,7 @@ mod multihost;
 mod observed;
 mod pushsum;
 mod served;
+mod sumo;
 mod tabular;
 mod tls;
 mod unbiasedness;

@@ -64,7 +64,8 @@ fn observed_sim(base: &ScenarioSpec) -> InProcess {
     let builtin = Arc::new(base.build().unwrap());
     let setup = Arc::new(observed(base).build_with(no_custom_env).unwrap());
     let mut sim = InProcess::new(setup);
-    sim.set_model(Arc::new(vector_answer(builtin)));
+    let model = vector_answer(builtin);
+    sim.set_model(Arc::new(move |q: &ModelQuery| Ok(model(q))));
     sim
 }
 
@@ -324,16 +325,7 @@ fn vector_files(dir: &std::path::Path) -> (ScenarioSpec, std::path::PathBuf, std
 
 /// tools/pettingzoo_model.py with `args`, its output and success.
 fn pettingzoo_tool(args: &[&str]) -> (bool, String) {
-    let repo = crate::served::repo();
-    let out = std::process::Command::new(crate::served::python())
-        .arg(repo.join("tools/pettingzoo_model.py"))
-        .args(args)
-        .current_dir(&repo)
-        .output()
-        .expect("python3 runs");
-    let text =
-        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
-    (out.status.success(), text)
+    crate::served::tool("pettingzoo_model.py", args)
 }
 
 /// `env` (with `kwargs`) served by tools/pettingzoo_model.py to the agents of `scenario`

@@ -49,7 +49,7 @@ fn served_sim(base: &ScenarioSpec) -> InProcess {
     let setup = Arc::new(served(base).build_with(no_custom_env).unwrap());
     let mut sim = InProcess::new(setup);
     sim.set_model(Arc::new(move |q: &ModelQuery| {
-        reference_answer(builtin.env.as_ref(), q)
+        Ok(reference_answer(builtin.env.as_ref(), q))
     }));
     sim
 }
@@ -149,7 +149,10 @@ fn in_process_commands_refuse_a_served_scenario() {
         .expect("refused")
         .to_string();
     println!("{e}");
-    assert!(e.contains("environment.kind") && e.contains("served") && e.contains("env-server"));
+    assert!(
+        e.contains("environment.kind") && e.contains("served") && e.contains("`dscp run` (--model"),
+        "{e}"
+    );
     let mut sim = InProcess::new(Arc::new(
         served(&spec("paper-path-planning"))
             .build_with(no_custom_env)
@@ -302,7 +305,7 @@ fn a_served_model_follows_membership_changes_told_in_each_query() {
     let setup = Arc::new(served(&base).build_with(no_custom_env).unwrap());
     let m = base.membership().unwrap();
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();
-    sim.set_model(Arc::new(model));
+    sim.set_model(Arc::new(move |q: &ModelQuery| Ok(model(q))));
     sim.run_to(200).unwrap();
     let mut local = InProcess::with_membership(&builtin, &m).unwrap();
     local.run_to(200).unwrap();
@@ -334,7 +337,10 @@ pub fn python() -> PathBuf {
     PY.get_or_init(|| {
         let imports = |py: &Path| {
             Command::new(py)
-                .args(["-c", "import zenoh, numpy, pettingzoo, gymnasium, pygame"])
+                .args([
+                    "-c",
+                    "import zenoh, numpy, pettingzoo, gymnasium, pygame, sumo, libsumo, sumolib",
+                ])
                 .stderr(Stdio::null())
                 .status()
                 .is_ok_and(|s| s.success())
@@ -364,16 +370,32 @@ pub fn python() -> PathBuf {
                 "numpy",
                 "pettingzoo[mpe]==1.24.3",
                 "gymnasium",
+                "eclipse-sumo==1.28.0",
+                "libsumo==1.28.0",
+                "sumolib==1.28.0",
             ]));
         }
         assert!(
             imports(&py),
-            "{} cannot import zenoh, numpy, pettingzoo, gymnasium and pygame",
+            "{} cannot import zenoh, numpy, pettingzoo, gymnasium, pygame and SUMO (sumo, libsumo, sumolib)",
             py.display()
         );
         py
     })
     .clone()
+}
+
+/// `python3 tools/<script> ARGS` from the repository: (success, stdout and stderr).
+pub fn tool(script: &str, args: &[&str]) -> (bool, String) {
+    let out = Command::new(python())
+        .arg(repo().join("tools").join(script))
+        .args(args)
+        .current_dir(repo())
+        .output()
+        .expect("python3 runs");
+    let text =
+        String::from_utf8_lossy(&out.stdout).into_owned() + &String::from_utf8_lossy(&out.stderr);
+    (out.status.success(), text)
 }
 
 /// The Python model server for the tabular file `tables`, connecting to `port`.

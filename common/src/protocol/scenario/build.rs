@@ -15,14 +15,16 @@ impl ScenarioSpec {
     }
 
     /// Validates every value and builds the graph, environment and policy, for a runner in
-    /// this process: a served model (`"kind": "served"`) is refused, it needs the env-server.
+    /// this process: a served model (`"kind": "served"`) is refused, it needs the env-server
+    /// or `dscp run`'s session to the model (they call `build_with`).
     pub fn build(&self) -> Result<Setup, ScenarioError> {
         if matches!(self.environment, EnvSpec::Served(_)) {
             return Err(err(
                 "environment.kind",
-                "`served`: the transition model answers over Zenoh, so only the env-server and \
-                 the agents can run this scenario (launch/local.sh --model ..., docs/PROBLEMS.md, \
-                 \"Bring your own problem\"); in-process commands need a built-in model",
+                "`served`: the transition model answers over Zenoh, so only the deployment \
+                 (launch/local.sh --model ...) and `dscp run` (--model ...) can run this \
+                 scenario (docs/PROBLEMS.md, \"Bring your own problem\"); the other in-process \
+                 commands need a built-in model",
             ));
         }
         self.build_with(no_custom_env)

@@ -1,0 +1,267 @@
+//! Traffic signals in SUMO (tools/sumo_model.py, docs/TRAFFIC.md) on the tiny network that
+//! `sumo_model.py tiny` generates (netgenerate, 2 x 2 signals; randomTrips.py): deployed runs
+//! are a deterministic function of the seed, also when the model holding the simulation
+//! dies mid-episode, and `dscp run` in one process has the same bits; the classical controllers drive the whole demand; bad networks are
+//! refused by name.
+
+use crate::served::tool;
+use dscp_tests::deploy::{
+    agent, common_args, dscp_run_bits, env_server, expect_success, final_theta_bits, free_port,
+    serial, temp_dir, Proc,
+};
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+/// The tiny network and its scenario in `dir`: (scenario path).
+fn tiny(dir: &Path) -> PathBuf {
+    let net = dir.join("net");
+    let (ok, text) = tool("sumo_model.py", &["tiny", "--out", net.to_str().unwrap()]);
+    assert!(ok, "{text}");
+    let scenario = dir.join("sumo-tiny.json");
+    let cfg = net.join("tiny.sumocfg");
+    let (ok, text) = tool(
+        "sumo_model.py",
+        &[
+            "scenario",
+            cfg.to_str().unwrap(),
+            "--out",
+            scenario.to_str().unwrap(),
+        ],
+    );
+    assert!(ok && text.contains("4 signals, 4 edges"), "{text}");
+    scenario
+}
+
+fn model(dir: &Path, scenario: &Path, run: &str, port: u16, misbehave: Option<&str>) -> Proc {
+    let log = dir.join("model.log");
+    let file = std::fs::File::create(&log).unwrap();
+    let mut cmd = std::process::Command::new(crate::served::python());
+    cmd.arg(crate::served::repo().join("tools/sumo_model.py"))
+        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--run", run]);
+    if let Some(m) = misbehave {
+        cmd.args(["--misbehave", m]);
+    }
+    let child = cmd
+        .args(["serve", scenario.to_str().unwrap()])
+        .stdout(file.try_clone().unwrap())
+        .stderr(file)
+        .spawn()
+        .expect("python3 runs");
+    Proc {
+        name: "model".into(),
+        child,
+        log,
+    }
+}
+
+/// A deployed run of `iterations` over the SUMO model; with `crash_at`, the first model
+/// dies at that step question and a second one is started. The final parameters' bits and
+/// the env-server's log.
+fn deploy(dir: &Path, scenario: &Path, run: &str, crash_at: Option<u32>) -> (Vec<u64>, String) {
+    let out = dir.join(run);
+    std::fs::create_dir_all(&out).unwrap();
+    let common = common_args(scenario, run, &["--iterations", "12"]);
+    let port = free_port();
+    let mut procs = vec![env_server(&out, &common, port, &[])];
+    let crash = crash_at.map(|k| format!("crash:{k}"));
+    let mut first = model(&out, scenario, run, port, crash.as_deref());
+    for i in 0..4 {
+        procs.push(agent(&out, &common, port, i, &[]));
+    }
+    let _second = crash_at.map(|_| {
+        let status = first.wait_for(Duration::from_secs(90));
+        assert!(
+            status.is_some_and(|s| !s.success()),
+            "the model did not crash: {status:?} {}",
+            first.log_text()
+        );
+        let again = out.join("second");
+        std::fs::create_dir_all(&again).unwrap();
+        model(&again, scenario, run, port, None)
+    });
+    expect_success(&mut procs, Duration::from_secs(180));
+    (final_theta_bits(&out.join("results")), procs[0].log_text())
+}
+
+/// Two deployments of one seed end with the same bits, and so does one whose model (which
+/// holds the simulation) dies at its 200th step question: the new model rebuilds the pool of
+/// rho from the seed and is asked the episode again from its reset.
+#[test]
+fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash() {
+    let _one = serial();
+    let dir = temp_dir("sumo-deploy");
+    let scenario = tiny(&dir);
+    let (a, log) = deploy(&dir, &scenario, "sumo-a", None);
+    assert!(a.iter().any(|&b| b != 0), "theta moved: {log}");
+    assert!(log.contains("0 inputs rejected"), "{log}");
+    let (b, log) = deploy(&dir, &scenario, "sumo-crash", Some(200));
+    assert!(log.contains("1 episodes asked again"), "{log}");
+    assert_eq!(a, b, "the run whose model crashed differs");
+    let (c, _) = deploy(&dir, &scenario, "sumo-b", None);
+    assert_eq!(a, c, "two runs of one seed differ");
+    // `dscp run` in one process, its model started by it over one Zenoh session.
+    let model = format!(
+        "exec {} {} serve {}",
+        crate::served::python().display(),
+        crate::served::repo().join("tools/sumo_model.py").display(),
+        scenario.display()
+    );
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let d = dscp_run_bits(
+        &scenario,
+        &[
+            "--iterations",
+            "12",
+            "--model",
+            &model,
+            "--model-listen",
+            &listen,
+        ],
+        &dir,
+    );
+    assert_eq!(a, d, "dscp run differs from the deployed run");
+}
+
+fn delay(text: &str) -> f64 {
+    let at = text.find("delay ").expect("a delay figure") + 6;
+    text[at..].split(' ').next().unwrap().parse().unwrap()
+}
+
+/// The whole demand (30 minutes) under each controller, SUMO's tripinfo read back: every
+/// controller completes trips, and max-pressure and greedy, which react to the queues, lose
+/// less time than netgenerate's fixed programme (about 68 s against 29 s on this demand).
+#[test]
+fn controllers_drive_the_whole_demand_and_read_sumos_tripinfo() {
+    let dir = temp_dir("sumo-control");
+    let scenario = tiny(&dir);
+    let s = scenario.to_str().unwrap();
+    let run = |c: &str| {
+        let (ok, text) = tool(
+            "sumo_model.py",
+            &["control", s, "--controller", c, "--seeds", "7"],
+        );
+        assert!(ok && text.contains("trips "), "{c}: {text}");
+        println!("{}", text.trim());
+        delay(&text)
+    };
+    let fixed = run("fixed");
+    for c in ["max-pressure", "greedy"] {
+        let d = run(c);
+        assert!(d < fixed, "{c}: delay {d} s, fixed time {fixed} s");
+    }
+    // A DSCP policy: theta = 0 is the uniform policy over the green phases.
+    let theta = dir.join("zero.json");
+    let sc: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&scenario).unwrap()).unwrap();
+    let d = sc["environment"]["n_features"].as_u64().unwrap()
+        * sc["environment"]["n_actions"].as_u64().unwrap();
+    let zero = vec![vec![0.0; d as usize]; 4];
+    std::fs::write(&theta, serde_json::json!({ "theta": zero }).to_string()).unwrap();
+    let (ok, text) = tool(
+        "sumo_model.py",
+        &[
+            "control",
+            s,
+            "--controller",
+            "dscp",
+            "--theta",
+            theta.to_str().unwrap(),
+            "--seeds",
+            "7",
+        ],
+    );
+    assert!(ok && text.contains("dscp seed 7"), "{text}");
+}
+
+/// A network without traffic lights, a route file that is not XML, a missing file, and
+/// SUMO not installed: each a message that names it.
+#[test]
+fn bad_networks_are_refused_by_name() {
+    let dir = temp_dir("sumo-bad");
+    let scenario = tiny(&dir);
+    let net = dir.join("net/tiny.net.xml");
+    let out = dir.join("out.json");
+    let o = out.to_str().unwrap();
+    let garbage = dir.join("broken.rou.xml");
+    std::fs::write(&garbage, "<routes><vehicle id=").unwrap();
+    let g = garbage.to_str().unwrap();
+    let n = net.to_str().unwrap();
+    let cases: Vec<(Vec<&str>, &str)> = vec![
+        (
+            vec!["scenario", n, "--out", o],
+            "needs its demand: --routes",
+        ),
+        (
+            vec!["scenario", n, "--routes", g, "--out", o],
+            "SUMO refused",
+        ),
+        (
+            vec!["scenario", "/nonexistent.sumocfg", "--out", o],
+            "/nonexistent.sumocfg: no such file",
+        ),
+        (
+            vec!["control", "/nonexistent.json"],
+            "/nonexistent.json: not a scenario of tools/sumo_model.py",
+        ),
+    ];
+    for (args, expect) in cases {
+        let (ok, text) = tool("sumo_model.py", &args);
+        assert!(
+            !ok && text.contains(expect),
+            "{args:?}: expected {expect:?}, got {text}"
+        );
+    }
+    // The same grid with priority junctions: no traffic lights.
+    let plain = dir.join("plain.net.xml");
+    let home = std::process::Command::new(crate::served::python())
+        .args(["-c", "import sumo; print(sumo.SUMO_HOME)"])
+        .output()
+        .unwrap();
+    let home = String::from_utf8(home.stdout).unwrap();
+    let st = std::process::Command::new(Path::new(home.trim()).join("bin/netgenerate"))
+        .args([
+            "--grid",
+            "--grid.number",
+            "2",
+            "--grid.length",
+            "150",
+            "--grid.attach-length",
+            "150",
+            "--no-turnarounds",
+            "true",
+            "--seed",
+            "1",
+            "--default-junction-type",
+            "priority",
+            "-o",
+        ])
+        .arg(&plain)
+        .output()
+        .unwrap();
+    assert!(st.status.success());
+    let rou = dir.join("net/tiny.rou.xml");
+    let (ok, text) = tool(
+        "sumo_model.py",
+        &[
+            "scenario",
+            plain.to_str().unwrap(),
+            "--routes",
+            rou.to_str().unwrap(),
+            "--out",
+            o,
+        ],
+    );
+    assert!(!ok && text.contains("no traffic lights"), "{text}");
+    // Python without its site packages: no SUMO.
+    let out = std::process::Command::new(crate::served::python())
+        .arg("-S")
+        .arg(crate::served::repo().join("tools/sumo_model.py"))
+        .args(["control", scenario.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && text.contains("pip install eclipse-sumo==1.28.0"),
+        "{text}"
+    );
+}
