@@ -4,6 +4,7 @@ mod alloc_count;
 mod bench;
 mod experiment;
 mod plot;
+mod policy_eval;
 mod remote_model;
 mod run;
 mod scale;
@@ -133,6 +134,16 @@ struct RunArgs {
     /// Seconds to wait for the model's first answer (it may build its state first).
     #[arg(long, default_value_t = 300.0)]
     model_hello_within: f64,
+    /// Judge the policy with this command every --policy-eval-every iterations, at 0 and at
+    /// the end (run by `sh -c` with DSCP_THETA, DSCP_ITERATION, DSCP_EVAL_OUT; it writes a JSON
+    /// object of numbers there): policy_eval.csv and a plot per number. Default: the
+    /// scenario's own (a SUMO scenario: the delay on the whole demand), else none; `none`
+    /// turns it off.
+    #[arg(long)]
+    policy_eval: Option<String>,
+    /// Iterations between two policy evaluations (default: --eval-every).
+    #[arg(long)]
+    policy_eval_every: Option<u64>,
 }
 
 use common::run::cli::{load_spec, Overrides};
@@ -170,7 +181,14 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 timeout: a.model_timeout,
                 hello_within: a.model_hello_within,
             });
+            let policy_eval = match a.policy_eval.as_deref() {
+                Some("none") => None,
+                Some(cmd) => Some(cmd.to_string()),
+                None => remote_model::default_policy_eval(&setup, &a.scenario),
+            }
+            .map(|cmd| (cmd, a.policy_eval_every.unwrap_or(a.eval_every)));
             let opts = run::RunOptions {
+                policy_eval,
                 model,
                 scenario: a.scenario,
                 out: a.out,

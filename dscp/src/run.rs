@@ -8,6 +8,7 @@
 //! - `summary.json`, and the plots `J.svg`, `grad_norm.svg`, `estimation_error.svg`.
 
 use crate::plot::{line_chart, Chart, Series};
+use crate::policy_eval::PolicyEval;
 use crate::remote_model::{ModelOptions, RemoteModel};
 use common::learn::exact::Exact;
 use common::model::params::Params;
@@ -37,6 +38,8 @@ pub struct RunOptions {
     pub membership: Option<PathBuf>,
     /// How a served scenario's model is reached (none for the other kinds).
     pub model: Option<ModelOptions>,
+    /// `--policy-eval CMD` and its every K (policy_eval.rs).
+    pub policy_eval: Option<(String, u64)>,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -185,6 +188,14 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
     for r in &rows {
         write_row(&mut csv, r)?;
     }
+    let mut policy_eval = match &opts.policy_eval {
+        Some((cmd, every)) => Some(PolicyEval::new(cmd.clone(), *every, &dir)?),
+        None => None,
+    };
+    if let Some(pe) = policy_eval.as_mut().filter(|_| !opts.resume) {
+        pe.start_afresh();
+        pe.evaluate(&setup, &sim.thetas(), 0, elapsed())?;
+    }
     let initial_j = rows[0][1];
     let bar = progress_bar(total);
     bar.set_position(sim.completed());
@@ -210,6 +221,9 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
                 tracing::info!("iteration {t}/{total}: J = {j:.6}, ||grad J|| = {gn:.4e}, estimation error = {err:.3e}");
             }
         }
+        if let Some(pe) = policy_eval.as_mut().filter(|pe| pe.due(t, total)) {
+            pe.evaluate(&setup, &sim.thetas(), t, elapsed())?;
+        }
         bar.inc(1);
     }
     let last = *rows.last().expect("row 0 at least");
@@ -222,6 +236,9 @@ pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
         &final_theta_record(&setup, &thetas, total),
     )?;
     plot_rows(&dir, &rows, &setup.spec.name)?;
+    if let Some(pe) = &policy_eval {
+        pe.plot(&setup.spec.name)?;
+    }
     let summary = Summary {
         scenario: setup.spec.name.clone(),
         scenario_hash: setup.hash.clone(),

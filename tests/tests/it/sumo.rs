@@ -107,6 +107,13 @@ fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash()
         scenario.display()
     );
     let listen = format!("tcp/127.0.0.1:{}", free_port());
+    // With the policy judged on the whole demand at 0 and at the end (it cannot change the run).
+    let judge = format!(
+        "exec {} {} control {} --controller dscp --theta \"$DSCP_THETA\" --seeds 901 --json \"$DSCP_EVAL_OUT\"",
+        crate::served::python().display(),
+        crate::served::repo().join("tools/sumo_model.py").display(),
+        scenario.display()
+    );
     let d = dscp_run_bits(
         &scenario,
         &[
@@ -116,10 +123,22 @@ fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash()
             &model,
             "--model-listen",
             &listen,
+            "--policy-eval",
+            &judge,
         ],
         &dir,
     );
     assert_eq!(a, d, "dscp run differs from the deployed run");
+    let csv = std::fs::read_to_string(dir.join("in-process/policy_eval.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    assert!(
+        rows.len() == 3
+            && rows[0] == "iteration,wall_time_s,delay,depart_delay,trips,vehicles,waiting"
+            && rows[1].starts_with("0,")
+            && rows[2].starts_with("12,"),
+        "{csv}"
+    );
+    assert!(dir.join("in-process/policy_eval_delay.svg").exists());
 }
 
 fn delay(text: &str) -> f64 {
