@@ -49,7 +49,7 @@ impl PolicyEval {
     }
 
     pub fn due(&self, t: u64, total: u64) -> bool {
-        t % self.every == 0 || t == total
+        t.is_multiple_of(self.every) || t == total
     }
 
     /// Runs the command on theta_t and appends its row; `wall`: the run's seconds so far.
