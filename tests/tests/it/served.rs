@@ -398,9 +398,8 @@ pub fn tool(script: &str, args: &[&str]) -> (bool, String) {
     (out.status.success(), text)
 }
 
-/// The Python model server for the tabular file `tables`, connecting to `port`.
 /// tools/serve_model.py serving the tables file `tables` (`tail`: more of its `tabular`
-/// arguments, e.g. `--vectors`).
+/// arguments, e.g. `--vectors`), connecting to `port`.
 pub fn python_model(
     dir: &Path,
     tables: &Path,
@@ -409,8 +408,23 @@ pub fn python_model(
     misbehave: Option<&str>,
     tail: &[&str],
 ) -> Proc {
+    let mut command = vec!["tabular".to_string(), tables.display().to_string()];
+    command.extend(tail.iter().map(|a| a.to_string()));
+    model_process(dir, "serve_model.py", run, port, misbehave, &command)
+}
+
+/// A model of tools/ (`script`, its subcommand and arguments in `command`) connecting to
+/// `port` for run `run`; its output in `dir`/model.log.
+pub fn model_process(
+    dir: &Path,
+    script: &str,
+    run: &str,
+    port: u16,
+    misbehave: Option<&str>,
+    command: &[String],
+) -> Proc {
     let mut args = vec![
-        repo().join("tools/serve_model.py").display().to_string(),
+        repo().join("tools").join(script).display().to_string(),
         "--connect".into(),
         format!("tcp/127.0.0.1:{port}"),
         "--run".into(),
@@ -419,8 +433,7 @@ pub fn python_model(
     if let Some(m) = misbehave {
         args.extend(["--misbehave".into(), m.into()]);
     }
-    args.extend(["tabular".into(), tables.display().to_string()]);
-    args.extend(tail.iter().map(|a| a.to_string()));
+    args.extend(command.iter().cloned());
     let log = dir.join("model.log");
     let file = std::fs::File::create(&log).unwrap();
     let child = Command::new(python())

@@ -33,25 +33,8 @@ fn tiny(dir: &Path) -> PathBuf {
 }
 
 fn model(dir: &Path, scenario: &Path, run: &str, port: u16, misbehave: Option<&str>) -> Proc {
-    let log = dir.join("model.log");
-    let file = std::fs::File::create(&log).unwrap();
-    let mut cmd = std::process::Command::new(crate::served::python());
-    cmd.arg(crate::served::repo().join("tools/sumo_model.py"))
-        .args(["--connect", &format!("tcp/127.0.0.1:{port}"), "--run", run]);
-    if let Some(m) = misbehave {
-        cmd.args(["--misbehave", m]);
-    }
-    let child = cmd
-        .args(["serve", scenario.to_str().unwrap()])
-        .stdout(file.try_clone().unwrap())
-        .stderr(file)
-        .spawn()
-        .expect("python3 runs");
-    Proc {
-        name: "model".into(),
-        child,
-        log,
-    }
+    let command = ["serve".to_string(), scenario.display().to_string()];
+    crate::served::model_process(dir, "sumo_model.py", run, port, misbehave, &command)
 }
 
 /// A deployed run of `iterations` over the SUMO model; with `crash_at`, the first model
