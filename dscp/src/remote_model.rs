@@ -11,6 +11,7 @@ use common::protocol::scenario::Setup;
 use common::protocol::served::check_info;
 use common::run::sim::Model;
 use serde::Serialize;
+use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::process::{Child, Command};
 use std::sync::{Arc, Mutex};
@@ -97,7 +98,17 @@ impl RemoteModel {
                 let log = std::fs::File::create(&log_path)
                     .map_err(|e| format!("cannot write {}: {e}", log_path.display()))?;
                 let err = log.try_clone().map_err(|e| e.to_string())?;
-                let child = Command::new("sh")
+                let mut command = Command::new("sh");
+                // SAFETY: prctl is async-signal-safe; the closure allocates nothing. A model
+                // must not outlive a run that was killed (SIGKILL runs no Drop): it would
+                // answer the resumed run's questions beside the new one.
+                unsafe {
+                    command.pre_exec(|| {
+                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                        Ok(())
+                    });
+                }
+                let child = command
                     .arg("-c")
                     .arg(cmd)
                     .env("DSCP_CONNECT", &opts.listen)

@@ -122,6 +122,48 @@ fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash()
         "{csv}"
     );
     assert!(dir.join("in-process/policy_eval_delay.svg").exists());
+    // dscp run SIGKILLed after a checkpoint (its model stops with it: PR_SET_PDEATHSIG) and
+    // resumed with a new model: the same bits.
+    let killed = dir.join("killed");
+    let args = |resume: bool| {
+        let mut c = std::process::Command::new(dscp_tests::deploy::bin_dir().join("dscp"));
+        c.arg("run")
+            .arg(&scenario)
+            .args(["--iterations", "12", "--eval-every", "3", "--model", &model])
+            .args(["--model-listen", &listen, "--policy-eval", "none", "--out"])
+            .arg(&killed)
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::null());
+        if resume {
+            c.arg("--resume");
+        }
+        c
+    };
+    let mut first = args(false).spawn().unwrap();
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while !killed.join("checkpoint.json").exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let serving = || {
+        std::fs::read_dir("/proc").unwrap().flatten().any(|p| {
+            std::fs::read(p.path().join("cmdline")).is_ok_and(|c| {
+                let c = String::from_utf8_lossy(&c).replace('\0', " ");
+                c.contains("sumo_model.py serve") && c.contains(scenario.to_str().unwrap())
+            })
+        })
+    };
+    let gone = std::time::Instant::now() + Duration::from_secs(10);
+    while serving() && std::time::Instant::now() < gone {
+        std::thread::sleep(Duration::from_millis(50));
+    }
+    assert!(!serving(), "the model outlived the killed run");
+    assert!(
+        args(true).status().unwrap().success(),
+        "the resumed run failed"
+    );
+    assert_eq!(a, final_theta_bits(&killed), "the resumed run differs");
 }
 
 fn delay(text: &str) -> f64 {
