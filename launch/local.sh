@@ -112,6 +112,7 @@ if [ -z "$model_cmd" ] && python3 -c 'import json,sys; sys.exit("sumo" not in js
       || { echo "local.sh: could not install SUMO; install it with the command above (docs/TRAFFIC.md)" >&2; exit 2; }
   fi
   model_cmd="python3 tools/sumo_model.py serve $scenario"
+  sumo=1
 fi
 n=$("$bin/dscp" agents "$scenario")
 [ -n "$n" ] || { echo "local.sh: cannot read the number of agents of $scenario" >&2; exit 2; }
@@ -317,3 +318,7 @@ print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s
       f"{s['iterations_per_s']:.1f} it/s; J: {start} -> {end}{members}; "
       f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF
+# A SUMO run's policy judged on the whole demand against theta = 0 (docs/TRAFFIC.md).
+if [ "${sumo:-0}" = 1 ] && [ -s "$out/final_theta.json" ]; then
+  python3 tools/sumo_model.py judge "$scenario" "$out/final_theta.json" --json "$out/judged.json"
+fi

@@ -551,6 +551,27 @@ def control(args):
             json.dump(out, f, indent=1)
 
 
+def judge(args):
+    """A run's policy against the uniform one (theta = 0) on the whole demand: the summary line
+    of launch/local.sh for a SUMO scenario."""
+    sc = json.load(open(args.scenario))
+    env = sc["environment"]
+    zero = os.path.join(tempfile.mkdtemp(prefix="dscp-sumo-judge-"), "zero.json")
+    with open(zero, "w") as f:
+        json.dump({"theta": [[0.0] * (env["n_features"] * env["n_actions"])] * sc["graph"]["n"]}, f)
+    seeds = [int(x) for x in args.seeds.split(",")]
+    rows = {}
+    for label, theta in (("uniform", zero), ("final", args.theta)):
+        rows[label] = [drive(args.scenario, "dscp", seed, theta) for seed in seeds]
+    mean = lambda label, k: sum(r[k] for r in rows[label]) / len(seeds)
+    print(f"sumo_model: delay on the whole demand (SUMO seeds {args.seeds}): {mean('uniform', 'delay'):.2f} s with theta = 0 -> "
+          f"{mean('final', 'delay'):.2f} s with {args.theta}; trips {mean('uniform', 'trips'):.0f} -> {mean('final', 'trips'):.0f} "
+          f"(the classical controllers: tools/sumo_model.py report)", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"seeds": seeds, **rows}, f, indent=1)
+
+
 def report(args):
     """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
     +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
@@ -660,6 +681,11 @@ def main():
     rp.add_argument("--out-dir", help="where the tripinfo files go")
     rp.add_argument("--json", help="the raw rows")
     rp.add_argument("--markdown", help="the table")
+    jd = sub.add_parser("judge", help="a run's final theta against theta = 0 on the whole demand")
+    jd.add_argument("scenario")
+    jd.add_argument("theta", help="a run's final_theta.json")
+    jd.add_argument("--seeds", default="901,902", help="SUMO seeds (901,902: used by neither training nor report)")
+    jd.add_argument("--json", help="the rows")
     tn = sub.add_parser("tiny", help="generate the tiny network of the tests (netgenerate, randomTrips.py)")
     tn.add_argument("--out", required=True, help="a folder")
     args = ap.parse_args()
@@ -671,6 +697,8 @@ def main():
         return serve_scenario(args)
     if args.command == "report":
         return report(args)
+    if args.command == "judge":
+        return judge(args)
     if args.controller == "dscp" and not args.theta:
         raise SystemExit("--controller dscp needs --theta FILE")
     return control(args)
