@@ -22,6 +22,8 @@ The problem (docs/TRAFFIC.md says why each choice):
 - reward r_i: minus the halting vehicles on the signal's incoming lanes (each lane's count at
   most its capacity), averaged over the delta seconds of the decision, in units of
   `queue_unit` = 10 vehicles; R = the largest capacity of a signal's incoming lanes over 10;
+- the estimator: every step, the linear baseline and Adam 0.01 (`--paper-estimator`: the
+  paper's eq. (18) with SGD 0.05, which collapses the policy here);
 - rho: a pool of simulator states saved (SUMO's saveState, with its random generators, and
   loaded into a new simulation: `--load-state`) under the network's own fixed-time programme at seeded random times after a warm-up;
   reset draws one by the first offered uniform (`used` = 1), so an episode is a function of
@@ -352,6 +354,16 @@ def write_scenario(args):
         "step_size": {"kind": "constant", "value": args.eta},
         "iterations": args.iterations, "seed": 1,
     }
+    if not args.paper_estimator:
+        # The paper's estimator with SGD collapses the policy here (Q-hat sums ~20 rewards of
+        # several vehicles each: theta reached |5.6| in 10 iterations and the network
+        # gridlocked); the every-step estimator with the linear baseline and Adam learns
+        # (docs/TRAFFIC.md). Both are unbiased (docs/VARIANCE_REDUCTION.md, FEATURES.md).
+        sc.update({"step_size": {"kind": "constant", "value": args.eta if args.eta is not None else 0.01},
+                   "q_baseline": {"kind": "linear_values", "rate": 0.01}, "gradient_estimator": "every_step",
+                   "optimizer": {"kind": "adam", "beta1": 0.9, "beta2": 0.999, "epsilon": 1e-08}})
+    elif args.eta is None:
+        sc["step_size"]["value"] = 0.05
     if sc["environment"]["valid_actions"] is None:
         del sc["environment"]["valid_actions"]
     with open(args.out, "w") as f:
@@ -662,7 +674,8 @@ def main():
     sc.add_argument("--out", required=True)
     sc.add_argument("--name")
     sc.add_argument("--gamma", type=float, default=0.95, help="0.95: an effective horizon of 20 decisions, 100 s of traffic")
-    sc.add_argument("--eta", type=float, default=0.05)
+    sc.add_argument("--eta", type=float, help="the constant step size (default 0.01 with Adam, 0.05 with --paper-estimator)")
+    sc.add_argument("--paper-estimator", action="store_true", help="the paper's eq. (18) with SGD, instead of the every-step estimator, the linear baseline and Adam")
     sc.add_argument("--iterations", type=int, default=1000)
     sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
     sv.add_argument("scenario")
