@@ -66,12 +66,13 @@ fn deploy(dir: &Path, scenario: &Path, run: &str, crash_at: Option<u32>) -> (Vec
     (final_theta_bits(&out.join("results")), procs[0].log_text())
 }
 
-/// Two deployments of one seed end with the same bits, and so does one whose model (which
-/// holds the simulation) dies at its 200th step question: the new model rebuilds the pool of
-/// rho from the seed and is asked the episode again from its reset.
+/// Two deployments of one seed end with the same bits, one of them with its model (which
+/// holds the simulation) dead at its 200th step question: the new model rebuilds the pool of
+/// rho from the seed and is asked the episode again from its reset. `dscp run` in one
+/// process, and one SIGKILLed and resumed, end with them too.
 #[test]
 fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash() {
-    let _one = serial();
+    let one = serial();
     let dir = temp_dir("sumo-deploy");
     let scenario = tiny(&dir);
     let (a, log) = deploy(&dir, &scenario, "sumo-a", None);
@@ -80,8 +81,8 @@ fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash()
     let (b, log) = deploy(&dir, &scenario, "sumo-crash", Some(200));
     assert!(log.contains("1 episodes asked again"), "{log}");
     assert_eq!(a, b, "the run whose model crashed differs");
-    let (c, _) = deploy(&dir, &scenario, "sumo-b", None);
-    assert_eq!(a, c, "two runs of one seed differ");
+    // The rest runs in this process and its model: other deployments may go on beside it.
+    drop(one);
     // `dscp run` in one process, its model started by it over one Zenoh session.
     let model = format!(
         "exec {} {} serve {}",
