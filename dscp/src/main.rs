@@ -169,9 +169,10 @@ fn dispatch(cli: Cli) -> Result<(), String> {
     match cli.command {
         Command::Run(a) => {
             let spec = load_spec(&a.scenario, &a.overrides)?;
-            let setup = spec
-                .build_with(common::protocol::scenario::no_custom_env)
-                .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?;
+            let setup = std::sync::Arc::new(
+                spec.build_with(common::protocol::scenario::no_custom_env)
+                    .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?,
+            );
             let model = setup.env.served().map(|_| remote_model::ModelOptions {
                 listen: a.model_listen.clone(),
                 command: a
@@ -197,7 +198,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 resume: a.resume,
                 membership: a.membership,
             };
-            let s = run::run(spec, &opts)?;
+            let s = run::run(spec, setup, &opts)?;
             let j = if s.final_j.is_nan() {
                 // A served model: no exact J, the sampled returns of the last window.
                 format!(

@@ -99,12 +99,19 @@ impl RemoteModel {
                     .map_err(|e| format!("cannot write {}: {e}", log_path.display()))?;
                 let err = log.try_clone().map_err(|e| e.to_string())?;
                 let mut command = Command::new("sh");
-                // SAFETY: prctl is async-signal-safe; the closure allocates nothing. A model
-                // must not outlive a run that was killed (SIGKILL runs no Drop): it would
-                // answer the resumed run's questions beside the new one.
+                // SAFETY: prctl, getppid and raise are async-signal-safe; the closure
+                // allocates nothing. A model must not outlive a run that was killed (SIGKILL
+                // runs no Drop): it would answer the resumed run's questions beside the new
+                // one. SIGKILL, not SIGTERM: a model may catch SIGTERM, and one whose run is
+                // gone has nothing left to save. A run killed between the fork and the prctl
+                // is seen by the parent id.
+                let parent = std::process::id() as libc::pid_t;
                 unsafe {
-                    command.pre_exec(|| {
-                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM);
+                    command.pre_exec(move || {
+                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGKILL);
+                        if libc::getppid() != parent {
+                            libc::raise(libc::SIGKILL);
+                        }
                         Ok(())
                     });
                 }

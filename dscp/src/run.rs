@@ -70,12 +70,9 @@ pub fn default_run_dir(spec: &ScenarioSpec) -> PathBuf {
     ))
 }
 
-pub fn run(spec: ScenarioSpec, opts: &RunOptions) -> Result<Summary, String> {
-    let setup = Arc::new(
-        // A served scenario too: its model is reached over Zenoh (remote_model.rs).
-        spec.build_with(common::protocol::scenario::no_custom_env)
-            .map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?,
-    );
+/// Runs `spec`, whose `setup` the caller built (a served scenario too: its model is reached
+/// over Zenoh, remote_model.rs; the caller chose `opts.model` and `opts.policy_eval` from it).
+pub fn run(spec: ScenarioSpec, setup: Arc<Setup>, opts: &RunOptions) -> Result<Summary, String> {
     let dir = opts.out.clone().unwrap_or_else(|| default_run_dir(&spec));
     std::fs::create_dir_all(&dir).map_err(|e| format!("cannot create {}: {e}", dir.display()))?;
     let membership = match &opts.membership {
