@@ -102,9 +102,12 @@ impl RemoteModel {
                 // SAFETY: prctl, getppid and raise are async-signal-safe; the closure
                 // allocates nothing. A model must not outlive a run that was killed (SIGKILL
                 // runs no Drop): it would answer the resumed run's questions beside the new
-                // one. SIGKILL, not SIGTERM: a model may catch SIGTERM, and one whose run is
-                // gone has nothing left to save. A run killed between the fork and the prctl
-                // is seen by the parent id.
+                // one. SIGKILL, not SIGTERM: tools/sumo_model.py catches SIGTERM to remove its
+                // pool of saved states, and a Python handler runs only once the interpreter
+                // has control again, so a model blocked in a wait could outlive its run; the
+                // price is that pool's folder left in the temporary directory. (Drop, the
+                // orderly stop, still sends SIGTERM first.) A run killed between the fork
+                // and the prctl is seen by the parent id.
                 let parent = std::process::id() as libc::pid_t;
                 unsafe {
                     command.pre_exec(move || {
