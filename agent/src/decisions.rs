@@ -178,6 +178,7 @@ impl Agent {
             ));
         };
         self.saved.retain(|s| s.completed <= want);
+        self.rewinds += 1;
         let s = match self.epochs.at(want) {
             s if s.is_member(self.id) => s.clone(),
             _ => self.epochs.at(want + 1).clone(),

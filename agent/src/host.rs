@@ -69,8 +69,9 @@ struct Slot {
     neighbours: Vec<usize>,
     closed: bool,
     /// The last completed iteration whose checkpoint was taken (in a host the outputs that
-    /// follow it wait for the host's file).
-    saved_done: Option<u64>,
+    /// follow it wait for the host's file), with the agent's `rewinds` then: an iteration
+    /// redone after a decision is saved and reported again.
+    saved_done: Option<(u64, u64)>,
     /// In a host: the wait in progress, for sampling `timer` once per wait.
     waits: WaitSampler,
 }
@@ -492,7 +493,7 @@ impl Host {
         let result: Result<(), String> = async {
             while !s.out.is_empty() {
                 let done = s.out.iter().find_map(|o| match o {
-                    AgentOutput::Done(t) => Some(*t),
+                    AgentOutput::Done(t) => Some((s.agent.rewinds, *t)),
                     _ => None,
                 });
                 if done.is_some() && done != s.saved_done {

@@ -187,6 +187,9 @@ struct Agent {
     announced: Option<Vec<Decision>>,
     /// While decisions are possible: the checkpoints of the last two boundaries.
     saved: Vec<AgentCheckpoint>,
+    /// How often a decision sent this agent back to an earlier boundary: an iteration it
+    /// completes again after one is saved and reported again (`host.rs`).
+    rewinds: u64,
     /// Inputs from a later generation than this agent's, kept until it learns the decision.
     ahead: Vec<Delivery>,
     /// Inputs to feed again (after a decision was applied).

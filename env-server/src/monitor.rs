@@ -296,7 +296,7 @@ impl<'a> Monitor<'a> {
             ));
         }
         let t = r.iteration;
-        if self.rows.iter().any(|row| row[0] as u64 == t) {
+        if self.rows.iter().any(|row| row[0] as u64 == t) || self.given_up.contains(&t) {
             return Ok(false);
         }
         let slot = self.pending.entry(t).or_default();
@@ -374,21 +374,22 @@ impl<'a> Monitor<'a> {
         self.first_missing(self.total).is_none()
     }
 
+    /// What the end waits for: the earliest monitor point without a row and the agents
+    /// whose report of it is missing.
     pub fn waiting_for(&self) -> String {
-        match self.pending.iter().next() {
-            Some((t, got)) => {
-                let missing: Vec<usize> = self
-                    .epochs
-                    .at(*t)
-                    .members
-                    .iter()
-                    .copied()
-                    .filter(|i| !got.contains_key(i))
-                    .collect();
-                format!("the monitor reports of iteration {t} from agents {missing:?}")
-            }
-            None => "monitor reports".to_string(),
-        }
+        let Some(t) = self.first_missing(self.total) else {
+            return "monitor reports".to_string();
+        };
+        let got = self.pending.get(&t);
+        let missing: Vec<usize> = self
+            .epochs
+            .at(t)
+            .members
+            .iter()
+            .copied()
+            .filter(|i| !got.is_some_and(|g| g.contains_key(i)))
+            .collect();
+        format!("the monitor reports of iteration {t} from agents {missing:?}")
     }
 
     /// A suffix for progress lines: the latest exact J.

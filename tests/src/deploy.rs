@@ -312,17 +312,19 @@ pub fn metrics_rows(results: &Path) -> Vec<(u64, Vec<String>)> {
         .collect()
 }
 
-/// `dscp run --membership` of a recorded log, into `<dir>/replay`.
-pub fn replay_membership(scenario: &Path, log: &Path, dir: &Path) -> std::path::PathBuf {
+/// `dscp run --membership` of a recorded log, into `<dir>/replay`, evaluated every `every`
+/// iterations (the deployment's `--monitor-every`).
+pub fn replay_membership(
+    scenario: &Path,
+    log: &Path,
+    dir: &Path,
+    every: u64,
+) -> std::path::PathBuf {
     let replay = dir.join("replay");
     let out = Command::new(bin_dir().join("dscp"))
-        .args([
-            "run",
-            scenario.to_str().unwrap(),
-            "--eval-every",
-            "20",
-            "--membership",
-        ])
+        .args(["run", scenario.to_str().unwrap(), "--eval-every"])
+        .arg(every.to_string())
+        .arg("--membership")
         .arg(log)
         .arg("--out")
         .arg(&replay)

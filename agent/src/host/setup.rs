@@ -170,6 +170,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             decisions,
             announced: None,
             saved: Vec::new(),
+            rewinds: 0,
             ahead: Vec::new(),
             replay: VecDeque::new(),
             links: links.clone(),

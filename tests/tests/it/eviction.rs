@@ -47,10 +47,21 @@ enum Also {
 fn evicted_run(run: &str, also: Also) {
     let with_faults = also == Also::Faults;
     let _one = serial();
-    let mut env_extra: Vec<String> = ["--monitor-every", "20", "--evict-after", "1.5"]
-        .iter()
-        .map(|s| s.to_string())
-        .collect();
+    // Without faults every iteration is a monitor point, so the iteration a decision redoes
+    // is one: an agent that had completed it before it learnt the decision must save and
+    // report it again (it did not, and the run waited for its report until it gave up).
+    // Under faults every 20: an agent holds its last two reports to send again, and a lost
+    // one is asked for only when the env-server falls silent.
+    let every: u64 = if with_faults { 20 } else { 1 };
+    let mut env_extra: Vec<String> = [
+        "--monitor-every",
+        &every.to_string(),
+        "--evict-after",
+        "1.5",
+    ]
+    .iter()
+    .map(|s| s.to_string())
+    .collect();
     if with_faults {
         env_extra.extend(fault_flags(1));
     }
@@ -105,7 +116,7 @@ fn evicted_run(run: &str, also: Also) {
     println!("agent 4 evicted from iteration {first}");
 
     // The replay of the recorded log in one process.
-    let replay = replay(&file, &log_path, &dir);
+    let replay = replay(&file, &log_path, &dir, every);
     let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
     for i in (0..10).filter(|&i| i != 4) {
         assert!(
@@ -148,7 +159,7 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
         first > 50,
         "agent 3 left from iteration {first}, asked after 50"
     );
-    let replay = replay(&file, &log_path, &dir);
+    let replay = replay(&file, &log_path, &dir, 20);
     assert!(
         theta_rows(&results) == theta_rows(&replay),
         "the final theta (the leaver's included) differs from the replay's"

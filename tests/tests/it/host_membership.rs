@@ -73,7 +73,7 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
     }
     let results = dir.join("results");
     let first = second_epoch(&results, &gone, "evicted");
-    let replay = replay(&file, &results.join("membership.jsonl"), &dir);
+    let replay = replay(&file, &results.join("membership.jsonl"), &dir, 20);
     let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
     for i in (0..10).filter(|i| !gone.contains(i)) {
         assert!(
@@ -136,7 +136,7 @@ fn a_host_that_asks_to_leave_leaves_with_all_its_agents_and_exits_0() {
         let results = dir.join("results");
         let first = second_epoch(&results, &gone, "left on request");
         assert!(first > at);
-        let replay = replay(&file, &results.join("membership.jsonl"), &dir);
+        let replay = replay(&file, &results.join("membership.jsonl"), &dir, 20);
         assert!(
             theta_rows(&results) == theta_rows(&replay),
             "leave at {at}: the final theta (the leavers' included) differs from the replay's"

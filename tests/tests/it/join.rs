@@ -72,7 +72,7 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
         Some(&theta),
         "the recorded initial theta"
     );
-    let replay = replay_membership(&file, &log_path, &dir);
+    let replay = replay_membership(&file, &log_path, &dir, 20);
     let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
     assert_eq!(
         deployed.len(),

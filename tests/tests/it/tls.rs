@@ -273,7 +273,7 @@ fn a_spare_identity_joins_the_running_deployment_over_mutual_tls() {
     let mut sp = dscp_tests::spec("paper-path-planning");
     sp.iterations = 200;
     std::fs::write(&file, sp.to_json_pretty()).unwrap();
-    let replay = replay_membership(&file, &log, &dir);
+    let replay = replay_membership(&file, &log, &dir, 20);
     assert!(
         theta_rows(&results) == theta_rows(&replay),
         "the run over TLS with a join differs from the replay of its log"
