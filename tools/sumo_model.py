@@ -394,7 +394,8 @@ class SumoModel:
     def __init__(self, scenario_path):
         self.ls, _ = sumo_modules()
         self.sc, self.p, self.where = scenario_params(scenario_path)
-        self.dir = tempfile.mkdtemp(prefix="dscp-sumo-pool-")
+        sweep_stale_pools()
+        self.dir = tempfile.mkdtemp(prefix=f"dscp-sumo-pool-{os.getpid()}-")
         start(self.ls, self.where, self.p["seed"], ["--save-state.rng", "true"])
         self.sig = signals_of(self.ls)
         if [s.id for s in self.sig] != self.p["signals"]:
@@ -432,6 +433,18 @@ class SumoModel:
         except Exception as e:
             raise ValueError(f"SUMO failed at t = {self.ls.simulation.getTime()}: {e}")
         return {"rewards": rewards, "features": self.ctl.features(), "used": 0}
+
+
+def sweep_stale_pools():
+    """Removes the pools of models that are gone: a model killed with SIGKILL (dscp run's
+    PR_SET_PDEATHSIG) cannot remove its own (`dscp-sumo-pool-<pid>-*`, the pid its owner's)."""
+    tmp = tempfile.gettempdir()
+    for name in os.listdir(tmp):
+        parts = name.split("-")
+        if not name.startswith("dscp-sumo-pool-") or len(parts) < 5 or not parts[3].isdigit():
+            continue
+        if not os.path.exists(f"/proc/{parts[3]}"):
+            shutil.rmtree(os.path.join(tmp, name), ignore_errors=True)
 
 
 def build_pool(ls, where, p, folder, ctl):
@@ -536,7 +549,11 @@ def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_
                 ctl.decide([rule(ctl, i) for i in range(len(sig))])
     finally:
         ls.close()
-    return tripinfo(trip, where["end"])
+    try:
+        return tripinfo(trip, where["end"])
+    finally:
+        if out_dir is None:
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def tripinfo(path, end):
@@ -573,8 +590,11 @@ def judge(args):
         json.dump({"theta": [[0.0] * (env["n_features"] * env["n_actions"])] * sc["graph"]["n"]}, f)
     seeds = [int(x) for x in args.seeds.split(",")]
     rows = {}
-    for label, theta in (("uniform", zero), ("final", args.theta)):
-        rows[label] = [drive(args.scenario, "dscp", seed, theta) for seed in seeds]
+    try:
+        for label, theta in (("uniform", zero), ("final", args.theta)):
+            rows[label] = [drive(args.scenario, "dscp", seed, theta) for seed in seeds]
+    finally:
+        shutil.rmtree(os.path.dirname(zero), ignore_errors=True)
     mean = lambda label, k: sum(r[k] for r in rows[label]) / len(seeds)
     print(f"sumo_model: delay on the whole demand (SUMO seeds {args.seeds}): {mean('uniform', 'delay'):.2f} s with theta = 0 -> "
           f"{mean('final', 'delay'):.2f} s with {args.theta}; trips {mean('uniform', 'trips'):.0f} -> {mean('final', 'trips'):.0f} "

@@ -105,7 +105,7 @@ impl RemoteModel {
                 // one. SIGKILL, not SIGTERM: tools/sumo_model.py catches SIGTERM to remove its
                 // pool of saved states, and a Python handler runs only once the interpreter
                 // has control again, so a model blocked in a wait could outlive its run; the
-                // price is that pool's folder left in the temporary directory. (Drop, the
+                // folder of a pool left behind is removed by the next model that starts. (Drop, the
                 // orderly stop, still sends SIGTERM first.) A run killed between the fork
                 // and the prctl is seen by the parent id.
                 let parent = std::process::id() as libc::pid_t;

@@ -45,6 +45,9 @@ pub struct MonitorState {
     /// The episode returns not yet in a row (Monte Carlo J).
     #[serde(default)]
     pub returns: ReturnWindow,
+    /// The monitor points given up at a decision (a restart must not wait for them).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub given_up: Vec<u64>,
 }
 
 impl<'a> Monitor<'a> {
@@ -108,6 +111,7 @@ impl<'a> Monitor<'a> {
                     m.rows = st.rows;
                     m.pending = st.pending;
                     m.returns = st.returns;
+                    m.given_up = st.given_up;
                 }
                 _ if every == 0 => {}
                 _ => {
@@ -207,6 +211,7 @@ impl<'a> Monitor<'a> {
             pending: self.pending.clone(),
             rows: self.rows.clone(),
             returns: self.returns.clone(),
+            given_up: self.given_up.clone(),
         }
     }
 
