@@ -4,22 +4,43 @@ use crate::*;
 
 impl Server {
     /// Waits until every agent (and the expected watchers) holds a liveliness token.
+    /// `evict_after`: a restart with `--evict-after`; an agent still missing that long after
+    /// the barrier began, while others are back, is left to the eviction (it is gone since
+    /// then), since the others may be waiting for its messages and would give up.
     pub(crate) async fn join_barrier(
         &mut self,
         inbox: &mut Inbox,
         join: Duration,
         expect_watchers: usize,
+        evict_after: Option<Duration>,
     ) -> Result<(), String> {
         let mut watchers = 0usize;
-        let deadline = Instant::now() + join;
+        let began = Instant::now();
+        let deadline = began + join;
+        let mut evict_at = evict_after.map(|e| began + e);
         let awaited = self.awaited();
         while awaited.iter().any(|i| !self.members.contains_key(i)) || watchers < expect_watchers {
-            let Some(m) = inbox.next_before(deadline).await else {
+            let until = evict_at.map_or(deadline, |e| e.min(deadline));
+            let Some(m) = inbox.next_before(until).await else {
                 let missing: Vec<usize> = awaited
                     .iter()
                     .copied()
                     .filter(|i| !self.members.contains_key(i))
                     .collect();
+                let now = Instant::now();
+                if now < deadline {
+                    // --evict-after has passed: with some agents back (and the watchers),
+                    // the missing are left to the eviction; otherwise look again shortly.
+                    if missing.len() < awaited.len() && watchers >= expect_watchers {
+                        tracing::warn!("env-server: agents {missing:?} are not back {:?} after the restart; going on without them (evicted unless they come back)", now - began);
+                        for i in missing {
+                            self.left_at.insert(i, began);
+                        }
+                        break;
+                    }
+                    evict_at = Some(now + Duration::from_millis(100));
+                    continue;
+                }
                 let e = format!("agents {missing:?} did not join within {join:?} ({watchers}/{expect_watchers} watchers)");
                 return self.abort(e).await;
             };
@@ -50,12 +71,20 @@ impl Server {
         Ok(())
     }
 
-    /// The ids the join barrier waits for: every id of 0..N but those evicted (a restart
-    /// after an eviction: they never come back). (A process for an id beyond N would be an
-    /// agent asking to join: it joins later.)
+    /// The ids the join barrier waits for: every id of 0..N but those a decision removed
+    /// last (a restart after an eviction or a leave: they do not come back, unless a later
+    /// decision let them join again). (A process for an id beyond N would be an agent asking
+    /// to join: it joins later.)
     pub(crate) fn awaited(&self) -> Vec<usize> {
         (0..self.setup.n())
-            .filter(|i| !self.evicted.contains(i))
+            .filter(|i| {
+                let last = self
+                    .decisions
+                    .iter()
+                    .rev()
+                    .find(|d| d.leave.contains(i) || d.join.iter().any(|j| j.id == *i));
+                !last.is_some_and(|d| d.leave.contains(i))
+            })
             .collect()
     }
 

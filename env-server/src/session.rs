@@ -75,7 +75,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             continue;
         }
         if s.summary.is_none()
-            && s.statuses.len() == s.expected.len()
+            && s.expected.iter().all(|i| s.statuses.contains_key(i))
             && s.env.completed() == s.total
             && s.monitor.complete()
         {
@@ -118,6 +118,7 @@ impl Session {
             elapsed_s: wall,
             decisions: self.server.decisions.clone(),
             previous: self.previous.clone(),
+            statuses: self.statuses.clone(),
         };
         net::state::save(&self.state_path, &st, self.sync_state)
     }

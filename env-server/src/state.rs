@@ -23,4 +23,7 @@ pub(crate) struct EnvState {
     /// the iteration `env` completed).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub(crate) previous: Option<EnvCheckpoint>,
+    /// The final statuses received: a leaver's is sent once, and it is gone after it.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub(crate) statuses: BTreeMap<usize, Status>,
 }

@@ -42,7 +42,7 @@ impl Session {
             }
             let waiting = if self.env.completed() < total {
                 self.env.waiting_for()
-            } else if self.statuses.len() < self.expected.len() {
+            } else if !self.expected.iter().all(|i| self.statuses.contains_key(i)) {
                 format!(
                     "the final status of agents {:?}",
                     self.expected
@@ -180,6 +180,8 @@ impl Session {
                 {
                     e.insert(s);
                     progressed = true;
+                    // Durable at once: a leaver sends it once and exits.
+                    self.save(self.wall())?;
                 } else {
                     self.server.note_drop(
                         DropKind::Duplicate,

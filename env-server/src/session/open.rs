@@ -129,9 +129,12 @@ impl Session {
             universe: epochs.universe(),
         };
         server.out.gen = server.gen();
+        // Evicted: removed without asking (a comeback is refused; no final status comes). An
+        // agent that left on request sent its status (in the checkpoint) and may join again.
         server.evicted = server
             .decisions
             .iter()
+            .filter(|d| !d.requested)
             .flat_map(|d| d.leave.iter().copied())
             .collect();
         let awaited = server.awaited().len();
@@ -157,7 +160,15 @@ impl Session {
             }
         }
         server
-            .join_barrier(&mut inbox, join, args.expect_watchers)
+            .join_barrier(
+                &mut inbox,
+                join,
+                args.expect_watchers,
+                decider
+                    .as_ref()
+                    .filter(|_| resumed.is_some())
+                    .map(|d| d.after),
+            )
             .await?;
         let go = Control {
             kind: ControlKind::Go,
@@ -174,9 +185,22 @@ impl Session {
         server.control(&go).await?;
         // A restart after decisions: agents that missed one learn it now.
         server.announce().await?;
-        println!("env-server: all {awaited} agents joined; starting");
+        let back = server
+            .awaited()
+            .iter()
+            .filter(|i| server.members.contains_key(i))
+            .count();
+        match back {
+            back if back < awaited => {
+                println!("env-server: {back} of {awaited} agents back; starting")
+            }
+            _ => println!("env-server: all {awaited} agents joined; starting"),
+        }
 
         let restarted = resumed.is_some();
+        let statuses = resumed
+            .as_ref()
+            .map_or(BTreeMap::new(), |st| st.statuses.clone());
         let mut previous: Option<EnvCheckpoint> = None;
         let (env, steps, elapsed_before, monitor_state) = match resumed {
             Some(st) => {
@@ -221,7 +245,7 @@ impl Session {
             previous,
             monitor,
             steps,
-            statuses: BTreeMap::new(),
+            statuses,
             out: Vec::new(),
             answered: false,
             summary: None,

@@ -1,0 +1,343 @@
+#!/usr/bin/env python3
+"""Faults in combination (issue 34): a nemesis and a checker, in the manner of Jepsen.
+
+Each trial deploys the paper scenario (the env-server and 10 agent processes on localhost)
+and, while it runs, injects a random schedule drawn from the trial's seed:
+
+  kill     SIGKILL of 1-3 agents at once (with the env-server in a quarter of them), each
+           restarted from its checkpoint 0.1-0.8 s later (less than --evict-after)
+  env      SIGKILL of the env-server alone, restarted 0.1-0.8 s later
+  pause    SIGSTOP of 1-3 processes (the env-server among the candidates) for 0.3-1.2 s, then
+           SIGCONT: longer than the resend timer, shorter than an eviction
+  evict    SIGKILL of one agent for good: `--evict-after` removes it, the iteration in flight is
+           redone without it
+  join     agent 10 joins live (`agent --join`) between two members
+  leave    one agent leaves gracefully (`--leave-at T`, drawn at the start)
+  faults   every process loses, copies and delays messages (`--fault-*`, seeded) in half of
+           the trials
+
+The checker, per trial: every process still running at the end exits 0; the run folder is
+complete; membership.jsonl records exactly the changes the schedule made (the leave, the
+eviction, the join, with the right ids); the final theta of every agent but the evicted one
+and every metrics.csv row (but wall time) are bit-identical to `dscp run --membership` of
+the recorded log (one row fewer is allowed after an eviction: a monitor point whose report
+the evicted agent never sent); no input was rejected but those the schedule explains (none
+here). One line per trial, a summary, and for a failing trial the command that runs it again.
+The schedule replays exactly; the moment each fault lands in the run does not (it is wall
+time), so a failure may need a few runs of its seed to show again.
+
+Not drawn (docs/MEMBERSHIP.md "Not yet" and issue 34): signals to the leaver or the joiner
+(a scripted leaver that dies after its last iteration makes the run wait), partitions (they
+need network namespaces: launch/netns.sh), agent hosts, TLS, served models.
+
+  python3 tools/nemesis.py --trials K [--seed S] [--first T] [--iterations I] [--out DIR]
+"""
+
+import argparse
+import json
+import os
+import random
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+N = 10  # agents of the paper scenario
+JOINER = 10
+EVICT_AFTER = 3.0
+MONITOR_EVERY = 20
+FAULTS = ["--fault-drop", "0.005", "--fault-duplicate", "0.01", "--fault-delay", "0.01", "--resend-after", "0.1"]
+
+
+def free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """One process of the deployment; `restart` starts the same command again (a new log)."""
+
+    def __init__(self, name, program, args, folder):
+        self.name, self.program, self.args, self.folder = name, program, args, folder
+        self.incarnation = 0
+        self.start()
+
+    def start(self):
+        self.log = os.path.join(self.folder, f"{self.name.replace(' ', '-')}.{self.incarnation}.log")
+        env = dict(os.environ, RUST_LOG="info", ZENOH_RUNTIME="(rx:(worker_threads:1),app:(worker_threads:1))")
+        with open(self.log, "w") as f:
+            self.p = subprocess.Popen([self.program] + self.args, stdout=f, stderr=subprocess.STDOUT,
+                                      stdin=subprocess.DEVNULL, env=env, cwd=ROOT)
+        self.incarnation += 1
+
+    def alive(self):
+        return self.p.poll() is None
+
+    def signal(self, sig):
+        if self.alive():
+            self.p.send_signal(sig)
+
+    def kill(self):
+        self.signal(signal.SIGKILL)
+        self.p.wait()
+
+    def logs(self):
+        text = ""
+        for k in range(self.incarnation):
+            path = os.path.join(self.folder, f"{self.name.replace(' ', '-')}.{k}.log")
+            text += open(path, errors="replace").read() if os.path.exists(path) else ""
+        return text
+
+
+def draw_schedule(rng, iterations):
+    """What a trial does: the faults flag, the leaver, and the timed events."""
+    plan = {"faults": rng.random() < 0.5, "leaver": None, "events": []}
+    if rng.random() < 0.4:
+        plan["leaver"] = (rng.randrange(N), rng.randint(iterations // 10, iterations // 2))
+    spared = {plan["leaver"][0]} if plan["leaver"] else set()
+    at = 0.3
+    evictee = None
+    for _ in range(rng.randint(2, 6)):
+        at += rng.uniform(0.0, 2.5)
+        kinds = ["kill", "kill", "env", "pause", "pause"]
+        if evictee is None:
+            kinds.append("evict")
+        if not any(e["kind"] == "join" for e in plan["events"]):
+            kinds.append("join")
+        kind = rng.choice(kinds)
+        e = {"kind": kind, "at": round(at, 3)}
+        candidates = [i for i in range(N) if i not in spared and i != evictee]
+        if kind == "kill":
+            e["agents"] = sorted(rng.sample(candidates, rng.randint(1, min(3, len(candidates)))))
+            e["env"] = rng.random() < 0.25
+            e["down"] = round(rng.uniform(0.1, 0.8), 3)
+        elif kind == "env":
+            e["down"] = round(rng.uniform(0.1, 0.8), 3)
+        elif kind == "pause":
+            e["agents"] = sorted(rng.sample(candidates, rng.randint(1, min(3, len(candidates)))))
+            e["env"] = rng.random() < 0.3
+            e["for"] = round(rng.uniform(0.3, 1.2), 3)
+        elif kind == "evict":
+            evictee = rng.choice(candidates)
+            e["agent"] = evictee
+            spared.add(evictee)
+        elif kind == "join":
+            e["neighbours"] = sorted(rng.sample([i for i in candidates if i != evictee], 2))
+        plan["events"].append(e)
+    # A joiner's neighbour evicted before the join is decided is refused by design: keep the
+    # evictee out of the joiner's neighbours.
+    for e in plan["events"]:
+        if e["kind"] == "join" and evictee in e["neighbours"]:
+            e["neighbours"] = sorted(rng.sample([i for i in range(N) if i not in spared], 2))
+    return plan
+
+
+def run_trial(args, k, folder):
+    rng = random.Random(f"nemesis-{args.seed}-{k}")
+    plan = draw_schedule(rng, args.iterations)
+    shutil.rmtree(folder, ignore_errors=True)
+    os.makedirs(os.path.join(folder, "state"))
+    sc = json.load(open(os.path.join(ROOT, "scenarios/paper-path-planning.json")))
+    sc["iterations"] = args.iterations
+    scenario = os.path.join(folder, "scenario.json")
+    json.dump(sc, open(scenario, "w"), indent=1)
+    bins = os.path.join(args.target, "release")
+    port = free_port()
+    run = f"nemesis-{k}"
+    common = ["--scenario", scenario, "--run", run]
+    fault_seed = rng.randrange(1 << 30)
+    faults = (lambda s: FAULTS + ["--fault-seed", str(fault_seed + s)]) if plan["faults"] else (lambda s: [])
+    results = os.path.join(folder, "results")
+    env = Proc("env-server", os.path.join(bins, "env-server"),
+               common + ["--listen", f"tcp/127.0.0.1:{port}", "--out", results, "--monitor-every", str(MONITOR_EVERY),
+                         "--evict-after", str(EVICT_AFTER)] + faults(0), folder)
+
+    def agent_args(i, extra):
+        return ["--id", str(i)] + common + ["--connect", f"tcp/127.0.0.1:{port}", "--state",
+                                            os.path.join(folder, "state", f"agent-{i}.json")] + extra + faults(100 + i)
+    agents = {}
+    for i in range(N):
+        extra = ["--leave-at", str(plan["leaver"][1])] if plan["leaver"] and plan["leaver"][0] == i else []
+        agents[i] = Proc(f"agent {i}", os.path.join(bins, "agent"), agent_args(i, extra), folder)
+    fates = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evicted": None, "joined": None,
+             "left": plan["leaver"][0] if plan["leaver"] else None, "skipped": 0}
+    # The schedule's clock starts with the run's first progress line.
+    deadline = time.time() + 60
+    while "env-server: iteration" not in env.logs():
+        if time.time() > deadline or not env.alive():
+            return plan, fates, ["the run did not start"], folder
+        time.sleep(0.05)
+    t0 = time.time()
+    for e in plan["events"]:
+        time.sleep(max(0.0, t0 + e["at"] - time.time()))
+        if not env.alive() and e["kind"] != "env":
+            fates["skipped"] += 1  # the run is over
+            continue
+        kind = e["kind"]
+        if kind in ("kill", "env"):
+            victims = [agents[i] for i in e.get("agents", []) if agents[i].alive()]
+            if kind == "env" or e.get("env"):
+                victims.append(env)
+            if not victims or not env.alive():
+                fates["skipped"] += 1
+                continue
+            for p in victims:
+                p.signal(signal.SIGKILL)
+            for p in victims:
+                p.p.wait()
+            time.sleep(e["down"])
+            for p in victims:
+                p.start()
+            fates["kills"] += len(victims)
+            fates["restarts"] += len(victims)
+            fates["env_restarts"] += int(env in victims)
+        elif kind == "pause":
+            victims = [agents[i] for i in e["agents"] if agents[i].alive()] + ([env] if e["env"] else [])
+            for p in victims:
+                p.signal(signal.SIGSTOP)
+            time.sleep(e["for"])
+            for p in victims:
+                p.signal(signal.SIGCONT)
+            fates["pauses"] += len(victims)
+        elif kind == "evict":
+            agents[e["agent"]].kill()
+            fates["evicted"] = e["agent"]
+            fates["kills"] += 1
+        elif kind == "join":
+            agents[JOINER] = Proc(f"agent {JOINER}", os.path.join(bins, "agent"),
+                                  agent_args(JOINER, ["--join", "--neighbours", ",".join(map(str, e["neighbours"]))]), folder)
+            fates["joined"] = JOINER
+    failures = []
+    procs = [env] + [p for i, p in agents.items() if i != fates["evicted"]]
+    end = time.time() + args.timeout
+    for p in procs:
+        try:
+            code = p.p.wait(timeout=max(0.1, end - time.time()))
+        except subprocess.TimeoutExpired:
+            failures.append(f"{p.name} still runs {args.timeout} s after the schedule (a hang)")
+            continue
+        if code != 0:
+            failures.append(f"{p.name} exited {code}: {last_error(p.logs())}")
+    for p in procs:
+        if p.alive():
+            p.kill()
+    if failures:
+        return plan, fates, failures, folder
+    return plan, fates, check(args, plan, fates, scenario, results, folder, [env] + list(agents.values())), folder
+
+
+def last_error(text):
+    lines = [l for l in text.splitlines() if "ERROR" in l or "error" in l.lower()]
+    return (lines[-1] if lines else (text.splitlines() or [""])[-1])[-300:]
+
+
+def check(args, plan, fates, scenario, results, folder, procs):
+    failures = []
+    for f in ("config.json", "metrics.csv", "final_theta.json", "summary.json"):
+        if not os.path.exists(os.path.join(results, f)):
+            failures.append(f"the run folder lacks {f}")
+    if failures:
+        return failures
+    log = os.path.join(results, "membership.jsonl")
+    epochs = [json.loads(l) for l in open(log)] if os.path.exists(log) else []
+    removed, added = set(), set()
+    for a, b in zip(epochs, epochs[1:]):
+        removed |= set(a["members"]) - set(b["members"])
+        added |= set(b["members"]) - set(a["members"])
+    want_removed = {x for x in (fates["left"], fates["evicted"]) if x is not None}
+    want_added = {fates["joined"]} if fates["joined"] is not None else set()
+    if removed != want_removed or added != want_added:
+        failures.append(f"membership.jsonl removes {sorted(removed)} and adds {sorted(added)}; the schedule "
+                        f"removed {sorted(want_removed)} and added {sorted(want_added)}")
+    replay = os.path.join(folder, "replay")
+    cmd = [os.path.join(args.target, "release", "dscp"), "run", scenario, "--eval-every", str(MONITOR_EVERY), "--out", replay]
+    if epochs:
+        cmd += ["--membership", log]
+    r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT)
+    if r.returncode != 0:
+        return failures + [f"the replay failed: {r.stderr.strip()[-300:]}"]
+    bits = lambda path: [[float.hex(x) for x in row] for row in json.load(open(os.path.join(path, "final_theta.json")))["theta"]]
+    deployed, local = bits(results), bits(replay)
+    differ = [i for i in range(len(local)) if i != fates["evicted"] and (i >= len(deployed) or deployed[i] != local[i])]
+    if differ:
+        failures.append(f"final theta of agents {differ} differs from the replay's")
+    rows = lambda path: {l.split(",")[0]: l.split(",")[:4] + l.split(",")[5:] for l in open(os.path.join(path, "metrics.csv")).read().splitlines()[1:]}
+    dm, lm = rows(results), rows(replay)
+    bad = [t for t, row in dm.items() if lm.get(t) != row]
+    if bad:
+        failures.append(f"metrics.csv rows of iterations {bad[:5]} differ from the replay's")
+    if len(dm) + (1 if fates["evicted"] is not None else 0) < len(lm):
+        failures.append(f"{len(dm)} metrics rows deployed, {len(lm)} replayed")
+    fates["rows"] = len(dm)
+    rejected = [l for p in procs for l in p.logs().splitlines() if "rejected input" in l]
+    dropped = json.load(open(os.path.join(results, "summary.json"))).get("dropped", 0)
+    if rejected or dropped:
+        failures.append(f"{max(len(rejected), dropped)} inputs rejected, e.g. {rejected[0][-200:] if rejected else ''}")
+    fates["injected"] = injected(procs)
+    return failures
+
+
+def injected(procs):
+    """The message faults the processes report (`faults injected: L lost, D duplicated, H delayed`)."""
+    total = [0, 0, 0]
+    for p in procs:
+        for line in p.logs().splitlines():
+            if "faults injected: " not in line:
+                continue
+            rest = line.split("faults injected: ")[1]
+            for k, what in enumerate(("lost", "duplicated", "delayed")):
+                for part in rest.replace(";", ",").split(","):
+                    if what in part and part.split()[0].isdigit():
+                        total[k] += int(part.split()[0])
+    return total
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--trials", type=int, default=20)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--first", type=int, default=0, help="the first trial's number (to run one again)")
+    ap.add_argument("--iterations", type=int, default=300)
+    ap.add_argument("--timeout", type=float, default=240.0, help="seconds the processes get to end after the schedule")
+    ap.add_argument("--out", default=os.path.join(ROOT, "results", "nemesis"))
+    ap.add_argument("--target", default=os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target")))
+    ap.add_argument("--keep", action="store_true", help="keep the folders of trials that pass")
+    args = ap.parse_args()
+    total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
+             "lost": 0, "duplicated": 0, "delayed": 0}
+    failed = []
+    started = time.time()
+    for k in range(args.first, args.first + args.trials):
+        folder = os.path.join(args.out, f"trial-{k}")
+        t = time.time()
+        plan, fates, failures, folder = run_trial(args, k, folder)
+        inj = fates.get("injected", [0, 0, 0])
+        for key in ("kills", "restarts", "env_restarts", "pauses"):
+            total[key] += fates[key]
+        total["evictions"] += fates["evicted"] is not None
+        total["joins"] += fates["joined"] is not None
+        total["leaves"] += fates["left"] is not None
+        for key, n in zip(("lost", "duplicated", "delayed"), inj):
+            total[key] += n
+        what = (f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
+                f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, "
+                f"messages {inj[0]} lost {inj[1]} copied {inj[2]} delayed")
+        verdict = "ok" if not failures else "FAILED: " + "; ".join(failures)
+        print(f"trial {k} (seed {args.seed}): {what}; {time.time() - t:.1f} s: {verdict}", flush=True)
+        if failures:
+            failed.append(k)
+            print(f"  again: launch/nemesis.sh --seed {args.seed} --first {k} --trials 1 (folder {folder})", flush=True)
+        elif not args.keep:
+            shutil.rmtree(folder, ignore_errors=True)
+    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "lost", "duplicated", "delayed"))
+    print(f"nemesis: {args.trials} trials in {time.time() - started:.0f} s, {len(failed)} failed {failed}; faults: "
+          + ", ".join(f"{v} {k}" for k, v in total.items()) + f" ({faults} in all)", flush=True)
+    sys.exit(1 if failed else 0)
+
+
+if __name__ == "__main__":
+    main()
