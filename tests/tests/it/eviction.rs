@@ -167,3 +167,73 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
     assert_eq!(metrics(&results), metrics(&replay), "metrics.csv");
     println!("agent 3 left from iteration {first}; bit-identical to the replay");
 }
+
+/// The env-server SIGKILLed after a graceful leave and again after an agent died, before the
+/// eviction was due (found by launch/nemesis.sh, seed 1 trial 1): the restarted env-server
+/// must not wait for the dead agent at its join barrier (the others wait for its messages),
+/// but go on and evict it; the leaver's final status, sent once before it exited, must
+/// survive the restart; and the run must end only with every survivor's status. Before the
+/// fixes the run failed (the barrier), or wrote zeros for the leaver's or a survivor's theta.
+#[test]
+fn an_env_server_restarted_after_a_leave_and_before_an_eviction_loses_nothing() {
+    let _one = serial();
+    let env_extra = ["--monitor-every", "20", "--evict-after", "3"];
+    let leave = |i: usize| match i {
+        3 => vec!["--leave-at".to_string(), "20".to_string()],
+        _ => vec![],
+    };
+    let (dir, file, port, common, mut procs) =
+        paper_deployment("leave-evict-restart", 200, &env_extra, leave);
+    let mut env = procs.remove(0);
+    assert!(
+        env.wait_log("env-server: agent 3 exited", Duration::from_secs(120)),
+        "agent 3 did not leave; env-server log:\n{}",
+        tail(&env.log_text(), 3000)
+    );
+    // Agent 6 dies for good, and the env-server dies before --evict-after has passed.
+    procs[6].child.kill().unwrap();
+    let _ = procs[6].child.wait();
+    std::thread::sleep(Duration::from_millis(300));
+    env.child.kill().unwrap();
+    let _ = env.child.wait();
+    let mut env = env_server(&dir, &common, port, &env_extra);
+    for p in std::iter::once(&mut env).chain(
+        procs
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| *i != 6)
+            .map(|(_, p)| p),
+    ) {
+        match p.wait_for(Duration::from_secs(300)) {
+            Some(s) if s.success() => {}
+            other => panic!(
+                "{} ended with {other:?}; log:\n{}",
+                p.name,
+                tail(&p.log_text(), 3000)
+            ),
+        }
+    }
+    let results = dir.join("results");
+    let log_path = results.join("membership.jsonl");
+    let log = std::fs::read_to_string(&log_path).unwrap();
+    let m = common::protocol::membership::Membership::from_jsonl(&log, "membership.jsonl").unwrap();
+    let last = m.epochs().last().unwrap();
+    // (The leave and the eviction may take effect at one boundary: one epoch then.)
+    assert!(
+        m.epochs().len() >= 2
+            && !last.is_member(3)
+            && !last.is_member(6)
+            && last.cause.contains("evicted [6]"),
+        "membership.jsonl:\n{log}"
+    );
+    let replay = replay(&file, &log_path, &dir, 20);
+    let (deployed, local) = (theta_rows(&results), theta_rows(&replay));
+    for i in (0..10).filter(|&i| i != 6) {
+        assert!(
+            deployed[i] == local[i],
+            "agent {i}: the deployed final theta differs from the replay's"
+        );
+    }
+    let rows = assert_metrics_match_replay_but_one(&results, &replay, 200);
+    println!("the leaver's and every survivor's final theta and {rows} metrics rows bit-identical to the replay");
+}
