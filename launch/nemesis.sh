@@ -2,7 +2,7 @@
 # Faults in combination: a nemesis and a checker (tools/nemesis.py has the whole description).
 #
 #   launch/nemesis.sh [--trials K (20)] [--seed S (1)] [--first T] [--iterations I (300)]
-#                     [--out DIR (results/nemesis)] [--keep]
+#                     [--out DIR (results/nemesis)] [--hosts] [--keep]
 #
 # Each trial deploys the paper scenario on localhost under a random schedule of kills and
 # restarts (agents and the env-server), pauses (SIGSTOP/SIGCONT), an eviction, a live join,

@@ -15,6 +15,9 @@ and, while it runs, injects a random schedule drawn from the trial's seed:
   leave    one agent leaves gracefully (`--leave-at T`, drawn at the start)
   faults   every process loses, copies and delays messages (`--fault-*`, seeded) in half of
            the trials
+  hosts    with --hosts, in half the trials two agent hosts of 3 agents each (`agent --ids`)
+           beside single-agent processes: a kill, pause or eviction of one of their agents
+           is one of the whole host
 
 The checker, per trial: every process still running at the end exits 0; the run folder is
 complete; membership.jsonl records exactly the changes the schedule made (the leave, the
@@ -28,9 +31,10 @@ time), so a failure may need a few runs of its seed to show again.
 
 Not drawn (docs/MEMBERSHIP.md "Not yet" and issue 34): signals to the leaver or the joiner
 (a scripted leaver that dies after its last iteration makes the run wait), partitions (they
-need network namespaces: launch/netns.sh), agent hosts, TLS, served models.
+need network namespaces: launch/netns.sh), TLS, served models, edge changes.
 
   python3 tools/nemesis.py --trials K [--seed S] [--first T] [--iterations I] [--out DIR]
+                           [--hosts] [--keep]
 """
 
 import argparse
@@ -93,11 +97,16 @@ class Proc:
         return text
 
 
-def draw_schedule(rng, iterations):
-    """What a trial does: the faults flag, the leaver, and the timed events."""
-    plan = {"faults": rng.random() < 0.5, "leaver": None, "events": []}
+def draw_schedule(rng, iterations, hosts):
+    """What a trial does: the faults flag, the agent hosts, the leaver, and the timed events."""
+    plan = {"faults": rng.random() < 0.5, "hosts": [], "leaver": None, "events": []}
+    if hosts and rng.random() < 0.5:
+        order = rng.sample(range(N), N)
+        plan["hosts"] = [sorted(order[0:3]), sorted(order[3:6])]
+    hosted = {i for h in plan["hosts"] for i in h}
+    process_of = lambda i: next((h for h in plan["hosts"] if i in h), [i])
     if rng.random() < 0.4:
-        plan["leaver"] = (rng.randrange(N), rng.randint(iterations // 10, iterations // 2))
+        plan["leaver"] = (rng.choice([i for i in range(N) if i not in hosted]), rng.randint(iterations // 10, iterations // 2))
     spared = {plan["leaver"][0]} if plan["leaver"] else set()
     at = 0.3
     evictee = None
@@ -110,7 +119,7 @@ def draw_schedule(rng, iterations):
             kinds.append("join")
         kind = rng.choice(kinds)
         e = {"kind": kind, "at": round(at, 3)}
-        candidates = [i for i in range(N) if i not in spared and i != evictee]
+        candidates = [i for i in range(N) if i not in spared]
         if kind == "kill":
             e["agents"] = sorted(rng.sample(candidates, rng.randint(1, min(3, len(candidates)))))
             e["env"] = rng.random() < 0.25
@@ -124,21 +133,21 @@ def draw_schedule(rng, iterations):
         elif kind == "evict":
             evictee = rng.choice(candidates)
             e["agent"] = evictee
-            spared.add(evictee)
+            spared |= set(process_of(evictee))  # a host goes with all its agents
         elif kind == "join":
-            e["neighbours"] = sorted(rng.sample([i for i in candidates if i != evictee], 2))
+            e["neighbours"] = sorted(rng.sample(candidates, 2))
         plan["events"].append(e)
     # A joiner's neighbour evicted before the join is decided is refused by design: keep the
-    # evictee out of the joiner's neighbours.
+    # evicted process's agents out of the joiner's neighbours.
     for e in plan["events"]:
-        if e["kind"] == "join" and evictee in e["neighbours"]:
+        if e["kind"] == "join" and spared & set(e["neighbours"]):
             e["neighbours"] = sorted(rng.sample([i for i in range(N) if i not in spared], 2))
     return plan
 
 
 def run_trial(args, k, folder):
     rng = random.Random(f"nemesis-{args.seed}-{k}")
-    plan = draw_schedule(rng, args.iterations)
+    plan = draw_schedule(rng, args.iterations, args.hosts)
     shutil.rmtree(folder, ignore_errors=True)
     os.makedirs(os.path.join(folder, "state"))
     sc = json.load(open(os.path.join(ROOT, "scenarios/paper-path-planning.json")))
@@ -159,10 +168,20 @@ def run_trial(args, k, folder):
     def agent_args(i, extra):
         return ["--id", str(i)] + common + ["--connect", f"tcp/127.0.0.1:{port}", "--state",
                                             os.path.join(folder, "state", f"agent-{i}.json")] + extra + faults(100 + i)
-    agents = {}
-    for i in range(N):
+    agents = {}  # id -> its process (an agent host's for each of its agents)
+    for h in plan["hosts"]:
+        ids = ",".join(map(str, h))
+        host = Proc(f"agent host {ids}", os.path.join(bins, "agent"),
+                    ["--ids", ids] + common + ["--connect", f"tcp/127.0.0.1:{port}", "--state",
+                                               os.path.join(folder, "state")] + faults(100 + h[0]), folder)
+        host.ids = h
+        for i in h:
+            agents[i] = host
+    for i in (i for i in range(N) if i not in agents):
         extra = ["--leave-at", str(plan["leaver"][1])] if plan["leaver"] and plan["leaver"][0] == i else []
         agents[i] = Proc(f"agent {i}", os.path.join(bins, "agent"), agent_args(i, extra), folder)
+        agents[i].ids = [i]
+    unique = lambda ps: list({id(p): p for p in ps}.values())
     fates = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evicted": None, "joined": None,
              "left": plan["leaver"][0] if plan["leaver"] else None, "skipped": 0}
     # The schedule's clock starts with the run's first progress line.
@@ -179,7 +198,7 @@ def run_trial(args, k, folder):
             continue
         kind = e["kind"]
         if kind in ("kill", "env"):
-            victims = [agents[i] for i in e.get("agents", []) if agents[i].alive()]
+            victims = unique(agents[i] for i in e.get("agents", []) if agents[i].alive())
             if kind == "env" or e.get("env"):
                 victims.append(env)
             if not victims or not env.alive():
@@ -196,7 +215,7 @@ def run_trial(args, k, folder):
             fates["restarts"] += len(victims)
             fates["env_restarts"] += int(env in victims)
         elif kind == "pause":
-            victims = [agents[i] for i in e["agents"] if agents[i].alive()] + ([env] if e["env"] else [])
+            victims = unique(agents[i] for i in e["agents"] if agents[i].alive()) + ([env] if e["env"] else [])
             for p in victims:
                 p.signal(signal.SIGSTOP)
             time.sleep(e["for"])
@@ -205,14 +224,16 @@ def run_trial(args, k, folder):
             fates["pauses"] += len(victims)
         elif kind == "evict":
             agents[e["agent"]].kill()
-            fates["evicted"] = e["agent"]
+            fates["evicted"] = agents[e["agent"]].ids
             fates["kills"] += 1
         elif kind == "join":
             agents[JOINER] = Proc(f"agent {JOINER}", os.path.join(bins, "agent"),
                                   agent_args(JOINER, ["--join", "--neighbours", ",".join(map(str, e["neighbours"]))]), folder)
+            agents[JOINER].ids = [JOINER]
             fates["joined"] = JOINER
     failures = []
-    procs = [env] + [p for i, p in agents.items() if i != fates["evicted"]]
+    evicted = fates["evicted"] or []
+    procs = [env] + unique(p for i, p in agents.items() if i not in evicted)
     end = time.time() + args.timeout
     for p in procs:
         try:
@@ -227,7 +248,7 @@ def run_trial(args, k, folder):
             p.kill()
     if failures:
         return plan, fates, failures, folder
-    return plan, fates, check(args, plan, fates, scenario, results, folder, [env] + list(agents.values())), folder
+    return plan, fates, check(args, plan, fates, scenario, results, folder, [env] + unique(agents.values())), folder
 
 
 def last_error(text):
@@ -248,7 +269,7 @@ def check(args, plan, fates, scenario, results, folder, procs):
     for a, b in zip(epochs, epochs[1:]):
         removed |= set(a["members"]) - set(b["members"])
         added |= set(b["members"]) - set(a["members"])
-    want_removed = {x for x in (fates["left"], fates["evicted"]) if x is not None}
+    want_removed = set(fates["evicted"] or []) | ({fates["left"]} if fates["left"] is not None else set())
     want_added = {fates["joined"]} if fates["joined"] is not None else set()
     if removed != want_removed or added != want_added:
         failures.append(f"membership.jsonl removes {sorted(removed)} and adds {sorted(added)}; the schedule "
@@ -262,7 +283,7 @@ def check(args, plan, fates, scenario, results, folder, procs):
         return failures + [f"the replay failed: {r.stderr.strip()[-300:]}"]
     bits = lambda path: [[float.hex(x) for x in row] for row in json.load(open(os.path.join(path, "final_theta.json")))["theta"]]
     deployed, local = bits(results), bits(replay)
-    differ = [i for i in range(len(local)) if i != fates["evicted"] and (i >= len(deployed) or deployed[i] != local[i])]
+    differ = [i for i in range(len(local)) if i not in (fates["evicted"] or []) and (i >= len(deployed) or deployed[i] != local[i])]
     if differ:
         failures.append(f"final theta of agents {differ} differs from the replay's")
     rows = lambda path: {l.split(",")[0]: l.split(",")[:4] + l.split(",")[5:] for l in open(os.path.join(path, "metrics.csv")).read().splitlines()[1:]}
@@ -306,6 +327,7 @@ def main():
     ap.add_argument("--out", default=os.path.join(ROOT, "results", "nemesis"))
     ap.add_argument("--target", default=os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target")))
     ap.add_argument("--keep", action="store_true", help="keep the folders of trials that pass")
+    ap.add_argument("--hosts", action="store_true", help="in half the trials two agent hosts of 3 agents each (`agent --ids`) beside single-agent processes")
     args = ap.parse_args()
     total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
              "lost": 0, "duplicated": 0, "delayed": 0}
@@ -323,7 +345,8 @@ def main():
         total["leaves"] += fates["left"] is not None
         for key, n in zip(("lost", "duplicated", "delayed"), inj):
             total[key] += n
-        what = (f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
+        what = ((f"hosts {plan['hosts']}, " if plan["hosts"] else "") +
+                f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
                 f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, "
                 f"messages {inj[0]} lost {inj[1]} copied {inj[2]} delayed")
         verdict = "ok" if not failures else "FAILED: " + "; ".join(failures)

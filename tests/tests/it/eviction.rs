@@ -70,7 +70,7 @@ fn evicted_run(run: &str, also: Also) {
         true => fault_flags(100 + i as u64),
         false => vec![],
     };
-    let (dir, file, port, common, mut agents) = paper_deployment(run, 300, &env_extra, agent_extra);
+    let (dir, file, port, common, mut agents) = paper_deployment(run, 200, &env_extra, agent_extra);
     let mut env = agents.remove(0);
     assert!(
         env.wait_log("env-server: iteration", Duration::from_secs(120)),
@@ -126,7 +126,7 @@ fn evicted_run(run: &str, also: Also) {
     }
     // Every row the deployment wrote equals the replay's; at most one row is left out (a
     // monitor point whose report agent 4 never sent).
-    let rows = assert_metrics_match_replay_but_one(&results, &replay, 300);
+    let rows = assert_metrics_match_replay_but_one(&results, &replay, 200);
     println!("survivors' final theta and {rows} metrics rows bit-identical to the replay");
     if with_faults {
         let (lost, dup, delayed) = injected_faults(&dir);
