@@ -8,7 +8,7 @@
 use dscp_tests::deploy::{
     agent, assert_metrics_match_replay_but_one, env_server, expect_refusal, fault_flags,
     injected_faults, metrics_rows as metrics, paper_deployment, replay_membership as replay,
-    second_epoch, serial, tail, theta_rows,
+    second_epoch, serial, tail, theta_rows, Proc,
 };
 use std::time::Duration;
 
@@ -32,6 +32,26 @@ fn eviction_under_lost_copied_and_delayed_messages_matches_the_replay() {
 #[test]
 fn an_env_server_restarted_after_an_eviction_resumes_it() {
     evicted_run("evict-restart", Also::EnvRestart);
+}
+
+/// Waits for the env-server and every agent but `gone` to exit 0 (300 s each at most).
+fn expect_success_but(env: &mut Proc, agents: &mut [Proc], gone: usize) {
+    for p in std::iter::once(env).chain(
+        agents
+            .iter_mut()
+            .enumerate()
+            .filter(|(i, _)| *i != gone)
+            .map(|(_, p)| p),
+    ) {
+        match p.wait_for(Duration::from_secs(300)) {
+            Some(s) if s.success() => {}
+            other => panic!(
+                "{} ended with {other:?}; log:\n{}",
+                p.name,
+                tail(&p.log_text(), 3000)
+            ),
+        }
+    }
 }
 
 /// What happens besides the eviction.
@@ -94,22 +114,7 @@ fn evicted_run(run: &str, also: Also) {
         env = env_server(&dir, &common, port, &env_extra);
         println!("env-server killed after decision 1 and restarted");
     }
-    for p in std::iter::once(&mut env).chain(
-        agents
-            .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| *i != 4)
-            .map(|(_, p)| p),
-    ) {
-        match p.wait_for(Duration::from_secs(300)) {
-            Some(s) if s.success() => {}
-            other => panic!(
-                "{} ended with {other:?}; log:\n{}",
-                p.name,
-                tail(&p.log_text(), 3000)
-            ),
-        }
-    }
+    expect_success_but(&mut env, &mut agents, 4);
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
     let first = second_epoch(&results, &[4], "evicted [4]");
@@ -197,22 +202,7 @@ fn an_env_server_restarted_after_a_leave_and_before_an_eviction_loses_nothing() 
     env.child.kill().unwrap();
     let _ = env.child.wait();
     let mut env = env_server(&dir, &common, port, &env_extra);
-    for p in std::iter::once(&mut env).chain(
-        procs
-            .iter_mut()
-            .enumerate()
-            .filter(|(i, _)| *i != 6)
-            .map(|(_, p)| p),
-    ) {
-        match p.wait_for(Duration::from_secs(300)) {
-            Some(s) if s.success() => {}
-            other => panic!(
-                "{} ended with {other:?}; log:\n{}",
-                p.name,
-                tail(&p.log_text(), 3000)
-            ),
-        }
-    }
+    expect_success_but(&mut env, &mut procs, 6);
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
     let log = std::fs::read_to_string(&log_path).unwrap();
