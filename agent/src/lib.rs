@@ -582,6 +582,14 @@ impl Agent {
         if self.finished {
             let status = self.status();
             self.out.send(&self.keys.status(self.id), &status).await?;
+        } else if self.asked_to_leave {
+            // Not decided yet: the request may have been lost with an env-server that
+            // restarted (a restarted one asks for everything held); it ignores a copy.
+            let status = Status {
+                leaving: true,
+                ..self.status()
+            };
+            self.out.send(&self.keys.status(self.id), &status).await?;
         }
         Ok(())
     }

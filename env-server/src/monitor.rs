@@ -374,6 +374,16 @@ impl<'a> Monitor<'a> {
         Ok(true)
     }
 
+    /// At monitor point t: the earliest point without a row from before t - every, if any.
+    /// The agents keep their last two reports (t and t - every), so one still missing from
+    /// t - every must be asked for now, before they drop it; a silence may come too late.
+    pub fn overdue(&self, t: u64) -> Option<u64> {
+        if self.every == 0 || !t.is_multiple_of(self.every) || t < 2 * self.every {
+            return None;
+        }
+        self.first_missing(t - self.every)
+    }
+
     /// True once every monitor point up to the end has its row.
     pub fn complete(&self) -> bool {
         self.first_missing(self.total).is_none()

@@ -12,6 +12,9 @@ impl Session {
     pub(super) async fn episode_done(&mut self, t: u64) -> Result<(), String> {
         let total = self.total;
         self.progress_line(t);
+        if let Some(m) = self.monitor.overdue(t) {
+            self.server.request_resend(m, None).await?;
+        }
         // Agents that left on request at this boundary are needed by nobody now (every member
         // acted in all of episode t, so has completed t - 1).
         let done: Vec<usize> = self
