@@ -5,8 +5,11 @@ use crate::*;
 impl Server {
     /// Waits until every agent (and the expected watchers) holds a liveliness token.
     /// `evict_after`: a restart with `--evict-after`; an agent still missing that long after
-    /// the barrier began, while others are back, is left to the eviction (it is gone since
-    /// then), since the others may be waiting for its messages and would give up.
+    /// the barrier began (5 s at least: the agents' sessions reconnect with a back-off of
+    /// up to 4 s, and a host's agents show up after the host), while others are back, is
+    /// left to the eviction: it counts as gone from then, so it is evicted `--evict-after`
+    /// later unless it comes back, since the others may be waiting for its messages and
+    /// would give up.
     pub(crate) async fn join_barrier(
         &mut self,
         inbox: &mut Inbox,
@@ -17,7 +20,7 @@ impl Server {
         let mut watchers = 0usize;
         let began = Instant::now();
         let deadline = began + join;
-        let mut evict_at = evict_after.map(|e| began + e);
+        let mut evict_at = evict_after.map(|e| began + e.max(Duration::from_secs(5)));
         let awaited = self.awaited();
         while awaited.iter().any(|i| !self.members.contains_key(i)) || watchers < expect_watchers {
             let until = evict_at.map_or(deadline, |e| e.min(deadline));
@@ -34,7 +37,7 @@ impl Server {
                     if missing.len() < awaited.len() && watchers >= expect_watchers {
                         tracing::warn!("env-server: agents {missing:?} are not back {:?} after the restart; going on without them (evicted unless they come back)", now - began);
                         for i in missing {
-                            self.left_at.insert(i, began);
+                            self.left_at.insert(i, now);
                         }
                         break;
                     }
