@@ -80,15 +80,18 @@ impl Server {
     /// to join: it joins later.)
     pub(crate) fn awaited(&self) -> Vec<usize> {
         (0..self.setup.n())
-            .filter(|i| {
-                let last = self
-                    .decisions
-                    .iter()
-                    .rev()
-                    .find(|d| d.leave.contains(i) || d.join.iter().any(|j| j.id == *i));
-                !last.is_some_and(|d| d.leave.contains(i))
-            })
+            .filter(|&i| self.removed_by(i).is_none())
             .collect()
+    }
+
+    /// The decision that removed agent `id`, if the last decision naming it removed it (a
+    /// former leaver may have joined again).
+    pub(crate) fn removed_by(&self, id: usize) -> Option<&Decision> {
+        self.decisions
+            .iter()
+            .rev()
+            .find(|d| d.leave.contains(&id) || d.join.iter().any(|j| j.id == id))
+            .filter(|d| d.leave.contains(&id))
     }
 
     /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
@@ -109,13 +112,7 @@ impl Server {
                 }
                 self.left_at.insert(id, Instant::now());
                 if iteration > 0 && !ending {
-                    // The last decision naming it (a former leaver may have joined again).
-                    let last = self
-                        .decisions
-                        .iter()
-                        .rev()
-                        .find(|d| d.leave.contains(&id) || d.join.iter().any(|j| j.id == id));
-                    if let Some(d) = last.filter(|d| d.leave.contains(&id)) {
+                    if let Some(d) = self.removed_by(id) {
                         // Not a member any more: nothing waits for it.
                         tracing::info!(
                             "env-server: agent {id} exited at iteration {iteration} (removed from iteration {}: {})",

@@ -75,7 +75,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             continue;
         }
         if s.summary.is_none()
-            && s.expected.iter().all(|i| s.statuses.contains_key(i))
+            && s.statuses_missing().is_empty()
             && s.env.completed() == s.total
             && s.monitor.complete()
         {
@@ -98,6 +98,15 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
 }
 
 impl Session {
+    /// The agents whose final status ends the run and has not come yet.
+    fn statuses_missing(&self) -> Vec<usize> {
+        self.expected
+            .iter()
+            .copied()
+            .filter(|i| !self.statuses.contains_key(i))
+            .collect()
+    }
+
     /// Seconds of the run so far (before this process too).
     fn wall(&self) -> f64 {
         self.elapsed_before + self.started.elapsed().as_secs_f64()

@@ -40,17 +40,11 @@ impl Session {
                 );
                 return Ok(false);
             }
+            let missing = self.statuses_missing();
             let waiting = if self.env.completed() < total {
                 self.env.waiting_for()
-            } else if !self.expected.iter().all(|i| self.statuses.contains_key(i)) {
-                format!(
-                    "the final status of agents {:?}",
-                    self.expected
-                        .iter()
-                        .copied()
-                        .filter(|i| !self.statuses.contains_key(i))
-                        .collect::<Vec<_>>()
-                )
+            } else if !missing.is_empty() {
+                format!("the final status of agents {missing:?}")
             } else {
                 self.monitor.waiting_for()
             };

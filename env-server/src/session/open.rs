@@ -198,19 +198,16 @@ impl Session {
         }
 
         let restarted = resumed.is_some();
-        let statuses = resumed
-            .as_ref()
-            .map_or(BTreeMap::new(), |st| st.statuses.clone());
         let mut previous: Option<EnvCheckpoint> = None;
-        let (env, steps, elapsed_before, monitor_state) = match resumed {
+        let (env, steps, elapsed_before, monitor_state, statuses) = match resumed {
             Some(st) => {
                 let env = EnvCore::restore(epochs.at(st.env.completed).clone(), &st.env).map_err(
                     |e| format!("checkpoint {}: field `env`: {e}", state_path.display()),
                 )?;
                 previous = st.previous;
-                (env, st.steps, st.elapsed_s, Some(st.monitor))
+                (env, st.steps, st.elapsed_s, Some(st.monitor), st.statuses)
             }
-            None => (EnvCore::new(setup.clone()), 0, 0.0, None),
+            None => (EnvCore::new(setup.clone()), 0, 0.0, None, BTreeMap::new()),
         };
         let last_checkpoint = env.checkpoint();
         let monitor = monitor::Monitor::new(
