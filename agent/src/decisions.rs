@@ -170,20 +170,35 @@ impl Agent {
         // later is not current any more.
         out.clear();
         let want = b - 1;
-        let Some(c) = self.saved.iter().find(|c| c.completed == want).cloned() else {
-            return Err(format!(
-                "agent {}: the env-server redoes iteration {b}, but this agent holds no checkpoint of iteration {want} (only of {:?})",
-                self.id,
-                self.saved.iter().map(|c| c.completed).collect::<Vec<_>>()
-            ));
-        };
-        self.saved.retain(|s| s.completed <= want);
+        if !self.epochs.at(want).is_member(self.id) {
+            // A joiner sent back before its first iteration (an eviction that redoes it, or
+            // the iteration before): its checkpoint is its join under the epochs before the
+            // decision, whose balls may hold the evicted. It joins again under the new ones,
+            // with the theta its join brought (`begin` waits if its epoch starts later).
+            let e = self
+                .epochs
+                .all()
+                .iter()
+                .find(|e| e.first > want && e.is_member(self.id))
+                .cloned()
+                .ok_or_else(|| {
+                    format!("agent {}: no epoch to join after the decisions", self.id)
+                })?;
+            self.core = AgentCore::join(e, self.id, None)?;
+            self.saved.clear();
+        } else {
+            let Some(c) = self.saved.iter().find(|c| c.completed == want).cloned() else {
+                return Err(format!(
+                    "agent {}: the env-server redoes iteration {b}, but this agent holds no checkpoint of iteration {want} (only of {:?})",
+                    self.id,
+                    self.saved.iter().map(|c| c.completed).collect::<Vec<_>>()
+                ));
+            };
+            self.saved.retain(|s| s.completed <= want);
+            self.core = AgentCore::restore(self.epochs.at(want).clone(), c)
+                .map_err(|e| format!("agent {}: {e}", self.id))?;
+        }
         self.rewinds += 1;
-        let s = match self.epochs.at(want) {
-            s if s.is_member(self.id) => s.clone(),
-            _ => self.epochs.at(want + 1).clone(),
-        };
-        self.core = AgentCore::restore(s, c).map_err(|e| format!("agent {}: {e}", self.id))?;
         self.theta_before = self.core.theta().to_vec();
         self.finished = false;
         self.pending_join = None;

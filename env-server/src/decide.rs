@@ -8,8 +8,10 @@
 //! has completed iteration c: b = c + 1 (nothing completed is redone). Otherwise some may
 //! still be waiting for the lost agent's messages of iteration c: b = c, and those that
 //! completed it go back to the checkpoint before their last (kept while decisions are
-//! possible). Right after a decision at b, until episode b is complete, b stays the boundary
-//! (everyone holds the state after b - 1 again). No half-iteration with a lost agent's
+//! possible). Right after an eviction at b, until episode b is complete, b stays the boundary
+//! (everyone holds the state after b - 1 again); a join or leave decided at the end of
+//! episode c (from c + 1) does not make c + 1 the boundary, and an eviction at c takes it
+//! out and makes it again after (`Membership::decided`). No half-iteration with a lost agent's
 //! contributions is used: every message carries its sender's generation and one computed
 //! before a decision, for an iteration the decision redoes, is dropped (`is_current`).
 
@@ -102,7 +104,12 @@ pub(crate) fn decide(
 /// The boundary b a decision removing `leaving` takes effect at (see the module doc).
 pub(crate) fn boundary(env: &EnvCore, decisions: &[Decision], leaving: &[usize]) -> u64 {
     let c = env.completed();
-    if decisions.last().is_some_and(|d| d.at == c + 1) {
+    // After an eviction at c + 1 every member went back to the state after c. Not after a
+    // join or a leave decided at the end of episode c: members may still be in iteration c.
+    if decisions
+        .last()
+        .is_some_and(|d| d.at == c + 1 && !d.requested)
+    {
         return c + 1;
     }
     let all_acted = match env.wanted() {

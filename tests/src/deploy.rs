@@ -18,6 +18,12 @@ pub fn bin_dir() -> PathBuf {
             .and_then(Path::parent)
             .expect("target/<profile>")
             .to_path_buf();
+        // DSCP_PREBUILT=1: the binaries are built already (a timing run of the test binary
+        // alone, e.g. with RUSTC_BOOTSTRAP=1 for libtest's --report-time, which would make
+        // the nested cargo build everything again).
+        if std::env::var_os("DSCP_PREBUILT").is_some_and(|v| v == "1") {
+            return dir;
+        }
         let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
         // The same selection as `cargo test --workspace` builds (all targets): a narrower
         // one unifies dependency features differently and rebuilds zenoh for minutes.

@@ -325,61 +325,119 @@ impl Membership {
                     "a decision's boundary must be iteration 1 or later",
                 ));
             }
-            let mut next = m.at(d.at).clone();
-            next.start_theta.clear(); // (those of the boundary it began at)
-            for &id in &d.leave {
-                if !next.is_member(id) {
-                    return Err(fail(
-                        &at,
-                        format!("agent {id} is not a member at iteration {}", d.at),
-                    ));
-                }
-                next.members.retain(|&x| x != id);
-                next.edges.retain(|&(a, b)| a != id && b != id);
-                gone.insert(id);
-                if !d.requested {
-                    evicted.insert(id);
-                }
-            }
-            if next.members.is_empty() {
-                return Err(fail(&at, format!("no member left from iteration {}", d.at)));
-            }
-            if let Some(j) = d.join.iter().find(|j| evicted.contains(&j.id)) {
-                return Err(fail(
-                    &at,
-                    format!(
-                        "agent {} was evicted by a decision: it cannot join again",
-                        j.id
-                    ),
-                ));
-            }
-            if !d.join.is_empty() {
-                let change = Change {
-                    at: d.at,
-                    join: d.join.clone(),
-                    ..Change::default()
+            // Decisions taken before this one at a later boundary (a join or a leave decided
+            // at the end of episode c, then an eviction that redoes iteration c because the
+            // evicted agent's neighbours still wait for its messages of c): this one takes
+            // them out of the epochs, and they are made again after it without the ids it
+            // removed, in the order of their boundaries.
+            let mut later: Vec<&Decision> = decisions[..k].iter().filter(|e| e.at > d.at).collect();
+            later.sort_by_key(|e| e.at);
+            let joins_later = |id: usize| later.iter().any(|e| e.join.iter().any(|j| j.id == id));
+            m.decide(d, &at, (&mut gone, &mut evicted), changes, &joins_later)?;
+            let removed: BTreeSet<usize> = d.leave.iter().copied().collect();
+            for e in later {
+                let again = Decision {
+                    leave: e
+                        .leave
+                        .iter()
+                        .copied()
+                        .filter(|i| !removed.contains(i))
+                        .collect(),
+                    join: without(
+                        &Change {
+                            at: e.at,
+                            join: e.join.clone(),
+                            ..Change::default()
+                        },
+                        &removed,
+                    )
+                    .join,
+                    ..e.clone()
                 };
-                next = next.apply(&change, &at)?;
-                for j in &d.join {
-                    gone.remove(&j.id);
+                if again.leave.is_empty() && again.join.is_empty() {
+                    continue; // (nothing of it left)
                 }
-            }
-            next.first = d.at;
-            next.cause = d.cause.clone();
-            m.epochs.retain(|e| e.first < d.at);
-            m.epochs.push(next);
-            for (c, change) in changes.iter().enumerate().filter(|(_, c)| c.at > d.at) {
-                let kept = without(change, &gone);
-                let empty = Change {
-                    at: change.at,
-                    ..Change::default()
-                };
-                if kept != empty {
-                    m.push(&kept, &format!("membership[{c}] after {at}"), "scripted")?;
-                }
+                let at = format!("{at}, then decision (generation {}) again", e.gen);
+                m.decide(&again, &at, (&mut gone, &mut evicted), changes, &|_| false)?;
             }
         }
         Ok(m)
+    }
+
+    /// Applies one decision: keeps the epochs before its boundary, removes its ids from the
+    /// epoch that iteration `at` ran under, adds its joins, and applies the schedule's later
+    /// changes again without the ids gone. An id to remove that is no member at `at` is
+    /// skipped when `joins_later(id)` (a joiner removed before its join, made again later,
+    /// takes effect: the caller drops that join).
+    fn decide(
+        &mut self,
+        d: &Decision,
+        at: &str,
+        (gone, evicted): (&mut BTreeSet<usize>, &mut BTreeSet<usize>),
+        changes: &[Change],
+        joins_later: &dyn Fn(usize) -> bool,
+    ) -> Result<(), MembershipError> {
+        let m = self;
+        let mut next = m.at(d.at).clone();
+        // The thetas joiners brought belong to the boundary their epoch began at: kept when
+        // this decision is taken at that same boundary (an eviction that redoes the joiners'
+        // first iteration), dropped at a later one.
+        if next.first != d.at {
+            next.start_theta.clear();
+        }
+        for &id in &d.leave {
+            if !next.is_member(id) && !joins_later(id) {
+                return Err(fail(
+                    at,
+                    format!("agent {id} is not a member at iteration {}", d.at),
+                ));
+            }
+            next.members.retain(|&x| x != id);
+            next.edges.retain(|&(a, b)| a != id && b != id);
+            next.start_theta.remove(&id);
+            gone.insert(id);
+            if !d.requested {
+                evicted.insert(id);
+            }
+        }
+        if next.members.is_empty() {
+            return Err(fail(at, format!("no member left from iteration {}", d.at)));
+        }
+        if let Some(j) = d.join.iter().find(|j| evicted.contains(&j.id)) {
+            return Err(fail(
+                at,
+                format!(
+                    "agent {} was evicted by a decision: it cannot join again",
+                    j.id
+                ),
+            ));
+        }
+        if !d.join.is_empty() {
+            let change = Change {
+                at: d.at,
+                join: d.join.clone(),
+                ..Change::default()
+            };
+            next = next.apply(&change, at)?;
+            for j in &d.join {
+                gone.remove(&j.id);
+            }
+        }
+        next.first = d.at;
+        next.cause = d.cause.clone();
+        m.epochs.retain(|e| e.first < d.at);
+        m.epochs.push(next);
+        for (c, change) in changes.iter().enumerate().filter(|(_, c)| c.at > d.at) {
+            let kept = without(change, gone);
+            let empty = Change {
+                at: change.at,
+                ..Change::default()
+            };
+            if kept != empty {
+                m.push(&kept, &format!("membership[{c}] after {at}"), "scripted")?;
+            }
+        }
+        Ok(())
     }
 
     /// Appends the epoch that `change` makes from the last one (a change must come after the

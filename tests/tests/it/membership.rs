@@ -439,3 +439,74 @@ fn estimation_error_after_each_change_and_its_recovery() {
         );
     }
 }
+
+/// An eviction decided at an earlier boundary than a join decided before it (the join at the
+/// end of episode 53, from 54; then agent 3's eviction redoes iteration 53, because its
+/// neighbours still waited for its messages of 53): the join is made again after the eviction,
+/// with the theta it brought and without edges to the evicted agent; a joiner evicted before
+/// its join takes effect drops the join; an eviction at the join's own boundary keeps the
+/// joiner's theta. (The nemesis found the env-server stuck for want of agent 3's messages of
+/// 53: the join's boundary was taken for the eviction's.)
+#[test]
+fn an_eviction_before_a_join_decided_earlier_makes_the_join_again_after_it() {
+    use common::protocol::membership::Decision;
+    let sp = spec("paper-path-planning");
+    let graph = sp.build().unwrap().graph.clone();
+    let theta = vec![0.5; 3];
+    let join = Decision {
+        gen: 1,
+        at: 54,
+        leave: vec![],
+        join: vec![Join {
+            id: 10,
+            edges: vec![(2, 10), (3, 10), (6, 10)],
+            theta: Some(theta.clone()),
+        }],
+        cause: "agent 10 joined".into(),
+        requested: true,
+    };
+    let evict = |id: usize, at: u64| Decision {
+        gen: 2,
+        at,
+        leave: vec![id],
+        join: vec![],
+        cause: format!("evicted [{id}]"),
+        requested: false,
+    };
+    let m = Membership::decided(&graph, &[], &[join.clone(), evict(3, 53)]).unwrap();
+    let e: Vec<_> = m
+        .epochs()
+        .iter()
+        .map(|e| (e.first, e.members.clone()))
+        .collect();
+    let without_3: Vec<usize> = (0..10).filter(|&i| i != 3).collect();
+    let with_10: Vec<usize> = without_3.iter().copied().chain([10]).collect();
+    assert_eq!(
+        e,
+        vec![
+            (1, (0..10).collect()),
+            (53, without_3.clone()),
+            (54, with_10)
+        ]
+    );
+    let last = m.epochs().last().unwrap();
+    assert_eq!(
+        last.start_theta.get(&10),
+        Some(&theta),
+        "the joiner's theta"
+    );
+    assert!(last.edges.contains(&(2, 10)) && last.edges.contains(&(6, 10)));
+    assert!(!last.edges.iter().any(|&(a, b)| a == 3 || b == 3));
+    // The joiner itself evicted while iteration 53 is redone: no join left.
+    let m = Membership::decided(&graph, &[], &[join.clone(), evict(10, 53)]).unwrap();
+    assert_eq!(m.universe(), 10);
+    assert!(m.epochs().iter().all(|e| !e.is_member(10)));
+    // Evicted at its own first iteration: the joiner stays, with its theta.
+    let m = Membership::decided(&graph, &[], &[join, evict(3, 54)]).unwrap();
+    let last = m.epochs().last().unwrap();
+    assert_eq!(
+        (last.first, last.is_member(10), last.is_member(3)),
+        (54, true, false)
+    );
+    assert_eq!(last.start_theta.get(&10), Some(&theta));
+}

@@ -117,6 +117,11 @@ impl AgentCore {
     /// Answers `Resend { to, since }`: what this agent still holds of iteration `since` and
     /// later for `to` goes out again.
     pub(super) fn resend(&mut self, to: Peer, since: u64, out: &mut Vec<AgentOutput>) {
+        if !self.held().any(|s| s.t >= since) {
+            // Nothing to send: the asker is ahead (a joiner in its first iteration asks
+            // neighbours still in the iteration before, where it is no neighbour yet).
+            return;
+        }
         let held = self.held().filter(|s| s.t >= since);
         match to {
             Peer::Agent(l) => {
