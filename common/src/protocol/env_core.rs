@@ -178,10 +178,8 @@ impl EnvCore {
         }
         for (step, actions) in c.actions.iter().enumerate() {
             // Fewer: taken before the universe grew (the ids beyond were no members then).
-            // More: taken while the universe held an id that a later decision took out of it
-            // (a joiner evicted in its first iteration), which was no member then either.
-            let fits = env.setup.members.iter().all(|&i| i < actions.len());
-            if actions.len() != n && !fits {
+            let short = actions.len() < n && env.setup.members.iter().all(|&i| i < actions.len());
+            if actions.len() != n && !short {
                 return Err(format!(
                     "the checkpoint's step {step} has {} actions, expected {n}",
                     actions.len()

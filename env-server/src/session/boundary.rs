@@ -147,6 +147,12 @@ impl Session {
                 }
             }
         }
+        // A joiner evicted before its first iteration leaves the universe: the checkpoint's
+        // rows of actions, taken over the larger one, lose its (unasked, non-member) column.
+        let u = next.at(target).n();
+        for row in &mut self.last_checkpoint.actions {
+            row.truncate(u);
+        }
         self.env = EnvCore::restore(next.at(target).clone(), &self.last_checkpoint)?;
         for i in &due {
             self.server.evicted.insert(*i);

@@ -94,7 +94,7 @@ fn bad_input_over_zenoh_is_rejected_and_changes_nothing() {
     let run = "bad-input";
     let dir = temp_dir(run);
     let port = free_port();
-    let iterations = 400u64; // time left after the intruder, for a second send
+    let iterations = 150u64; // time left after the intruder (iteration 20), for a second send 2 s later
     let it = iterations.to_string();
     let common = common_args(
         &scenario_path("paper-path-planning"),

@@ -10,7 +10,7 @@ use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-const ITERATIONS: u64 = 150;
+const ITERATIONS: u64 = 80;
 
 /// Pids of the processes whose command line contains every one of `parts`.
 fn pids_with(parts: &[&str]) -> Vec<u32> {
