@@ -30,7 +30,7 @@ use crate::delivery::Delivery;
 mod checkpoint;
 mod route;
 mod setup;
-pub(crate) use checkpoint::{load_host_file, show_checkpoint, HostFile};
+pub(crate) use checkpoint::{host_file_head, load_host_file, show_checkpoint, HostFile};
 pub(crate) use setup::run;
 
 /// The observations of a host, one batch per burst.

@@ -689,12 +689,40 @@ impl Agent {
     }
 }
 
-#[cfg(test)]
-pub(crate) mod tests {
+/// For the integration tests (tests/tests/it/agent_files.rs), not an API: the agent library has
+/// no test harness of its own (compiling it a second time as one took 40 s of a cold build).
+#[doc(hidden)]
+pub mod testing {
     use super::*;
+    use std::path::Path;
+
+    /// MessagePack of a real agent's checkpoint (`agent_state`), as an agent host appends it.
+    pub fn encoded_agent_state(id: usize, completed: u64) -> Vec<u8> {
+        net::state::to_msgpack(&agent_state(id, completed)).expect("encodes")
+    }
+
+    /// The first bytes of an agent host's checkpoint file of `agents` agents.
+    pub fn host_file_head(host: &str, agents: usize) -> Result<Vec<u8>, String> {
+        crate::host::host_file_head(host, agents)
+    }
+
+    /// (id, completed) of each agent in an agent host's checkpoint file, its updates applied.
+    pub fn host_file_agents(path: &Path) -> Result<Option<Vec<(usize, u64)>>, String> {
+        Ok(crate::host::load_host_file(path)?.map(|h| {
+            h.agents
+                .iter()
+                .map(|a| (a.core.id, a.core.completed))
+                .collect()
+        }))
+    }
+
+    /// `agent --show-checkpoint FILE`'s text.
+    pub fn show_checkpoint(file: &Path) -> Result<String, String> {
+        crate::host::show_checkpoint(file)
+    }
 
     /// A real agent's checkpoint (a fresh core of the paper scenario, its `completed` set).
-    pub(crate) fn agent_state(id: usize, completed: u64) -> AgentState<'static> {
+    fn agent_state(id: usize, completed: u64) -> AgentState<'static> {
         let path = concat!(
             env!("CARGO_MANIFEST_DIR"),
             "/../scenarios/paper-path-planning.json"

@@ -84,7 +84,7 @@ const OBSERVATION_KINDS: [usize; 3] = [4, 5, 8];
 /// cores that is not scheduled for a few ms looked lost to all of them). Not in an agent
 /// host, whose one request asks for the observations of all its agents at once: there the
 /// env's prompts would come to each agent and each would ask on its own.
-const OBSERVATION_BACKSTOP: f64 = 8.0;
+pub const OBSERVATION_BACKSTOP: f64 = 8.0;
 
 fn kind(want: Option<&Want>) -> usize {
     match want.map(|w| w.what) {
@@ -175,6 +175,16 @@ impl ResendTimers {
         Duration::from_secs_f64((backstop * rto * f64::from(1u32 << self.backoff)).min(self.max))
     }
 
+    /// The smoothed gap over all kinds, in seconds (None before the first sample).
+    pub fn pooled_srtt(&self) -> Option<f64> {
+        self.pooled.srtt
+    }
+
+    /// True once any kind of wait has a sample.
+    pub fn sampled(&self) -> bool {
+        self.kinds.iter().any(|e| e.srtt.is_some())
+    }
+
     /// True once the wait has reached the upper bound: ask for everything held.
     pub fn at_bound(&self) -> bool {
         self.timeout().as_secs_f64() >= self.max
@@ -241,134 +251,5 @@ impl WaitSampler {
             self.began = now;
         }
         self.waited = wait;
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn want(what: Wanted) -> Want {
-        Want {
-            iteration: 1,
-            what,
-            from: vec![],
-        }
-    }
-
-    #[test]
-    fn rto_follows_the_gaps_of_each_kind_backs_off_and_stays_in_bounds() {
-        let ms = Duration::from_millis;
-        let mut t = ResendTimers::new(ms(2), ms(1000)).observations_backstopped();
-        assert_eq!(t.timeout(), ms(1000), "no gap seen yet: the upper bound");
-        assert!(t.at_bound());
-        t.waiting_for(Some(&want(Wanted::Relay { round: 1 })));
-        for _ in 0..200 {
-            t.progress(ms(4), false);
-        }
-        // Constant gaps: SRTT -> 4 ms, RTTVAR -> 0.
-        let rto = t.timeout().as_secs_f64();
-        assert!((rto - 0.004).abs() < 1e-4, "{rto}");
-        t.backed_off();
-        assert!((t.timeout().as_secs_f64() - 2.0 * rto).abs() < 1e-9);
-        for _ in 0..30 {
-            t.backed_off();
-        }
-        assert_eq!(t.timeout(), ms(1000));
-        assert!(t.at_bound());
-        // Karn's rule: a wait ended by a copy sent on request is no sample.
-        t.progress(ms(900), true);
-        assert!(
-            t.timeout() < ms(10),
-            "progress resets the back-off; a copy is no sample"
-        );
-        // A late original is one, censored at the first ask (4 ms): the timeout grows, but
-        // not to the 50 ms the wait took.
-        t.backed_off();
-        t.progress(ms(50), false);
-        assert!(
-            t.timeout() >= ms(4) && t.timeout() < ms(10),
-            "{:?}",
-            t.timeout()
-        );
-        for _ in 0..200 {
-            t.progress(ms(4), false);
-        }
-        // A kind never seen borrows the pooled estimate; its own gaps then decide.
-        t.waiting_for(Some(&want(Wanted::Action { step: 0 })));
-        assert!(t.timeout() < ms(10));
-        for _ in 0..200 {
-            t.progress(ms(40), false);
-        }
-        assert!(t.timeout() > ms(35));
-        t.waiting_for(Some(&want(Wanted::Relay { round: 2 })));
-        assert!(
-            t.timeout() < ms(10),
-            "the other kind keeps its own estimate"
-        );
-        for _ in 0..200 {
-            t.progress(Duration::from_micros(10), false);
-        }
-        assert_eq!(t.timeout(), ms(2), "the lower bound");
-        // Step 1's observation (it waits for every agent's update) is a kind of its own, and
-        // an observation is waited for OBSERVATION_BACKSTOP times the RTO (the env's
-        // request for the missing action is what recovers a lost one).
-        t.waiting_for(Some(&want(Wanted::Observation { step: 1 })));
-        for _ in 0..200 {
-            t.progress(ms(100), false);
-        }
-        let rto = 0.1 * OBSERVATION_BACKSTOP;
-        assert!(
-            (t.timeout().as_secs_f64() - rto).abs() < 1e-3,
-            "{:?}",
-            t.timeout()
-        );
-        t.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
-        for _ in 0..200 {
-            t.progress(Duration::from_micros(10), false);
-        }
-        assert_eq!(
-            t.timeout().as_secs_f64(),
-            0.002 * OBSERVATION_BACKSTOP,
-            "the later steps keep theirs: the lower bound, times the backstop"
-        );
-        t.waiting_for(Some(&want(Wanted::Relay { round: 2 })));
-        assert_eq!(t.timeout(), ms(2), "the backstop is the observations' only");
-        // Jittery gaps widen the timeout beyond their mean.
-        let mut j = ResendTimers::new(ms(1), ms(1000));
-        j.waiting_for(Some(&want(Wanted::Observation { step: 5 })));
-        for k in 0..400 {
-            j.progress(ms(if k % 2 == 0 { 1 } else { 9 }), false);
-        }
-        assert!(j.timeout() > ms(15), "{:?}", j.timeout());
-        assert!(
-            j.timeout() < ms(40),
-            "no backstop unless asked for: {:?}",
-            j.timeout()
-        );
-    }
-
-    /// In bursts, the inputs inside one wait are no samples; the input that changes the wait
-    /// is one, from the wait's start. Without bursts every gap is.
-    #[test]
-    fn waits_in_bursts_are_sampled_from_their_start() {
-        let ms = Duration::from_millis;
-        let t0 = std::time::Instant::now();
-        let step = |k| Some((1, Wanted::Action { step: k }));
-        let mut timer = ResendTimers::new(ms(1), ms(1000));
-        let mut w = WaitSampler::new(t0, step(0));
-        // Three batches of step 0's actions 1 ms apart, 200 ms into the wait: one sample.
-        w.progress(&mut timer, true, t0 + ms(200), t0, step(0), false);
-        w.progress(&mut timer, true, t0 + ms(201), t0 + ms(200), step(0), false);
-        assert!(
-            timer.kinds.iter().all(|e| e.srtt.is_none()),
-            "no sample inside a wait"
-        );
-        w.progress(&mut timer, true, t0 + ms(202), t0 + ms(201), step(1), false);
-        assert_eq!(timer.pooled.srtt, Some(0.202));
-        let mut gaps = ResendTimers::new(ms(1), ms(1000));
-        let mut w = WaitSampler::new(t0, step(0));
-        w.progress(&mut gaps, false, t0 + ms(200), t0 + ms(199), step(0), false);
-        assert_eq!(gaps.pooled.srtt, Some(0.001));
     }
 }

@@ -256,26 +256,3 @@ pub fn remove(path: &Path) -> Result<(), String> {
         _ => Ok(()),
     }
 }
-
-#[cfg(test)]
-mod tests {
-    /// More parts than one system call takes (IOV_MAX is 1,024 on Linux), of uneven sizes:
-    /// the file holds all of them in order, written whole and appended.
-    #[test]
-    fn parts_beyond_one_system_call_are_written_whole_and_in_order() {
-        let dir = std::env::temp_dir().join(format!("dscp-parts-{}", std::process::id()));
-        let path = dir.join("parts.bin");
-        let parts: Vec<Vec<u8>> = (0..3000u32)
-            .map(|k| vec![(k % 251) as u8; (k % 7) as usize])
-            .collect();
-        let refs: Vec<&[u8]> = parts.iter().map(|p| &p[..]).collect();
-        super::save_parts(&path, &refs, false).unwrap();
-        super::append_parts(&path, &refs, false).unwrap();
-        let want: Vec<u8> = parts.concat();
-        assert_eq!(
-            std::fs::read(&path).unwrap(),
-            [&want[..], &want[..]].concat()
-        );
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-}

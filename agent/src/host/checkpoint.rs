@@ -112,7 +112,7 @@ fn not_an_agents(file: &Path) -> Option<String> {
 /// The first bytes of a `HostState` of `agents` agents, whose checkpoints, encoded one by one
 /// (`Agent::encoded`, made when each completes an iteration), follow: a map of `host` and
 /// `agents`.
-fn host_file_head(host: &str, agents: usize) -> Result<Vec<u8>, String> {
+pub(crate) fn host_file_head(host: &str, agents: usize) -> Result<Vec<u8>, String> {
     let len = u32::try_from(agents).map_err(|_| "too many agents".to_string())?;
     let mut bytes = Vec::with_capacity(64 + host.len());
     bytes.push(0x82); // a map of 2 entries
@@ -171,86 +171,5 @@ impl Host {
             s.agent.unsaved = false;
         }
         Ok(())
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    /// Every prefix of the file that a crash during an append can leave loads as the file
-    /// before that append (the cut-short update ignored), and the updates replace the states
-    /// they name.
-    #[test]
-    fn an_update_cut_short_anywhere_leaves_the_checkpoint_before_it() {
-        let dir = std::env::temp_dir().join(format!("dscp-hostfile-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("host-h0.msgpack");
-        let state = |id: usize, completed: u64| crate::tests::agent_state(id, completed);
-        let encode = |st: &AgentState| net::state::to_msgpack(st).unwrap();
-        let (a0, b0) = (encode(&state(3, 0)), encode(&state(7, 0)));
-        let head = host_file_head("h0", 2).unwrap();
-        net::state::save_parts(&path, &[&head, &a0, &b0], false).unwrap();
-        let b1 = encode(&state(7, 1));
-        net::state::append_parts(&path, &[&b1], false).unwrap();
-        let before = std::fs::read(&path).unwrap();
-        let completed = |h: &HostState| {
-            h.agents
-                .iter()
-                .map(|a| (a.core.id, a.core.completed))
-                .collect::<Vec<_>>()
-        };
-        let h = load_host_file(&path).unwrap().unwrap();
-        assert_eq!(completed(&h), [(3, 0), (7, 1)]);
-        // The next write: agent 3's state of iteration 1, cut short at every byte.
-        let a1 = encode(&state(3, 1));
-        for cut in 0..=a1.len() {
-            let mut bytes = before.clone();
-            bytes.extend_from_slice(&a1[..cut]);
-            std::fs::write(&path, &bytes).unwrap();
-            let h = load_host_file(&path).unwrap().unwrap();
-            let want: &[(usize, u64)] = match cut == a1.len() {
-                true => &[(3, 1), (7, 1)],
-                false => &[(3, 0), (7, 1)],
-            };
-            assert_eq!(completed(&h), want, "cut after {cut} of {} bytes", a1.len());
-        }
-        // A damaged update (not cut short) is an error that names it.
-        let mut bytes = before.clone();
-        bytes.extend_from_slice(&[0x93, 1, 2, 3]);
-        std::fs::write(&path, &bytes).unwrap();
-        let e = load_host_file(&path).err().unwrap();
-        assert!(
-            e.contains("update 2") && e.contains("host-h0.msgpack"),
-            "{e}"
-        );
-        std::fs::remove_dir_all(&dir).unwrap();
-    }
-
-    /// `--show-checkpoint` of the env-server's file says whose it is instead of a parse error
-    /// about a field of an agent's checkpoint.
-    #[test]
-    fn show_checkpoint_names_the_env_servers_file() {
-        let dir = std::env::temp_dir().join(format!("dscp-show-ckpt-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        let path = dir.join("env-server.json");
-        std::fs::write(
-            &path,
-            r#"{"run":"r","scenario_hash":"ab","env":{},"steps":0}"#,
-        )
-        .unwrap();
-        let e = show_checkpoint(&path).err().unwrap();
-        assert!(
-            e.contains("env-server's checkpoint") && e.contains("env-server.json"),
-            "{e}"
-        );
-        // Anything else keeps the parse error that names the field.
-        std::fs::write(&path, r#"{"run":"r","core":{}}"#).unwrap();
-        let e = show_checkpoint(&path).err().unwrap();
-        assert!(
-            !e.contains("env-server's checkpoint") && e.contains("field"),
-            "{e}"
-        );
-        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -4,6 +4,7 @@
 //! deployment of the moment (deployments take `dscp_tests::deploy::serial()`, one at a time).
 
 mod access_control;
+mod agent_files;
 mod bad_input;
 mod baselines;
 mod boundary_resend;
@@ -26,6 +27,7 @@ mod local_push_sum;
 mod membership;
 mod membership_deployment;
 mod multihost;
+mod net_units;
 mod observed;
 mod pushsum;
 mod served;
