@@ -140,10 +140,7 @@ fn waits_in_bursts_are_sampled_from_their_start() {
     // Three batches of step 0's actions 1 ms apart, 200 ms into the wait: one sample.
     w.progress(&mut timer, true, t0 + ms(200), t0, step(0), false);
     w.progress(&mut timer, true, t0 + ms(201), t0 + ms(200), step(0), false);
-    assert!(
-        !timer.sampled(),
-        "no sample inside a wait"
-    );
+    assert!(!timer.sampled(), "no sample inside a wait");
     w.progress(&mut timer, true, t0 + ms(202), t0 + ms(201), step(1), false);
     assert_eq!(timer.pooled_srtt(), Some(0.202));
     let mut gaps = ResendTimers::new(ms(1), ms(1000));
