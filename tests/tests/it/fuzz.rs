@@ -213,3 +213,73 @@ fn random_inputs_never_panic_the_cores() {
         "the fuzzed inputs were not rejected as expected ({dropped} drops)"
     );
 }
+
+/// The short run of `launch/fuzz.sh`'s first part (`dscp-fuzz cores`; the campaign of 10^6
+/// inputs: docs/TESTING.md): mutants of every key kind, the served model's replies
+/// included, into live runs of the cores, none making a core panic or fail, and the
+/// mutants reaching past the decoders to the shells' and the cores' own checks.
+#[test]
+fn mutants_of_every_key_kind_reach_every_check_and_nothing_panics() {
+    use dscp_tests::fuzz::cores::{run, seed_kinds, Options};
+    let served = {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("../examples/served/sensor-scheduling-served.json");
+        let spec = ScenarioSpec::from_file(&path).unwrap();
+        Arc::new(
+            spec.build_with(common::protocol::scenario::no_custom_env)
+                .unwrap(),
+        )
+    };
+    for (setup, reference) in [
+        (setup("paper-path-planning"), None),
+        (served, Some(setup("sensor-scheduling"))),
+    ] {
+        let o = Options {
+            setup,
+            reference,
+            inputs: 40_000,
+            seed: 5,
+            per_message: 2,
+            iterations: 6,
+            hosts: 2,
+        };
+        let t = run(&o, |_| {});
+        let report = t.report();
+        assert_eq!((t.panics, t.core_errors), (0, 0), "{report}");
+        let mut kinds: Vec<&str> = seed_kinds().to_vec();
+        if o.reference.is_some() {
+            kinds.push("model-reply");
+        }
+        let count = |kind: &str, outcome: &str| -> u64 {
+            t.outcomes
+                .iter()
+                .filter(|(o, _)| o.starts_with(&format!("{kind}: {outcome}")))
+                .map(|(_, c)| c)
+                .sum()
+        };
+        for k in kinds {
+            assert!(
+                t.by_kind.get(k).copied().unwrap_or(0) > 500,
+                "kind {k} barely fuzzed:\n{report}"
+            );
+            let refused =
+                count(k, "decoding refused") + count(k, "refused") + count(k, "join refused");
+            assert!(refused > 0, "no mutant of {k} refused:\n{report}");
+        }
+        // Past the decoder: each core's own checks saw mutants, and refused some.
+        for k in [
+            "obs",
+            "edge/mix",
+            "edge/relay",
+            "edge/delta",
+            "act",
+            "obs-batch",
+            "act-batch",
+        ] {
+            assert!(
+                count(k, "dropped by the core (Invalid)") > 0,
+                "no {k} mutant reached the core's checks:\n{report}"
+            );
+        }
+    }
+}
