@@ -65,6 +65,9 @@ enum What {
         /// agents' final statuses).
         #[arg(long)]
         stop_at: u64,
+        /// The run's agents are in agent hosts (resend requests are then left out).
+        #[arg(long)]
+        hosts: bool,
         /// Seconds without traffic of the run before giving up.
         #[arg(long, default_value_t = 30.0)]
         quiet: f64,
@@ -143,6 +146,7 @@ fn run(args: Args) -> Result<bool, String> {
             rate,
             fuzz_seed: seed,
             stop_at,
+            hosts,
             quiet,
             net,
         } => {
@@ -155,6 +159,7 @@ fn run(args: Args) -> Result<bool, String> {
                 seed,
                 stop_at,
                 quiet: Duration::from_secs_f64(quiet),
+                hosts,
             };
             let config = net.zenoh_config(Mode::Client, &[], &["tcp/127.0.0.1:7447"])?;
             let rt = tokio::runtime::Builder::new_multi_thread()

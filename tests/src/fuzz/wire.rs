@@ -12,9 +12,10 @@ use super::mutate::mutate;
 use common::model::rng::{stream, Who};
 use common::protocol::scenario::Setup;
 use common::protocol::wire::{
-    ActBatch, Action, Control, Monitor, NeighbourMsg, ObsBatch, Observation, Resend, Status,
+    ActBatch, Action, Control, ControlKind, Monitor, NeighbourMsg, ObsBatch, Observation, Resend,
+    Status,
 };
-use net::codec::{agent_name, decode_gen, host_name};
+use net::codec::{agent_name, decode_gen, encode, host_name};
 use net::session::{Inbox, Publishers};
 use net::Keys;
 use rand::Rng;
@@ -35,6 +36,9 @@ pub struct WireOptions {
     pub stop_at: u64,
     /// Give up when the run shows no traffic for this long.
     pub quiet: Duration,
+    /// The agents run in hosts: resend requests are left out (which hosts hear agent l's
+    /// request depends on the placement: those running a neighbour of l but not l).
+    pub hosts: bool,
 }
 
 #[derive(Default)]
@@ -114,6 +118,46 @@ pub async fn run(
         .await?;
     let mut out = Publishers::default();
     let mut seeds: BTreeMap<String, VecDeque<(String, Vec<u8>)>> = BTreeMap::new();
+    // What the run sends only at its start and end (the control messages, the statuses):
+    // seeds made here, as the env-server and an agent would write them.
+    let control = Control {
+        kind: ControlKind::Members,
+        scenario_hash: o.setup.hash.clone(),
+        start: 1,
+        iterations: o.setup.spec.iterations,
+        monitor_every: 20,
+        reason: None,
+        decisions_possible: true,
+        decisions: Vec::new(),
+        released: Vec::new(),
+        refused: Default::default(),
+    };
+    let status = Status {
+        iteration: o.setup.spec.iterations,
+        theta: vec![0.0; o.setup.dim()],
+        dropped: 0,
+        duplicates: 0,
+        peak_rss_mib: Some(10.0),
+        leaving: false,
+        join: None,
+    };
+    for (kind, key, bytes) in [
+        (
+            "ctl/members",
+            o.keys.ctl("members"),
+            encode(&o.run, "env", &control),
+        ),
+        (
+            "status",
+            o.keys.status(0),
+            encode(&o.run, &agent_name(0), &status),
+        ),
+    ] {
+        seeds
+            .entry(kind.into())
+            .or_default()
+            .push_back((key, bytes));
+    }
     let mut t = WireTally::default();
     let mut rng = stream(o.seed, Who::Graph, 8);
     let start = Instant::now();
@@ -123,10 +167,17 @@ pub async fn run(
         while let Ok(m) = inbox.rx.try_recv() {
             t.seen += 1;
             last_seen = Instant::now();
+            // The fuzzer hears its own mutants too: only what decodes is the run's.
+            if refused(&o.keys, &m.key, &m.payload, &o.run) {
+                continue;
+            }
             if let Some(it) = iteration_of(&m.payload) {
                 t.last_iteration = t.last_iteration.max(it);
             }
             if let Some((kind, _)) = kind_of(&o.keys, &m.key, &o.setup) {
+                if o.hosts && kind == "resend" {
+                    continue;
+                }
                 let q = seeds.entry(kind).or_default();
                 if q.len() == 4 {
                     q.pop_front();
@@ -144,17 +195,8 @@ pub async fn run(
             ));
         }
         // Wait for the run to be going (every process subscribed) before the first mutant.
-        if t.last_iteration < 2 || seeds.is_empty() {
-            let _ = inbox
-                .next_before(Instant::now() + Duration::from_millis(50))
-                .await
-                .map(|m| {
-                    t.seen += 1;
-                    last_seen = Instant::now();
-                    if let Some(it) = iteration_of(&m.payload) {
-                        t.last_iteration = t.last_iteration.max(it);
-                    }
-                });
+        if t.last_iteration < 2 {
+            tokio::time::sleep(Duration::from_millis(20)).await;
             continue;
         }
         let kinds: Vec<&String> = seeds.keys().collect();
