@@ -124,7 +124,7 @@ EOF
   exit 0
 fi
 iters="${1:-500}"
-cargo build --release -p agent -p env-server -p dscp -p dscp-net >/dev/null
+cargo build --release -p agent -p env-server -p dscp -p dscp-net -p dscp-floor --features dscp-floor/bench >/dev/null
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
 export ZENOH_RUNTIME="${ZENOH_RUNTIME:-(rx:(worker_threads:1),app:(worker_threads:1))}"
 export RUST_LOG=warn

@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
 # Fuzzing at scale (issue 34; docs/TESTING.md, "Fuzzing at scale"). Two parts:
-#  1. `dscp-fuzz cores`: mutated payloads of every key kind (observations, host batches both
+#  1. `dscp fuzz cores`: mutated payloads of every key kind (observations, host batches both
 #     ways, edge messages of each kind, resend requests both ways, ctl/go, membership
 #     decisions on ctl/members, actions, statuses, join requests, telemetry, served-model
 #     replies) through the decoders, the shells' checks and the cores, mixed into real runs
 #     of four scenarios; prints inputs per second and every outcome with its count. Fails on
 #     any panic or core error.
-#  2. `dscp-fuzz wire`: during a deployment (launch/local.sh, the paper scenario, an agent
+#  2. `dscp fuzz wire`: during a deployment (launch/local.sh, the paper scenario, an agent
 #     process each, then 2 agent hosts), mutants the receivers must refuse published on the
 #     run's own keys; the run must end bit-identical to `dscp run` and the env-server's count
 #     of rejected inputs must equal what was sent (each receiving process counts once).
@@ -31,8 +31,8 @@ while [ $# -gt 0 ]; do
   esac
 done
 bin="${CARGO_TARGET_DIR:-$root/target}/release"
-[ -x "$bin/dscp-fuzz" ] && [ -x "$bin/agent" ] && [ -x "$bin/env-server" ] && [ -x "$bin/dscp" ] \
-  || cargo build --release -p dscp-tests -p agent -p env-server -p dscp
+[ -x "$bin/agent" ] && [ -x "$bin/env-server" ] && [ -x "$bin/dscp" ] \
+  || cargo build --release -p agent -p env-server -p dscp
 rm -rf "$out"; mkdir -p "$out"
 failed=0
 
@@ -44,10 +44,10 @@ for case in "paper scenarios/paper-path-planning.json" "power scenarios/power-co
             "served examples/served/sensor-scheduling-served.json --reference scenarios/sensor-scheduling.json"; do
   set -- $case
   name=$1; shift; scenario=$1; shift
-  "$bin/dscp-fuzz" cores --scenario "$scenario" "$@" --inputs "$per" --fuzz-seed "$seed" --reasons > "$out/cores-$name.txt" 2> /dev/null
+  "$bin/dscp" fuzz cores --scenario "$scenario" "$@" --inputs "$per" --fuzz-seed "$seed" --reasons > "$out/cores-$name.txt" 2> /dev/null
   rc=$?
   head -1 "$out/cores-$name.txt"; sed -n 2p "$out/cores-$name.txt"
-  [ "$rc" -eq 0 ] || { echo "fuzz.sh: dscp-fuzz cores failed on $scenario (rc $rc; $out/cores-$name.txt)"; failed=1; }
+  [ "$rc" -eq 0 ] || { echo "fuzz.sh: dscp fuzz cores failed on $scenario (rc $rc; $out/cores-$name.txt)"; failed=1; }
   total=$(( total + $(sed -n 2p "$out/cores-$name.txt" | awk '{print $1}') ))
 done
 echo "fuzz.sh: cores: $total mutated inputs, per-kind outcomes and reasons in $out/cores-*.txt"
@@ -60,13 +60,13 @@ for hosts in 0 2; do
   p=$(( port + hosts ))
   launch/local.sh --iterations "$it" --monitor-every 20 "${flags[@]}" --run "fuzz-$name" --out "$out/$name" --port "$p" > "$out/$name.log" 2>&1 &
   launcher=$!
-  "$bin/dscp-fuzz" wire --connect "tcp/127.0.0.1:$p" --run "fuzz-$name" --messages "$messages" --rate "$rate" \
-    --fuzz-seed "$seed" --iterations "$it" "${fuzz_flags[@]}" --stop-at $(( it - 30 )) > "$out/$name-fuzzer.txt" 2> /dev/null
+  "$bin/dscp" fuzz wire --connect "tcp/127.0.0.1:$p" --run "fuzz-$name" --messages "$messages" --rate "$rate" \
+    --fuzz-seed "$seed" --iterations "$it" "${fuzz_flags[@]}" --stop-at $(( it - 30 )) > "$out/$name-fuzzer.txt" 2> "$out/$name-fuzzer.err"
   rc=$?
   wait "$launcher"; lrc=$?
   cat "$out/$name-fuzzer.txt"
   if [ "$rc" -ne 0 ] || [ "$lrc" -ne 0 ]; then
-    echo "fuzz.sh: $name: fuzzer rc $rc, launcher rc $lrc ($out/$name.log)"; failed=1; continue
+    echo "fuzz.sh: $name: fuzzer rc $rc, launcher rc $lrc ($out/$name.log): $(grep -v "^  published" "$out/$name-fuzzer.err" | tail -3)"; failed=1; continue
   fi
   expected=$(sed -n 's/.*expected rejections: \([0-9]*\).*/\1/p' "$out/$name-fuzzer.txt")
   rejected=$(sed -n 's/.*; \([0-9]*\) inputs rejected.*/\1/p' "$out/$name/logs/env-server.log" | tail -1)

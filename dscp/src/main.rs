@@ -3,6 +3,7 @@
 mod alloc_count;
 mod bench;
 mod experiment;
+mod fuzz;
 mod plot;
 mod policy_eval;
 mod remote_model;
@@ -53,6 +54,9 @@ enum Command {
     Variance(variance::VarianceArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
+    /// Fuzzing at scale: mutated inputs of every key kind into the cores (`cores`) or into a
+    /// running deployment (`wire`); `launch/fuzz.sh` runs both.
+    Fuzz(fuzz::FuzzArgs),
     /// The optimum J* of the policy class: exact gradient ascent (Armijo steps) from theta = 0
     /// until ||grad J|| < --tol; prints J(0), J*, the steps it took, and writes theta*.
     Optimum {
@@ -244,6 +248,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
         Command::Variance(a) => variance::variance(&a),
+        Command::Fuzz(a) => fuzz::fuzz(a),
         Command::Experiment(a) => experiment::experiment(&a),
         Command::Optimum {
             scenario,

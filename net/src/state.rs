@@ -44,27 +44,46 @@ pub struct RecoveryArgs {
     /// at this bound the process asks for everything held instead.
     #[arg(long, default_value_t = 1.0)]
     pub resend_after: f64,
-    /// Lower bound, in seconds, of that wait (tokio's timers tick in milliseconds: less
-    /// buys nothing).
-    #[arg(long, default_value_t = 0.001)]
-    pub resend_min: f64,
+    /// Lower bound, in seconds, of that wait. Default: 0.001 (tokio's timers tick in
+    /// milliseconds) in a process that injects faults (`--fault-*`), else
+    /// `RELIABLE_RESEND_MIN`.
+    #[arg(long)]
+    pub resend_min: Option<f64>,
 }
+
+/// The resend timer's floor, in seconds, where no fault is injected: there Zenoh's links (TCP,
+/// blocking congestion control) lose no message to a live session, and a message is lost only
+/// with a session that goes away (a process or the router restarting, a link that breaks):
+/// a restarted process asks for everything held since its checkpoint, and what else was in
+/// flight is asked for by this timer, at most the floor later than with a floor of 1 ms.
+/// That floor only asked for messages that were late: about 0.25 asks per iteration in clean
+/// runs of 11 processes on 2 cores (docs/ARCHITECTURE.md, "Resend requests").
+pub const RELIABLE_RESEND_MIN: f64 = 0.1;
 
 impl RecoveryArgs {
     pub fn check(&self) -> Result<(), String> {
-        if !(self.resend_min > 0.0 && self.resend_min <= self.resend_after) {
-            return Err(format!(
-                "--resend-min {} must be positive and at most --resend-after {}",
-                self.resend_min, self.resend_after
-            ));
+        if let Some(min) = self.resend_min {
+            if !(min > 0.0 && min <= self.resend_after) {
+                return Err(format!(
+                    "--resend-min {min} must be positive and at most --resend-after {}",
+                    self.resend_after
+                ));
+            }
         }
         Ok(())
     }
 
-    /// The adaptive resend timers of this process.
-    pub fn timer(&self) -> crate::retransmit::ResendTimers {
+    /// The floor of the resend wait: `--resend-min`, or its default for a process that does
+    /// (`faults`) or does not inject faults.
+    pub fn resend_min(&self, faults: bool) -> f64 {
+        let default = if faults { 0.001 } else { RELIABLE_RESEND_MIN };
+        self.resend_min.unwrap_or(default.min(self.resend_after))
+    }
+
+    /// The adaptive resend timers of this process (`faults`: it injects faults).
+    pub fn timer(&self, faults: bool) -> crate::retransmit::ResendTimers {
         crate::retransmit::ResendTimers::new(
-            std::time::Duration::from_secs_f64(self.resend_min),
+            std::time::Duration::from_secs_f64(self.resend_min(faults)),
             std::time::Duration::from_secs_f64(self.resend_after),
         )
     }

@@ -2,7 +2,6 @@
 //! (sample moments, a symmetric eigensolver, chi-square and normal tail quantiles).
 
 pub mod deploy;
-pub mod fuzz;
 
 use common::protocol::scenario::{ScenarioSpec, Setup};
 use std::path::{Path, PathBuf};

@@ -137,7 +137,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         env_asks: 0,
         quiet: Quiet {
             idle: None,
-            timer: args.recovery.timer(),
+            timer: args.recovery.timer(args.common.faults.active()),
         },
     };
     let mut resumed = Vec::with_capacity(ids.len());
@@ -203,8 +203,11 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             next_ask: now,
             // A host asks once for all its agents' observations (retransmit.rs).
             timer: match hosted {
-                true => args.recovery.timer(),
-                false => args.recovery.timer().observations_backstopped(),
+                true => args.recovery.timer(args.common.faults.active()),
+                false => args
+                    .recovery
+                    .timer(args.common.faults.active())
+                    .observations_backstopped(),
             },
             neighbours,
             closed: false,

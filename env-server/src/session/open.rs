@@ -248,7 +248,7 @@ impl Session {
             summary: None,
             started: now,
             elapsed_before,
-            timer: args.recovery.timer(),
+            timer: args.recovery.timer(args.common.faults.active()),
             waits: net::retransmit::WaitSampler::new(now, None),
             progress: now,
             next_ask: now,

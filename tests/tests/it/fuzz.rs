@@ -214,57 +214,93 @@ fn random_inputs_never_panic_the_cores() {
     );
 }
 
-/// The short run of `launch/fuzz.sh`'s first part (`dscp-fuzz cores`; the campaign of 10^6
+/// The short run of `launch/fuzz.sh`'s first part (`dscp fuzz cores`; the campaign of 10^6
 /// inputs: docs/TESTING.md): mutants of every key kind, the served model's replies
 /// included, into live runs of the cores, none making a core panic or fail, and the
 /// mutants reaching past the decoders to the shells' and the cores' own checks.
 #[test]
 fn mutants_of_every_key_kind_reach_every_check_and_nothing_panics() {
-    use dscp_tests::fuzz::cores::{run, seed_kinds, Options};
-    let served = {
-        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-            .join("../examples/served/sensor-scheduling-served.json");
-        let spec = ScenarioSpec::from_file(&path).unwrap();
-        Arc::new(
-            spec.build_with(common::protocol::scenario::no_custom_env)
-                .unwrap(),
-        )
-    };
-    for (setup, reference) in [
-        (setup("paper-path-planning"), None),
-        (served, Some(setup("sensor-scheduling"))),
+    let dscp = dscp_tests::deploy::bin_dir().join("dscp");
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("..");
+    let kinds = [
+        "obs",
+        "obs-batch",
+        "edge/mix",
+        "edge/relay",
+        "edge/delta",
+        "resend",
+        "ctl/go",
+        "ctl/members",
+        "act",
+        "act-batch",
+        "status",
+        "status/join",
+        "monitor",
+    ];
+    for (scenario, extra, more) in [
+        ("scenarios/paper-path-planning.json", &[][..], None),
+        (
+            "examples/served/sensor-scheduling-served.json",
+            &["--reference", "scenarios/sensor-scheduling.json"][..],
+            Some("model-reply"),
+        ),
     ] {
-        let o = Options {
-            setup,
-            reference,
-            inputs: 40_000,
-            seed: 5,
-            per_message: 2,
-            iterations: 6,
-            hosts: 2,
+        let out = std::process::Command::new(&dscp)
+            .current_dir(&root)
+            .args([
+                "fuzz",
+                "cores",
+                "--scenario",
+                scenario,
+                "--inputs",
+                "40000",
+                "--fuzz-seed",
+                "5",
+            ])
+            .args(extra)
+            .output()
+            .expect("dscp runs");
+        let report = String::from_utf8_lossy(&out.stdout).into_owned();
+        assert!(
+            out.status.success(),
+            "{scenario}: {report}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(report.contains("panics 0, core errors 0"), "{report}");
+        // "<kind> (<count>): <outcome> <n>; <outcome> <n>; ..."
+        let line = |kind: &str| -> (u64, Vec<(String, u64)>) {
+            let l = report
+                .lines()
+                .find(|l| l.starts_with(&format!("{kind} (")))
+                .unwrap_or_else(|| panic!("{scenario}: no mutant of {kind}:\n{report}"));
+            let (head, rest) = l.split_once("): ").expect("a kind line");
+            let count = head.rsplit_once('(').unwrap().1.parse().unwrap();
+            let groups = rest
+                .split("; ")
+                .map(|g| {
+                    let (name, n) = g.rsplit_once(' ').unwrap();
+                    (name.to_string(), n.parse().unwrap())
+                })
+                .collect();
+            (count, groups)
         };
-        let t = run(&o, |_| {});
-        let report = t.report();
-        assert_eq!((t.panics, t.core_errors), (0, 0), "{report}");
-        let mut kinds: Vec<&str> = seed_kinds().to_vec();
-        if o.reference.is_some() {
-            kinds.push("model-reply");
-        }
-        let count = |kind: &str, outcome: &str| -> u64 {
-            t.outcomes
+        let count = |groups: &[(String, u64)], prefix: &str| -> u64 {
+            groups
                 .iter()
-                .filter(|(o, _)| o.starts_with(&format!("{kind}: {outcome}")))
-                .map(|(_, c)| c)
+                .filter(|(g, _)| g.starts_with(prefix))
+                .map(|(_, n)| n)
                 .sum()
         };
-        for k in kinds {
+        for k in kinds.iter().copied().chain(more) {
+            let (n, groups) = line(k);
+            assert!(n > 500, "{scenario}: kind {k} barely fuzzed:\n{report}");
+            let refused = count(&groups, "decoding refused")
+                + count(&groups, "refused")
+                + count(&groups, "join refused");
             assert!(
-                t.by_kind.get(k).copied().unwrap_or(0) > 500,
-                "kind {k} barely fuzzed:\n{report}"
+                refused > 0,
+                "{scenario}: no mutant of {k} refused:\n{report}"
             );
-            let refused =
-                count(k, "decoding refused") + count(k, "refused") + count(k, "join refused");
-            assert!(refused > 0, "no mutant of {k} refused:\n{report}");
         }
         // Past the decoder: each core's own checks saw mutants, and refused some.
         for k in [
@@ -276,9 +312,10 @@ fn mutants_of_every_key_kind_reach_every_check_and_nothing_panics() {
             "obs-batch",
             "act-batch",
         ] {
+            let (_, groups) = line(k);
             assert!(
-                count(k, "dropped by the core (Invalid)") > 0,
-                "no {k} mutant reached the core's checks:\n{report}"
+                count(&groups, "dropped by the core (Invalid)") > 0,
+                "{scenario}: no {k} mutant reached the core's checks:\n{report}"
             );
         }
     }

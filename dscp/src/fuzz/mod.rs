@@ -1,11 +1,14 @@
 //! Fuzzing at scale (issue 34): mutated inputs of every key kind through the decoders, the
 //! shells' checks and the cores (`cores`), and through the input paths of running processes
-//! over Zenoh (`wire`). `dscp-fuzz` drives both and prints inputs per second and every
+//! over Zenoh (`wire`). `dscp fuzz` (`cli`) drives both and prints inputs per second and every
 //! outcome counted with its reason; `launch/fuzz.sh` runs the campaign.
 
+mod cli;
 pub mod cores;
 pub mod mutate;
 pub mod wire;
+
+pub use cli::{fuzz, FuzzArgs};
 
 use std::collections::BTreeMap;
 use std::time::Duration;

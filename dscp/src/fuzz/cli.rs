@@ -1,20 +1,18 @@
-//! `dscp-fuzz cores`: mutated inputs of every key kind through the decoders, the shells'
-//! checks and the cores, counted by outcome and reason. `dscp-fuzz wire`: mutants a receiver
+//! `dscp fuzz cores`: mutated inputs of every key kind through the decoders, the shells'
+//! checks and the cores, counted by outcome and reason. `dscp fuzz wire`: mutants a receiver
 //! must refuse, published into a running deployment (`launch/fuzz.sh` runs both).
 
-use clap::{Parser, Subcommand};
+use super::{cores, wire};
+use clap::{Args, Subcommand};
 use common::protocol::scenario::Setup;
 use common::run::cli::{load_spec, Overrides};
-use dscp_tests::fuzz::{cores, wire};
 use net::args::{Mode, NetArgs};
 use std::path::{Path, PathBuf};
-use std::process::ExitCode;
 use std::sync::Arc;
 use std::time::Duration;
 
-#[derive(Parser)]
-#[command(about = "Fuzzing at scale: mutated inputs into the cores and into running processes")]
-struct Args {
+#[derive(Args)]
+pub struct FuzzArgs {
     #[command(subcommand)]
     what: What,
 }
@@ -83,18 +81,8 @@ fn setup(path: &Path, overrides: &Overrides) -> Result<Setup, String> {
         .map_err(|e| format!("scenario {}: {e}", path.display()))
 }
 
-fn main() -> ExitCode {
-    match run(Args::parse()) {
-        Ok(true) => ExitCode::SUCCESS,
-        Ok(false) => ExitCode::from(1),
-        Err(e) => {
-            eprintln!("dscp-fuzz: {e}");
-            ExitCode::from(2)
-        }
-    }
-}
-
-fn run(args: Args) -> Result<bool, String> {
+/// Runs `dscp fuzz`; an error when a mutant made a core panic or fail.
+pub fn fuzz(args: FuzzArgs) -> Result<(), String> {
     match args.what {
         What::Cores {
             scenario,
@@ -121,10 +109,10 @@ fn run(args: Args) -> Result<bool, String> {
                 hosts,
             };
             println!(
-                "dscp-fuzz cores: {} (seed {seed}, {inputs} inputs, {per_message} per real message, runs of {iterations} iterations, {hosts} hosts)",
+                "dscp fuzz cores: {} (seed {seed}, {inputs} inputs, {per_message} per real message, runs of {iterations} iterations, {hosts} hosts)",
                 scenario.display()
             );
-            let t = cores::run(&o, |t| {
+            let t = cores::run(&o, &mut |t| {
                 eprintln!(
                     "  {} inputs, {:.0}/s, panics {}, core errors {}",
                     t.inputs,
@@ -137,7 +125,13 @@ fn run(args: Args) -> Result<bool, String> {
             if reasons {
                 print!("{}", t.reasons());
             }
-            Ok(t.panics == 0 && t.core_errors == 0)
+            if t.panics + t.core_errors > 0 {
+                return Err(format!(
+                    "{} panics and {} core errors (above)",
+                    t.panics, t.core_errors
+                ));
+            }
+            Ok(())
         }
         What::Wire {
             scenario,
@@ -169,19 +163,19 @@ fn run(args: Args) -> Result<bool, String> {
                 .map_err(|e| e.to_string())?;
             rt.block_on(async {
                 let session = net::session::open(config, Duration::from_secs(30)).await?;
-                let t = wire::run(&session, &o, |t| {
+                let t = wire::run(&session, &o, &mut |t| {
                     eprintln!("  published {}, up to iteration {}", t.published, t.last_iteration)
                 })
                 .await;
                 let _ = session.close().await;
                 let t = t?;
                 println!(
-                    "dscp-fuzz wire: published {} mutants ({} more would decode: not sent), up to iteration {}; expected rejections: {}",
+                    "dscp fuzz wire: published {} mutants ({} more would decode: not sent), up to iteration {}; expected rejections: {}",
                     t.published, t.decodable, t.last_iteration, t.expected
                 );
                 let kinds: Vec<String> = t.by_kind.iter().map(|(k, c)| format!("{k} {c}")).collect();
                 println!("per kind: {}", kinds.join("; "));
-                Ok(true)
+                Ok(())
             })
         }
     }

@@ -23,6 +23,9 @@ use serde::de::DeserializeOwned;
 use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant};
 
+/// How long to wait for a run's first message.
+const STARTUP: Duration = Duration::from_secs(120);
+
 pub struct WireOptions {
     pub setup: Setup,
     pub keys: Keys,
@@ -110,7 +113,7 @@ fn iteration_of(bytes: &[u8]) -> Option<u64> {
 pub async fn run(
     session: &zenoh::Session,
     o: &WireOptions,
-    mut progress: impl FnMut(&WireTally),
+    progress: &mut dyn FnMut(&WireTally),
 ) -> Result<WireTally, String> {
     let mut inbox = Inbox::default();
     inbox
@@ -188,10 +191,16 @@ pub async fn run(
         if t.last_iteration >= o.stop_at {
             break;
         }
-        if last_seen.elapsed() > o.quiet {
+        // Before the run's first message: the processes may take a while to start.
+        let patience = if t.seen == 0 {
+            o.quiet.max(STARTUP)
+        } else {
+            o.quiet
+        };
+        if last_seen.elapsed() > patience {
             return Err(format!(
-                "no traffic of run `{}` for {:?} (is it running?)",
-                o.run, o.quiet
+                "no traffic of run `{}` for {patience:?} (is it running? it saw {} messages, up to iteration {})",
+                o.run, t.seen, t.last_iteration
             ));
         }
         // Wait for the run to be going (every process subscribed) before the first mutant.

@@ -668,8 +668,9 @@ fn mutate_key(rng: &mut Stream, key: &str, n: usize) -> String {
     chunks.join("/")
 }
 
-/// Delivers `o.inputs` mutants; `progress` is called about every second.
-pub fn run(o: &Options, mut progress: impl FnMut(&Tally)) -> Tally {
+/// Delivers `o.inputs` mutants; `progress` is called about every second (a `dyn`: the driver
+/// is compiled once, in this library, not again in each caller).
+pub fn run(o: &Options, progress: &mut dyn FnMut(&Tally)) -> Tally {
     let mut t = Tally::default();
     let mut rng = stream(o.seed, Who::Graph, 7);
     let start = Instant::now();
@@ -719,23 +720,4 @@ pub fn run(o: &Options, mut progress: impl FnMut(&Tally)) -> Tally {
     }
     t.elapsed = start.elapsed();
     t
-}
-
-/// Every mutant's key is one of these (the seeds' keys, or a mutated one).
-pub fn seed_kinds() -> &'static [&'static str] {
-    &[
-        "obs",
-        "obs-batch",
-        "edge/mix",
-        "edge/relay",
-        "edge/delta",
-        "resend",
-        "ctl/go",
-        "ctl/members",
-        "act",
-        "act-batch",
-        "status",
-        "status/join",
-        "monitor",
-    ]
 }
