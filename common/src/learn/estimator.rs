@@ -270,12 +270,11 @@ fn sample_episode(
     env: &dyn FactoredEnv,
     policy: &CoupledSoftmax,
     gamma: f64,
-    theta: &Params,
+    tables: &[Vec<f64>],
     law: EstimatorLaw,
     rng: &mut Stream,
 ) -> Episode {
     let n = env.n_agents();
-    let tables: Vec<Vec<f64>> = (0..n).map(|j| policy.table(j, theta)).collect();
     let mut h = Horizons::draw(rng, gamma);
     h.t1 += law.t1_offset;
     let mut states = initial_states(env, rng);
@@ -331,17 +330,29 @@ pub struct Sampler<'a> {
     pub kappa_p: u32,
     pub reward_radius: u32,
     pub gamma: f64,
+    /// (N^{kappa_p+kappa_r}_i, N^{kappa_p}_i) for every agent i, built once: the BFS per
+    /// agent and sample was a quarter of a statistical test's time.
+    balls: Vec<(Vec<usize>, Vec<usize>)>,
+    /// pi_j(. | .) for every j at the last theta asked for: the tests draw 10^5 samples at
+    /// one theta, and the tables were rebuilt for each.
+    tables: std::cell::RefCell<Option<(Params, Vec<Vec<f64>>)>>,
 }
 
 impl<'a> Sampler<'a> {
     pub fn of(p: crate::model::problem::Problem<'a>) -> Sampler<'a> {
+        let reward_radius = p.reward_radius();
+        let balls = (0..p.env.n_agents())
+            .map(|i| (p.graph.k_hop(i, reward_radius), p.graph.k_hop(i, p.kappa_p)))
+            .collect();
         Sampler {
             env: p.env,
             policy: p.policy,
             graph: p.graph,
             kappa_p: p.kappa_p,
-            reward_radius: p.reward_radius(),
+            reward_radius,
             gamma: p.gamma,
+            balls,
+            tables: std::cell::RefCell::new(None),
         }
     }
 
@@ -357,7 +368,7 @@ impl<'a> Sampler<'a> {
         baseline: &mut SampleBaseline,
         rng: &mut Stream,
     ) -> Vec<f64> {
-        let ep = sample_episode(self.env, self.policy, self.gamma, theta, law, rng);
+        let ep = self.episode(theta, law, rng);
         let t1 = ep.h.t1 as usize;
         self.per_agent(|i, reward_scope, policy_scope| {
             let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][t1..]).collect();
@@ -377,7 +388,7 @@ impl<'a> Sampler<'a> {
         baseline: &mut EveryStepBaseline,
         rng: &mut Stream,
     ) -> Vec<f64> {
-        let ep = sample_episode(self.env, self.policy, self.gamma, theta, law, rng);
+        let ep = self.episode(theta, law, rng);
         self.per_agent(|i, reward_scope, policy_scope| {
             let scope: Vec<&[f64]> = reward_scope.iter().map(|&j| &ep.rewards[j][..]).collect();
             let q = q_hats(&scope, ep.h, law.q_discount, self.env.n_agents());
@@ -389,13 +400,33 @@ impl<'a> Sampler<'a> {
         })
     }
 
+    /// One episode under theta, with the policy tables of the last call when theta is the same.
+    fn episode(&self, theta: &Params, law: EstimatorLaw, rng: &mut Stream) -> Episode {
+        let mut cache = self.tables.borrow_mut();
+        // Bit for bit (0.0 == -0.0 would reuse tables of another theta).
+        let same = |at: &Params| {
+            at.d() == theta.d()
+                && at.as_slice().len() == theta.as_slice().len()
+                && at
+                    .as_slice()
+                    .iter()
+                    .zip(theta.as_slice())
+                    .all(|(a, b)| a.to_bits() == b.to_bits())
+        };
+        if !cache.as_ref().is_some_and(|(at, _)| same(at)) {
+            let n = self.env.n_agents();
+            let tables = (0..n).map(|j| self.policy.table(j, theta)).collect();
+            *cache = Some((theta.clone(), tables));
+        }
+        let (_, tables) = cache.as_ref().expect("filled above");
+        sample_episode(self.env, self.policy, self.gamma, tables, law, rng)
+    }
+
     /// Agent by agent: `grad(i, N^{kappa_p+kappa_r}_i, N^{kappa_p}_i)`, concatenated.
     fn per_agent(&self, mut grad: impl FnMut(usize, &[usize], &[usize]) -> Vec<f64>) -> Vec<f64> {
         let mut out = Vec::with_capacity(self.env.n_agents() * self.policy.dim());
-        for i in 0..self.env.n_agents() {
-            let reward_scope = self.graph.k_hop(i, self.reward_radius);
-            let policy_scope = self.graph.k_hop(i, self.kappa_p);
-            out.extend(grad(i, &reward_scope, &policy_scope));
+        for (i, (reward_scope, policy_scope)) in self.balls.iter().enumerate() {
+            out.extend(grad(i, reward_scope, policy_scope));
         }
         out
     }

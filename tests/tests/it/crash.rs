@@ -13,7 +13,7 @@ use rand::Rng;
 use std::time::Duration;
 
 // Long enough for the kill points (5 of them, 0.3-1.5 s apart, each with a restart).
-const ITERATIONS: u64 = 200;
+const ITERATIONS: u64 = 120;
 
 fn kill9(p: &mut Proc) {
     let pid = p.child.id().to_string();

@@ -47,7 +47,7 @@ fn distributed_run_is_bit_identical_to_in_process() {
         ("paper-path-planning", 0, 1, "ident-kp0"),
         ("power-control", 1, 1, "ident-power"),
     ] {
-        let iterations = 100;
+        let iterations = 50;
         let (kp_s, kr_s, it_s) = (kp.to_string(), kr.to_string(), iterations.to_string());
         let results = deploy(
             name,

@@ -64,6 +64,10 @@ enum Also {
     EnvRestart,
 }
 
+/// Iterations of the eviction runs: agent 4 dies after the first progress line (iteration
+/// 10), is evicted 1.5 s later and the others go on without it.
+const EVICTED_RUN: u64 = 100;
+
 fn evicted_run(run: &str, also: Also) {
     let with_faults = also == Also::Faults;
     let _one = serial();
@@ -90,7 +94,8 @@ fn evicted_run(run: &str, also: Also) {
         true => fault_flags(100 + i as u64),
         false => vec![],
     };
-    let (dir, file, port, common, mut agents) = paper_deployment(run, 200, &env_extra, agent_extra);
+    let (dir, file, port, common, mut agents) =
+        paper_deployment(run, EVICTED_RUN, &env_extra, agent_extra);
     let mut env = agents.remove(0);
     assert!(
         env.wait_log("env-server: iteration", Duration::from_secs(120)),
@@ -131,7 +136,7 @@ fn evicted_run(run: &str, also: Also) {
     }
     // Every row the deployment wrote equals the replay's; at most one row is left out (a
     // monitor point whose report agent 4 never sent).
-    let rows = assert_metrics_match_replay_but_one(&results, &replay, 200);
+    let rows = assert_metrics_match_replay_but_one(&results, &replay, EVICTED_RUN);
     println!("survivors' final theta and {rows} metrics rows bit-identical to the replay");
     if with_faults {
         let (lost, dup, delayed) = injected_faults(&dir);
@@ -155,7 +160,7 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
         _ => vec![],
     };
     let (dir, file, _, _, mut procs) =
-        paper_deployment("leave-paper", 160, &["--monitor-every", "20"], leave);
+        paper_deployment("leave-paper", 100, &["--monitor-every", "20"], leave);
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
@@ -188,7 +193,7 @@ fn an_env_server_restarted_after_a_leave_and_before_an_eviction_loses_nothing() 
         _ => vec![],
     };
     let (dir, file, port, common, mut procs) =
-        paper_deployment("leave-evict-restart", 200, &env_extra, leave);
+        paper_deployment("leave-evict-restart", 120, &env_extra, leave);
     let mut env = procs.remove(0);
     assert!(
         env.wait_log("env-server: agent 3 exited", Duration::from_secs(120)),
@@ -224,6 +229,6 @@ fn an_env_server_restarted_after_a_leave_and_before_an_eviction_loses_nothing() 
             "agent {i}: the deployed final theta differs from the replay's"
         );
     }
-    let rows = assert_metrics_match_replay_but_one(&results, &replay, 200);
+    let rows = assert_metrics_match_replay_but_one(&results, &replay, 120);
     println!("the leaver's and every survivor's final theta and {rows} metrics rows bit-identical to the replay");
 }

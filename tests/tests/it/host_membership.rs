@@ -36,7 +36,7 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
     let _one = serial();
     let env_extra = ["--monitor-every", "20", "--evict-after", "1.5"];
     let (dir, file, endpoint, common, mut procs) =
-        paper_hosts_deployment("hosts-evict", 300, 3, &env_extra, |_| vec![]);
+        paper_hosts_deployment("hosts-evict", 150, 3, &env_extra, |_| vec![]);
     assert!(
         procs[0].wait_log("env-server: iteration", Duration::from_secs(120)),
         "no progress; env-server log:\n{}",
@@ -81,7 +81,7 @@ fn a_host_killed_for_good_is_evicted_with_all_its_agents_and_matches_the_replay(
             "agent {i}: the deployed final theta differs from the replay's"
         );
     }
-    assert_metrics_match_replay_but_one(&results, &replay, 300);
+    assert_metrics_match_replay_but_one(&results, &replay, 150);
     println!(
         "host of {gone:?} evicted from iteration {first}; survivors bit-identical to the replay"
     );

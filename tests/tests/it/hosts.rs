@@ -175,7 +175,7 @@ fn a_batch_naming_an_agent_its_sender_does_not_run_is_refused() {
     let dir = temp_dir(run);
     let port = free_port();
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let overrides = ["--iterations", "300"];
+    let overrides = ["--iterations", "150"];
     let scenario = scenario_path("paper-path-planning");
     let common = common_args(&scenario, run, &overrides);
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];

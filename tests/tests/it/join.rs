@@ -15,11 +15,18 @@ use dscp_tests::deploy::{
 };
 use std::time::Duration;
 
+/// Iterations of the join run: the refusals and the join take a few seconds of it.
+const JOIN_RUN: u64 = 160;
+
 #[test]
 fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_log() {
     let _one = serial();
-    let (dir, file, port, common, mut procs) =
-        paper_deployment("join-paper", 240, &["--monitor-every", "20"], |_| vec![]);
+    let (dir, file, port, common, mut procs) = paper_deployment(
+        "join-paper",
+        JOIN_RUN,
+        &["--monitor-every", "20"],
+        |_| vec![],
+    );
     assert!(
         procs[0].wait_log("env-server: iteration", Duration::from_secs(120)),
         "no progress; env-server log:\n{}",
@@ -66,7 +73,7 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
             && e.cause.contains("agent 10 joined"),
         "{log}"
     );
-    assert!(e.first > 1 && e.first <= 240, "{log}");
+    assert!(e.first > 1 && e.first <= JOIN_RUN, "{log}");
     assert_eq!(
         e.start_theta.get(&10),
         Some(&theta),

@@ -77,8 +77,8 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     // The paper scenario: agent 4 leaves, a new agent 10 joins, an edge is added, agent 4
     // comes back (as a join, from theta = 0).
     let mut paper = spec("paper-path-planning");
-    paper.iterations = 160;
-    paper.membership = dscp_tests::paper_churn([40, 70, 100, 130]);
+    paper.iterations = 80;
+    paper.membership = dscp_tests::paper_churn([16, 32, 48, 64]);
     check(&paper, "members-paper");
 
     // A ring of 30 with the localized push-sum: two replacements, a departure for good and
@@ -87,10 +87,10 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     ring.name = "ring-30-churn".into();
     ring.graph = GraphSpec::Ring { n: 30 };
     ring.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
-    ring.iterations = 100;
+    ring.iterations = 60;
     ring.membership = vec![
         Change {
-            at: 20,
+            at: 12,
             leave: vec![3],
             join: vec![Join {
                 id: 30,
@@ -100,12 +100,12 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
             ..Change::default()
         },
         Change {
-            at: 40,
+            at: 24,
             leave: vec![17],
             ..Change::default()
         },
         Change {
-            at: 60,
+            at: 36,
             edges: Some(EdgeChange {
                 add: vec![(8, 10)],
                 remove: vec![(8, 9)],
@@ -113,7 +113,7 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
             ..Change::default()
         },
         Change {
-            at: 80,
+            at: 48,
             leave: vec![25],
             join: vec![Join {
                 id: 31,

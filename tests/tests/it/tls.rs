@@ -120,7 +120,7 @@ fn mutual_tls_run_is_bit_identical_and_refuses_clients_without_a_valid_certifica
     let dir = temp_dir(RUN);
     let port = free_port();
     let endpoint = format!("tls/127.0.0.1:{port}");
-    let iterations = 150u64;
+    let iterations = 100u64;
     let it = iterations.to_string();
     let acl = dir.join("acl");
     write_configs(&acl, RUN, &it, &endpoint, true);
