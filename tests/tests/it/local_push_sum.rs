@@ -1,5 +1,5 @@
-//! The localized push-sum against the paper's on ring-100 (kappa_p = 2, 5 seeds each,
-//! 2,000 iterations): the global push-sum mixes slowly around a ring of 100, the local one
+//! The localized push-sum against the paper's on ring-100 (kappa_p = 2, 3 seeds each,
+//! 1,000 iterations): the global push-sum mixes slowly around a ring of 100, the local one
 //! only around paths of 2 kappa_p + 1 = 5 hops each way. The local variant must reach at least
 //! the global one's J within the seed spread, with smaller estimation errors on the pairs
 //! agents use. Also: the scenario field is validated, naming it.
@@ -39,7 +39,9 @@ fn run(mut sp: ScenarioSpec, seed: u64, iterations: u64) -> Outcome {
 
 #[test]
 fn on_ring_100_the_local_push_sum_learns_at_least_as_well_as_the_global_one() {
-    let iterations = 2000;
+    // 1,000 iterations (2,000 took 53 s of both cores; measured with `dscp run`, seeds 1-3:
+    // J global -2.5499 +- spread 0.0037, local -2.5490; used-pair error 0.43 against 0.005).
+    let iterations = 1000;
     // Three seeds (five took 35 s beside the other tests). The J check allows the seeds'
     // spread; the error check has a wide margin (docs/SCALING.md, 5 seeds: used-pair error
     // 0.0058 against 0.40).
