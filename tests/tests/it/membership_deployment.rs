@@ -9,6 +9,7 @@ use common::protocol::scenario::{GraphSpec, ScenarioSpec};
 use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
+    Proc,
 };
 use dscp_tests::spec;
 use std::sync::Arc;
@@ -124,4 +125,72 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
         },
     ];
     check(&ring, "members-ring30");
+}
+
+/// Crashes under a schedule (docs/MEMBERSHIP.md had them as untested): the paper scenario's
+/// scripted leave, join, edge change and comeback, deployed, with processes SIGKILLed and
+/// restarted with the same arguments at four points: the joiner (agent 10) while it still
+/// waits for its first iteration, the leaver (agent 4) while it is out, the env-server after
+/// the join, and agent 0 after its edge was added. Each restored process switches epochs from
+/// its checkpoint; the run must end bit-identical to the in-process run of the schedule.
+#[test]
+fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() {
+    let _one = serial();
+    let mut sp = spec("paper-path-planning");
+    sp.name = "paper-churn-kills".into();
+    sp.iterations = 200;
+    sp.membership = dscp_tests::paper_churn([40, 80, 120, 160]);
+    let (local, _) = in_process(&sp);
+    let run = "members-kills";
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let env_args = ["--monitor-every", "20", "--patience", "60"];
+    let agent_args = ["--patience", "60"];
+    let universe = sp.membership().unwrap().universe();
+    let mut env = env_server(&dir, &common, port, &env_args);
+    let mut agents: Vec<Proc> = (0..universe)
+        .map(|i| agent(&dir, &common, port, i, &agent_args))
+        .collect();
+    // (progress line of the env-server to wait for, who is killed then: None = the env-server)
+    let kills = [
+        (20, Some(10)), // the joiner, before its join at 80
+        (60, Some(4)),  // the leaver, out since 40, back at 160
+        (100, None),    // the env-server, after the join
+        (140, Some(0)), // an agent whose edge (0, 7) came at 120
+    ];
+    for (at, who) in kills {
+        let line = format!("iteration {at}/200");
+        assert!(
+            env.wait_log(&line, Duration::from_secs(120)),
+            "no `{line}` in the env-server's log:\n{}",
+            dscp_tests::deploy::tail(&env.log_text(), 3000)
+        );
+        match who {
+            Some(i) => {
+                let _ = agents[i].child.kill();
+                let _ = agents[i].child.wait();
+                agents[i] = agent(&dir, &common, port, i, &agent_args);
+            }
+            None => {
+                let _ = env.child.kill();
+                let _ = env.child.wait();
+                env = env_server(&dir, &common, port, &env_args);
+            }
+        }
+        println!(
+            "{run}: {} killed at `{line}` and restarted",
+            who.map_or("the env-server".to_string(), |i| format!("agent {i}"))
+        );
+    }
+    let mut procs = vec![env];
+    procs.extend(agents);
+    expect_success(&mut procs, Duration::from_secs(300));
+    assert!(
+        final_theta_bits(&dir.join("results")) == local,
+        "{run}: the final theta after the kills differs from the in-process run of the schedule (logs in {})",
+        dir.display()
+    );
 }
