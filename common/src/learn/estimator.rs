@@ -326,9 +326,6 @@ impl Episode {
 pub struct Sampler<'a> {
     pub env: &'a dyn FactoredEnv,
     pub policy: &'a CoupledSoftmax,
-    pub graph: &'a crate::model::graph::Graph,
-    pub kappa_p: u32,
-    pub reward_radius: u32,
     pub gamma: f64,
     /// (N^{kappa_p+kappa_r}_i, N^{kappa_p}_i) for every agent i, built once: the BFS per
     /// agent and sample was a quarter of a statistical test's time.
@@ -347,9 +344,6 @@ impl<'a> Sampler<'a> {
         Sampler {
             env: p.env,
             policy: p.policy,
-            graph: p.graph,
-            kappa_p: p.kappa_p,
-            reward_radius,
             gamma: p.gamma,
             balls,
             tables: std::cell::RefCell::new(None),

@@ -412,44 +412,14 @@ fn components(n: usize, edges: &[(usize, usize)]) -> Vec<usize> {
 }
 
 /// A BFS from one agent, ring by ring, out to a radius. Visited agents are kept in a
-/// sorted list per ring and a `Visited` set, so a small radius costs the size of the ball, not N.
+/// sorted list per ring and a hash set, so a small radius costs the size of the ball, not N.
 struct Bfs<'g> {
     g: &'g Graph,
     radius: u32,
     done: u32,
-    seen: Visited,
+    seen: std::collections::HashSet<AgentId>,
     ring: Vec<AgentId>,
     started: bool,
-}
-
-/// The agents a BFS has reached: a plain list while the ball is small (the balls of the
-/// estimators, rebuilt per sample, have a few to a few dozen agents: a linear scan is cheaper
-/// than hashing), a hash set once it grows past `Visited::LIST_MAX`.
-enum Visited {
-    List(Vec<AgentId>),
-    Set(std::collections::HashSet<AgentId>),
-}
-
-impl Visited {
-    const LIST_MAX: usize = 64;
-
-    /// Adds v; false if it was there already.
-    fn insert(&mut self, v: AgentId) -> bool {
-        match self {
-            Visited::Set(set) => set.insert(v),
-            Visited::List(list) if list.contains(&v) => false,
-            Visited::List(list) if list.len() < Self::LIST_MAX => {
-                list.push(v);
-                true
-            }
-            Visited::List(list) => {
-                let mut set: std::collections::HashSet<AgentId> = list.drain(..).collect();
-                set.insert(v);
-                *self = Visited::Set(set);
-                true
-            }
-        }
-    }
 }
 
 impl<'g> Bfs<'g> {
@@ -458,7 +428,7 @@ impl<'g> Bfs<'g> {
             g,
             radius,
             done: 0,
-            seen: Visited::List(vec![src]),
+            seen: std::collections::HashSet::from([src]),
             ring: vec![src],
             started: false,
         }
