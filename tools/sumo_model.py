@@ -248,7 +248,14 @@ class Control:
 
     def __init__(self, ls, signals, p):
         self.ls, self.sig, self.p = ls, signals, p
-        self.F = 2 + max(len(s.greens) for s in signals) + 2 * max(len(s.in_lanes) for s in signals)
+        self.features_of = p.get("features", "lanes")
+        if self.features_of not in FEATURE_SETS:
+            raise SystemExit(f"sumo_model: params.sumo.features is {self.features_of!r}: one of {', '.join(FEATURE_SETS)}")
+        self.A = max(len(s.greens) for s in signals)
+        self.L = max(len(s.in_lanes) for s in signals)
+        lanes = 2 * self.L if "lanes" in self.features_of else 0
+        phases = 2 * self.A if "phases" in self.features_of else 0
+        self.F = 2 + self.A + lanes + phases
         # R of Assumption 2: no signal holds more halting vehicles than its lanes' capacity.
         self.R = max(sum(s.capacity[l] for l in s.in_lanes) for s in signals) / p["queue_unit"]
         self.phase = [0] * len(signals)
@@ -300,18 +307,33 @@ class Control:
         return [-h / (p["delta"] * p["queue_unit"]) for h in halting]
 
     def features(self):
+        """phi_i: 1, the green one-hot, the time since the change / 60 s, then the feature
+        set's blocks (FEATURE_SETS), each padded to the largest signal."""
         ls = self.ls
+        veh, halt = ls.lane.getLastStepVehicleNumber, ls.lane.getLastStepHaltingNumber
+        unit = self.p["queue_unit"]
         out = []
         for i, s in enumerate(self.sig):
             x = [0.0] * self.F
             x[0] = 1.0
             x[1 + self.phase[i]] = 1.0
-            k = 1 + max(len(t.greens) for t in self.sig)
+            k = 1 + self.A
             x[k] = min(self.since[i] / 60.0, 1.0)
-            for m, l in enumerate(s.in_lanes):
-                c = s.capacity[l]
-                x[k + 1 + 2 * m] = min(ls.lane.getLastStepVehicleNumber(l) / c, 1.0)
-                x[k + 2 + 2 * m] = min(ls.lane.getLastStepHaltingNumber(l) / c, 1.0)
+            k += 1
+            if "lanes" in self.features_of:
+                for m, l in enumerate(s.in_lanes):
+                    c = s.capacity[l]
+                    x[k + 2 * m] = min(veh(l) / c, 1.0)
+                    x[k + 1 + 2 * m] = min(halt(l) / c, 1.0)
+                k += 2 * self.L
+            if "phases" in self.features_of:
+                # Per green phase g: its pressure (max-pressure's sum over its movements of
+                # halting in - halting out) and its queue (halting on its incoming lanes, each
+                # lane once: greedy's), in queue units. max-pressure and greedy are then
+                # linear policies: theta = c I on one block.
+                for g, moves in enumerate(s.moves):
+                    x[k + g] = sum(halt(a) - halt(b) for a, b in moves) / unit
+                    x[k + self.A + g] = sum(halt(a) for a in dict.fromkeys(a for a, _ in moves)) / unit
             out.append(x)
         return out
 
@@ -319,6 +341,9 @@ class Control:
 # ---------------------------------------------------------------- the problem and its model
 
 
+# The feature sets of `scenario --features` (docs/TRAFFIC.md): "lanes" (per incoming lane its
+# density and queue), "phases" (per green phase its pressure and queue), or both.
+FEATURE_SETS = ("lanes", "phases", "lanes+phases")
 DEFAULTS = {"delta": 5.0, "yellow": 3.0, "min_green": 5.0, "seed": 1, "pool": 32, "warm_up": 300.0, "margin": 600.0, "queue_unit": 10.0}
 
 
@@ -328,7 +353,7 @@ def write_scenario(args):
     start(ls, where, 1)
     try:
         sig = signals_of(ls)
-        ctl = Control(ls, sig, DEFAULTS)
+        ctl = Control(ls, sig, dict(DEFAULTS, features=args.features))
     finally:
         ls.close()
     edges = neighbour_edges(sumolib, where["net"], sig)
@@ -339,7 +364,7 @@ def write_scenario(args):
     na = max(len(s.greens) for s in sig)
     name = args.name or "sumo-" + os.path.basename(where["net"]).removesuffix(".net.xml")
     network = args.network if not os.path.exists(args.network) else os.path.relpath(os.path.abspath(args.network), os.path.dirname(os.path.abspath(args.out)))
-    params = dict(DEFAULTS, network=network, routes=[os.path.relpath(r, os.path.dirname(os.path.abspath(args.out))) for r in args.routes] if args.routes else None,
+    params = dict(DEFAULTS, features=args.features, network=network, routes=[os.path.relpath(r, os.path.dirname(os.path.abspath(args.out))) for r in args.routes] if args.routes else None,
                   begin=args.begin, end=args.end, signals=[s.id for s in sig])
     sc = {
         "name": name,
@@ -604,6 +629,29 @@ def judge(args):
             json.dump({"seeds": seeds, **rows}, f, indent=1)
 
 
+def linear(args):
+    """max-pressure or greedy as the parameters of a linear softmax policy over the "phases"
+    features: z_g = scale * (block value of phase g) + 1e-3 * [g is the current phase], so
+    the most likely phase is the controller's own choice (ties to the current phase as it
+    breaks them), and with a large scale the sampled one is too. What the policy class
+    holds, checked exactly by the tests; a point of comparison, not a trained policy."""
+    sc, p, _ = scenario_params(args.scenario)
+    feats = p.get("features", "lanes")
+    if "phases" not in feats:
+        raise SystemExit(f"{args.scenario}: its features are {feats!r}: the classical controllers are linear policies over the per-phase features only (write it with `scenario --features phases`)")
+    env = sc["environment"]
+    F, A, n = env["n_features"], env["n_actions"], sc["graph"]["n"]
+    lanes = F - 2 - 3 * A  # what the lane block takes, if any
+    block = 2 + A + lanes + (0 if args.controller == "max-pressure" else A)
+    theta = [0.0] * (F * A)
+    for g in range(A):
+        theta[(block + g) * A + g] = args.scale
+        theta[(1 + g) * A + g] = 1e-3
+    with open(args.out, "w") as f:
+        json.dump({"theta": [theta] * n}, f)
+    print(f"sumo_model: wrote {args.out}: {args.controller} as theta (scale {args.scale}) for {n} signals")
+
+
 def report(args):
     """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
     +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
@@ -697,6 +745,7 @@ def main():
     sc.add_argument("--eta", type=float, help="the constant step size (default 0.01 with Adam, 0.05 with --paper-estimator)")
     sc.add_argument("--paper-estimator", action="store_true", help="the paper's eq. (18) with SGD, instead of the every-step estimator, the linear baseline and Adam")
     sc.add_argument("--iterations", type=int, default=1000)
+    sc.add_argument("--features", choices=FEATURE_SETS, default="lanes", help="per incoming lane density and queue (lanes), per green phase pressure and queue (phases), or both")
     sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
     sv.add_argument("scenario")
     ct = sub.add_parser("control", help="drive the whole demand with a controller and report SUMO's tripinfo")
@@ -719,6 +768,11 @@ def main():
     jd.add_argument("theta", help="a run's final_theta.json")
     jd.add_argument("--seeds", default="901,902", help="SUMO seeds (901,902: used by neither training nor report)")
     jd.add_argument("--json", help="the rows")
+    ln = sub.add_parser("linear", help="max-pressure or greedy as a theta of the phase features (a final_theta.json)")
+    ln.add_argument("scenario")
+    ln.add_argument("--controller", choices=("max-pressure", "greedy"), required=True)
+    ln.add_argument("--scale", type=float, default=100.0, help="the weight of the controller's feature")
+    ln.add_argument("--out", required=True)
     tn = sub.add_parser("tiny", help="generate the tiny network of the tests (netgenerate, randomTrips.py)")
     tn.add_argument("--out", required=True, help="a folder")
     args = ap.parse_args()
@@ -732,6 +786,8 @@ def main():
         return report(args)
     if args.command == "judge":
         return judge(args)
+    if args.command == "linear":
+        return linear(args)
     if args.controller == "dscp" and not args.theta:
         raise SystemExit("--controller dscp needs --theta FILE")
     return control(args)

@@ -218,6 +218,71 @@ fn controllers_drive_the_whole_demand_and_read_sumos_tripinfo() {
     assert!(ok && text.contains("dscp seed 7"), "{text}");
 }
 
+/// The per-phase features hold the classical controllers: max-pressure and greedy written
+/// as theta (`sumo_model.py linear`) and driven as a DSCP policy's most likely phase give
+/// the controllers' own tripinfo to the last digit, over the whole demand (a check of the
+/// features against the controllers' definitions, and of the policy's layout).
+#[test]
+fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
+    let dir = temp_dir("sumo-linear");
+    let net = dir.join("net");
+    let (ok, text) = tool("sumo_model.py", &["tiny", "--out", net.to_str().unwrap()]);
+    assert!(ok, "{text}");
+    let scenario = dir.join("sumo-tiny-phases.json");
+    let s = scenario.to_str().unwrap();
+    let cfg = net.join("tiny.sumocfg");
+    let (ok, text) = tool(
+        "sumo_model.py",
+        &[
+            "scenario",
+            cfg.to_str().unwrap(),
+            "--features",
+            "phases",
+            "--out",
+            s,
+        ],
+    );
+    assert!(ok, "{text}");
+    let figures = |text: &str| {
+        text.split_once(": delay")
+            .map(|(_, f)| f.trim().to_string())
+    };
+    for c in ["max-pressure", "greedy"] {
+        let (ok, own) = tool(
+            "sumo_model.py",
+            &["control", s, "--controller", c, "--seeds", "7"],
+        );
+        assert!(ok, "{own}");
+        let theta = dir.join(format!("{c}.json"));
+        let t = theta.to_str().unwrap();
+        let (ok, text) = tool(
+            "sumo_model.py",
+            &["linear", s, "--controller", c, "--out", t],
+        );
+        assert!(ok, "{text}");
+        let (ok, linear) = tool(
+            "sumo_model.py",
+            &[
+                "control",
+                s,
+                "--controller",
+                "dscp",
+                "--theta",
+                t,
+                "--greedy-policy",
+                "--seeds",
+                "7",
+            ],
+        );
+        assert!(ok, "{linear}");
+        println!("{}\n{}", own.trim(), linear.trim());
+        assert!(
+            figures(&own).is_some() && figures(&own) == figures(&linear),
+            "{c}: {own} | {linear}"
+        );
+    }
+}
+
 /// A network without traffic lights, a route file that is not XML, a missing file, and
 /// SUMO not installed: each a message that names it.
 #[test]
