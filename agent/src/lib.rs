@@ -337,6 +337,14 @@ impl Agent {
                 }
                 None => {
                     tracing::info!("{}: leaves the run after iteration {} (not a member of the epoch from {t})", self.me, t - 1);
+                    if std::env::var_os("DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS").is_some() {
+                        // A test fault (docs/TESTING.md): the process dies after its last
+                        // iteration, before its final status. Its last messages are given a
+                        // moment to leave, as a crash a little later would.
+                        tracing::warn!("{}: exiting before the final status (DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS)", self.me);
+                        tokio::time::sleep(std::time::Duration::from_secs(1)).await;
+                        std::process::exit(9);
+                    }
                     self.finish().await
                 }
             };

@@ -87,7 +87,9 @@ impl RemoteModel {
         let config = args.zenoh_config(net::args::Mode::Router, &[], &[])?;
         let timeout = Duration::from_secs_f64(opts.timeout);
         let (session, client) = runtime.block_on(async {
-            let session = net::session::open(config, Duration::from_secs(10)).await?;
+            let session = net::session::open(config, Duration::from_secs(10))
+                .await
+                .map_err(|e| listen_hint(e, &opts.listen))?;
             let client = net::model::ModelClient::new(&session, &keys, timeout).await?;
             Ok::<_, String>((session, client))
         })?;
@@ -189,5 +191,15 @@ impl Drop for RemoteModel {
         }
         let _ = c.kill();
         let _ = c.wait();
+    }
+}
+
+/// The error of a session that could not listen, with what to do when the address is taken
+/// (two `dscp run`s of served scenarios at once both default to port 7447).
+fn listen_hint(e: String, listen: &str) -> String {
+    if e.contains("Address already in use") {
+        format!("{e}\n{listen} is taken (another run's model listener?): give this run its own --model-listen, e.g. tcp/127.0.0.1:7448")
+    } else {
+        e
     }
 }

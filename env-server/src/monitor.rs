@@ -429,6 +429,7 @@ impl<'a> Monitor<'a> {
         dropped: u64,
         duplicates: u64,
         steps: u64,
+        given_up: &[usize],
     ) -> Result<String, String> {
         let s = self.setup;
         if let Some(csv) = self.csv.take() {
@@ -452,10 +453,12 @@ impl<'a> Monitor<'a> {
                     .map_or(zeros.as_slice(), |st| st.theta.as_slice())
             })
             .collect();
-        write_json(
-            &self.dir.join("final_theta.json"),
-            &serde_json::json!({ "scenario_hash": s.hash, "iterations": self.total, "theta": theta }),
-        )?;
+        let mut final_theta = serde_json::json!({ "scenario_hash": s.hash, "iterations": self.total, "theta": theta });
+        if !given_up.is_empty() {
+            // Rows that are 0 because the agent's theta was lost (`give_up_statuses`).
+            final_theta["final_status_missing"] = serde_json::json!(given_up);
+        }
+        write_json(&self.dir.join("final_theta.json"), &final_theta)?;
         let last = self.rows.last().copied();
         // J of the final epoch's members.
         let final_j = match self.exact.last().and_then(|e| e.as_ref()) {
@@ -490,6 +493,7 @@ impl<'a> Monitor<'a> {
             },
             "env_server_peak_rss_mib": common::run::metrics::peak_rss_mib(),
             "final_members": self.epochs.at(self.total).n_members(),
+            "final_status_missing": given_up,
             "run_dir": self.dir.display().to_string(),
         });
         write_json(&self.dir.join("summary.json"), &summary)?;

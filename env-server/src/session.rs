@@ -47,6 +47,9 @@ pub(crate) struct Session {
     /// The final statuses received, and the agents whose final status ends the run.
     statuses: BTreeMap<usize, Status>,
     expected: Vec<usize>,
+    /// Leavers whose final status was given up (`give_up_statuses`): their rows of
+    /// final_theta.json hold 0, and summary.json names them.
+    statuses_given_up: Vec<usize>,
     /// The env core's outputs not acted on yet; `answered`: they answer a resend request.
     out: Vec<EnvOutput>,
     answered: bool,
@@ -74,6 +77,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         if !s.out.is_empty() {
             continue;
         }
+        s.give_up_statuses();
         if s.summary.is_none()
             && s.statuses_missing().is_empty()
             && s.env.completed() == s.total
@@ -103,7 +107,7 @@ impl Session {
         self.expected
             .iter()
             .copied()
-            .filter(|i| !self.statuses.contains_key(i))
+            .filter(|i| !self.statuses.contains_key(i) && !self.statuses_given_up.contains(i))
             .collect()
     }
 
@@ -205,6 +209,7 @@ impl Session {
             self.server.rejected + agent_rejected,
             self.server.duplicates + agent_duplicates,
             self.steps,
+            &self.statuses_given_up,
         )?;
         self.server.stop(&self.go).await?;
         self.summary = Some(line);

@@ -90,9 +90,21 @@ pub struct Proc {
 
 impl Proc {
     pub fn spawn(name: &str, program: &str, args: &[String], log: PathBuf) -> Proc {
+        Proc::spawn_with_env(name, program, args, log, &[])
+    }
+
+    /// `spawn` with environment variables set (the test faults of docs/TESTING.md).
+    pub fn spawn_with_env(
+        name: &str,
+        program: &str,
+        args: &[String],
+        log: PathBuf,
+        env: &[(&str, &str)],
+    ) -> Proc {
         let file = std::fs::File::create(&log).expect("log file");
         let child = Command::new(bin_dir().join(program))
             .args(args)
+            .envs(env.iter().copied())
             .current_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join(".."))
             .env("RUST_LOG", "info")
             .env(
@@ -199,6 +211,18 @@ pub fn agent(dir: &Path, common: &[String], port: u16, id: usize, extra: &[&str]
 
 /// Agent `id` connecting to `endpoint` only.
 pub fn agent_at(dir: &Path, common: &[String], endpoint: &str, id: usize, extra: &[&str]) -> Proc {
+    agent_with_env(dir, common, endpoint, id, extra, &[])
+}
+
+/// `agent_at` with environment variables set.
+pub fn agent_with_env(
+    dir: &Path,
+    common: &[String],
+    endpoint: &str,
+    id: usize,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> Proc {
     let mut args = vec!["--id".to_string(), id.to_string()];
     args.extend(common.iter().cloned());
     args.extend(["--connect".into(), endpoint.to_string()]);
@@ -212,11 +236,12 @@ pub fn agent_at(dir: &Path, common: &[String], endpoint: &str, id: usize, extra:
         ]);
     }
     args.extend(extra.iter().map(|s| s.to_string()));
-    Proc::spawn(
+    Proc::spawn_with_env(
         &format!("agent {id}"),
         "agent",
         &args,
         dir.join(format!("agent-{id}-{}.log", free_port())),
+        env,
     )
 }
 

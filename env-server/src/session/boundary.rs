@@ -101,6 +101,38 @@ impl Session {
         }
     }
 
+    /// With `--evict-after S`, after the last iteration: a leaver of the schedule (a member
+    /// of no iteration left) whose final status has not come and whose process has been gone
+    /// for S seconds (it died after its last iteration, its status lost with it) is given
+    /// up: the run ends without it, its row of final_theta.json 0 as an evicted agent's, and
+    /// summary.json names it (`final_status_missing`). Its theta died with it: no other
+    /// process holds it exactly (neighbours hold estimates); the members' rows are exact.
+    pub(super) fn give_up_statuses(&mut self) {
+        let Some(d) = &self.decider else { return };
+        if self.summary.is_some() || self.env.completed() < self.total {
+            return;
+        }
+        let last = self.epochs.at(self.total);
+        let gone: Vec<usize> = self
+            .statuses_missing()
+            .into_iter()
+            .filter(|i| !last.is_member(*i))
+            .filter(|i| {
+                self.server
+                    .left_at
+                    .get(i)
+                    .is_some_and(|at| at.elapsed() >= d.after)
+            })
+            .collect();
+        if !gone.is_empty() {
+            println!(
+                "env-server: the final status of agents {gone:?} is given up: they left the run and their processes have been gone for {:.1} s or more (their rows of final_theta.json are 0; summary.json names them)",
+                d.after.as_secs_f64()
+            );
+            self.statuses_given_up.extend(gone);
+        }
+    }
+
     /// Members of the epoch in flight whose process has been gone for `--evict-after` are
     /// removed, and the run is redone without them from a boundary: true if it was (the
     /// episode of the boundary has started).

@@ -44,7 +44,7 @@ impl Session {
             let waiting = if self.env.completed() < total {
                 self.env.waiting_for()
             } else if !missing.is_empty() {
-                format!("the final status of agents {missing:?}")
+                format!("the final status of agents {missing:?} (restart them: each resumes from its checkpoint and sends it; or give --evict-after S to end the run without the statuses of agents gone for S seconds)")
             } else {
                 self.monitor.waiting_for()
             };

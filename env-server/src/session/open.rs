@@ -233,6 +233,7 @@ impl Session {
             go,
             _token: token,
             expected: expected_of(epochs, total, &server),
+            statuses_given_up: Vec::new(),
             server,
             inbox,
             model,

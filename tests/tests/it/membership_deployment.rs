@@ -8,8 +8,8 @@ use common::protocol::membership::{Change, EdgeChange, Join};
 use common::protocol::scenario::{GraphSpec, ScenarioSpec};
 use common::run::sim::InProcess;
 use dscp_tests::deploy::{
-    agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
-    Proc,
+    agent, agent_with_env, common_args, env_server, expect_success, final_theta_bits, free_port,
+    serial, temp_dir, theta_rows, Proc,
 };
 use dscp_tests::spec;
 use std::sync::Arc;
@@ -193,4 +193,101 @@ fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() 
         "{run}: the final theta after the kills differs from the in-process run of the schedule (logs in {})",
         dir.display()
     );
+}
+
+/// A scripted leaver that dies after its last iteration, before its final status (the test
+/// fault DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS: it exits with 9 instead of sending it). With
+/// --evict-after the run ends without the status once the process has been gone that long:
+/// every other row of final_theta.json bit-identical to the in-process run of the schedule,
+/// the leaver's 0, named in summary.json and final_theta.json. (Without --evict-after the
+/// env-server waits --patience and aborts, naming the status and what to do.)
+#[test]
+fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after() {
+    let _one = serial();
+    let mut sp = spec("paper-path-planning");
+    sp.name = "paper-leaver-dies".into();
+    sp.iterations = 60;
+    sp.membership = vec![Change {
+        at: 20,
+        leave: vec![4],
+        ..Change::default()
+    }];
+    let (_, sim) = in_process(&sp);
+    let d = sim.setup().dim();
+    let local: Vec<Vec<u64>> = sim
+        .thetas()
+        .as_slice()
+        .chunks(d)
+        .map(|r| r.iter().map(|x| x.to_bits()).collect())
+        .collect();
+    let run = "members-leaver-dies";
+    let dir = temp_dir(run);
+    let file = dir.join("scenario.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let port = free_port();
+    let common = common_args(&file, run, &[]);
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let mut env = env_server(
+        &dir,
+        &common,
+        port,
+        &[
+            "--monitor-every",
+            "20",
+            "--evict-after",
+            "3",
+            "--patience",
+            "60",
+        ],
+    );
+    let fault = [("DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS", "1")];
+    let mut procs = Vec::new();
+    let mut leaver = None;
+    for i in 0..sp.membership().unwrap().universe() {
+        if i == 4 {
+            leaver = Some(agent_with_env(&dir, &common, &endpoint, i, &[], &fault));
+        } else {
+            procs.push(agent(&dir, &common, port, i, &[]));
+        }
+    }
+    let mut leaver = leaver.unwrap();
+    let status = leaver.wait_for(Duration::from_secs(120));
+    assert!(
+        status.and_then(|s| s.code()) == Some(9),
+        "the leaver should have exited with 9 before its final status: {status:?}\n{}",
+        leaver.log_text()
+    );
+    expect_success(&mut procs, Duration::from_secs(180));
+    assert!(
+        env.wait_for(Duration::from_secs(60))
+            .is_some_and(|s| s.success()),
+        "env-server: {}",
+        dscp_tests::deploy::tail(&env.log_text(), 3000)
+    );
+    let log = env.log_text();
+    assert!(
+        log.contains("the final status of agents [4] is given up"),
+        "{}",
+        dscp_tests::deploy::tail(&log, 3000)
+    );
+    let results = dir.join("results");
+    let rows = theta_rows(&results);
+    for (i, (got, want)) in rows.iter().zip(&local).enumerate() {
+        if i == 4 {
+            assert!(got.iter().all(|&x| x == 0), "the leaver's row should be 0");
+        } else {
+            assert!(
+                got == want,
+                "agent {i}: the final theta differs from the in-process run"
+            );
+        }
+    }
+    let summary: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("summary.json")).unwrap())
+            .unwrap();
+    assert_eq!(summary["final_status_missing"], serde_json::json!([4]));
+    let ft: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(results.join("final_theta.json")).unwrap())
+            .unwrap();
+    assert_eq!(ft["final_status_missing"], serde_json::json!([4]));
 }
