@@ -51,6 +51,7 @@ import random
 import shutil
 import sys
 import tempfile
+import time
 import xml.etree.ElementTree as ET
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
@@ -427,8 +428,20 @@ class SumoModel:
             raise SystemExit(f"{scenario_path}: the network's signals {[s.id for s in self.sig]} are not the scenario's {self.p['signals']}")
         self.ctl = Control(self.ls, self.sig, self.p)
         self.pool = build_pool(self.ls, self.where, self.p, self.dir, self.ctl)
+        # What `bench` reads: simulated seconds stepped, and wall seconds in SUMO's steps and
+        # in loading the pool's states, from the first reset on.
+        self.stats = {"resets": 0, "steps": 0, "simulated_s": 0.0, "step_wall_s": 0.0, "load_wall_s": 0.0, "wall_s": 0.0}
+        self.first_reset, self.reported = None, 0.0
+
+    def report_stats(self, every=2.0):
+        now = time.monotonic()
+        if self.first_reset is not None and (every == 0 or now - self.reported >= every):
+            self.stats["wall_s"] = now - self.first_reset
+            self.reported = now
+            print("sumo_model: stats " + json.dumps(self.stats), flush=True)
 
     def close(self):
+        self.report_stats(every=0)
         shutil.rmtree(self.dir, ignore_errors=True)
 
     def info(self, hello):
@@ -441,6 +454,10 @@ class SumoModel:
         if q.get("epoch") is not None:
             raise ValueError("the signals of a road network are fixed: membership changes are not supported")
         k = min(int(q["uniforms"][0] * len(self.pool)), len(self.pool) - 1)
+        t0 = time.monotonic()
+        if self.first_reset is None:
+            self.first_reset = t0
+        self.report_stats()
         try:
             # A new simulation from the saved state (loadState within the running one does
             # not restore the random generators: two loads of one state then differ).
@@ -448,11 +465,17 @@ class SumoModel:
         except Exception as e:
             raise ValueError(f"SUMO could not load the pooled state {k}: {e}")
         self.ctl.take_over(self.pool[k][1])
+        self.stats["resets"] += 1
+        self.stats["load_wall_s"] += time.monotonic() - t0
         return {"features": self.ctl.features(), "used": 1}
 
     def step(self, q):
         try:
+            t0 = time.monotonic()
             rewards = self.ctl.decide(q["actions"])
+            self.stats["step_wall_s"] += time.monotonic() - t0
+            self.stats["steps"] += 1
+            self.stats["simulated_s"] += self.p["delta"]
         except ValueError:
             raise
         except Exception as e:
@@ -652,6 +675,68 @@ def linear(args):
     print(f"sumo_model: wrote {args.out}: {args.controller} as theta (scale {args.scale}) for {n} signals")
 
 
+def sumo_alone(scenario_path, seed):
+    """Simulated seconds per wall second of SUMO alone (libsumo, no queries) under the
+    network's fixed-time programme over the whole demand."""
+    ls, _ = sumo_modules()
+    _, _, where = scenario_params(scenario_path)
+    start(ls, where, seed, ["--end", str(where["end"])])
+    try:
+        t0 = time.monotonic()
+        ls.simulation.step(float(where["end"]))
+        wall = time.monotonic() - t0
+    finally:
+        ls.close()
+    return (where["end"] - where["begin"]) / wall, wall
+
+
+def last_stats(log):
+    try:
+        lines = [l for l in open(log) if l.startswith("sumo_model: stats ")]
+    except OSError as e:
+        raise SystemExit(f"bench: cannot read {log}: {e}")
+    if not lines:
+        raise SystemExit(f"bench: {log} has no stats line of the model (did the run start?)")
+    return json.loads(lines[-1].split("stats ", 1)[1])
+
+
+def bench(args):
+    """Issue 32's performance figure: simulated seconds per wall second of a training run, in
+    the deployment (launch/local.sh: env-server, one process per signal, the model) and in one
+    process (`dscp run`), against SUMO alone under fixed-time, measured in this invocation.
+    The model's own counters give the run's rate (from its first reset to its last report) and
+    where its wall time went: SUMO's steps (with the model's lane queries), loading rho's
+    states, and the rest (DSCP, Zenoh, the agents)."""
+    import subprocess
+
+    repo = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    os.makedirs(args.out, exist_ok=True)
+    alone, wall = sumo_alone(args.scenario, args.seed)
+    print(f"bench: SUMO alone under fixed-time: {alone:.0f} simulated s per wall s ({wall:.2f} s for the demand)", flush=True)
+    rows = {"sumo_alone": {"simulated_per_wall": alone, "wall_s": wall}}
+    runs = {
+        "deployed": (["bash", os.path.join(repo, "launch/local.sh"), "--scenario", args.scenario, "--iterations", str(args.iterations),
+                      "--out", os.path.join(args.out, "deployed"), "--port", str(args.port)], os.path.join(args.out, "deployed", "logs", "model.log")),
+        "in_process": ([os.path.join(repo, "target/release/dscp"), "run", args.scenario, "--iterations", str(args.iterations), "--policy-eval", "none",
+                        "--out", os.path.join(args.out, "in_process"), "--model-listen", f"tcp/127.0.0.1:{args.port + 1}"], os.path.join(args.out, "in_process", "model.log")),
+    }
+    for name, (cmd, log) in runs.items():
+        t0 = time.monotonic()
+        done = subprocess.run(cmd, cwd=repo, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        if done.returncode != 0:
+            raise SystemExit(f"bench: {name} failed ({' '.join(cmd)}):\n{done.stdout[-2000:]}")
+        st = last_stats(log)
+        rate = st["simulated_s"] / st["wall_s"]
+        rest = st["wall_s"] - st["step_wall_s"] - st["load_wall_s"]
+        rows[name] = dict(st, simulated_per_wall=rate, ratio=alone / rate, command_wall_s=time.monotonic() - t0)
+        print(f"bench: {name}: {args.iterations} iterations, {st['steps']} steps of {st['simulated_s'] / max(st['steps'], 1):.0f} s; "
+              f"{rate:.0f} simulated s per wall s: {alone / rate:.2f}x slower than SUMO alone; of its {st['wall_s']:.1f} s: "
+              f"SUMO steps with the model's queries {st['step_wall_s']:.1f} s, loading states {st['load_wall_s']:.1f} s ({st['resets']}), the rest {rest:.1f} s", flush=True)
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(rows, f, indent=1)
+
+
 def report(args):
     """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
     +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
@@ -773,6 +858,13 @@ def main():
     ln.add_argument("--controller", choices=("max-pressure", "greedy"), required=True)
     ln.add_argument("--scale", type=float, default=100.0, help="the weight of the controller's feature")
     ln.add_argument("--out", required=True)
+    bn = sub.add_parser("bench", help="a training run's simulated seconds per wall second, deployed and in one process, against SUMO alone")
+    bn.add_argument("scenario")
+    bn.add_argument("--iterations", type=int, default=100)
+    bn.add_argument("--seed", type=int, default=101, help="SUMO seed of the run alone")
+    bn.add_argument("--port", type=int, default=7460, help="the deployment's port (the in-process run's model listens on the next)")
+    bn.add_argument("--out", default="results/sumo-bench")
+    bn.add_argument("--json", help="the figures")
     tn = sub.add_parser("tiny", help="generate the tiny network of the tests (netgenerate, randomTrips.py)")
     tn.add_argument("--out", required=True, help="a folder")
     args = ap.parse_args()
@@ -788,6 +880,8 @@ def main():
         return judge(args)
     if args.command == "linear":
         return linear(args)
+    if args.command == "bench":
+        return bench(args)
     if args.controller == "dscp" and not args.theta:
         raise SystemExit("--controller dscp needs --theta FILE")
     return control(args)
