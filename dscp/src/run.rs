@@ -85,8 +85,24 @@ pub fn run(spec: ScenarioSpec, setup: Arc<Setup>, opts: &RunOptions) -> Result<S
             .membership()
             .map_err(|e| format!("scenario {}: {e}", opts.scenario.display()))?,
     };
-    if !membership.is_fixed() && opts.resume {
-        return Err("--resume of a run with membership changes is not supported yet: run it again from the start (it is deterministic)".into());
+    if opts.resume {
+        // The schedule resumed must be the one the run began with.
+        let file = dir.join("membership.jsonl");
+        match std::fs::read_to_string(&file) {
+            Ok(before) if before != membership.to_jsonl() => {
+                return Err(format!(
+                    "--resume: {} is not the membership of this run's start (give the same --membership, or none for the scenario's own)",
+                    file.display()
+                ))
+            }
+            Err(e) if !membership.is_fixed() => {
+                return Err(format!(
+                    "nothing to resume: cannot read {}: {e}",
+                    file.display()
+                ))
+            }
+            _ => {}
+        }
     }
     std::fs::write(dir.join("membership.jsonl"), membership.to_jsonl()).map_err(|e| {
         format!(
@@ -116,15 +132,19 @@ pub fn run(spec: ScenarioSpec, setup: Arc<Setup>, opts: &RunOptions) -> Result<S
         _ => None,
     };
     let (mut sim, mut rows, wall_offset) = if opts.resume {
-        let cp = read_checkpoint(&dir, &setup)?;
+        let cp = read_checkpoint(&dir, &setup, &epochs)?;
         tracing::info!(
             "resuming {} after iteration {}",
             dir.display(),
             cp.completed
         );
-        (
+        let sim = if epochs.is_fixed() {
             InProcess::restore(setup.clone(), cp.agents)
-                .map_err(|e| format!("{}: checkpoint.json: {e}", dir.display()))?,
+        } else {
+            InProcess::restore_with_epochs(&epochs, cp.completed, cp.agents)
+        };
+        (
+            sim.map_err(|e| format!("{}: checkpoint.json: {e}", dir.display()))?,
             cp.rows,
             cp.wall_time_s,
         )
@@ -301,7 +321,7 @@ fn write_checkpoint(
         .map_err(|e| format!("cannot rename {} to {}: {e}", tmp.display(), path.display()))
 }
 
-fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
+fn read_checkpoint(dir: &Path, s: &Setup, epochs: &EpochSetups) -> Result<RunCheckpoint, String> {
     let path = dir.join("checkpoint.json");
     let text = std::fs::read_to_string(&path)
         .map_err(|e| format!("nothing to resume: cannot read {}: {e}", path.display()))?;
@@ -314,6 +334,11 @@ fn read_checkpoint(dir: &Path, s: &Setup) -> Result<RunCheckpoint, String> {
             cp.scenario_hash,
             s.hash
         ));
+    }
+    // Under membership changes an agent that left holds its last iteration
+    // (`InProcess::restore_with_epochs` checks each).
+    if !epochs.is_fixed() {
+        return Ok(cp);
     }
     if cp.agents.len() != s.n()
         || cp

@@ -155,6 +155,47 @@ impl InProcess {
         ))
     }
 
+    /// Resumes a run with membership changes after iteration `completed` from every id's
+    /// checkpoint: a member of the epoch of `completed` under that epoch (its checkpoint of
+    /// `completed`), one that has left under the epoch of its last iteration (idle, keeping
+    /// its theta), one that has not joined yet as `with_epochs` starts it; the switches at
+    /// the boundaries after `completed` happen as in the uninterrupted run.
+    pub fn restore_with_epochs(
+        epochs: &crate::protocol::epochs::EpochSetups,
+        completed: u64,
+        checkpoints: Vec<AgentCheckpoint>,
+    ) -> Result<InProcess, String> {
+        let now = epochs.at(completed).clone();
+        if checkpoints.len() != epochs.universe() {
+            return Err(format!(
+                "{} agents' checkpoints for a universe of {} ids",
+                checkpoints.len(),
+                epochs.universe()
+            ));
+        }
+        let mut agents = Vec::with_capacity(checkpoints.len());
+        for (i, c) in checkpoints.into_iter().enumerate() {
+            if c.id != i {
+                return Err(format!("checkpoint {i} is agent {}'s", c.id));
+            }
+            let core = match epochs.last_iteration(i, completed) {
+                Some(last) if c.completed != last => {
+                    return Err(format!(
+                        "agent {i}'s checkpoint is of iteration {}, its last iteration as a member up to {completed} is {last}",
+                        c.completed
+                    ))
+                }
+                Some(last) => AgentCore::restore(epochs.at(last).clone(), c)?,
+                None => AgentCore::new(epochs.at(0).clone(), i),
+            };
+            agents.push(core);
+        }
+        let env = EnvCore::resume(now.clone(), completed);
+        let mut run = InProcess::with_agents(now, agents, env);
+        run.epochs = epochs.all().to_vec();
+        Ok(run)
+    }
+
     fn with_agents(setup: Arc<Setup>, agents: Vec<AgentCore>, env: EnvCore) -> InProcess {
         InProcess {
             setup,

@@ -510,3 +510,117 @@ fn an_eviction_before_a_join_decided_earlier_makes_the_join_again_after_it() {
     );
     assert_eq!(last.start_theta.get(&10), Some(&theta));
 }
+
+/// A run with changes resumed from its checkpoints (`InProcess::restore_with_epochs`, what
+/// `dscp run --resume` does) at every kind of point: before the leave, while the leaver is
+/// out, just before the join's boundary, on it, after the edge change and after the
+/// comeback: the final theta bit-identical to the uninterrupted run.
+#[test]
+fn a_run_with_changes_resumed_from_its_checkpoints_is_bit_identical() {
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 100;
+    sp.membership = dscp_tests::paper_churn([16, 32, 48, 64]);
+    let base = Arc::new(sp.build().unwrap());
+    let m = sp.membership().unwrap();
+    let epochs = common::protocol::epochs::EpochSetups::new(base.clone(), &m).unwrap();
+    let mut whole = InProcess::with_epochs(&epochs);
+    whole.run_to(100).unwrap();
+    let want = theta_bits(&whole);
+    for at in [0, 10, 16, 20, 31, 32, 50, 70] {
+        let mut first = InProcess::with_epochs(&epochs);
+        first.run_to(at).unwrap();
+        let mut resumed = InProcess::restore_with_epochs(&epochs, at, first.checkpoints()).unwrap();
+        resumed.run_to(100).unwrap();
+        assert!(
+            theta_bits(&resumed) == want,
+            "resumed after iteration {at}: the final theta differs"
+        );
+    }
+    // A checkpoint of the wrong iteration for an agent is refused by name.
+    let mut first = InProcess::with_epochs(&epochs);
+    first.run_to(20).unwrap();
+    let mut cps = first.checkpoints();
+    cps[4].completed = 20;
+    let e = InProcess::restore_with_epochs(&epochs, 20, cps)
+        .err()
+        .unwrap();
+    assert!(e.contains("agent 4") && e.contains("15"), "{e}");
+}
+
+/// `dscp run --resume` of a run with changes (refused until 2026-12-24): SIGKILLed after a
+/// checkpoint past the leave (at 300; the join comes at 600), resumed, the same final theta
+/// and metrics as the uninterrupted run; resumed with another schedule, refused by name.
+#[test]
+fn dscp_run_resumes_a_run_with_changes() {
+    let dir = dscp_tests::deploy::temp_dir("resume-changes");
+    let mut sp = spec("paper-path-planning");
+    sp.iterations = 1500;
+    sp.membership = dscp_tests::paper_churn([300, 600, 900, 1200]);
+    let file = dir.join("churn.json");
+    std::fs::write(&file, sp.to_json_pretty()).unwrap();
+    let run = |out: &str, resume: bool| {
+        let mut c = std::process::Command::new(dscp_tests::deploy::bin_dir().join("dscp"));
+        c.arg("run")
+            .arg(&file)
+            .args(["--eval-every", "50", "--out"])
+            .arg(dir.join(out))
+            .stdout(std::process::Stdio::null())
+            .stderr(std::process::Stdio::piped());
+        if resume {
+            c.arg("--resume");
+        }
+        c
+    };
+    assert!(run("whole", false).status().unwrap().success());
+    let mut first = run("killed", false).spawn().unwrap();
+    let cp = dir.join("killed/checkpoint.json");
+    let completed = || -> u64 {
+        std::fs::read_to_string(&cp)
+            .ok()
+            .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+            .and_then(|v| v["completed"].as_u64())
+            .unwrap_or(0)
+    };
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(120);
+    while completed() < 400 && std::time::Instant::now() < deadline {
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+    first.kill().unwrap();
+    first.wait().unwrap();
+    let at = completed();
+    println!("killed after the checkpoint of iteration {at}");
+    let out = run("killed", true).output().unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let whole = dir.join("whole");
+    let killed = dir.join("killed");
+    assert!(
+        dscp_tests::deploy::final_theta_bits(&whole)
+            == dscp_tests::deploy::final_theta_bits(&killed),
+        "resumed after {at}: the final theta differs"
+    );
+    assert_eq!(
+        dscp_tests::deploy::metrics_rows(&whole),
+        dscp_tests::deploy::metrics_rows(&killed)
+    );
+    // Another schedule for the same run folder is refused.
+    let other = dir.join("other.jsonl");
+    std::fs::write(
+        &other,
+        Membership::fixed(&sp.build().unwrap().graph).to_jsonl(),
+    )
+    .unwrap();
+    let out = run("killed", true)
+        .arg("--membership")
+        .arg(&other)
+        .output()
+        .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && e.contains("is not the membership of this run's start"),
+        "{e}"
+    );
+}
