@@ -671,8 +671,17 @@ def linear(args):
         theta[(block + g) * A + g] = args.scale
         theta[(1 + g) * A + g] = 1e-3
     with open(args.out, "w") as f:
-        json.dump({"theta": [theta] * n}, f)
-    print(f"sumo_model: wrote {args.out}: {args.controller} as theta (scale {args.scale}) for {n} signals")
+        if args.as_scenario:
+            # The scenario itself, starting from this theta (`initial_theta`, beyond the
+            # paper's theta = 0): DSCP then learns from the controller on.
+            start = dict(sc, initial_theta=[theta] * n)
+            start["name"] = sc["name"] + f"-from-{args.controller}"
+            json.dump(start, f, indent=1)
+            f.write("\n")
+        else:
+            json.dump({"theta": [theta] * n}, f)
+    what = "a scenario starting from" if args.as_scenario else "as theta"
+    print(f"sumo_model: wrote {args.out}: {what} {args.controller} (scale {args.scale}) for {n} signals")
 
 
 def sumo_alone(scenario_path, seed):
@@ -858,6 +867,7 @@ def main():
     ln.add_argument("--controller", choices=("max-pressure", "greedy"), required=True)
     ln.add_argument("--scale", type=float, default=100.0, help="the weight of the controller's feature")
     ln.add_argument("--out", required=True)
+    ln.add_argument("--as-scenario", action="store_true", help="write the scenario with this theta as its initial_theta (paths stay relative to the scenario's folder: write it beside it)")
     bn = sub.add_parser("bench", help="a training run's simulated seconds per wall second, deployed and in one process, against SUMO alone")
     bn.add_argument("scenario")
     bn.add_argument("--iterations", type=int, default=100)

@@ -117,7 +117,7 @@ impl<'a> Monitor<'a> {
                 _ => {
                     let (j, g) = match &exact[0] {
                         Some(ex) => {
-                            let ev = ex.evaluate(&Params::zeros(setup.n(), setup.dim()), true);
+                            let ev = ex.evaluate(&setup.initial_params(), true);
                             (ev.objective, ev.gradient.expect("asked for").norm())
                         }
                         None => (f64::NAN, f64::NAN),

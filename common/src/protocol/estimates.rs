@@ -133,6 +133,21 @@ impl ParamEstimates {
         e
     }
 
+    /// Beyond the paper (the scenario's `initial_theta`, known to every agent): breve-theta^i_j
+    /// = theta-hat^i_j = theta_{j,1} for every held j, p = 1. Every ball's invariant holds
+    /// ((1/|B_j|) sum_{i in B_j} breve-theta^i_j = theta_{j,1}, sum p = |B_j|), and the
+    /// estimates are exact at the start, as they are with theta = 0. Ids without a row
+    /// (joiners beyond the scenario's N) stay 0.
+    pub fn start_from(&mut self, theta: &[Vec<f64>]) {
+        for k in 0..self.breve.ids().len() {
+            let j = self.breve.ids()[k];
+            if let Some(row) = theta.get(j) {
+                self.breve.table_mut().row_mut(k).copy_from_slice(row);
+                self.estimates.table_mut().row_mut(k).copy_from_slice(row);
+            }
+        }
+    }
+
     /// From a checkpoint's breve-theta^i (held rows, `ids` order) and p.
     pub fn restore(
         graph: &Graph,

@@ -20,6 +20,7 @@ mod faults;
 mod fuzz;
 mod host_membership;
 mod hosts;
+mod initial_theta;
 mod join;
 mod launcher;
 mod layers;

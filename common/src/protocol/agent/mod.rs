@@ -211,10 +211,22 @@ pub struct AgentCore {
 }
 
 impl AgentCore {
-    /// A fresh agent: theta_{i,1} = breve-theta^i_{j,1} = 0, p_{i,1} = 1 (Algorithm 1).
+    /// A fresh agent: theta_{i,1} = breve-theta^i_{j,1} = 0, p_{i,1} = 1 (Algorithm 1); with
+    /// the scenario's `initial_theta` (beyond the paper), theta_{i,1} and breve-theta^i_{j,1}
+    /// are its rows.
     pub fn new(setup: Arc<Setup>, id: usize) -> AgentCore {
         let s = &setup.spec;
-        let push_sum = ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
+        let mut push_sum =
+            ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
+        let theta = match &s.initial_theta {
+            Some(rows) => {
+                push_sum.start_from(rows);
+                rows.get(id)
+                    .cloned()
+                    .unwrap_or_else(|| vec![0.0; setup.dim()])
+            }
+            None => vec![0.0; setup.dim()],
+        };
         let baseline = Baseline::new(s.q_baseline, setup.baseline_shape(id));
         AgentCore::assemble(
             setup.clone(),
@@ -225,7 +237,7 @@ impl AgentCore {
                 id,
                 scenario_hash: String::new(),
                 completed: 0,
-                theta: vec![0.0; setup.dim()],
+                theta,
                 breve: Params::zeros(0, 0),
                 p: Weights::One(1.0),
                 q_baseline: BaselineState::default(),

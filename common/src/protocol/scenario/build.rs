@@ -225,6 +225,28 @@ impl ScenarioSpec {
                 .collect();
             policy = policy.with_valid_actions(masks);
         }
+        if let Some(rows) = &s.initial_theta {
+            let d = policy.dim();
+            if rows.len() != scenario_n {
+                return Err(err(
+                    "initial_theta",
+                    format!("{} rows for {scenario_n} agents", rows.len()),
+                ));
+            }
+            if let Some((i, r)) = rows
+                .iter()
+                .enumerate()
+                .find(|(_, r)| r.len() != d || r.iter().any(|x| !x.is_finite()))
+            {
+                return Err(err(
+                    &format!("initial_theta[{i}]"),
+                    format!(
+                        "must be d = F |A| = {d} finite numbers, got {} values",
+                        r.len()
+                    ),
+                ));
+            }
+        }
         let hash = fnv1a(&serde_json::to_string(s).expect("a spec serialises"));
         Ok(Setup {
             spec: s.clone(),

@@ -60,6 +60,11 @@ pub struct ScenarioSpec {
     /// `{"kind": "adam", ...}` / `{"kind": "rms_prop", ...}` (common/src/learn/optimizer.rs).
     #[serde(default, skip_serializing_if = "is_sgd")]
     pub optimizer: Optimizer,
+    /// theta_{i,1} (beyond the paper, which starts from 0): one row of d = F |A| numbers
+    /// per agent of the graph; absent = 0. Every agent reads every row, so the push-sum
+    /// estimates start exact (`ParamEstimates::start_from`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub initial_theta: Option<Vec<Vec<f64>>>,
     /// Number of policy iterations T.
     pub iterations: u64,
     pub seed: u64,

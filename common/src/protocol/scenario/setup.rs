@@ -80,6 +80,17 @@ impl Setup {
     pub fn dim(&self) -> usize {
         self.policy.dim()
     }
+    /// theta_1 of the run (row i = theta_{i,1}): the scenario's `initial_theta`, else 0 (ids
+    /// beyond its rows 0).
+    pub fn initial_params(&self) -> crate::model::params::Params {
+        let mut p = crate::model::params::Params::zeros(self.n(), self.dim());
+        for (i, row) in self.spec.initial_theta.iter().flatten().enumerate() {
+            if i < self.n() {
+                p.row_mut(i).copy_from_slice(row);
+            }
+        }
+        p
+    }
     pub fn gamma(&self) -> f64 {
         self.spec.gamma
     }
