@@ -374,7 +374,7 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
     let sp = &s.spec;
     tracing::info!(
         "run {}: scenario {} (hash {}), N = {}, d = {}, env = {}, gamma = {}, kappa_p = {}, kappa_r = {}, \
-         w_self = {}, step size {:?}, estimates {:?}, q_baseline {:?}, gradient estimator {:?}, optimizer {:?}, iterations = {}, seed = {}, eval every {}, transport {}",
+         w_self = {}, step size {:?}, estimates {:?}, q_baseline {:?}, gradient estimator {:?}, optimizer {:?}, theta_1 = {}, iterations = {}, seed = {}, eval every {}, transport {}",
         dir.display(),
         sp.name,
         s.hash,
@@ -390,6 +390,11 @@ fn log_hyperparameters(s: &Setup, opts: &RunOptions, dir: &Path) {
         sp.q_baseline,
         sp.gradient_estimator,
         sp.optimizer,
+        if sp.initial_theta.is_some() {
+            "the scenario's initial_theta"
+        } else {
+            "0"
+        },
         sp.iterations,
         sp.seed,
         opts.eval_every,
