@@ -14,16 +14,23 @@ use std::time::Duration;
 
 /// The tiny network and its scenario in `dir`: (scenario path).
 fn tiny(dir: &Path) -> PathBuf {
+    tiny_with(dir, "lanes")
+}
+
+/// `tiny` with the feature set `features` (`scenario --features`).
+fn tiny_with(dir: &Path, features: &str) -> PathBuf {
     let net = dir.join("net");
     let (ok, text) = tool("sumo_model.py", &["tiny", "--out", net.to_str().unwrap()]);
     assert!(ok, "{text}");
-    let scenario = dir.join("sumo-tiny.json");
+    let scenario = dir.join(format!("sumo-tiny-{features}.json"));
     let cfg = net.join("tiny.sumocfg");
     let (ok, text) = tool(
         "sumo_model.py",
         &[
             "scenario",
             cfg.to_str().unwrap(),
+            "--features",
+            features,
             "--out",
             scenario.to_str().unwrap(),
         ],
@@ -225,24 +232,8 @@ fn controllers_drive_the_whole_demand_and_read_sumos_tripinfo() {
 #[test]
 fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
     let dir = temp_dir("sumo-linear");
-    let net = dir.join("net");
-    let (ok, text) = tool("sumo_model.py", &["tiny", "--out", net.to_str().unwrap()]);
-    assert!(ok, "{text}");
-    let scenario = dir.join("sumo-tiny-phases.json");
+    let scenario = tiny_with(&dir, "phases");
     let s = scenario.to_str().unwrap();
-    let cfg = net.join("tiny.sumocfg");
-    let (ok, text) = tool(
-        "sumo_model.py",
-        &[
-            "scenario",
-            cfg.to_str().unwrap(),
-            "--features",
-            "phases",
-            "--out",
-            s,
-        ],
-    );
-    assert!(ok, "{text}");
     let figures = |text: &str| {
         text.split_once(": delay")
             .map(|(_, f)| f.trim().to_string())
