@@ -49,10 +49,18 @@ impl Decider {
     pub(crate) fn due(&self, server: &Server, epoch: &Setup) -> Vec<usize> {
         server
             .left_at
-            .iter()
-            .filter(|(id, at)| epoch.is_member(**id) && at.elapsed() >= self.after)
-            .map(|(&id, _)| id)
+            .keys()
+            .copied()
+            .filter(|&id| epoch.is_member(id) && self.gone_long(server, id))
             .collect()
+    }
+
+    /// Has agent `id`'s process been gone for `after` (`--evict-after`)?
+    pub(crate) fn gone_long(&self, server: &Server, id: usize) -> bool {
+        server
+            .left_at
+            .get(&id)
+            .is_some_and(|at| at.elapsed() >= self.after)
     }
 
     /// When the next member of `epoch` falls due (None: nobody is gone).

@@ -116,13 +116,7 @@ impl Session {
         let gone: Vec<usize> = self
             .statuses_missing()
             .into_iter()
-            .filter(|i| !last.is_member(*i))
-            .filter(|i| {
-                self.server
-                    .left_at
-                    .get(i)
-                    .is_some_and(|at| at.elapsed() >= d.after)
-            })
+            .filter(|&i| !last.is_member(i) && d.gone_long(&self.server, i))
             .collect();
         if !gone.is_empty() {
             println!(

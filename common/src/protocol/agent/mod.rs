@@ -218,15 +218,10 @@ impl AgentCore {
         let s = &setup.spec;
         let mut push_sum =
             ParamEstimates::new(&setup.graph, s.estimates, s.kappa_p, id, setup.dim());
-        let theta = match &s.initial_theta {
-            Some(rows) => {
-                push_sum.start_from(rows);
-                rows.get(id)
-                    .cloned()
-                    .unwrap_or_else(|| vec![0.0; setup.dim()])
-            }
-            None => vec![0.0; setup.dim()],
-        };
+        if let Some(rows) = &s.initial_theta {
+            push_sum.start_from(rows);
+        }
+        let theta = setup.initial_row(id);
         let baseline = Baseline::new(s.q_baseline, setup.baseline_shape(id));
         AgentCore::assemble(
             setup.clone(),

@@ -80,16 +80,25 @@ impl Setup {
     pub fn dim(&self) -> usize {
         self.policy.dim()
     }
-    /// theta_1 of the run (row i = theta_{i,1}): the scenario's `initial_theta`, else 0 (ids
-    /// beyond its rows 0).
-    pub fn initial_params(&self) -> crate::model::params::Params {
-        let mut p = crate::model::params::Params::zeros(self.n(), self.dim());
-        for (i, row) in self.spec.initial_theta.iter().flatten().enumerate() {
-            if i < self.n() {
-                p.row_mut(i).copy_from_slice(row);
-            }
+    /// theta_{i,1}: the scenario's `initial_theta` row i, else 0 (ids beyond its rows 0).
+    pub fn initial_row(&self, i: usize) -> Vec<f64> {
+        match self
+            .spec
+            .initial_theta
+            .as_ref()
+            .and_then(|rows| rows.get(i))
+        {
+            Some(row) => row.clone(),
+            None => vec![0.0; self.dim()],
         }
-        p
+    }
+    /// theta_1 of the run (row i = `initial_row(i)`).
+    pub fn initial_params(&self) -> crate::model::params::Params {
+        crate::model::params::Params::from_rows(
+            &(0..self.n())
+                .map(|i| self.initial_row(i))
+                .collect::<Vec<_>>(),
+        )
     }
     pub fn gamma(&self) -> f64 {
         self.spec.gamma
