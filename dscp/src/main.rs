@@ -2,6 +2,7 @@
 
 mod alloc_count;
 mod bench;
+mod bias;
 mod experiment;
 mod fuzz;
 mod plot;
@@ -52,6 +53,8 @@ enum Command {
     Experiment(experiment::ExperimentArgs),
     /// Measure the variance of eq. (18) at a fixed theta, per estimator (variance reduction).
     Variance(variance::VarianceArgs),
+    /// The bias-variance table of the critic's lambda-returns against the exact grad J.
+    Bias(bias::BiasArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
     /// Fuzzing at scale: mutated inputs of every key kind into the cores (`cores`) or into a
@@ -248,6 +251,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
         Command::Bench(a) => bench::bench(&a),
         Command::Scale(a) => scale::scale(&a),
         Command::Variance(a) => variance::variance(&a),
+        Command::Bias(a) => bias::bias(&a),
         Command::Fuzz(a) => fuzz::fuzz(a),
         Command::Experiment(a) => experiment::experiment(&a),
         Command::Optimum {

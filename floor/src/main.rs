@@ -86,6 +86,7 @@ fn payloads(run: &str, setup: &common::protocol::scenario::Setup, radius: usize)
             rewards: vec(19),
             earlier: Arc::from([]),
             features: Arc::from([]),
+            values: Arc::from([]),
         })
         .collect();
     Payloads {

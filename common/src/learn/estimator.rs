@@ -259,11 +259,11 @@ pub type SampleBaseline<'a> =
 
 /// One episode of every agent under a common parameter table: the horizons, and s_tau, a_tau
 /// (agent by agent) and r_{j,tau} (`rewards[j][tau]`) for tau = 0..=T1+T2.
-struct Episode {
-    h: Horizons,
-    states: Vec<Vec<usize>>,
-    actions: Vec<Vec<usize>>,
-    rewards: Vec<Vec<f64>>,
+pub(crate) struct Episode {
+    pub(crate) h: Horizons,
+    pub(crate) states: Vec<Vec<usize>>,
+    pub(crate) actions: Vec<Vec<usize>>,
+    pub(crate) rewards: Vec<Vec<f64>>,
 }
 
 fn sample_episode(
@@ -313,7 +313,7 @@ fn sample_episode(
 
 impl Episode {
     /// (j, s_{j,tau}, a_{j,tau}) for the agents of `scope`.
-    fn snapshot(&self, tau: usize, scope: &[usize]) -> Vec<(usize, usize, usize)> {
+    pub(crate) fn snapshot(&self, tau: usize, scope: &[usize]) -> Vec<(usize, usize, usize)> {
         scope
             .iter()
             .map(|&j| (j, self.states[tau][j], self.actions[tau][j]))
@@ -395,7 +395,7 @@ impl<'a> Sampler<'a> {
     }
 
     /// One episode under theta, with the policy tables of the last call when theta is the same.
-    fn episode(&self, theta: &Params, law: EstimatorLaw, rng: &mut Stream) -> Episode {
+    pub(crate) fn episode(&self, theta: &Params, law: EstimatorLaw, rng: &mut Stream) -> Episode {
         let mut cache = self.tables.borrow_mut();
         // Bit for bit (0.0 == -0.0 would reuse tables of another theta).
         let same = |at: &Params| {
@@ -417,7 +417,10 @@ impl<'a> Sampler<'a> {
     }
 
     /// Agent by agent: `grad(i, N^{kappa_p+kappa_r}_i, N^{kappa_p}_i)`, concatenated.
-    fn per_agent(&self, mut grad: impl FnMut(usize, &[usize], &[usize]) -> Vec<f64>) -> Vec<f64> {
+    pub(crate) fn per_agent(
+        &self,
+        mut grad: impl FnMut(usize, &[usize], &[usize]) -> Vec<f64>,
+    ) -> Vec<f64> {
         let mut out = Vec::with_capacity(self.env.n_agents() * self.policy.dim());
         for (i, (reward_scope, policy_scope)) in self.balls.iter().enumerate() {
             out.extend(grad(i, reward_scope, policy_scope));

@@ -3,6 +3,7 @@
 //! (`optimizer`, `schedule`: eq. 19 and its variants), and the exact J(theta) and gradient
 //! (`exact`). Imports only from `model`.
 
+pub mod critic;
 pub mod estimator;
 pub mod exact;
 pub mod optimizer;

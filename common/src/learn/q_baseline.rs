@@ -323,11 +323,42 @@ impl Baseline {
         t2: u64,
     ) -> Vec<Subtract> {
         let len = t2 as usize + 1;
+        self.take_each(q, snapshots, reward_scope, len, |tau, slices| {
+            slices.extend(rewards.iter().map(|r| &r[tau..tau + len]));
+        })
+    }
+
+    /// `take_every_step` with a critic (`learn::critic`): Q-hat^lambda_{i,tau} is made of
+    /// the lambda-return terms `terms[tau]` (x_{j_k,tau,m} at `k * (T2 + 1) + m`), and the
+    /// means learn from them as from rewards. Still fixed before the sample, so unbiased.
+    pub fn take_every_step_terms(
+        &mut self,
+        q: &[f64],
+        snapshots: &[Vec<(usize, usize, usize)>],
+        reward_scope: &[usize],
+        terms: &[Vec<f64>],
+        t2: u64,
+    ) -> Vec<Subtract> {
+        let len = t2 as usize + 1;
+        self.take_each(q, snapshots, reward_scope, len, |tau, slices| {
+            slices.extend(terms[tau].chunks(len));
+        })
+    }
+
+    /// b_{i,tau} for every tau, then learn from each tau's sequences (`fill(tau, slices)`).
+    fn take_each<'a>(
+        &mut self,
+        q: &[f64],
+        snapshots: &[Vec<(usize, usize, usize)>],
+        reward_scope: &[usize],
+        len: usize,
+        mut fill: impl FnMut(usize, &mut Vec<&'a [f64]>),
+    ) -> Vec<Subtract> {
         let b = snapshots.iter().map(|s| self.value(s, len)).collect();
-        let mut slices: Vec<&[f64]> = Vec::with_capacity(rewards.len());
+        let mut slices: Vec<&[f64]> = Vec::with_capacity(reward_scope.len());
         for (tau, (&q, snapshot)) in q.iter().zip(snapshots).enumerate() {
             slices.clear();
-            slices.extend(rewards.iter().map(|r| &r[tau..tau + len]));
+            fill(tau, &mut slices);
             self.learn(q, snapshot, reward_scope, &slices);
         }
         b

@@ -217,6 +217,14 @@ pub struct Report {
         with = "crate::model::f64_bytes"
     )]
     pub features: Arc<[f64]>,
+    /// With a critic (`learn::critic`, beyond the paper): c_{origin,t} = q_origin(s_t, a_t)
+    /// for t = 0..=T1+T2, beside the rewards (so relayed as far); empty otherwise.
+    #[serde(
+        default,
+        skip_serializing_if = "<[_]>::is_empty",
+        with = "crate::model::f64_bytes"
+    )]
+    pub values: Arc<[f64]>,
 }
 
 /// One relay round: the reports of origins the sender learnt in the previous round.

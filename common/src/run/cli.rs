@@ -2,6 +2,7 @@
 //! Overrides are validated like the file; every process of one run must be given the same,
 //! which the scenario hash checks.
 
+use crate::learn::critic::CriticSpec;
 use crate::learn::estimator::GradientEstimator;
 use crate::learn::optimizer::Optimizer;
 use crate::learn::q_baseline::QBaseline;
@@ -47,6 +48,10 @@ pub struct Overrides {
     /// are given in the scenario file (`"features": {"matrix": ...}`).
     #[arg(long)]
     pub features: Option<String>,
+    /// A learned critic and lambda-returns (beyond the paper; with `every_step`):
+    /// `LAMBDA:RATE`, or `none` (common/src/learn/critic.rs).
+    #[arg(long)]
+    pub critic: Option<String>,
 }
 
 impl Overrides {
@@ -80,6 +85,9 @@ impl Overrides {
         }
         if let Some(s) = &self.features {
             spec.features = crate::model::features::FeatureSpec::named(s);
+        }
+        if let Some(s) = &self.critic {
+            spec.critic = parse_critic(s)?;
         }
         Ok(())
     }
@@ -134,6 +142,21 @@ pub fn parse_q_baseline(s: &str) -> Result<QBaseline, String> {
         _ => Err(format!(
             "--q-baseline `{s}`: expected none, running_mean:RATE, state_values:RATE, action_values:RATE, reward_profiles:RATE or linear_values:RATE"
         )),
+    }
+}
+
+pub fn parse_critic(s: &str) -> Result<Option<CriticSpec>, String> {
+    let num = |x: &str| {
+        x.parse::<f64>()
+            .map_err(|e| format!("--critic `{s}`: `{x}`: {e}"))
+    };
+    match s.split(':').collect::<Vec<_>>().as_slice() {
+        ["none"] => Ok(None),
+        [lambda, rate] => Ok(Some(CriticSpec {
+            lambda: num(lambda)?,
+            rate: num(rate)?,
+        })),
+        _ => Err(format!("--critic `{s}`: expected LAMBDA:RATE or none")),
     }
 }
 

@@ -1,6 +1,7 @@
 //! The methods of the experiments: the DSCP variants and their recorded step sizes, SAC and
 //! DPG, the sweep's grids and the comparison's list.
 
+use common::learn::critic::CriticSpec;
 use common::learn::estimator::GradientEstimator;
 use common::learn::optimizer::Optimizer;
 use common::learn::q_baseline::QBaseline;
@@ -13,6 +14,8 @@ pub(super) struct Variant {
     pub(super) estimator: GradientEstimator,
     pub(super) baseline: QBaseline,
     pub(super) optimizer: Optimizer,
+    /// The critic's lambda-returns (issue 33), None = the Monte Carlo Q-hat.
+    pub(super) critic: Option<CriticSpec>,
 }
 
 const fn variant(
@@ -24,6 +27,15 @@ const fn variant(
         estimator,
         baseline,
         optimizer,
+        critic: None,
+    }
+}
+
+/// `v` with the critic's lambda-returns at `lambda` (critic rate 0.02).
+const fn with_critic(v: Variant, lambda: f64) -> Variant {
+    Variant {
+        critic: Some(CriticSpec { lambda, rate: 0.02 }),
+        ..v
     }
 }
 
@@ -52,6 +64,10 @@ pub(super) const ES_VR: Variant = variant(
 /// ES_VR under Adam: the README's recommended DSCP.
 pub(super) const ES_VR_ADAM: Variant =
     variant(EVERY_STEP, QBaseline::RewardProfiles { rate: 0.003 }, ADAM);
+
+/// The recommended DSCP with a learned critic (beyond the paper; common/src/learn/critic.rs),
+/// at the recommended setting's step size: lambda = 0.9 and 0.5.
+const CRITIC_VARIANTS: [Variant; 2] = [with_critic(ES_VR_ADAM, 0.9), with_critic(ES_VR_ADAM, 0.5)];
 
 /// Every DSCP variant: the paper's estimator, each baseline of `q_baseline`, and the
 /// every-step estimator alone, with reward profiles, and with reward profiles under Adam.
@@ -98,6 +114,9 @@ fn prefix(v: Variant) -> String {
         Optimizer::Adam { .. } => "-Adam",
         Optimizer::RmsProp { .. } => "-RMSprop",
     });
+    if let Some(c) = v.critic {
+        s.push_str(&format!("-C{}", c.lambda));
+    }
     s
 }
 
@@ -135,6 +154,7 @@ impl Settings {
                     RECORDED_ES_VR_ADAM,
                 ])
                 .map(|(&v, s)| (v, s))
+                .chain(CRITIC_VARIANTS.map(|v| (v, RECORDED_ES_VR_ADAM)))
                 .collect(),
             sac: (0.3, 1.0),
             dpg: (1.0, 0.1),
@@ -282,7 +302,11 @@ pub(super) fn dpg_of(s: &Settings) -> Method {
 
 /// The methods of the comparison: every DSCP variant (kappa_p = 2), SAC and DPG, at `s`.
 pub(super) fn compared(s: &Settings) -> Vec<Method> {
-    let mut methods: Vec<Method> = VARIANTS.iter().map(|&b| Method::dscp(2, b, s)).collect();
+    let mut methods: Vec<Method> = VARIANTS
+        .iter()
+        .chain(&CRITIC_VARIANTS)
+        .map(|&b| Method::dscp(2, b, s))
+        .collect();
     methods.extend([
         Method::Sac {
             actor: s.sac.0,

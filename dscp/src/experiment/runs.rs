@@ -46,6 +46,7 @@ fn run_one(job: &Job, every: u64, bar: &indicatif::ProgressBar) -> Result<Rows, 
             spec.q_baseline = variant.baseline;
             spec.gradient_estimator = variant.estimator;
             spec.optimizer = variant.optimizer;
+            spec.critic = variant.critic;
             spec.step_size = *step;
             let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
             let exact = Exact::new(setup.problem());

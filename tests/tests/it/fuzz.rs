@@ -150,6 +150,11 @@ fn random_input(
                                 .map(|_| val(rng))
                                 .collect::<Vec<_>>()
                                 .into(),
+                            // Critic values where the scenario has no critic: refused.
+                            values: (0..rng.random_range(0..2) * 4)
+                                .map(|_| val(rng))
+                                .collect::<Vec<_>>()
+                                .into(),
                         })
                         .collect(),
                 }),

@@ -11,6 +11,7 @@ mod boundary_resend;
 mod core_wiring;
 mod corpus_fuzz;
 mod crash;
+mod critic;
 mod deployment;
 mod determinism;
 mod env_rules;

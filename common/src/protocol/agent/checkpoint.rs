@@ -55,7 +55,24 @@ impl AgentCore {
             "core.q_baseline",
         )?;
         c.optimizer.check(s.optimizer, d, "core.optimizer")?;
-        let mut core = AgentCore::assemble(setup.clone(), c.id, push_sum, baseline, c);
+        let critic = match (s.critic, &c.critic) {
+            (None, None) => None,
+            (Some(spec), Some(state)) => Some(Critic::restore(
+                spec,
+                c.id,
+                setup.policy.features().clone(),
+                setup.policy.n_actions(),
+                state.clone(),
+                "core.critic",
+            )?),
+            (Some(_), None) => {
+                return Err("field `core.critic`: missing, but the scenario has a critic".into())
+            }
+            (None, Some(_)) => {
+                return Err("field `core.critic`: present, but the scenario has no critic".into())
+            }
+        };
+        let mut core = AgentCore::assemble(setup.clone(), c.id, (push_sum, baseline, critic), c);
         core.last_sent = last_sent;
         Ok(core)
     }
@@ -93,6 +110,7 @@ impl AgentCore {
             p,
             q_baseline,
             optimizer,
+            critic: self.critic.as_ref().map(|c| c.durable().clone()),
             sent: self.last_sent.as_ref().map(|s| {
                 let (mut durable, mut actions, mut delta) = match sent {
                     Some(o) => ((o.breve, o.p), o.actions, o.delta),

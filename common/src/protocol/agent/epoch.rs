@@ -109,11 +109,12 @@ impl AgentCore {
         }
         let future = std::mem::take(&mut self.future);
         let theta = std::mem::take(&mut self.theta);
+        // q_i reads agent i's own state and action only: no scope of it changed.
+        let critic = self.critic.take();
         let mut core = AgentCore::assemble(
             setup.clone(),
             self.id,
-            push_sum,
-            baseline,
+            (push_sum, baseline, critic),
             AgentCheckpoint {
                 id: self.id,
                 scenario_hash: String::new(),
@@ -123,6 +124,7 @@ impl AgentCore {
                 p: Weights::One(1.0),
                 q_baseline: BaselineState::default(),
                 optimizer: std::mem::take(&mut self.optimizer),
+                critic: None,
                 sent: None,
             },
         );

@@ -40,6 +40,7 @@ use relay::check_relay;
 use resend::Sent;
 use work::{Known, Work};
 
+use crate::learn::critic::{Critic, CriticState};
 use crate::learn::estimator::{baselined_gradient, every_step_gradient, q_hat, q_hats, Horizons};
 use crate::learn::optimizer::OptimizerState;
 use crate::learn::q_baseline::{Baseline, BaselineState};
@@ -146,6 +147,9 @@ pub struct AgentCheckpoint {
     /// The optimizer's moments (beyond the paper; empty with eq. (19)).
     #[serde(default, skip_serializing_if = "OptimizerState::is_empty")]
     pub optimizer: OptimizerState,
+    /// The critic q_i (beyond the paper; absent without one).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic: Option<CriticState>,
     /// What iteration `completed` sent (None before the first).
     #[serde(default)]
     pub sent: Option<SentCheckpoint>,
@@ -202,6 +206,8 @@ pub struct AgentCore {
     baseline: Baseline,
     /// The moments of an adaptive step (beyond the paper; `optimizer`).
     optimizer: OptimizerState,
+    /// q_i of the lambda-returns (beyond the paper; `critic`).
+    critic: Option<Critic>,
     /// What was sent in iteration `completed` (restored from the checkpoint after a restart).
     last_sent: Option<Sent>,
     /// The buffers of the last iteration, for reuse.
@@ -223,11 +229,11 @@ impl AgentCore {
         }
         let theta = setup.initial_row(id);
         let baseline = Baseline::new(s.q_baseline, setup.baseline_shape(id));
+        let critic = setup.new_critic(id);
         AgentCore::assemble(
             setup.clone(),
             id,
-            push_sum,
-            baseline,
+            (push_sum, baseline, critic),
             AgentCheckpoint {
                 id,
                 scenario_hash: String::new(),
@@ -237,16 +243,17 @@ impl AgentCore {
                 p: Weights::One(1.0),
                 q_baseline: BaselineState::default(),
                 optimizer: OptimizerState::default(),
+                critic: None,
                 sent: None,
             },
         )
     }
 
+    /// A core from its learnt parts (push-sum, baseline, critic) and a checkpoint's rest.
     fn assemble(
         setup: Arc<Setup>,
         id: usize,
-        push_sum: ParamEstimates,
-        baseline: Baseline,
+        (push_sum, baseline, critic): (ParamEstimates, Baseline, Option<Critic>),
         c: AgentCheckpoint,
     ) -> AgentCore {
         let g = &setup.graph;
@@ -270,6 +277,7 @@ impl AgentCore {
             theta: c.theta,
             baseline,
             optimizer: c.optimizer,
+            critic,
             completed: c.completed,
             last_sent: None,
             work: None,
@@ -456,7 +464,6 @@ impl AgentCore {
     fn accept(&mut self, input: AgentInput, out: &mut Vec<AgentOutput>) {
         let n = self.setup.n();
         let d = self.setup.dim();
-        let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
         let n_states = self.setup.env.n_states();
         let features = self.setup.policy.features();
@@ -549,7 +556,7 @@ impl AgentCore {
                         }
                         let h = w.horizons;
                         let expected = &self.origins[pos][r as usize - 1];
-                        let estimator = (kappa_p, self.setup.spec.gradient_estimator.every_step());
+                        let estimator = self.setup.estimator_shape();
                         if let Err(e) =
                             check_relay(&relay, from, expected, estimator, &self.setup.policy, h)
                         {

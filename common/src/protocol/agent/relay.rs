@@ -36,6 +36,7 @@ impl AgentCore {
                     } else {
                         Arc::from([])
                     },
+                    values: k.values.clone(),
                 }
             })
             .collect();
@@ -53,12 +54,11 @@ impl AgentCore {
     }
 
     pub(super) fn try_relay(&mut self, r: u32, out: &mut Vec<AgentOutput>) -> bool {
-        let kappa_p = self.setup.spec.kappa_p;
         let radius = self.setup.reward_radius();
         let scope = &self.reward_scope;
         let w = self.work.as_mut().expect("in an iteration");
         let h = w.horizons.expect("relay follows the rollout");
-        let every_step = self.setup.spec.gradient_estimator.every_step();
+        let estimator = self.setup.estimator_shape();
         let idx = r as usize - 1;
         // Messages filed before T2 was known are checked now.
         for (k, slot) in w.relays[idx].iter_mut().enumerate() {
@@ -66,14 +66,9 @@ impl AgentCore {
                 *checked = true;
                 let from = self.neighbours[k];
                 let expected = &self.origins[k][idx];
-                if let Err(e) = check_relay(
-                    m,
-                    from,
-                    expected,
-                    (kappa_p, every_step),
-                    &self.setup.policy,
-                    Some(h),
-                ) {
+                if let Err(e) =
+                    check_relay(m, from, expected, estimator, &self.setup.policy, Some(h))
+                {
                     drop_input(
                         out,
                         DropKind::Invalid,
@@ -101,6 +96,7 @@ impl AgentCore {
                         rewards: rep.rewards.clone(),
                         earlier: rep.earlier.clone(),
                         features: rep.features.clone(),
+                        values: rep.values.clone(),
                     });
                 }
             }
@@ -125,7 +121,7 @@ pub(super) fn check_relay(
     m: &Relay,
     from: usize,
     expected: &[usize],
-    (kappa_p, every_step): (u32, bool),
+    (kappa_p, every_step, critic): (u32, bool, bool),
     policy: &CoupledSoftmax,
     h: Option<Horizons>,
 ) -> Result<(), String> {
@@ -177,6 +173,15 @@ pub(super) fn check_relay(
             }
             false => {}
         }
+        if !all_finite(&rep.values) {
+            return Err(format!("non-finite critic value of {}", rep.origin));
+        }
+        if !critic && !rep.values.is_empty() {
+            return Err(format!(
+                "critic values of {}, but the scenario has no critic",
+                rep.origin
+            ));
+        }
         if !every_step && !rep.earlier.is_empty() {
             return Err(format!(
                 "earlier snapshots of {} under the paper's estimator",
@@ -193,6 +198,14 @@ pub(super) fn check_relay(
                     "{} rewards of {}, expected {what} = {len}",
                     rep.rewards.len(),
                     rep.origin,
+                ));
+            }
+            if critic && rep.values.len() != rep.rewards.len() {
+                return Err(format!(
+                    "{} critic values of {}, expected one per reward ({})",
+                    rep.values.len(),
+                    rep.origin,
+                    rep.rewards.len()
                 ));
             }
             let earlier = if every_step && rep.snapshot.is_some() {

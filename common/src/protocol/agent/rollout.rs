@@ -71,6 +71,7 @@ impl AgentCore {
                 rewards: Arc::from(w.rewards.as_slice()),
                 earlier: Arc::from(w.earlier.as_slice()),
                 features: Arc::from(w.own_features.as_slice()),
+                values: Arc::from(w.values.as_slice()),
             });
             self.send_reports(1, vec![self.id], out);
             return true;
@@ -95,6 +96,11 @@ impl AgentCore {
             }
             (s, rng::categorical(&mut w.rng, &w.probs))
         };
+        if let Some(c) = &self.critic {
+            // c_{i,t} = q_i(s_{i,t}, a_{i,t}), by the critic as it was before this episode.
+            let phi = (!o.features.is_empty()).then_some(&o.features[..]);
+            w.values.push(c.value(s, phi, a));
+        }
         if o.step == h.t1 {
             w.snapshot = Some((s, a));
         } else if every_step && o.step < h.t1 {

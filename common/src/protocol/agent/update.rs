@@ -1,6 +1,7 @@
 //! Stages 4-5: the update (eq. 16-19) and the push-sum correction with the neighbours' changes (eq. 20).
 
 use super::*;
+use crate::learn::critic::{lambda_q_hats, own_targets};
 use crate::model::features::FeatureMap;
 
 impl AgentCore {
@@ -37,7 +38,6 @@ impl AgentCore {
         let grad = if s.spec.gradient_estimator.every_step() {
             // Beyond the paper: every tau <= T1 (`every_step_gradient`).
             let h = w.horizons.expect("the update follows the rollout");
-            let q = q_hats(&rewards, h, s.gamma().sqrt(), s.n_members());
             let snapshots: Vec<Vec<(usize, usize, usize)>> = (0..=h.t1 as usize)
                 .map(|tau| {
                     self.policy_scope
@@ -53,9 +53,39 @@ impl AgentCore {
                         .collect()
                 })
                 .collect();
-            let b =
-                self.baseline
-                    .take_every_step(&q, &snapshots, &self.reward_scope, &rewards, h.t2);
+            let discount = s.gamma().sqrt();
+            let lambda = self.critic.as_ref().map_or(1.0, |c| c.spec().lambda);
+            let (q, b) = if lambda < 1.0 {
+                // Beyond the paper: Q-hat^lambda with the critics of the reward scope.
+                let values: Vec<&[f64]> = scope.iter().map(|&j| &known(j).values[..]).collect();
+                let (q, terms) =
+                    lambda_q_hats(&rewards, &values, h, discount, s.n_members(), lambda);
+                let b = self
+                    .baseline
+                    .take_every_step_terms(&q, &snapshots, scope, &terms, h.t2);
+                (q, b)
+            } else {
+                let q = q_hats(&rewards, h, discount, s.n_members());
+                let b = self
+                    .baseline
+                    .take_every_step(&q, &snapshots, scope, &rewards, h.t2);
+                (q, b)
+            };
+            if let Some(critic) = self.critic.as_mut() {
+                // q_i learns from its own targets y^lambda_{i,tau}, tau = 0..=T1.
+                let own = known(self.id);
+                let y = own_targets(&own.rewards, &own.values, h, discount, lambda);
+                let f = s.policy.features().n_features();
+                let observed = s.policy.features().is_observed();
+                for (tau, y) in y.into_iter().enumerate() {
+                    let (si, ai) = match own.earlier.get(tau) {
+                        Some(&e) => e,
+                        None => own.snapshot.expect("the own snapshot is known"),
+                    };
+                    let phi = observed.then(|| &own.features[tau * f..(tau + 1) * f]);
+                    critic.learn(si, phi, ai, y);
+                }
+            }
             every_step_gradient(
                 policy,
                 self.id,

@@ -10,6 +10,8 @@ pub(super) struct Known {
     /// With a model that answers feature vectors: phi(s) of the states of `earlier` then
     /// `snapshot`, F each (those states are their indices here); empty otherwise.
     pub(super) features: Arc<[f64]>,
+    /// With a critic: c_{origin,t} for t = 0..=T1+T2 (empty otherwise).
+    pub(super) values: Arc<[f64]>,
 }
 
 /// Work of the iteration in progress. Buffers are indexed by the sender's position in the
@@ -33,6 +35,8 @@ pub(super) struct Work {
     /// mixed parameters instead (d numbers: pi_i(. | phi) is a softmax of phi^T of them).
     pub(super) own_table: Vec<f64>,
     pub(super) rewards: Vec<f64>,
+    /// With a critic: this agent's c_{i,t} = q_i(s_{i,t}, a_{i,t}), by step.
+    pub(super) values: Vec<f64>,
     /// With a model that answers feature vectors: the vectors of the visits recorded so far
     /// (`earlier`, then the snapshot), and a buffer for pi_i(. | phi).
     pub(super) own_features: Vec<f64>,
@@ -110,6 +114,7 @@ impl Work {
             snapshot: None,
             earlier: Vec::new(),
             rewards: Vec::new(),
+            values: Vec::new(),
             own_features: Vec::new(),
             probs: Vec::new(),
             known: (0..scope).map(|_| None).collect(),
@@ -132,6 +137,7 @@ impl Work {
         self.snapshot = None;
         self.earlier.clear();
         self.rewards.clear();
+        self.values.clear();
         self.own_features.clear();
         self.known.iter_mut().for_each(|k| *k = None);
         self.relays.iter_mut().flatten().for_each(|r| *r = None);

@@ -86,6 +86,18 @@ impl ScenarioSpec {
                 ));
             }
         }
+        if let Some(c) = &s.critic {
+            if let Some((field, why)) = c.invalid() {
+                return Err(err(field, why));
+            }
+            if !s.gradient_estimator.every_step() {
+                return Err(err(
+                    "critic",
+                    "the critic's lambda-returns replace the every-step estimator's Q-hats: \
+                     set \"gradient_estimator\": \"every_step\"",
+                ));
+            }
+        }
         if let Some((field, why)) = s.optimizer.invalid() {
             return Err(err(field, why));
         }

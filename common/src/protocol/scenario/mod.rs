@@ -56,6 +56,11 @@ pub struct ScenarioSpec {
     /// T1, `"every_step"` = every tau <= T1 (docs/VARIANCE_REDUCTION.md).
     #[serde(default, skip_serializing_if = "is_paper_gradient")]
     pub gradient_estimator: GradientEstimator,
+    /// A learned critic and lambda-returns in place of eq. (16)'s Q-hat (beyond the paper;
+    /// needs `"gradient_estimator": "every_step"`): `{"lambda": L, "rate": R}`
+    /// (common/src/learn/critic.rs); absent = the unbiased Monte Carlo Q-hat.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub critic: Option<crate::learn::critic::CriticSpec>,
     /// The local update of theta_i (beyond the paper): absent = eq. (19), or
     /// `{"kind": "adam", ...}` / `{"kind": "rms_prop", ...}` (common/src/learn/optimizer.rs).
     #[serde(default, skip_serializing_if = "is_sgd")]

@@ -114,6 +114,22 @@ impl Setup {
             features: self.policy.features().clone(),
         }
     }
+    /// (kappa_p, every step?, critic?): what a relay message must carry.
+    pub fn estimator_shape(&self) -> (u32, bool, bool) {
+        let s = &self.spec;
+        (
+            s.kappa_p,
+            s.gradient_estimator.every_step(),
+            s.critic.is_some(),
+        )
+    }
+
+    /// Agent l's fresh critic q_l (scenario field `critic`), None without one.
+    pub fn new_critic(&self, l: usize) -> Option<crate::learn::critic::Critic> {
+        let spec = self.spec.critic?;
+        let (features, na) = (self.policy.features().clone(), self.policy.n_actions());
+        Some(crate::learn::critic::Critic::new(spec, l, features, na))
+    }
     /// The agents whose parameters agent i estimates, ascending: all N with the paper's
     /// push-sum, N^R_i with the localized one.
     pub fn estimated_ids(&self, i: usize) -> Vec<usize> {

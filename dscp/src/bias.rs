@@ -1,0 +1,221 @@
+//! `dscp bias`: the bias-variance table of the critic's lambda-returns (issue 33). At a fixed
+//! theta that every agent knows exactly, for each lambda: fresh critics and baselines learn
+//! from `--warm-up` episodes, then the critics are frozen (so the estimator has one mean) and
+//! `--samples` episodes are drawn; the mean of the every-step estimates is compared with the
+//! exact grad J of the factored structure (`learn::exact`). lambda = 1 is the unbiased
+//! estimator: its error is noise alone, which the column "noise" predicts.
+
+use clap::Args;
+use common::learn::critic::{Critic, CriticSpec};
+use common::learn::estimator::{EstimatorLaw, Sampler};
+use common::learn::q_baseline::{Baseline, QBaseline};
+use common::model::params::Params;
+use common::model::rng::{stream, Who};
+use common::protocol::scenario::Setup;
+use std::path::PathBuf;
+
+#[derive(Args)]
+pub struct BiasArgs {
+    /// Scenario file (JSON).
+    #[arg(default_value = "scenarios/paper-path-planning.json")]
+    scenario: PathBuf,
+    /// Episodes measured per lambda (each one rollout of all agents).
+    #[arg(long, default_value_t = 20_000)]
+    samples: u64,
+    /// Episodes the critics and baselines learn from before they are frozen and counted.
+    #[arg(long, default_value_t = 20_000)]
+    warm_up: u64,
+    /// `zero`, `random:SEED` (uniform in [-1.5, 1.5]) or a final_theta.json of a run.
+    #[arg(long, default_value = "zero")]
+    theta: String,
+    /// The lambdas to compare (1 = the unbiased Monte Carlo Q-hat).
+    #[arg(long, value_delimiter = ',', default_value = "0,0.5,0.9,1")]
+    lambdas: Vec<f64>,
+    /// The critic's rate (`critic.rate`).
+    #[arg(long, default_value_t = 0.01)]
+    rate: f64,
+    /// The state baseline subtracted from Q-hat^lambda (`none`, `state_values:RATE`, ...).
+    #[arg(long, default_value = "state_values:0.01")]
+    baseline: String,
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+}
+
+/// Batches of the measured episodes, for the standard errors (jackknife over batches).
+const BATCHES: usize = 20;
+
+/// One lambda's row.
+pub struct BiasRow {
+    pub lambda: f64,
+    /// cos(mean estimate, grad J) and its standard error.
+    pub cosine: (f64, f64),
+    /// ||mean - grad J|| / ||grad J|| and its standard error.
+    pub relative_error: (f64, f64),
+    /// What noise alone gives: sqrt(trace Cov / samples) / ||grad J||.
+    pub noise: f64,
+    /// Sum over the N d coordinates of the variance of one episode's estimate, over N.
+    pub variance_per_agent: f64,
+}
+
+/// One lambda: warm-up with learning, then `samples` episodes with the critics frozen.
+#[allow(clippy::too_many_arguments)]
+pub fn bias_row(
+    setup: &Setup,
+    theta: &Params,
+    grad: &Params,
+    spec: CriticSpec,
+    baseline: QBaseline,
+    samples: u64,
+    warm_up: u64,
+    seed: u64,
+) -> BiasRow {
+    let (n, d) = (setup.n(), setup.dim());
+    let features = setup.policy.features().clone();
+    let na = setup.policy.n_actions();
+    let mut critics: Vec<Critic> = (0..n)
+        .map(|l| Critic::new(spec, l, features.clone(), na))
+        .collect();
+    let mut baselines: Vec<Baseline> = (0..n)
+        .map(|i| Baseline::new(baseline, setup.baseline_shape(i)))
+        .collect();
+    let law = EstimatorLaw::paper(setup.gamma());
+    let sampler = Sampler::of(setup.problem());
+    let mut rng = stream(seed, Who::Env, 1);
+    let per_batch = (samples / BATCHES as u64).max(1);
+    let samples = per_batch * BATCHES as u64;
+    let mut batch_sums = vec![vec![0.0; n * d]; BATCHES];
+    let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
+    for k in 0..warm_up + samples {
+        let learn = k < warm_up;
+        let g = sampler.critic_gradients(
+            theta,
+            law,
+            &mut |i, q, snapshots, scope, terms, h| {
+                baselines[i].take_every_step_terms(q, snapshots, scope, terms, h.t2)
+            },
+            &mut critics,
+            learn,
+            &mut rng,
+        );
+        if learn {
+            continue;
+        }
+        let m = k - warm_up;
+        for (s, x) in batch_sums[(m / per_batch) as usize].iter_mut().zip(&g) {
+            *s += x;
+        }
+        let count = (m + 1) as f64;
+        for ((x, mu), s) in g.iter().zip(&mut mean).zip(&mut m2) {
+            let delta = x - *mu;
+            *mu += delta / count;
+            *s += delta * (x - *mu);
+        }
+    }
+    let grad = grad.as_slice();
+    let norm_g = norm(grad);
+    let stats = |m: &[f64]| {
+        let err: Vec<f64> = m.iter().zip(grad).map(|(a, b)| a - b).collect();
+        (dot(m, grad) / (norm(m) * norm_g), norm(&err) / norm_g)
+    };
+    let (cosine, rel) = stats(&mean);
+    // Leave one batch out.
+    let total: Vec<f64> = mean.iter().map(|m| m * samples as f64).collect();
+    let loo: Vec<(f64, f64)> = batch_sums
+        .iter()
+        .map(|b| {
+            let m: Vec<f64> = total
+                .iter()
+                .zip(b)
+                .map(|(t, x)| (t - x) / (samples - per_batch) as f64)
+                .collect();
+            stats(&m)
+        })
+        .collect();
+    let jack = |f: fn(&(f64, f64)) -> f64| {
+        let v: Vec<f64> = loo.iter().map(f).collect();
+        let mu = v.iter().sum::<f64>() / v.len() as f64;
+        let b = BATCHES as f64;
+        ((b - 1.0) / b * v.iter().map(|x| (x - mu) * (x - mu)).sum::<f64>()).sqrt()
+    };
+    let trace: f64 = m2.iter().sum::<f64>() / (samples - 1) as f64;
+    BiasRow {
+        lambda: spec.lambda,
+        cosine: (cosine, jack(|s| s.0)),
+        relative_error: (rel, jack(|s| s.1)),
+        noise: (trace / samples as f64).sqrt() / norm_g,
+        variance_per_agent: trace / n as f64,
+    }
+}
+
+fn dot(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| x * y).sum()
+}
+
+fn norm(a: &[f64]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+pub fn bias(a: &BiasArgs) -> Result<(), String> {
+    let spec = common::run::cli::load_spec(&a.scenario, &Default::default())?;
+    let setup = spec
+        .build()
+        .map_err(|e| format!("scenario {}: {e}", a.scenario.display()))?;
+    if setup.policy.features().is_observed() {
+        return Err(format!(
+            "scenario {}: its model answers feature vectors, so there is no exact grad J to compare with",
+            a.scenario.display()
+        ));
+    }
+    if a.samples < BATCHES as u64 * 2 {
+        return Err(format!("--samples: must be at least {}", 2 * BATCHES));
+    }
+    let baseline = common::run::cli::parse_q_baseline(&a.baseline)?;
+    let specs = a
+        .lambdas
+        .iter()
+        .map(|&lambda| {
+            let s = CriticSpec {
+                lambda,
+                rate: a.rate,
+            };
+            match s.invalid() {
+                Some((field, why)) => Err(format!("--lambdas/--rate: {field} {why}")),
+                None => Ok(s),
+            }
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let theta = crate::variance::theta_from(&a.theta, &setup)?;
+    let ev = common::learn::exact::Exact::new(setup.problem()).evaluate(&theta, true);
+    let grad = ev.gradient.expect("asked for");
+    println!(
+        "{}: theta = {}, J = {:.6}, ||grad J|| = {:.4e}, kappa_p = {}; per lambda {} episodes after {} warm-up episodes (critic rate {}, baseline {}, seed {})",
+        setup.spec.name,
+        a.theta,
+        ev.objective,
+        norm(grad.as_slice()),
+        setup.spec.kappa_p,
+        a.samples,
+        a.warm_up,
+        a.rate,
+        a.baseline,
+        a.seed
+    );
+    println!("| lambda | cos(mean, grad J) | ||mean - grad J|| / ||grad J|| | noise alone | variance per agent |");
+    println!("|---|---|---|---|---|");
+    for s in specs {
+        let r = bias_row(
+            &setup, &theta, &grad, s, baseline, a.samples, a.warm_up, a.seed,
+        );
+        println!(
+            "| {} | {:.4} +- {:.4} | {:.4} +- {:.4} | {:.4} | {:.4} |",
+            r.lambda,
+            r.cosine.0,
+            r.cosine.1,
+            r.relative_error.0,
+            r.relative_error.1,
+            r.noise,
+            r.variance_per_agent
+        );
+    }
+    Ok(())
+}
