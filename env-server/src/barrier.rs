@@ -94,6 +94,23 @@ impl Server {
             .filter(|d| d.leave.contains(&id))
     }
 
+    /// Is the liveliness token `key` still declared? Asked three times over about 2 s, so
+    /// that a process killed a moment ago (its token not yet withdrawn everywhere) is not
+    /// taken for a live one.
+    async fn still_alive(&self, key: &str) -> Result<bool, String> {
+        for attempt in 0..3 {
+            if attempt > 0 {
+                tokio::time::sleep(Duration::from_millis(500)).await;
+            }
+            let found =
+                net::session::live_tokens(&self.out.session, key, Duration::from_secs(1)).await?;
+            if found.is_empty() {
+                return Ok(false);
+            }
+        }
+        Ok(true)
+    }
+
     /// A liveliness change: agents join, leave (a crash: they may come back) and rejoin;
     /// two processes for one agent, a wrong id or scenario, or a second env-server abort.
     pub(crate) async fn membership(
@@ -147,12 +164,27 @@ impl Server {
                 }
                 match self.members.get(&id) {
                     Some(other) if *other != nonce => {
-                        return self
-                            .abort(format!(
-                                "two processes claim agent {id} (nonces {other} and {nonce})"
-                            ))
-                            .await;
+                        let other = other.clone();
+                        let key = self.keys.alive_agent(id, &hash, &other);
+                        if self.still_alive(&key).await? {
+                            return self
+                                .abort(format!(
+                                    "two processes claim agent {id} (nonces {other} and {nonce})"
+                                ))
+                                .await;
+                        }
+                        // A killed process's token can be seen after its successor's (the
+                        // query after a restart answers with what was alive when it was
+                        // asked): it is gone, the new process is agent {id}.
+                        tracing::info!(
+                            "env-server: agent {id}'s process {other} is gone; {nonce} takes over"
+                        );
+                        self.members.remove(&id);
+                        self.left_at.insert(id, Instant::now());
                     }
+                    _ => {}
+                }
+                match self.members.get(&id) {
                     Some(_) => {}
                     None => {
                         // (A new agent's first token is no rejoin.)
@@ -185,11 +217,26 @@ impl Server {
                 match self.hosts.get(&name) {
                     // Known already (the query after the barrier).
                     Some((o, _)) if *o == nonce => return Ok(()),
-                    Some((other, _)) => {
-                        let e = format!(
-                            "two processes claim agent host `{name}` (nonces {other} and {nonce})"
-                        );
-                        return self.abort(e).await;
+                    Some((other, old_ids)) => {
+                        let ids_then: Vec<usize> = old_ids.iter().copied().collect();
+                        let other = other.clone();
+                        let key = self.keys.alive_host(&name, &hash, &other, &ids_then);
+                        if self.still_alive(&key).await? {
+                            let e = format!(
+                                "two processes claim agent host `{name}` (nonces {other} and {nonce})"
+                            );
+                            return self.abort(e).await;
+                        }
+                        // As for an agent: the killed host's token came late.
+                        tracing::info!("env-server: agent host `{name}`'s process {other} is gone; {nonce} takes over");
+                        self.hosts.remove(&name);
+                        for i in ids_then {
+                            self.host_of.remove(&i);
+                            if self.members.get(&i) == Some(&other) {
+                                self.members.remove(&i);
+                                self.left_at.insert(i, Instant::now());
+                            }
+                        }
                     }
                     None => {}
                 }
