@@ -32,9 +32,31 @@ struct Case {
     /// The generated grid4x4-shaped problem on the scenario's settings (`shape`): Some(false)
     /// as a table, Some(true) over a dense feature matrix of the same d.
     shape: Option<bool>,
+    /// Settings beyond the scenario's (the recommended DSCP, with or without a critic).
+    tweak: fn(&mut ScenarioSpec),
+}
+
+fn as_is(_: &mut ScenarioSpec) {}
+
+/// The README's recommended DSCP: every step, reward profiles, Adam.
+fn recommended(s: &mut ScenarioSpec) {
+    s.gradient_estimator = common::learn::estimator::GradientEstimator::EveryStep;
+    s.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };
+    s.optimizer = common::learn::optimizer::Optimizer::adam();
+}
+
+/// `recommended` with the critic's lambda-returns (lambda 0.9, rate 0.02).
+fn with_critic(s: &mut ScenarioSpec) {
+    recommended(s);
+    s.critic = Some(common::learn::critic::CriticSpec {
+        lambda: 0.9,
+        rate: 0.02,
+    });
 }
 
 const SHAPE_TABLE: &str = "grid 4x4, |S| = 33, |A| = 8, table (d = 264)";
+const RECOMMENDED: &str = "paper, every step + reward profiles + Adam";
+const CRITIC: &str = "paper, the same with a critic (lambda 0.9)";
 const SHAPE_FEATURES: &str = "grid 4x4, F = 33 dense features, |A| = 8 (d = 264)";
 
 const CASES: &[Case] = &[
@@ -44,6 +66,7 @@ const CASES: &[Case] = &[
         iterations: |n| n,
         eval_every: None,
         shape: None,
+        tweak: as_is,
     },
     Case {
         name: "paper, kappa_p = 2, exact evaluation every 100",
@@ -51,6 +74,7 @@ const CASES: &[Case] = &[
         iterations: |n| n,
         eval_every: Some(100),
         shape: None,
+        tweak: as_is,
     },
     Case {
         name: "ring N = 100, kappa_p = 2, no evaluation",
@@ -58,6 +82,7 @@ const CASES: &[Case] = &[
         iterations: |_| 500,
         eval_every: None,
         shape: None,
+        tweak: as_is,
     },
     Case {
         name: "ring N = 1000, kappa_p = 2, no evaluation",
@@ -65,6 +90,7 @@ const CASES: &[Case] = &[
         iterations: |_| 10,
         eval_every: None,
         shape: None,
+        tweak: as_is,
     },
     Case {
         name: SHAPE_TABLE,
@@ -72,6 +98,7 @@ const CASES: &[Case] = &[
         iterations: |n| n / 4,
         eval_every: None,
         shape: Some(false),
+        tweak: as_is,
     },
     Case {
         name: SHAPE_FEATURES,
@@ -79,6 +106,23 @@ const CASES: &[Case] = &[
         iterations: |n| n / 4,
         eval_every: None,
         shape: Some(true),
+        tweak: as_is,
+    },
+    Case {
+        name: RECOMMENDED,
+        scenario: "paper-path-planning",
+        iterations: |n| n / 4,
+        eval_every: None,
+        shape: None,
+        tweak: recommended,
+    },
+    Case {
+        name: CRITIC,
+        scenario: "paper-path-planning",
+        iterations: |n| n / 4,
+        eval_every: None,
+        shape: None,
+        tweak: with_critic,
     },
 ];
 
@@ -130,6 +174,27 @@ pub fn bench(a: &BenchArgs) -> Result<(), String> {
          agent-iteration, ratio {:.2} (the same problem, push-sum and relay; only the policy \
          differs)",
         feat / table
+    );
+    println!(
+        "the critic's cost: {:.2} against {:.2} us per agent-iteration ({:.2}x)",
+        per_agent_iteration[CRITIC],
+        per_agent_iteration[RECOMMENDED],
+        per_agent_iteration[CRITIC] / per_agent_iteration[RECOMMENDED]
+    );
+    let mut bytes = Vec::new();
+    for tweak in [recommended as fn(&mut ScenarioSpec), with_critic] {
+        let mut spec = load(a, "paper-path-planning")?;
+        tweak(&mut spec);
+        let mut sim = InProcess::new(Arc::new(spec.build().map_err(|e| e.to_string())?));
+        sim.set_transport(common::run::sim::Transport::Json);
+        sim.run_to(200)?;
+        bytes.push(sim.stats().bytes as f64 / 200.0);
+    }
+    println!(
+        "on the wire (JSON, paper scenario, 200 iterations): {:.0} bytes per iteration with the critic against {:.0} without ({:.2}x): its values travel beside the rewards",
+        bytes[1],
+        bytes[0],
+        bytes[1] / bytes[0]
     );
     for scenario in ["paper-path-planning", "power-control"] {
         let spec = load(a, scenario)?;
@@ -184,6 +249,7 @@ fn run_case(a: &BenchArgs, name: &str) -> Result<(), String> {
     if let Some(features) = c.shape {
         spec = shape::grid4x4_shape(&spec, features)?;
     }
+    (c.tweak)(&mut spec);
     spec.iterations = (c.iterations)(a.iterations);
     let setup = Arc::new(spec.build().map_err(|e| e.to_string())?);
     let exact = c.eval_every.map(|_| Exact::new(setup.problem()));

@@ -2,7 +2,8 @@
 //! theta that every agent knows exactly, for each lambda: fresh critics and baselines learn
 //! from `--warm-up` episodes, then the critics are frozen (so the estimator has one mean) and
 //! `--samples` episodes are drawn; the mean of the every-step estimates is compared with the
-//! exact grad J of the factored structure (`learn::exact`). lambda = 1 is the unbiased
+//! exact grad J of the factored structure (`learn::exact`). The baselines are frozen too, so
+//! the measured episodes are independent. lambda = 1 is the unbiased
 //! estimator: its error is noise alone, which the column "noise" predicts.
 
 use clap::Args;
@@ -22,7 +23,7 @@ pub struct BiasArgs {
     /// Episodes measured per lambda (each one rollout of all agents).
     #[arg(long, default_value_t = 20_000)]
     samples: u64,
-    /// Episodes the critics and baselines learn from before they are frozen and counted.
+    /// Episodes the critics and baselines learn from before both are frozen and counted.
     #[arg(long, default_value_t = 20_000)]
     warm_up: u64,
     /// `zero`, `random:SEED` (uniform in [-1.5, 1.5]) or a final_theta.json of a run.
@@ -90,8 +91,14 @@ pub fn bias_row(
         let g = sampler.critic_gradients(
             theta,
             law,
-            &mut |i, q, snapshots, scope, terms, h| {
-                baselines[i].take_every_step_terms(q, snapshots, scope, terms, h.t2)
+            &mut |i, q, snapshots, scope, terms, h| match learn {
+                true => baselines[i].take_every_step_terms(q, snapshots, scope, terms, h.t2),
+                // Frozen with the critics: the measured episodes are then independent, and
+                // "noise alone" is what an unbiased estimator's error would be.
+                false => snapshots
+                    .iter()
+                    .map(|s| baselines[i].value(s, h.t2 as usize + 1))
+                    .collect(),
             },
             &mut critics,
             learn,
