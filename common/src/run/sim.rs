@@ -549,7 +549,10 @@ impl InProcess {
         match who {
             Peer::Agent(i) => {
                 let c = self.durable_agents[i].clone();
-                self.agents[i] = AgentCore::restore(self.setup.clone(), c)?;
+                self.agents[i] = self.restart_agent(c)?;
+                if !self.epochs.is_empty() && !self.setup.is_member(i) {
+                    return Ok(()); // gone or not joined yet: its process is not running
+                }
                 let since = self.agents[i].completed() + 1;
                 if since <= t {
                     self.queue
@@ -558,7 +561,12 @@ impl InProcess {
                 self.ask_resend(i, since);
             }
             Peer::Env => {
-                self.env = EnvCore::restore(self.setup.clone(), &self.durable_env)?;
+                let mut env =
+                    EnvCore::restore(self.epoch_of(self.durable_env.completed), &self.durable_env)?;
+                for e in self.epochs_after(env.completed()) {
+                    env.switch_epoch(e)?;
+                }
+                self.env = env;
                 let since = self.env.completed() + 1;
                 if since <= t {
                     self.queue
@@ -575,6 +583,43 @@ impl InProcess {
             }
         }
         Ok(())
+    }
+
+    /// The setup under which iteration `t` ran (the first epoch's for t = 0).
+    fn epoch_of(&self, t: u64) -> Arc<Setup> {
+        self.epochs
+            .iter()
+            .rev()
+            .find(|e| e.first <= t.max(1))
+            .unwrap_or(&self.setup)
+            .clone()
+    }
+
+    /// The epochs that began after iteration `t`, up to the current one, in order.
+    fn epochs_after(&self, t: u64) -> Vec<Arc<Setup>> {
+        let now = self.setup.first;
+        self.epochs
+            .iter()
+            .filter(|e| e.first > t.max(1) && e.first <= now)
+            .cloned()
+            .collect()
+    }
+
+    /// Agent `c.id` restarted from its last checkpoint as its process would be: restored
+    /// under the epoch of the iteration it completed, then switched at each boundary since.
+    /// A joiner that has completed no iteration yet starts again as it joined.
+    fn restart_agent(&self, c: AgentCheckpoint) -> Result<AgentCore, String> {
+        let (i, then) = (c.id, self.epoch_of(c.completed));
+        if !then.is_member(i) && self.setup.is_member(i) {
+            return AgentCore::join(self.setup.clone(), i, None);
+        }
+        let mut core = AgentCore::restore(then, c)?;
+        for e in self.epochs_after(core.completed()) {
+            if e.is_member(i) {
+                core.switch_epoch(e)?;
+            }
+        }
+        Ok(core)
     }
 
     fn deliver(&mut self, env: Envelope) -> Result<(), String> {

@@ -624,3 +624,69 @@ fn dscp_run_resumes_a_run_with_changes() {
         "{e}"
     );
 }
+
+/// Crashes under a membership schedule, in process: an agent that stays, the env-server, a
+/// joiner and an agent that leaves later are each killed at seeded random points (half under
+/// lost, copied and delayed messages) and restart as their processes would, restored under
+/// the epoch of their last completed iteration and switched at each boundary since (a joiner
+/// that had completed nothing joins again); every survivor's theta ends bit-identical to the
+/// clean run's.
+#[test]
+fn crashes_under_a_membership_schedule_restart_bit_identically() {
+    use common::model::rng::{stream, Who};
+    use common::protocol::wire::Peer;
+    use common::run::sim::{Crash, Faults};
+    use rand::Rng;
+    let mut sp = spec("ring-20-churn");
+    for (c, at) in sp.membership.iter_mut().zip([8, 16, 22, 28]) {
+        c.at = at;
+    }
+    sp.iterations = 36;
+    let setup = Arc::new(sp.build().unwrap());
+    let m = sp.membership().unwrap();
+    let mut clean = InProcess::with_membership(&setup, &m).unwrap();
+    clean.run_to(36).unwrap();
+    let reference = theta_bits(&clean);
+    let messages = clean.stats().messages;
+    let mut failed = Vec::new();
+    for case in 0..24u64 {
+        let mut r = stream(case, Who::Graph, 5);
+        // 0 stays; 7 leaves at 16; 20 joins at 8; 21 joins at 28.
+        let who = [
+            Peer::Agent(0),
+            Peer::Env,
+            Peer::Agent(20),
+            Peer::Agent(7),
+            Peer::Agent(21),
+        ][case as usize % 5];
+        let at = r.random_range(1..messages);
+        let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+        if case % 2 == 1 {
+            sim.set_faults(Faults {
+                drop: 0.02,
+                duplicate: 0.02,
+                delay: 0.05,
+                seed: case,
+            });
+        }
+        sim.set_crashes(vec![Crash {
+            after_messages: at,
+            who,
+        }]);
+        match sim.run_to(36) {
+            Err(e) => failed.push(format!("{who:?} at message {at}: {e}")),
+            Ok(()) if sim.stats().restarts != 1 => {
+                failed.push(format!("{who:?} at message {at}: no crash happened"))
+            }
+            Ok(()) if theta_bits(&sim) != reference => {
+                failed.push(format!("{who:?} at message {at}: the result differs"))
+            }
+            Ok(()) => {}
+        }
+    }
+    assert!(
+        failed.is_empty(),
+        "{} of 24 failed: {failed:#?}",
+        failed.len()
+    );
+}
