@@ -34,7 +34,7 @@ while [ $# -gt 0 ]; do
     --run) run="$2"; shift 2 ;;
     --acl) acl="$2"; shift 2 ;;
     --tls) acl="$2"; tls=1; shift 2 ;;
-    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline|--gradient-estimator|--optimizer|--features|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
+    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline|--gradient-estimator|--optimizer|--features|--critic|--config|--prefix) extra+=("$1" "$2"); shift 2 ;;
     -h|--help) sed -n '2,25p' "$0"; exit 0 ;;
     *) echo "agents.sh: unknown argument $1" >&2; exit 2 ;;
   esac

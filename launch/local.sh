@@ -76,7 +76,7 @@ while [ $# -gt 0 ]; do
     --env-server-bin) env_bin="$2"; shift 2 ;;
     --model) model_cmd="$2"; shift 2 ;;
     --hosts) hosts="$2"; shift 2 ;;
-    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline|--gradient-estimator|--optimizer|--features) overrides+=("$1" "$2"); shift 2 ;;
+    --iterations|--seed|--kappa-p|--kappa-r|--step-size|--estimates|--q-baseline|--gradient-estimator|--optimizer|--features|--critic) overrides+=("$1" "$2"); shift 2 ;;
     -h|--help) sed -n '2,37p' "$0"; exit 0 ;;
     *) echo "local.sh: unknown argument $1 (see --help)" >&2; exit 2 ;;
   esac
