@@ -40,14 +40,19 @@ pub struct BiasArgs {
     baseline: String,
     #[arg(long, default_value_t = 1)]
     seed: u64,
+    /// Also DPG's and SAC's own gradients, in their class (independent policies, kappa_p =
+    /// 0), against that class's exact grad J at the same theta.
+    #[arg(long)]
+    actor_critics: bool,
 }
 
 /// Batches of the measured episodes, for the standard errors (jackknife over batches).
 const BATCHES: usize = 20;
 
-/// One lambda's row.
+/// One estimator's row.
 pub struct BiasRow {
-    pub lambda: f64,
+    /// `lambda L`, `DPG` or `SAC`.
+    pub estimator: String,
     /// cos(mean estimate, grad J) and its standard error.
     pub cosine: (f64, f64),
     /// ||mean - grad J|| / ||grad J|| and its standard error.
@@ -58,56 +63,26 @@ pub struct BiasRow {
     pub variance_per_agent: f64,
 }
 
-/// One lambda: warm-up with learning, then `samples` episodes with the critics frozen.
-#[allow(clippy::too_many_arguments)]
-pub fn bias_row(
-    setup: &Setup,
-    theta: &Params,
-    grad: &Params,
-    spec: CriticSpec,
-    baseline: QBaseline,
+/// `warm_up` calls of `draw(true)` (learning), then `samples` of `draw(false)` (frozen),
+/// whose mean is compared with `grad` (N agents).
+fn measure(
+    estimator: String,
+    grad: &[f64],
+    n: usize,
     samples: u64,
     warm_up: u64,
-    seed: u64,
+    mut draw: impl FnMut(bool) -> Vec<f64>,
 ) -> BiasRow {
-    let (n, d) = (setup.n(), setup.dim());
-    let features = setup.policy.features().clone();
-    let na = setup.policy.n_actions();
-    let mut critics: Vec<Critic> = (0..n)
-        .map(|l| Critic::new(spec, l, features.clone(), na))
-        .collect();
-    let mut baselines: Vec<Baseline> = (0..n)
-        .map(|i| Baseline::new(baseline, setup.baseline_shape(i)))
-        .collect();
-    let law = EstimatorLaw::paper(setup.gamma());
-    let sampler = Sampler::of(setup.problem());
-    let mut rng = stream(seed, Who::Env, 1);
+    for _ in 0..warm_up {
+        draw(true);
+    }
+    let len = grad.len();
     let per_batch = (samples / BATCHES as u64).max(1);
     let samples = per_batch * BATCHES as u64;
-    let mut batch_sums = vec![vec![0.0; n * d]; BATCHES];
-    let (mut mean, mut m2) = (vec![0.0; n * d], vec![0.0; n * d]);
-    for k in 0..warm_up + samples {
-        let learn = k < warm_up;
-        let g = sampler.critic_gradients(
-            theta,
-            law,
-            &mut |i, q, snapshots, scope, terms, h| match learn {
-                true => baselines[i].take_every_step_terms(q, snapshots, scope, terms, h.t2),
-                // Frozen with the critics: the measured episodes are then independent, and
-                // "noise alone" is what an unbiased estimator's error would be.
-                false => snapshots
-                    .iter()
-                    .map(|s| baselines[i].value(s, h.t2 as usize + 1))
-                    .collect(),
-            },
-            &mut critics,
-            learn,
-            &mut rng,
-        );
-        if learn {
-            continue;
-        }
-        let m = k - warm_up;
+    let mut batch_sums = vec![vec![0.0; len]; BATCHES];
+    let (mut mean, mut m2) = (vec![0.0; len], vec![0.0; len]);
+    for m in 0..samples {
+        let g = draw(false);
         for (s, x) in batch_sums[(m / per_batch) as usize].iter_mut().zip(&g) {
             *s += x;
         }
@@ -118,7 +93,6 @@ pub fn bias_row(
             *s += delta * (x - *mu);
         }
     }
-    let grad = grad.as_slice();
     let norm_g = norm(grad);
     let stats = |m: &[f64]| {
         let err: Vec<f64> = m.iter().zip(grad).map(|(a, b)| a - b).collect();
@@ -146,12 +120,98 @@ pub fn bias_row(
     };
     let trace: f64 = m2.iter().sum::<f64>() / (samples - 1) as f64;
     BiasRow {
-        lambda: spec.lambda,
+        estimator,
         cosine: (cosine, jack(|s| s.0)),
         relative_error: (rel, jack(|s| s.1)),
         noise: (trace / samples as f64).sqrt() / norm_g,
         variance_per_agent: trace / n as f64,
     }
+}
+
+/// One lambda: warm-up with learning, then `samples` episodes with the critics and the
+/// baselines frozen.
+#[allow(clippy::too_many_arguments)]
+pub fn bias_row(
+    setup: &Setup,
+    theta: &Params,
+    grad: &Params,
+    spec: CriticSpec,
+    baseline: QBaseline,
+    samples: u64,
+    warm_up: u64,
+    seed: u64,
+) -> BiasRow {
+    let n = setup.n();
+    let features = setup.policy.features().clone();
+    let na = setup.policy.n_actions();
+    let mut critics: Vec<Critic> = (0..n)
+        .map(|l| Critic::new(spec, l, features.clone(), na))
+        .collect();
+    let mut baselines: Vec<Baseline> = (0..n)
+        .map(|i| Baseline::new(baseline, setup.baseline_shape(i)))
+        .collect();
+    let law = EstimatorLaw::paper(setup.gamma());
+    let sampler = Sampler::of(setup.problem());
+    let mut rng = stream(seed, Who::Env, 1);
+    let label = format!("lambda {}", spec.lambda);
+    measure(label, grad.as_slice(), n, samples, warm_up, |learn| {
+        sampler.critic_gradients(
+            theta,
+            law,
+            &mut |i, q, snapshots, scope, terms, h| match learn {
+                true => baselines[i].take_every_step_terms(q, snapshots, scope, terms, h.t2),
+                // Frozen with the critics: the measured episodes are then independent, and
+                // "noise alone" is what an unbiased estimator's error would be.
+                false => snapshots
+                    .iter()
+                    .map(|s| baselines[i].value(s, h.t2 as usize + 1))
+                    .collect(),
+            },
+            &mut critics,
+            learn,
+            &mut rng,
+        )
+    })
+}
+
+/// DPG's or SAC's own gradient (`LocalActorCritic::episode_gradient`) at theta in their
+/// class (independent policies, kappa_p = 0), against that class's exact grad J; the critic
+/// at the rate of the recorded sweep (docs/REPRODUCTION.md), learning during the warm-up.
+fn actor_critic_row(
+    spec: &common::protocol::scenario::ScenarioSpec,
+    theta: &Params,
+    sac: bool,
+    samples: u64,
+    warm_up: u64,
+    seed: u64,
+) -> Result<BiasRow, String> {
+    use common::run::baselines::{dpg, BaselineConfig};
+    let mut spec = spec.clone();
+    spec.kappa_p = 0;
+    spec.seed = seed;
+    let setup = std::sync::Arc::new(spec.build().map_err(|e| e.to_string())?);
+    let ev = common::learn::exact::Exact::new(setup.problem()).evaluate(theta, true);
+    let grad = ev.gradient.expect("asked for");
+    let mut cfg = BaselineConfig::default_for(&setup);
+    cfg.critic_rate = if sac { 1.0 } else { 0.1 };
+    let mut m = match sac {
+        true => common::run::baselines::sac(setup.clone(), cfg),
+        false => dpg(setup.clone(), cfg),
+    };
+    m.set_theta(theta.clone());
+    let label = format!(
+        "{} (kappa_p = 0, critic rate {})",
+        if sac { "SAC" } else { "DPG" },
+        cfg.critic_rate
+    );
+    Ok(measure(
+        label,
+        grad.as_slice(),
+        setup.n(),
+        samples,
+        warm_up,
+        |learn| m.episode_gradient(learn),
+    ))
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {
@@ -207,15 +267,27 @@ pub fn bias(a: &BiasArgs) -> Result<(), String> {
         a.baseline,
         a.seed
     );
-    println!("| lambda | cos(mean, grad J) | ||mean - grad J|| / ||grad J|| | noise alone | variance per agent |");
+    println!("| estimator | cos(mean, grad J) | ||mean - grad J|| / ||grad J|| | noise alone | variance per agent |");
     println!("|---|---|---|---|---|");
-    for s in specs {
-        let r = bias_row(
-            &setup, &theta, &grad, s, baseline, a.samples, a.warm_up, a.seed,
-        );
+    let mut rows: Vec<BiasRow> = specs
+        .into_iter()
+        .map(|s| {
+            bias_row(
+                &setup, &theta, &grad, s, baseline, a.samples, a.warm_up, a.seed,
+            )
+        })
+        .collect();
+    if a.actor_critics {
+        for sac in [false, true] {
+            rows.push(actor_critic_row(
+                &spec, &theta, sac, a.samples, a.warm_up, a.seed,
+            )?);
+        }
+    }
+    for r in rows {
         println!(
             "| {} | {:.4} +- {:.4} | {:.4} +- {:.4} | {:.4} | {:.4} |",
-            r.lambda,
+            r.estimator,
             r.cosine.0,
             r.cosine.1,
             r.relative_error.0,

@@ -175,6 +175,32 @@ impl LocalActorCritic {
 
     /// One episode: critic and actor updates at every step.
     pub fn run_iteration(&mut self) -> u64 {
+        self.episode(true, None)
+    }
+
+    /// Sets theta (for `episode_gradient` at a chosen point of the kappa_p = 0 class).
+    pub fn set_theta(&mut self, theta: Params) {
+        assert_eq!(
+            theta.as_slice().len(),
+            self.theta.as_slice().len(),
+            "theta's shape"
+        );
+        self.theta = theta;
+    }
+
+    /// The actor's own gradient estimate of one episode at a fixed theta (`dscp bias`):
+    /// sum_t gamma^t (1/N) sum_{j in N^k_i} signal_j grad log pi_i(a_i(t) | s_i(t)) for every
+    /// agent i (concatenated), the step the actor would take divided by its rate, theta left
+    /// as it is. The critic learns as in a run when `learn_critic`, else it stays frozen.
+    pub fn episode_gradient(&mut self, learn_critic: bool) -> Vec<f64> {
+        let mut g = vec![0.0; self.theta.as_slice().len()];
+        self.episode(learn_critic, Some(&mut g));
+        g
+    }
+
+    /// One episode: the critic learns if `learn_critic`; the actor steps theta, or (with
+    /// `gradient`) adds its unscaled steps there instead.
+    fn episode(&mut self, learn_critic: bool, mut gradient: Option<&mut [f64]>) -> u64 {
         let t = self.completed + 1;
         let s = self.setup.clone();
         let env: &dyn FactoredEnv = &*s.env;
@@ -231,7 +257,9 @@ impl LocalActorCritic {
                     self.key(i, &next, &next_actions),
                 );
                 let td = rewards[i] + gamma * self.tables[i].get(k2) - self.tables[i].get(k);
-                self.tables[i].add(k, self.cfg.critic_rate * td);
+                if learn_critic {
+                    self.tables[i].add(k, self.cfg.critic_rate * td);
+                }
                 signal[i] = match self.critic {
                     // SAC weighs the actor by the freshly updated Q.
                     Critic::StateAction => self.tables[i].get(k),
@@ -243,8 +271,13 @@ impl LocalActorCritic {
             for i in 0..n {
                 let w: f64 = self.scopes[i].iter().map(|&j| signal[j]).sum::<f64>() / n as f64;
                 self.policy.probs(i, states[i], &self.theta, &mut probs);
-                let scale = self.cfg.actor_rate * disc * w;
-                let row = self.theta.row_mut(i);
+                let (scale, row) = match gradient.as_deref_mut() {
+                    None => (self.cfg.actor_rate * disc * w, self.theta.row_mut(i)),
+                    Some(g) => {
+                        let d = self.policy.dim();
+                        (disc * w, &mut g[i * d..(i + 1) * d])
+                    }
+                };
                 self.policy
                     .add_grad_log_pi(i, i, states[i], actions[i], &probs, scale, row);
             }
