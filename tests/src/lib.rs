@@ -17,6 +17,16 @@ pub fn theta_bits(sim: &common::run::sim::InProcess) -> Vec<u64> {
     param_bits(&sim.thetas())
 }
 
+/// An in-process run of `iterations` on a clean network (no input may be dropped).
+pub fn clean_run(s: &Arc<Setup>, iterations: u64) -> common::run::sim::InProcess {
+    let mut sim = common::run::sim::InProcess::new(s.clone());
+    for _ in 0..iterations {
+        sim.run_iteration().unwrap();
+    }
+    assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
+    sim
+}
+
 /// Path of a shipped scenario file.
 pub fn scenario_path(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))

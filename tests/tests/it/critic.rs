@@ -9,13 +9,13 @@ use common::learn::q_baseline::{Baseline, QBaseline};
 use common::model::params::Params;
 use common::model::rng::{stream, Who};
 use common::protocol::agent::AgentCheckpoint;
-use common::protocol::scenario::{ScenarioSpec, Setup};
+use common::protocol::scenario::ScenarioSpec;
 use common::protocol::wire::Peer;
 use common::run::sim::{Crash, Faults, InProcess, Transport};
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, temp_dir,
 };
-use dscp_tests::{scenario_path, spec, theta_bits};
+use dscp_tests::{clean_run as run, scenario_path, spec, theta_bits};
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -27,15 +27,6 @@ fn critic_spec(lambda: f64, rate: f64) -> ScenarioSpec {
     sp.step_size = common::learn::schedule::StepSize::Constant { value: 0.01 };
     sp.critic = Some(CriticSpec { lambda, rate });
     sp
-}
-
-fn run(s: &Arc<Setup>, iterations: u64) -> InProcess {
-    let mut sim = InProcess::new(s.clone());
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
-    sim
 }
 
 /// The sampler with critics at lambda = 1 draws the every-step estimates exactly (the same

@@ -11,7 +11,7 @@ use common::protocol::env_core::{EnvCore, EnvInput};
 use common::protocol::scenario::Setup;
 use common::protocol::wire::Peer;
 use common::run::sim::{Crash, Faults, InProcess};
-use dscp_tests::{spec, theta_bits};
+use dscp_tests::{clean_run as clean, spec, theta_bits};
 use rand::Rng;
 use std::sync::Arc;
 
@@ -20,15 +20,6 @@ fn setup_with(name: &str, kappa_p: u32, seed: u64) -> Arc<Setup> {
     sp.kappa_p = kappa_p;
     sp.seed = seed;
     Arc::new(sp.build().unwrap())
-}
-
-fn clean(s: &Arc<Setup>, iterations: u64) -> InProcess {
-    let mut sim = InProcess::new(s.clone());
-    for _ in 0..iterations {
-        sim.run_iteration().unwrap();
-    }
-    assert_eq!(sim.stats().dropped, 0, "{:?}", sim.stats().drop_reasons);
-    sim
 }
 
 #[test]
