@@ -43,11 +43,7 @@ impl AgentCore {
                     self.policy_scope
                         .iter()
                         .map(|&j| {
-                            let k = known(j);
-                            let (sj, aj) = match k.earlier.get(tau) {
-                                Some(&e) => e,
-                                None => k.snapshot.expect("snapshots cover N^kappa_p_i"),
-                            };
+                            let (sj, aj) = known(j).visit(tau);
                             (j, sj, aj)
                         })
                         .collect()
@@ -78,10 +74,7 @@ impl AgentCore {
                 let f = s.policy.features().n_features();
                 let observed = s.policy.features().is_observed();
                 for (tau, y) in y.into_iter().enumerate() {
-                    let (si, ai) = match own.earlier.get(tau) {
-                        Some(&e) => e,
-                        None => own.snapshot.expect("the own snapshot is known"),
-                    };
+                    let (si, ai) = own.visit(tau);
                     let phi = observed.then(|| &own.features[tau * f..(tau + 1) * f]);
                     critic.learn(si, phi, ai, y);
                 }

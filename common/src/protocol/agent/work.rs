@@ -14,6 +14,16 @@ pub(super) struct Known {
     pub(super) values: Arc<[f64]>,
 }
 
+impl Known {
+    /// (s_tau, a_tau) of this origin for tau <= T1: an earlier snapshot, or the one at T1.
+    pub(super) fn visit(&self, tau: usize) -> (usize, usize) {
+        match self.earlier.get(tau) {
+            Some(&e) => e,
+            None => self.snapshot.expect("snapshots cover N^kappa_p_i"),
+        }
+    }
+}
+
 /// Work of the iteration in progress. Buffers are indexed by the sender's position in the
 /// sorted neighbour list (or by agent id), and recycled from one iteration to the next.
 ///
