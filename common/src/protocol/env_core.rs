@@ -389,14 +389,23 @@ impl EnvCore {
     }
 
     fn resend(&self, to: usize, since: u64, out: &mut Vec<EnvOutput>) {
-        if to >= self.setup.n() || !self.setup.is_member(to) {
-            return out.push(EnvOutput::Dropped {
+        let before = out.len();
+        if to < self.setup.n() && self.setup.is_member(to) {
+            for sent in self.held().filter(|s| s.t >= since) {
+                sent.resend(to, 0, out);
+            }
+            return;
+        }
+        // A leaver may still be finishing the last iteration of its old epoch (under message
+        // loss) when the env has switched to the new one: that episode stays answerable.
+        if to < self.setup.n() && self.completed > 0 && since <= self.completed {
+            self.last_sent.resend(to, 0, out);
+        }
+        if out.len() == before {
+            out.push(EnvOutput::Dropped {
                 kind: DropKind::Invalid,
                 reason: format!("resend request from agent {to}, which is not a member"),
             });
-        }
-        for sent in self.held().filter(|s| s.t >= since) {
-            sent.resend(to, 0, out);
         }
     }
 

@@ -15,6 +15,7 @@
 //! new epoch's: the processes checkpoint when an iteration completes, before a switch).
 
 use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
+use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
 use common::protocol::epochs::EpochSetups;
 use common::protocol::estimates::{estimated_ids, EstimatesSpec};
 use common::protocol::membership::{Change, EdgeChange, Join};
@@ -130,5 +131,53 @@ fn a_resend_of_the_iteration_before_a_boundary_is_what_that_iteration_sent() {
         if matches!(est, EstimatesSpec::LocalPushSum { .. }) {
             assert!(new_rows >= 4, "{est:?}: {new_rows} agents hold other rows");
         }
+    }
+}
+
+/// The env answers a leaver that is still finishing the iteration before the boundary (it
+/// lost an observation) after the env switched to the new epoch, as it answered before the
+/// switch; an id outside every epoch is refused. (Before, every id outside the current epoch was refused: a nemesis trial saw
+/// 8 such rejections of a scripted leaver under message loss.)
+#[test]
+fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
+    let mut sp = spec("ring-20");
+    sp.iterations = 2 * BOUNDARY;
+    sp.membership = changes();
+    let setup = Arc::new(sp.build().unwrap());
+    let m = sp.membership().unwrap();
+    let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+    let (old, new) = (epochs.at(BOUNDARY - 1), epochs.at(BOUNDARY));
+    let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+    sim.run_to(BOUNDARY - 1).unwrap();
+    let c = sim.env().checkpoint();
+    assert_eq!(c.completed, BOUNDARY - 1);
+    let ask = |env: &mut EnvCore, to: usize| {
+        let mut out = Vec::new();
+        let since = BOUNDARY - 1;
+        env.handle(EnvInput::Resend { to, since }, &mut out)
+            .unwrap();
+        out
+    };
+    let before = ask(&mut EnvCore::restore(old.clone(), &c).unwrap(), 13);
+    assert!(
+        !before.is_empty()
+            && before
+                .iter()
+                .all(|o| matches!(o, EnvOutput::Observe { to: 13, .. })),
+        "{before:?}"
+    );
+    let mut switched = EnvCore::restore(old.clone(), &c).unwrap();
+    switched.switch_epoch(new.clone()).unwrap();
+    assert_eq!(
+        ask(&mut switched, 13),
+        before,
+        "the leaver after the switch"
+    );
+    for stranger in [21, 99] {
+        let out = ask(&mut switched, stranger);
+        assert!(
+            matches!(&out[..], [EnvOutput::Dropped { reason, .. }] if reason.contains("not a member")),
+            "id {stranger}: {out:?}"
+        );
     }
 }
