@@ -162,41 +162,35 @@ impl Server {
                     );
                     return self.announce().await;
                 }
-                match self.members.get(&id) {
-                    Some(other) if *other != nonce => {
-                        let other = other.clone();
-                        let key = self.keys.alive_agent(id, &hash, &other);
-                        if self.still_alive(&key).await? {
-                            return self
-                                .abort(format!(
-                                    "two processes claim agent {id} (nonces {other} and {nonce})"
-                                ))
-                                .await;
-                        }
-                        // A killed process's token can be seen after its successor's (the
-                        // query after a restart answers with what was alive when it was
-                        // asked): it is gone, the new process is agent {id}.
-                        tracing::info!(
-                            "env-server: agent {id}'s process {other} is gone; {nonce} takes over"
-                        );
-                        self.members.remove(&id);
-                        self.left_at.insert(id, Instant::now());
+                if let Some(other) = self.members.get(&id).filter(|o| **o != nonce) {
+                    let other = other.clone();
+                    let key = self.keys.alive_agent(id, &hash, &other);
+                    if self.still_alive(&key).await? {
+                        return self
+                            .abort(format!(
+                                "two processes claim agent {id} (nonces {other} and {nonce})"
+                            ))
+                            .await;
                     }
-                    _ => {}
+                    // A killed process's token can be seen after its successor's (the
+                    // query after a restart answers with what was alive when it was
+                    // asked): it is gone, the new process is agent {id}.
+                    tracing::info!(
+                        "env-server: agent {id}'s process {other} is gone; {nonce} takes over"
+                    );
+                    self.members.remove(&id);
+                    self.left_at.insert(id, Instant::now());
                 }
-                match self.members.get(&id) {
-                    Some(_) => {}
-                    None => {
-                        // (A new agent's first token is no rejoin.)
-                        if iteration > 0 && self.left_at.contains_key(&id) {
-                            self.rejoins += 1;
-                            tracing::info!(
-                                "env-server: agent {id} joined again at iteration {iteration}"
-                            );
-                        }
-                        self.members.insert(id, nonce);
-                        self.left_at.remove(&id);
+                if !self.members.contains_key(&id) {
+                    // (A new agent's first token is no rejoin.)
+                    if iteration > 0 && self.left_at.contains_key(&id) {
+                        self.rejoins += 1;
+                        tracing::info!(
+                            "env-server: agent {id} joined again at iteration {iteration}"
+                        );
                     }
+                    self.members.insert(id, nonce);
+                    self.left_at.remove(&id);
                 }
             }
             (

@@ -7,6 +7,7 @@ use std::sync::Arc;
 
 /// The setups of a run's epochs, in order (one for a fixed graph): what a process needs to
 /// switch at each boundary.
+#[derive(Clone)]
 pub struct EpochSetups {
     setups: Vec<Arc<Setup>>,
 }
@@ -47,6 +48,20 @@ impl EpochSetups {
         self.setups
             .partition_point(|s| s.first <= t)
             .saturating_sub(1)
+    }
+
+    /// The epochs that begin after iteration `t` and up to iteration `now`, in order: the
+    /// switches a process restored after `t` makes to reach `now`'s epoch.
+    pub fn begun_between(&self, t: u64, now: u64) -> impl Iterator<Item = &Arc<Setup>> {
+        self.setups
+            .iter()
+            .skip(1)
+            .filter(move |s| s.first > t && s.first <= now)
+    }
+
+    /// The first iteration of the epoch after the one of iteration t, if there is one.
+    pub fn next_boundary(&self, t: u64) -> Option<u64> {
+        self.setups.get(self.index_at(t) + 1).map(|s| s.first)
     }
 
     /// The setup of the epoch that begins at iteration t, if one does (t >= 2).

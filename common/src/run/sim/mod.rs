@@ -12,10 +12,17 @@
 use crate::model::params::Params;
 use crate::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
 use crate::protocol::env_core::{EnvCheckpoint, EnvCore, EnvInput, EnvOutput};
+use crate::protocol::epochs::EpochSetups;
 use crate::protocol::scenario::Setup;
-use crate::protocol::wire::{Action, NeighbourMsg, Observation, Peer, Wanted};
+use crate::protocol::wire::Peer;
 use std::collections::VecDeque;
 use std::sync::Arc;
+
+mod faults;
+mod network;
+mod recovery;
+
+pub use faults::{Crash, Faults};
 
 /// How messages cross the simulated network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -63,25 +70,6 @@ pub struct SimStats {
     pub drop_reasons: Vec<String>,
 }
 
-/// Seeded message faults: each network message is lost, duplicated or delayed (put back
-/// behind everything queued) with these probabilities.
-#[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub struct Faults {
-    pub drop: f64,
-    pub duplicate: f64,
-    pub delay: f64,
-    pub seed: u64,
-}
-
-/// A crash: after `after_messages` deliveries in total, `who` dies (its in-flight input is
-/// lost) and restarts from its last checkpoint. Crashes with the same `after_messages` happen
-/// at once.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct Crash {
-    pub after_messages: u64,
-    pub who: Peer,
-}
-
 /// Rounds of resend requests one iteration may take before the run fails.
 const MAX_RECOVERY_ROUNDS: u64 = 10_000;
 
@@ -106,9 +94,9 @@ pub struct InProcess {
     /// Answers a served environment's questions (`set_model`), at once, as a model process
     /// would over Zenoh.
     model: Option<Model>,
-    /// The setups of the membership epochs (`with_membership`), in order; empty when the
-    /// graph is fixed. `setup` is the current one.
-    epochs: Vec<Arc<Setup>>,
+    /// The setups of the membership epochs (`with_membership`); None when the graph is
+    /// fixed. `setup` is the current one.
+    epochs: Option<EpochSetups>,
 }
 
 /// A served model as the in-process runner asks it: the answer to each question, or why
@@ -120,9 +108,6 @@ pub type Model = Arc<
         + Send
         + Sync,
 >;
-
-/// The number of agents from which `prefetch_upcoming` gives cache hints.
-const PREFETCH_FROM: usize = 1000;
 
 impl InProcess {
     pub fn new(setup: Arc<Setup>) -> InProcess {
@@ -161,7 +146,7 @@ impl InProcess {
     /// its theta), one that has not joined yet as `with_epochs` starts it; the switches at
     /// the boundaries after `completed` happen as in the uninterrupted run.
     pub fn restore_with_epochs(
-        epochs: &crate::protocol::epochs::EpochSetups,
+        epochs: &EpochSetups,
         completed: u64,
         checkpoints: Vec<AgentCheckpoint>,
     ) -> Result<InProcess, String> {
@@ -192,7 +177,7 @@ impl InProcess {
         }
         let env = EnvCore::resume(now.clone(), completed);
         let mut run = InProcess::with_agents(now, agents, env);
-        run.epochs = epochs.all().to_vec();
+        run.epochs = Some(epochs.clone());
         Ok(run)
     }
 
@@ -213,7 +198,7 @@ impl InProcess {
             agent_out: Vec::new(),
             env_out: Vec::new(),
             model: None,
-            epochs: Vec::new(),
+            epochs: None,
         }
     }
 
@@ -226,35 +211,31 @@ impl InProcess {
         base: &Arc<Setup>,
         membership: &crate::protocol::membership::Membership,
     ) -> Result<InProcess, String> {
-        let epochs = crate::protocol::epochs::EpochSetups::new(base.clone(), membership)
-            .map_err(|e| e.to_string())?;
+        let epochs = EpochSetups::new(base.clone(), membership).map_err(|e| e.to_string())?;
         Ok(InProcess::with_epochs(&epochs))
     }
 
     /// `with_membership`, from the epochs' setups built already (one epoch: `new`).
-    pub fn with_epochs(epochs: &crate::protocol::epochs::EpochSetups) -> InProcess {
+    pub fn with_epochs(epochs: &EpochSetups) -> InProcess {
         let mut run = InProcess::new(epochs.at(0).clone());
-        run.epochs = epochs.all().to_vec();
+        run.epochs = Some(epochs.clone());
         run
     }
 
     /// The first iteration of the epoch after the current one, if there is one.
     fn next_boundary(&self) -> Option<u64> {
-        self.epochs
-            .iter()
-            .map(|e| e.first)
-            .find(|&f| f > self.setup.first)
+        self.epochs.as_ref()?.next_boundary(self.setup.first)
+    }
+
+    /// The setup of the epoch that begins at iteration `first`, if one does.
+    fn epoch_beginning_at(&self, first: u64) -> Option<Arc<Setup>> {
+        self.epochs.as_ref()?.beginning_at(first).cloned()
     }
 
     /// Moves every process to the next epoch at its boundary (all idle there).
     fn switch_epoch(&mut self) -> Result<(), String> {
         let first = self.next_boundary().expect("a next epoch");
-        let next = self
-            .epochs
-            .iter()
-            .find(|e| e.first == first)
-            .expect("found above")
-            .clone();
+        let next = self.epoch_beginning_at(first).expect("found above");
         for &i in &next.members {
             if self.setup.is_member(i) {
                 let r = self.agents[i].switch_epoch(next.clone())?;
@@ -348,11 +329,11 @@ impl InProcess {
         let mut theta = self.thetas();
         let t = self.completed() + 1;
         let next = self.next_boundary().filter(|&f| f == t);
-        if let Some(next) = next.and_then(|f| self.epochs.iter().find(|e| e.first == f)) {
+        if let Some(next) = next.and_then(|f| self.epoch_beginning_at(f)) {
             for &i in next.members.iter().filter(|&&i| !self.setup.is_member(i)) {
                 theta
                     .row_mut(i)
-                    .copy_from_slice(&AgentCore::joining_theta(next, i));
+                    .copy_from_slice(&AgentCore::joining_theta(&next, i));
             }
         }
         theta
@@ -470,158 +451,6 @@ impl InProcess {
         }
     }
 
-    /// The simulated timeout: every process still waiting asks the senders of the one
-    /// message it misses for it (`Want`), or with `full` asks all its peers for everything.
-    fn request_resends(&mut self, full: bool) {
-        if !full {
-            if let Some(want) = self.env.wanted() {
-                for &i in &want.from {
-                    let ask = AgentInput::Want {
-                        to: Peer::Env,
-                        want: want.clone(),
-                    };
-                    self.queue.push_back(Envelope::ToAgent(i, ask));
-                }
-            }
-            for k in 0..self.setup.members.len() {
-                let i = self.setup.members[k];
-                let Some(want) = self.agents[i].wanted() else {
-                    continue;
-                };
-                if let Wanted::Observation { .. } = want.what {
-                    self.queue
-                        .push_back(Envelope::ToEnv(EnvInput::Want { to: i, want }));
-                    continue;
-                }
-                for &l in &want.from {
-                    let ask = AgentInput::Want {
-                        to: Peer::Agent(i),
-                        want: want.clone(),
-                    };
-                    self.queue.push_back(Envelope::ToAgent(l, ask));
-                }
-            }
-            return;
-        }
-        self.stats.full_rounds += 1;
-        let t_env = self.env.completed() + 1;
-        let env_waiting = !self.env.is_idle();
-        for k in 0..self.setup.members.len() {
-            let i = self.setup.members[k];
-            if env_waiting {
-                let ask = AgentInput::Resend {
-                    to: Peer::Env,
-                    since: t_env,
-                };
-                self.queue.push_back(Envelope::ToAgent(i, ask));
-            }
-            let a = &self.agents[i];
-            if a.is_idle() {
-                continue;
-            }
-            let since = a.completed() + 1;
-            self.ask_resend(i, since);
-        }
-    }
-
-    /// Agent i asks its neighbours and the env for what they sent it of `since` and later.
-    fn ask_resend(&mut self, i: usize, since: u64) {
-        for &l in self.setup.graph.neighbours(i) {
-            let ask = AgentInput::Resend {
-                to: Peer::Agent(i),
-                since,
-            };
-            self.queue.push_back(Envelope::ToAgent(l, ask));
-        }
-        self.queue
-            .push_back(Envelope::ToEnv(EnvInput::Resend { to: i, since }));
-    }
-
-    /// `who` dies and restarts from its last checkpoint, then asks its peers to resend.
-    fn crash(&mut self, who: Peer) -> Result<(), String> {
-        let t = self.target;
-        self.stats.restarts += 1;
-        self.queue.retain(|e| match (e, who) {
-            (Envelope::ToAgent(i, _), Peer::Agent(j)) => *i != j,
-            (Envelope::ToEnv(_), Peer::Env) => false,
-            _ => true,
-        });
-        match who {
-            Peer::Agent(i) => {
-                let c = self.durable_agents[i].clone();
-                self.agents[i] = self.restart_agent(c)?;
-                if !self.epochs.is_empty() && !self.setup.is_member(i) {
-                    return Ok(()); // gone or not joined yet: its process is not running
-                }
-                let since = self.agents[i].completed() + 1;
-                if since <= t {
-                    self.queue
-                        .push_back(Envelope::ToAgent(i, AgentInput::Start(since)));
-                }
-                self.ask_resend(i, since);
-            }
-            Peer::Env => {
-                let mut env =
-                    EnvCore::restore(self.epoch_of(self.durable_env.completed), &self.durable_env)?;
-                for e in self.epochs_after(env.completed()) {
-                    env.switch_epoch(e)?;
-                }
-                self.env = env;
-                let since = self.env.completed() + 1;
-                if since <= t {
-                    self.queue
-                        .push_back(Envelope::ToEnv(EnvInput::Start(since)));
-                }
-                for k in 0..self.setup.members.len() {
-                    let i = self.setup.members[k];
-                    let ask = AgentInput::Resend {
-                        to: Peer::Env,
-                        since,
-                    };
-                    self.queue.push_back(Envelope::ToAgent(i, ask));
-                }
-            }
-        }
-        Ok(())
-    }
-
-    /// The setup under which iteration `t` ran (the first epoch's for t = 0).
-    fn epoch_of(&self, t: u64) -> Arc<Setup> {
-        self.epochs
-            .iter()
-            .rev()
-            .find(|e| e.first <= t.max(1))
-            .unwrap_or(&self.setup)
-            .clone()
-    }
-
-    /// The epochs that began after iteration `t`, up to the current one, in order.
-    fn epochs_after(&self, t: u64) -> Vec<Arc<Setup>> {
-        let now = self.setup.first;
-        self.epochs
-            .iter()
-            .filter(|e| e.first > t.max(1) && e.first <= now)
-            .cloned()
-            .collect()
-    }
-
-    /// Agent `c.id` restarted from its last checkpoint as its process would be: restored
-    /// under the epoch of the iteration it completed, then switched at each boundary since.
-    /// A joiner that has completed no iteration yet starts again as it joined.
-    fn restart_agent(&self, c: AgentCheckpoint) -> Result<AgentCore, String> {
-        let (i, then) = (c.id, self.epoch_of(c.completed));
-        if !then.is_member(i) && self.setup.is_member(i) {
-            return AgentCore::join(self.setup.clone(), i, None);
-        }
-        let mut core = AgentCore::restore(then, c)?;
-        for e in self.epochs_after(core.completed()) {
-            if e.is_member(i) {
-                core.switch_epoch(e)?;
-            }
-        }
-        Ok(core)
-    }
-
     fn deliver(&mut self, env: Envelope) -> Result<(), String> {
         match env {
             Envelope::ToAgent(i, input) => {
@@ -702,115 +531,10 @@ impl InProcess {
         Ok(())
     }
 
-    /// With faults on: the message may be lost (None), copied (the copy is queued), or put
-    /// back behind everything queued (None now, delivered later).
-    fn inject_faults(&mut self, env: Envelope) -> Option<Envelope> {
-        let Some((f, rng)) = &mut self.faults else {
-            return Some(env);
-        };
-        use rand::Rng;
-        // Start is the driver's, not the network's.
-        if matches!(
-            env,
-            Envelope::ToAgent(_, AgentInput::Start(_)) | Envelope::ToEnv(EnvInput::Start(_))
-        ) {
-            return Some(env);
-        }
-        let (drop, dup, delay) = (
-            rng.random::<f64>(),
-            rng.random::<f64>(),
-            rng.random::<f64>(),
-        );
-        if drop < f.drop {
-            self.stats.lost += 1;
-            return None;
-        }
-        if delay < f.delay {
-            self.stats.delayed += 1;
-            self.queue.push_back(env);
-            return None;
-        }
-        if dup < f.duplicate {
-            let copy = match &env {
-                Envelope::ToAgent(i, input) => Envelope::ToAgent(*i, input.clone()),
-                Envelope::ToEnv(input) => Envelope::ToEnv(input.clone()),
-            };
-            self.queue.push_back(copy);
-            self.stats.duplicated += 1;
-        }
-        Some(env)
-    }
-
-    fn next_message(&mut self) -> Option<Envelope> {
-        match &mut self.reorder {
-            // Newest first, without faults: a message is handled while its sender's state and
-            // the message itself are still in cache (at N = 10,000 agents, FIFO order meant
-            // that every delivery touched memory last seen N messages earlier). Any order
-            // gives the same bits (`set_reorder`); with faults, FIFO keeps "delayed" meaning
-            // behind everything queued.
-            None if self.faults.is_none() => self.queue.pop_back(),
-            None => self.queue.pop_front(),
-            Some(rng) => {
-                use rand::Rng;
-                if self.queue.is_empty() {
-                    return None;
-                }
-                let k = rng.random_range(0..self.queue.len());
-                self.queue.swap_remove_back(k)
-            }
-        }
-    }
-
-    /// Starts loading what the next deliveries will touch: the next receiving agent's heap
-    /// lines and the one after's own lines. Only in newest-first order, where the next
-    /// messages are known; a hint that changes no value.
-    fn prefetch_upcoming(&self) {
-        // Below a thousand agents their states stay in cache and the hints only cost (4% of
-        // the paper scenario's run in perf).
-        if self.reorder.is_some() || self.faults.is_some() || self.agents.len() < PREFETCH_FROM {
-            return;
-        }
-        let len = self.queue.len();
-        if let Some(Envelope::ToAgent(j, _)) = len.checked_sub(2).and_then(|k| self.queue.get(k)) {
-            self.agents[*j].prefetch_state();
-        }
-        if let Some(Envelope::ToAgent(j, next)) = self.queue.back() {
-            self.agents[*j].prefetch_for(next);
-        }
-    }
-
     fn note_drop(&mut self, reason: String) {
         self.stats.dropped += 1;
         if self.stats.drop_reasons.len() < 16 {
             self.stats.drop_reasons.push(reason);
         }
-    }
-
-    fn carry_to_agent(&mut self, input: AgentInput) -> AgentInput {
-        match (self.transport, input) {
-            (Transport::Json, AgentInput::Observation(o)) => {
-                AgentInput::Observation(self.roundtrip::<Observation>(&o))
-            }
-            (Transport::Json, AgentInput::Neighbour(m)) => {
-                AgentInput::Neighbour(self.roundtrip::<NeighbourMsg>(&m))
-            }
-            (_, input) => input,
-        }
-    }
-
-    fn carry_to_env(&mut self, input: EnvInput) -> EnvInput {
-        match (self.transport, input) {
-            (Transport::Json, EnvInput::Action { from, action }) => EnvInput::Action {
-                from,
-                action: self.roundtrip::<Action>(&action),
-            },
-            (_, input) => input,
-        }
-    }
-
-    fn roundtrip<T: serde::Serialize + serde::de::DeserializeOwned>(&mut self, v: &T) -> T {
-        let text = serde_json::to_string(v).expect("wire types serialise");
-        self.stats.bytes += text.len() as u64;
-        serde_json::from_str(&text).expect("wire types deserialise")
     }
 }
