@@ -45,7 +45,6 @@ sumolib==1.28.0`).
 
 import argparse
 import json
-import math
 import os
 import random
 import shutil
@@ -512,218 +511,6 @@ def build_pool(ls, where, p, folder, ctl):
     return out
 
 
-# ---------------------------------------------------------------- classical controllers
-
-
-def max_pressure(ctl, i):
-    """The green phase of largest pressure: sum over its movements of queue(in) - queue(out)."""
-    s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
-    press = [sum(h(a) - h(b) for a, b in m) for m in s.moves]
-    return max(range(len(press)), key=lambda k: (press[k], k == ctl.phase[i]))
-
-
-def greedy(ctl, i):
-    """The green phase whose incoming lanes hold the most halting vehicles."""
-    s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
-    q = [sum(h(l) for l in dict.fromkeys(a for a, _ in m)) for m in s.moves]
-    return max(range(len(q)), key=lambda k: (q[k], k == ctl.phase[i]))
-
-
-class Policy:
-    """pi_i(. | phi) of a DSCP run (docs/FEATURES.md): z = phi^T (w theta_i + (1 - w) mean of the
-    kappa_p-ball's other theta_m), softmax over the valid actions."""
-
-    def __init__(self, sc, theta_file, greedy_policy, seed):
-        import numpy as np
-
-        self.np = np
-        theta = np.array(json.load(open(theta_file))["theta"], dtype=float)
-        n, na = sc["graph"]["n"], sc["environment"]["n_actions"]
-        f = sc["environment"]["n_features"]
-        if theta.shape != (n, f * na):
-            raise SystemExit(f"{theta_file}: theta is {theta.shape}, the scenario needs {(n, f * na)}")
-        adj = [[] for _ in range(n)]
-        for a, b in sc["graph"]["edges"]:
-            adj[a].append(b)
-            adj[b].append(a)
-        w, kp = sc["policy_self_weight"], sc["kappa_p"]
-        self.mixed = []
-        for j in range(n):
-            seen, frontier = {j}, [j]
-            for _ in range(kp):
-                frontier = [m for v in frontier for m in adj[v] if m not in seen]
-                seen.update(frontier)
-            others = sorted(seen - {j})
-            m = theta[j] if not others else w * theta[j] + (1 - w) / len(others) * theta[others].sum(axis=0)
-            self.mixed.append(m.reshape(f, na))
-        valid = sc["environment"].get("valid_actions") or [list(range(na))] * n
-        self.valid = [np.isin(np.arange(na), v) for v in valid]
-        self.greedy, self.rng = greedy_policy, np.random.default_rng(seed)
-
-    def act(self, i, phi):
-        np = self.np
-        z = np.asarray(phi) @ self.mixed[i]
-        z = np.where(self.valid[i], z, -np.inf)
-        if self.greedy:
-            return int(np.argmax(z))
-        pr = np.exp(z - z.max())
-        return int(self.rng.choice(len(pr), p=pr / pr.sum()))
-
-
-def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_dir=None):
-    """The whole demand from its begin to its end under `controller`, SUMO seed `seed`; SUMO's
-    tripinfo read back: {delay, waiting, depart_delay, trips, vehicles}."""
-    ls, _ = sumo_modules()
-    sc, p, where = scenario_params(scenario_path)
-    folder = out_dir or tempfile.mkdtemp(prefix="dscp-sumo-control-")
-    trip = os.path.join(folder, f"tripinfo-{controller}-{seed}.xml")
-    start(ls, where, seed, ["--end", str(where["end"]), "--tripinfo-output", trip, "--tripinfo-output.write-unfinished", "true"])
-    try:
-        sig = signals_of(ls)
-        ctl = Control(ls, sig, p)
-        rule = {"max-pressure": max_pressure, "greedy": greedy}.get(controller)
-        policy = Policy(sc, theta, greedy_policy, seed) if controller == "dscp" else None
-        if controller not in ("fixed", "max-pressure", "greedy", "dscp"):
-            raise SystemExit(f"unknown controller {controller!r} (fixed, max-pressure, greedy, dscp)")
-        if controller != "fixed":
-            ctl.take_over(ctl.program_now())
-        while ls.simulation.getTime() + p["delta"] <= where["end"]:
-            if controller == "fixed":
-                ls.simulation.step(ls.simulation.getTime() + p["delta"])
-            elif policy is not None:
-                phi = ctl.features()
-                ctl.decide([policy.act(i, phi[i]) for i in range(len(sig))])
-            else:
-                ctl.decide([rule(ctl, i) for i in range(len(sig))])
-    finally:
-        ls.close()
-    try:
-        return tripinfo(trip, where["end"])
-    finally:
-        if out_dir is None:
-            shutil.rmtree(folder, ignore_errors=True)
-
-
-def tripinfo(path, end):
-    """Mean time loss, waiting time and depart delay per vehicle that entered the network
-    (unfinished trips with what they lost by `end`), and the trips completed."""
-    rows = [t.attrib for t in ET.parse(path).getroot().iter("tripinfo")]
-    if not rows:
-        raise SystemExit(f"{path}: no vehicle entered the network")
-    mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
-    done = sum(1 for r in rows if float(r.get("arrival", -1)) >= 0 and float(r["arrival"]) <= end)
-    return {"delay": mean("timeLoss"), "waiting": mean("waitingTime"), "depart_delay": mean("departDelay"), "trips": done, "vehicles": len(rows)}
-
-
-def control(args):
-    seeds = [int(s) for s in args.seeds.split(",")]
-    out = []
-    for seed in seeds:
-        m = drive(args.scenario, args.controller, seed, args.theta, args.greedy_policy, args.out_dir)
-        m.update(controller=args.controller, seed=seed)
-        out.append(m)
-        print(f"sumo_model: {args.controller} seed {seed}: delay {m['delay']:.2f} s, waiting {m['waiting']:.2f} s, depart delay {m['depart_delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(out, f, indent=1)
-
-
-def judge(args):
-    """A run's policy against the uniform one (theta = 0) on the whole demand: the summary line
-    of launch/local.sh for a SUMO scenario."""
-    sc = json.load(open(args.scenario))
-    env = sc["environment"]
-    zero = os.path.join(tempfile.mkdtemp(prefix="dscp-sumo-judge-"), "zero.json")
-    with open(zero, "w") as f:
-        json.dump({"theta": [[0.0] * (env["n_features"] * env["n_actions"])] * sc["graph"]["n"]}, f)
-    seeds = [int(x) for x in args.seeds.split(",")]
-    rows = {}
-    try:
-        for label, theta in (("uniform", zero), ("final", args.theta)):
-            rows[label] = [drive(args.scenario, "dscp", seed, theta) for seed in seeds]
-    finally:
-        shutil.rmtree(os.path.dirname(zero), ignore_errors=True)
-    mean = lambda label, k: sum(r[k] for r in rows[label]) / len(seeds)
-    print(f"sumo_model: delay on the whole demand (SUMO seeds {args.seeds}): {mean('uniform', 'delay'):.2f} s with theta = 0 -> "
-          f"{mean('final', 'delay'):.2f} s with {args.theta}; trips {mean('uniform', 'trips'):.0f} -> {mean('final', 'trips'):.0f} "
-          f"(the classical controllers: tools/sumo_model.py report)", flush=True)
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump({"seeds": seeds, **rows}, f, indent=1)
-
-
-def linear(args):
-    """max-pressure or greedy as the parameters of a linear softmax policy over the "phases"
-    features: z_g = scale * (block value of phase g) + 1e-3 * [g is the current phase], so
-    the most likely phase is the controller's own choice (ties to the current phase as it
-    breaks them), and with a large scale the sampled one is too. What the policy class
-    holds, checked exactly by the tests; a point of comparison, not a trained policy."""
-    sc, p, _ = scenario_params(args.scenario)
-    feats = p.get("features", "lanes")
-    if "phases" not in feats:
-        raise SystemExit(f"{args.scenario}: its features are {feats!r}: the classical controllers are linear policies over the per-phase features only (write it with `scenario --features phases`)")
-    env = sc["environment"]
-    F, A, n = env["n_features"], env["n_actions"], sc["graph"]["n"]
-    lanes = F - 2 - 3 * A  # what the lane block takes, if any
-    block = 2 + A + lanes + (0 if args.controller == "max-pressure" else A)
-    theta = [0.0] * (F * A)
-    for g in range(A):
-        theta[(block + g) * A + g] = args.scale
-        theta[(1 + g) * A + g] = 1e-3
-    with open(args.out, "w") as f:
-        if args.as_scenario:
-            # The scenario itself, starting from this theta (`initial_theta`, beyond the
-            # paper's theta = 0): DSCP then learns from the controller on.
-            start = dict(sc, initial_theta=[theta] * n)
-            start["name"] = sc["name"] + f"-from-{args.controller}"
-            json.dump(start, f, indent=1)
-            f.write("\n")
-        else:
-            json.dump({"theta": [theta] * n}, f)
-    what = "a scenario starting from" if args.as_scenario else "as theta"
-    print(f"sumo_model: wrote {args.out}: {what} {args.controller} (scale {args.scale}) for {n} signals")
-
-
-def report(args):
-    """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
-    +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
-    import statistics
-
-    seeds = [int(s) for s in args.seeds.split(",")]
-    policies = {}
-    for spec in args.policy or []:
-        try:
-            who, file = spec.split("=", 1)
-            name, label = who.split(":", 1)
-        except ValueError:
-            raise SystemExit(f"--policy {spec!r}: expected SCENARIO_NAME:LABEL=final_theta.json")
-        policies.setdefault(name, []).append((label, file))
-    rows, lines = [], ["| network | controller | delay (s) | waiting (s) | trips completed | vehicles |", "|---|---|---|---|---|---|"]
-    sd = lambda xs: statistics.stdev(xs) if len(xs) > 1 else 0.0
-    for path in args.scenarios:
-        sc, _, _ = scenario_params(path)
-        runs = [(c, c, None, False) for c in ("fixed", "max-pressure", "greedy")]
-        runs += [(label, "dscp", f, g) for label, f in policies.get(sc["name"], []) for g in (False, True)]
-        for label, controller, theta, g in runs:
-            ms = []
-            for seed in seeds:
-                m = drive(path, controller, seed, theta, g, args.out_dir)
-                m.update(network=sc["name"], controller=label + (" (most likely phase)" if g else ""), seed=seed)
-                ms.append(m)
-                print(f"sumo_model: {m['network']} {m['controller']} seed {seed}: delay {m['delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", file=sys.stderr, flush=True)
-            rows += ms
-            f = lambda k, d=2: f"{statistics.mean(m[k] for m in ms):.{d}f} +- {sd([m[k] for m in ms]):.{d}f}"
-            lines.append(f"| {sc['name']} | {ms[0]['controller']} | {f('delay')} | {f('waiting')} | {f('trips', 0)} | {f('vehicles', 0)} |")
-    text = "\n".join(lines) + f"\n\nSUMO seeds {args.seeds}; mean +- sample sd over the seeds; delay = SUMO's timeLoss per vehicle that entered (unfinished trips included with their loss so far).\n"
-    print(text)
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump(rows, fh, indent=1)
-    if args.markdown:
-        with open(args.markdown, "w") as fh:
-            fh.write(text)
-
-
 def tiny(args):
     """A 2 x 2 grid of signalled junctions (netgenerate) with 30 minutes of random trips
     (SUMO's randomTrips.py, seeded): the network of the tests, generated, not stored."""
@@ -822,19 +609,22 @@ def main():
         return write_scenario(args)
     if args.command == "serve":
         return serve_scenario(args)
+    # The controllers and their measures: tools/sumo_control.py.
+    import sumo_control
+
     if args.command == "report":
-        return report(args)
+        return sumo_control.report(args)
     if args.command == "judge":
-        return judge(args)
+        return sumo_control.judge(args)
     if args.command == "linear":
-        return linear(args)
+        return sumo_control.linear(args)
     if args.command == "bench":
         from sumo_bench import bench
 
         return bench(args)
     if args.controller == "dscp" and not args.theta:
         raise SystemExit("--controller dscp needs --theta FILE")
-    return control(args)
+    return sumo_control.control(args)
 
 
 if __name__ == "__main__":
