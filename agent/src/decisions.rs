@@ -42,6 +42,28 @@ impl Agent {
         self.out.send(&self.keys.status(self.id), &status).await
     }
 
+    /// `--move-at`: asks the env-server to change this agent's neighbours from its next
+    /// boundary on (a status with `moving`), once; the agent goes on, and the decision (or
+    /// none, if refused) comes on `ctl/members` like any other.
+    pub(crate) async fn ask_to_move(&mut self) -> Result<(), String> {
+        let Some((_, to)) = self.move_at.take() else {
+            return Ok(());
+        };
+        if self.finished {
+            return Ok(());
+        }
+        tracing::info!(
+            "{}: asks to change its neighbours to {to:?} after iteration {}",
+            self.me,
+            self.core.completed()
+        );
+        let status = Status {
+            moving: Some(to),
+            ..self.status()
+        };
+        self.out.send(&self.keys.status(self.id), &status).await
+    }
+
     /// Not a member any more, for good.
     pub(crate) fn left(&self) -> bool {
         self.finished && self.core.completed() < self.go.as_ref().map_or(0, |g| g.iterations)

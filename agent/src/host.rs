@@ -537,6 +537,13 @@ impl Host {
             if (due || terminated) && !agent.asked_to_leave {
                 agent.ask_to_leave().await?;
             }
+            if agent
+                .move_at
+                .as_ref()
+                .is_some_and(|(t, _)| agent.core.completed() >= *t)
+            {
+                agent.ask_to_move().await?;
+            }
             Ok(())
         }
         .await;

@@ -44,6 +44,7 @@ pub(crate) async fn ask_to_join(
         peak_rss_mib: None,
         leaving: false,
         join: Some(neighbours.to_vec()),
+        moving: None,
     };
     let mut go: Option<Control> = None;
     let mut admitted: Option<(Vec<Decision>, u64)> = None;

@@ -78,6 +78,15 @@ struct Args {
     /// this agent's messages any more.
     #[arg(long)]
     leave_at: Option<u64>,
+    /// Change this agent's neighbours after iteration T (a robot that moved) to the members
+    /// of `--move-to`: the env-server decides it at its next boundary (the edges to the
+    /// neighbours no longer named removed, those to the new ones added) or refuses it with
+    /// the reason in its log; this agent goes on either way.
+    #[arg(long, requires = "move_to")]
+    move_at: Option<u64>,
+    /// With --move-at: the new neighbours (comma-separated ids).
+    #[arg(long, value_delimiter = ',', requires = "move_at")]
+    move_to: Vec<usize>,
     /// Join a running deployment as a new agent (an id beyond the run's, or a former member
     /// that left): the env-server admits it at its next boundary, with edges to
     /// `--neighbours`, and it starts from theta = 0.
@@ -199,6 +208,8 @@ struct Agent {
     /// `--leave-at`, and whether the request to leave was sent.
     leave_at: Option<u64>,
     asked_to_leave: bool,
+    /// `--move-at` and `--move-to`, until the request is sent.
+    move_at: Option<(u64, Vec<usize>)>,
     /// The env-server released this agent (it left on request; nobody needs it any more).
     released: bool,
     /// Not a member now, joining at this iteration (a new agent, or one that comes back).
@@ -384,6 +395,7 @@ impl Agent {
             peak_rss_mib: common::run::metrics::peak_rss_mib(),
             leaving: false,
             join: None,
+            moving: None,
         }
     }
 

@@ -16,7 +16,7 @@
 //! before a decision, for an iteration the decision redoes, is dropped (`is_current`).
 
 use crate::*;
-use common::protocol::membership::Join;
+use common::protocol::membership::{EdgeChange, Join};
 use common::protocol::wire::Wanted;
 
 pub(crate) struct Decider {
@@ -249,12 +249,93 @@ pub(crate) fn refuse(server: &mut Server, joins: &[Join], why: &str) {
     }
 }
 
-/// The decision after a completed episode t for agents that asked to leave and new agents
-/// that asked to join: they are out (in) from iteration t + 1 on.
-pub(crate) fn requested(t: u64, leave: Vec<usize>, join: Vec<Join>) -> Decision {
+/// The requests to change edges that can be decided at the boundary before iteration `at`
+/// (`next`: the epoch it runs under, `leaving` about to leave it), as one change of the
+/// graph: for each member that asked, the edges to its old neighbours it no longer names are
+/// removed and those to the new ones added. A request naming itself, a non-member or a
+/// leaver, or a neighbour twice, is refused (in the log; the agent keeps its edges), as is
+/// one that changes nothing. Whether the graph stays connected is checked with the decision.
+pub(crate) fn movable(
+    server: &mut Server,
+    (at, next): (u64, &Setup),
+    leaving: &[usize],
+) -> (EdgeChange, Vec<usize>) {
+    let mut change = EdgeChange::default();
+    let mut movers = Vec::new();
+    for (id, wanted) in std::mem::take(&mut server.moving) {
+        if leaving.contains(&id) || !next.is_member(id) {
+            continue; // it leaves anyway
+        }
+        let old = next.graph.neighbours(id);
+        let bad = wanted
+            .iter()
+            .find(|&&l| l == id || !next.is_member(l) || leaving.contains(&l));
+        let twice = (1..wanted.len()).any(|k| wanted[..k].contains(&wanted[k]));
+        let why = match bad {
+            Some(l) if *l == id => Some(format!("agent {id} names itself as a neighbour")),
+            Some(l) => Some(format!(
+                "neighbour {l} is not a member at iteration {at}, or leaves"
+            )),
+            None if twice => Some(format!("a neighbour is named twice in {wanted:?}")),
+            None if wanted.is_empty() => Some("an agent needs at least one neighbour".into()),
+            None => None,
+        };
+        if let Some(why) = why {
+            tracing::warn!(
+                "env-server: refused agent {id}'s request to change its neighbours: {why}"
+            );
+            continue;
+        }
+        let norm = |l: usize| (id.min(l), id.max(l));
+        let removed = old
+            .iter()
+            .filter(|l| !wanted.contains(l) && !leaving.contains(l));
+        let added = wanted.iter().filter(|l| !old.contains(l));
+        // An edge two movers both drop (or both add) is changed once.
+        let (r, a): (Vec<_>, Vec<_>) = (
+            removed.map(|&l| norm(l)).collect(),
+            added.map(|&l| norm(l)).collect(),
+        );
+        for e in r {
+            if !change.remove.contains(&e) {
+                change.remove.push(e);
+            }
+        }
+        for e in a {
+            if !change.add.contains(&e) {
+                change.add.push(e);
+            }
+        }
+        movers.push(id);
+    }
+    (change, movers)
+}
+
+/// Refuses the requests to change edges of `movers` with the reason (in the log).
+pub(crate) fn refuse_moves(movers: &[usize], why: &str) {
+    for id in movers {
+        tracing::warn!("env-server: refused agent {id}'s request to change its neighbours: {why}");
+    }
+}
+
+/// The decision after a completed episode t for agents that asked to leave, new agents that
+/// asked to join and members that asked to change their edges: they are out (in, moved) from
+/// iteration t + 1 on.
+pub(crate) fn requested(
+    t: u64,
+    leave: Vec<usize>,
+    join: Vec<Join>,
+    (edges, movers): (EdgeChange, &[usize]),
+) -> Decision {
     let mut cause = Vec::new();
     if !leave.is_empty() {
         cause.push(format!("left on request after iteration {t}: {leave:?}"));
+    }
+    if !movers.is_empty() {
+        cause.push(format!(
+            "agents {movers:?} changed their neighbours after iteration {t} (edges added {:?}, removed {:?})",
+            edges.add, edges.remove
+        ));
     }
     for j in &join {
         let with: Vec<usize> = j.edges.iter().map(|e| e.1).collect();
@@ -268,6 +349,7 @@ pub(crate) fn requested(t: u64, leave: Vec<usize>, join: Vec<Join>) -> Decision 
         at: t + 1,
         leave,
         join,
+        edges: (!movers.is_empty()).then_some(edges),
         cause: cause.join("; "),
         requested: true,
     }

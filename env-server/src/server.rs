@@ -38,6 +38,9 @@ pub(crate) struct Server {
     /// New agents that asked to join (`agent --join`), id -> (neighbours, initial theta or
     /// empty), not yet decided.
     pub(crate) joining: BTreeMap<usize, (Vec<usize>, Vec<f64>)>,
+    /// Members that asked to change their edges (`agent --move-at`), id -> their neighbours
+    /// from the next boundary on, not yet decided.
+    pub(crate) moving: BTreeMap<usize, Vec<usize>>,
     /// Requests to join refused, id -> why (`Control::refused`).
     pub(crate) refused: BTreeMap<usize, String>,
     /// The ids of the run so far, 0..U (grows when a new id joins).

@@ -51,6 +51,13 @@ pub fn peers(graphs: &[Graph], spares: usize) -> Vec<Vec<usize>> {
         .collect()
 }
 
+/// Every id may exchange edge messages with every other (`dscp-acl --movable`).
+pub fn all_pairs(total: usize) -> Vec<Vec<usize>> {
+    (0..total)
+        .map(|i| (0..total).filter(|&j| j != i).collect())
+        .collect()
+}
+
 fn agent_grants(keys: &Keys, ns: &[usize], i: usize) -> Grants {
     let b = keys.base();
     let mut publish = vec![keys.act(i), keys.status(i), keys.monitor(i), keys.resend(i)];

@@ -33,6 +33,12 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     if hosted && (args.join || args.initial_theta.is_some()) {
         return Err("--join is for a new agent in a process of its own (--id), not for an agent host (--ids)".into());
     }
+    if hosted && args.move_at.is_some() {
+        return Err("--move-at is for an agent in a process of its own (--id): an agent host's agents would all ask for the same neighbours".into());
+    }
+    if args.join && args.move_at.is_some() {
+        return Err("--move-at is for a member; a new agent (--join) names its neighbours with --neighbours".into());
+    }
     let host = args.host_name.clone().unwrap_or(format!("h{}", ids[0]));
     net::keys::check_host_name(&host)?;
     let keys = args.common.keys()?;
@@ -175,6 +181,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             replay: VecDeque::new(),
             links: links.clone(),
             leave_at: args.leave_at,
+            move_at: args.move_at.map(|t| (t, args.move_to.clone())),
             asked_to_leave: false,
             released: false,
             pending_join: None,

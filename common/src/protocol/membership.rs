@@ -91,12 +91,24 @@ pub struct Decision {
     /// so far grow it: nothing before `at` reads them).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub join: Vec<Join>,
+    /// Edges changed among members that stay, on their request (`agent --move-at`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub edges: Option<EdgeChange>,
     /// Why ("evicted: its process was gone for 5 s", ...): the cause of the new epoch.
     pub cause: String,
     /// The agents removed asked to leave (SIGTERM, `--leave-at`): they finish their last
     /// iteration and send their final status, instead of being refused as after an eviction.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub requested: bool,
+}
+
+/// The edges of `edges` that name none of `ids`.
+fn not_naming(edges: &[(usize, usize)], ids: &BTreeSet<usize>) -> Vec<(usize, usize)> {
+    edges
+        .iter()
+        .copied()
+        .filter(|(a, b)| !ids.contains(a) && !ids.contains(b))
+        .collect()
 }
 
 /// Whether a message for iteration `t`, sent at generation `sent_gen`, is valid at
@@ -352,9 +364,15 @@ impl Membership {
                         &removed,
                     )
                     .join,
+                    edges: e.edges.as_ref().map(|c| EdgeChange {
+                        add: not_naming(&c.add, &removed),
+                        remove: not_naming(&c.remove, &removed),
+                    }),
                     ..e.clone()
                 };
-                if again.leave.is_empty() && again.join.is_empty() {
+                let moves = again.edges.as_ref();
+                let no_moves = moves.is_none_or(|c| c.add.is_empty() && c.remove.is_empty());
+                if again.leave.is_empty() && again.join.is_empty() && no_moves {
                     continue; // (nothing of it left)
                 }
                 let at = format!("{at}, then decision (generation {}) again", e.gen);
@@ -422,6 +440,18 @@ impl Membership {
             for j in &d.join {
                 gone.remove(&j.id);
             }
+        }
+        if let Some(edges) = d
+            .edges
+            .as_ref()
+            .filter(|c| !(c.add.is_empty() && c.remove.is_empty()))
+        {
+            let change = Change {
+                at: d.at,
+                edges: Some(edges.clone()),
+                ..Change::default()
+            };
+            next = next.apply(&change, &format!("{at}.edges"))?;
         }
         next.first = d.at;
         next.cause = d.cause.clone();

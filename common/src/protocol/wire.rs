@@ -423,6 +423,12 @@ pub struct Status {
     /// decision on `ctl/members`) or refuses it (`Control::refused`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub join: Option<Vec<usize>>,
+    /// Not a final status but a request of a member to change its edges (`agent --move-at`,
+    /// a robot that moved): its neighbours from the env-server's next boundary on are these
+    /// members (a decision with `edges` on `ctl/members`, or a refusal in the env-server's
+    /// log; the agent goes on either way).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub moving: Option<Vec<usize>>,
 }
 
 /// agent i -> monitor, opt-in telemetry (it reveals parameters): after iteration t.

@@ -180,6 +180,7 @@ impl<'a> Driver<'a> {
                         peak_rss_mib: Some(10.0),
                         leaving: false,
                         join: None,
+                        moving: None,
                     };
                     let monitor = Monitor {
                         iteration: t,
@@ -253,6 +254,7 @@ impl<'a> Driver<'a> {
                             edges: vec![(0, n)],
                             theta: None,
                         }],
+                        edges: None,
                         cause: "fuzz".into(),
                         requested: false,
                     };
@@ -269,6 +271,7 @@ impl<'a> Driver<'a> {
                         peak_rss_mib: None,
                         leaving: false,
                         join: Some(vec![0, 1]),
+                        moving: None,
                     };
                     self.seed(
                         "status/join",

@@ -143,6 +143,7 @@ pub async fn run(
         peak_rss_mib: Some(10.0),
         leaving: false,
         join: None,
+        moving: None,
     };
     for (kind, key, bytes) in [
         (

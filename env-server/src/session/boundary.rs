@@ -41,8 +41,26 @@ impl Session {
             true => decide::admissible(&mut self.server, (t + 1, epochs.at(t + 1)), &asked),
             false => Vec::new(),
         };
-        if t < total && !(asked.is_empty() && joins.is_empty()) {
-            let d = decide::requested(t, asked.clone(), joins.clone());
+        let (mut edges, mut movers) = match t < total {
+            true => decide::movable(&mut self.server, (t + 1, epochs.at(t + 1)), &asked),
+            false => Default::default(),
+        };
+        // Edge changes that cannot be made (the graph would fall apart) are refused, and the
+        // leaves and joins decided without them.
+        if !movers.is_empty() {
+            let d = decide::requested(t, asked.clone(), joins.clone(), (edges.clone(), &movers));
+            let mut decisions = self.server.decisions.clone();
+            decisions.push(d);
+            if let Err(e) = EpochSetups::decided(self.base.clone(), &decisions) {
+                decide::refuse_moves(
+                    &movers,
+                    &format!("cannot change edges at iteration {}: {e}", t + 1),
+                );
+                (edges, movers) = Default::default();
+            }
+        }
+        if t < total && !(asked.is_empty() && joins.is_empty() && movers.is_empty()) {
+            let d = decide::requested(t, asked.clone(), joins.clone(), (edges, &movers));
             match decide::decide(&mut self.server, &self.base, &self.out_dir, d) {
                 Ok(next) => {
                     self.apply_decision(next, t + 1, &[]).await?;
@@ -55,7 +73,7 @@ impl Session {
                     );
                 }
                 // A join that cannot be made is refused; the run goes on.
-                Err(e) if asked.is_empty() => {
+                Err(e) if asked.is_empty() && movers.is_empty() => {
                     let why = format!("cannot join at iteration {}: {e}", t + 1);
                     decide::refuse(&mut self.server, &joins, &why);
                     self.server.announce().await?;
@@ -145,6 +163,7 @@ impl Session {
             at: b,
             leave: due.clone(),
             join: Vec::new(),
+            edges: None,
             cause: format!(
                 "evicted {due:?}: process gone for {:.1} s or more during iteration {flight}",
                 d.after.as_secs_f64()

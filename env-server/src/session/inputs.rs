@@ -144,6 +144,19 @@ impl Session {
                     self.server.control(&self.go).await?;
                     return self.server.announce().await;
                 }
+                if let Some(neighbours) = s.moving {
+                    let flight = (self.env.completed() + 1).min(total);
+                    if self.epochs.at(flight).is_member(from) {
+                        println!(
+                            "env-server: agent {from} asks to change its neighbours to {neighbours:?} after iteration {}",
+                            s.iteration
+                        );
+                        self.server.moving.insert(from, neighbours);
+                    } else {
+                        tracing::warn!("env-server: refused agent {from}'s request to change its neighbours: it is not a member at iteration {flight}");
+                    }
+                    return Ok(());
+                }
                 if s.leaving {
                     if self
                         .epochs

@@ -125,6 +125,7 @@ impl Session {
             leaving: BTreeSet::new(),
             released: Vec::new(),
             joining: BTreeMap::new(),
+            moving: BTreeMap::new(),
             refused: BTreeMap::new(),
             universe: epochs.universe(),
         };

@@ -53,6 +53,13 @@ struct Args {
     /// deployment later (`agent --id K --join --neighbours ...`).
     #[arg(long, default_value_t = 0)]
     spares: usize,
+    /// Grant every agent the edge keys to every other agent, not only to its neighbours in
+    /// the schedule's epochs: for live edge changes (`agent --move-at`), whose new edges the
+    /// rules cannot know in advance (without it the router drops a moved agent's messages to
+    /// its new neighbours and the run fails after --patience). Receivers still refuse a
+    /// message from an agent that is no neighbour in the epoch.
+    #[arg(long)]
+    movable: bool,
     /// Also one identity per agent host, `host-<h>.json5` (and its certificate), for the
     /// placement of `dscp hosts SCENARIO --hosts H` (`agent --ids`): its ACL rules are the
     /// union of its agents' and its batch keys.
@@ -135,7 +142,10 @@ fn run(args: &Args) -> Result<(), String> {
                 .map_err(|e| format!("scenario {}: {e}", args.scenario.display()))
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let peers = net::acl::peers(&graphs, args.spares);
+    let peers = match args.movable {
+        false => net::acl::peers(&graphs, args.spares),
+        true => net::acl::all_pairs(graphs.iter().map(|g| g.n()).max().unwrap_or(u) + args.spares),
+    };
     let hosts: Vec<(String, Vec<usize>)> = match args.hosts {
         0 => Vec::new(),
         h => common::model::placement::bfs_parts(&setup.graph, h)

@@ -305,6 +305,7 @@ fn regenerate_wire_corpus() {
                 peak_rss_mib: Some(12.5),
                 leaving: false,
                 join: None,
+                moving: None,
             },
         ),
     );

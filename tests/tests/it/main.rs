@@ -28,6 +28,7 @@ mod layers;
 mod local_push_sum;
 mod membership;
 mod membership_deployment;
+mod moves;
 mod multihost;
 mod net_units;
 mod observed;

@@ -462,6 +462,7 @@ fn an_eviction_before_a_join_decided_earlier_makes_the_join_again_after_it() {
             edges: vec![(2, 10), (3, 10), (6, 10)],
             theta: Some(theta.clone()),
         }],
+        edges: None,
         cause: "agent 10 joined".into(),
         requested: true,
     };
@@ -470,6 +471,7 @@ fn an_eviction_before_a_join_decided_earlier_makes_the_join_again_after_it() {
         at,
         leave: vec![id],
         join: vec![],
+        edges: None,
         cause: format!("evicted [{id}]"),
         requested: false,
     };
