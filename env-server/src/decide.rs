@@ -291,6 +291,11 @@ pub(crate) fn movable(
             .iter()
             .filter(|l| !wanted.contains(l) && !leaving.contains(l));
         let added = wanted.iter().filter(|l| !old.contains(l));
+        if removed.clone().next().is_none() && added.clone().next().is_none() {
+            // (Asked again by a restarted process after the move was made: nothing to do.)
+            tracing::info!("env-server: agent {id} has the neighbours {wanted:?} already");
+            continue;
+        }
         // An edge two movers both drop (or both add) is changed once.
         let (r, a): (Vec<_>, Vec<_>) = (
             removed.map(|&l| norm(l)).collect(),

@@ -12,7 +12,8 @@ use std::time::Duration;
 
 /// On the paper's graph (agent 3's neighbours 2, 4 and 8): agent 3 moves after iteration 30 to
 /// 2, 7 and 9 (edges (3, 4) and (3, 8) removed, (3, 7) and (3, 9) added); agent 5 asks after
-/// iteration 20 for itself as a neighbour and agent 0 for agent 42, both refused.
+/// iteration 20 for itself as a neighbour and agent 0 for agent 42, both refused; agent 7 asks
+/// for the neighbours it has (2, 6, 8), which makes no decision.
 #[test]
 fn an_agent_that_moves_changes_its_edges_at_the_next_boundary_and_matches_the_replay() {
     let _one = serial();
@@ -21,6 +22,7 @@ fn an_agent_that_moves_changes_its_edges_at_the_next_boundary_and_matches_the_re
             3 => ("30", "2,7,9"),
             5 => ("20", "5,6"),
             0 => ("20", "1,42"),
+            7 => ("25", "2,6,8"),
             _ => return vec![],
         };
         ["--move-at", at, "--move-to", to]
@@ -53,6 +55,7 @@ fn an_agent_that_moves_changes_its_edges_at_the_next_boundary_and_matches_the_re
     for why in [
         "refused agent 5's request to change its neighbours: agent 5 names itself",
         "refused agent 0's request to change its neighbours: neighbour 42 is not a member",
+        "agent 7 has the neighbours [2, 6, 8] already",
     ] {
         assert!(
             text.contains(why),
