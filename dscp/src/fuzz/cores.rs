@@ -14,7 +14,7 @@ use super::Tally;
 use common::model::rng::{stream, Stream, Who};
 use common::protocol::agent::{AgentCore, AgentInput, AgentOutput};
 use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
-use common::protocol::membership::{Change, Epoch, Join, Membership};
+use common::protocol::membership::{Change, EdgeChange, Epoch, Join, Membership};
 use common::protocol::scenario::Setup;
 use common::protocol::served::{check_reply, reference_answer, ModelQuery, ModelReply};
 use common::protocol::wire::{
@@ -277,6 +277,19 @@ impl<'a> Driver<'a> {
                         "status/join",
                         self.keys.status(n),
                         encode(RUN, &agent_name(n), &join),
+                    );
+                    // Agent 0 asks to move: its neighbours but the first, and the last agent.
+                    let mut to = s.graph.neighbours(0)[1..].to_vec();
+                    to.push(n - 1);
+                    let moving = Status {
+                        join: None,
+                        moving: Some(to),
+                        ..join
+                    };
+                    self.seed(
+                        "status/move",
+                        self.keys.status(0),
+                        encode(RUN, &agent_name(0), &moving),
                     );
                     if t < self.o.iterations {
                         self.queue.push_back(To::Env(EnvInput::Start(t + 1)));
@@ -544,9 +557,40 @@ impl<'a> Driver<'a> {
                 None => "refused by the env-server: no agent of this run".into(),
                 Some(i) => match decode_gen::<Status>(key, bytes, RUN, &agent_name(i)) {
                     Err(e) => decode_error(&e),
-                    Ok((s, _, _)) => match s.join {
-                        None => "accepted".into(),
-                        Some(to) => {
+                    Ok((s, _, _)) => match (s.join, s.moving) {
+                        (None, None) => "accepted".into(),
+                        (None, Some(to)) => {
+                            // The env-server decides a move as this change of the edges.
+                            let g = &self.o.setup.graph;
+                            let old = if i < g.n() {
+                                g.neighbours(i).to_vec()
+                            } else {
+                                vec![]
+                            };
+                            let norm = |l: usize| (i.min(l), i.max(l));
+                            let edges = EdgeChange {
+                                remove: old
+                                    .iter()
+                                    .filter(|l| !to.contains(l))
+                                    .map(|&l| norm(l))
+                                    .collect(),
+                                add: to
+                                    .iter()
+                                    .filter(|l| !old.contains(l))
+                                    .map(|&l| norm(l))
+                                    .collect(),
+                            };
+                            let change = Change {
+                                at: 2,
+                                edges: Some(edges),
+                                ..Change::default()
+                            };
+                            match Epoch::initial(g).apply(&change, "a move request") {
+                                Err(e) => format!("move refused: {}", class(&e.to_string())),
+                                Ok(_) => "move admissible".into(),
+                            }
+                        }
+                        (Some(to), _) => {
                             // The env-server decides a join as this change of the epoch.
                             let change = Change {
                                 at: 2,

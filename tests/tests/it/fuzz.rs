@@ -240,6 +240,7 @@ fn mutants_of_every_key_kind_reach_every_check_and_nothing_panics() {
         "act-batch",
         "status",
         "status/join",
+        "status/move",
         "monitor",
     ];
     for (scenario, extra, more) in [
@@ -301,7 +302,8 @@ fn mutants_of_every_key_kind_reach_every_check_and_nothing_panics() {
             assert!(n > 500, "{scenario}: kind {k} barely fuzzed:\n{report}");
             let refused = count(&groups, "decoding refused")
                 + count(&groups, "refused")
-                + count(&groups, "join refused");
+                + count(&groups, "join refused")
+                + count(&groups, "move refused");
             assert!(
                 refused > 0,
                 "{scenario}: no mutant of {k} refused:\n{report}"
