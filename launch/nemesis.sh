@@ -6,7 +6,7 @@
 #
 # Each trial deploys the paper scenario on localhost under a random schedule of kills and
 # restarts (agents and the env-server), pauses (SIGSTOP/SIGCONT), an eviction, a live join,
-# a graceful leave and lost, copied and delayed messages; the checker compares the run with
+# a graceful leave, a move (--move-at) and lost, copied and delayed messages; the checker compares the run with
 # `dscp run --membership` of its recorded log, bit for bit. One line per trial, a summary;
 # exits non-zero if a trial fails, printing the command that runs it again.
 set -euo pipefail

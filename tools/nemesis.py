@@ -13,6 +13,10 @@ and, while it runs, injects a random schedule drawn from the trial's seed:
            redone without it
   join     agent 10 joins live (`agent --join`) between two members
   leave    one agent leaves gracefully (`--leave-at T`, drawn at the start)
+  move     in 40% of the trials one agent of a process of its own (not the leaver) asks to
+           change its neighbours (`--move-at T --move-to ...`, drawn at the start from its own
+           stream, so the other draws of a seed are as before): one of its paper-graph
+           neighbours replaced by another agent
   faults   every process loses, copies and delays messages (`--fault-*`, seeded) in half of
            the trials
   hosts    with --hosts, in half the trials two agent hosts of 3 agents each (`agent --ids`)
@@ -21,7 +25,8 @@ and, while it runs, injects a random schedule drawn from the trial's seed:
 
 The checker, per trial: every process still running at the end exits 0; the run folder is
 complete; membership.jsonl records exactly the changes the schedule made (the leave, the
-eviction, the join, with the right ids); the final theta of every agent but the evicted one
+eviction, the join, with the right ids; a move decided is an epoch whose cause names it, a
+move refused is named in the env-server's log); the final theta of every agent but the evicted one
 and every metrics.csv row (but wall time) are bit-identical to `dscp run --membership` of
 the recorded log (one row fewer is allowed after an eviction: a monitor point whose report
 the evicted agent never sent); no input was rejected but those the schedule explains (none
@@ -31,7 +36,7 @@ time), so a failure may need a few runs of its seed to show again.
 
 Not drawn (docs/MEMBERSHIP.md "Not yet" and issue 34): signals to the leaver or the joiner
 (a scripted leaver that dies after its last iteration makes the run wait), partitions (they
-need network namespaces: launch/netns.sh), TLS, served models, edge changes.
+need network namespaces: launch/netns.sh), TLS, served models.
 
   python3 tools/nemesis.py --trials K [--seed S] [--first T] [--iterations I] [--out DIR]
                            [--hosts] [--keep]
@@ -145,6 +150,20 @@ def draw_schedule(rng, iterations, hosts):
     return plan
 
 
+def draw_move(rng, plan, iterations, edges):
+    """The mover (id, after iteration T, its new neighbours) or None: an agent of a process of
+    its own, not the leaver, one of its neighbours replaced by a non-neighbour."""
+    hosted = {i for h in plan["hosts"] for i in h}
+    leaver = plan["leaver"][0] if plan["leaver"] else None
+    if rng.random() >= 0.4:
+        return None
+    i = rng.choice([i for i in range(N) if i not in hosted and i != leaver])
+    ns = sorted({b for a, b in edges if a == i} | {a for a, b in edges if b == i})
+    others = [j for j in range(N) if j != i and j not in ns]
+    ns[rng.randrange(len(ns))] = rng.choice(others)
+    return (i, rng.randint(iterations // 10, iterations // 2), sorted(ns))
+
+
 def run_trial(args, k, folder):
     rng = random.Random(f"nemesis-{args.seed}-{k}")
     plan = draw_schedule(rng, args.iterations, args.hosts)
@@ -152,6 +171,7 @@ def run_trial(args, k, folder):
     os.makedirs(os.path.join(folder, "state"))
     sc = json.load(open(os.path.join(ROOT, "scenarios/paper-path-planning.json")))
     sc["iterations"] = args.iterations
+    plan["mover"] = draw_move(random.Random(f"nemesis-move-{args.seed}-{k}"), plan, args.iterations, sc["graph"]["edges"])
     scenario = os.path.join(folder, "scenario.json")
     json.dump(sc, open(scenario, "w"), indent=1)
     bins = os.path.join(args.target, "release")
@@ -179,11 +199,14 @@ def run_trial(args, k, folder):
             agents[i] = host
     for i in (i for i in range(N) if i not in agents):
         extra = ["--leave-at", str(plan["leaver"][1])] if plan["leaver"] and plan["leaver"][0] == i else []
+        if plan["mover"] and plan["mover"][0] == i:
+            extra += ["--move-at", str(plan["mover"][1]), "--move-to", ",".join(map(str, plan["mover"][2]))]
         agents[i] = Proc(f"agent {i}", os.path.join(bins, "agent"), agent_args(i, extra), folder)
         agents[i].ids = [i]
     unique = lambda ps: list({id(p): p for p in ps}.values())
     fates = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evicted": None, "joined": None,
-             "left": plan["leaver"][0] if plan["leaver"] else None, "skipped": 0}
+             "left": plan["leaver"][0] if plan["leaver"] else None, "skipped": 0, "moved": None,
+             "restarted": set()}
     # The schedule's clock starts with the run's first progress line.
     deadline = time.time() + 60
     while "env-server: iteration" not in env.logs():
@@ -213,6 +236,7 @@ def run_trial(args, k, folder):
                 p.start()
             fates["kills"] += len(victims)
             fates["restarts"] += len(victims)
+            fates["restarted"] |= {i for p in victims for i in getattr(p, "ids", [])}
             fates["env_restarts"] += int(env in victims)
         elif kind == "pause":
             victims = unique(agents[i] for i in e["agents"] if agents[i].alive()) + ([env] if e["env"] else [])
@@ -274,6 +298,16 @@ def check(args, plan, fates, scenario, results, folder, procs):
     if removed != want_removed or added != want_added:
         failures.append(f"membership.jsonl removes {sorted(removed)} and adds {sorted(added)}; the schedule "
                         f"removed {sorted(want_removed)} and added {sorted(want_added)}")
+    if plan["mover"]:
+        i = plan["mover"][0]
+        decided = any("changed their neighbours" in e.get("cause", "") and f"[{i}]" in e["cause"] for e in epochs)
+        text = procs[0].logs()
+        refused = f"refused agent {i}'s request to change its neighbours" in text
+        fates["moved"] = i if decided else ("refused" if refused else "not asked")
+        # Not asked: the mover was evicted, or the run ended, before its iteration T. A mover
+        # restarted after its move asks again (its --move-at), which may be refused then.
+        if decided and refused and i not in fates["restarted"]:
+            failures.append(f"agent {i}'s move was both decided and refused, and it was never restarted")
     replay = os.path.join(folder, "replay")
     cmd = [os.path.join(args.target, "release", "dscp"), "run", scenario, "--eval-every", str(MONITOR_EVERY), "--out", replay]
     if epochs:
@@ -330,7 +364,7 @@ def main():
     ap.add_argument("--hosts", action="store_true", help="in half the trials two agent hosts of 3 agents each (`agent --ids`) beside single-agent processes")
     args = ap.parse_args()
     total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
-             "lost": 0, "duplicated": 0, "delayed": 0}
+             "moves": 0, "lost": 0, "duplicated": 0, "delayed": 0}
     failed = []
     started = time.time()
     for k in range(args.first, args.first + args.trials):
@@ -343,11 +377,12 @@ def main():
         total["evictions"] += fates["evicted"] is not None
         total["joins"] += fates["joined"] is not None
         total["leaves"] += fates["left"] is not None
+        total["moves"] += isinstance(fates["moved"], int)
         for key, n in zip(("lost", "duplicated", "delayed"), inj):
             total[key] += n
         what = ((f"hosts {plan['hosts']}, " if plan["hosts"] else "") +
                 f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
-                f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, "
+                f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, moved {fates['moved']}, "
                 f"messages {inj[0]} lost {inj[1]} copied {inj[2]} delayed")
         verdict = "ok" if not failures else "FAILED: " + "; ".join(failures)
         print(f"trial {k} (seed {args.seed}): {what}; {time.time() - t:.1f} s: {verdict}", flush=True)
@@ -356,7 +391,7 @@ def main():
             print(f"  again: launch/nemesis.sh --seed {args.seed} --first {k} --trials 1 (folder {folder})", flush=True)
         elif not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
-    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "lost", "duplicated", "delayed"))
+    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "moves", "lost", "duplicated", "delayed"))
     print(f"nemesis: {args.trials} trials in {time.time() - started:.0f} s, {len(failed)} failed {failed}; faults: "
           + ", ".join(f"{v} {k}" for k, v in total.items()) + f" ({faults} in all)", flush=True)
     sys.exit(1 if failed else 0)

@@ -556,6 +556,19 @@ impl Agent {
     /// the env for a lost observation it implies; one for everything since an iteration also
     /// answered here with the telemetry and status the env may lack.
     async fn resend_input(&mut self, to: Peer, ask: Resend) -> Result<Option<AgentInput>, String> {
+        if let (Peer::Agent(l), None) = (to, &ask.want) {
+            // A request on l's resend key is heard by every agent that neighbours l in some
+            // epoch (the subscriptions); one that neighbours it neither now nor in an
+            // iteration still held (their edge was removed at a boundary) has nothing for it.
+            if !self.core.is_or_was_neighbour(l) {
+                let why = format!(
+                    "resend request from agent {l}, a neighbour of {} in another epoch only",
+                    self.id
+                );
+                self.note_drop(DropKind::Stale, &why);
+                return Ok(None);
+            }
+        }
         match ask.want {
             Some(want) => {
                 // The env waits for our action of a step, so it has sent every agent the

@@ -181,3 +181,52 @@ fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
         );
     }
 }
+
+/// A former neighbour's request that arrives late (delayed by the network), after this agent
+/// has gone two iterations past the boundary that removed their edge, asks for an iteration
+/// it no longer holds: ignored as stale, not rejected as invalid (a nemesis trial with a live
+/// move counted two such rejections). A request from an agent that was never a neighbour,
+/// for an iteration held, is still invalid.
+#[test]
+fn a_late_resend_request_of_a_former_neighbour_is_stale_not_invalid() {
+    use common::protocol::agent::DropKind;
+    let mut sp = spec("ring-20");
+    sp.iterations = 2 * BOUNDARY;
+    sp.membership = changes();
+    let setup = Arc::new(sp.build().unwrap());
+    let m = sp.membership().unwrap();
+    let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+    let new = epochs.at(BOUNDARY + 1);
+    let mut sim = InProcess::with_membership(&setup, &m).unwrap();
+    sim.run_to(BOUNDARY + 1).unwrap();
+    // Edge (5, 6) was removed at the boundary.
+    let c = sim.checkpoints().into_iter().find(|c| c.id == 5).unwrap();
+    let ask = |from: usize, since: u64| {
+        let mut core = restore(new, &c);
+        answer(
+            &mut core,
+            AgentInput::Resend {
+                to: Peer::Agent(from),
+                since,
+            },
+        )
+    };
+    let kinds = |out: Vec<AgentOutput>| -> Vec<DropKind> {
+        out.into_iter()
+            .filter_map(|o| match o {
+                AgentOutput::Dropped { kind, .. } => Some(kind),
+                _ => None,
+            })
+            .collect()
+    };
+    assert_eq!(
+        kinds(ask(6, BOUNDARY - 1)),
+        [DropKind::Stale],
+        "the former neighbour"
+    );
+    assert_eq!(
+        kinds(ask(15, BOUNDARY + 1)),
+        [DropKind::Invalid],
+        "a stranger"
+    );
+}

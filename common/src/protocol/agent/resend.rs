@@ -125,7 +125,7 @@ impl AgentCore {
         let held = self.held().filter(|s| s.t >= since);
         match to {
             Peer::Agent(l) => {
-                if !self.was_neighbour(l, out) {
+                if !self.was_neighbour(l, since, out) {
                     return;
                 }
                 for sent in held {
@@ -168,17 +168,36 @@ impl AgentCore {
             .chain(self.work.as_ref().map(|w| &w.sent))
     }
 
+    /// Whether `l` is a neighbour now or was one in an iteration still held (the one before
+    /// a boundary): whether a request from `l` can concern this agent.
+    pub fn is_or_was_neighbour(&self, l: usize) -> bool {
+        self.neighbours.binary_search(&l).is_ok()
+            || self
+                .held()
+                .any(|s| s.position(&self.neighbours, l).is_some())
+    }
+
     /// True if `l` is a neighbour now or was one in an iteration still held (the one before
-    /// a boundary); a request from anyone else is dropped.
-    fn was_neighbour(&self, l: usize, out: &mut Vec<AgentOutput>) -> bool {
-        let now = self.neighbours.binary_search(&l).is_ok();
-        let before = self
-            .held()
-            .any(|s| s.position(&self.neighbours, l).is_some());
-        if !(now || before) {
-            drop_not_neighbour(self.id, l, out);
+    /// a boundary); a request from anyone else is dropped: as stale if it starts at an
+    /// iteration this agent no longer holds (a delayed request of a former neighbour whose
+    /// edge a boundary removed: this agent has gone on without it since), else as invalid.
+    fn was_neighbour(&self, l: usize, since: u64, out: &mut Vec<AgentOutput>) -> bool {
+        let known = self.is_or_was_neighbour(l);
+        let oldest = self.held().map(|s| s.t).min();
+        if !known {
+            match oldest {
+                Some(t) if since < t => drop_input(
+                    out,
+                    DropKind::Stale,
+                    format!(
+                        "resend request from agent {l} since iteration {since}, which agent {} no longer holds (held from {t}), and no neighbour since",
+                        self.id
+                    ),
+                ),
+                _ => drop_not_neighbour(self.id, l, out),
+            }
         }
-        now || before
+        known
     }
 }
 
