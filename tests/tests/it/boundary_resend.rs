@@ -18,7 +18,7 @@ use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutpu
 use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
 use common::protocol::epochs::EpochSetups;
 use common::protocol::estimates::{estimated_ids, EstimatesSpec};
-use common::protocol::membership::{Change, EdgeChange, Join};
+use common::protocol::membership::{Change, EdgeChange, Join, Membership};
 use common::protocol::scenario::Setup;
 use common::protocol::wire::{Peer, Want, Wanted};
 use common::run::sim::InProcess;
@@ -57,23 +57,32 @@ fn changes() -> Vec<Change> {
     }]
 }
 
+/// ring-20 over 2 x BOUNDARY iterations with `changes()` (and `estimates`, if given): its
+/// setup, membership and epochs.
+fn ring_with_changes(estimates: Option<EstimatesSpec>) -> (Arc<Setup>, Membership, EpochSetups) {
+    let mut sp = spec("ring-20");
+    if let Some(e) = estimates {
+        sp.estimates = e;
+    }
+    sp.iterations = 2 * BOUNDARY;
+    sp.membership = changes();
+    let setup = Arc::new(sp.build().unwrap());
+    let m = sp.membership().unwrap();
+    let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+    (setup, m, epochs)
+}
+
 #[test]
 fn a_resend_of_the_iteration_before_a_boundary_is_what_that_iteration_sent() {
     for estimates in [
         EstimatesSpec::LocalPushSum { radius: None },
         EstimatesSpec::default(),
     ] {
-        let mut sp = spec("ring-20");
-        sp.estimates = estimates;
-        sp.iterations = 2 * BOUNDARY;
-        sp.membership = changes();
-        let setup = Arc::new(sp.build().unwrap());
-        let m = sp.membership().unwrap();
-        let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+        let (setup, m, epochs) = ring_with_changes(Some(estimates));
         let (old, new) = (epochs.at(BOUNDARY - 1), epochs.at(BOUNDARY));
         let mut sim = InProcess::with_membership(&setup, &m).unwrap();
         sim.run_to(BOUNDARY - 1).unwrap();
-        let (kp, est) = (sp.kappa_p, sp.estimates);
+        let (kp, est) = (setup.spec.kappa_p, setup.spec.estimates);
         let (mut pairs, mut lost_edges, mut new_rows) = (0, 0, 0);
         for c in sim.checkpoints() {
             let i = c.id;
@@ -136,16 +145,11 @@ fn a_resend_of_the_iteration_before_a_boundary_is_what_that_iteration_sent() {
 
 /// The env answers a leaver that is still finishing the iteration before the boundary (it
 /// lost an observation) after the env switched to the new epoch, as it answered before the
-/// switch; an id outside every epoch is refused. (Before, every id outside the current epoch was refused: a nemesis trial saw
-/// 8 such rejections of a scripted leaver under message loss.)
+/// switch; an id outside every epoch is refused. (Before, every id outside the current epoch
+/// was refused: a nemesis trial saw 8 such rejections of a scripted leaver under message loss.)
 #[test]
 fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
-    let mut sp = spec("ring-20");
-    sp.iterations = 2 * BOUNDARY;
-    sp.membership = changes();
-    let setup = Arc::new(sp.build().unwrap());
-    let m = sp.membership().unwrap();
-    let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+    let (setup, m, epochs) = ring_with_changes(None);
     let (old, new) = (epochs.at(BOUNDARY - 1), epochs.at(BOUNDARY));
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();
     sim.run_to(BOUNDARY - 1).unwrap();
@@ -190,12 +194,7 @@ fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
 #[test]
 fn a_late_resend_request_of_a_former_neighbour_is_stale_not_invalid() {
     use common::protocol::agent::DropKind;
-    let mut sp = spec("ring-20");
-    sp.iterations = 2 * BOUNDARY;
-    sp.membership = changes();
-    let setup = Arc::new(sp.build().unwrap());
-    let m = sp.membership().unwrap();
-    let epochs = EpochSetups::new(setup.clone(), &m).unwrap();
+    let (setup, m, epochs) = ring_with_changes(None);
     let new = epochs.at(BOUNDARY + 1);
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();
     sim.run_to(BOUNDARY + 1).unwrap();
