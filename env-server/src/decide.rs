@@ -286,27 +286,25 @@ pub(crate) fn movable(
             );
             continue;
         }
-        let norm = |l: usize| (id.min(l), id.max(l));
-        let removed = old
+        // (A leaving neighbour's edge goes with the leave.)
+        let staying: Vec<usize> = old
             .iter()
-            .filter(|l| !wanted.contains(l) && !leaving.contains(l));
-        let added = wanted.iter().filter(|l| !old.contains(l));
-        if removed.clone().next().is_none() && added.clone().next().is_none() {
+            .copied()
+            .filter(|l| !leaving.contains(l))
+            .collect();
+        let mine = EdgeChange::moving(id, &staying, &wanted);
+        if mine.is_empty() {
             // (Asked again by a restarted process after the move was made: nothing to do.)
             tracing::info!("env-server: agent {id} has the neighbours {wanted:?} already");
             continue;
         }
         // An edge two movers both drop (or both add) is changed once.
-        let (r, a): (Vec<_>, Vec<_>) = (
-            removed.map(|&l| norm(l)).collect(),
-            added.map(|&l| norm(l)).collect(),
-        );
-        for e in r {
+        for e in mine.remove {
             if !change.remove.contains(&e) {
                 change.remove.push(e);
             }
         }
-        for e in a {
+        for e in mine.add {
             if !change.add.contains(&e) {
                 change.add.push(e);
             }

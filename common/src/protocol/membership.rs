@@ -54,6 +54,30 @@ pub struct EdgeChange {
     pub remove: Vec<(usize, usize)>,
 }
 
+impl EdgeChange {
+    /// The change that gives agent `id` the neighbours `wanted` in place of `old` (a move):
+    /// the edges to the old neighbours it no longer names removed, those to the new ones added.
+    pub fn moving(id: usize, old: &[usize], wanted: &[usize]) -> EdgeChange {
+        let edge = |l: usize| (id.min(l), id.max(l));
+        EdgeChange {
+            remove: old
+                .iter()
+                .filter(|l| !wanted.contains(l))
+                .map(|&l| edge(l))
+                .collect(),
+            add: wanted
+                .iter()
+                .filter(|l| !old.contains(l))
+                .map(|&l| edge(l))
+                .collect(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.add.is_empty() && self.remove.is_empty()
+    }
+}
+
 /// One epoch: the members and their edges from iteration `first` on (a line of
 /// `membership.jsonl`).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -370,8 +394,7 @@ impl Membership {
                     }),
                     ..e.clone()
                 };
-                let moves = again.edges.as_ref();
-                let no_moves = moves.is_none_or(|c| c.add.is_empty() && c.remove.is_empty());
+                let no_moves = again.edges.as_ref().is_none_or(EdgeChange::is_empty);
                 if again.leave.is_empty() && again.join.is_empty() && no_moves {
                     continue; // (nothing of it left)
                 }
@@ -441,11 +464,7 @@ impl Membership {
                 gone.remove(&j.id);
             }
         }
-        if let Some(edges) = d
-            .edges
-            .as_ref()
-            .filter(|c| !(c.add.is_empty() && c.remove.is_empty()))
-        {
+        if let Some(edges) = d.edges.as_ref().filter(|c| !c.is_empty()) {
             let change = Change {
                 at: d.at,
                 edges: Some(edges.clone()),

@@ -567,19 +567,7 @@ impl<'a> Driver<'a> {
                             } else {
                                 vec![]
                             };
-                            let norm = |l: usize| (i.min(l), i.max(l));
-                            let edges = EdgeChange {
-                                remove: old
-                                    .iter()
-                                    .filter(|l| !to.contains(l))
-                                    .map(|&l| norm(l))
-                                    .collect(),
-                                add: to
-                                    .iter()
-                                    .filter(|l| !old.contains(l))
-                                    .map(|&l| norm(l))
-                                    .collect(),
-                            };
+                            let edges = EdgeChange::moving(i, &old, &to);
                             let change = Change {
                                 at: 2,
                                 edges: Some(edges),
