@@ -91,7 +91,13 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
     }
     let joining = args.join && states[0].1.is_none();
     let n = base.n();
-    if let Some(&id) = ids.iter().find(|&&id| id >= n) {
+    // An id beyond the scenario's is a new agent's: joining, or admitted before and restarted
+    // (its checkpoint's decisions make it a member).
+    let unknown = ids
+        .iter()
+        .zip(&states)
+        .find(|(&id, (_, st, _))| id >= n && st.is_none());
+    if let Some((&id, _)) = unknown {
         if !joining {
             return Err(format!(
                 "agent id {id} is out of range: the scenario has {n} agents (ids 0..={}); a new agent joins a running deployment with --join --neighbours",

@@ -6,7 +6,8 @@
 //! every metrics.csv value but wall time (the universe of ids grows at the join; nothing
 //! before it reads the new id, so the replay, built over the larger universe from the start,
 //! is the same run). Bad requests (an id already a member, a neighbour that is not a member)
-//! are refused with the reason, and the run goes on.
+//! are refused with the reason, and the run goes on. The new agent SIGKILLed after its first
+//! checkpoint and restarted with the same command resumes as a member.
 
 use common::protocol::membership::Membership;
 use dscp_tests::deploy::{
@@ -57,6 +58,21 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
     std::fs::write(&theta_file, serde_json::to_string(&theta).unwrap()).unwrap();
     let from = ["--initial-theta", theta_file.to_str().unwrap()];
     let args = [&["--join", "--neighbours", "3,7"][..], &from].concat();
+    let mut joiner = agent(&dir, &common, port, 10, &args);
+    // SIGKILLed once admitted and checkpointed, restarted with the same command: it resumes
+    // from its checkpoint (whose decisions make it a member), it does not join again.
+    let checkpoint = dir.join("state").join("agent-10.json");
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    while !checkpoint.exists() && std::time::Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(
+        checkpoint.exists(),
+        "agent 10 never checkpointed:\n{}",
+        tail(&joiner.log_text(), 3000)
+    );
+    joiner.child.kill().unwrap();
+    joiner.child.wait().unwrap();
     procs.push(agent(&dir, &common, port, 10, &args));
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
