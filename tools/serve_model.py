@@ -36,7 +36,8 @@ env-server stops the run and prints it).
 serves the tabular scenario FILE (`dscp tabular` writes any built-in pairwise scenario so;
 tools/tabular.py writes one from NumPy arrays). `--misbehave` makes it fail on purpose, for
 tests: `late:SECONDS` (answers steps that late), `short` (one reward missing), `error`,
-`crash:K` (the process dies at its K-th step question, unanswered).
+`crash:K` (the process dies at its K-th step question, unanswered), `crash-reset:K` (at its K-th
+reset question).
 """
 
 import argparse
@@ -188,7 +189,7 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     key = f"{prefix}/{run}/model/*"
-    answered, steps = [0], [0]
+    answered, steps, resets = [0], [0], [0]
 
     def on_query(query):
         kind = str(query.key_expr).rsplit("/", 1)[-1]
@@ -197,6 +198,10 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
             if kind == "info":
                 reply = model.info(body)
             elif kind == "reset":
+                resets[0] += 1
+                if misbehave and misbehave.startswith("crash-reset:") and resets[0] == int(misbehave.split(":", 1)[1]):
+                    print(f"serve_model: crashing on purpose at reset question {resets[0]} (--misbehave)", flush=True)
+                    os._exit(3)
                 reply = model.reset(body)
             elif kind == "step":
                 reply = model.step(body)
@@ -277,7 +282,7 @@ def endpoints(args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     network_args(ap)
-    ap.add_argument("--misbehave", help="late:SECONDS, short, error or crash:K (tests)")
+    ap.add_argument("--misbehave", help="late:SECONDS, short, error, crash:K or crash-reset:K (tests)")
     sub = ap.add_subparsers(dest="model", required=True)
     tab = sub.add_parser("tabular", help="serve a tabular scenario file")
     tab.add_argument("file")

@@ -2,10 +2,10 @@
 //! a Zenoh query on `<prefix>/<run>/model/<kind>`, asked once a model serves the key, and
 //! failed with an error naming the key and the question once `--model-timeout` is spent.
 //!
-//! A model may hold state the queries do not carry (a simulator, a PettingZoo environment):
-//! when the model has gone away since it answered the episode's reset (a matching listener
-//! counts the times no queryable serves the key), the questions of the episode in flight are
-//! asked again from its reset of the model that serves now (one must appear within
+//! A model may hold state the queries do not carry (a simulator, a PettingZoo environment, the
+//! hello's graph): when the model has gone away since it last answered (a matching listener
+//! counts the times no queryable serves the key), the model that serves now is greeted again
+//! and asked the questions of the episode in flight from its reset (one must appear within
 //! `--model-timeout`), and each answer must equal the one recorded (a model is a
 //! deterministic function of its queries); then the question goes on. So a model restarted
 //! mid-episode leaves the run bit-identical.
@@ -156,9 +156,10 @@ impl ModelClient {
         let mut restarts = 0;
         let reply = loop {
             let seen = self.gone.load(Ordering::SeqCst);
-            if !q.is_reset() && seen != self.gone_seen {
-                // The model left since it answered this episode: the one serving now (it may
-                // hold another state, or none) is asked the episode again first.
+            if seen != self.gone_seen {
+                // The model left since it last answered: the one serving now (it may hold
+                // another state, or none: not even the hello) is greeted and asked the
+                // episode again first (at a reset, only greeted: the episode is empty).
                 another_restart(&mut restarts, q)?;
                 eprintln!(
                     "env-server: the model went away during iteration {}; greeting the one serving now and asking it the {} questions of the episode again from the reset",

@@ -515,7 +515,7 @@ fn a_pettingzoo_environment_dscp_cannot_read_is_refused_by_name() {
 /// step questions are a plain deployment of the vector model: the vectors on the wire, in
 /// the relays and in the update.)
 #[test]
-fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
+fn a_vector_model_restarted_mid_episode_and_at_a_reset_leaves_the_run_bit_identical() {
     use dscp_tests::deploy::{
         agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial,
         temp_dir,
@@ -544,11 +544,28 @@ fn a_vector_model_restarted_mid_episode_leaves_the_run_bit_identical() {
     assert!(crashed.contains("crashing on purpose"), "{crashed}");
     let second_dir = dir.join("second");
     std::fs::create_dir_all(&second_dir).unwrap();
-    let _second = crate::served::python_model(&second_dir, &tables, run, port, None, &vectors);
+    // The second dies at its third reset question: the one after it must be greeted again
+    // (the hello's graph is all a tabular model holds) before it is asked the reset.
+    let mut second = crate::served::python_model(
+        &second_dir,
+        &tables,
+        run,
+        port,
+        Some("crash-reset:3"),
+        &vectors,
+    );
+    let status = second.wait_for(std::time::Duration::from_secs(60));
+    assert!(
+        status.is_some_and(|s| !s.success()) && second.log_text().contains("at reset question 3"),
+        "the second model did not crash at its reset: {status:?}"
+    );
+    let third_dir = dir.join("third");
+    std::fs::create_dir_all(&third_dir).unwrap();
+    let _third = crate::served::python_model(&third_dir, &tables, run, port, None, &vectors);
     expect_success(&mut procs, std::time::Duration::from_secs(120));
     let log = procs[0].log_text();
     assert!(
-        log.contains("asking it the") && log.contains("1 episodes asked again"),
+        log.contains("asking it the") && log.contains("2 episodes asked again"),
         "{log}"
     );
     assert_eq!(
