@@ -590,6 +590,20 @@ impl Host {
             if (agent.pending_join.is_some() || agent.left()) && agent.env_alive && !agent.stopped {
                 s.progress = now;
                 s.next_ask = now + self.patience;
+                // A live joiner's first iteration began at its admission: if its first input
+                // has not come (it was sent before this process subscribed: restarted after
+                // its admission), it asks the env for it.
+                if let Some(f) = agent.pending_join.filter(|_| agent.live_join) {
+                    let first = Want {
+                        iteration: f,
+                        what: Wanted::Observation { step: 0 },
+                        from: Vec::new(),
+                    };
+                    agent.request_resend(Some(first)).await?;
+                    s.timer.backed_off();
+                    s.next_ask = Instant::now() + s.timer.timeout();
+                    asked = true;
+                }
                 continue;
             }
             if now >= s.progress + self.patience {

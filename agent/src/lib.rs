@@ -214,6 +214,8 @@ struct Agent {
     released: bool,
     /// Not a member now, joining at this iteration (a new agent, or one that comes back).
     pending_join: Option<u64>,
+    /// Admitted by a live join (`--join`): its first iteration began at the admission.
+    live_join: bool,
     /// The env-server's liveliness token is there (an idle agent waits as long as it is).
     env_alive: bool,
     /// After the last iteration (or its last as a member): waiting for the env-server's `stop`.

@@ -191,6 +191,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             asked_to_leave: false,
             released: false,
             pending_join: None,
+            live_join: false,
             env_alive: true,
             go: None,
             monitors: Vec::new(),
@@ -262,6 +263,15 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             join,
         )
         .await?;
+        if std::env::var_os("DSCP_FAULT_EXIT_ON_ADMISSION").is_some() {
+            // A test fault (docs/TESTING.md): the process dies once admitted, before its
+            // first checkpoint; started again it asks again and is told the same decision.
+            tracing::warn!(
+                "agent {}: exiting on admission (DSCP_FAULT_EXIT_ON_ADMISSION)",
+                s.agent.id
+            );
+            std::process::exit(9);
+        }
         let key = keys.alive_agent(s.agent.id, &base.hash, &nonce);
         _tokens.push(net::session::declare_token(&session, &key).await?);
         let agent = &mut s.agent;
@@ -276,6 +286,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
         );
         agent.out.gen = agent.decisions.len() as u32;
         agent.pending_join = Some(a.first);
+        agent.live_join = true;
         agent.go = Some(a.go);
         agent.replay.extend(a.early.into_iter().map(Delivery::Wire));
         agent.save_state()?;

@@ -6,8 +6,9 @@
 //! every metrics.csv value but wall time (the universe of ids grows at the join; nothing
 //! before it reads the new id, so the replay, built over the larger universe from the start,
 //! is the same run). Bad requests (an id already a member, a neighbour that is not a member)
-//! are refused with the reason, and the run goes on. The new agent SIGKILLed after its first
-//! checkpoint and restarted with the same command resumes as a member.
+//! are refused with the reason, and the run goes on. The new agent dead once admitted (before
+//! its first checkpoint) and started again is told its admission and catches up; SIGKILLed
+//! after its first checkpoint and restarted with the same command it resumes as a member.
 
 use common::protocol::membership::Membership;
 use dscp_tests::deploy::{
@@ -58,6 +59,23 @@ fn a_new_agent_joins_a_running_deployment_and_the_run_matches_the_replay_of_its_
     std::fs::write(&theta_file, serde_json::to_string(&theta).unwrap()).unwrap();
     let from = ["--initial-theta", theta_file.to_str().unwrap()];
     let args = [&["--join", "--neighbours", "3,7"][..], &from].concat();
+    // First it dies once admitted, before its first checkpoint (a test fault): started again
+    // it is told the decision made for it, and asks for the first input of its iteration
+    // (sent before it subscribed).
+    let mut doomed = dscp_tests::deploy::agent_with_env(
+        &dir,
+        &common,
+        &format!("tcp/127.0.0.1:{port}"),
+        10,
+        &args,
+        &[("DSCP_FAULT_EXIT_ON_ADMISSION", "1")],
+    );
+    let status = doomed.wait_for(Duration::from_secs(120));
+    assert!(
+        status.is_some_and(|s| s.code() == Some(9)),
+        "agent 10 did not die on admission: {status:?}\n{}",
+        tail(&doomed.log_text(), 3000)
+    );
     let mut joiner = agent(&dir, &common, port, 10, &args);
     // SIGKILLed once admitted and checkpointed, restarted with the same command: it resumes
     // from its checkpoint (whose decisions make it a member), it does not join again.
