@@ -23,23 +23,42 @@ and, while it runs, injects a random schedule drawn from the trial's seed:
            beside single-agent processes: a kill, pause or eviction of one of their agents
            is one of the whole host
 
-The checker, per trial: every process still running at the end exits 0; the run folder is
-complete; membership.jsonl records exactly the changes the schedule made (the leave, the
-eviction, the join, with the right ids; a move decided is an epoch whose cause names it, a
-move refused is named in the env-server's log); the final theta of every agent but the evicted one
-and every metrics.csv row (but wall time) are bit-identical to `dscp run --membership` of
-the recorded log (one row fewer is allowed after an eviction: a monitor point whose report
-the evicted agent never sent); no input was rejected but those the schedule explains (none
-here). One line per trial, a summary, and for a failing trial the command that runs it again.
-The schedule replays exactly; the moment each fault lands in the run does not (it is wall
-time), so a failure may need a few runs of its seed to show again.
+From streams of their own (the draws above stay what they were for a seed):
 
-Not drawn (docs/MEMBERSHIP.md "Not yet" and issue 34): signals to the leaver or the joiner
-(a scripted leaver that dies after its last iteration makes the run wait), partitions (they
-need network namespaces: launch/netns.sh), TLS, served models.
+  leaver   in two thirds of the trials with a leaver: it dies after its last iteration,
+           before its final status (the test fault DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS: exit
+           9), restarted 0.1-0.8 s later or gone for good (the env-server gives its status up
+           after --evict-after: summary.json's final_status_missing names it); or it is
+           SIGKILLed just after it left and restarted (not if it ended cleanly first)
+  joiner   in half the trials with a join: the joiner SIGKILLed 0.1-2 s after its start (while
+           it asks, once admitted, or a member) and restarted
+  partition  with --partitions (root): every process on a network host of its own namespace
+           (launch/netns.sh's layout: the env-server on host 0, agent processes on hosts 1-3
+           by their first id), and 1-2 times one agent host's link taken down for 0.3-1.2 s
+  model    with --served: the paper's tables served by tools/serve_model.py (the env-server
+           asks it every step), SIGKILLed 1-2 times and restarted 0.1-0.8 s later; no live
+           join then (a tabular model serves the agents of its file)
+  tls      with --tls: every link TLS with mutual authentication and the ACL of `dscp-acl --tls
+           --spares 1 --movable --hosts 3` (written per trial); agent hosts are then two of the
+           placement's three (their identities)
+
+The checker, per trial: every process still running at the end exits 0 (a leaver gone for good
+with 9); the run folder is complete; membership.jsonl records exactly the changes the schedule
+made (the leave, the eviction, the join, with the right ids; a move decided is an epoch whose
+cause names it, a move refused is named in the env-server's log); the final status given up
+is exactly the leaver's that died for good; the final theta of every agent but the evicted one
+(and a leaver gone for good) and every metrics.csv row (but wall time; with --served also J and
+grad_norm, which do not exist for a served model) are bit-identical to `dscp run --membership`
+of the recorded log with the built-in model (one row fewer is allowed after an eviction: a
+monitor point whose report the evicted agent never sent); no input was rejected but those the
+schedule explains (none here). One line per trial, a summary, and for a failing trial the
+command that runs it again. The schedule replays exactly; the moment each fault lands in the
+run does not (it is wall time), so a failure may need a few runs of its seed to show again.
+
+Not drawn: --tls with --served (dscp-acl writes no identity for a served model).
 
   python3 tools/nemesis.py --trials K [--seed S] [--first T] [--iterations I] [--out DIR]
-                           [--hosts] [--keep]
+                           [--hosts] [--tls | --served] [--partitions] [--keep]
 """
 
 import argparse
@@ -53,9 +72,13 @@ import subprocess
 import sys
 import time
 
+import nemesis_net
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 N = 10  # agents of the paper scenario
 JOINER = 10
+HOSTS = 3  # network hosts of the agents with --partitions (and agent hosts of dscp-acl with --tls)
+EXIT_BEFORE_STATUS = "DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS"  # a test fault: docs/TESTING.md
 EVICT_AFTER = 3.0
 MONITOR_EVERY = 20
 FAULTS = ["--fault-drop", "0.005", "--fault-duplicate", "0.01", "--fault-delay", "0.01", "--resend-after", "0.1"]
@@ -68,18 +91,22 @@ def free_port():
 
 
 class Proc:
-    """One process of the deployment; `restart` starts the same command again (a new log)."""
+    """One process of the deployment; `restart` starts the same command again (a new log).
+    `command` is the whole command line (with `ip netns exec NS` in front on a network host);
+    `env` what it gets besides RUST_LOG and ZENOH_RUNTIME (changeable between incarnations)."""
 
-    def __init__(self, name, program, args, folder):
-        self.name, self.program, self.args, self.folder = name, program, args, folder
+    def __init__(self, name, command, folder, env=None):
+        self.name, self.command, self.folder = name, command, folder
+        self.env = dict(env or {})
         self.incarnation = 0
+        self.ids = []
         self.start()
 
     def start(self):
         self.log = os.path.join(self.folder, f"{self.name.replace(' ', '-')}.{self.incarnation}.log")
-        env = dict(os.environ, RUST_LOG="info", ZENOH_RUNTIME="(rx:(worker_threads:1),app:(worker_threads:1))")
+        env = dict(os.environ, RUST_LOG="info", ZENOH_RUNTIME="(rx:(worker_threads:1),app:(worker_threads:1))", **self.env)
         with open(self.log, "w") as f:
-            self.p = subprocess.Popen([self.program] + self.args, stdout=f, stderr=subprocess.STDOUT,
+            self.p = subprocess.Popen(self.command, stdout=f, stderr=subprocess.STDOUT,
                                       stdin=subprocess.DEVNULL, env=env, cwd=ROOT)
         self.incarnation += 1
 
@@ -101,13 +128,21 @@ class Proc:
             text += open(path, errors="replace").read() if os.path.exists(path) else ""
         return text
 
+    def this_log(self):
+        """The log of the incarnation running (or last run)."""
+        return open(self.log, errors="replace").read() if os.path.exists(self.log) else ""
 
-def draw_schedule(rng, iterations, hosts):
-    """What a trial does: the faults flag, the agent hosts, the leaver, and the timed events."""
+
+def draw_schedule(rng, iterations, hosts, placement=None):
+    """What a trial does: the faults flag, the agent hosts, the leaver, and the timed events.
+    `placement`: the parts an agent host may hold (with --tls: those `dscp-acl --hosts 3` has
+    identities for), else any 3 agents."""
     plan = {"faults": rng.random() < 0.5, "hosts": [], "leaver": None, "events": []}
     if hosts and rng.random() < 0.5:
         order = rng.sample(range(N), N)
         plan["hosts"] = [sorted(order[0:3]), sorted(order[3:6])]
+        if placement:
+            plan["hosts"] = [placement[j] for j in sorted(rng.sample(range(len(placement)), 2))]
     hosted = {i for h in plan["hosts"] for i in h}
     process_of = lambda i: next((h for h in plan["hosts"] if i in h), [i])
     if rng.random() < 0.4:
@@ -164,49 +199,181 @@ def draw_move(rng, plan, iterations, edges):
     return (i, rng.randint(iterations // 10, iterations // 2), sorted(ns))
 
 
+def draw_extras(args, k, plan):
+    """The faults of the options and of the leaver and the joiner, each from a stream of its
+    own (so the draws of draw_schedule for a seed stay what they were): timed events merged
+    into plan["events"], and what happens to the leaver (plan["leaver_fate"])."""
+    extra = []
+    if args.partitions:
+        rng = random.Random(f"nemesis-partition-{args.seed}-{k}")
+        for _ in range(rng.randint(1, 2)):
+            extra.append({"kind": "partition", "at": round(rng.uniform(0.3, 8.0), 3), "host": rng.randint(1, HOSTS),
+                          "for": round(rng.uniform(0.3, 1.2), 3)})
+    if args.served:
+        # A tabular model serves the agents of its file: a new id has no tables (refused by
+        # the model, naming the agent), so no live join with --served.
+        plan["events"] = [e for e in plan["events"] if e["kind"] != "join"]
+        rng = random.Random(f"nemesis-model-{args.seed}-{k}")
+        for _ in range(rng.randint(1, 2)):
+            extra.append({"kind": "model", "at": round(rng.uniform(0.3, 8.0), 3), "down": round(rng.uniform(0.1, 0.8), 3)})
+    rng = random.Random(f"nemesis-lj-{args.seed}-{k}")
+    plan["leaver_fate"] = None
+    if plan["leaver"]:
+        # dies: exits after its last iteration, before its final status (the test fault
+        # DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS), restarted or gone for good (the env-server
+        # gives its status up after --evict-after); killed: SIGKILLed just after it left
+        # (its status sent or not), restarted.
+        fate = rng.choice([None, "dies", "killed"])
+        if fate == "dies":
+            plan["leaver_fate"] = {"kind": "dies", "restart": rng.random() < 0.5, "down": round(rng.uniform(0.1, 0.8), 3)}
+        elif fate == "killed":
+            plan["leaver_fate"] = {"kind": "killed", "after": round(rng.uniform(0.0, 0.03), 3), "down": round(rng.uniform(0.1, 0.8), 3)}
+    for e in [e for e in plan["events"] if e["kind"] == "join"]:
+        if rng.random() < 0.5:
+            extra.append({"kind": "joiner", "at": round(e["at"] + rng.uniform(0.1, 2.0), 3), "down": round(rng.uniform(0.1, 0.8), 3)})
+    plan["events"] = sorted(plan["events"] + extra, key=lambda e: e["at"])
+
+
+def parse_ids(text):
+    """`dscp hosts`' ids (`0-1,4-5`) as a list."""
+    ids = []
+    for part in text.split(","):
+        a, _, b = part.partition("-")
+        ids += list(range(int(a), int(b or a) + 1))
+    return ids
+
+
+def tls_placement(bins, scenario):
+    """The agent hosts `dscp-acl --hosts HOSTS` writes identities for (`dscp hosts`)."""
+    out = subprocess.run([os.path.join(bins, "dscp"), "hosts", scenario, "--hosts", str(HOSTS)],
+                         capture_output=True, text=True, check=True).stdout
+    return [parse_ids(line.split()[1]) for line in out.splitlines() if line.strip()]
+
+
 def run_trial(args, k, folder):
     rng = random.Random(f"nemesis-{args.seed}-{k}")
-    plan = draw_schedule(rng, args.iterations, args.hosts)
     shutil.rmtree(folder, ignore_errors=True)
     os.makedirs(os.path.join(folder, "state"))
-    sc = json.load(open(os.path.join(ROOT, "scenarios/paper-path-planning.json")))
+    bins = os.path.join(args.target, "release")
+    paper = os.path.join(ROOT, "scenarios/paper-path-planning.json")
+    plan = draw_schedule(rng, args.iterations, args.hosts, tls_placement(bins, paper) if args.tls else None)
+    sc = json.load(open(paper))
     sc["iterations"] = args.iterations
     plan["mover"] = draw_move(random.Random(f"nemesis-move-{args.seed}-{k}"), plan, args.iterations, sc["graph"]["edges"])
+    draw_extras(args, k, plan)
     scenario = os.path.join(folder, "scenario.json")
     json.dump(sc, open(scenario, "w"), indent=1)
-    bins = os.path.join(args.target, "release")
-    port = free_port()
-    run = f"nemesis-{k}"
-    common = ["--scenario", scenario, "--run", run]
     fault_seed = rng.randrange(1 << 30)
+    net = nemesis_net.Hosts(f"nm{os.getpid() % 1000}", HOSTS, 20 + os.getpid() % 200) if args.partitions else None
+    try:
+        return deploy(args, k, folder, plan, fault_seed, scenario, net)
+    finally:
+        if net:
+            net.close()
+
+
+def deploy(args, k, folder, plan, fault_seed, scenario, net):
+    """Runs the trial's deployment under its schedule, then checks it."""
+    bins = os.path.join(args.target, "release")
+    run = f"nemesis-{k}"
+    on = (lambda h: net.prefix(h)) if net else (lambda h: [])
+    host_of = lambda ids: 1 + ids[0] % HOSTS  # the network host of an agent process
+    endpoint = f"{'tls' if args.tls else 'tcp'}/{net.address(0) if net else '127.0.0.1'}:{7447 if net else free_port()}"
+    deployed = scenario
+    if args.served:
+        tables, deployed = os.path.join(folder, "tables.json"), os.path.join(folder, "served.json")
+        subprocess.run([os.path.join(bins, "dscp"), "tabular", scenario, "--out", tables], check=True, capture_output=True)
+        subprocess.run([sys.executable, os.path.join(ROOT, "tools/serve_model.py"), "scenario", tables, "--out", deployed],
+                       check=True, capture_output=True)
+    common = ["--scenario", deployed, "--run", run]
+    config = lambda name: []
+    if args.tls:
+        acl = os.path.join(folder, "acl")
+        subprocess.run([os.path.join(bins, "dscp-acl"), "--scenario", deployed, "--run", run, "--listen", endpoint,
+                        "--connect", endpoint, "--tls", "--spares", "1", "--movable", "--hosts", str(HOSTS), "--out", acl],
+                       check=True, capture_output=True)
+        config = lambda name: ["--config", os.path.join(acl, f"{name}.json5")]
     faults = (lambda s: FAULTS + ["--fault-seed", str(fault_seed + s)]) if plan["faults"] else (lambda s: [])
     results = os.path.join(folder, "results")
-    env = Proc("env-server", os.path.join(bins, "env-server"),
-               common + ["--listen", f"tcp/127.0.0.1:{port}", "--out", results, "--monitor-every", str(MONITOR_EVERY),
-                         "--evict-after", str(EVICT_AFTER)] + faults(0), folder)
+    env = Proc("env-server", on(0) + [os.path.join(bins, "env-server")] + common +
+               ["--listen", endpoint, "--out", results, "--monitor-every", str(MONITOR_EVERY),
+                "--evict-after", str(EVICT_AFTER)] + config("env-server") + faults(0), folder)
+    model = None
+    if args.served:
+        model = Proc("model", on(0) + [sys.executable, os.path.join(ROOT, "tools/serve_model.py"), "--connect", endpoint,
+                                       "--run", run, "tabular", tables], folder)
 
-    def agent_args(i, extra):
-        return ["--id", str(i)] + common + ["--connect", f"tcp/127.0.0.1:{port}", "--state",
-                                            os.path.join(folder, "state", f"agent-{i}.json")] + extra + faults(100 + i)
+    def agent_proc(i, extra, env_vars=None):
+        command = on(host_of([i])) + [os.path.join(bins, "agent"), "--id", str(i)] + common + [
+            "--connect", endpoint, "--state", os.path.join(folder, "state", f"agent-{i}.json")] + extra + config(f"agent-{i}") + faults(100 + i)
+        p = Proc(f"agent {i}", command, folder, env_vars)
+        p.ids = [i]
+        return p
     agents = {}  # id -> its process (an agent host's for each of its agents)
     for h in plan["hosts"]:
         ids = ",".join(map(str, h))
-        host = Proc(f"agent host {ids}", os.path.join(bins, "agent"),
-                    ["--ids", ids] + common + ["--connect", f"tcp/127.0.0.1:{port}", "--state",
-                                               os.path.join(folder, "state")] + faults(100 + h[0]), folder)
+        host = Proc(f"agent host {ids}", on(host_of(h)) + [os.path.join(bins, "agent"), "--ids", ids] + common +
+                    ["--connect", endpoint, "--state", os.path.join(folder, "state")] + config(f"host-h{h[0]}") + faults(100 + h[0]), folder)
         host.ids = h
         for i in h:
             agents[i] = host
+    lf = plan["leaver_fate"]
     for i in (i for i in range(N) if i not in agents):
-        extra = ["--leave-at", str(plan["leaver"][1])] if plan["leaver"] and plan["leaver"][0] == i else []
+        extra, env_vars = [], {}
+        if plan["leaver"] and plan["leaver"][0] == i:
+            extra = ["--leave-at", str(plan["leaver"][1])]
+            if lf and lf["kind"] == "dies":
+                env_vars[EXIT_BEFORE_STATUS] = "1"
         if plan["mover"] and plan["mover"][0] == i:
             extra += ["--move-at", str(plan["mover"][1]), "--move-to", ",".join(map(str, plan["mover"][2]))]
-        agents[i] = Proc(f"agent {i}", os.path.join(bins, "agent"), agent_args(i, extra), folder)
-        agents[i].ids = [i]
+        agents[i] = agent_proc(i, extra, env_vars)
     unique = lambda ps: list({id(p): p for p in ps}.values())
     fates = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evicted": None, "joined": None,
              "left": plan["leaver"][0] if plan["leaver"] else None, "skipped": 0, "moved": None,
-             "restarted": set()}
+             "restarted": set(), "partitions": 0, "model_restarts": 0, "leaver": None, "missing": []}
+    leaver = agents[plan["leaver"][0]] if plan["leaver"] else None
+    watching = [lf is not None]
+
+    def watch_leaver():
+        """The leaver's fate, once its moment has come (it is not timed: it follows the leave)."""
+        if not watching[0]:
+            return
+        if lf["kind"] == "dies":
+            if leaver.alive():
+                return
+            watching[0] = False
+            fates["leaver"] = f"died before its final status (exit {leaver.p.returncode})"
+            if lf["restart"]:
+                time.sleep(lf["down"])
+                del leaver.env[EXIT_BEFORE_STATUS]
+                if env.alive():
+                    leaver.start()
+                    fates["leaver"] += ", restarted"
+                    fates["restarted"].add(leaver.ids[0])
+            else:
+                fates["missing"] = list(leaver.ids)
+        elif "leaves the run after iteration" in leaver.this_log():
+            watching[0] = False
+            time.sleep(lf["after"])
+            if not leaver.alive():
+                # Released and ended cleanly (its checkpoint removed): a process that ended is
+                # not started again (that would be a new agent in a run that has begun).
+                fates["leaver"] = f"ended (exit {leaver.p.returncode}) before the kill"
+                return
+            leaver.kill()
+            fates["kills"] += 1
+            time.sleep(lf["down"])
+            if env.alive():  # once the run is over there is nobody to resume for
+                leaver.start()
+                fates["restarts"] += 1
+                fates["restarted"].add(leaver.ids[0])
+            fates["leaver"] = "killed after leaving" + (", restarted" if leaver.alive() else "")
+
+    def wait_until(when):
+        while time.time() < when:
+            watch_leaver()
+            time.sleep(0.02)
+
     # The schedule's clock starts with the run's first progress line.
     deadline = time.time() + 60
     while "env-server: iteration" not in env.logs():
@@ -215,7 +382,7 @@ def run_trial(args, k, folder):
         time.sleep(0.05)
     t0 = time.time()
     for e in plan["events"]:
-        time.sleep(max(0.0, t0 + e["at"] - time.time()))
+        wait_until(t0 + e["at"])
         if not env.alive() and e["kind"] != "env":
             fates["skipped"] += 1  # the run is over
             continue
@@ -236,7 +403,7 @@ def run_trial(args, k, folder):
                 p.start()
             fates["kills"] += len(victims)
             fates["restarts"] += len(victims)
-            fates["restarted"] |= {i for p in victims for i in getattr(p, "ids", [])}
+            fates["restarted"] |= {i for p in victims for i in p.ids}
             fates["env_restarts"] += int(env in victims)
         elif kind == "pause":
             victims = unique(agents[i] for i in e["agents"] if agents[i].alive()) + ([env] if e["env"] else [])
@@ -251,23 +418,47 @@ def run_trial(args, k, folder):
             fates["evicted"] = agents[e["agent"]].ids
             fates["kills"] += 1
         elif kind == "join":
-            agents[JOINER] = Proc(f"agent {JOINER}", os.path.join(bins, "agent"),
-                                  agent_args(JOINER, ["--join", "--neighbours", ",".join(map(str, e["neighbours"]))]), folder)
-            agents[JOINER].ids = [JOINER]
+            agents[JOINER] = agent_proc(JOINER, ["--join", "--neighbours", ",".join(map(str, e["neighbours"]))])
             fates["joined"] = JOINER
-    failures = []
-    evicted = fates["evicted"] or []
-    procs = [env] + unique(p for i, p in agents.items() if i not in evicted)
+        elif kind == "joiner":
+            if JOINER not in agents or not agents[JOINER].alive():
+                fates["skipped"] += 1
+                continue
+            agents[JOINER].kill()
+            time.sleep(e["down"])
+            agents[JOINER].start()
+            fates["kills"] += 1
+            fates["restarts"] += 1
+            fates["restarted"].add(JOINER)
+        elif kind == "partition":
+            net.cut(e["host"])
+            time.sleep(e["for"])
+            net.heal(e["host"])
+            fates["partitions"] += 1
+        elif kind == "model":
+            model.kill()
+            time.sleep(e["down"])
+            model.start()
+            fates["model_restarts"] += 1
     end = time.time() + args.timeout
-    for p in procs:
-        try:
-            code = p.p.wait(timeout=max(0.1, end - time.time()))
-        except subprocess.TimeoutExpired:
-            failures.append(f"{p.name} still runs {args.timeout} s after the schedule (a hang)")
-            continue
-        if code != 0:
-            failures.append(f"{p.name} exited {code}: {last_error(p.logs())}")
-    for p in procs:
+    while watching[0] and env.alive() and time.time() < end:
+        wait_until(time.time() + 0.1)
+    failures = []
+    gone = (fates["evicted"] or []) + fates["missing"]
+    if leaver is not None and not leaver.alive() and fates["leaver"] == "killed after leaving":
+        gone.append(leaver.ids[0])  # killed when the run was over: no exit status to check
+    procs = [env] + unique(p for i, p in agents.items() if i not in gone)
+    want = {id(leaver): 9} if fates["missing"] else {}
+    for p in [env] + unique(agents.values()):
+        if id(p) in want or p in procs:
+            try:
+                code = p.p.wait(timeout=max(0.1, end - time.time()))
+            except subprocess.TimeoutExpired:
+                failures.append(f"{p.name} still runs {args.timeout} s after the schedule (a hang)")
+                continue
+            if code != want.get(id(p), 0):
+                failures.append(f"{p.name} exited {code}, not {want.get(id(p), 0)}: {last_error(p.logs())}")
+    for p in [env] + unique(agents.values()) + ([model] if model else []):
         if p.alive():
             p.kill()
     if failures:
@@ -317,10 +508,18 @@ def check(args, plan, fates, scenario, results, folder, procs):
         return failures + [f"the replay failed: {r.stderr.strip()[-300:]}"]
     bits = lambda path: [[float.hex(x) for x in row] for row in json.load(open(os.path.join(path, "final_theta.json")))["theta"]]
     deployed, local = bits(results), bits(replay)
-    differ = [i for i in range(len(local)) if i not in (fates["evicted"] or []) and (i >= len(deployed) or deployed[i] != local[i])]
+    gone = (fates["evicted"] or []) + fates["missing"]
+    differ = [i for i in range(len(local)) if i not in gone and (i >= len(deployed) or deployed[i] != local[i])]
     if differ:
         failures.append(f"final theta of agents {differ} differs from the replay's")
-    rows = lambda path: {l.split(",")[0]: l.split(",")[:4] + l.split(",")[5:] for l in open(os.path.join(path, "metrics.csv")).read().splitlines()[1:]}
+    missing = json.load(open(os.path.join(results, "summary.json"))).get("final_status_missing", [])
+    if sorted(missing) != sorted(fates["missing"]):
+        failures.append(f"summary.json gives up the final status of {missing}; the schedule killed {fates['missing']} before it")
+    # Every column but the wall time; with a served model J and grad_norm too (the exact J
+    # and gradient of a served model do not exist: NaN, while the replay runs the built-in one).
+    skip = {1, 2, 4} if args.served else {4}
+    rows = lambda path: {l.split(",")[0]: [x for c, x in enumerate(l.split(",")) if c not in skip]
+                         for l in open(os.path.join(path, "metrics.csv")).read().splitlines()[1:]}
     dm, lm = rows(results), rows(replay)
     bad = [t for t, row in dm.items() if lm.get(t) != row]
     if bad:
@@ -362,9 +561,16 @@ def main():
     ap.add_argument("--target", default=os.environ.get("CARGO_TARGET_DIR", os.path.join(ROOT, "target")))
     ap.add_argument("--keep", action="store_true", help="keep the folders of trials that pass")
     ap.add_argument("--hosts", action="store_true", help="in half the trials two agent hosts of 3 agents each (`agent --ids`) beside single-agent processes")
+    ap.add_argument("--tls", action="store_true", help="every link TLS with mutual authentication and ACL (`dscp-acl --tls` per trial)")
+    ap.add_argument("--served", action="store_true", help="the model served by tools/serve_model.py, SIGKILLed and restarted")
+    ap.add_argument("--partitions", action="store_true", help="processes on network hosts (namespaces, root), one cut off for a while")
     args = ap.parse_args()
+    if args.tls and args.served:
+        ap.error("--tls and --served: dscp-acl writes no identity for a served model (run them apart)")
+    if args.partitions and os.geteuid() != 0:
+        ap.error("--partitions needs root (network namespaces: ip netns)")
     total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
-             "moves": 0, "lost": 0, "duplicated": 0, "delayed": 0}
+             "moves": 0, "partitions": 0, "model_restarts": 0, "leaver_faults": 0, "lost": 0, "duplicated": 0, "delayed": 0}
     failed = []
     started = time.time()
     for k in range(args.first, args.first + args.trials):
@@ -372,8 +578,9 @@ def main():
         t = time.time()
         plan, fates, failures, folder = run_trial(args, k, folder)
         inj = fates.get("injected", [0, 0, 0])
-        for key in ("kills", "restarts", "env_restarts", "pauses"):
+        for key in ("kills", "restarts", "env_restarts", "pauses", "partitions", "model_restarts"):
             total[key] += fates[key]
+        total["leaver_faults"] += fates["leaver"] is not None
         total["evictions"] += fates["evicted"] is not None
         total["joins"] += fates["joined"] is not None
         total["leaves"] += fates["left"] is not None
@@ -383,15 +590,21 @@ def main():
         what = ((f"hosts {plan['hosts']}, " if plan["hosts"] else "") +
                 f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
                 f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, moved {fates['moved']}, "
+                + (f"leaver {fates['leaver']}, " if fates["leaver"] else "")
+                + (f"{fates['partitions']} partitions, " if args.partitions else "")
+                + (f"model restarted {fates['model_restarts']}x, " if args.served else "") +
                 f"messages {inj[0]} lost {inj[1]} copied {inj[2]} delayed")
         verdict = "ok" if not failures else "FAILED: " + "; ".join(failures)
         print(f"trial {k} (seed {args.seed}): {what}; {time.time() - t:.1f} s: {verdict}", flush=True)
         if failures:
             failed.append(k)
-            print(f"  again: launch/nemesis.sh --seed {args.seed} --first {k} --trials 1 (folder {folder})", flush=True)
+            flags = "".join(f" --{f}" for f in ("hosts", "tls", "served", "partitions") if getattr(args, f))
+            print(f"  again: launch/nemesis.sh --seed {args.seed} --first {k} --trials 1 --iterations {args.iterations}{flags}"
+                  f" (folder {folder})", flush=True)
         elif not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
-    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "moves", "lost", "duplicated", "delayed"))
+    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "moves", "partitions", "model_restarts",
+                                    "lost", "duplicated", "delayed"))
     print(f"nemesis: {args.trials} trials in {time.time() - started:.0f} s, {len(failed)} failed {failed}; faults: "
           + ", ".join(f"{v} {k}" for k, v in total.items()) + f" ({faults} in all)", flush=True)
     sys.exit(1 if failed else 0)

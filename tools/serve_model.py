@@ -102,7 +102,11 @@ class TabularModel:
     def _table(self, i, key):
         agents = self.env.get("agents") or []
         own = agents[i].get(key) if i < len(agents) else None
-        return own if own is not None else self.env.get(key)
+        table = own if own is not None else self.env.get(key)
+        if table is None and key != "pairwise":
+            raise ValueError(f"{self.path}: no table `{key}` for agent {i} (its file has agents 0..{len(agents) - 1}"
+                             f" and no shared `{key}`): a tabular model serves the agents of its file")
+        return table
 
     def info(self, hello):
         self.kr, self.hello = hello["kappa_r"], (hello["n_agents"], hello["edges"])
