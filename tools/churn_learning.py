@@ -8,7 +8,7 @@ iterations it needs to come back within 1.5x (metrics every iteration around the
 
     python3 tools/churn_learning.py [--iterations 2000] [--seeds 1,2,3] [--dscp target/release/dscp]
 """
-import argparse, csv, json, os, subprocess, sys, tempfile
+import argparse, csv, json, os, subprocess, tempfile
 
 ap = argparse.ArgumentParser()
 ap.add_argument("--iterations", type=int, default=2000)

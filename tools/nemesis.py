@@ -38,6 +38,9 @@ From streams of their own (the draws above stay what they were for a seed):
   model    with --served: the paper's tables served by tools/serve_model.py (the env-server
            asks it every step), SIGKILLed 1-2 times and restarted 0.1-0.8 s later; no live
            join then (a tabular model serves the agents of its file)
+  script   in 30% of the trials a membership schedule in the scenario: one agent no other
+           draw touches leaves at iteration A and comes back at B with its edges (where the
+           graph stays connected), so that kills, pauses and partitions land under a schedule
   tls      with --tls: every link TLS with mutual authentication and the ACL of `dscp-acl --tls
            --spares 1 --movable --hosts 3` (written per trial); agent hosts are then two of the
            placement's three (their identities)
@@ -234,6 +237,47 @@ def draw_extras(args, k, plan):
     plan["events"] = sorted(plan["events"] + extra, key=lambda e: e["at"])
 
 
+def connected(edges, gone):
+    """Whether the paper graph without the agents `gone` is connected."""
+    left = [i for i in range(N) if i not in gone]
+    seen, todo = {left[0]}, [left[0]]
+    while todo:
+        v = todo.pop()
+        for a, b in edges:
+            for x, y in ((a, b), (b, a)):
+                if x == v and y not in gone and y not in seen:
+                    seen.add(y)
+                    todo.append(y)
+    return len(seen) == len(left)
+
+
+def draw_script(args, k, plan, edges):
+    """A membership schedule in the scenario (its own stream; in 30% of the trials): one agent
+    of a process of its own, touched by no other draw, leaves at iteration A and comes back at
+    B with its edges, so the kills, pauses and partitions land under a schedule. Only where
+    the graph stays connected without it, the leaver and the evicted agent."""
+    rng = random.Random(f"nemesis-script-{args.seed}-{k}")
+    if rng.random() >= 0.3:
+        return None
+    busy = {i for h in plan["hosts"] for i in h}
+    busy |= {plan["leaver"][0]} if plan["leaver"] else set()
+    busy |= {plan["mover"][0]} | set(plan["mover"][2]) if plan["mover"] else set()
+    for e in plan["events"]:
+        busy |= set(e.get("neighbours", [])) | ({e["agent"]} if e["kind"] == "evict" else set())
+    free = [i for i in range(N) if i not in busy]
+    if not free:
+        return None
+    x = rng.choice(free)
+    gone = {x} | ({plan["leaver"][0]} if plan["leaver"] else set())
+    gone |= {e["agent"] for e in plan["events"] if e["kind"] == "evict"}
+    if not connected(edges, gone):
+        return None
+    out = rng.randint(args.iterations // 10, args.iterations // 3)
+    back = out + rng.randint(10, args.iterations // 4)
+    mine = [[a, b] for a, b in edges if x in (a, b)]
+    return {"agent": x, "changes": [{"at": out, "leave": [x]}, {"at": back, "join": [{"id": x, "edges": mine}]}]}
+
+
 def parse_ids(text):
     """`dscp hosts`' ids (`0-1,4-5`) as a list."""
     ids = []
@@ -261,6 +305,9 @@ def run_trial(args, k, folder):
     sc["iterations"] = args.iterations
     plan["mover"] = draw_move(random.Random(f"nemesis-move-{args.seed}-{k}"), plan, args.iterations, sc["graph"]["edges"])
     draw_extras(args, k, plan)
+    plan["script"] = draw_script(args, k, plan, sc["graph"]["edges"])
+    if plan["script"]:
+        sc["membership"] = plan["script"]["changes"]
     scenario = os.path.join(folder, "scenario.json")
     json.dump(sc, open(scenario, "w"), indent=1)
     fault_seed = rng.randrange(1 << 30)
@@ -484,8 +531,9 @@ def check(args, plan, fates, scenario, results, folder, procs):
     for a, b in zip(epochs, epochs[1:]):
         removed |= set(a["members"]) - set(b["members"])
         added |= set(b["members"]) - set(a["members"])
-    want_removed = set(fates["evicted"] or []) | ({fates["left"]} if fates["left"] is not None else set())
-    want_added = {fates["joined"]} if fates["joined"] is not None else set()
+    scripted = {plan["script"]["agent"]} if plan["script"] else set()  # out, then back
+    want_removed = set(fates["evicted"] or []) | ({fates["left"]} if fates["left"] is not None else set()) | scripted
+    want_added = ({fates["joined"]} if fates["joined"] is not None else set()) | scripted
     if removed != want_removed or added != want_added:
         failures.append(f"membership.jsonl removes {sorted(removed)} and adds {sorted(added)}; the schedule "
                         f"removed {sorted(want_removed)} and added {sorted(want_added)}")
@@ -570,7 +618,7 @@ def main():
     if args.partitions and os.geteuid() != 0:
         ap.error("--partitions needs root (network namespaces: ip netns)")
     total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
-             "moves": 0, "partitions": 0, "model_restarts": 0, "leaver_faults": 0, "lost": 0, "duplicated": 0, "delayed": 0}
+             "moves": 0, "scripted": 0, "partitions": 0, "model_restarts": 0, "leaver_faults": 0, "lost": 0, "duplicated": 0, "delayed": 0}
     failed = []
     started = time.time()
     for k in range(args.first, args.first + args.trials):
@@ -581,6 +629,7 @@ def main():
         for key in ("kills", "restarts", "env_restarts", "pauses", "partitions", "model_restarts"):
             total[key] += fates[key]
         total["leaver_faults"] += fates["leaver"] is not None
+        total["scripted"] += plan["script"] is not None
         total["evictions"] += fates["evicted"] is not None
         total["joins"] += fates["joined"] is not None
         total["leaves"] += fates["left"] is not None
@@ -591,6 +640,8 @@ def main():
                 f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
                 f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, moved {fates['moved']}, "
                 + (f"leaver {fates['leaver']}, " if fates["leaver"] else "")
+                + (f"scripted {plan['script']['changes'][0]['leave']} out {plan['script']['changes'][0]['at']}-"
+                   f"{plan['script']['changes'][1]['at']}, " if plan["script"] else "")
                 + (f"{fates['partitions']} partitions, " if args.partitions else "")
                 + (f"model restarted {fates['model_restarts']}x, " if args.served else "") +
                 f"messages {inj[0]} lost {inj[1]} copied {inj[2]} delayed")
@@ -603,7 +654,7 @@ def main():
                   f" (folder {folder})", flush=True)
         elif not args.keep:
             shutil.rmtree(folder, ignore_errors=True)
-    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "moves", "partitions", "model_restarts",
+    faults = sum(total[k] for k in ("kills", "pauses", "evictions", "joins", "leaves", "moves", "scripted", "partitions", "model_restarts",
                                     "lost", "duplicated", "delayed"))
     print(f"nemesis: {args.trials} trials in {time.time() - started:.0f} s, {len(failed)} failed {failed}; faults: "
           + ", ".join(f"{v} {k}" for k, v in total.items()) + f" ({faults} in all)", flush=True)
