@@ -261,6 +261,15 @@ impl Session {
             // A restart: the agents may hold actions, telemetry and statuses this process lost.
             let since = resend_since(&s.env, &s.monitor);
             s.server.request_resend(since, None).await?;
+            // A leaver whose final status has not come and whose process is not here (it
+            // died before this restart, so this process never saw it go) counts as gone from
+            // now: `--evict-after` gives its status up as if it had seen it go.
+            let last = s.epochs.at(total);
+            for i in s.statuses_missing() {
+                if !last.is_member(i) && !s.server.members.contains_key(&i) {
+                    s.server.left_at.entry(i).or_insert(now);
+                }
+            }
         } else {
             s.save(0.0)?;
         }

@@ -199,8 +199,9 @@ fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() 
 /// fault DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS: it exits with 9 instead of sending it). With
 /// --evict-after the run ends without the status once the process has been gone that long:
 /// every other row of final_theta.json bit-identical to the in-process run of the schedule,
-/// the leaver's 0, named in summary.json and final_theta.json. (Without --evict-after the
-/// env-server waits --patience and aborts, naming the status and what to do.)
+/// the leaver's 0, named in summary.json and final_theta.json, also with the env-server
+/// restarted after the leaver died. (Without --evict-after the env-server waits --patience
+/// and aborts, naming the status and what to do.)
 #[test]
 fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after() {
     let _one = serial();
@@ -227,19 +228,15 @@ fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after()
     let port = free_port();
     let common = common_args(&file, run, &[]);
     let endpoint = format!("tcp/127.0.0.1:{port}");
-    let mut env = env_server(
-        &dir,
-        &common,
-        port,
-        &[
-            "--monitor-every",
-            "20",
-            "--evict-after",
-            "3",
-            "--patience",
-            "60",
-        ],
-    );
+    let env_flags = [
+        "--monitor-every",
+        "20",
+        "--evict-after",
+        "3",
+        "--patience",
+        "60",
+    ];
+    let mut env = env_server(&dir, &common, port, &env_flags);
     let fault = [("DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS", "1")];
     let mut procs = Vec::new();
     let mut leaver = None;
@@ -257,6 +254,12 @@ fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after()
         "the leaver should have exited with 9 before its final status: {status:?}\n{}",
         leaver.log_text()
     );
+    // The env-server SIGKILLed after the leaver died and restarted: it never sees the
+    // leaver's process go, and must count it as gone from its restart (found by the nemesis,
+    // seed 60 trial 17: it waited for the status until --patience).
+    env.child.kill().unwrap();
+    env.child.wait().unwrap();
+    let mut env = env_server(&dir, &common, port, &env_flags);
     expect_success(&mut procs, Duration::from_secs(180));
     assert!(
         env.wait_for(Duration::from_secs(60))
