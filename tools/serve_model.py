@@ -183,7 +183,7 @@ def feature_matrices(sc, path):
     raise SystemExit(f"{path}: --vectors needs a field `features` with a `matrix` or `matrices`, got {f!r}")
 
 
-def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=None, quiet=False):
+def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=None, quiet=False, open_timeout=30.0):
     """Answers the env-server's model queries for `model` until interrupted."""
     import zenoh  # here: the rest of this module (network_args, Draws) works without it
     conf = zenoh.Config.from_file(config) if config else zenoh.Config()
@@ -226,7 +226,17 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
         except Exception as e:  # the env-server prints it and stops the run
             query.reply_err(f"{type(e).__name__}: {e}")
 
-    session = zenoh.open(conf)
+    # The router may not be up yet (or restarting): try for `open_timeout` seconds, as the
+    # env-server and the agents do.
+    deadline = time.time() + open_timeout
+    while True:
+        try:
+            session = zenoh.open(conf)
+            break
+        except Exception as e:
+            if time.time() >= deadline:
+                raise SystemExit(f"serve_model: cannot open a Zenoh session within {open_timeout:.0f} s: {e}")
+            time.sleep(0.1)
     queryable = session.declare_queryable(key, on_query)
     if not quiet:
         print(f"serve_model: serving {key} via {connect or config}", flush=True)
