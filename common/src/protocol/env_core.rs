@@ -259,6 +259,7 @@ impl EnvCore {
             rewards: answered.rewards.clone(),
             f,
             features: answered.features.clone(),
+            members: env.setup.members.clone(),
         };
         Ok(env)
     }
@@ -397,14 +398,22 @@ impl EnvCore {
             return;
         }
         // A leaver may still be finishing the last iteration of its old epoch (under message
-        // loss) when the env has switched to the new one: that episode stays answerable.
-        if to < self.setup.n() && self.completed > 0 && since <= self.completed {
+        // loss) when the env has switched to the new one: that episode stays answerable (to
+        // its members only: the other ids' columns are placeholders).
+        if self.completed > 0 && since <= self.completed && self.last_sent.members.contains(&to) {
             self.last_sent.resend(to, 0, out);
         }
         if out.len() == before {
+            // An id of the run that is no member now (gone, waiting to join or to come back:
+            // a restarted one asks for everything once) has nothing held for it; an id
+            // outside the run is invalid.
+            let (kind, what) = match to < self.setup.n() {
+                true => (DropKind::Stale, "not a member of the epoch in flight"),
+                false => (DropKind::Invalid, "not in the run"),
+            };
             out.push(EnvOutput::Dropped {
-                kind: DropKind::Invalid,
-                reason: format!("resend request from agent {to}, which is not a member"),
+                kind,
+                reason: format!("resend request from agent {to}, which is {what}"),
             });
         }
     }
@@ -436,7 +445,12 @@ impl EnvCore {
         };
         // The buffers of the episode before the last are reused; the last stays answerable.
         let mut sent = std::mem::take(&mut self.spare_sent);
-        sent.clear(t, horizons, n, served_features(&self.setup));
+        sent.clear(
+            t,
+            horizons,
+            (n, &self.setup.members),
+            served_features(&self.setup),
+        );
         match &asked {
             Some(q) => out.push(EnvOutput::Ask(Box::new(q.clone()))),
             None => sent.send_step(&states, None, &[], &self.setup.members, out),

@@ -14,7 +14,7 @@
 //! checkpoint keeps that iteration's messages in the old epoch's rows (its own state is the
 //! new epoch's: the processes checkpoint when an iteration completes, before a switch).
 
-use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput};
+use common::protocol::agent::{AgentCheckpoint, AgentCore, AgentInput, AgentOutput, DropKind};
 use common::protocol::env_core::{EnvCore, EnvInput, EnvOutput};
 use common::protocol::epochs::EpochSetups;
 use common::protocol::estimates::{estimated_ids, EstimatesSpec};
@@ -145,8 +145,9 @@ fn a_resend_of_the_iteration_before_a_boundary_is_what_that_iteration_sent() {
 
 /// The env answers a leaver that is still finishing the iteration before the boundary (it
 /// lost an observation) after the env switched to the new epoch, as it answered before the
-/// switch; an id outside every epoch is refused. (Before, every id outside the current epoch
-/// was refused: a nemesis trial saw 8 such rejections of a scripted leaver under message loss.)
+/// switch; an id of the run that is no member is ignored as stale, an id outside the run
+/// refused. (Before, every id outside the current epoch was refused: a nemesis trial saw 8
+/// such rejections of a scripted leaver under message loss.)
 #[test]
 fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
     let (setup, m, epochs) = ring_with_changes(None);
@@ -177,10 +178,18 @@ fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
         before,
         "the leaver after the switch"
     );
+    // An id of the run that is no member (20, waiting to join) is ignored as stale (a
+    // restarted one asks for everything once: a nemesis trial with an agent out under a
+    // schedule counted such rejections); an id outside the run is invalid.
+    let waiting = ask(&mut EnvCore::restore(old.clone(), &c).unwrap(), 20);
+    assert!(
+        matches!(&waiting[..], [EnvOutput::Dropped { kind: DropKind::Stale, reason }] if reason.contains("not a member")),
+        "id 20 before its join: {waiting:?}"
+    );
     for stranger in [21, 99] {
         let out = ask(&mut switched, stranger);
         assert!(
-            matches!(&out[..], [EnvOutput::Dropped { reason, .. }] if reason.contains("not a member")),
+            matches!(&out[..], [EnvOutput::Dropped { kind: DropKind::Invalid, reason }] if reason.contains("not in the run")),
             "id {stranger}: {out:?}"
         );
     }
@@ -193,7 +202,6 @@ fn the_env_answers_a_leaver_finishing_the_iteration_before_the_boundary() {
 /// for an iteration held, is still invalid.
 #[test]
 fn a_late_resend_request_of_a_former_neighbour_is_stale_not_invalid() {
-    use common::protocol::agent::DropKind;
     let (setup, m, epochs) = ring_with_changes(None);
     let new = epochs.at(BOUNDARY + 1);
     let mut sim = InProcess::with_membership(&setup, &m).unwrap();

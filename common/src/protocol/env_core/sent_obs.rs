@@ -22,11 +22,21 @@ pub(super) struct SentObs {
     /// ..][..F] = phi_i(s_{i,k}).
     pub(super) f: usize,
     pub(super) features: Vec<f64>,
+    /// The members of the episode's epoch (the columns of the other ids are placeholders).
+    pub(super) members: Vec<usize>,
 }
 
 impl SentObs {
-    pub(super) fn clear(&mut self, t: u64, horizons: Horizons, n: usize, f: usize) {
+    pub(super) fn clear(
+        &mut self,
+        t: u64,
+        horizons: Horizons,
+        (n, members): (usize, &[usize]),
+        f: usize,
+    ) {
         self.t = t;
+        self.members.clear();
+        self.members.extend_from_slice(members);
         self.horizons = Some(horizons);
         self.n = n;
         self.f = f;
