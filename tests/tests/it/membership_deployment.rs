@@ -195,33 +195,45 @@ fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() 
     );
 }
 
-/// A scripted leaver that dies after its last iteration, before its final status (the test
-/// fault DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS: it exits with 9 instead of sending it). With
-/// --evict-after the run ends without the status once the process has been gone that long:
-/// every other row of final_theta.json bit-identical to the in-process run of the schedule,
-/// the leaver's 0, named in summary.json and final_theta.json, also with the env-server
-/// restarted after the leaver died. (Without --evict-after the env-server waits --patience
-/// and aborts, naming the status and what to do.)
+/// A leaver that dies after its last iteration, before its final status (the test fault
+/// DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS: it exits with 9 instead of sending it), scripted or
+/// live (`--leave-at`). With --evict-after the run ends without the status once the process
+/// has been gone that long, also with the env-server restarted after the leaver died: every
+/// other row of final_theta.json bit-identical to the in-process run of the schedule (of the
+/// recorded log, for the live leave), the leaver's 0, named in summary.json and
+/// final_theta.json. (Without --evict-after the env-server waits --patience and aborts,
+/// naming the status and what to do.)
 #[test]
 fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after() {
+    leaver_dies(false);
+}
+
+/// The live leaver's case: the env-server restarted after it died is restored where the
+/// leaver is no member and never sees its process go; it must count it as gone from its
+/// restart (found by the nemesis, seed 60 trial 17: it waited for the status until
+/// --patience; this test failed so before the fix).
+#[test]
+fn a_live_leaver_dead_before_its_final_status_is_given_up_after_an_env_server_restart() {
+    leaver_dies(true);
+}
+
+fn leaver_dies(live: bool) {
     let _one = serial();
     let mut sp = spec("paper-path-planning");
     sp.name = "paper-leaver-dies".into();
     sp.iterations = 60;
-    sp.membership = vec![Change {
-        at: 20,
-        leave: vec![4],
-        ..Change::default()
-    }];
-    let (_, sim) = in_process(&sp);
-    let d = sim.setup().dim();
-    let local: Vec<Vec<u64>> = sim
-        .thetas()
-        .as_slice()
-        .chunks(d)
-        .map(|r| r.iter().map(|x| x.to_bits()).collect())
-        .collect();
-    let run = "members-leaver-dies";
+    if !live {
+        sp.membership = vec![Change {
+            at: 20,
+            leave: vec![4],
+            ..Change::default()
+        }];
+    }
+    let run = if live {
+        "members-live-leaver-dies"
+    } else {
+        "members-leaver-dies"
+    };
     let dir = temp_dir(run);
     let file = dir.join("scenario.json");
     std::fs::write(&file, sp.to_json_pretty()).unwrap();
@@ -238,11 +250,12 @@ fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after()
     ];
     let mut env = env_server(&dir, &common, port, &env_flags);
     let fault = [("DSCP_FAULT_EXIT_BEFORE_FINAL_STATUS", "1")];
+    let leave: &[&str] = if live { &["--leave-at", "20"] } else { &[] };
     let mut procs = Vec::new();
     let mut leaver = None;
-    for i in 0..sp.membership().unwrap().universe() {
+    for i in 0..10 {
         if i == 4 {
-            leaver = Some(agent_with_env(&dir, &common, &endpoint, i, &[], &fault));
+            leaver = Some(agent_with_env(&dir, &common, &endpoint, i, leave, &fault));
         } else {
             procs.push(agent(&dir, &common, port, i, &[]));
         }
@@ -254,9 +267,12 @@ fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after()
         "the leaver should have exited with 9 before its final status: {status:?}\n{}",
         leaver.log_text()
     );
-    // The env-server SIGKILLed after the leaver died and restarted: it never sees the
-    // leaver's process go, and must count it as gone from its restart (found by the nemesis,
-    // seed 60 trial 17: it waited for the status until --patience).
+    // The env-server SIGKILLed after the leaver died, well past its leave, and restarted.
+    assert!(
+        env.wait_log("iteration 42/60", Duration::from_secs(120)),
+        "{}",
+        dscp_tests::deploy::tail(&env.log_text(), 3000)
+    );
     env.child.kill().unwrap();
     env.child.wait().unwrap();
     let mut env = env_server(&dir, &common, port, &env_flags);
@@ -274,7 +290,25 @@ fn a_scripted_leaver_dead_before_its_final_status_is_given_up_with_evict_after()
         dscp_tests::deploy::tail(&log, 3000)
     );
     let results = dir.join("results");
+    let local = match live {
+        true => {
+            let log = results.join("membership.jsonl");
+            theta_rows(&dscp_tests::deploy::replay_membership(
+                &file, &log, &dir, 20,
+            ))
+        }
+        false => {
+            let (_, sim) = in_process(&sp);
+            let d = sim.setup().dim();
+            sim.thetas()
+                .as_slice()
+                .chunks(d)
+                .map(|r| r.iter().map(|x| x.to_bits()).collect())
+                .collect()
+        }
+    };
     let rows = theta_rows(&results);
+    assert_eq!(rows.len(), local.len());
     for (i, (got, want)) in rows.iter().zip(&local).enumerate() {
         if i == 4 {
             assert!(got.iter().all(|&x| x == 0), "the leaver's row should be 0");
