@@ -309,6 +309,14 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
                     e if e.is_member(id) => e.clone(),
                     _ => agent.epochs.at(c + 1).clone(),
                 };
+                // Waiting to join (or to come back) at c + 1: the first input of that
+                // iteration starts it, as before the restart (begun now, it would run ahead
+                // of the members, who may be iterations behind).
+                if !agent.epochs.at(c).is_member(id) && e.is_member(id) {
+                    tracing::info!("agent {id}: joins at iteration {}", c + 1);
+                    agent.pending_join = Some(c + 1);
+                    agent.live_join = args.join;
+                }
                 if hosted {
                     // As it is on disk, until it completes an iteration here.
                     agent.encoded = net::state::to_msgpack(&st).ok();

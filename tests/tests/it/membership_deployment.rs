@@ -132,7 +132,8 @@ fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
 /// restarted with the same arguments at four points: the joiner (agent 10) while it still
 /// waits for its first iteration, the leaver (agent 4) while it is out, the env-server after
 /// the join, and agent 0 after its edge was added. Each restored process switches epochs from
-/// its checkpoint; the run must end bit-identical to the in-process run of the schedule.
+/// its checkpoint; the run must end bit-identical to the in-process run of the schedule, with
+/// no input rejected.
 #[test]
 fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() {
     let _one = serial();
@@ -192,6 +193,28 @@ fn a_scripted_schedule_survives_kills_of_a_joiner_a_leaver_and_the_env_server() 
         final_theta_bits(&dir.join("results")) == local,
         "{run}: the final theta after the kills differs from the in-process run of the schedule (logs in {})",
         dir.display()
+    );
+    // Nothing rejected: a restarted agent waiting to come back waits for its comeback (it
+    // began it at once, iterations ahead of the members, whose receivers rejected its
+    // messages as too far ahead: found by the nemesis, seed 61 trial 2).
+    let rejected: Vec<String> = std::fs::read_dir(&dir)
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "log"))
+        .flat_map(|p| {
+            std::fs::read_to_string(p)
+                .unwrap_or_default()
+                .lines()
+                .map(str::to_string)
+                .collect::<Vec<_>>()
+        })
+        .filter(|l| l.contains("rejected input"))
+        .collect();
+    assert!(
+        rejected.is_empty(),
+        "{run}: {} inputs rejected, e.g. {}",
+        rejected.len(),
+        rejected[0]
     );
 }
 
