@@ -362,7 +362,11 @@ impl Agent {
                 }
             };
         }
-        self.pending_join = None;
+        if self.pending_join.take().is_some() {
+            // Its first iteration as a member: theta_t is the theta it joins with (the
+            // telemetry's theta_before was still the one it left with).
+            self.theta_before = self.core.theta().to_vec();
+        }
         // A new epoch begins at t (compared by its first iteration: after a decision the
         // epochs before it are built again, the same).
         if self.core.setup().first != s.first {

@@ -50,6 +50,19 @@ fn check(sp: &ScenarioSpec, run: &str) {
         final_theta_bits(&results) == local,
         "{run}: the deployed final theta differs from the in-process one"
     );
+    // Every metrics row too (wall time aside), against `dscp run` of the same schedule.
+    let dir = results.parent().unwrap();
+    let replay = dscp_tests::deploy::replay_membership(
+        &dir.join("scenario.json"),
+        &results.join("membership.jsonl"),
+        dir,
+        20,
+    );
+    assert_eq!(
+        dscp_tests::deploy::metrics_rows(&results),
+        dscp_tests::deploy::metrics_rows(&replay),
+        "{run}: metrics.csv differs from the in-process run's"
+    );
     let csv = std::fs::read_to_string(results.join("metrics.csv")).unwrap();
     let last: Vec<f64> = csv
         .lines()
@@ -76,10 +89,11 @@ fn check(sp: &ScenarioSpec, run: &str) {
 fn a_scripted_schedule_deployed_is_bit_identical_to_in_process() {
     let _one = serial();
     // The paper scenario: agent 4 leaves, a new agent 10 joins, an edge is added, agent 4
-    // comes back (as a join, from theta = 0).
+    // comes back (as a join, from theta = 0) at a monitor point (its report there was made
+    // with the theta it left with: found by the nemesis).
     let mut paper = spec("paper-path-planning");
     paper.iterations = 80;
-    paper.membership = dscp_tests::paper_churn([16, 32, 48, 64]);
+    paper.membership = dscp_tests::paper_churn([16, 32, 48, 60]);
     check(&paper, "members-paper");
 
     // A ring of 30 with the localized push-sum: two replacements, a departure for good and
