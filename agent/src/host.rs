@@ -437,7 +437,7 @@ impl Host {
             let iteration = input.iteration();
             let before = s.out.len();
             s.agent
-                .core
+                .core_for(&input)
                 .handle(input, &mut s.out)
                 .map_err(|e| e.to_string())?;
             // A joining agent starts with the first input of its first iteration (filed

@@ -216,6 +216,10 @@ struct Agent {
     pending_join: Option<u64>,
     /// Admitted by a live join (`--join`): its first iteration began at the admission.
     live_join: bool,
+    /// Out of the run and coming back later: the core of its last iteration as a member,
+    /// which answers its former neighbours' resend requests for that iteration (a message
+    /// lost at the boundary, with a router that restarted, say) until it comes back.
+    left_core: Option<AgentCore>,
     /// The env-server's liveliness token is there (an idle agent waits as long as it is).
     env_alive: bool,
     /// After the last iteration (or its last as a member): waiting for the env-server's `stop`.
@@ -345,7 +349,8 @@ impl Agent {
                         e.first
                     );
                     self.pending_join = Some(e.first);
-                    self.core = AgentCore::join(e, self.id, None)?;
+                    let waiting = AgentCore::join(e, self.id, None)?;
+                    self.left_core = Some(std::mem::replace(&mut self.core, waiting));
                     Ok(())
                 }
                 None => {
@@ -362,6 +367,7 @@ impl Agent {
                 }
             };
         }
+        self.left_core = None;
         if self.pending_join.take().is_some() {
             // Its first iteration as a member: theta_t is the theta it joins with (the
             // telemetry's theta_before was still the one it left with).
@@ -383,6 +389,20 @@ impl Agent {
         self.core
             .handle(AgentInput::Start(t), out)
             .map_err(|e| e.to_string())
+    }
+
+    /// The core an input goes to: a resend request for an iteration before the one it comes
+    /// back at goes to the core it left with, if it holds one.
+    fn core_for(&mut self, input: &AgentInput) -> &mut AgentCore {
+        let old = match input {
+            AgentInput::Resend { since, .. } => Some(*since),
+            AgentInput::Want { want, .. } => Some(want.iteration),
+            _ => None,
+        };
+        match (&mut self.left_core, old) {
+            (Some(c), Some(t)) if t <= c.completed() => c,
+            _ => &mut self.core,
+        }
     }
 
     /// After the last iteration: the final status, then wait for `stop`.
@@ -566,7 +586,11 @@ impl Agent {
             // A request on l's resend key is heard by every agent that neighbours l in some
             // epoch (the subscriptions); one that neighbours it neither now nor in an
             // iteration still held (their edge was removed at a boundary) has nothing for it.
-            if !self.core.is_or_was_neighbour(l) {
+            let left = self
+                .left_core
+                .as_ref()
+                .is_some_and(|c| c.is_or_was_neighbour(l));
+            if !self.core.is_or_was_neighbour(l) && !left {
                 let why = format!(
                     "resend request from agent {l}, a neighbour of {} in another epoch only",
                     self.id

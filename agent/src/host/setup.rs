@@ -192,6 +192,7 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             released: false,
             pending_join: None,
             live_join: false,
+            left_core: None,
             env_alive: true,
             go: None,
             monitors: Vec::new(),
