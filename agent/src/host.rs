@@ -11,7 +11,8 @@
 //! one burst go to the env-server in one `ActBatch`. Nothing here changes what a core
 //! computes: a host ends bit-identical to one process per agent (tested).
 
-use crate::{Agent, CTL, EDGE, ENV_ALIVE, OBS, RESEND};
+use crate::inputs::{CTL, EDGE, ENV_ALIVE, OBS, RESEND};
+use crate::Agent;
 use common::protocol::agent::{AgentInput, AgentOutput};
 use common::protocol::wire::{ActBatch, Control, ControlKind, HostedAction, ObsBatch, Resend};
 use common::protocol::wire::{Peer, Want, Wanted};

@@ -6,7 +6,7 @@
 //! push-sum of a new member
 //! (`AgentCore::join`), like an agent whose join the scenario scripts.
 
-use crate::{CTL, ENV_ALIVE};
+use crate::inputs::{CTL, ENV_ALIVE};
 use common::protocol::membership::Decision;
 use common::protocol::wire::{Control, ControlKind, Status};
 use net::codec::decode;
