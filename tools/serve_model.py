@@ -37,7 +37,8 @@ serves the tabular scenario FILE (`dscp tabular` writes any built-in pairwise sc
 tools/tabular.py writes one from NumPy arrays). `--misbehave` makes it fail on purpose, for
 tests: `late:SECONDS` (answers steps that late), `short` (one reward missing), `error`,
 `crash:K` (the process dies at its K-th step question, unanswered), `crash-reset:K` (at its K-th
-reset question).
+reset question), `drop:K` and `drop-reset:K` (that question is dropped unanswered, as by a model
+killed while it answers, and the process serves on).
 """
 
 import argparse
@@ -206,8 +207,15 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
                 if misbehave and misbehave.startswith("crash-reset:") and resets[0] == int(misbehave.split(":", 1)[1]):
                     print(f"serve_model: crashing on purpose at reset question {resets[0]} (--misbehave)", flush=True)
                     os._exit(3)
+                if misbehave == f"drop-reset:{resets[0]}":
+                    print(f"serve_model: dropping reset question {resets[0]} unanswered (--misbehave)", flush=True)
+                    return
                 reply = model.reset(body)
             elif kind == "step":
+                if misbehave == f"drop:{steps[0] + 1}":
+                    steps[0] += 1
+                    print(f"serve_model: dropping step question {steps[0]} unanswered (--misbehave)", flush=True)
+                    return
                 reply = model.step(body)
                 steps[0] += 1
                 if misbehave and misbehave.startswith("crash:") and steps[0] == int(misbehave.split(":", 1)[1]):
@@ -296,7 +304,7 @@ def endpoints(args):
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     network_args(ap)
-    ap.add_argument("--misbehave", help="late:SECONDS, short, error, crash:K or crash-reset:K (tests)")
+    ap.add_argument("--misbehave", help="late:SECONDS, short, error, crash:K, crash-reset:K, drop:K or drop-reset:K (tests)")
     sub = ap.add_subparsers(dest="model", required=True)
     tab = sub.add_parser("tabular", help="serve a tabular scenario file")
     tab.add_argument("file")

@@ -4,7 +4,8 @@
 //!
 //! A model may hold state the queries do not carry (a simulator, a PettingZoo environment, the
 //! hello's graph): when the model has gone away since it last answered (a matching listener
-//! counts the times no queryable serves the key), the model that serves now is greeted again
+//! counts the times no queryable serves the key, and a question that ended without an answer
+//! counts as a departure: the listener may hear of it later), the model that serves now is greeted again
 //! and asked the questions of the episode in flight from its reset (one must appear within
 //! `--model-timeout`), and each answer must equal the one recorded (a model is a
 //! deterministic function of its queries); then the question goes on. So a model restarted
@@ -61,14 +62,17 @@ pub fn hello_of(setup: &Setup, run: &str) -> ModelHello {
 enum Failure {
     /// The model answered with an error, or an answer that is not valid: final.
     Refused(String),
-    /// No answer: no model serves the key, it left, or it took too long.
+    /// No answer: no model serves the key, or it took too long.
     Lost(String),
+    /// The query ended without an answer: the model that took it went away (SIGKILLed while
+    /// it answered, say) or dropped it. Asked again, from the reset, once a model serves.
+    Ended(String),
 }
 
 impl Failure {
     fn text(self) -> String {
         match self {
-            Failure::Refused(e) | Failure::Lost(e) => e,
+            Failure::Refused(e) | Failure::Lost(e) | Failure::Ended(e) => e,
         }
     }
 }
@@ -154,9 +158,13 @@ impl ModelClient {
             self.episode.clear();
         }
         let mut restarts = 0;
+        // The last question ended unanswered and the matching listener did not hear of a
+        // departure (it may hear of it later than the query ends): the model that serves now
+        // is treated as a new one all the same.
+        let mut ended = false;
         let reply = loop {
             let seen = self.gone.load(Ordering::SeqCst);
-            if seen != self.gone_seen {
+            if seen != self.gone_seen || ended {
                 // The model left since it last answered: the one serving now (it may hold
                 // another state, or none: not even the hello) is greeted and asked the
                 // episode again first (at a reset, only greeted: the episode is empty).
@@ -167,8 +175,11 @@ impl ModelClient {
                     self.episode.len()
                 );
                 match self.replay().await {
-                    Ok(()) => self.gone_seen = seen,
-                    Err(Failure::Lost(_)) => continue,
+                    Ok(()) => {
+                        self.gone_seen = seen;
+                        ended = false;
+                    }
+                    Err(Failure::Lost(_) | Failure::Ended(_)) => continue,
                     Err(Failure::Refused(e)) => return Err(e),
                 }
                 continue;
@@ -182,6 +193,17 @@ impl ModelClient {
                 // Answered, but the model went away meanwhile: ask again.
                 Ok(_) => another_restart(&mut restarts, q)?,
                 Err(Failure::Refused(e)) => return Err(e),
+                Err(Failure::Ended(e)) => {
+                    // Usually the model went away: the listener hears of it a moment later
+                    // (and one replay covers it). If it does not, the model dropped the
+                    // question, or the listener is slow: asked again all the same.
+                    let until = Instant::now() + Duration::from_millis(500);
+                    while self.gone.load(Ordering::SeqCst) == seen && Instant::now() < until {
+                        tokio::time::sleep(Duration::from_millis(20)).await;
+                    }
+                    ended = self.gone.load(Ordering::SeqCst) == seen;
+                    tracing::debug!("{e}: asking again");
+                }
                 Err(Failure::Lost(e)) => {
                     // Gone, or only late? The listener hears of a departure a moment later.
                     tokio::time::sleep(Duration::from_millis(200)).await;
@@ -276,9 +298,11 @@ impl ModelClient {
             self.timeout
         );
         // The first reply decides; a query that ends without one: the model took it and
-        // never answered, or left.
+        // left, or dropped it.
         let Ok(reply) = replies.recv_async().await else {
-            return Err(Failure::Lost(late));
+            return Err(Failure::Ended(format!(
+                "the query {what} on {key} ended without an answer (the model went away or dropped it)"
+            )));
         };
         match reply.result() {
             Ok(sample) => {

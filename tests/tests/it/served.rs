@@ -463,7 +463,9 @@ fn paper_files(dir: &Path) -> (PathBuf, PathBuf) {
 
 /// The Python model under a schedule (agent 4 leaves, an edge is added, 4 comes back): told
 /// the epoch in every query, it answers from its edges; the deployed run is bit-identical to
-/// the built-in model's in process under the same schedule.
+/// the built-in model's in process under the same schedule. The model drops its 100th step
+/// question unanswered (as one SIGKILLed while it answers would, before the env-server hears
+/// that it left): the episode is asked again from its reset.
 #[test]
 fn the_python_model_follows_membership_changes_bit_identically() {
     use common::protocol::membership::{Change, EdgeChange, Join};
@@ -501,11 +503,13 @@ fn the_python_model_follows_membership_changes_bit_identically() {
     let common = common_args(&scenario, "served-churn", &[]);
     let port = free_port();
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "0"])];
-    let _model = python_model(&dir, &tables, "served-churn", port, None, &[]);
+    let model = python_model(&dir, &tables, "served-churn", port, Some("drop:100"), &[]);
     for i in 0..10 {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
     expect_success(&mut procs, Duration::from_secs(120));
+    assert!(model.log_text().contains("dropping step question 100"));
+    assert_asked_again(&procs[0].log_text());
     let setup = Arc::new(paper.build().unwrap());
     let mut local = InProcess::with_membership(&setup, &paper.membership().unwrap()).unwrap();
     local.run_to(60).unwrap();
@@ -517,6 +521,18 @@ fn the_python_model_follows_membership_changes_bit_identically() {
     println!("the Python model across 3 membership changes: bit-identical to the built-in one");
 }
 
+/// The env-server's log after a question ended unanswered: the model serving then was greeted
+/// and asked the episode again (nemesis seed 92 trial 0: the run stopped there, the query had
+/// ended before the matching listener heard that the model was SIGKILLed).
+fn assert_asked_again(log: &str) {
+    assert!(
+        log.contains("greeting the one serving now") && log.contains("1 episodes asked again"),
+        "the env-server did not ask the dropped question again: {log}"
+    );
+}
+
+/// Bit-identical to the built-in model, with the 7th reset question dropped unanswered (asked
+/// again of the same model after its hello).
 #[test]
 fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model() {
     let _one = serial();
@@ -527,7 +543,7 @@ fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model(
     let common = common_args(&scenario, "served", &["--iterations", &it]);
     let port = free_port();
     let mut procs = vec![env_server(&dir, &common, port, &["--monitor-every", "20"])];
-    let _model = python_model(&dir, &tables, "served", port, None, &[]);
+    let model = python_model(&dir, &tables, "served", port, Some("drop-reset:7"), &[]);
     for i in 0..10 {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
@@ -537,7 +553,9 @@ fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model(
         builtin_bits(&spec("paper-path-planning"), iterations),
         "the Python-served run differs from the built-in model's"
     );
+    assert!(model.log_text().contains("dropping reset question 7"));
     let log = procs[0].log_text();
+    assert_asked_again(&log);
     let cost = log
         .lines()
         .find(|l| l.contains("served model:"))
