@@ -196,8 +196,10 @@ impl Host {
     }
 
     /// Before the start: early inputs are filed with the cores of the agents that wait for
-    /// `go` (a resumed agent keeps its own for later); then each of them gets `go`.
-    async fn wait_for_go(&mut self, join: Duration) -> Result<(), String> {
+    /// `go` (a resumed agent keeps its own for later); then each of them gets `go`. False:
+    /// the env-server says these agents left the run on request and were released (a process
+    /// restarted after the one that left had removed its checkpoint): nothing to do.
+    async fn wait_for_go(&mut self, join: Duration) -> Result<bool, String> {
         let deadline = Instant::now() + join;
         loop {
             let Some(m) = self.inbox.next_before(deadline).await else {
@@ -226,14 +228,19 @@ impl Host {
                             // without `go`.
                             s.agent.save_state()?;
                         }
-                        Ok(())
+                        Ok(true)
                     }
                     ControlKind::Abort => Err(format!(
                         "the env-server aborted the run before it started: {}",
                         c.reason.unwrap_or_default()
                     )),
                     ControlKind::Stop => Err("the env-server stopped the run before it started (a finished run of the same name?)".into()),
-                    ControlKind::Members => continue, // decisions come after the start
+                    // Decisions come after the start, but the env-server tells a process
+                    // of an agent out of the run for good so when its token appears.
+                    ControlKind::Members => match self.out_for_good(&c) {
+                        Some(result) => result,
+                        None => continue,
+                    },
                 };
             }
             for (k, d) in self.route(m) {
@@ -258,6 +265,36 @@ impl Host {
             }
             // (What the early inputs sent in memory waits for the start.)
         }
+    }
+
+    /// Whether the agents of this process are out of the run for good, by the decisions of
+    /// `c`: evicted (an error: a comeback is refused), or all left on request and released
+    /// (Ok(false): nothing to do).
+    fn out_for_good(&self, c: &Control) -> Option<Result<bool, String>> {
+        let ids: Vec<usize> = self.slots.iter().map(|s| s.agent.id).collect();
+        let who = match self.hosted {
+            true => format!("agents {ids:?}"),
+            false => format!("agent {}", ids[0]),
+        };
+        if let Some(d) = c
+            .decisions
+            .iter()
+            .find(|d| !d.requested && d.leave.iter().any(|i| ids.contains(i)))
+        {
+            return Some(Err(format!(
+                "the env-server removed {who} from run `{}` at iteration {} ({}); a comeback under this id is refused",
+                self.run,
+                d.at,
+                d.cause
+            )));
+        }
+        ids.iter().all(|i| c.released.contains(i)).then(|| {
+            tracing::info!(
+                "{who}: left run `{}` on request and released by the env-server; nothing to do (the process that left removed its checkpoint)",
+                self.run
+            );
+            Ok(false)
+        })
     }
 
     /// Slot k after the set-up: begins its next iteration, or waits to join, or is done.

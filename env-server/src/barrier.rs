@@ -162,6 +162,12 @@ impl Server {
                     );
                     return self.announce().await;
                 }
+                if self.released.contains(&id) && iteration > 0 {
+                    // Its process ended after it left (and removed its checkpoint), or was
+                    // killed just before it ended: a new one learns that it has nothing to do.
+                    tracing::info!("env-server: agent {id} came back after it left on request and was released: told so on ctl/members");
+                    self.announce().await?;
+                }
                 if let Some(other) = self.members.get(&id).filter(|o| **o != nonce) {
                     let other = other.clone();
                     let key = self.keys.alive_agent(id, &hash, &other);

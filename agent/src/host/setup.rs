@@ -361,8 +361,9 @@ pub(crate) async fn run(args: Args, custom: EnvFactory) -> Result<(), String> {
             }
         }
     }
-    if fresh {
-        h.wait_for_go(join).await?;
+    if fresh && !h.wait_for_go(join).await? {
+        let _ = session.close().await;
+        return Ok(());
     }
     h.save_host()?;
     for k in 0..h.slots.len() {

@@ -151,7 +151,10 @@ fn evicted_run(run: &str, also: Also) {
 /// A graceful leave (`agent --leave-at T`, as on SIGTERM): the agent asks the env-server,
 /// which removes it from the boundary after the episode in flight (nothing is redone); it
 /// sends its final status and exits 0; the run completes with the others, bit-identical to
-/// the replay of its log, the leaver's own final theta included.
+/// the replay of its log, the leaver's own final theta included. Started again with the same
+/// command while the run goes on (a supervisor restarting a process killed as it ended, its
+/// checkpoint removed: nemesis seed 93 trial 4, where it waited for the start and exited 1 at
+/// the run's end), it learns that it was released and exits 0.
 #[test]
 fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
     let _one = serial();
@@ -159,8 +162,26 @@ fn an_agent_that_asks_to_leave_leaves_at_the_next_boundary_and_exits_0() {
         3 => vec!["--leave-at".to_string(), "50".to_string()],
         _ => vec![],
     };
-    let (dir, file, _, _, mut procs) =
-        paper_deployment("leave-paper", 100, &["--monitor-every", "20"], leave);
+    let (dir, file, port, common, mut procs) =
+        paper_deployment("leave-paper", 200, &["--monitor-every", "20"], leave);
+    let first = procs[4].wait_for(Duration::from_secs(120));
+    assert!(
+        first.is_some_and(|s| s.success()),
+        "the leaver ended with {first:?}: {}",
+        tail(&procs[4].log_text(), 3000)
+    );
+    let mut again = agent(&dir, &common, port, 3, &["--leave-at", "50"]);
+    let status = again.wait_for(Duration::from_secs(60));
+    let text = again.log_text();
+    assert!(
+        status.is_some_and(|s| s.success()) && text.contains("released by the env-server"),
+        "agent 3 started again ended with {status:?}; log:\n{}",
+        tail(&text, 3000)
+    );
+    assert!(
+        procs[0].child.try_wait().unwrap().is_none(),
+        "the run ended before the test could start the leaver again"
+    );
     dscp_tests::deploy::expect_success(&mut procs, Duration::from_secs(300));
     let results = dir.join("results");
     let log_path = results.join("membership.jsonl");
