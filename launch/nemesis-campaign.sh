@@ -7,8 +7,9 @@
 # A round runs 10 trials of `--hosts --tls --partitions` (seed S), 9 of `--hosts` (S+1), 5 of
 # `--served --partitions` (S+2) and 5 of `--served --hosts` (S+3): 29 trials; round r takes
 # trials 10r.. (9r.., 5r..) of each seed, so R rounds are the first trials of four campaigns.
-# Without root the mixes run without --partitions. The binaries are copied into DIR/bin first
-# and the trials run those, so rebuilding the workspace meanwhile changes nothing. Each trial's
+# Without root the mixes run without --partitions. The binaries, tools/ and the scenario are
+# copied into DIR/bin first and the trials run those, so editing or rebuilding the workspace
+# meanwhile changes nothing (a failing trial's command is then run from DIR/bin). Each trial's
 # line goes to DIR/log.txt; a failing trial's line names the command that runs it again.
 # Exits non-zero if a trial failed.
 set -euo pipefail
@@ -27,8 +28,13 @@ done
 target="${CARGO_TARGET_DIR:-$root/target}"
 [ -x "$target/release/env-server" ] && [ -x "$target/release/agent" ] && [ -x "$target/release/dscp" ] \
   && [ -x "$target/release/dscp-acl" ] || cargo build --release -p agent -p env-server -p dscp -p dscp-net
-mkdir -p "$out/bin/release"
+# The build under test, frozen: the binaries, the tools (the checker, the served model) and
+# the scenario, so that editing or rebuilding the workspace meanwhile changes nothing.
+rm -rf "$out/bin"
+mkdir -p "$out/bin/release" "$out/bin/tools" "$out/bin/scenarios"
 for b in agent env-server dscp dscp-acl; do cp "$target/release/$b" "$out/bin/release/$b"; done
+cp tools/*.py "$out/bin/tools/"
+cp scenarios/paper-path-planning.json "$out/bin/scenarios/"
 part=""; [ "$(id -u)" = 0 ] && part=" --partitions"
 mixes=("10:--hosts --tls$part" "9:--hosts" "5:--served$part" "5:--served --hosts")
 : > "$out/log.txt"
@@ -38,7 +44,7 @@ for ((r = 0; r < rounds; r++)); do
   for i in "${!mixes[@]}"; do
     n="${mixes[$i]%%:*}" flags="${mixes[$i]#*:}"
     # shellcheck disable=SC2086 # the flags are words
-    python3 tools/nemesis.py --seed $((seed + i)) --first $((r * n)) --trials "$n" $flags \
+    python3 "$out/bin/tools/nemesis.py" --seed $((seed + i)) --first $((r * n)) --trials "$n" $flags \
       --target "$out/bin" --out "$out/mix-$i" 2>&1 | tee -a "$out/log.txt" || status=1
   done
 done
@@ -52,7 +58,7 @@ for l in lines:
     if l.startswith("nemesis: "):
         for n, key in re.findall(r"(\d+) (\w+)", l.split("faults: ", 1)[1].split(" (")[0]):
             total[key] = total.get(key, 0) + int(n)
-faults = sum(v for k, v in total.items() if k not in ("restarts", "env_restarts", "leaver_faults"))
+faults = sum(v for k, v in total.items() if k not in ("restarts", "env_restarts", "leaver_faults", "also_evicted"))
 print(f"campaign: {len(trials)} trials in {sys.argv[2]} s, {len(failed)} failed {failed}; faults: "
       + ", ".join(f"{v} {k}" for k, v in total.items()) + f" ({faults} in all)")
 EOF

@@ -46,7 +46,9 @@ From streams of their own (the draws above stay what they were for a seed):
            placement's three (their identities)
 
 The checker, per trial: every process still running at the end exits 0 (a leaver gone for good
-with 9); the run folder is complete; membership.jsonl records exactly the changes the schedule
+with 9; an agent the schedule killed, paused or cut off and that the env-server still saw gone
+for --evict-after, as a restart under a partition is, evicted and refused with 1: "also
+evicted"; any other eviction fails the trial); the run folder is complete; membership.jsonl records exactly the changes the schedule
 made (the leave, the eviction, the join, with the right ids; a move decided is an epoch whose
 cause names it, a move refused is named in the env-server's log); the final status given up
 is exactly the leaver's that died for good; the final theta of every agent but the evicted one
@@ -68,6 +70,7 @@ import argparse
 import json
 import os
 import random
+import re
 import shutil
 import signal
 import socket
@@ -491,11 +494,33 @@ def deploy(args, k, folder, plan, fault_seed, scenario, net):
     while watching[0] and env.alive() and time.time() < end:
         wait_until(time.time() + 0.1)
     failures = []
-    gone = (fates["evicted"] or []) + fates["missing"]
+    try:
+        env.p.wait(timeout=max(0.1, end - time.time()))
+    except subprocess.TimeoutExpired:
+        pass  # (reported below)
+    # An agent the schedule took away otherwise (killed and restarted, paused, its host cut
+    # off) may have been gone for --evict-after all the same, as the env-server saw it (a
+    # restart during a partition connects after TCP's backoff): evicted, it is refused when
+    # it comes back (exit 1). Any other eviction is a failure.
+    exposed = set(fates["restarted"])
+    for e in plan["events"]:
+        if e["kind"] == "pause":
+            exposed |= set(e["agents"])
+        elif e["kind"] == "partition":
+            exposed |= {i for i, p in agents.items() if host_of(p.ids) == e["host"]}
+    fates["also_evicted"] = []
+    for i in sorted(evictions(results) - set(fates["evicted"] or [])):
+        if i in exposed:
+            fates["also_evicted"].append(i)
+        else:
+            failures.append(f"the env-server evicted agent {i}, which the schedule never killed, paused or cut off")
+    gone = (fates["evicted"] or []) + fates["missing"] + fates["also_evicted"]
     if leaver is not None and not leaver.alive() and fates["leaver"] == "killed after leaving":
         gone.append(leaver.ids[0])  # killed when the run was over: no exit status to check
     procs = [env] + unique(p for i, p in agents.items() if i not in gone)
     want = {id(leaver): 9} if fates["missing"] else {}
+    refused = {id(agents[i]) for i in fates["also_evicted"]}
+    want.update({k: 1 for k in refused})
     for p in [env] + unique(agents.values()):
         if id(p) in want or p in procs:
             try:
@@ -505,12 +530,24 @@ def deploy(args, k, folder, plan, fault_seed, scenario, net):
                 continue
             if code != want.get(id(p), 0):
                 failures.append(f"{p.name} exited {code}, not {want.get(id(p), 0)}: {last_error(p.logs())}")
+            elif id(p) in refused and "a comeback under this id is refused" not in p.logs():
+                failures.append(f"{p.name} exited 1, but not refused as evicted: {last_error(p.logs())}")
     for p in [env] + unique(agents.values()) + ([model] if model else []):
         if p.alive():
             p.kill()
     if failures:
         return plan, fates, failures, folder
     return plan, fates, check(args, plan, fates, scenario, results, folder, [env] + unique(agents.values())), folder
+
+
+def evictions(results):
+    """The ids the env-server evicted (the causes of membership.jsonl's epochs)."""
+    log = os.path.join(results, "membership.jsonl")
+    out = set()
+    for line in (open(log).read().splitlines() if os.path.exists(log) else []):
+        for ids in re.findall(r"evicted \[([\d, ]+)\]", json.loads(line).get("cause", "")):
+            out |= {int(i) for i in ids.split(",")}
+    return out
 
 
 def last_error(text):
@@ -532,7 +569,8 @@ def check(args, plan, fates, scenario, results, folder, procs):
         removed |= set(a["members"]) - set(b["members"])
         added |= set(b["members"]) - set(a["members"])
     scripted = {plan["script"]["agent"]} if plan["script"] else set()  # out, then back
-    want_removed = set(fates["evicted"] or []) | ({fates["left"]} if fates["left"] is not None else set()) | scripted
+    want_removed = (set(fates["evicted"] or []) | set(fates["also_evicted"]) | scripted
+                    | ({fates["left"]} if fates["left"] is not None else set()))
     want_added = ({fates["joined"]} if fates["joined"] is not None else set()) | scripted
     if removed != want_removed or added != want_added:
         failures.append(f"membership.jsonl removes {sorted(removed)} and adds {sorted(added)}; the schedule "
@@ -556,7 +594,7 @@ def check(args, plan, fates, scenario, results, folder, procs):
         return failures + [f"the replay failed: {r.stderr.strip()[-300:]}"]
     bits = lambda path: [[float.hex(x) for x in row] for row in json.load(open(os.path.join(path, "final_theta.json")))["theta"]]
     deployed, local = bits(results), bits(replay)
-    gone = (fates["evicted"] or []) + fates["missing"]
+    gone = (fates["evicted"] or []) + fates["missing"] + fates["also_evicted"]
     differ = [i for i in range(len(local)) if i not in gone and (i >= len(deployed) or deployed[i] != local[i])]
     if differ:
         failures.append(f"final theta of agents {differ} differs from the replay's")
@@ -572,7 +610,7 @@ def check(args, plan, fates, scenario, results, folder, procs):
     bad = [t for t, row in dm.items() if lm.get(t) != row]
     if bad:
         failures.append(f"metrics.csv rows of iterations {bad[:5]} differ from the replay's")
-    if len(dm) + (1 if fates["evicted"] is not None else 0) < len(lm):
+    if len(dm) + (1 if fates["evicted"] is not None or fates["also_evicted"] else 0) < len(lm):
         failures.append(f"{len(dm)} metrics rows deployed, {len(lm)} replayed")
     fates["rows"] = len(dm)
     rejected = [l for p in procs for l in p.logs().splitlines() if "rejected input" in l]
@@ -618,7 +656,8 @@ def main():
     if args.partitions and os.geteuid() != 0:
         ap.error("--partitions needs root (network namespaces: ip netns)")
     total = {"kills": 0, "restarts": 0, "env_restarts": 0, "pauses": 0, "evictions": 0, "joins": 0, "leaves": 0,
-             "moves": 0, "scripted": 0, "partitions": 0, "model_restarts": 0, "leaver_faults": 0, "lost": 0, "duplicated": 0, "delayed": 0}
+             "moves": 0, "scripted": 0, "partitions": 0, "model_restarts": 0, "leaver_faults": 0, "also_evicted": 0,
+             "lost": 0, "duplicated": 0, "delayed": 0}
     failed = []
     started = time.time()
     for k in range(args.first, args.first + args.trials):
@@ -631,6 +670,7 @@ def main():
         total["leaver_faults"] += fates["leaver"] is not None
         total["scripted"] += plan["script"] is not None
         total["evictions"] += fates["evicted"] is not None
+        total["also_evicted"] += len(fates.get("also_evicted", []))
         total["joins"] += fates["joined"] is not None
         total["leaves"] += fates["left"] is not None
         total["moves"] += isinstance(fates["moved"], int)
@@ -638,7 +678,9 @@ def main():
             total[key] += n
         what = ((f"hosts {plan['hosts']}, " if plan["hosts"] else "") +
                 f"{fates['kills']} killed ({fates['env_restarts']} env-server restarts), {fates['pauses']} paused, "
-                f"evicted {fates['evicted']}, joined {fates['joined']}, left {fates['left']}, moved {fates['moved']}, "
+                f"evicted {fates['evicted']}, "
+                + (f"also evicted {fates['also_evicted']} (gone --evict-after), " if fates.get("also_evicted") else "")
+                + f"joined {fates['joined']}, left {fates['left']}, moved {fates['moved']}, "
                 + (f"leaver {fates['leaver']}, " if fates["leaver"] else "")
                 + (f"scripted {plan['script']['changes'][0]['leave']} out {plan['script']['changes'][0]['at']}-"
                    f"{plan['script']['changes'][1]['at']}, " if plan["script"] else "")
