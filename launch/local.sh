@@ -183,10 +183,12 @@ common_args=(--scenario "$scenario" --run "$run" "${overrides[@]}")
 start_process() { # k: 0 for the env-server, i + 1 for agent i
   local k=$1
   if [ "$k" = 0 ]; then
-    local evict=()
+    local evict=() snap=()
     [ -z "$evict_after" ] || evict=(--evict-after "$evict_after")
+    # A SUMO run's theta at every monitor point, judged on the whole demand after the run.
+    [ "${sumo:-0}" = 0 ] || [ "$monitor_every" = 0 ] || snap=(--theta-snapshots)
     "$env_bin" "${common_args[@]}" --listen "$endpoint" --out "$out" --monitor-every "$monitor_every" \
-      "${evict[@]}" "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
+      "${evict[@]}" "${snap[@]}" "${env_config[@]}" >> "$out/logs/env-server.log" 2>&1 &
   elif [ "$hosts" -gt 0 ]; then
     local h ids
     read -r h ids <<< "${procs[k - 1]}"
@@ -318,7 +320,18 @@ print(f"local.sh: {s['scenario']}: {s['iterations']} iterations, {s['wall_time_s
       f"{s['iterations_per_s']:.1f} it/s; J: {start} -> {end}{members}; "
       f"rejected inputs: {s['dropped']}; results in {s['run_dir']}")
 EOF
-# A SUMO run's policy judged on the whole demand against theta = 0 (docs/TRAFFIC.md).
-if [ "${sumo:-0}" = 1 ] && [ -s "$out/final_theta.json" ]; then
+# A SUMO run's policy judged on the whole demand at every monitor point, theta = 0 the first
+# (docs/TRAFFIC.md): policy_eval.csv and its plots; without telemetry only the final theta.
+if [ "${sumo:-0}" = 1 ] && [ -d "$out/policy_eval" ]; then
+  "$bin/dscp" policy-eval "$out"
+  python3 - "$out/policy_eval.csv" <<'EOF2'
+import csv, sys
+rows = list(csv.DictReader(open(sys.argv[1])))
+a, b = rows[0], rows[-1]
+print(f"local.sh: delay on the whole demand (SUMO seeds 901,902): {float(a['delay']):.2f} s at iteration {a['iteration']} -> "
+      f"{float(b['delay']):.2f} s at iteration {b['iteration']}; trips {float(a['trips']):.0f} -> {float(b['trips']):.0f} "
+      f"(policy_eval.csv; the classical controllers: tools/sumo_model.py report)")
+EOF2
+elif [ "${sumo:-0}" = 1 ] && [ -s "$out/final_theta.json" ]; then
   python3 tools/sumo_model.py judge "$scenario" "$out/final_theta.json" --json "$out/judged.json"
 fi

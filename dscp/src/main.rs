@@ -57,6 +57,9 @@ enum Command {
     Bias(bias::BiasArgs),
     /// Redraw the plots of a run folder from its metrics.csv.
     Plot { run_dir: PathBuf },
+    /// Judge a run folder's snapshots of theta (`env-server --theta-snapshots`) that
+    /// policy_eval.csv lacks, as `dscp run --policy-eval` does in process.
+    PolicyEval(policy_eval::JudgeArgs),
     /// Fuzzing at scale: mutated inputs of every key kind into the cores (`cores`) or into a
     /// running deployment (`wire`); `launch/fuzz.sh` runs both.
     Fuzz(fuzz::FuzzArgs),
@@ -311,9 +314,9 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 started.elapsed().as_secs_f64()
             );
             if let Some(path) = out {
-                run::write_json(
+                common::run::record::write_json(
                     &path,
-                    &run::final_theta_record(&setup, &found.theta, found.steps),
+                    &common::run::record::theta_record(&setup, &found.theta, found.steps),
                 )?;
             }
             Ok(())
@@ -366,6 +369,7 @@ fn dispatch(cli: Cli) -> Result<(), String> {
                 }
             }
         }
+        Command::PolicyEval(a) => policy_eval::judge_run(&a),
         Command::Plot { run_dir } => {
             let rows = run::read_metrics(&run_dir.join("metrics.csv"))?;
             let name = run_dir

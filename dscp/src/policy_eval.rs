@@ -7,10 +7,15 @@
 //! averaged). Each becomes a row of `<run>/policy_eval.csv` (iteration, wall_time_s, the
 //! numbers in the columns of the first answer) and a plot per column. The command sees
 //! theta only: it cannot change the run, whose bits stay those of a run without it.
+//!
+//! A deployed run (`env-server --theta-snapshots`) writes the same snapshots at its monitor
+//! points, and `dscp policy-eval RUN` judges them afterwards (or while it runs) with the same
+//! command into the same file: the env-server never waits for a judge.
 
 use crate::plot::{line_chart, Chart, Series};
 use common::model::params::Params;
 use common::protocol::scenario::Setup;
+use common::run::record;
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -22,7 +27,7 @@ pub struct PolicyEval {
     columns: Option<Vec<String>>,
 }
 
-const CSV: &str = "policy_eval.csv";
+const CSV: &str = record::JUDGED;
 
 impl PolicyEval {
     /// `dir`: the run folder. A resumed run keeps the rows it had (their columns too).
@@ -42,9 +47,10 @@ impl PolicyEval {
         })
     }
 
-    /// Forgets the rows of an earlier run in the same folder (a run from the start).
+    /// Forgets the snapshots and rows of an earlier run in the same folder (a run from the
+    /// start).
     pub fn start_afresh(&mut self) {
-        let _ = std::fs::remove_file(self.dir.join(CSV));
+        record::clear_snapshots(&self.dir);
         self.columns = None;
     }
 
@@ -60,9 +66,20 @@ impl PolicyEval {
         t: u64,
         wall: f64,
     ) -> Result<(), String> {
-        let folder = self.dir.join("policy_eval");
-        let theta = folder.join(format!("theta-{t}.json"));
-        crate::run::write_json(&theta, &crate::run::final_theta_record(setup, thetas, t))?;
+        let theta = record::write_snapshot(&self.dir, setup, thetas, t)?;
+        self.judge(&theta, t, wall)
+    }
+
+    /// The iterations that have a row already.
+    pub fn judged(&self) -> Vec<u64> {
+        let text = std::fs::read_to_string(self.dir.join(CSV)).unwrap_or_default();
+        let first = |l: &str| l.split(',').next()?.parse().ok();
+        text.lines().skip(1).filter_map(first).collect()
+    }
+
+    /// Runs the command on the snapshot `theta` of iteration t and appends its row.
+    pub fn judge(&mut self, theta: &Path, t: u64, wall: f64) -> Result<(), String> {
+        let folder = record::snapshots(&self.dir);
         let out = folder.join(format!("eval-{t}.json"));
         let log = folder.join(format!("eval-{t}.log"));
         let file = std::fs::File::create(&log)
@@ -71,7 +88,7 @@ impl PolicyEval {
         let status = Command::new("sh")
             .arg("-c")
             .arg(&self.command)
-            .env("DSCP_THETA", &theta)
+            .env("DSCP_THETA", theta)
             .env("DSCP_ITERATION", t.to_string())
             .env("DSCP_EVAL_OUT", &out)
             .stdout(file)
@@ -197,4 +214,97 @@ fn read_answer(path: &Path) -> Result<Vec<(String, f64)>, String> {
             (k, mean)
         })
         .collect())
+}
+
+/// `dscp policy-eval RUN`: the snapshots of theta in a run folder that policy_eval.csv lacks,
+/// judged with the policy evaluation of `dscp run`.
+#[derive(clap::Args)]
+pub struct JudgeArgs {
+    /// The run folder (a deployed run's with `env-server --theta-snapshots`, or `dscp run`'s).
+    run_dir: PathBuf,
+    /// The command (as `dscp run --policy-eval`). Default: the scenario's own (a SUMO
+    /// scenario: the delay on the whole demand), found from the run's config.json.
+    #[arg(long)]
+    command: Option<String>,
+    /// Judge only the snapshots at multiples of this (and at 0 and the last iteration).
+    #[arg(long, default_value_t = 1)]
+    every: u64,
+}
+
+pub fn judge_run(a: &JudgeArgs) -> Result<(), String> {
+    let dir = &a.run_dir;
+    let config_path = dir.join("config.json");
+    let config: serde_json::Value = std::fs::read_to_string(&config_path)
+        .map_err(|e| format!("cannot read {}: {e}", config_path.display()))
+        .and_then(|t| {
+            serde_json::from_str(&t)
+                .map_err(|e| format!("{}: not JSON: {e}", config_path.display()))
+        })?;
+    let spec: common::protocol::scenario::ScenarioSpec =
+        serde_json::from_value(config["scenario"].clone())
+            .map_err(|e| format!("{}: field `scenario`: {e}", config_path.display()))?;
+    let total = spec.iterations;
+    let name = spec.name.clone();
+    let command = match &a.command {
+        Some(c) => c.clone(),
+        None => {
+            let file = config["scenario_file"].as_str().ok_or_else(|| {
+                format!(
+                    "{}: no field `scenario_file`: give --command",
+                    config_path.display()
+                )
+            })?;
+            let setup = spec
+                .build_with(common::protocol::scenario::no_custom_env)
+                .map_err(|e| format!("{}: field `scenario`: {e}", config_path.display()))?;
+            crate::remote_model::default_policy_eval(&setup, Path::new(file)).ok_or_else(|| {
+                format!("scenario {file} names no policy evaluation of its own: give --command")
+            })?
+        }
+    };
+    let snapshots = record::snapshot_iterations(dir);
+    if snapshots.is_empty() {
+        return Err(format!(
+            "{}: no snapshots of theta (run the env-server with --theta-snapshots)",
+            record::snapshots(dir).display()
+        ));
+    }
+    let walls = wall_times(&dir.join("metrics.csv"));
+    let mut pe = PolicyEval::new(command, a.every, dir)?;
+    let done = pe.judged();
+    let todo: Vec<u64> = snapshots
+        .into_iter()
+        .filter(|&t| !done.contains(&t) && (t == 0 || pe.due(t, total)))
+        .collect();
+    for &t in &todo {
+        let wall = walls
+            .iter()
+            .find(|(i, _)| *i == t)
+            .map_or(f64::NAN, |(_, w)| *w);
+        pe.judge(&record::snapshot(dir, t), t, wall)?;
+    }
+    pe.plot(&name)?;
+    println!(
+        "policy-eval: {} snapshots judged, {} judged before; rows in {}",
+        todo.len(),
+        done.len(),
+        dir.join(CSV).display()
+    );
+    Ok(())
+}
+
+/// (iteration, wall_time_s) of each row of a metrics.csv (none if it cannot be read).
+fn wall_times(path: &Path) -> Vec<(u64, f64)> {
+    let text = std::fs::read_to_string(path).unwrap_or_default();
+    let mut lines = text.lines();
+    let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
+    let Some(c) = head.iter().position(|h| *h == "wall_time_s") else {
+        return Vec::new();
+    };
+    lines
+        .filter_map(|l| {
+            let v: Vec<&str> = l.split(',').collect();
+            Some((v.first()?.parse().ok()?, v.get(c)?.parse().ok()?))
+        })
+        .collect()
 }

@@ -25,6 +25,7 @@ use std::time::Instant;
 use common::protocol::epochs::EpochSetups;
 use common::protocol::membership::Membership;
 use common::run::metrics::{csv_row, EstimationError, Row, METRICS_HEADER};
+use common::run::record::{theta_record, write_json};
 
 #[derive(Clone, Debug, Serialize)]
 pub struct RunOptions {
@@ -250,7 +251,7 @@ pub fn run(spec: ScenarioSpec, setup: Arc<Setup>, opts: &RunOptions) -> Result<S
     let thetas = sim.thetas();
     write_json(
         &dir.join("final_theta.json"),
-        &final_theta_record(&setup, &thetas, total),
+        &theta_record(&setup, &thetas, total),
     )?;
     plot_rows(&dir, &rows, &setup.spec.name)?;
     if let Some(pe) = &policy_eval {
@@ -425,16 +426,6 @@ fn config_record(s: &Setup, opts: &RunOptions, horizon: Option<usize>) -> serde_
         "schema_version": common::protocol::wire::SCHEMA_VERSION,
         "dscp_version": env!("CARGO_PKG_VERSION"),
     })
-}
-
-pub fn final_theta_record(s: &Setup, thetas: &Params, iterations: u64) -> serde_json::Value {
-    let rows: Vec<&[f64]> = (0..thetas.n()).map(|i| thetas.row(i)).collect();
-    serde_json::json!({ "scenario_hash": s.hash, "iterations": iterations, "theta": rows })
-}
-
-pub fn write_json(path: &Path, v: &impl Serialize) -> Result<(), String> {
-    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
-    std::fs::write(path, text + "\n").map_err(|e| format!("cannot write {}: {e}", path.display()))
 }
 
 /// Reads metrics.csv rows as [iteration, J, grad_norm, estimation_error,

@@ -67,6 +67,10 @@ pub struct Args {
     /// The telemetry reveals every agent's parameters to this process.
     #[arg(long, default_value_t = 100)]
     monitor_every: u64,
+    /// Write theta of every monitor point (and of iteration 0) to <out>/policy_eval/theta-<t>.json,
+    /// the snapshots `dscp policy-eval RUN` judges (as `dscp run --policy-eval` does in process).
+    #[arg(long)]
+    theta_snapshots: bool,
     /// Seconds to wait for all agents (and watchers) to join.
     #[arg(long, default_value_t = 60.0)]
     join_timeout: f64,

@@ -9,6 +9,7 @@ use common::protocol::epochs::EpochSetups;
 use common::protocol::scenario::Setup;
 use common::protocol::wire::{self, Status};
 use common::run::metrics::{csv_row, estimation_error, ReturnWindow, Row, METRICS_HEADER};
+use common::run::record::{self, write_json};
 use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::Write;
@@ -33,6 +34,8 @@ pub struct Monitor<'a> {
     returns: ReturnWindow,
     /// Monitor points whose row cannot be made (an agent removed before its report came).
     given_up: Vec<u64>,
+    /// `--theta-snapshots`: theta of every monitor point into `<out>/policy_eval/`.
+    snapshots: bool,
 }
 
 /// What a restarted env-server needs to continue the telemetry (part of its checkpoint).
@@ -60,6 +63,9 @@ impl<'a> Monitor<'a> {
         restored: Option<MonitorState>,
     ) -> Result<Monitor<'a>, String> {
         let setup: &'a Setup = epochs.at(0);
+        if args.theta_snapshots && every == 0 {
+            return Err("--theta-snapshots needs telemetry (--monitor-every K > 0): the snapshots are theta at the monitor points".into());
+        }
         let config = serde_json::json!({
             "scenario": setup.spec,
             "scenario_file": args.common.scenario,
@@ -89,6 +95,7 @@ impl<'a> Monitor<'a> {
             rows: Vec::new(),
             returns: ReturnWindow::default(),
             given_up: Vec::new(),
+            snapshots: args.theta_snapshots,
         };
         {
             // Without telemetry metrics.csv still gets the Monte Carlo J of the env-server's
@@ -134,6 +141,10 @@ impl<'a> Monitor<'a> {
                         1.0,
                         setup.n_members() as f64,
                     ]);
+                    if m.snapshots {
+                        record::clear_snapshots(dir);
+                        record::write_snapshot(dir, setup, &setup.initial_params(), 0)?;
+                    }
                 }
             }
             for row in &m.rows {
@@ -367,6 +378,10 @@ impl<'a> Monitor<'a> {
             let csv = self.csv.as_mut().expect("telemetry on");
             writeln!(csv, "{}", csv_row(&row)).map_err(|e| e.to_string())?;
             csv.flush().map_err(|e| e.to_string())?;
+            if self.snapshots {
+                // Rows of ids that are not members are 0, as in final_theta.json.
+                record::write_snapshot(&self.dir, self.setup, &after, t)?;
+            }
             self.rows.push(row);
             // With lost messages rows may complete out of order; keep them sorted.
             self.rows.sort_by(|a, b| a[0].total_cmp(&b[0]));
@@ -518,9 +533,4 @@ impl<'a> Monitor<'a> {
             self.dir.display()
         ))
     }
-}
-
-fn write_json(path: &Path, v: &serde_json::Value) -> Result<(), String> {
-    let text = serde_json::to_string_pretty(v).map_err(|e| e.to_string())?;
-    std::fs::write(path, text + "\n").map_err(|e| format!("cannot write {}: {e}", path.display()))
 }

@@ -1,5 +1,5 @@
 //! Running: the in-process runner (`sim`: every core of a run over a simulated network),
-//! metrics of a run (`metrics`), the methods DSCP is compared with (`baselines`: DPG, SAC,
+//! metrics of a run (`metrics`), the JSON records of its folder (`record`), the methods DSCP is compared with (`baselines`: DPG, SAC,
 //! exact ascent) and the command-line flags the binaries share (`cli`). Imports from every
 //! layer below.
 
@@ -7,4 +7,5 @@ pub mod baselines;
 #[cfg(feature = "cli")]
 pub mod cli;
 pub mod metrics;
+pub mod record;
 pub mod sim;

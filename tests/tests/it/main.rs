@@ -32,6 +32,7 @@ mod moves;
 mod multihost;
 mod net_units;
 mod observed;
+mod policy_eval;
 mod pushsum;
 mod served;
 mod sumo;
