@@ -194,14 +194,21 @@ def serve(model, connect, prefix="dscp", run="paper", config=None, misbehave=Non
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
     key = f"{prefix}/{run}/model/*"
-    answered, steps, resets = [0], [0], [0]
+    answered, steps, resets, greeted = [0], [0], [0], [False]
 
     def on_query(query):
         kind = str(query.key_expr).rsplit("/", 1)[-1]
         try:
             body = json.loads(bytes(query.payload.to_bytes())) if query.payload is not None else {}
+            if kind != "info" and not greeted[0]:
+                # Restarted since the hello: the env-server greets this process and asks it the
+                # episode again (common::protocol::served::NOT_GREETED).
+                print(f"serve_model: asked {kind} before model/info (not greeted): answered so", flush=True)
+                query.reply_err(f"not greeted: this model process has not been asked model/info yet (asked {kind})")
+                return
             if kind == "info":
                 reply = model.info(body)
+                greeted[0] = True
             elif kind == "reset":
                 resets[0] += 1
                 if misbehave and misbehave.startswith("crash-reset:") and resets[0] == int(misbehave.split(":", 1)[1]):

@@ -4,15 +4,16 @@
 //!
 //! A model may hold state the queries do not carry (a simulator, a PettingZoo environment, the
 //! hello's graph): when the model has gone away since it last answered (a matching listener
-//! counts the times no queryable serves the key, and a question that ended without an answer
-//! counts as a departure: the listener may hear of it later), the model that serves now is greeted again
+//! counts the times no queryable serves the key; a question that ended without an answer, or
+//! that the model answered `NOT_GREETED`, counts as a departure too: the listener may hear of
+//! it late or not at all), the model that serves now is greeted again
 //! and asked the questions of the episode in flight from its reset (one must appear within
 //! `--model-timeout`), and each answer must equal the one recorded (a model is a
 //! deterministic function of its queries); then the question goes on. So a model restarted
 //! mid-episode leaves the run bit-identical.
 
 use common::protocol::scenario::{EnvSpec, Setup};
-use common::protocol::served::{ModelHello, ModelInfo, ModelQuery, ModelReply};
+use common::protocol::served::{ModelHello, ModelInfo, ModelQuery, ModelReply, NOT_GREETED};
 use serde::de::DeserializeOwned;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -110,11 +111,14 @@ impl ModelClient {
         }
         let gone = Arc::new(AtomicU64::new(0));
         let count = gone.clone();
+        // A test fault (docs/TESTING.md): the listener hears no departure, so that a restart
+        // is found by the question that ends unanswered or the model's `NOT_GREETED` alone.
+        let deaf = std::env::var_os("DSCP_FAULT_DEAF_MODEL_LISTENER").is_some();
         let step = &queriers.last().expect("the step querier").1;
         let listener = step
             .matching_listener()
             .callback(move |m: zenoh::matching::MatchingStatus| {
-                if !m.matching() {
+                if !m.matching() && !deaf {
                     count.fetch_add(1, Ordering::SeqCst);
                 }
             })
@@ -320,6 +324,13 @@ impl ModelClient {
                 // zenoh's own reply when the time is up.
                 if text.contains("Timeout") {
                     return Err(Failure::Lost(late));
+                }
+                // A model that restarted since the hello (the matching listener may not hear
+                // of every departure: nemesis seed 92 trial 0 under partitions).
+                if text.contains(NOT_GREETED) {
+                    return Err(Failure::Ended(format!(
+                        "the model serving {key} answered {what}: {text}"
+                    )));
                 }
                 Err(Failure::Refused(format!(
                     "the model on {key} answered {what} with an error: {text}"

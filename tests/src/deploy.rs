@@ -189,6 +189,17 @@ pub fn env_server(dir: &Path, common: &[String], port: u16, extra: &[&str]) -> P
 
 /// The env-server listening on `endpoint` only (e.g. `tls/127.0.0.1:P`).
 pub fn env_server_at(dir: &Path, common: &[String], endpoint: &str, extra: &[&str]) -> Proc {
+    env_server_with_env(dir, common, endpoint, extra, &[])
+}
+
+/// `env_server_at` with environment variables set (the test faults of docs/TESTING.md).
+pub fn env_server_with_env(
+    dir: &Path,
+    common: &[String],
+    endpoint: &str,
+    extra: &[&str],
+    env: &[(&str, &str)],
+) -> Proc {
     let mut args = common.to_vec();
     args.extend([
         "--listen".into(),
@@ -197,11 +208,12 @@ pub fn env_server_at(dir: &Path, common: &[String], endpoint: &str, extra: &[&st
         dir.join("results").display().to_string(),
     ]);
     args.extend(extra.iter().map(|s| s.to_string()));
-    Proc::spawn(
+    Proc::spawn_with_env(
         "env-server",
         "env-server",
         &args,
         dir.join("env-server.log"),
+        env,
     )
 }
 

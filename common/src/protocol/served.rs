@@ -17,12 +17,19 @@
 //! A model over states that are not enumerable (`n_features` in the scenario) holds its
 //! states itself: its queries carry no `states`, and it answers `features` =
 //! phi_i(s_{i,tau+1}) (phi_i(s_{i,0}) for a reset), F numbers per agent, instead of `next`.
+//!
+//! A model asked `reset` or `step` before any `info` (a process restarted since the hello)
+//! answers an error containing `NOT_GREETED`: the env-server then greets it and asks it the
+//! episode again from its reset (net/src/model.rs), whether or not it heard that the model left.
 
 use crate::learn::estimator;
 use crate::model::env::served::ServedEnv;
 use crate::model::env::FactoredEnv;
 use crate::model::rng;
 use serde::{Deserialize, Serialize};
+
+/// In a model's error answer: it has not been asked `model/info` (it restarted since).
+pub const NOT_GREETED: &str = "not greeted";
 
 /// The first query of a run (`model/info`): what the model may want to know of the problem.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]

@@ -574,6 +574,70 @@ fn the_paper_scenario_served_from_python_is_bit_identical_to_the_built_in_model(
     );
 }
 
+/// A model SIGKILLed while the env-server waits for an agent (agent 0 stopped) and another
+/// started, with the env-server's matching listener deaf (the test fault
+/// DSCP_FAULT_DEAF_MODEL_LISTENER: under the nemesis's partitions, seed 92 trial 0, no
+/// departure was heard and the new model was asked a step without its hello): the new model
+/// answers `not greeted`, is greeted and asked the episode again; the run is bit-identical.
+#[test]
+fn a_model_restarted_unheard_answers_not_greeted_and_is_greeted_again() {
+    let _one = serial();
+    let run = "served-unheard";
+    let dir = temp_dir(run);
+    let (tables, scenario) = paper_files(&dir);
+    let iterations = 60u64;
+    let common = common_args(&scenario, run, &["--iterations", "60"]);
+    let port = free_port();
+    let endpoint = format!("tcp/127.0.0.1:{port}");
+    let deaf = [("DSCP_FAULT_DEAF_MODEL_LISTENER", "1")];
+    let env = dscp_tests::deploy::env_server_with_env(&dir, &common, &endpoint, &[], &deaf);
+    let mut procs = vec![env];
+    let mut first = python_model(&dir, &tables, run, port, None, &[]);
+    for i in 0..10 {
+        procs.push(agent(&dir, &common, port, i, &[]));
+    }
+    assert!(
+        procs[0].wait_log("env-server: iteration", Duration::from_secs(60)),
+        "no progress: {}",
+        procs[0].log_text()
+    );
+    let signal = |sig: &str, p: &Proc| {
+        let pid = p.child.id().to_string();
+        assert!(Command::new("kill")
+            .args([sig, &pid])
+            .status()
+            .unwrap()
+            .success());
+    };
+    // The env-server waits for agent 0's action: no question is in flight once it has stopped.
+    signal("-STOP", &procs[1]);
+    std::thread::sleep(Duration::from_millis(500));
+    first.child.kill().unwrap();
+    let _ = first.child.wait();
+    let second_dir = dir.join("second");
+    std::fs::create_dir_all(&second_dir).unwrap();
+    let second = python_model(&second_dir, &tables, run, port, None, &[]);
+    assert!(
+        second.wait_log("serving", Duration::from_secs(60)),
+        "{}",
+        second.log_text()
+    );
+    std::thread::sleep(Duration::from_millis(500));
+    signal("-CONT", &procs[1]);
+    expect_success(&mut procs, Duration::from_secs(120));
+    assert_eq!(
+        final_theta_bits(&dir.join("results")),
+        builtin_bits(&spec("paper-path-planning"), iterations),
+        "the run with a model restarted unheard differs from the built-in model's"
+    );
+    assert!(
+        second.log_text().contains("not greeted"),
+        "{}",
+        second.log_text()
+    );
+    assert!(procs[0].log_text().contains("greeting the one serving now"));
+}
+
 /// The env-server with a model that misbehaves (or none): it must fail with `want` in its log
 /// within `limit`, and every process must exit.
 fn failing_run(tag: &str, misbehave: Option<&str>, model: bool, want: &str, limit: Duration) {
