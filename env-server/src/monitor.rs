@@ -188,6 +188,12 @@ impl<'a> Monitor<'a> {
             }
         }
         self.rows.retain(|r| (r[0] as u64) < b || r[0] == 0.0);
+        if self.snapshots {
+            // Redone: theta there is written again when its row is, if it is.
+            for &t in &dropped {
+                let _ = std::fs::remove_file(record::snapshot(&self.dir, t));
+            }
+        }
         self.returns.truncate(b);
         self.pending.retain(|&t, _| t < b);
         let lost: Vec<u64> = self
