@@ -269,7 +269,8 @@ pub fn judge_run(a: &JudgeArgs) -> Result<(), String> {
             record::snapshots(dir).display()
         ));
     }
-    let walls = wall_times(&dir.join("metrics.csv"));
+    // metrics.csv's wall_time_s (column 4) at each row (none if it cannot be read).
+    let walls = crate::run::read_metrics(&dir.join("metrics.csv")).unwrap_or_default();
     let mut pe = PolicyEval::new(command, a.every, dir)?;
     let done = pe.judged();
     let todo: Vec<u64> = snapshots
@@ -279,8 +280,8 @@ pub fn judge_run(a: &JudgeArgs) -> Result<(), String> {
     for &t in &todo {
         let wall = walls
             .iter()
-            .find(|(i, _)| *i == t)
-            .map_or(f64::NAN, |(_, w)| *w);
+            .find(|r| r[0] as u64 == t)
+            .map_or(f64::NAN, |r| r[4]);
         pe.judge(&record::snapshot(dir, t), t, wall)?;
     }
     pe.plot(&name)?;
@@ -291,20 +292,4 @@ pub fn judge_run(a: &JudgeArgs) -> Result<(), String> {
         dir.join(CSV).display()
     );
     Ok(())
-}
-
-/// (iteration, wall_time_s) of each row of a metrics.csv (none if it cannot be read).
-fn wall_times(path: &Path) -> Vec<(u64, f64)> {
-    let text = std::fs::read_to_string(path).unwrap_or_default();
-    let mut lines = text.lines();
-    let head: Vec<&str> = lines.next().unwrap_or("").split(',').collect();
-    let Some(c) = head.iter().position(|h| *h == "wall_time_s") else {
-        return Vec::new();
-    };
-    lines
-        .filter_map(|l| {
-            let v: Vec<&str> = l.split(',').collect();
-            Some((v.first()?.parse().ok()?, v.get(c)?.parse().ok()?))
-        })
-        .collect()
 }
