@@ -41,8 +41,9 @@ class Policy:
         theta = np.array(json.load(open(theta_file))["theta"], dtype=float)
         n, na = sc["graph"]["n"], sc["environment"]["n_actions"]
         f = sc["environment"]["n_features"]
-        if theta.shape != (n, f * na):
-            raise SystemExit(f"{theta_file}: theta is {theta.shape}, the scenario needs {(n, f * na)}")
+        d = dim(sc)
+        if theta.shape != (n, d):
+            raise SystemExit(f"{theta_file}: theta is {theta.shape}, the scenario needs {(n, d)}")
         adj = [[] for _ in range(n)]
         for a, b in sc["graph"]["edges"]:
             adj[a].append(b)
@@ -56,19 +57,28 @@ class Policy:
                 seen.update(frontier)
             others = sorted(seen - {j})
             m = theta[j] if not others else w * theta[j] + (1 - w) / len(others) * theta[others].sum(axis=0)
-            self.mixed.append(m.reshape(f, na))
+            # With action features phi is |A| blocks and m one block: z = blocks @ m.
+            self.mixed.append(m if sc.get("action_features") else m.reshape(f, na))
         valid = sc["environment"].get("valid_actions") or [list(range(na))] * n
         self.valid = [np.isin(np.arange(na), v) for v in valid]
         self.greedy, self.rng = greedy_policy, np.random.default_rng(seed)
 
     def act(self, i, phi):
         np = self.np
-        z = np.asarray(phi) @ self.mixed[i]
+        m = self.mixed[i]
+        z = np.asarray(phi).reshape(-1, m.size) @ m if m.ndim == 1 else np.asarray(phi) @ m
         z = np.where(self.valid[i], z, -np.inf)
         if self.greedy:
             return int(np.argmax(z))
         pr = np.exp(z - z.max())
         return int(self.rng.choice(len(pr), p=pr / pr.sum()))
+
+
+def dim(sc):
+    """d, the length of theta_i: F |A|, or F / |A| with action features."""
+    env = sc["environment"]
+    f, na = env["n_features"], env["n_actions"]
+    return f // na if sc.get("action_features") else f * na
 
 
 def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_dir=None):
@@ -133,10 +143,9 @@ def judge(args):
     """A run's policy against the uniform one (theta = 0) on the whole demand: the summary line
     of launch/local.sh for a SUMO scenario."""
     sc = json.load(open(args.scenario))
-    env = sc["environment"]
     zero = os.path.join(tempfile.mkdtemp(prefix="dscp-sumo-judge-"), "zero.json")
     with open(zero, "w") as f:
-        json.dump({"theta": [[0.0] * (env["n_features"] * env["n_actions"])] * sc["graph"]["n"]}, f)
+        json.dump({"theta": [[0.0] * dim(sc)] * sc["graph"]["n"]}, f)
     seeds = [int(x) for x in args.seeds.split(",")]
     rows = {}
     try:
@@ -161,6 +170,11 @@ def linear(args):
     holds, checked exactly by the tests; a point of comparison, not a trained policy."""
     sc, p, _ = scenario_params(args.scenario)
     feats = p.get("features", "lanes")
+    if feats == "phase-actions":
+        # The block (pressure, queue, current, current x time): one theta shared by the phases.
+        n = sc["graph"]["n"]
+        theta = [args.scale, 0.0, 1e-3, 0.0] if args.controller == "max-pressure" else [0.0, args.scale, 1e-3, 0.0]
+        return write_linear(args, sc, theta, n)
     if "phases" not in feats:
         raise SystemExit(f"{args.scenario}: its features are {feats!r}: the classical controllers are linear policies over the per-phase features only (write it with `scenario --features phases`)")
     env = sc["environment"]
@@ -171,6 +185,10 @@ def linear(args):
     for g in range(A):
         theta[(block + g) * A + g] = args.scale
         theta[(1 + g) * A + g] = 1e-3
+    write_linear(args, sc, theta, n)
+
+
+def write_linear(args, sc, theta, n):
     with open(args.out, "w") as f:
         if args.as_scenario:
             # The scenario itself, starting from this theta (`initial_theta`, beyond the

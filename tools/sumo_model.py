@@ -256,6 +256,8 @@ class Control:
         lanes = 2 * self.L if "lanes" in self.features_of else 0
         phases = 2 * self.A if "phases" in self.features_of else 0
         self.F = 2 + self.A + lanes + phases
+        if self.features_of == ACTION_FEATURES:
+            self.F = ACTION_BLOCK * self.A
         # R of Assumption 2: no signal holds more halting vehicles than its lanes' capacity.
         self.R = max(sum(s.capacity[l] for l in s.in_lanes) for s in signals) / p["queue_unit"]
         self.phase = [0] * len(signals)
@@ -313,6 +315,8 @@ class Control:
         veh, halt = ls.lane.getLastStepVehicleNumber, ls.lane.getLastStepHaltingNumber
         unit = self.p["queue_unit"]
         out = []
+        if self.features_of == ACTION_FEATURES:
+            return [self.action_features(i, s, halt, unit) for i, s in enumerate(self.sig)]
         for i, s in enumerate(self.sig):
             x = [0.0] * self.F
             x[0] = 1.0
@@ -338,12 +342,32 @@ class Control:
         return out
 
 
+    def action_features(self, i, s, halt, unit):
+        """phi_i(s, g) per green phase g, ACTION_BLOCK numbers each (the scenario's
+        `action_features`: one theta shared by the phases): its pressure and its queue (as in
+        "phases"), [g is the current green], and that times the time in it / 60 s. The
+        padding of a signal with fewer phases is zeros (masked). max-pressure is theta =
+        (c, 0, 0, 0), greedy (0, c, 0, 0)."""
+        x = [0.0] * self.F
+        since = min(self.since[i] / 60.0, 1.0)
+        for g, moves in enumerate(s.moves):
+            k = ACTION_BLOCK * g
+            x[k] = sum(halt(a) - halt(b) for a, b in moves) / unit
+            x[k + 1] = sum(halt(a) for a in dict.fromkeys(a for a, _ in moves)) / unit
+            if g == self.phase[i]:
+                x[k + 2], x[k + 3] = 1.0, since
+        return x
+
+
 # ---------------------------------------------------------------- the problem and its model
 
 
 # The feature sets of `scenario --features` (docs/TRAFFIC.md): "lanes" (per incoming lane its
 # density and queue), "phases" (per green phase its pressure and queue), or both.
-FEATURE_SETS = ("lanes", "phases", "lanes+phases")
+# "phase-actions": per green phase a block of ACTION_BLOCK features, with parameters shared by
+# the phases (FEATURES.md, action features): 4 numbers per signal instead of F |A|.
+ACTION_FEATURES, ACTION_BLOCK = "phase-actions", 4
+FEATURE_SETS = ("lanes", "phases", "lanes+phases", ACTION_FEATURES)
 DEFAULTS = {"delta": 5.0, "yellow": 3.0, "min_green": 5.0, "seed": 1, "pool": 32, "warm_up": 300.0, "margin": 600.0, "queue_unit": 10.0}
 
 
@@ -379,6 +403,8 @@ def write_scenario(args):
         "step_size": {"kind": "constant", "value": args.eta},
         "iterations": args.iterations, "seed": 1,
     }
+    if args.features == ACTION_FEATURES:
+        sc["action_features"] = True
     if not args.paper_estimator:
         # The paper's estimator with SGD collapses the policy here (Q-hat sums ~20 rewards of
         # several vehicles each: theta reached |5.6| in 10 iterations and the network
@@ -564,7 +590,7 @@ def main():
     sc.add_argument("--eta", type=float, help="the constant step size (default 0.01 with Adam, 0.05 with --paper-estimator)")
     sc.add_argument("--paper-estimator", action="store_true", help="the paper's eq. (18) with SGD, instead of the every-step estimator, the linear baseline and Adam")
     sc.add_argument("--iterations", type=int, default=1000)
-    sc.add_argument("--features", choices=FEATURE_SETS, default="lanes", help="per incoming lane density and queue (lanes), per green phase pressure and queue (phases), or both")
+    sc.add_argument("--features", choices=FEATURE_SETS, default="lanes", help="per incoming lane density and queue (lanes), per green phase pressure and queue (phases), both, or per green phase a block of its own with parameters shared by the phases (phase-actions)")
     sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
     sv.add_argument("scenario")
     ct = sub.add_parser("control", help="drive the whole demand with a controller and report SUMO's tripinfo")

@@ -14,6 +14,13 @@
 //! The one-hot map is the table (computed by indexing, bit for bit as before). A mask of
 //! valid actions per agent (`with_valid_actions`) gives the invalid ones the logit -inf:
 //! probability 0, and a zero gradient column, so the softmax runs over the valid ones only.
+//!
+//! With action-dependent features (`with_action_features`, the scenario's `action_features`):
+//! phi_j(s) holds |A| blocks of P = F / |A| numbers, phi_j(s, a) = phi_j(s)[a P .. (a + 1) P],
+//! and the parameters are shared by the actions (Sutton and Barto, sec. 13.7):
+//! z_j(s, a) = phi_j(s, a)^T (w_self theta_j + (1 - w_self) / |M_j| sum_{m in M_j} theta_m),
+//! theta_j in R^P, and
+//! grad_{theta_k} log pi_j(a | s) = c_{jk} (phi_j(s, a) - sum_b pi_j(b | s) phi_j(s, b)).
 
 use crate::model::features::FeatureMap;
 use crate::model::graph::Graph;
@@ -32,6 +39,8 @@ pub struct CoupledSoftmax {
     features: FeatureMap,
     /// valid[j][a]: may agent j take action a (None: every action of every agent).
     valid: Option<Arc<[Vec<bool>]>>,
+    /// phi_j(s) is |A| blocks, one per action, and theta_j one block shared by them all.
+    per_action: bool,
 }
 
 impl CoupledSoftmax {
@@ -59,7 +68,32 @@ impl CoupledSoftmax {
             others,
             features: FeatureMap::one_hot(n_states),
             valid: None,
+            per_action: false,
         }
+    }
+
+    /// The same coupling with action-dependent features: phi_j(s) is read as |A| blocks of
+    /// P = F / |A| features, one per action, and theta_j in R^P is shared by the actions.
+    /// Refused for the one-hot map (a table has no per-action blocks) and when |A| does not
+    /// divide F.
+    pub fn with_action_features(mut self) -> Result<CoupledSoftmax, String> {
+        let (f, na) = (self.features.n_features(), self.n_actions);
+        if self.features.is_one_hot() {
+            return Err("needs a feature map (a table has no per-action features)".into());
+        }
+        if f % na != 0 {
+            return Err(format!(
+                "the features hold one block per action, so F = {f} must be a multiple of \
+                 |A| = {na}"
+            ));
+        }
+        self.per_action = true;
+        Ok(self)
+    }
+
+    /// Are phi_j(s) per-action blocks with theta_j shared by the actions?
+    pub fn has_action_features(&self) -> bool {
+        self.per_action
     }
 
     /// The same coupling over the feature map `features` (of the same |S|).
@@ -109,6 +143,7 @@ impl CoupledSoftmax {
         CoupledSoftmax {
             features: self.features.clone(),
             valid: self.valid.clone(),
+            per_action: self.per_action,
             ..CoupledSoftmax::new(graph, 0, 1.0, self.n_states, self.n_actions)
         }
     }
@@ -135,9 +170,12 @@ impl CoupledSoftmax {
         self.features.n_features()
     }
 
-    /// d = F |A|, the length of theta_j (|S| |A| for a table).
+    /// d = F |A|, the length of theta_j (|S| |A| for a table; F / |A| with action features).
     pub fn dim(&self) -> usize {
-        self.n_features() * self.n_actions
+        match self.per_action {
+            true => self.n_features() / self.n_actions,
+            false => self.n_features() * self.n_actions,
+        }
     }
 
     /// |S| |A|: the length of a table of pi_j(a | s) (`table`).
@@ -172,6 +210,11 @@ impl CoupledSoftmax {
                 let range = s * self.n_actions..(s + 1) * self.n_actions;
                 self.logits_into(j, theta, range, out);
             }
+            Some(phi) if self.per_action => {
+                let mut mixed = vec![0.0; self.dim()];
+                self.mixed_into(j, theta, &mut mixed);
+                action_logits(&mixed, phi, out);
+            }
             Some(phi) => self.feature_logits(j, theta, phi, out),
         }
         self.mask(j, out);
@@ -197,7 +240,7 @@ impl CoupledSoftmax {
             let na = self.n_actions;
             for (s, z) in out.chunks_mut(na).enumerate() {
                 let phi = self.features.row(j, s).expect("a matrix map");
-                phi_logits(&mixed, phi, z);
+                self.logits_of_vector(&mixed, phi, z);
             }
         }
         for row in out.chunks_mut(self.n_actions) {
@@ -215,9 +258,17 @@ impl CoupledSoftmax {
     /// pi_j(. | phi) from the mixed parameters (`mixed_into`) and a feature vector phi: the
     /// same arithmetic, so the same bits, as `table_into` over a map whose row is phi.
     pub fn probs_of_vector(&self, j: usize, mixed: &[f64], phi: &[f64], out: &mut [f64]) {
-        phi_logits(mixed, phi, out);
+        self.logits_of_vector(mixed, phi, out);
         self.mask(j, out);
         softmax_in_place(out);
+    }
+
+    /// z(phi, .) from the mixed parameters: the one place that reads the layout of theta.
+    fn logits_of_vector(&self, mixed: &[f64], phi: &[f64], z: &mut [f64]) {
+        match self.per_action {
+            true => action_logits(mixed, phi, z),
+            false => phi_logits(mixed, phi, z),
+        }
     }
 
     /// Invalid actions of agent j get the logit -inf (probability 0).
@@ -233,8 +284,21 @@ impl CoupledSoftmax {
 
     /// The chain rule through the logits: `out` (d = F |A|) += sum_s phi_j(s) dz[s, .], for
     /// dz = dJ/dz_j laid out [s * |A| + a] (the table's layout): dJ/d(mixed theta of j).
+    /// With action features `out` (d = P) += sum_s sum_a dz[s, a] phi_j(s, a).
     pub fn add_pull_back(&self, j: usize, dz: &[f64], scale: f64, out: &mut [f64]) {
         let na = self.n_actions;
+        if self.per_action {
+            let p = self.dim();
+            for (s, dzs) in dz.chunks(na).enumerate() {
+                let phi = self.features.row(j, s).expect("a matrix map");
+                for (block, &d) in phi.chunks(p).zip(dzs) {
+                    if d != 0.0 {
+                        add_scaled(out, scale * d, block);
+                    }
+                }
+            }
+            return;
+        }
         if self.features.is_one_hot() {
             for (o, d) in out.iter_mut().zip(dz) {
                 *o += scale * d;
@@ -342,6 +406,17 @@ impl CoupledSoftmax {
             return;
         }
         let na = self.n_actions;
+        if self.per_action {
+            let phi = self.features.row(j, s).expect("action features are a map");
+            let p = self.dim();
+            for (b, block) in phi.chunks(p).enumerate() {
+                let weight = if b == a { 1.0 } else { 0.0 } - probs_s[b];
+                if weight != 0.0 {
+                    add_scaled(grad, c * weight, block);
+                }
+            }
+            return;
+        }
         let Some(phi) = self.features.row(j, s) else {
             let row = &mut grad[s * na..(s + 1) * na];
             for (b, g) in row.iter_mut().enumerate() {
@@ -371,6 +446,13 @@ fn phi_logits(mixed: &[f64], phi: &[f64], z: &mut [f64]) {
         if x != 0.0 {
             add_scaled(z, x, &mixed[f * na..(f + 1) * na]);
         }
+    }
+}
+
+/// z[a] = phi(a)^T mixed for the per-action blocks phi(a) = phi[a P .. (a + 1) P], P = |mixed|.
+fn action_logits(mixed: &[f64], phi: &[f64], z: &mut [f64]) {
+    for (za, block) in z.iter_mut().zip(phi.chunks(mixed.len())) {
+        *za = block.iter().zip(mixed).map(|(x, m)| x * m).sum();
     }
 }
 
@@ -495,6 +577,51 @@ mod tests {
                 assert!((x - y).abs() < 1e-15, "{x} vs {y}");
             }
         }
+    }
+
+    /// Action-dependent features: grad log pi against central finite differences (coupled,
+    /// masked), and the logits are phi(s, a)^T theta (checked on a point by hand).
+    #[test]
+    fn action_feature_grad_log_pi_matches_finite_differences() {
+        let g = Graph::line(4).unwrap();
+        let (ns, p, na) = (3, 2, 3);
+        let phi = |s: usize| {
+            (0..na * p)
+                .map(|x| ((x * 7 + s * 3) % 5) as f64 / 4.0 - 0.4)
+                .collect()
+        };
+        let features = FeatureMap::shared(4, ns, p * na, phi);
+        let mut mask = vec![vec![true; na]; 4];
+        mask[2][1] = false;
+        let pol = CoupledSoftmax::new(&g, 1, 0.8, ns, na)
+            .with_features(features.clone())
+            .with_valid_actions(mask)
+            .with_action_features()
+            .unwrap();
+        assert_eq!(pol.dim(), p);
+        let theta = spread_theta(4, p);
+        for (j, s, a) in [(1, 2, 2), (2, 1, 0), (0, 0, 1)] {
+            assert_grad_matches_fd(&pol, &theta, (j, s, a));
+        }
+        // Agent 0 (one neighbour, 1): mixed = 0.8 theta_0 + 0.2 theta_1, z_a = phi(s, a) . mixed.
+        let mixed: Vec<f64> = (0..p)
+            .map(|f| 0.8 * theta.row(0)[f] + 0.2 * theta.row(1)[f])
+            .collect();
+        let row = phi(1);
+        let z: Vec<f64> = (0..na)
+            .map(|a| (0..p).map(|f| row[a * p + f] * mixed[f]).sum())
+            .collect();
+        let mut probs = [0.0; 3];
+        pol.probs(0, 1, &theta, &mut probs);
+        let norm: f64 = z.iter().map(|x| x.exp()).sum();
+        for a in 0..na {
+            assert!((probs[a] - z[a].exp() / norm).abs() < 1e-14);
+        }
+        let err = CoupledSoftmax::new(&g, 1, 0.8, ns, 2)
+            .with_features(FeatureMap::shared(4, ns, 3, |_| vec![1.0; 3]))
+            .with_action_features()
+            .unwrap_err();
+        assert!(err.contains("multiple of |A| = 2"), "{err}");
     }
 
     #[test]

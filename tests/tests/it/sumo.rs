@@ -228,23 +228,30 @@ fn controllers_drive_the_whole_demand_and_read_sumos_tripinfo() {
 /// The per-phase features hold the classical controllers: max-pressure and greedy written
 /// as theta (`sumo_model.py linear`) and driven as a DSCP policy's most likely phase give
 /// the controllers' own tripinfo to the last digit, over the whole demand (a check of the
-/// features against the controllers' definitions, and of the policy's layout).
+/// features against the controllers' definitions, and of the policy's layout). Both the
+/// per-phase columns (`phases`) and the action features with one theta shared by the phases
+/// (`phase-actions`).
 #[test]
 fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
     let dir = temp_dir("sumo-linear");
-    let scenario = tiny_with(&dir, "phases");
-    let s = scenario.to_str().unwrap();
     let figures = |text: &str| {
         text.split_once(": delay")
             .map(|(_, f)| f.trim().to_string())
     };
-    for c in ["max-pressure", "greedy"] {
+    for (features, c) in [
+        ("phases", "max-pressure"),
+        ("phases", "greedy"),
+        ("phase-actions", "max-pressure"),
+        ("phase-actions", "greedy"),
+    ] {
+        let scenario = tiny_with(&dir, features);
+        let s = scenario.to_str().unwrap();
         let (ok, own) = tool(
             "sumo_model.py",
             &["control", s, "--controller", c, "--seeds", "7"],
         );
         assert!(ok, "{own}");
-        let theta = dir.join(format!("{c}.json"));
+        let theta = dir.join(format!("{features}-{c}.json"));
         let t = theta.to_str().unwrap();
         let (ok, text) = tool(
             "sumo_model.py",
@@ -269,7 +276,7 @@ fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
         println!("{}\n{}", own.trim(), linear.trim());
         assert!(
             figures(&own).is_some() && figures(&own) == figures(&linear),
-            "{c}: {own} | {linear}"
+            "{features}, {c}: {own} | {linear}"
         );
     }
 }

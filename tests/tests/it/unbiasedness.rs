@@ -25,11 +25,14 @@ const EVERY_STEP_SAMPLES: u64 = 50_000;
 
 /// A shipped scenario, or one of the policy classes over features: `NAME+MAP` (a map the
 /// environment names), `tiny-line+masked` (tiny-line as tables, agent 1 without action 2,
-/// over a dense random 4 x 3 feature matrix of each agent).
+/// over a dense random 4 x 3 feature matrix of each agent), `tiny-line+actions` (the same
+/// with action features: a 4 x 6 matrix, 2 features for each of the 3 actions).
 fn spec_of(scenario: &str) -> ScenarioSpec {
     match scenario.split_once('+') {
         None => spec(scenario),
-        Some((name, "masked")) => {
+        Some((name, variant @ ("masked" | "actions"))) => {
+            let per_action = variant == "actions";
+            let f = if per_action { 6 } else { 3 };
             let mut sp = as_tables(name);
             let EnvSpec::Tabular(t) = &mut sp.environment else {
                 unreachable!()
@@ -39,7 +42,7 @@ fn spec_of(scenario: &str) -> ScenarioSpec {
             }
             t.agents[1].valid_actions = Some(vec![0, 1]);
             let mut rng = stream(7, Who::Graph, 7);
-            let m = Params::uniform(t.n_states * 3, 3, 1.0, &mut rng);
+            let m = Params::uniform(t.n_states * 3, f, 1.0, &mut rng);
             let matrices = (0..3)
                 .map(|j| {
                     (0..t.n_states)
@@ -48,6 +51,7 @@ fn spec_of(scenario: &str) -> ScenarioSpec {
                 })
                 .collect();
             sp.features = FeatureSpec::Matrices(matrices);
+            sp.action_features = per_action;
             sp
         }
         Some((name, map)) => {
@@ -488,6 +492,38 @@ fn feature_policies_are_unbiased_for_kappa_p_0_1_2() {
             }
         }
     }
+}
+
+/// Action-dependent features (theta_j shared by the actions, masked): eq. (18) and the
+/// every-step sum with the linear baseline, unbiased at kappa_p = 1.
+#[test]
+fn action_feature_policies_are_unbiased() {
+    let scenario = "tiny-line+actions";
+    assert_eq!(spec_of(scenario).build().unwrap().dim(), 2);
+    let plain = check_with(
+        scenario,
+        1,
+        EstimatorLaw::paper,
+        &mut |_, _, _, _, _| Subtract::Same(0.0),
+        131,
+        SAMPLES / 2,
+        None,
+    );
+    assert!(!plain.rejects(), "eq. (18) rejected: {plain:?}");
+    let linear = QBaseline::LinearValues { rate: 0.01 };
+    let t = check_every_step(
+        scenario,
+        1,
+        EstimatorLaw::paper,
+        linear,
+        132,
+        EVERY_STEP_SAMPLES,
+        None,
+    );
+    assert!(
+        !t.rejects(),
+        "every step with the linear baseline rejected: {t:?}"
+    );
 }
 
 /// With features the test keeps its power: T1 drawn from 1 is rejected.

@@ -237,6 +237,11 @@ impl ScenarioSpec {
                 .collect();
             policy = policy.with_valid_actions(masks);
         }
+        if s.action_features {
+            policy = policy
+                .with_action_features()
+                .map_err(|e| err("action_features", e))?;
+        }
         if let Some(rows) = &s.initial_theta {
             let d = policy.dim();
             if rows.len() != scenario_n {
@@ -253,7 +258,7 @@ impl ScenarioSpec {
                 return Err(err(
                     &format!("initial_theta[{i}]"),
                     format!(
-                        "must be d = F |A| = {d} finite numbers, got {} values",
+                        "must be d = {d} finite numbers (F |A|, or F / |A| with action features), got {} values",
                         r.len()
                     ),
                 ));

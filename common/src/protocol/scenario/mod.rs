@@ -44,6 +44,11 @@ pub struct ScenarioSpec {
     /// absent or `"one_hot"` = the paper's tables (`model::features`).
     #[serde(default, skip_serializing_if = "FeatureSpec::is_one_hot")]
     pub features: FeatureSpec,
+    /// phi_j(s) as |A| blocks of F / |A| features, one per action, with theta_j in R^{F/|A|}
+    /// shared by the actions: z_j(s, a) = phi_j(s, a)^T theta (beyond the paper;
+    /// `model::policy`); absent or false = one column of theta per action.
+    #[serde(default, skip_serializing_if = "is_false")]
+    pub action_features: bool,
     pub step_size: StepSize,
     /// How agents estimate the others' parameters: the paper's push-sum (absent, or
     /// `{"kind": "push_sum"}`) or the localized one (`{"kind": "local_push_sum", "radius": R}`).
