@@ -372,6 +372,9 @@ DEFAULTS = {"delta": 5.0, "yellow": 3.0, "min_green": 5.0, "seed": 1, "pool": 32
 
 
 def write_scenario(args):
+    action = args.features == ACTION_FEATURES
+    args.gamma = args.gamma if args.gamma is not None else (0.9 if action else 0.95)
+    args.iterations = args.iterations if args.iterations is not None else (6000 if action else 1000)
     ls, sumolib = sumo_modules()
     where = locate(args.network, args.routes, args.begin, args.end)
     start(ls, where, 1)
@@ -405,6 +408,12 @@ def write_scenario(args):
     }
     if args.features == ACTION_FEATURES:
         sc["action_features"] = True
+        if not args.paper_estimator:
+            # What learned on grid4x4 and arterial4x4 (docs/TRAFFIC.md, 2026-12-25): independent
+            # policies (kappa_p = 0: Q-hat over the 1-ball, 5 signals, instead of 13) and
+            # lambda-returns with a linear critic (lambda 0.5: the pressure weight grew 2.4x
+            # faster than without it in 1,000 iterations); gamma 0.9.
+            sc.update({"kappa_p": 0, "critic": {"lambda": 0.5, "rate": 0.01}})
     if not args.paper_estimator:
         # The paper's estimator with SGD collapses the policy here (Q-hat sums ~20 rewards of
         # several vehicles each: theta reached |5.6| in 10 iterations and the network
@@ -586,10 +595,10 @@ def main():
     sc.add_argument("--end", type=float)
     sc.add_argument("--out", required=True)
     sc.add_argument("--name")
-    sc.add_argument("--gamma", type=float, default=0.95, help="0.95: an effective horizon of 20 decisions, 100 s of traffic")
+    sc.add_argument("--gamma", type=float, help="default 0.95 (an effective horizon of 20 decisions, 100 s of traffic); 0.9 with --features phase-actions")
     sc.add_argument("--eta", type=float, help="the constant step size (default 0.01 with Adam, 0.05 with --paper-estimator)")
     sc.add_argument("--paper-estimator", action="store_true", help="the paper's eq. (18) with SGD, instead of the every-step estimator, the linear baseline and Adam")
-    sc.add_argument("--iterations", type=int, default=1000)
+    sc.add_argument("--iterations", type=int, help="default 1000; 6000 with --features phase-actions")
     sc.add_argument("--features", choices=FEATURE_SETS, default="lanes", help="per incoming lane density and queue (lanes), per green phase pressure and queue (phases), both, or per green phase a block of its own with parameters shared by the phases (phase-actions)")
     sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
     sv.add_argument("scenario")
