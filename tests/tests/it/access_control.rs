@@ -136,8 +136,19 @@ fn generated_acl_refuses_rogue_sessions_and_forged_keys() {
             rogue.put(format!("dscp/{RUN}/env/act/4"), format!(r#"{{"v":1,"run":"{RUN}","from":"agent/4","msg":{{"iteration":50,"step":0,"action":{}}}}}"#, 4)).await.unwrap();
             tokio::time::sleep(Duration::from_millis(50)).await;
         }
-        // A positive control: agent 3 may publish a resend request on its own key.
-        rogue.put(format!("dscp/{RUN}/resend/3"), format!(r#"{{"v":1,"run":"{RUN}","from":"agent/3","msg":{{"since":1}}}}"#)).await.unwrap();
+        // A positive control: agent 3 may publish a resend request on its own key. Asked
+        // again until the watcher sees one (within 10 s): a put may be dropped when the
+        // machine is loaded (Zenoh's congestion control of a put is to drop), and one lost
+        // message is not a refusal.
+        let started = std::time::Instant::now();
+        loop {
+            rogue.put(format!("dscp/{RUN}/resend/3"), format!(r#"{{"v":1,"run":"{RUN}","from":"agent/3","msg":{{"since":1}}}}"#)).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(250)).await;
+            let arrived = seen.lock().unwrap().iter().any(|(key, _)| key.ends_with("/resend/3"));
+            if arrived || started.elapsed() > Duration::from_secs(10) {
+                break;
+            }
+        }
         tokio::time::sleep(Duration::from_secs(2)).await;
         let (mut forged, mut real, mut own) = (0, 0, 0);
         for (key, text) in seen.lock().unwrap().iter() {
