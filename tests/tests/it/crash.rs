@@ -6,7 +6,7 @@
 use common::model::rng::{self, Who};
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, fault_flags, final_theta_bits, free_port,
-    in_process_bits, injected_faults, serial, temp_dir, Proc,
+    in_process_bits, injected_faults, serial, tail, temp_dir, Proc,
 };
 use dscp_tests::scenario_path;
 use rand::Rng;
@@ -64,6 +64,7 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
         "the run did not start"
     );
     let mut done = 0;
+    let mut restarted = [false; 10];
     for k in 0..kills {
         std::thread::sleep(Duration::from_secs_f64(r.random_range(0.3..1.5)));
         if env.child.try_wait().unwrap().is_some() {
@@ -80,6 +81,7 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
                 kill9(&mut agents[i]);
                 println!("{run}: kill point {}: agent {i} killed near `{at}`", k + 1);
                 agents[i] = agent(&dir, &common, port, i, &agent_args);
+                restarted[i] = true;
             }
             None => {
                 kill9(&mut env);
@@ -89,9 +91,23 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
         }
         done += 1;
     }
-    let mut procs = vec![env];
-    procs.extend(agents);
-    expect_success(&mut procs, Duration::from_secs(300));
+    expect_success(std::slice::from_mut(&mut env), Duration::from_secs(300));
+    for (i, a) in agents.iter_mut().enumerate() {
+        match a.wait_for(Duration::from_secs(90)) {
+            Some(s) if s.success() => {}
+            // Killed as the run ended and started again after the env-server had finished
+            // and gone: there is no run to rejoin, and it says so (the run's result, checked
+            // below, is the env-server's, which ended well).
+            Some(_) if restarted[i] && a.log_text().contains("cannot open a Zenoh session") => {
+                println!("{run}: agent {i}, started again after the run ended, found no env-server")
+            }
+            other => panic!(
+                "{} ended with {other:?}; log:\n{}",
+                a.name,
+                tail(&a.log_text(), 3000)
+            ),
+        }
+    }
     let same = final_theta_bits(&dir.join("results"))
         == in_process_bits("paper-path-planning", ITERATIONS);
     assert!(
