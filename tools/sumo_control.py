@@ -172,23 +172,24 @@ def linear(args):
     feats = p.get("features", "lanes")
     if feats == "phase-actions":
         # The block (pressure, queue, current, current x time): one theta shared by the phases.
-        n = sc["graph"]["n"]
         theta = [args.scale, 0.0, 1e-3, 0.0] if args.controller == "max-pressure" else [0.0, args.scale, 1e-3, 0.0]
-        return write_linear(args, sc, theta, n)
+        return write_linear(args, sc, theta)
     if "phases" not in feats:
         raise SystemExit(f"{args.scenario}: its features are {feats!r}: the classical controllers are linear policies over the per-phase features only (write it with `scenario --features phases`)")
     env = sc["environment"]
-    F, A, n = env["n_features"], env["n_actions"], sc["graph"]["n"]
+    F, A = env["n_features"], env["n_actions"]
     lanes = F - 2 - 3 * A  # what the lane block takes, if any
     block = 2 + A + lanes + (0 if args.controller == "max-pressure" else A)
     theta = [0.0] * (F * A)
     for g in range(A):
         theta[(block + g) * A + g] = args.scale
         theta[(1 + g) * A + g] = 1e-3
-    write_linear(args, sc, theta, n)
+    write_linear(args, sc, theta)
 
 
-def write_linear(args, sc, theta, n):
+def write_linear(args, sc, theta):
+    """`theta` for every signal: a final_theta.json, or the scenario starting from it."""
+    n = sc["graph"]["n"]
     with open(args.out, "w") as f:
         if args.as_scenario:
             # The scenario itself, starting from this theta (`initial_theta`, beyond the

@@ -255,9 +255,7 @@ class Control:
         self.L = max(len(s.in_lanes) for s in signals)
         lanes = 2 * self.L if "lanes" in self.features_of else 0
         phases = 2 * self.A if "phases" in self.features_of else 0
-        self.F = 2 + self.A + lanes + phases
-        if self.features_of == ACTION_FEATURES:
-            self.F = ACTION_BLOCK * self.A
+        self.F = ACTION_BLOCK * self.A if self.features_of == ACTION_FEATURES else 2 + self.A + lanes + phases
         # R of Assumption 2: no signal holds more halting vehicles than its lanes' capacity.
         self.R = max(sum(s.capacity[l] for l in s.in_lanes) for s in signals) / p["queue_unit"]
         self.phase = [0] * len(signals)
@@ -314,9 +312,9 @@ class Control:
         ls = self.ls
         veh, halt = ls.lane.getLastStepVehicleNumber, ls.lane.getLastStepHaltingNumber
         unit = self.p["queue_unit"]
-        out = []
         if self.features_of == ACTION_FEATURES:
             return [self.action_features(i, s, halt, unit) for i, s in enumerate(self.sig)]
+        out = []
         for i, s in enumerate(self.sig):
             x = [0.0] * self.F
             x[0] = 1.0
@@ -331,16 +329,12 @@ class Control:
                     x[k + 1 + 2 * m] = min(halt(l) / c, 1.0)
                 k += 2 * self.L
             if "phases" in self.features_of:
-                # Per green phase g: its pressure (max-pressure's sum over its movements of
-                # halting in - halting out) and its queue (halting on its incoming lanes, each
-                # lane once: greedy's), in queue units. max-pressure and greedy are then
-                # linear policies: theta = c I on one block.
+                # Per green phase g its pressure and queue (phase_load): max-pressure and
+                # greedy are then linear policies, theta = c I on one block.
                 for g, moves in enumerate(s.moves):
-                    x[k + g] = sum(halt(a) - halt(b) for a, b in moves) / unit
-                    x[k + self.A + g] = sum(halt(a) for a in dict.fromkeys(a for a, _ in moves)) / unit
+                    x[k + g], x[k + self.A + g] = phase_load(moves, halt, unit)
             out.append(x)
         return out
-
 
     def action_features(self, i, s, halt, unit):
         """phi_i(s, g) per green phase g, ACTION_BLOCK numbers each (the scenario's
@@ -352,11 +346,19 @@ class Control:
         since = min(self.since[i] / 60.0, 1.0)
         for g, moves in enumerate(s.moves):
             k = ACTION_BLOCK * g
-            x[k] = sum(halt(a) - halt(b) for a, b in moves) / unit
-            x[k + 1] = sum(halt(a) for a in dict.fromkeys(a for a, _ in moves)) / unit
+            x[k], x[k + 1] = phase_load(moves, halt, unit)
             if g == self.phase[i]:
                 x[k + 2], x[k + 3] = 1.0, since
         return x
+
+
+def phase_load(moves, halt, unit):
+    """A green phase's (pressure, queue) in queue units: max-pressure's sum over its movements
+    of halting in - halting out, and the halting vehicles on its incoming lanes (each lane
+    once: greedy's)."""
+    pressure = sum(halt(a) - halt(b) for a, b in moves) / unit
+    queue = sum(halt(a) for a in dict.fromkeys(a for a, _ in moves)) / unit
+    return pressure, queue
 
 
 # ---------------------------------------------------------------- the problem and its model

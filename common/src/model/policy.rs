@@ -91,11 +91,6 @@ impl CoupledSoftmax {
         Ok(self)
     }
 
-    /// Are phi_j(s) per-action blocks with theta_j shared by the actions?
-    pub fn has_action_features(&self) -> bool {
-        self.per_action
-    }
-
     /// The same coupling over the feature map `features` (of the same |S|).
     pub fn with_features(mut self, features: FeatureMap) -> CoupledSoftmax {
         assert_eq!(
