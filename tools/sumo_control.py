@@ -87,7 +87,7 @@ def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_
     ls, _ = sumo_modules()
     sc, p, where = scenario_params(scenario_path)
     folder = out_dir or tempfile.mkdtemp(prefix="dscp-sumo-control-")
-    trip = os.path.join(folder, f"tripinfo-{controller}-{seed}.xml")
+    trip = os.path.join(folder, f"tripinfo-{controller}{'-most-likely' if greedy_policy else ''}-{seed}.xml")
     start(ls, where, seed, ["--end", str(where["end"]), "--tripinfo-output", trip, "--tripinfo-output.write-unfinished", "true"])
     try:
         sig = signals_of(ls)
@@ -131,9 +131,15 @@ def control(args):
     out = []
     for seed in seeds:
         m = drive(args.scenario, args.controller, seed, args.theta, args.greedy_policy, args.out_dir)
+        if args.also_most_likely and args.controller == "dscp" and not args.greedy_policy:
+            # The deployed controller (the most likely phase) beside the sampled policy that
+            # training improves: the two can differ by 15% (docs/TRAFFIC.md).
+            ml = drive(args.scenario, args.controller, seed, args.theta, True, args.out_dir)
+            m.update({f"most_likely_{k}": ml[k] for k in ("delay", "waiting", "trips")})
         m.update(controller=args.controller, seed=seed)
         out.append(m)
-        print(f"sumo_model: {args.controller} seed {seed}: delay {m['delay']:.2f} s, waiting {m['waiting']:.2f} s, depart delay {m['depart_delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", flush=True)
+        print(f"sumo_model: {args.controller} seed {seed}: delay {m['delay']:.2f} s, waiting {m['waiting']:.2f} s, depart delay {m['depart_delay']:.2f} s, trips {m['trips']} of {m['vehicles']}"
+              + (f"; most likely phase: delay {m['most_likely_delay']:.2f} s" if "most_likely_delay" in m else ""), flush=True)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(out, f, indent=1)

@@ -22,10 +22,12 @@ The problem (docs/TRAFFIC.md says why each choice):
 - reward r_i: minus the halting vehicles on the signal's incoming lanes (each lane's count at
   most its capacity), averaged over the delta seconds of the decision, in units of
   `queue_unit` = 10 vehicles; R = the largest capacity of a signal's incoming lanes over 10;
+  `--reward time-loss`: minus the seconds those vehicles lose a second (SUMO's time loss);
 - the estimator: every step, the linear baseline and Adam 0.01 (`--paper-estimator`: the
   paper's eq. (18) with SGD 0.05, which collapses the policy here);
 - rho: a pool of simulator states saved (SUMO's saveState, with its random generators, and
-  loaded into a new simulation: `--load-state`) under the network's own fixed-time programme at seeded random times after a warm-up;
+  loaded into a new simulation: `--load-state`) under the network's own fixed-time programme
+  (or `--pool-controller max-pressure`, `greedy`) at seeded random times after a warm-up;
   reset draws one by the first offered uniform (`used` = 1), so an episode is a function of
   the env-server's keyed stream: same seed, same bits. Steps use no uniforms.
 
@@ -162,6 +164,7 @@ class Signal:
         self.in_lanes = list(dict.fromkeys(l[0] for l in self.links if l))
         self.out_lanes = list(dict.fromkeys(l[1] for l in self.links if l))
         self.capacity = {l: max(1.0, ls.lane.getLength(l) / VEHICLE_SPACE) for l in self.in_lanes + self.out_lanes}
+        self.limit = {l: ls.lane.getMaxSpeed(l) for l in self.in_lanes}
         # Per green phase, its movements (in lane, out lane) with right of way.
         self.moves = [[self.links[k] for k, c in enumerate(g) if c in "Gg" and self.links[k]] for g in self.greens]
 
@@ -257,7 +260,9 @@ class Control:
         phases = 2 * self.A if "phases" in self.features_of else 0
         self.F = ACTION_BLOCK * self.A if self.features_of == ACTION_FEATURES else 2 + self.A + lanes + phases
         # R of Assumption 2: no signal holds more halting vehicles than its lanes' capacity.
+        # The time-loss reward is bounded alike (each vehicle loses at most 1 s a second).
         self.R = max(sum(s.capacity[l] for l in s.in_lanes) for s in signals) / p["queue_unit"]
+        self.load = self.queues if p.get("reward", "queue") == "queue" else self.time_loss
         self.phase = [0] * len(signals)
         self.since = [0.0] * len(signals)
 
@@ -277,10 +282,17 @@ class Control:
         h = self.ls.lane.getLastStepHaltingNumber
         return sum(min(h(l), s.capacity[l]) for l in s.in_lanes)
 
+    def time_loss(self, s):
+        """The seconds lost this second by the vehicles on the incoming lanes against their
+        lane's limit: n (1 - mean speed / limit) per lane, what SUMO's timeLoss sums (up to a
+        vehicle's own maximum speed and speed factor), each lane at most its capacity."""
+        n, v = self.ls.lane.getLastStepVehicleNumber, self.ls.lane.getLastStepMeanSpeed
+        return sum(min(max(0.0, n(l) * (1.0 - v(l) / s.limit[l])), s.capacity[l]) for l in s.in_lanes)
+
     def decide(self, actions):
         """One decision: yellow where the phase changes (if min green allows), then green
-        until the next decision. Returns r_i (minus the mean halting on incoming lanes, in
-        queue units)."""
+        until the next decision. Returns r_i (minus the mean halting on incoming lanes, or
+        with `reward` "time-loss" the mean seconds lost a second there, in queue units)."""
         p, ls = self.p, self.ls
         change = []
         for i, (s, a) in enumerate(zip(self.sig, actions)):
@@ -301,7 +313,7 @@ class Control:
                         ls.trafficlight.setRedYellowGreenState(self.sig[i].id, self.sig[i].greens[a])
             ls.simulationStep()
             for i, s in enumerate(self.sig):
-                halting[i] += self.queues(s)
+                halting[i] += self.load(s)
         for i in range(len(self.sig)):
             self.since[i] += p["delta"]
         return [-h / (p["delta"] * p["queue_unit"]) for h in halting]
@@ -370,6 +382,9 @@ def phase_load(moves, halt, unit):
 # the phases (FEATURES.md, action features): 4 numbers per signal instead of F |A|.
 ACTION_FEATURES, ACTION_BLOCK = "phase-actions", 4
 FEATURE_SETS = ("lanes", "phases", "lanes+phases", ACTION_FEATURES)
+# r_i (`params.sumo.reward`): minus the halting vehicles on the incoming lanes (the default),
+# or minus the seconds they lose (SUMO's time loss, what the report's delay averages).
+REWARDS = ("queue", "time-loss")
 DEFAULTS = {"delta": 5.0, "yellow": 3.0, "min_green": 5.0, "seed": 1, "pool": 32, "warm_up": 300.0, "margin": 600.0, "queue_unit": 10.0}
 
 
@@ -395,6 +410,10 @@ def write_scenario(args):
     network = args.network if not os.path.exists(args.network) else os.path.relpath(os.path.abspath(args.network), os.path.dirname(os.path.abspath(args.out)))
     params = dict(DEFAULTS, features=args.features, network=network, routes=[os.path.relpath(r, os.path.dirname(os.path.abspath(args.out))) for r in args.routes] if args.routes else None,
                   begin=args.begin, end=args.end, signals=[s.id for s in sig])
+    if args.pool_controller != "fixed":
+        params["pool_controller"] = args.pool_controller
+    if args.reward != "queue":
+        params["reward"] = args.reward
     sc = {
         "name": name,
         "description": f"The {len(sig)} traffic signals of {args.network} in SUMO, served by tools/sumo_model.py (docs/TRAFFIC.md)",
@@ -442,6 +461,10 @@ def scenario_params(path):
         p = sc["environment"]["params"]["sumo"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"{path}: not a scenario of tools/sumo_model.py (environment.params.sumo: {e})")
+    if p.get("reward", "queue") not in REWARDS:
+        raise SystemExit(f"{path}: environment.params.sumo.reward is {p['reward']!r}: one of {', '.join(REWARDS)}")
+    if p.get("pool_controller", "fixed") not in POOL_CONTROLLERS:
+        raise SystemExit(f"{path}: environment.params.sumo.pool_controller is {p['pool_controller']!r}: one of {', '.join(POOL_CONTROLLERS)}")
     here = os.path.dirname(os.path.abspath(path))
     net = p["network"]
     if os.path.exists(os.path.join(here, net)):
@@ -531,20 +554,45 @@ def sweep_stale_pools():
             shutil.rmtree(os.path.join(tmp, name), ignore_errors=True)
 
 
+# Who drives the demand while rho's states are recorded (`params.sumo.pool_controller`): the
+# network's fixed-time programme (the default, as the issue asks), or a classical controller,
+# whose states resemble what a learnt controller meets: on arterial4x4 the fixed-time programme
+# jams (twice max-pressure's halting vehicles from 900 s on, docs/TRAFFIC.md).
+POOL_CONTROLLERS = ("fixed", "max-pressure", "greedy")
+
+
 def build_pool(ls, where, p, folder, ctl):
-    """rho: `pool` states of the demand under its fixed-time programme, saved at seeded random
-    times in [begin + warm_up, end - margin], whole seconds, each with the programme's phase
-    and time in it per signal. `ls` runs the demand from its begin (SUMO seed `p["seed"]`)."""
+    """rho: `pool` states of the demand under `pool_controller` (its fixed-time programme by
+    default), saved at seeded random times in [begin + warm_up, end - margin], each with the
+    signal's green phase and time in it. Fixed-time: whole seconds; a controller: decision
+    boundaries (begin + k delta), where no yellow is under way. `ls` runs the demand from its
+    begin (SUMO seed `p["seed"]`)."""
     lo, hi = where["begin"] + p["warm_up"], where["end"] - p["margin"]
     if hi <= lo:
         raise SystemExit(f"sumo_model: the demand from {where['begin']} to {where['end']} s is too short for a warm-up of {p['warm_up']} s and a margin of {p['margin']} s")
-    times = sorted(random.Random(p["seed"]).sample(range(int(lo), int(hi) + 1), p["pool"]))
+    who = p.get("pool_controller", "fixed")  # checked by scenario_params
+    rng = random.Random(p["seed"])
+    if who == "fixed":
+        times = sorted(rng.sample(range(int(lo), int(hi) + 1), p["pool"]))
+    else:
+        from sumo_control import greedy, max_pressure  # here: sumo_control imports this module
+
+        rule = max_pressure if who == "max-pressure" else greedy
+        first, last = -int(-(lo - where["begin"]) // p["delta"]), int((hi - where["begin"]) // p["delta"])
+        times = [where["begin"] + k * p["delta"] for k in sorted(rng.sample(range(first, last + 1), p["pool"]))]
+        ctl.take_over(ctl.program_now())
     out = []
     for k, t in enumerate(times):
-        ls.simulation.step(float(t))
+        if who == "fixed":
+            ls.simulation.step(float(t))
+            now = ctl.program_now()
+        else:
+            while ls.simulation.getTime() + p["delta"] <= t + 1e-6:
+                ctl.decide([rule(ctl, i) for i in range(len(ctl.sig))])
+            now = list(zip(ctl.phase, ctl.since))
         f = os.path.join(folder, f"state-{k}.xml.gz")
         ls.simulation.saveState(f)
-        out.append((f, ctl.program_now()))
+        out.append((f, now))
     return out
 
 
@@ -602,6 +650,8 @@ def main():
     sc.add_argument("--paper-estimator", action="store_true", help="the paper's eq. (18) with SGD, instead of the every-step estimator, the linear baseline and Adam")
     sc.add_argument("--iterations", type=int, help="default 1000; 6000 with --features phase-actions")
     sc.add_argument("--features", choices=FEATURE_SETS, default="lanes", help="per incoming lane density and queue (lanes), per green phase pressure and queue (phases), both, or per green phase a block of its own with parameters shared by the phases (phase-actions)")
+    sc.add_argument("--pool-controller", choices=POOL_CONTROLLERS, default="fixed", help="who drives the demand while rho's states are recorded: the network's fixed-time programme, or max-pressure or greedy (states like those a good controller meets)")
+    sc.add_argument("--reward", choices=REWARDS, default="queue", help="r_i: minus the halting vehicles on the signal's incoming lanes, or minus the seconds they lose (time-loss: the report's delay)")
     sv = sub.add_parser("serve", help="serve a scenario written by `scenario`")
     sv.add_argument("scenario")
     ct = sub.add_parser("control", help="drive the whole demand with a controller and report SUMO's tripinfo")
@@ -609,6 +659,7 @@ def main():
     ct.add_argument("--controller", default="fixed", help="fixed, max-pressure, greedy or dscp (with --theta)")
     ct.add_argument("--theta", help="a run's final_theta.json (controller dscp)")
     ct.add_argument("--greedy-policy", action="store_true", help="dscp: the most likely phase, not a sample")
+    ct.add_argument("--also-most-likely", action="store_true", help="dscp: each seed driven twice, sampled and by the most likely phase (most_likely_delay, _waiting, _trips in --json)")
     ct.add_argument("--seeds", default="101", help="SUMO seeds, comma-separated (training uses the scenario's pool seed)")
     ct.add_argument("--out-dir", help="where the tripinfo files go (a temporary folder without)")
     ct.add_argument("--json", help="write the figures here too")

@@ -46,11 +46,12 @@ pub fn default_command(setup: &Setup, scenario: &Path) -> Option<String> {
 
 /// The policy evaluation of a scenario that names its own (policy_eval.rs): for
 /// tools/sumo_model.py's, the whole demand driven by the policy on SUMO seeds 901 and 902,
-/// which training (the pool's seed) and `sumo_model.py report` (101-103) do not use.
+/// which training (the pool's seed) and `sumo_model.py report` (101-103) do not use, sampled
+/// and by its most likely phase (the deployed controller: `most_likely_delay`).
 pub fn default_policy_eval(setup: &Setup, scenario: &Path) -> Option<String> {
     default_command(setup, scenario)?;
     Some(format!(
-        "exec python3 tools/sumo_model.py control '{}' --controller dscp --theta \"$DSCP_THETA\" --seeds 901,902 --json \"$DSCP_EVAL_OUT\"",
+        "exec python3 tools/sumo_model.py control '{}' --controller dscp --theta \"$DSCP_THETA\" --also-most-likely --seeds 901,902 --json \"$DSCP_EVAL_OUT\"",
         scenario.display()
     ))
 }

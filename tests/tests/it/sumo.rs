@@ -373,3 +373,74 @@ fn bad_networks_are_refused_by_name() {
         "{text}"
     );
 }
+
+/// rho recorded under max-pressure (`scenario --pool-controller`, beyond the fixed-time
+/// programme the issue names: docs/TRAFFIC.md), with the time-loss reward (`--reward`): a
+/// function of the seed like the default problem, and another one (the run differs from the
+/// default's); a pool controller or a reward that is not one is refused by its field.
+#[test]
+fn a_max_pressure_pool_and_the_time_loss_reward_are_functions_of_the_seed() {
+    let dir = temp_dir("sumo-pool");
+    let fixed = tiny_with(&dir, "phase-actions");
+    let mp = dir.join("sumo-tiny-mp-pool.json");
+    let cfg = dir.join("net/tiny.sumocfg");
+    let (ok, text) = tool(
+        "sumo_model.py",
+        &[
+            "scenario",
+            cfg.to_str().unwrap(),
+            "--features",
+            "phase-actions",
+            "--pool-controller",
+            "max-pressure",
+            "--reward",
+            "time-loss",
+            "--out",
+            mp.to_str().unwrap(),
+        ],
+    );
+    assert!(ok, "{text}");
+    let listen = format!("tcp/127.0.0.1:{}", free_port());
+    let run = |scenario: &Path, at: &str| {
+        let model = format!(
+            "exec {} {} serve {}",
+            crate::served::python().display(),
+            crate::served::repo().join("tools/sumo_model.py").display(),
+            scenario.display()
+        );
+        let args = [
+            "--iterations",
+            "4",
+            "--policy-eval",
+            "none",
+            "--model",
+            &model,
+        ];
+        dscp_run_bits(
+            scenario,
+            &[&args[..], &["--model-listen", &listen]].concat(),
+            &dir.join(at),
+        )
+    };
+    let a = run(&mp, "a");
+    assert_eq!(
+        a,
+        run(&mp, "b"),
+        "two runs over the max-pressure pool differ"
+    );
+    assert_ne!(
+        a,
+        run(&fixed, "f"),
+        "the max-pressure pool is the fixed-time one"
+    );
+    for (field, value) in [("pool_controller", "sometimes"), ("reward", "happiness")] {
+        let mut sc: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(&mp).unwrap()).unwrap();
+        sc["environment"]["params"]["sumo"][field] = value.into();
+        let bad = dir.join(format!("bad-{field}.json"));
+        std::fs::write(&bad, sc.to_string()).unwrap();
+        let (ok, text) = tool("sumo_model.py", &["control", bad.to_str().unwrap()]);
+        let expect = format!("params.sumo.{field} is '{value}'");
+        assert!(!ok && text.contains(&expect), "{field}: {text}");
+    }
+}
