@@ -116,14 +116,16 @@ def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_
 
 
 def tripinfo(path, end):
-    """Mean time loss, waiting time and depart delay per vehicle that entered the network
-    (unfinished trips with what they lost by `end`), and the trips completed."""
+    """Mean time loss, waiting time, depart delay and their sum (total_delay) per vehicle that
+    entered the network (unfinished trips with what they lost by `end`), and the trips
+    completed. Vehicles still waiting to enter at `end` are in none of them."""
     rows = [t.attrib for t in ET.parse(path).getroot().iter("tripinfo")]
     if not rows:
         raise SystemExit(f"{path}: no vehicle entered the network")
     mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
     done = sum(1 for r in rows if float(r.get("arrival", -1)) >= 0 and float(r["arrival"]) <= end)
-    return {"delay": mean("timeLoss"), "waiting": mean("waitingTime"), "depart_delay": mean("departDelay"), "trips": done, "vehicles": len(rows)}
+    return {"delay": mean("timeLoss"), "waiting": mean("waitingTime"), "depart_delay": mean("departDelay"),
+            "total_delay": sum(float(r["timeLoss"]) + float(r["departDelay"]) for r in rows) / len(rows), "trips": done, "vehicles": len(rows)}
 
 
 def control(args):
@@ -212,7 +214,8 @@ def write_linear(args, sc, theta):
 
 def report(args):
     """Every controller on every scenario over the same SUMO seeds: a markdown table of mean
-    +- sd (sample sd over the seeds) of delay, waiting time and trips, and the raw rows."""
+    +- sd (sample sd over the seeds) of delay, waiting time, depart delay and trips, and the
+    raw rows."""
     import statistics
 
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -224,7 +227,7 @@ def report(args):
         except ValueError:
             raise SystemExit(f"--policy {spec!r}: expected SCENARIO_NAME:LABEL=final_theta.json")
         policies.setdefault(name, []).append((label, file))
-    rows, lines = [], ["| network | controller | delay (s) | waiting (s) | trips completed | vehicles |", "|---|---|---|---|---|---|"]
+    rows, lines = [], ["| network | controller | delay (s) | waiting (s) | depart delay (s) | delay + depart delay (s) | trips completed | vehicles |", "|---|---|---|---|---|---|---|---|"]
     sd = lambda xs: statistics.stdev(xs) if len(xs) > 1 else 0.0
     for path in args.scenarios:
         sc, _, _ = scenario_params(path)
@@ -239,8 +242,8 @@ def report(args):
                 print(f"sumo_model: {m['network']} {m['controller']} seed {seed}: delay {m['delay']:.2f} s, trips {m['trips']} of {m['vehicles']}", file=sys.stderr, flush=True)
             rows += ms
             f = lambda k, d=2: f"{statistics.mean(m[k] for m in ms):.{d}f} +- {sd([m[k] for m in ms]):.{d}f}"
-            lines.append(f"| {sc['name']} | {ms[0]['controller']} | {f('delay')} | {f('waiting')} | {f('trips', 0)} | {f('vehicles', 0)} |")
-    text = "\n".join(lines) + f"\n\nSUMO seeds {args.seeds}; mean +- sample sd over the seeds; delay = SUMO's timeLoss per vehicle that entered (unfinished trips included with their loss so far).\n"
+            lines.append(f"| {sc['name']} | {ms[0]['controller']} | {f('delay')} | {f('waiting')} | {f('depart_delay')} | {f('total_delay')} | {f('trips', 0)} | {f('vehicles', 0)} |")
+    text = "\n".join(lines) + f"\n\nSUMO seeds {args.seeds}; mean +- sample sd over the seeds; delay = SUMO's timeLoss per vehicle that entered (unfinished trips included with their loss so far); depart delay = what they waited to enter (a controller that holds vehicles at the network's edge lowers the delay and raises this, and fewer vehicles enter).\n"
     print(text)
     if args.json:
         with open(args.json, "w") as fh:

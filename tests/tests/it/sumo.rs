@@ -124,7 +124,8 @@ fn a_sumo_network_deployed_is_a_function_of_its_seed_also_across_a_model_crash()
     let rows: Vec<&str> = csv.lines().collect();
     assert!(
         rows.len() == 3
-            && rows[0] == "iteration,wall_time_s,delay,depart_delay,trips,vehicles,waiting"
+            && rows[0]
+                == "iteration,wall_time_s,delay,depart_delay,total_delay,trips,vehicles,waiting"
             && rows[1].starts_with("0,")
             && rows[2].starts_with("12,"),
         "{csv}"
