@@ -19,22 +19,23 @@ fn tiny(dir: &Path) -> PathBuf {
 
 /// `tiny` with the feature set `features` (`scenario --features`).
 fn tiny_with(dir: &Path, features: &str) -> PathBuf {
+    tiny_scenario(
+        dir,
+        &format!("sumo-tiny-{features}.json"),
+        &["--features", features],
+    )
+}
+
+/// The tiny network's scenario `name` in `dir`, written with `scenario ... options`.
+fn tiny_scenario(dir: &Path, name: &str, options: &[&str]) -> PathBuf {
     let net = dir.join("net");
     let (ok, text) = tool("sumo_model.py", &["tiny", "--out", net.to_str().unwrap()]);
     assert!(ok, "{text}");
-    let scenario = dir.join(format!("sumo-tiny-{features}.json"));
+    let scenario = dir.join(name);
     let cfg = net.join("tiny.sumocfg");
-    let (ok, text) = tool(
-        "sumo_model.py",
-        &[
-            "scenario",
-            cfg.to_str().unwrap(),
-            "--features",
-            features,
-            "--out",
-            scenario.to_str().unwrap(),
-        ],
-    );
+    let (c, s) = (cfg.to_str().unwrap(), scenario.to_str().unwrap());
+    let args = [&["scenario", c][..], options, &["--out", s]].concat();
+    let (ok, text) = tool("sumo_model.py", &args);
     assert!(ok && text.contains("4 signals, 4 edges"), "{text}");
     scenario
 }
@@ -383,24 +384,14 @@ fn bad_networks_are_refused_by_name() {
 fn a_max_pressure_pool_and_the_time_loss_reward_are_functions_of_the_seed() {
     let dir = temp_dir("sumo-pool");
     let fixed = tiny_with(&dir, "phase-actions");
-    let mp = dir.join("sumo-tiny-mp-pool.json");
-    let cfg = dir.join("net/tiny.sumocfg");
-    let (ok, text) = tool(
-        "sumo_model.py",
-        &[
-            "scenario",
-            cfg.to_str().unwrap(),
-            "--features",
-            "phase-actions",
-            "--pool-controller",
-            "max-pressure",
-            "--reward",
-            "time-loss",
-            "--out",
-            mp.to_str().unwrap(),
-        ],
-    );
-    assert!(ok, "{text}");
+    let options = [
+        "--features",
+        "phase-actions",
+        "--pool-controller",
+        "max-pressure",
+    ];
+    let options = [&options[..], &["--reward", "time-loss"]].concat();
+    let mp = tiny_scenario(&dir, "sumo-tiny-mp-pool.json", &options);
     let listen = format!("tcp/127.0.0.1:{}", free_port());
     let run = |scenario: &Path, at: &str| {
         let model = format!(
