@@ -124,8 +124,8 @@ def tripinfo(path, end):
         raise SystemExit(f"{path}: no vehicle entered the network")
     mean = lambda k: sum(float(r[k]) for r in rows) / len(rows)
     done = sum(1 for r in rows if float(r.get("arrival", -1)) >= 0 and float(r["arrival"]) <= end)
-    return {"delay": mean("timeLoss"), "waiting": mean("waitingTime"), "depart_delay": mean("departDelay"),
-            "total_delay": sum(float(r["timeLoss"]) + float(r["departDelay"]) for r in rows) / len(rows), "trips": done, "vehicles": len(rows)}
+    delay, depart = mean("timeLoss"), mean("departDelay")
+    return {"delay": delay, "waiting": mean("waitingTime"), "depart_delay": depart, "total_delay": delay + depart, "trips": done, "vehicles": len(rows)}
 
 
 def control(args):

@@ -461,10 +461,9 @@ def scenario_params(path):
         p = sc["environment"]["params"]["sumo"]
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise SystemExit(f"{path}: not a scenario of tools/sumo_model.py (environment.params.sumo: {e})")
-    if p.get("reward", "queue") not in REWARDS:
-        raise SystemExit(f"{path}: environment.params.sumo.reward is {p['reward']!r}: one of {', '.join(REWARDS)}")
-    if p.get("pool_controller", "fixed") not in POOL_CONTROLLERS:
-        raise SystemExit(f"{path}: environment.params.sumo.pool_controller is {p['pool_controller']!r}: one of {', '.join(POOL_CONTROLLERS)}")
+    for field, choices in (("reward", REWARDS), ("pool_controller", POOL_CONTROLLERS)):
+        if p.get(field, choices[0]) not in choices:
+            raise SystemExit(f"{path}: environment.params.sumo.{field} is {p[field]!r}: one of {', '.join(choices)}")
     here = os.path.dirname(os.path.abspath(path))
     net = p["network"]
     if os.path.exists(os.path.join(here, net)):
@@ -574,6 +573,10 @@ def build_pool(ls, where, p, folder, ctl):
     rng = random.Random(p["seed"])
     if who == "fixed":
         times = sorted(rng.sample(range(int(lo), int(hi) + 1), p["pool"]))
+
+        def reach(t):
+            ls.simulation.step(float(t))
+            return ctl.program_now()
     else:
         from sumo_control import greedy, max_pressure  # here: sumo_control imports this module
 
@@ -581,15 +584,14 @@ def build_pool(ls, where, p, folder, ctl):
         first, last = -int(-(lo - where["begin"]) // p["delta"]), int((hi - where["begin"]) // p["delta"])
         times = [where["begin"] + k * p["delta"] for k in sorted(rng.sample(range(first, last + 1), p["pool"]))]
         ctl.take_over(ctl.program_now())
-    out = []
-    for k, t in enumerate(times):
-        if who == "fixed":
-            ls.simulation.step(float(t))
-            now = ctl.program_now()
-        else:
+
+        def reach(t):
             while ls.simulation.getTime() + p["delta"] <= t + 1e-6:
                 ctl.decide([rule(ctl, i) for i in range(len(ctl.sig))])
-            now = list(zip(ctl.phase, ctl.since))
+            return list(zip(ctl.phase, ctl.since))
+    out = []
+    for k, t in enumerate(times):
+        now = reach(t)
         f = os.path.join(folder, f"state-{k}.xml.gz")
         ls.simulation.saveState(f)
         out.append((f, now))

@@ -64,7 +64,7 @@ fn crash_run(run: &str, seed: u64, kills: usize, env_too: bool) -> (usize, usize
         "the run did not start"
     );
     let mut done = 0;
-    let mut restarted = [false; 10];
+    let mut restarted = vec![false; agents.len()];
     for k in 0..kills {
         std::thread::sleep(Duration::from_secs_f64(r.random_range(0.3..1.5)));
         if env.child.try_wait().unwrap().is_some() {

@@ -389,8 +389,9 @@ fn a_max_pressure_pool_and_the_time_loss_reward_are_functions_of_the_seed() {
         "phase-actions",
         "--pool-controller",
         "max-pressure",
+        "--reward",
+        "time-loss",
     ];
-    let options = [&options[..], &["--reward", "time-loss"]].concat();
     let mp = tiny_scenario(&dir, "sumo-tiny-mp-pool.json", &options);
     let listen = format!("tcp/127.0.0.1:{}", free_port());
     let run = |scenario: &Path, at: &str| {
@@ -407,12 +408,10 @@ fn a_max_pressure_pool_and_the_time_loss_reward_are_functions_of_the_seed() {
             "none",
             "--model",
             &model,
+            "--model-listen",
+            &listen,
         ];
-        dscp_run_bits(
-            scenario,
-            &[&args[..], &["--model-listen", &listen]].concat(),
-            &dir.join(at),
-        )
+        dscp_run_bits(scenario, &args, &dir.join(at))
     };
     let a = run(&mp, "a");
     assert_eq!(
