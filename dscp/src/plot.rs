@@ -282,5 +282,6 @@ mod tests {
                 "{lo}..{hi}: the labels {labels:?} do not span the data"
             );
         }
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -152,14 +152,42 @@ impl Drop for Proc {
     }
 }
 
-/// A fresh folder under the system temp dir.
-pub fn temp_dir(tag: &str) -> PathBuf {
+/// A fresh folder under the system temp dir, removed when the handle drops, unless the test
+/// is failing (its files are then kept to read: the folder's path is in the test's output).
+pub fn temp_dir(tag: &str) -> TempDir {
     let nanos = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .map_or(0, |d| d.as_nanos());
     let dir = std::env::temp_dir().join(format!("dscp-{tag}-{}-{nanos}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("temp dir");
-    dir
+    TempDir(dir)
+}
+
+/// The folder of `temp_dir`; reads as a `Path`.
+#[derive(Debug)]
+pub struct TempDir(PathBuf);
+
+impl std::ops::Deref for TempDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl AsRef<Path> for TempDir {
+    fn as_ref(&self) -> &Path {
+        &self.0
+    }
+}
+
+impl Drop for TempDir {
+    fn drop(&mut self) {
+        if std::thread::panicking() {
+            eprintln!("kept for the failing test: {}", self.0.display());
+        } else {
+            let _ = std::fs::remove_dir_all(&self.0);
+        }
+    }
 }
 
 /// A free TCP port on loopback (bound and released; a race is unlikely within one test).
@@ -409,7 +437,7 @@ fn paper_env(
     iterations: u64,
     env_extra: &[&str],
 ) -> (
-    PathBuf,
+    TempDir,
     PathBuf,
     u16,
     Vec<String>,
@@ -435,7 +463,7 @@ pub fn paper_deployment(
     iterations: u64,
     env_extra: &[&str],
     agent_extra: impl Fn(usize) -> Vec<String>,
-) -> (PathBuf, PathBuf, u16, Vec<String>, Vec<Proc>) {
+) -> (TempDir, PathBuf, u16, Vec<String>, Vec<Proc>) {
     let (dir, file, port, common, _, env) = paper_env(run, iterations, env_extra);
     let mut procs = vec![env];
     for i in 0..10 {
@@ -456,7 +484,7 @@ pub fn paper_hosts_deployment(
     hosts: usize,
     env_extra: &[&str],
     host_extra: impl Fn(usize) -> Vec<String>,
-) -> (PathBuf, PathBuf, String, Vec<String>, Vec<Proc>) {
+) -> (TempDir, PathBuf, String, Vec<String>, Vec<Proc>) {
     let (dir, file, port, common, sp, env) = paper_env(run, iterations, env_extra);
     let mut procs = vec![env];
     let graph = sp.build_graph().expect("graph");

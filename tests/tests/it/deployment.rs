@@ -7,14 +7,14 @@ use common::model::graph::Graph;
 use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, common_args, env_server, expect_success, final_theta_bits, free_port, serial, tail,
-    temp_dir, Proc,
+    temp_dir, Proc, TempDir,
 };
 use dscp_tests::{scenario_path, spec, theta_bits};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// Runs the deployment to completion; returns its results folder.
-fn deploy(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
+/// Runs the deployment to completion; returns its folder (results in `results/`).
+fn deploy(name: &str, run: &str, overrides: &[&str]) -> TempDir {
     let dir = temp_dir(run);
     let port = free_port();
     let common = common_args(&scenario_path(name), run, overrides);
@@ -24,7 +24,7 @@ fn deploy(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
     expect_success(&mut procs, Duration::from_secs(240));
-    dir.join("results")
+    dir
 }
 
 fn in_process_bits(name: &str, kappa_p: u32, kappa_r: u32, iterations: u64) -> Vec<u64> {
@@ -49,7 +49,7 @@ fn distributed_run_is_bit_identical_to_in_process() {
     ] {
         let iterations = 50;
         let (kp_s, kr_s, it_s) = (kp.to_string(), kr.to_string(), iterations.to_string());
-        let results = deploy(
+        let dir = deploy(
             name,
             run,
             &[
@@ -61,6 +61,7 @@ fn distributed_run_is_bit_identical_to_in_process() {
                 &it_s,
             ],
         );
+        let results = dir.join("results");
         let net = final_theta_bits(&results);
         let local = in_process_bits(name, kp, kr, iterations);
         assert_eq!(net.len(), local.len());
@@ -103,7 +104,8 @@ fn locality_audit_of_every_message() {
 fn local_push_sum_deployment_is_bit_identical_and_local() {
     let _one = serial();
     let overrides = ["--iterations", "30", "--estimates", "local_push_sum"];
-    let results = audit("ring-50", "audit-local", &overrides);
+    let dir = audit("ring-50", "audit-local", &overrides);
+    let results = dir.join("results");
     let mut sp = spec("ring-50");
     sp.iterations = 30;
     sp.estimates = common::protocol::estimates::EstimatesSpec::LocalPushSum { radius: None };
@@ -132,8 +134,8 @@ fn locality_audit_holds_within_every_epoch() {
 }
 
 /// Runs `name` with a recorder on `dscp/<run>/**` and checks every recorded message against
-/// the information structure; returns the results folder.
-fn audit(name: &str, run: &str, overrides: &[&str]) -> std::path::PathBuf {
+/// the information structure; returns the run's folder (results in `results/`).
+fn audit(name: &str, run: &str, overrides: &[&str]) -> TempDir {
     audit_spec(spec(name), &scenario_path(name), run, overrides)
 }
 
@@ -144,7 +146,7 @@ fn audit_spec(
     file: &std::path::Path,
     run: &str,
     overrides: &[&str],
-) -> std::path::PathBuf {
+) -> TempDir {
     common::run::cli::Overrides {
         estimates: overrides
             .windows(2)
@@ -327,7 +329,7 @@ fn audit_spec(
         local_entries > 0,
         "local mix messages recorded"
     );
-    dir.join("results")
+    dir
 }
 
 /// Expects the process to fail within `timeout` with a log that mentions every needle.
@@ -472,7 +474,8 @@ fn the_best_variant_deployment_is_bit_identical_to_in_process() {
         "--iterations",
         "200",
     ];
-    let results = deploy("paper-path-planning", "ident-es-adam", &flags);
+    let dir = deploy("paper-path-planning", "ident-es-adam", &flags);
+    let results = dir.join("results");
     let mut sp = spec("paper-path-planning");
     sp.gradient_estimator = common::learn::estimator::GradientEstimator::EveryStep;
     sp.q_baseline = common::learn::q_baseline::QBaseline::RewardProfiles { rate: 0.003 };

@@ -20,7 +20,7 @@ fn hosts_deployment(
     run: &str,
     hosts: usize,
     overrides: &[&str],
-) -> (std::path::PathBuf, Vec<Proc>) {
+) -> (dscp_tests::deploy::TempDir, Vec<Proc>) {
     let dir = temp_dir(run);
     let port = free_port();
     let common = common_args(&scenario_path(name), run, overrides);

@@ -9,7 +9,7 @@ use common::protocol::scenario::{GraphSpec, ScenarioSpec};
 use common::run::sim::InProcess;
 use dscp_tests::deploy::{
     agent, agent_with_env, common_args, env_server, expect_success, final_theta_bits, free_port,
-    serial, temp_dir, theta_rows, Proc,
+    serial, temp_dir, theta_rows, Proc, TempDir,
 };
 use dscp_tests::spec;
 use std::sync::Arc;
@@ -28,7 +28,8 @@ fn in_process(sp: &ScenarioSpec) -> (Vec<u64>, InProcess) {
     (bits, sim)
 }
 
-fn deploy(sp: &ScenarioSpec, run: &str) -> std::path::PathBuf {
+/// Runs the deployment to completion; returns its folder (results in `results/`).
+fn deploy(sp: &ScenarioSpec, run: &str) -> TempDir {
     let dir = temp_dir(run);
     let file = dir.join("scenario.json");
     std::fs::write(&file, sp.to_json_pretty()).unwrap();
@@ -40,18 +41,19 @@ fn deploy(sp: &ScenarioSpec, run: &str) -> std::path::PathBuf {
         procs.push(agent(&dir, &common, port, i, &[]));
     }
     expect_success(&mut procs, Duration::from_secs(300));
-    dir.join("results")
+    dir
 }
 
 fn check(sp: &ScenarioSpec, run: &str) {
     let (local, sim) = in_process(sp);
-    let results = deploy(sp, run);
+    let run_dir = deploy(sp, run);
+    let results = run_dir.join("results");
     assert!(
         final_theta_bits(&results) == local,
         "{run}: the deployed final theta differs from the in-process one"
     );
     // Every metrics row too (wall time aside), against `dscp run` of the same schedule.
-    let dir = results.parent().unwrap();
+    let dir: &std::path::Path = &run_dir;
     let replay = dscp_tests::deploy::replay_membership(
         &dir.join("scenario.json"),
         &results.join("membership.jsonl"),

@@ -14,7 +14,7 @@ use dscp_tests::scenario_path;
 use net::tls::{authority_name, Authority, ProcessFiles, Validity};
 use std::io::{Read, Write};
 use std::net::{TcpListener, TcpStream};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -322,7 +322,7 @@ fn recorder(to: u16) -> Recorder {
 /// A short authenticated run (`dscp-acl` configs: user/password and ACL, plus mTLS when
 /// `tls`) in which agent 0 reaches the router through a `Recorder`; returns the recorded
 /// bytes and the run's folder.
-fn recorded_run(tls: bool, iterations: u64) -> (Vec<u8>, PathBuf) {
+fn recorded_run(tls: bool, iterations: u64) -> (Vec<u8>, dscp_tests::deploy::TempDir) {
     let run = if tls { "wire-tls" } else { "wire-tcp" };
     let scheme = if tls { "tls" } else { "tcp" };
     let dir = temp_dir(run);

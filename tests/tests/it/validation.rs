@@ -221,8 +221,7 @@ fn graph_errors_name_the_graph_and_the_problem() {
 
 #[test]
 fn file_errors_name_the_file() {
-    let dir = std::env::temp_dir().join(format!("dscp-validation-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
+    let dir = dscp_tests::deploy::temp_dir("validation");
     let path = dir.join("broken.json");
     std::fs::write(&path, "{ \"name\": \"x\", ").unwrap();
     let e = ScenarioSpec::from_file(&path).unwrap_err().to_string();
