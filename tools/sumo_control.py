@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
 """The controllers of a SUMO scenario and what they are measured by (docs/TRAFFIC.md): the
-classical ones (the network's own fixed-time programme, max-pressure, greedy), a DSCP run's
+classical ones (the network's own fixed-time programme, max-pressure, greedy, each of the
+last two with ties to the current or to the first phase), a DSCP run's
 policy, all driven through the whole demand and judged by SUMO's tripinfo; the report table
 and the linear-policy form of the classical rules. Called through `tools/sumo_model.py
 control | judge | report | linear`; the network as a problem, the served model and the pool
@@ -16,18 +17,37 @@ import xml.etree.ElementTree as ET
 from sumo_model import Control, scenario_params, signals_of, start, sumo_modules
 
 
-def max_pressure(ctl, i):
+def best_phase(values, current, first):
+    """The phase of largest value. A tie goes to the current phase (no needless yellow), or
+    with `first` to the first green phase of the programme, as RESCO's max-pressure and
+    greedy break it (their first maximum; `numpy.argmax` too, so a linear policy's most
+    likely phase). Zero values are common in light traffic: the rule is worth several % of
+    the delay (docs/TRAFFIC.md)."""
+    if first:
+        return max(range(len(values)), key=lambda k: values[k])
+    return max(range(len(values)), key=lambda k: (values[k], k == current))
+
+
+def max_pressure(ctl, i, first=False):
     """The green phase of largest pressure: sum over its movements of queue(in) - queue(out)."""
     s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
-    press = [sum(h(a) - h(b) for a, b in m) for m in s.moves]
-    return max(range(len(press)), key=lambda k: (press[k], k == ctl.phase[i]))
+    return best_phase([sum(h(a) - h(b) for a, b in m) for m in s.moves], ctl.phase[i], first)
 
 
-def greedy(ctl, i):
+def greedy(ctl, i, first=False):
     """The green phase whose incoming lanes hold the most halting vehicles."""
     s, h = ctl.sig[i], ctl.ls.lane.getLastStepHaltingNumber
-    q = [sum(h(l) for l in dict.fromkeys(a for a, _ in m)) for m in s.moves]
-    return max(range(len(q)), key=lambda k: (q[k], k == ctl.phase[i]))
+    return best_phase([sum(h(l) for l in dict.fromkeys(a for a, _ in m)) for m in s.moves], ctl.phase[i], first)
+
+
+# The classical rules by name: `-first` breaks ties to the first green phase (RESCO's rule).
+RULES = {
+    "max-pressure": max_pressure,
+    "greedy": greedy,
+    "max-pressure-first": lambda ctl, i: max_pressure(ctl, i, first=True),
+    "greedy-first": lambda ctl, i: greedy(ctl, i, first=True),
+}
+CLASSICAL = ("fixed", *RULES)
 
 
 class Policy:
@@ -92,10 +112,10 @@ def drive(scenario_path, controller, seed, theta=None, greedy_policy=False, out_
     try:
         sig = signals_of(ls)
         ctl = Control(ls, sig, p)
-        rule = {"max-pressure": max_pressure, "greedy": greedy}.get(controller)
+        rule = RULES.get(controller)
         policy = Policy(sc, theta, greedy_policy, seed) if controller == "dscp" else None
-        if controller not in ("fixed", "max-pressure", "greedy", "dscp"):
-            raise SystemExit(f"unknown controller {controller!r} (fixed, max-pressure, greedy, dscp)")
+        if controller not in (*CLASSICAL, "dscp"):
+            raise SystemExit(f"unknown controller {controller!r} ({', '.join(CLASSICAL)}, dscp)")
         if controller != "fixed":
             ctl.take_over(ctl.program_now())
         while ls.simulation.getTime() + p["delta"] <= where["end"]:
@@ -174,24 +194,27 @@ def linear(args):
     """max-pressure or greedy as the parameters of a linear softmax policy over the "phases"
     features: z_g = scale * (block value of phase g) + 1e-3 * [g is the current phase], so
     the most likely phase is the controller's own choice (ties to the current phase as it
-    breaks them), and with a large scale the sampled one is too. What the policy class
-    holds, checked exactly by the tests; a point of comparison, not a trained policy."""
+    breaks them; without the 1e-3 for the `-first` rules, to the first phase as argmax
+    does), and with a large scale the sampled one is too. What the policy class holds,
+    checked exactly by the tests; a point of comparison, not a trained policy."""
     sc, p, _ = scenario_params(args.scenario)
     feats = p.get("features", "lanes")
+    pressure = args.controller.startswith("max-pressure")
+    tie = 0.0 if args.controller.endswith("-first") else 1e-3
     if feats == "phase-actions":
         # The block (pressure, queue, current, current x time): one theta shared by the phases.
-        theta = [args.scale, 0.0, 1e-3, 0.0] if args.controller == "max-pressure" else [0.0, args.scale, 1e-3, 0.0]
+        theta = [args.scale, 0.0, tie, 0.0] if pressure else [0.0, args.scale, tie, 0.0]
         return write_linear(args, sc, theta)
     if "phases" not in feats:
         raise SystemExit(f"{args.scenario}: its features are {feats!r}: the classical controllers are linear policies over the per-phase features only (write it with `scenario --features phases`)")
     env = sc["environment"]
     F, A = env["n_features"], env["n_actions"]
     lanes = F - 2 - 3 * A  # what the lane block takes, if any
-    block = 2 + A + lanes + (0 if args.controller == "max-pressure" else A)
+    block = 2 + A + lanes + (0 if pressure else A)
     theta = [0.0] * (F * A)
     for g in range(A):
         theta[(block + g) * A + g] = args.scale
-        theta[(1 + g) * A + g] = 1e-3
+        theta[(1 + g) * A + g] = tie
     write_linear(args, sc, theta)
 
 
@@ -231,7 +254,7 @@ def report(args):
     sd = lambda xs: statistics.stdev(xs) if len(xs) > 1 else 0.0
     for path in args.scenarios:
         sc, _, _ = scenario_params(path)
-        runs = [(c, c, None, False) for c in ("fixed", "max-pressure", "greedy")]
+        runs = [(c, c, None, False) for c in CLASSICAL]
         runs += [(label, "dscp", f, g) for label, f in policies.get(sc["name"], []) for g in (False, True)]
         for label, controller, theta, g in runs:
             ms = []

@@ -34,7 +34,9 @@ The problem (docs/TRAFFIC.md says why each choice):
 `control` drives the whole demand from its begin (an hour for RESCO) with a controller, on
 SUMO seeds of your choice, and reports SUMO's tripinfo: average time loss (delay) per
 vehicle, waiting time, depart delay and trips completed. Controllers: `fixed` (the network's
-own programme), `max-pressure`, `greedy` (longest queue first), `dscp` (a final_theta.json
+own programme), `max-pressure`, `greedy` (longest queue first; both break a tie towards the
+current phase, and as `max-pressure-first`, `greedy-first` towards the first phase, RESCO's
+rule), `dscp` (a final_theta.json
 of a run, the policy as docs/FEATURES.md defines it, sampled, or its most likely phase with
 `--greedy-policy`).
 
@@ -658,7 +660,7 @@ def main():
     sv.add_argument("scenario")
     ct = sub.add_parser("control", help="drive the whole demand with a controller and report SUMO's tripinfo")
     ct.add_argument("scenario")
-    ct.add_argument("--controller", default="fixed", help="fixed, max-pressure, greedy or dscp (with --theta)")
+    ct.add_argument("--controller", default="fixed", help="fixed, max-pressure, greedy, max-pressure-first, greedy-first (ties to the first phase, as RESCO) or dscp (with --theta)")
     ct.add_argument("--theta", help="a run's final_theta.json (controller dscp)")
     ct.add_argument("--greedy-policy", action="store_true", help="dscp: the most likely phase, not a sample")
     ct.add_argument("--also-most-likely", action="store_true", help="dscp: each seed driven twice, sampled and by the most likely phase (most_likely_delay, _waiting, _trips in --json)")
@@ -679,7 +681,7 @@ def main():
     jd.add_argument("--json", help="the rows")
     ln = sub.add_parser("linear", help="max-pressure or greedy as a theta of the phase features (a final_theta.json)")
     ln.add_argument("scenario")
-    ln.add_argument("--controller", choices=("max-pressure", "greedy"), required=True)
+    ln.add_argument("--controller", choices=("max-pressure", "greedy", "max-pressure-first", "greedy-first"), required=True)
     ln.add_argument("--scale", type=float, default=100.0, help="the weight of the controller's feature")
     ln.add_argument("--out", required=True)
     ln.add_argument("--as-scenario", action="store_true", help="write the scenario with this theta as its initial_theta (paths stay relative to the scenario's folder: write it beside it)")

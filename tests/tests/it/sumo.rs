@@ -232,7 +232,7 @@ fn controllers_drive_the_whole_demand_and_read_sumos_tripinfo() {
 /// the controllers' own tripinfo to the last digit, over the whole demand (a check of the
 /// features against the controllers' definitions, and of the policy's layout). Both the
 /// per-phase columns (`phases`) and the action features with one theta shared by the phases
-/// (`phase-actions`).
+/// (`phase-actions`); the rules with ties to the current phase and to the first.
 #[test]
 fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
     let dir = temp_dir("sumo-linear");
@@ -245,6 +245,9 @@ fn max_pressure_and_greedy_are_linear_policies_over_the_phase_features() {
         ("phases", "greedy"),
         ("phase-actions", "max-pressure"),
         ("phase-actions", "greedy"),
+        // Ties to the first phase (RESCO's rule): theta without the weight on staying.
+        ("phases", "max-pressure-first"),
+        ("phase-actions", "greedy-first"),
     ] {
         let scenario = tiny_with(&dir, features);
         let s = scenario.to_str().unwrap();
