@@ -148,5 +148,8 @@ fn the_launcher_stops_on_a_failed_child_names_it_and_the_run_resumes_bit_identic
             reference,
             "{case}: the resumed run differs"
         );
+        // The launcher's logs sit beside the folder (kept above if the case failed).
+        let _ = std::fs::remove_file(log.with_extension("resume.log"));
+        let _ = std::fs::remove_file(&log);
     }
 }
