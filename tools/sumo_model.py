@@ -580,9 +580,9 @@ def build_pool(ls, where, p, folder, ctl):
             ls.simulation.step(float(t))
             return ctl.program_now()
     else:
-        from sumo_control import greedy, max_pressure  # here: sumo_control imports this module
+        from sumo_control import RULES  # here: sumo_control imports this module
 
-        rule = max_pressure if who == "max-pressure" else greedy
+        rule = RULES[who]
         first, last = -int(-(lo - where["begin"]) // p["delta"]), int((hi - where["begin"]) // p["delta"])
         times = [where["begin"] + k * p["delta"] for k in sorted(rng.sample(range(first, last + 1), p["pool"]))]
         ctl.take_over(ctl.program_now())

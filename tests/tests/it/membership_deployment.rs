@@ -46,18 +46,17 @@ fn deploy(sp: &ScenarioSpec, run: &str) -> TempDir {
 
 fn check(sp: &ScenarioSpec, run: &str) {
     let (local, sim) = in_process(sp);
-    let run_dir = deploy(sp, run);
-    let results = run_dir.join("results");
+    let dir = deploy(sp, run);
+    let results = dir.join("results");
     assert!(
         final_theta_bits(&results) == local,
         "{run}: the deployed final theta differs from the in-process one"
     );
     // Every metrics row too (wall time aside), against `dscp run` of the same schedule.
-    let dir: &std::path::Path = &run_dir;
     let replay = dscp_tests::deploy::replay_membership(
         &dir.join("scenario.json"),
         &results.join("membership.jsonl"),
-        dir,
+        &dir,
         20,
     );
     assert_eq!(
